@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import typer
 
+from gcs.config_cli import config_app
+
 __all__ = ["app", "main"]
 
 app = typer.Typer(
@@ -12,6 +14,8 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
 )
+
+app.add_typer(config_app, name="config")
 
 
 @app.callback()
