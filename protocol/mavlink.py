@@ -389,7 +389,7 @@ MAV_RESULT_NAMES = {
     mavlink.MAV_RESULT_UNSUPPORTED: "UNSUPPORTED",
     mavlink.MAV_RESULT_FAILED: "FAILED",
     mavlink.MAV_RESULT_IN_PROGRESS: "IN_PROGRESS",
-    mavlink.MAV_RESULT_CANCELLED: "CANCELLED",
+    6: "CANCELLED",  # MAV_RESULT_CANCELLED; not in every pymavlink release
 }
 
 
