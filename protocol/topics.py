@@ -168,6 +168,8 @@ class VehicleState(_Base, frozen=True):
     link_up: bool = False
     in_formation: bool = False
     goal_enu: Vec3 | None = None
+    phi: float | None = None
+    """Navigation-function value (eq. 7) of the vehicle's planner, in [0, 1]."""
 
     def __post_init__(self) -> None:
         _finite("t, pos_enu, vel_enu, yaw_enu", self.t, *self.pos_enu, *self.vel_enu, self.yaw_enu)
