@@ -1,0 +1,725 @@
+"""The field-deployment configuration: one TOML file, typed and validated on load.
+
+A deployment file (SI units; ENU where a frame applies)::
+
+    fleet = "default"             # Zenoh key chunk: radswarm/<fleet>/...
+    on_decision = "land"          # after deciding: "hold" the formation or "land"
+
+    [[vehicles]]                  # at least one; sysids and endpoints unique
+    sysid = 1
+    endpoint = "udpin:127.0.0.1:14541"
+    cross_section_m2 = 2.77e-6
+
+    [detection]                   # eqs. (1)-(3)
+    beta_cps = 0.00583
+    a = 1.7e4
+    alpha = 1e-3
+    deadline_s = 50.0
+    sequential = true
+
+    [safety]
+    d1_m = 1.5                    # inter-vehicle separation (3d)
+    d2_m = 0.5                    # vehicle-target separation (3e); d2 < d1
+    h_m = 0.5                     # height above the target (4d)
+    v_max_m_s = 3.0               # eq. (8)
+    min_altitude_m = 0.3
+    link_loss_s = 3.5
+
+    [world]
+    scenario = "paper"            # built-in name, or a path relative to this file
+
+    [planner]                     # eq. (7)-(8)
+    kappa = 50.0
+    lam = 1e16
+    lam_sq = 4e5
+    k_phi = 1.0
+
+    [zenoh]
+    mode = "client"
+    endpoints = ["tcp/127.0.0.1:7447"]
+
+    [signing]
+    key_file = "keys/fleet.key"   # optional; relative to this file
+
+    [rates]
+    loop_hz = 100.0
+    setpoint_hz = 100.0
+
+Every key but ``vehicles`` has a default: the paper's parameters (Yadav & Tanner,
+§III and §V) and the authors' planner gains. ``load_config``
+checks types and ranges, then the cross-field rules, loads the scenario and the
+signing key, and estimates the earliest feasible deadline. The first broken
+rule raises ``ConfigError`` whose message is ``FILE: KEY = VALUE: RULE`` with
+the key as a dotted path (``vehicles[2].sysid``). Warnings (a deadline with a
+thin margin, an unsigned link on a non-loopback address) come back in
+``DeploymentConfig.warnings``; nothing here prints.
+
+Earliest feasible deadline
+--------------------------
+Eq. (3b) has a solution p in (0, 1) only if ``β T Σ_i φ(μ_i) > -log α`` with
+``φ(μ) = μ log μ - μ + 1`` (its left side grows with p and reaches that sum at
+p = 1), so the earliest feasible deadline falls as any μ_i grows, and μ_i falls
+with the vehicle-target distance r_i (eq. 2c). The check uses an *optimistic*
+bound — every real formation needs at least as long — so it only rejects
+deadlines no formation of the team could meet:
+
+- every vehicle is at least ``lo = max(d2, h, min_altitude)`` from the target
+  (the target is a ground vehicle, the formation holds h above it (4d), and
+  the vehicles stay above the altitude floor);
+- if the closest vehicle is at r_0, every other one is at least
+  ``max(d1 - r_0, r_0)`` away (triangle inequality with separation d1);
+- ``ψ_i(r) = φ(μ_i(r))`` is convex for ``r² > 2χ_i/3`` (1.4 mm for the paper's
+  detector), so the bound ``ψ_k(r_0) + Σ_{j≠k} ψ_j(max(d1 - r_0, r_0))`` is
+  largest at ``r_0 = lo`` or ``r_0 = max(d1/2, lo)``.
+
+The estimate is therefore the smallest ``earliest_feasible_deadline`` over
+"vehicle k at lo, the others at ``max(d1 - lo, lo)``" for every k, and "all at
+``max(d1/2, lo)``". It ignores the separation among the other vehicles, the
+approach and take-off time, so the true earliest deadline is later. A deadline
+at or below the estimate is an error; one less than ``1 + DEADLINE_WARN_MARGIN``
+times the estimate is feasible only with a thin margin and gives a warning.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import math
+import re
+from pathlib import Path
+from typing import Annotated, Any, Literal, NoReturn
+
+import msgspec
+import numpy as np
+import zenoh
+
+from gcs.detection import earliest_feasible_deadline, mu_of_distance
+from protocol.mavlink import Endpoint, SigningKey, SigningKeyError, load_signing_key, parse_endpoint
+from protocol.topics import DEFAULT_ROUTER, FleetKeys, session_config
+from protocol.world import Scenario, ScenarioError, load_scenario
+
+__all__ = [
+    "DEADLINE_WARN_MARGIN",
+    "HEARTBEAT_PERIOD_S",
+    "PX4_MIN_SETPOINT_HZ",
+    "ConfigError",
+    "DeploymentConfig",
+    "DetectionConfig",
+    "PlannerConfig",
+    "RatesConfig",
+    "SafetyConfig",
+    "SigningConfig",
+    "VehicleConfig",
+    "WorldConfig",
+    "ZenohConfig",
+    "estimate_earliest_deadline",
+    "load_config",
+    "parse_config",
+]
+
+DEADLINE_WARN_MARGIN = 0.2
+"""A deadline below (1 + this) x the optimistic earliest feasible deadline gives a warning."""
+
+HEARTBEAT_PERIOD_S = 1.0
+"""PX4 sends HEARTBEAT at 1 Hz; a link-loss timeout must be longer than one period."""
+
+PX4_MIN_SETPOINT_HZ = 2.0
+"""PX4 leaves offboard mode when setpoints arrive at 2 Hz or less."""
+
+_PATH_RE = re.compile(r"\.([^.\[\]]+)|\[(\d+)\]")
+_HOSTNAME_RE = re.compile(r"^(?=.{1,253}$)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?"
+                          r"(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*$")
+_ZENOH_IP_RE = re.compile(r"^(tcp|udp|tls|quic)/(?P<host>\[[^\]]+\]|[^:/\[\]]+):(?P<port>\d+)$")
+
+
+def _fin(lo: float | None = None, hi: float | None = None, *, gt: bool = True,
+         lt: bool = False) -> Any:
+    """A float annotated with its range: ``gt`` / ``lt`` choose strict bounds. Bounds keep out inf/nan."""
+    kw: dict[str, float] = {}
+    if lo is not None:
+        kw["gt" if gt else "ge"] = lo
+    if hi is not None:
+        kw["lt" if lt else "le"] = hi
+    return Annotated[float, msgspec.Meta(**kw)]
+
+
+class ConfigError(ValueError):
+    """A deployment file that does not parse or breaks a rule: ``FILE: KEY = VALUE: RULE``."""
+
+    def __init__(self, where: str, key: str, value: object, rule: str) -> None:
+        self.where, self.key, self.value, self.rule = where, key, value, rule
+        super().__init__(f"{where}: {key} = {_show(value)}: {rule}")
+
+
+class _Missing:
+    def __repr__(self) -> str:
+        return "<missing>"
+
+
+_MISSING = _Missing()
+
+
+def _show(value: object) -> str:
+    return repr(value) if not isinstance(value, _Missing) else "<missing>"
+
+
+class _Section(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    pass
+
+
+class VehicleConfig(_Section, frozen=True):
+    """One vehicle of the team.
+
+    Attributes
+    ----------
+    sysid : int
+        MAVLink system id, 1..255, unique in the team.
+    endpoint : str
+        The vehicle's MAVLink link in pymavlink form (``udpin:HOST:PORT``,
+        ``udpout:HOST:PORT``, ``tcp:HOST:PORT``, ``tcpin:HOST:PORT``), unique.
+    cross_section_m2 : float
+        Detector cross-section χ (m², eq. 1), in (0, 0.01].
+    """
+
+    sysid: Annotated[int, msgspec.Meta(ge=1, le=255)]
+    endpoint: str
+    cross_section_m2: _fin(0.0, 1e-2) = 2.77e-6
+
+    def parsed_endpoint(self) -> Endpoint:
+        """The endpoint parsed by ``protocol.mavlink.parse_endpoint`` (validated on load)."""
+        return parse_endpoint(self.endpoint)
+
+
+class DetectionConfig(_Section, frozen=True):
+    """Detector and source model and the decision rule (eqs. 1-3).
+
+    Attributes
+    ----------
+    beta_cps : float
+        Background count rate β (counts/s), in (0, 1e6].
+    a : float
+        Source intensity a of the hot hypothesis (eq. 1; 1.7e4 ≈ 5 µCi Cf-252), in (0, 1e12].
+    alpha : float
+        Bound on the probability of false alarm, in (0, 1).
+    deadline_s : float
+        Decision deadline T (s) after the team reaches formation, in (0, 3600].
+    sequential : bool
+        Also decide before the deadline once the evidence guarantees the bounds.
+    """
+
+    beta_cps: _fin(0.0, 1e6) = 0.00583
+    a: _fin(0.0, 1e12) = 1.7e4
+    alpha: _fin(0.0, 1.0, lt=True) = 1e-3
+    deadline_s: _fin(0.0, 3600.0) = 50.0
+    sequential: bool = True
+
+
+class SafetyConfig(_Section, frozen=True):
+    """Separations, speeds and the link-loss timeout.
+
+    Attributes
+    ----------
+    d1_m : float
+        Minimum inter-vehicle distance d1 (m, eq. 3d), in (0, 100].
+    d2_m : float
+        Minimum vehicle-target distance d2 (m, eq. 3e), in (0, 100]; d2 < d1.
+    h_m : float
+        Formation height above the target h (m, eq. 4d), in [0, 100].
+    v_max_m_s : float
+        Planner speed limit v_max (m/s, eq. 8), in (0, 30].
+    min_altitude_m : float
+        Altitude floor (m above the fleet origin, ENU z), in [0, 100].
+    link_loss_s : float
+        A vehicle silent this long (s) is lost, in (1, 60] (longer than the 1 s heartbeat).
+    """
+
+    d1_m: _fin(0.0, 100.0) = 1.5
+    d2_m: _fin(0.0, 100.0) = 0.5
+    h_m: _fin(0.0, 100.0, gt=False) = 0.5
+    v_max_m_s: _fin(0.0, 30.0) = 3.0
+    min_altitude_m: _fin(0.0, 100.0, gt=False) = 0.3
+    link_loss_s: _fin(HEARTBEAT_PERIOD_S, 60.0) = 3.5
+
+
+class WorldConfig(_Section, frozen=True):
+    """The obstacle world and geofence.
+
+    Attributes
+    ----------
+    scenario : str
+        A built-in scenario name (``paper``, ``paper-light``) or a scenario TOML
+        path (``protocol/world.py``); a relative path is taken from the config
+        file's directory, and ``load_config`` returns it absolute.
+    """
+
+    scenario: str = "paper"
+
+
+class PlannerConfig(_Section, frozen=True):
+    """Navigation-function planner parameters (eqs. 7-8); v_max comes from ``safety``.
+
+    Attributes
+    ----------
+    kappa : float
+        Exponent κ of eq. (7), in [1, 1000].
+    lam : float
+        Obstacle weight λ of eq. (7) (λ_sp = 1e16 in the authors' code for 8 obstacles), in (0, 1e300].
+    lam_sq : float
+        Squircle-to-sphere parameter λ_sq (4e5 in the authors' code), in (0, 1e300].
+    k_phi : float
+        Gain k_φ (1/m) of the erf slow-down in eq. (8), in (0, 100].
+    """
+
+    kappa: _fin(1.0, 1000.0, gt=False) = 50.0
+    lam: _fin(0.0, 1e300) = 1e16
+    lam_sq: _fin(0.0, 1e300) = 4e5
+    k_phi: _fin(0.0, 100.0) = 1.0
+
+
+class ZenohConfig(_Section, frozen=True):
+    """How this node joins Zenoh (multicast scouting is always off).
+
+    Attributes
+    ----------
+    mode : {"client", "peer"}
+        Session mode (``protocol.topics.session_config``).
+    endpoints : list of str
+        Endpoints to connect to, ``tcp/HOST:PORT`` and the like; at least one.
+    """
+
+    mode: Literal["client", "peer"] = "client"
+    endpoints: list[str] = msgspec.field(default_factory=lambda: [DEFAULT_ROUTER])
+
+
+class SigningConfig(_Section, frozen=True):
+    """MAVLink 2 signing. Without ``key_file`` links are unsigned.
+
+    Attributes
+    ----------
+    key_file : str or None
+        Key file (32 raw bytes or 64 hex characters), relative to the config
+        file's directory; ``load_config`` returns it absolute.
+    """
+
+    key_file: str | None = None
+
+
+class RatesConfig(_Section, frozen=True):
+    """Loop and setpoint rates.
+
+    Attributes
+    ----------
+    loop_hz : float
+        Ground-station loop rate (Hz), in (0, 1000].
+    setpoint_hz : float
+        Setpoint stream rate per vehicle (Hz), in (2, 1000] and at most ``loop_hz``
+        (only fresh setpoints are sent, one per loop tick at most).
+    """
+
+    loop_hz: _fin(0.0, 1000.0) = 100.0
+    setpoint_hz: _fin(PX4_MIN_SETPOINT_HZ, 1000.0) = 100.0
+
+
+class _FileSchema(_Section, frozen=True):
+    vehicles: list[VehicleConfig]
+    fleet: str = "default"
+    on_decision: Literal["hold", "land"] = "land"
+    detection: DetectionConfig = DetectionConfig()
+    safety: SafetyConfig = SafetyConfig()
+    world: WorldConfig = WorldConfig()
+    planner: PlannerConfig = PlannerConfig()
+    zenoh: ZenohConfig = ZenohConfig()
+    signing: SigningConfig = SigningConfig()
+    rates: RatesConfig = RatesConfig()
+
+
+class DeploymentConfig(_FileSchema, frozen=True, kw_only=True):
+    """A validated deployment: the file's sections with defaults filled in, and what was loaded.
+
+    The section fields are those of the file (see the module docstring);
+    ``world.scenario`` and ``signing.key_file`` are absolute paths when they name files.
+
+    Attributes
+    ----------
+    source : str
+        The config file as given to ``load_config``.
+    scenario : Scenario
+        The loaded world (``protocol.world``).
+    signing_key : SigningKey or None
+        The loaded key (its ``repr`` shows the fingerprint only).
+    earliest_deadline_s : float
+        Optimistic estimate of the earliest feasible deadline (s) for this team (module docstring).
+    warnings : tuple of str
+        Rules met only with a thin margin, each naming its key.
+    defaulted : frozenset of str
+        Dotted keys that took their default (not in the file).
+    """
+
+    source: str
+    scenario: Scenario
+    signing_key: SigningKey | None
+    earliest_deadline_s: float
+    warnings: tuple[str, ...] = ()
+    defaulted: frozenset[str] = frozenset()
+
+    @property
+    def keys(self) -> FleetKeys:
+        """The fleet's Zenoh key expressions."""
+        return FleetKeys(self.fleet)
+
+    @property
+    def sysids(self) -> list[int]:
+        return [v.sysid for v in self.vehicles]
+
+    def zenoh_session_config(self) -> zenoh.Config:
+        """The Zenoh configuration of this node (``protocol.topics.session_config``)."""
+        return session_config(self.zenoh.mode, connect=self.zenoh.endpoints)
+
+    def file_sections(self) -> dict[str, Any]:
+        """The resolved file content as plain TOML-able data (no derived fields, no key material)."""
+        return {name: msgspec.to_builtins(getattr(self, name))
+                for name in _FileSchema.__struct_fields__}
+
+
+# --------------------------------------------------------------------------- estimate
+
+
+def estimate_earliest_deadline(
+    cross_sections_m2: np.ndarray | list[float],
+    *,
+    beta_cps: float,
+    a: float,
+    alpha: float,
+    d1_m: float,
+    d2_m: float,
+    vertical_m: float,
+) -> float:
+    """Optimistic (lower-bound) earliest feasible deadline (s) of a team; inf if never feasible.
+
+    Parameters
+    ----------
+    cross_sections_m2 : array (N,)
+        Detector cross-sections χ_i (m²).
+    beta_cps, a, alpha : float
+        Background rate (counts/s), source intensity, PFA bound (eqs. 1-3).
+    d1_m, d2_m : float
+        Inter-vehicle and vehicle-target separations (m).
+    vertical_m : float
+        Least vertical offset (m) of every vehicle above the target.
+
+    Returns
+    -------
+    float
+        The smallest ``gcs.detection.earliest_feasible_deadline`` over the
+        candidate placements of the module docstring; every formation obeying
+        d1, d2 and the vertical offset needs at least this long.
+    """
+    chi = np.asarray(cross_sections_m2, dtype=float).reshape(-1)
+    n = chi.size
+    lo = max(d2_m, vertical_m)
+    ring = np.full(n, max(d1_m / 2.0, lo))
+    candidates = [ring]
+    for k in range(n):
+        r = np.full(n, max(d1_m - lo, lo))
+        r[k] = lo
+        candidates.append(r)
+    return min(
+        float(earliest_feasible_deadline(mu_of_distance(r, chi, beta_cps, a), beta_cps, alpha))
+        for r in candidates
+    )
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def load_config(path: str | Path) -> DeploymentConfig:
+    """Read, parse and validate a deployment file.
+
+    Raises
+    ------
+    ConfigError
+        On the first broken rule, naming the file, the dotted key, the value and the rule.
+    """
+    p = Path(path)
+    try:
+        text = p.read_bytes()
+    except FileNotFoundError:
+        raise ConfigError(str(p), "<file>", str(p), "the config file does not exist") from None
+    except OSError as exc:
+        raise ConfigError(str(p), "<file>", str(p), f"cannot be read: {exc.strerror}") from None
+    return parse_config(text, where=str(p), base_dir=p.resolve().parent)
+
+
+def parse_config(
+    text: str | bytes, *, where: str = "<config>", base_dir: str | Path = "."
+) -> DeploymentConfig:
+    """Parse and validate deployment TOML; relative paths are taken from ``base_dir``."""
+    try:
+        raw = msgspec.toml.decode(text)
+    except msgspec.DecodeError as exc:
+        line = _offending_line(text, str(exc))
+        raise ConfigError(where, "<toml>", line, f"not valid TOML: {exc}") from None
+    try:
+        schema = msgspec.convert(raw, _FileSchema)
+    except msgspec.ValidationError as exc:
+        raise _from_validation(where, raw, str(exc)) from None
+    return _validate(schema, raw, where, Path(base_dir))
+
+
+def _offending_line(text: str | bytes, msg: str) -> str:
+    """The line a TOML error points at (``... (at line 3, column 7)``), or the document's start."""
+    doc = text.decode("utf-8", "replace") if isinstance(text, bytes) else text
+    m = re.search(r"at line (\d+)", msg)
+    lines = doc.splitlines()
+    if m and 0 < int(m.group(1)) <= len(lines):
+        return lines[int(m.group(1)) - 1]
+    return doc[:60]
+
+
+def _lookup(raw: Any, parts: list[str | int]) -> Any:
+    cur = raw
+    for part in parts:
+        try:
+            cur = cur[part]
+        except (KeyError, IndexError, TypeError):
+            return _MISSING
+    return cur
+
+
+def _dotted(parts: list[str | int]) -> str:
+    out = ""
+    for part in parts:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else part)
+    return out
+
+
+_CHOICES = {"on_decision": ("hold", "land"), "zenoh.mode": ("client", "peer")}
+
+
+def _from_validation(where: str, raw: Any, msg: str) -> ConfigError:
+    """Turn msgspec's ``REASON - at `$.a[0].b``` into ``KEY = VALUE: RULE``."""
+    reason, _, at = msg.partition(" - at `")
+    parts: list[str | int] = [
+        int(idx) if idx else name for name, idx in _PATH_RE.findall(at.rstrip("`").removeprefix("$"))
+    ]
+    m = re.match(r"Object contains unknown field `(.+)`", reason)
+    if m:
+        parts.append(m.group(1))
+        known = _known_fields(parts[:-1])
+        return ConfigError(where, _dotted(parts), _lookup(raw, parts),
+                           f"unknown key; known keys here: {', '.join(known)}")
+    m = re.match(r"Object missing required field `(.+)`", reason)
+    if m:
+        parts.append(m.group(1))
+        return ConfigError(where, _dotted(parts), _MISSING, "required key is missing")
+    key = _dotted(parts) or "<top level>"
+    value = _lookup(raw, parts) if parts else "<document>"
+    if reason.startswith("Invalid enum value") and key in _CHOICES:
+        rule = f"must be one of {', '.join(map(repr, _CHOICES[key]))}"
+    else:
+        rule = re.sub(r"^Expected ", "must be ", reason).replace("`", "").replace(" | null", "")
+        if parts == ["vehicles"]:
+            rule += " (write each vehicle as a [[vehicles]] table)"
+    return ConfigError(where, key, value, rule)
+
+
+def _known_fields(parts: list[str | int]) -> list[str]:
+    t: Any = _FileSchema
+    for part in parts:
+        if isinstance(part, int):
+            continue
+        ann = msgspec.structs.fields(t)
+        nxt = next((f.type for f in ann if f.name == part), None)
+        if nxt is None:
+            return []
+        args = getattr(nxt, "__args__", None)
+        t = args[0] if args and getattr(nxt, "__origin__", None) is list else nxt
+    try:
+        return [f.name for f in msgspec.structs.fields(t)]
+    except TypeError:
+        return []
+
+
+def _present(raw: Any, prefix: str = "") -> set[str]:
+    keys: set[str] = set()
+    if isinstance(raw, dict):
+        for k, v in raw.items():
+            dotted = f"{prefix}.{k}" if prefix else k
+            keys.add(dotted)
+            if isinstance(v, dict):
+                keys |= _present(v, dotted)
+    return keys
+
+
+def _defaulted(raw: Any) -> frozenset[str]:
+    present = _present(raw)
+    out: set[str] = set()
+    for f in msgspec.structs.fields(_FileSchema):
+        if isinstance(f.default, _Section):
+            out |= {f"{f.name}.{sub}" for sub in f.default.__struct_fields__
+                    if f"{f.name}.{sub}" not in present}
+        elif f.name not in present:
+            out.add(f.name)
+    vehicles = raw.get("vehicles", []) if isinstance(raw, dict) else []
+    for i, v in enumerate(vehicles):
+        if isinstance(v, dict) and "cross_section_m2" not in v:
+            out.add(f"vehicles[{i}].cross_section_m2")
+    return frozenset(out)
+
+
+def _valid_host(host: str) -> bool:
+    try:
+        ipaddress.ip_address(host.strip("[]"))
+    except ValueError:
+        return bool(_HOSTNAME_RE.match(host))
+    return True
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+def _check_zenoh_endpoint(where: str, key: str, ep: str, mode: str) -> None:
+    try:
+        session_config(mode, connect=[ep])  # type: ignore[arg-type]
+    except ValueError as exc:
+        raise ConfigError(where, key, ep, str(exc)) from None
+    if ep.startswith("unixsock-stream/"):
+        return
+    m = _ZENOH_IP_RE.match(ep)
+    if not m:
+        raise ConfigError(where, key, ep, "must be PROTO/HOST:PORT with PROTO tcp, udp, tls or quic, "
+                          "or unixsock-stream/PATH")
+    if not 0 < int(m.group("port")) < 65536:
+        raise ConfigError(where, key, ep, "port must be in 1..65535")
+
+
+def _resolve(base_dir: Path, value: str) -> Path:
+    p = Path(value).expanduser()
+    return p if p.is_absolute() else (base_dir / p).resolve()
+
+
+def _looks_like_path(value: str) -> bool:
+    return value.endswith(".toml") or "/" in value or "\\" in value
+
+
+def _validate(cfg: _FileSchema, raw: Any, where: str, base_dir: Path) -> DeploymentConfig:
+    def fail(key: str, value: object, rule: str) -> NoReturn:
+        raise ConfigError(where, key, value, rule)
+
+    warnings: list[str] = []
+
+    try:
+        FleetKeys(cfg.fleet)
+    except ValueError:
+        fail("fleet", cfg.fleet, "must be a Zenoh key chunk: letters, digits, _ and - only")
+
+    if not cfg.vehicles:
+        fail("vehicles", [], "at least one vehicle is required")
+    seen_sysid: dict[int, int] = {}
+    seen_ep: dict[tuple[str, str, int] | tuple[str, int], int] = {}
+    for i, v in enumerate(cfg.vehicles):
+        if v.sysid in seen_sysid:
+            fail(f"vehicles[{i}].sysid", v.sysid,
+                 f"duplicates vehicles[{seen_sysid[v.sysid]}].sysid; sysids must be unique")
+        seen_sysid[v.sysid] = i
+        try:
+            ep = parse_endpoint(v.endpoint)
+        except ValueError as exc:
+            fail(f"vehicles[{i}].endpoint", v.endpoint, str(exc))
+        # parse_endpoint takes any host text, so MAVSDK's "udpin://HOST" slips through it.
+        if not _valid_host(ep.host):
+            fail(f"vehicles[{i}].endpoint", v.endpoint,
+                 f"host {ep.host!r} is not an IP address or host name (pymavlink form is KIND:HOST:PORT, "
+                 "without '//')")
+        # Two listeners on one port collide whatever their bind address.
+        ident = (ep.kind, ep.port) if ep.kind in ("udpin", "tcpin") else (ep.kind, ep.host, ep.port)
+        if ident in seen_ep:
+            fail(f"vehicles[{i}].endpoint", v.endpoint,
+                 f"uses the same link as vehicles[{seen_ep[ident]}].endpoint; endpoints must be unique "
+                 "(one link per vehicle)")
+        seen_ep[ident] = i
+
+    s = cfg.safety
+    if not s.d2_m < s.d1_m:
+        fail("safety.d2_m", s.d2_m, f"must be below safety.d1_m = {s.d1_m!r} (d2 < d1)")
+
+    r = cfg.rates
+    if r.setpoint_hz > r.loop_hz:
+        fail("rates.setpoint_hz", r.setpoint_hz,
+             f"must not exceed rates.loop_hz = {r.loop_hz!r}: setpoints are never resent, "
+             "so at most one fresh setpoint per loop tick")
+
+    if not cfg.zenoh.endpoints:
+        fail("zenoh.endpoints", [], "at least one endpoint is required (multicast scouting is off)")
+    for i, ep_text in enumerate(cfg.zenoh.endpoints):
+        _check_zenoh_endpoint(where, f"zenoh.endpoints[{i}]", ep_text, cfg.zenoh.mode)
+
+    scn_value = cfg.world.scenario
+    scn_ref = str(_resolve(base_dir, scn_value)) if _looks_like_path(scn_value) else scn_value
+    try:
+        scenario = load_scenario(scn_ref)
+    except ScenarioError as exc:
+        fail("world.scenario", scn_value, str(exc))
+    ceiling = scenario.workspace.max[2]
+    altitude = max(s.h_m, s.min_altitude_m)
+    if not altitude < ceiling:
+        key = "safety.h_m" if s.h_m >= s.min_altitude_m else "safety.min_altitude_m"
+        fail(key, getattr(s, key.split(".")[1]),
+             f"the formation altitude max(h_m, min_altitude_m) = {altitude} m must be below the "
+             f"geofence ceiling {ceiling} m of world.scenario {scenario.name!r}")
+
+    key_file = cfg.signing.key_file
+    signing_key: SigningKey | None = None
+    if key_file is not None:
+        key_path = _resolve(base_dir, key_file)
+        try:
+            signing_key = load_signing_key(key_path)
+        except SigningKeyError as exc:
+            fail("signing.key_file", key_file, str(exc))
+        key_file = str(key_path)
+    else:
+        exposed = [i for i, v in enumerate(cfg.vehicles) if not _is_loopback(parse_endpoint(v.endpoint).host)]
+        if exposed:
+            warnings.append(
+                f"signing.key_file: not set while vehicles[{exposed[0]}].endpoint = "
+                f"{cfg.vehicles[exposed[0]].endpoint!r} is not on loopback; the links are unauthenticated"
+            )
+
+    d = cfg.detection
+    t_min = estimate_earliest_deadline(
+        [v.cross_section_m2 for v in cfg.vehicles], beta_cps=d.beta_cps, a=d.a, alpha=d.alpha,
+        d1_m=s.d1_m, d2_m=s.d2_m, vertical_m=altitude,
+    )
+    team = f"{len(cfg.vehicles)} vehicle(s) with d1 = {s.d1_m} m, d2 = {s.d2_m} m, altitude {altitude} m"
+    if not math.isfinite(t_min):
+        fail("detection.deadline_s", d.deadline_s,
+             f"no deadline is feasible for {team}: the PFA constraint (3b) has no solution")
+    if not d.deadline_s > t_min:
+        fail("detection.deadline_s", d.deadline_s,
+             f"must be above the earliest feasible deadline {t_min:.3g} s for {team} "
+             "(an optimistic estimate: no formation decides sooner)")
+    if d.deadline_s < (1.0 + DEADLINE_WARN_MARGIN) * t_min:
+        warnings.append(
+            f"detection.deadline_s: {d.deadline_s!r} is within {DEADLINE_WARN_MARGIN:.0%} of the "
+            f"earliest feasible deadline {t_min:.3g} s for {team} (optimistic estimate); "
+            "approach time may make it infeasible"
+        )
+
+    resolved_world = WorldConfig(scenario=scn_ref)
+    resolved_signing = SigningConfig(key_file=key_file)
+    fields = {name: getattr(cfg, name) for name in _FileSchema.__struct_fields__}
+    fields.update(world=resolved_world, signing=resolved_signing)
+    return DeploymentConfig(
+        **fields,
+        source=where,
+        scenario=scenario,
+        signing_key=signing_key,
+        earliest_deadline_s=t_min,
+        warnings=tuple(warnings),
+        defaulted=_defaulted(raw),
+    )
