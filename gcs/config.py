@@ -51,8 +51,8 @@ checks types and ranges, then the cross-field rules, loads the scenario and the
 signing key, and estimates the earliest feasible deadline. The first broken
 rule raises ``ConfigError`` whose message is ``FILE: KEY = VALUE: RULE`` with
 the key as a dotted path (``vehicles[2].sysid``). Warnings (a deadline with a
-thin margin, an unsigned link on a non-loopback address) come back in
-``DeploymentConfig.warnings``; nothing here prints.
+thin margin, an unsigned link on a non-loopback address, a v_max the scenario's
+target outruns) come back in ``DeploymentConfig.warnings``; nothing here prints.
 
 Earliest feasible deadline
 --------------------------
@@ -83,6 +83,7 @@ times the estimate is feasible only with a thin margin and gives a warning.
 from __future__ import annotations
 
 import ipaddress
+import itertools
 import math
 import re
 from pathlib import Path
@@ -368,6 +369,7 @@ class DeploymentConfig(_FileSchema, frozen=True, kw_only=True):
 
     @property
     def sysids(self) -> list[int]:
+        """The vehicles' MAVLink system ids, in file order."""
         return [v.sysid for v in self.vehicles]
 
     def zenoh_session_config(self) -> zenoh.Config:
@@ -607,6 +609,14 @@ def _looks_like_path(value: str) -> bool:
     return value.endswith(".toml") or "/" in value or "\\" in value
 
 
+def _target_top_speed(scenario: Scenario) -> float:
+    """Top speed (m/s) of the scenario's target: its fastest phase or waypoint segment."""
+    t = scenario.target
+    speeds = [ph.speed_m_s for ph in t.phases]
+    speeds += [math.dist(w0[1:], w1[1:]) / (w1[0] - w0[0]) for w0, w1 in itertools.pairwise(t.waypoints)]
+    return max(speeds, default=0.0)
+
+
 def _validate(cfg: _FileSchema, raw: Any, where: str, base_dir: Path) -> DeploymentConfig:
     def fail(key: str, value: object, rule: str) -> NoReturn:
         raise ConfigError(where, key, value, rule)
@@ -672,6 +682,13 @@ def _validate(cfg: _FileSchema, raw: Any, where: str, base_dir: Path) -> Deploym
         fail(key, getattr(s, key.split(".")[1]),
              f"the formation altitude max(h_m, min_altitude_m) = {altitude} m must be below the "
              f"geofence ceiling {ceiling} m of world.scenario {scenario.name!r}")
+
+    target_speed = _target_top_speed(scenario)
+    if s.v_max_m_s <= target_speed:
+        warnings.append(
+            f"safety.v_max_m_s: {s.v_max_m_s!r} m/s is not above the top speed {target_speed:.3g} m/s of "
+            f"the target in world.scenario {scenario.name!r}; the team cannot keep formation"
+        )
 
     key_file = cfg.signing.key_file
     signing_key: SigningKey | None = None

@@ -318,6 +318,12 @@ def test_unsigned_link_off_loopback_warns(tmp_path: Path) -> None:
     assert any(w.startswith("signing.key_file: ") and "vehicles[0].endpoint" in w for w in cfg.warnings)
 
 
+def test_slow_team_warns_about_the_scenario_target(tmp_path: Path) -> None:
+    cfg = parse_config(edit("safety", "v_max_m_s = 1.5"), base_dir=tmp_path)
+    assert [w.split(":")[0] for w in cfg.warnings] == ["safety.v_max_m_s"]
+    assert "1.8 m/s" in cfg.warnings[0]
+
+
 def _signed(tmp_path: Path) -> tuple[Path, bytes]:
     secret = secrets.token_bytes(32)
     (tmp_path / "keys").mkdir()
