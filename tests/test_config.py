@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from gcs.cli import app
@@ -429,3 +431,45 @@ def test_toml_error_quotes_the_offending_line(tmp_path: Path) -> None:
         load_config(path)
     assert err.value.value == "d2_m = = 0.5"
     assert f"line {len(head.splitlines()) + 1}," in str(err.value)
+
+
+# --------------------------------------------------------------------------- never a crash
+
+_LEAVES = [
+    ("top", "fleet"), ("top", "on_decision"), ("detection", "beta_cps"), ("detection", "a"),
+    ("detection", "alpha"), ("detection", "deadline_s"), ("detection", "sequential"), ("safety", "d1_m"),
+    ("safety", "d2_m"), ("safety", "h_m"), ("safety", "min_altitude_m"), ("safety", "link_loss_s"),
+    ("world", "scenario"), ("planner", "kappa"), ("planner", "lam"), ("zenoh", "mode"),
+    ("zenoh", "endpoints"), ("signing", "key_file"), ("rates", "loop_hz"), ("rates", "setpoint_hz"),
+]
+_TOML_VALUES = st.one_of(
+    st.integers(min_value=-(2**63), max_value=2**63 - 1).map(str),
+    st.floats(allow_nan=True, allow_infinity=True).map(
+        lambda x: "nan" if x != x else ("inf" if x == float("inf") else ("-inf" if x == -float("inf")
+                                                                           else repr(x)))),
+    st.booleans().map(lambda b: str(b).lower()),
+    st.text(alphabet=st.characters(codec="utf-8", exclude_categories=["Cs", "Cc"]), max_size=20).map(
+        lambda t: '"' + t.replace("\\", "\\\\").replace('"', '\\"') + '"'),
+    st.just("[]"), st.just('["tcp/127.0.0.1:7447", 3]'), st.just("{x = 1}"),
+)
+
+
+@settings(max_examples=150, deadline=None, derandomize=True)
+@given(leaf=st.sampled_from(_LEAVES), value=_TOML_VALUES)
+def test_any_value_loads_or_gives_a_config_error(leaf: tuple[str, str], value: str) -> None:
+    section, key = leaf
+    line = f"{key} = {value}\n"
+    text = config_text(top=line) if section == "top" else edit(section, line.rstrip("\n"))
+    try:
+        cfg = parse_config(text, base_dir=REPO / "configs")
+    except ConfigError as exc:
+        assert str(exc).startswith("<config>: ")
+    else:
+        assert isinstance(cfg, DeploymentConfig)
+
+
+@settings(max_examples=100, deadline=None, derandomize=True)
+@given(data=st.binary(max_size=200))
+def test_arbitrary_bytes_give_a_config_error(data: bytes) -> None:
+    with pytest.raises(ConfigError):
+        parse_config(data)
