@@ -1,0 +1,206 @@
+"""Geometric tracking controller on SE(3) (paper eq. 10; Lee, Leok, McClamroch 2010), vectorised.
+
+ENU world, FLU body, SI. For N vehicles with position x, velocity v, acceleration a,
+attitude R (FLU→ENU) and body rate Ω, tracking a reference x_d(t) with derivatives
+up to snap and a heading ψ_d(t):
+
+    e_x = x − x_d,  e_v = v − v_d,  e_a = a − a_d
+    F   = −k_x e_x − k_v e_v + m g e3 + m a_d + R D Rᵀ v                     (10a, force)
+    f   = F · R e3                                                          (10a)
+    b3d = F/‖F‖, b1d = (cos ψ_d, sin ψ_d, 0), b2d = b3d × b1d/‖·‖, R_d = [b2d × b3d, b2d, b3d]
+    Ω_d = (R_dᵀ Ṙ_d)∨,  Ω̇_d = (R_dᵀ R̈_d − Ω̂_d²)∨
+    e_R = ½ (R_dᵀ R − Rᵀ R_d)∨,  e_Ω = Ω − Rᵀ R_d Ω_d
+    M   = −k_R e_R − k_Ω e_Ω + Ω × JΩ − J (Ω̂ Rᵀ R_d Ω_d − Rᵀ R_d Ω̇_d)        (10b, in full)
+
+The paper's (10b) and its code drop the last term and set Ω_d = 0; here Ṙ_d and R̈_d
+are computed in closed form by differentiating the construction of R_d, using
+
+    Ḟ = −k_x e_v − k_v e_a + m j_d + R D Rᵀ a
+    F̈ = −k_x e_a + m s_d
+
+with the reference jerk j_d and snap s_d (``Reference``). Two terms are dropped
+because they need the vehicle's own jerk, which no sensor gives: −k_v ė_a in F̈,
+and the rotation of the drag term. Both are small next to m s_d on smooth
+references. ``R D Rᵀ v`` feeds the airframe's modelled linear drag forward
+(it cancels the drag of eq. 9), so the position loop does not need an integrator
+to track at speed.
+
+Axes whose position setpoint is NaN are velocity-controlled: their position error
+is zero (PX4's behaviour with a velocity setpoint). The commanded force is limited
+to ``max_tilt_rad`` from vertical and to at least 10 % of the weight upward; where a
+limit acts, the Ω_d/Ω̇_d feed-forward is dropped because it no longer describes R_d.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sitl_sim.airframe import Airframe
+
+__all__ = ["ControlOutput", "GeometricController", "Reference", "vee"]
+
+FloatArray = NDArray[np.float64]
+
+_I1 = [1, 2, 0]
+_I2 = [2, 0, 1]
+
+
+def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
+    return a[:, _I1] * b[:, _I2] - a[:, _I2] * b[:, _I1]
+
+
+def _dot(a: FloatArray, b: FloatArray) -> FloatArray:
+    return np.einsum("ij,ij->i", a, b)[:, None]
+
+
+def _mv(M: FloatArray, v: FloatArray) -> FloatArray:
+    return (M @ v[:, :, None])[:, :, 0]
+
+
+def _mtv(M: FloatArray, v: FloatArray) -> FloatArray:
+    return (np.swapaxes(M, 1, 2) @ v[:, :, None])[:, :, 0]
+
+
+def vee(W: FloatArray) -> FloatArray:
+    """so(3) → R³ of the skew part of (..., 3, 3) matrices."""
+    return 0.5 * np.stack([W[..., 2, 1] - W[..., 1, 2], W[..., 0, 2] - W[..., 2, 0],
+                           W[..., 1, 0] - W[..., 0, 1]], axis=-1)
+
+
+def _unit_derivs(u: FloatArray, du: FloatArray, ddu: FloatArray
+                 ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """e = u/‖u‖ and its first two time derivatives, rows of (N, 3)."""
+    n = np.linalg.norm(u, axis=1)[:, None]
+    e = u / n
+    ndot = _dot(e, du)
+    de = (du - e * ndot) / n
+    nddot = _dot(de, du) + _dot(e, ddu)
+    dde = (ddu - 2.0 * de * ndot - e * nddot) / n
+    return e, de, dde
+
+
+@dataclass(frozen=True)
+class Reference:
+    """A reference for N vehicles, ENU, SI; arrays (N, 3) or (N,).
+
+    ``pos_enu`` may hold NaN (that axis is velocity-controlled); everything else must be
+    finite. ``jerk_enu``/``snap_enu`` are the derivatives of ``acc_enu``, ``yaw_acc`` of
+    ``yaw_rate`` (rad/s²); ``yaw_enu`` is from east, counter-clockwise.
+    """
+
+    pos_enu: FloatArray
+    vel_enu: FloatArray
+    acc_enu: FloatArray
+    jerk_enu: FloatArray
+    snap_enu: FloatArray
+    yaw_enu: FloatArray
+    yaw_rate: FloatArray
+    yaw_acc: FloatArray
+
+
+@dataclass(frozen=True)
+class ControlOutput:
+    """Thrust f (N,) N, moment (N, 3) N m (FLU), and the internals for tests and logs."""
+
+    thrust_n: FloatArray
+    moment_flu: FloatArray
+    R_d: FloatArray
+    omega_d: FloatArray
+    omega_dot_d: FloatArray
+    e_x: FloatArray
+    e_R: FloatArray  # noqa: N815 (the paper's symbol)
+    limited: NDArray[np.bool_]
+
+
+class GeometricController:
+    """Eq. (10) in full for one airframe and its gains; pure (holds constants only)."""
+
+    def __init__(self, airframe: Airframe) -> None:
+        g = airframe.gains
+        self._kx = np.asarray(g.k_x, float)
+        self._kv = np.asarray(g.k_v, float)
+        self._kR = np.asarray(g.k_R, float)
+        self._kW = np.asarray(g.k_Omega, float)
+        self._m = airframe.mass_kg
+        self._g = airframe.gravity_m_s2
+        self._J = np.asarray(airframe.inertia_kg_m2, float)
+        self._D = np.asarray(airframe.drag_n_s_m, float)
+        self._tan_tilt = math.tan(airframe.max_tilt_rad)
+        self._fz_min = 0.1 * airframe.weight_n
+
+    def _drag_world(self, R: FloatArray, v: FloatArray) -> FloatArray:
+        return _mv(R, _mtv(R, v) * self._D)
+
+    def __call__(self, pos_enu: FloatArray, vel_enu: FloatArray, acc_enu: FloatArray,
+                 R_enu_flu: FloatArray, omega_flu: FloatArray, ref: Reference) -> ControlOutput:
+        """Thrust and moment for N vehicles.
+
+        Parameters
+        ----------
+        pos_enu, vel_enu, acc_enu : (N, 3) measured position (m), velocity (m/s), acceleration (m/s²).
+        R_enu_flu : (N, 3, 3) attitude, body FLU to world ENU.
+        omega_flu : (N, 3) body rates, rad/s.
+        ref : the reference (``Reference``).
+        """
+        m, R, W = self._m, R_enu_flu, omega_flu
+        pos_free = np.isnan(ref.pos_enu)
+        e_x = np.where(pos_free, 0.0, pos_enu - ref.pos_enu)
+        e_v = vel_enu - ref.vel_enu
+        e_a = acc_enu - ref.acc_enu
+        e_v_x = np.where(pos_free, 0.0, e_v)   # derivative of the (masked) position error
+        e_a_x = np.where(pos_free, 0.0, e_a)
+
+        F = -self._kx * e_x - self._kv * e_v + m * ref.acc_enu + self._drag_world(R, vel_enu)
+        F[:, 2] += m * self._g
+        dF = -self._kx * e_v_x - self._kv * e_a + m * ref.jerk_enu + self._drag_world(R, acc_enu)
+        ddF = -self._kx * e_a_x + m * ref.snap_enu
+
+        fz = np.maximum(F[:, 2], self._fz_min)
+        fxy = np.hypot(F[:, 0], F[:, 1])
+        fxy_max = self._tan_tilt * fz
+        limited = (fz != F[:, 2]) | (fxy > fxy_max)
+        if limited.any():
+            scale = np.where(fxy > fxy_max, fxy_max / np.maximum(fxy, 1e-12), 1.0)
+            F = np.stack([F[:, 0] * scale, F[:, 1] * scale, fz], axis=1)
+            dF = np.where(limited[:, None], 0.0, dF)
+            ddF = np.where(limited[:, None], 0.0, ddF)
+
+        b3, db3, ddb3 = _unit_derivs(F, dF, ddF)
+        c, s = np.cos(ref.yaw_enu), np.sin(ref.yaw_enu)
+        z = np.zeros_like(c)
+        b1d = np.stack([c, s, z], axis=1)
+        h = np.stack([-s, c, z], axis=1)          # d b1d / d yaw
+        wy, ay = ref.yaw_rate[:, None], ref.yaw_acc[:, None]
+        db1d = wy * h
+        ddb1d = ay * h - wy * wy * b1d
+
+        C = _cross(b3, b1d)
+        dC = _cross(db3, b1d) + _cross(b3, db1d)
+        ddC = _cross(ddb3, b1d) + 2.0 * _cross(db3, db1d) + _cross(b3, ddb1d)
+        b2, db2, ddb2 = _unit_derivs(C, dC, ddC)
+        b1 = _cross(b2, b3)
+        db1 = _cross(db2, b3) + _cross(b2, db3)
+        ddb1 = _cross(ddb2, b3) + 2.0 * _cross(db2, db3) + _cross(b2, ddb3)
+
+        Rd = np.stack([b1, b2, b3], axis=2)
+        dRd = np.stack([db1, db2, db3], axis=2)
+        ddRd = np.stack([ddb1, ddb2, ddb3], axis=2)
+        RdT = np.swapaxes(Rd, 1, 2)
+        Wd_hat = RdT @ dRd
+        Wd = vee(Wd_hat)
+        dWd = vee(RdT @ ddRd - Wd_hat @ Wd_hat)
+
+        RtRd = np.swapaxes(R, 1, 2) @ Rd
+        e_R = 0.5 * vee(np.swapaxes(RtRd, 1, 2) - RtRd)
+        Wd_b = _mv(RtRd, Wd)
+        e_W = W - Wd_b
+        JW = W * self._J
+        M = (-self._kR * e_R - self._kW * e_W + _cross(W, JW)
+             - self._J * (_cross(W, Wd_b) - _mv(RtRd, dWd)))
+        f = np.einsum("ij,ij->i", F, R[:, :, 2])
+        return ControlOutput(thrust_n=f, moment_flu=M, R_d=Rd, omega_d=Wd, omega_dot_d=dWd,
+                             e_x=e_x, e_R=e_R, limited=limited)

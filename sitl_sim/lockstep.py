@@ -1,0 +1,495 @@
+"""Lockstep simulation: N quadrotors, the target and the detectors on one simulated clock.
+
+No sockets and no wall clock: ``LockstepSim.step(dt)`` advances the true state by
+``dt`` simulated seconds. Each physics step (``physics_hz``, RK4, ``sitl_sim.dynamics``)
+integrates all N vehicles at once; every ``physics_hz / control_hz`` steps the onboard
+geometric controller (eq. 10, ``sitl_sim.controller``) recomputes thrust and moments
+from the held setpoints. Detector counts (eq. 1) are integrated at physics rate and
+closed into batches at ``batch_hz``; vehicle–obstacle and geofence contacts are checked
+at ``contact_hz`` and hard touch-downs at physics rate.
+
+ENU world, FLU body, SI throughout. Tests, benchmarks and Monte-Carlo runs use this
+directly; ``sitl_sim.node`` runs it against the wall clock behind MAVLink endpoints.
+
+Setpoint derivatives. The controller feeds forward the reference jerk and snap (for
+the commanded body rate and its derivative). ``set_setpoints`` accepts them
+explicitly (``jerk_enu``/``snap_enu``); when they are not given — the MAVLink case,
+where SET_POSITION_TARGET_LOCAL_NED carries no jerk — they are estimated from
+consecutive setpoints by backward differences of the acceleration (jerk) and of the
+jerk estimate (snap), each clipped to ±30 m/s³ / ±300 m/s⁴ and reset to zero when the
+stream has a gap longer than 0.25 s, so a jump in the setpoint cannot command a
+violent body rate. The yaw acceleration is estimated from the yaw rate the same way.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from protocol.topics import CountBatch, TargetTrack
+from protocol.world import MIN_SPAWN_SEPARATION_M, Scenario, signed_distance
+from sitl_sim.airframe import Airframe, load_airframe
+from sitl_sim.controller import GeometricController, Reference
+from sitl_sim.detectors import DetectorBank, DetectorModel, snr_mu
+from sitl_sim.dynamics import QuadDynamics, make_state, yaw_of
+from sitl_sim.target import TargetPath
+
+__all__ = ["Contact", "DetectorModel", "LockstepSim", "SimConfig", "resolve_spawns"]
+
+log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+
+_JERK_MAX = 30.0
+_SNAP_MAX = 300.0
+_YAW_ACC_MAX = 50.0
+_SP_GAP_S = 0.25
+_GRID_SPACING_M = 1.6
+_GRID_MARGIN_M = 0.7
+_CONTACT_HYSTERESIS_M = 0.05
+_LANDED_SPEED_M_S = 0.1
+_LANDED_THRUST_FRACTION = 0.95
+
+
+@functools.cache
+def _firefly() -> Airframe:
+    return load_airframe("firefly")
+
+
+@dataclass(frozen=True)
+class Contact:
+    """A contact event: vehicle ``sysid`` touched an obstacle, left the geofence or hit the ground hard.
+
+    t: simulated s. kind: ``"obstacle"`` | ``"geofence"`` | ``"ground_hard"``. pos_enu: m.
+    """
+
+    t: float
+    sysid: int
+    kind: str
+    pos_enu: tuple[float, float, float]
+    detail: str
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Everything a ``LockstepSim`` needs; validated on construction (``ValueError`` naming the field).
+
+    ``spawns_enu`` None: the scenario's spawn points, extended by a deterministic grid
+    (>= 1.5 m apart, clear of obstacles) when N exceeds them. ``contact_hz`` is how
+    often obstacle/geofence contact is checked; a touch-down faster than
+    ``hard_landing_m_s`` is a ``ground_hard`` contact.
+    """
+
+    n_vehicles: int
+    scenario: Scenario
+    airframe: Airframe = field(default_factory=_firefly)
+    detector: DetectorModel = field(default_factory=DetectorModel)
+    physics_hz: float = 500.0
+    control_hz: float = 250.0
+    seed: int = 0
+    first_sysid: int = 1
+    spawns_enu: tuple[tuple[float, float, float], ...] | None = None
+    contact_hz: float = 50.0
+    hard_landing_m_s: float = 1.5
+
+    def __post_init__(self) -> None:
+        def fail(key: str, rule: str) -> None:
+            raise ValueError(f"SimConfig.{key} = {getattr(self, key)!r}: {rule}")
+
+        if not isinstance(self.n_vehicles, int) or self.n_vehicles < 1:
+            fail("n_vehicles", "must be an int >= 1")
+        last = self.first_sysid + self.n_vehicles - 1
+        if not isinstance(self.first_sysid, int) or self.first_sysid < 1 or last > 255:
+            fail("first_sysid", f"sysids first_sysid .. {last} must lie in 1..255")
+        if not (math.isfinite(self.physics_hz) and self.physics_hz >= 500.0):
+            fail("physics_hz", "must be >= 500 Hz")
+        if not (math.isfinite(self.control_hz) and 250.0 <= self.control_hz <= self.physics_hz):
+            fail("control_hz", "must be >= 250 Hz and <= physics_hz")
+        for key, hz in (("control_hz", self.control_hz), ("detector.batch_hz", self.detector.batch_hz)):
+            ratio = self.physics_hz / hz
+            if abs(ratio - round(ratio)) > 1e-9 * ratio:
+                raise ValueError(f"SimConfig.{key} = {hz!r}: physics_hz ({self.physics_hz}) must be a "
+                                 "whole multiple of it")
+        if not (math.isfinite(self.contact_hz) and 0 < self.contact_hz <= self.physics_hz):
+            fail("contact_hz", "must be in (0, physics_hz]")
+        if not (math.isfinite(self.hard_landing_m_s) and self.hard_landing_m_s > 0):
+            fail("hard_landing_m_s", "must be finite and > 0")
+
+
+def resolve_spawns(scenario: Scenario, n: int, spawns_enu: ArrayLike | None = None,
+                   clearance_m: float = 0.35) -> FloatArray:
+    """Spawn points (n, 3) ENU m: given ones validated, or the scenario's extended by a grid.
+
+    The grid has 1.6 m spacing, keeps 0.7 m inside the geofence and ``clearance_m``
+    + 0.3 m from every obstacle, and is taken nearest-first to the scenario's spawn
+    centroid (the workspace centre when there are none), ties broken by x then y, so
+    the same scenario and n always give the same points. Raises ``ValueError`` when
+    the points break a rule or the world has no room for n vehicles.
+    """
+    ws = scenario.workspace
+    if spawns_enu is not None:
+        pts = np.asarray(spawns_enu, dtype=float)
+        if pts.shape != (n, 3) or not np.all(np.isfinite(pts)):
+            raise ValueError(f"spawns_enu: need {n} finite (x, y, z) points, got shape {pts.shape}")
+        for i, p in enumerate(pts):
+            if not ws.contains(p):
+                raise ValueError(f"spawns_enu[{i}] = {p.tolist()}: outside the workspace {ws.min}..{ws.max}")
+            if scenario.obstacle_distance(p) <= 0.0:
+                raise ValueError(f"spawns_enu[{i}] = {p.tolist()}: inside an obstacle")
+        d = np.linalg.norm(pts[:, None] - pts[None], axis=-1) + np.eye(n) * 1e9
+        if n > 1 and d.min() < MIN_SPAWN_SEPARATION_M - 1e-9:
+            i, j = np.unravel_index(np.argmin(d), d.shape)
+            raise ValueError(f"spawns_enu[{i}] and [{j}] are {d[i, j]:.2f} m apart; need at least "
+                             f"{MIN_SPAWN_SEPARATION_M} m")
+        return pts
+    chosen = [np.asarray(s, dtype=float) for s in scenario.spawns[:n]]
+    if len(chosen) == n:
+        return np.array(chosen).reshape(n, 3)
+    lo = np.asarray(ws.min[:2]) + _GRID_MARGIN_M
+    hi = np.asarray(ws.max[:2]) - _GRID_MARGIN_M
+    xs = np.arange(lo[0], hi[0] + 1e-9, _GRID_SPACING_M)
+    ys = np.arange(lo[1], hi[1] + 1e-9, _GRID_SPACING_M)
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    cand = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, max(ws.min[2], 0.0))], axis=1)
+    clear = np.full(len(cand), np.inf)
+    for z in (0.1, 0.5, 1.5):
+        clear = np.minimum(clear, scenario.obstacle_distance(cand + np.array([0.0, 0.0, z])))
+    cand = cand[clear > clearance_m + 0.3]
+    centre = (np.mean(chosen, axis=0) if chosen else
+              np.array([(ws.min[0] + ws.max[0]) / 2, (ws.min[1] + ws.max[1]) / 2, 0.0]))
+    dist = np.round(np.linalg.norm(cand[:, :2] - centre[:2], axis=1), 9)
+    order = np.lexsort((cand[:, 1], cand[:, 0], dist))
+    for c in cand[order]:
+        if len(chosen) == n:
+            break
+        if all(np.linalg.norm(c - p) >= MIN_SPAWN_SEPARATION_M for p in chosen):
+            chosen.append(c)
+    if len(chosen) < n:
+        raise ValueError(f"scenario {scenario.name!r} has room for only {len(chosen)} vehicles "
+                         f"{MIN_SPAWN_SEPARATION_M} m apart, not {n}")
+    return np.array(chosen)
+
+
+class LockstepSim:
+    """N vehicles, the target and the detectors, stepped on a simulated clock (see the module doc)."""
+
+    def __init__(self, cfg: SimConfig) -> None:
+        self.cfg = cfg
+        n = self.n = cfg.n_vehicles
+        self.sysids = np.arange(cfg.first_sysid, cfg.first_sysid + n)
+        self._h = 1.0 / cfg.physics_hz
+        self._ctrl_every = round(cfg.physics_hz / cfg.control_hz)
+        self._batch_every = round(cfg.physics_hz / cfg.detector.batch_hz)
+        self._contact_every = max(1, round(cfg.physics_hz / cfg.contact_hz))
+        self._k = 0
+        self._dyn = QuadDynamics(cfg.airframe)
+        self._ctl = GeometricController(cfg.airframe)
+        self._weight = cfg.airframe.weight_n
+        self.spawns_enu = resolve_spawns(cfg.scenario, n, cfg.spawns_enu, cfg.airframe.body_radius_m)
+        self._X = make_state(self.spawns_enu)
+        self._rotor_cmd = np.zeros((n, 4))
+        self._armed = np.zeros(n, dtype=bool)
+        self._acc = np.zeros((n, 3))
+        self._on_ground = self.spawns_enu[:, 2] <= 0.0
+
+        self._sp_pos = self.spawns_enu.copy()
+        self._sp_vel = np.zeros((n, 3))
+        self._sp_acc = np.zeros((n, 3))
+        self._sp_jerk = np.zeros((n, 3))
+        self._sp_snap = np.zeros((n, 3))
+        self._sp_yaw = np.zeros(n)
+        self._sp_yaw_rate = np.zeros(n)
+        self._sp_yaw_acc = np.zeros(n)
+        self._sp_t = np.full(n, np.nan)
+        self._sp_jerk_ok = np.zeros(n, dtype=bool)
+        self._sp_given = np.zeros(n, dtype=bool)
+
+        det_seq, track_seq = np.random.SeedSequence(cfg.seed).spawn(2)
+        self._track_rng = np.random.default_rng(track_seq)
+        self._target = TargetPath(cfg.scenario.target)
+        self._det = DetectorBank(self.sysids, cfg.detector, np.random.default_rng(det_seq))
+        self._det.reset_rate(self._target_d2(0.0))
+        self._batches: list[CountBatch] = []
+        self._contacts: list[Contact] = []
+        self._in_obstacle = np.zeros(n, dtype=bool)
+        self._outside = np.zeros(n, dtype=bool)
+        self._obstacles = list(cfg.scenario.obstacles)
+        self._ws_min = np.asarray(cfg.scenario.workspace.min, float)
+        self._ws_max = np.asarray(cfg.scenario.workspace.max, float)
+
+    # ------------------------------------------------------------------ state views
+
+    def _view(self, a: FloatArray) -> FloatArray:
+        v = a.view()
+        v.flags.writeable = False
+        return v
+
+    @property
+    def t(self) -> float:
+        """Simulated seconds since start."""
+        return self._k * self._h
+
+    @property
+    def pos_enu(self) -> FloatArray:
+        """(N, 3) position, m."""
+        return self._view(self._X[:, 0:3])
+
+    @property
+    def vel_enu(self) -> FloatArray:
+        """(N, 3) velocity, m/s."""
+        return self._view(self._X[:, 3:6])
+
+    @property
+    def acc_enu(self) -> FloatArray:
+        """(N, 3) acceleration over the last physics step, m/s²."""
+        return self._view(self._acc)
+
+    @property
+    def R_enu_flu(self) -> FloatArray:  # noqa: N802 (the pinned interface's name)
+        """(N, 3, 3) attitude: body FLU to world ENU."""
+        return self._view(self._X[:, 6:15].reshape(self.n, 3, 3))
+
+    @property
+    def omega_flu(self) -> FloatArray:
+        """(N, 3) body rates, rad/s."""
+        return self._view(self._X[:, 15:18])
+
+    @property
+    def yaw_enu(self) -> FloatArray:
+        """(N,) heading of body x, rad, ENU (from east, counter-clockwise)."""
+        return yaw_of(self.R_enu_flu)
+
+    @property
+    def thrust_n(self) -> FloatArray:
+        """(N,) total rotor thrust now, N."""
+        return self._dyn.wrench(self._X)[:, 0]
+
+    @property
+    def landed(self) -> NDArray[np.bool_]:
+        """(N,) resting on the ground: z = 0, still, and thrust below 95 % of the weight (or disarmed)."""
+        still = np.linalg.norm(self._X[:, 3:6], axis=1) < _LANDED_SPEED_M_S
+        low = (self.thrust_n < _LANDED_THRUST_FRACTION * self._weight) | ~self._armed
+        return self._on_ground & still & low
+
+    @property
+    def armed(self) -> NDArray[np.bool_]:
+        """(N,) motors armed."""
+        return self._view(self._armed)
+
+    # ------------------------------------------------------------------ inputs
+
+    def _rows(self, idx: object) -> NDArray[np.intp]:
+        if idx is None:
+            return np.arange(self.n)
+        rows = np.atleast_1d(np.arange(self.n)[idx])  # type: ignore[index]
+        return rows
+
+    def set_armed(self, idx: object, armed: bool) -> None:
+        """Arm or disarm vehicles ``idx`` (index, indices, slice, mask or None for all).
+
+        Disarmed vehicles produce zero thrust at once. Arming a vehicle that never got a
+        setpoint makes it hold where it is.
+        """
+        rows = self._rows(idx)
+        if armed:
+            fresh = rows[~self._sp_given[rows]]
+            self._sp_pos[fresh] = self._X[fresh, 0:3]
+            self._sp_yaw[fresh] = self.yaw_enu[fresh]
+        else:
+            self._rotor_cmd[rows] = 0.0
+            self._X[np.ix_(rows, range(18, 22))] = 0.0
+        self._armed[rows] = bool(armed)
+
+    def set_setpoints(self, pos_enu: ArrayLike | None, vel_enu: ArrayLike | None = None,
+                      acc_enu: ArrayLike | None = None, yaw_enu: ArrayLike | None = None,
+                      yaw_rate_enu: ArrayLike | None = None, idx: object = None,
+                      jerk_enu: ArrayLike | None = None, snap_enu: ArrayLike | None = None) -> None:
+        """Set the setpoints of vehicles ``idx`` (all when None); held until the next call.
+
+        Parameters
+        ----------
+        pos_enu, vel_enu, acc_enu : (k, 3) m, m/s, m/s² ENU (or (3,) for all rows). NaN in a
+            position component: that axis is velocity-controlled; NaN velocity: 0; NaN
+            acceleration: no feed-forward. None: all NaN.
+        yaw_enu : (k,) rad, ENU. NaN or None: hold the current heading.
+        yaw_rate_enu : (k,) rad/s about ENU up. NaN or None: 0.
+        jerk_enu, snap_enu : (k, 3) optional reference derivatives (m/s³, m/s⁴); estimated from
+            consecutive setpoints when None (module docstring).
+
+        Raises ``ValueError`` for infinite values or shapes that do not fit.
+        """
+        rows = self._rows(idx)
+        k = len(rows)
+
+        def vec(a: ArrayLike | None, name: str) -> FloatArray:
+            if a is None:
+                return np.full((k, 3), np.nan)
+            try:
+                v = np.broadcast_to(np.asarray(a, dtype=float), (k, 3)).copy()
+            except ValueError:
+                raise ValueError(f"{name}: shape {np.shape(a)} does not fit {k} vehicles x 3") from None
+            if np.isinf(v).any():
+                raise ValueError(f"{name}: infinite values are not a setpoint")
+            return v
+
+        def scal(a: ArrayLike | None, name: str) -> FloatArray:
+            if a is None:
+                return np.full(k, np.nan)
+            try:
+                v = np.broadcast_to(np.asarray(a, dtype=float), (k,)).copy()
+            except ValueError:
+                raise ValueError(f"{name}: shape {np.shape(a)} does not fit {k} vehicles") from None
+            if np.isinf(v).any():
+                raise ValueError(f"{name}: infinite values are not a setpoint")
+            return v
+
+        pos = vec(pos_enu, "pos_enu")
+        vel = np.nan_to_num(vec(vel_enu, "vel_enu"), nan=0.0)
+        acc = np.nan_to_num(vec(acc_enu, "acc_enu"), nan=0.0)
+        yaw = scal(yaw_enu, "yaw_enu")
+        yaw = np.where(np.isnan(yaw), self.yaw_enu[rows], yaw)
+        yaw_rate = np.nan_to_num(scal(yaw_rate_enu, "yaw_rate_enu"), nan=0.0)
+
+        dt = self.t - self._sp_t[rows]
+        fresh = np.isfinite(dt) & (dt > 1e-9)
+        ok = fresh & (dt <= _SP_GAP_S)
+        gap = ~np.isfinite(dt) | (dt > _SP_GAP_S)
+        dtc = np.where(ok, dt, 1.0)[:, None]
+        if jerk_enu is None:
+            j_est = np.clip((acc - self._sp_acc[rows]) / dtc, -_JERK_MAX, _JERK_MAX)
+            s_est = np.clip((j_est - self._sp_jerk[rows]) / dtc, -_SNAP_MAX, _SNAP_MAX)
+            s_est = np.where((ok & self._sp_jerk_ok[rows])[:, None], s_est, 0.0)
+            j_est = np.where(ok[:, None], j_est, 0.0)
+            keep = ~fresh & ~gap   # same instant as the last call: keep the estimates
+            jerk = np.where(keep[:, None], self._sp_jerk[rows], j_est)
+            snap = np.where(keep[:, None], self._sp_snap[rows], s_est)
+            self._sp_jerk_ok[rows] = ok | (keep & self._sp_jerk_ok[rows])
+        else:
+            jerk = np.nan_to_num(vec(jerk_enu, "jerk_enu"), nan=0.0)
+            snap = np.nan_to_num(vec(snap_enu, "snap_enu"), nan=0.0)
+        ya = np.clip((yaw_rate - self._sp_yaw_rate[rows]) / dtc[:, 0], -_YAW_ACC_MAX, _YAW_ACC_MAX)
+        ya = np.where(ok, ya, np.where(~fresh & ~gap, self._sp_yaw_acc[rows], 0.0))
+
+        self._sp_pos[rows] = pos
+        self._sp_vel[rows] = vel
+        self._sp_acc[rows] = acc
+        self._sp_jerk[rows] = jerk
+        self._sp_snap[rows] = snap
+        self._sp_yaw[rows] = yaw
+        self._sp_yaw_rate[rows] = yaw_rate
+        self._sp_yaw_acc[rows] = ya
+        self._sp_t[rows] = self.t
+        self._sp_given[rows] = True
+
+    # ------------------------------------------------------------------ stepping
+
+    def step(self, dt: float) -> None:
+        """Advance by ``dt`` simulated s, rounded to a whole number of physics steps."""
+        if not (math.isfinite(dt) and dt >= 0):
+            raise ValueError(f"step: dt = {dt!r} must be finite and >= 0")
+        for _ in range(round(dt * self.cfg.physics_hz)):
+            self._substep()
+
+    def _control(self) -> None:
+        if not self._armed.any():
+            self._rotor_cmd[:] = 0.0
+            return
+        ref = Reference(pos_enu=self._sp_pos, vel_enu=self._sp_vel, acc_enu=self._sp_acc,
+                        jerk_enu=self._sp_jerk, snap_enu=self._sp_snap, yaw_enu=self._sp_yaw,
+                        yaw_rate=self._sp_yaw_rate, yaw_acc=self._sp_yaw_acc)
+        X = self._X
+        out = self._ctl(X[:, 0:3], X[:, 3:6], self._acc, X[:, 6:15].reshape(self.n, 3, 3),
+                        X[:, 15:18], ref)
+        cmd = self._dyn.mix(out.thrust_n, out.moment_flu)
+        cmd[~self._armed] = 0.0
+        self._rotor_cmd = cmd
+
+    def _target_d2(self, t: float) -> FloatArray:
+        tx, ty = self._target.position_xy(t)
+        p = self._X[:, 0:3] - (tx, ty, 0.0)
+        return np.einsum("ij,ij->i", p, p)
+
+    def _substep(self) -> None:
+        if self._k % self._ctrl_every == 0:
+            self._control()
+        self._X, res = self._dyn.step(self._X, self._rotor_cmd, self._h)
+        self._acc = res.acc_enu
+        self._on_ground = res.on_ground
+        self._k += 1
+        t = self.t
+        self._det.accumulate(self._target_d2(t), self._h)
+        if self._k % self._batch_every == 0:
+            self._batches.extend(self._det.close_batch((self._k - self._batch_every) * self._h, t))
+        hard = res.impact_speed_m_s > self.cfg.hard_landing_m_s
+        if hard.any():
+            for i in np.flatnonzero(hard):
+                self._contact(i, "ground_hard", f"touch-down at {res.impact_speed_m_s[i]:.2f} m/s "
+                              f"(hard above {self.cfg.hard_landing_m_s} m/s)")
+        if self._k % self._contact_every == 0:
+            self._check_contacts()
+
+    def _contact(self, i: int, kind: str, detail: str) -> None:
+        p = self._X[i, 0:3]
+        c = Contact(t=self.t, sysid=int(self.sysids[i]), kind=kind,
+                    pos_enu=(float(p[0]), float(p[1]), float(p[2])), detail=detail)
+        log.warning("contact: vehicle %d %s at t=%.3f s, pos_enu=(%.2f, %.2f, %.2f): %s",
+                    c.sysid, kind, c.t, *c.pos_enu, detail)
+        self._contacts.append(c)
+
+    def _check_contacts(self) -> None:
+        pos = self._X[:, 0:3]
+        if self._obstacles:
+            d = np.array([signed_distance(o, pos) for o in self._obstacles]) - self.cfg.airframe.body_radius_m
+            dmin = d.min(axis=0)
+            new = (dmin < 0.0) & ~self._in_obstacle
+            for i in np.flatnonzero(new):
+                j = int(np.argmin(d[:, i]))
+                o = self._obstacles[j]
+                self._contact(i, "obstacle", f"obstacles[{j}] ({type(o).__name__.lower()} at "
+                              f"{list(o.center)}): body {-dmin[i]:.3f} m inside")
+            self._in_obstacle = (dmin < 0.0) | (self._in_obstacle & (dmin < _CONTACT_HYSTERESIS_M))
+        out = (pos < self._ws_min - 1e-6) | (pos > self._ws_max + 1e-6)
+        out[:, 2] &= pos[:, 2] > 0.0   # the floor of the geofence is the ground
+        outside = out.any(axis=1)
+        for i in np.flatnonzero(outside & ~self._outside):
+            self._contact(i, "geofence",
+                          f"outside the workspace {tuple(self._ws_min)}..{tuple(self._ws_max)}")
+        self._outside = outside
+
+    # ------------------------------------------------------------------ outputs
+
+    def target_state(self) -> tuple[FloatArray, FloatArray]:
+        """True target position (3,) m and velocity (3,) m/s, ENU, at ``t`` (z = 0)."""
+        return self._target.state(self.t)
+
+    def target_track(self, rng: np.random.Generator | None = None) -> TargetTrack:
+        """The target track at ``t``, with the scenario's Gaussian noise on x and y."""
+        pos, vel = self.target_state()
+        g = self._track_rng if rng is None else rng
+        spec = self.cfg.scenario.target
+        if spec.noise_pos_m > 0:
+            pos[:2] += g.normal(0.0, spec.noise_pos_m, 2)
+        if spec.noise_vel_m_s > 0:
+            vel[:2] += g.normal(0.0, spec.noise_vel_m_s, 2)
+        return TargetTrack(t=self.t, pos_enu=tuple(map(float, pos)), vel_enu=tuple(map(float, vel)))
+
+    def pop_count_batches(self) -> list[CountBatch]:
+        """Count batches completed since the last call, in time order (t0/t1 in simulated s)."""
+        out, self._batches = self._batches, []
+        return out
+
+    def pop_contacts(self) -> list[Contact]:
+        """Contact events since the last call, in time order."""
+        out, self._contacts = self._contacts, []
+        return out
+
+    def mu(self) -> FloatArray:
+        """(N,) SNR μ_i = 1 + ν_i/β (eq. 2c) now; 1 everywhere with the source absent (cold)."""
+        if not self.cfg.detector.hot:
+            return np.ones(self.n)
+        return snr_mu(self._target_d2(self.t), self.cfg.detector)

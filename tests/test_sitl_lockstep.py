@@ -1,0 +1,130 @@
+"""LockstepSim: the pinned in-process interface (sitl_sim/lockstep.py), no sockets."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from protocol.topics import CountBatch, TargetTrack
+from protocol.world import MIN_SPAWN_SEPARATION_M, load_scenario
+from sitl_sim.lockstep import LockstepSim, SimConfig, resolve_spawns
+
+PAPER = load_scenario("paper")
+
+
+def _sim(n: int = 3, **kw) -> LockstepSim:
+    return LockstepSim(SimConfig(n_vehicles=n, scenario=PAPER, **kw))
+
+
+def test_starts_landed_disarmed_at_spawns() -> None:
+    sim = _sim()
+    assert sim.n == 3 and sim.t == 0.0
+    assert sim.sysids.tolist() == [1, 2, 3]
+    np.testing.assert_allclose(sim.pos_enu, np.array(PAPER.spawns[:3]))
+    assert sim.landed.all() and not sim.armed.any()
+    assert sim.R_enu_flu.shape == (3, 3, 3) and sim.omega_flu.shape == (3, 3)
+    with pytest.raises(ValueError):
+        sim.pos_enu[0, 0] = 1.0   # read-only views
+
+
+def test_takeoff_hover_land_cycle() -> None:
+    sim = _sim()
+    sim.set_armed(None, True)
+    goal = sim.pos_enu + np.array([0.5, -0.5, 2.0])
+    sim.set_setpoints(goal, np.zeros(3), np.zeros(3), np.full(3, 0.3))
+    sim.step(8.0)
+    assert math.isclose(sim.t, 8.0)
+    assert not sim.landed.any()
+    np.testing.assert_allclose(sim.pos_enu, goal, atol=0.01)
+    np.testing.assert_allclose(sim.yaw_enu, 0.3, atol=0.01)
+    # land as PX4 does: descend on a velocity setpoint, position free
+    sim.set_setpoints(np.full((3, 3), np.nan), [0.0, 0.0, -0.7], None, None)
+    sim.step(5.0)
+    assert sim.landed.all()
+    np.testing.assert_allclose(sim.pos_enu[:, 2], 0.0, atol=1e-12)
+    assert not sim.pop_contacts()   # a 0.7 m/s touch-down is not hard
+    sim.set_armed(None, False)
+    assert (sim.thrust_n == 0).all()
+
+
+def test_disarmed_in_air_falls_and_reports_a_hard_touchdown() -> None:
+    sim = _sim(1)
+    sim.set_armed(0, True)
+    sim.set_setpoints(sim.pos_enu + np.array([0, 0, 3.0]), 0, 0, 0)
+    sim.step(6.0)
+    sim.set_armed(0, False)
+    sim.step(2.0)
+    assert sim.pos_enu[0, 2] == 0.0 and sim.landed[0]
+    kinds = [c.kind for c in sim.pop_contacts()]
+    assert kinds == ["ground_hard"]
+
+
+def test_velocity_only_axes() -> None:
+    sim = _sim(1)
+    sim.set_armed(0, True)
+    sim.set_setpoints([[np.nan, np.nan, 2.0]], [[0.5, 0.0, 0.0]], None, [0.0])
+    sim.step(6.0)
+    np.testing.assert_allclose(sim.vel_enu[0], [0.5, 0.0, 0.0], atol=0.02)
+    assert abs(sim.pos_enu[0, 2] - 2.0) < 0.02
+
+
+def test_count_batches_sequenced_at_10_hz() -> None:
+    sim = _sim(2)
+    sim.step(1.0)
+    batches = sim.pop_count_batches()
+    assert all(isinstance(b, CountBatch) for b in batches)
+    assert len(batches) == 20
+    for sysid in (1, 2):
+        mine = [b for b in batches if b.sysid == sysid]
+        assert [b.seq for b in mine] == list(range(10))
+        np.testing.assert_allclose([b.t0 for b in mine], np.arange(10) * 0.1, atol=1e-12)
+        np.testing.assert_allclose([b.t1 for b in mine], np.arange(1, 11) * 0.1, atol=1e-12)
+    assert sim.pop_count_batches() == []
+
+
+def test_target_track_and_mu() -> None:
+    sim = _sim(3)
+    sim.step(2.0)
+    pos, vel = sim.target_state()
+    assert pos[2] == 0.0 and math.isclose(np.linalg.norm(vel), 1.1, rel_tol=1e-9)
+    tr = sim.target_track()
+    assert isinstance(tr, TargetTrack) and tr.t == sim.t
+    np.testing.assert_allclose(tr.pos_enu, pos)   # the paper scenario has no noise
+    d2 = np.sum((sim.pos_enu - pos) ** 2, axis=1)
+    m = sim.cfg.detector
+    np.testing.assert_allclose(sim.mu(), 1 + m.chi_m2 * m.a / (m.beta_cps * (2 * m.chi_m2 + d2)))
+
+
+def test_bad_config_and_setpoints_are_refused() -> None:
+    with pytest.raises(ValueError, match="n_vehicles"):
+        SimConfig(n_vehicles=0, scenario=PAPER)
+    with pytest.raises(ValueError, match="physics_hz"):
+        SimConfig(n_vehicles=1, scenario=PAPER, physics_hz=100.0)
+    with pytest.raises(ValueError, match="control_hz"):
+        SimConfig(n_vehicles=1, scenario=PAPER, control_hz=300.0)
+    with pytest.raises(ValueError, match="first_sysid"):
+        SimConfig(n_vehicles=3, scenario=PAPER, first_sysid=254)
+    with pytest.raises(ValueError, match="apart"):
+        _sim(2, spawns_enu=((0.0, -1.0, 0.0), (0.0, -0.5, 0.0)))
+    sim = _sim(1)
+    with pytest.raises(ValueError, match="infinite"):
+        sim.set_setpoints([[np.inf, 0, 1]], 0, 0, 0)
+    with pytest.raises(ValueError, match="shape"):
+        sim.set_setpoints(np.zeros((2, 3)), 0, 0, 0)
+    with pytest.raises(ValueError, match="dt"):
+        sim.step(-1.0)
+
+
+def test_spawn_grid_for_many_vehicles() -> None:
+    pts = resolve_spawns(PAPER, 100)
+    assert pts.shape == (100, 3)
+    np.testing.assert_allclose(pts[:6], np.array(PAPER.spawns))
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=-1) + np.eye(100) * 99
+    assert d.min() >= MIN_SPAWN_SEPARATION_M
+    assert (PAPER.obstacle_distance(pts + np.array([0, 0, 0.5])) > 0.35).all()
+    assert all(PAPER.workspace.contains(p) for p in pts)
+    np.testing.assert_array_equal(pts, resolve_spawns(PAPER, 100))
+    with pytest.raises(ValueError, match="room"):
+        resolve_spawns(PAPER, 400)
