@@ -82,7 +82,7 @@ GCS_COMPONENT_ID = mavlink.MAV_COMP_ID_MISSIONPLANNER  # 190, as QGC and MAVSDK
 
 # --------------------------------------------------------------------------- endpoints
 
-_ENDPOINT_RE = re.compile(r"^(udpin|udpout|udp|tcp|tcpin):(?P<host>[^:]+):(?P<port>\d+)$")
+_ENDPOINT_RE = re.compile(r"^(udpin|udpout|udp|tcp|tcpin):(?P<host>[^:/\s]+):(?P<port>\d+)$")
 
 
 @dataclass(frozen=True)

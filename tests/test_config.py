@@ -110,7 +110,7 @@ BAD = [
     Bad("sysid-duplicate", "vehicles[2].sysid", "unique",
         config_text(vehicles=vehicles((1, '"udpin:127.0.0.1:14541"'), (2, '"udpin:127.0.0.1:14542"'),
                                       (1, '"udpin:127.0.0.1:14543"')))),
-    Bad("endpoint-mavsdk-form", "vehicles[1].endpoint", "not an IP address or host name",
+    Bad("endpoint-mavsdk-form", "vehicles[1].endpoint", "does not parse",
         config_text(vehicles=vehicles((1, '"udpin:127.0.0.1:14541"'), (2, '"udp://127.0.0.1:14542"')))),
     Bad("endpoint-serial", "vehicles[0].endpoint", "does not parse",
         config_text(vehicles=vehicles((1, '"/dev/ttyUSB0"')))),

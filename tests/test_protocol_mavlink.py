@@ -154,7 +154,7 @@ def test_parse_endpoint(text: str, kind: str, host: str, port: int) -> None:
     assert (ep.kind, ep.host, ep.port) == (kind, host, port)
 
 
-@pytest.mark.parametrize("text", ["", "udpin:14550", "serial:/dev/ttyUSB0", "udpin:host:0", "udpin:h:70000",
+@pytest.mark.parametrize("text", ["", "udpin:14550", "serial:/dev/ttyUSB0", "udpin:host:0", "udpin:h:70000", "udp://127.0.0.1:14542",
                                   "http://x:1"])
 def test_parse_endpoint_refuses(text: str) -> None:
     with pytest.raises(ValueError, match="endpoint"):
