@@ -1,8 +1,28 @@
-"""The ``sitl-sim`` command line."""
+"""The ``sitl-sim`` command line: N PX4-compatible simulated quadrotors, the target and detectors.
+
+    sitl-sim --vehicles 3                    # sysids 1..3, offboard links to 14540..14542, GCS to 14550
+    sitl-sim --vehicles 1 --sysid 4          # one vehicle alone (one per host or container)
+
+Bad arguments print a message naming the option and exit with status 2;
+SIGINT and SIGTERM stop the fleet cleanly (links and the Zenoh session closed)
+well within 2 s.
+"""
 
 from __future__ import annotations
 
+import json
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Annotated
+
 import typer
+
+from protocol.mavlink import SigningKey, SigningKeyError, load_signing_key
+from protocol.topics import DEFAULT_ROUTER, FleetKeys
+from protocol.world import ScenarioError, load_scenario
 
 __all__ = ["app", "main"]
 
@@ -12,11 +32,101 @@ app = typer.Typer(
     add_completion=False,
 )
 
+_NO_ZENOH = ("none", "off")
+
+
+def _fail(option: str, message: str) -> typer.BadParameter:
+    return typer.BadParameter(message, param_hint=option)
+
 
 @app.command()
-def run() -> None:
-    """Run the simulated fleet (not there yet)."""
-    typer.echo("sitl-sim is not there yet: it arrives with the sitl_sim issue.")
+def run(
+    vehicles: Annotated[int, typer.Option("--vehicles", "-n", min=1, max=254,
+                                          help="number of vehicles in this process")] = 1,
+    sysid: Annotated[int | None, typer.Option(
+        "--sysid", min=1, max=254, help="sysid of the single vehicle (with --vehicles 1); default 1")] = None,
+    base_port: Annotated[int, typer.Option(
+        "--base-port", min=1, max=65535, help="sysid K sends its offboard link to this port + K - 1")
+    ] = 14540,
+    gcs_port: Annotated[int, typer.Option("--gcs-port", min=1, max=65535,
+                                          help="every vehicle sends its GCS link to this port")] = 14550,
+    host: Annotated[str, typer.Option("--host", help="host the links send to")] = "127.0.0.1",
+    scenario: Annotated[str, typer.Option("--scenario", help="built-in scenario name or TOML file")
+                        ] = "paper",
+    signing_key: Annotated[Path | None, typer.Option(
+        "--signing-key", help="MAVLink 2 signing key file (32 raw bytes or 64 hex); enforces signing")
+    ] = None,
+    fleet: Annotated[str, typer.Option("--fleet", help="fleet name in the Zenoh keys")] = "default",
+    cold: Annotated[bool, typer.Option("--cold", help="no radiation source: detectors count background only")
+                    ] = False,
+    seed: Annotated[int, typer.Option("--seed", min=0, help="seed of every random number generator")] = 0,
+    zenoh: Annotated[list[str] | None, typer.Option(
+        "--zenoh", help=f"Zenoh endpoint to connect to (repeatable; 'none': off); default {DEFAULT_ROUTER}")
+    ] = None,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="log every event")] = False,
+) -> None:
+    """Run the simulated fleet in real time until SIGINT or SIGTERM."""
+    from sitl_sim.node import NodeConfig, SitlNode
+
+    if sysid is not None and vehicles != 1:
+        raise _fail("--sysid", f"--sysid runs one vehicle alone; it needs --vehicles 1, not {vehicles}")
+    first = 1 if sysid is None else sysid
+    if first + vehicles - 1 > 254:
+        raise _fail("--vehicles", f"sysids {first}..{first + vehicles - 1} exceed 254")
+    if base_port + first - 1 + vehicles - 1 > 65535:
+        raise _fail("--base-port", f"offboard ports {base_port + first - 1}.. exceed 65535")
+    try:
+        FleetKeys(fleet)
+    except ValueError as exc:
+        raise _fail("--fleet", str(exc)) from None
+    try:
+        scn = load_scenario(scenario)
+    except ScenarioError as exc:
+        raise _fail("--scenario", str(exc)) from None
+    key: SigningKey | None = None
+    if signing_key is not None:
+        try:
+            key = load_signing_key(signing_key)
+        except SigningKeyError as exc:
+            raise _fail("--signing-key", str(exc)) from None
+    endpoints = tuple(zenoh) if zenoh else (DEFAULT_ROUTER,)
+    if any(e.lower() in _NO_ZENOH for e in endpoints):
+        endpoints = ()
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        cfg = NodeConfig(n_vehicles=vehicles, scenario=scn, first_sysid=first, host=host, base_port=base_port,
+                         gcs_port=gcs_port, signing_key=key, fleet=fleet, hot=not cold, seed=seed,
+                         zenoh_connect=endpoints)
+    except ValueError as exc:
+        raise _fail("options", str(exc)) from None
+
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        node = SitlNode(cfg)
+        with node:
+            last = first + vehicles - 1
+            typer.echo(
+                f"sitl-sim: {vehicles} vehicle(s), sysid {first}..{last}, offboard -> {host}:"
+                f"{cfg.offboard_port(0)}..{cfg.offboard_port(vehicles - 1)}, gcs -> {host}:{gcs_port}, "
+                f"scenario {scn.name!r}, fleet {fleet!r}, signing {'on' if key else 'off'}, "
+                f"zenoh {', '.join(endpoints) or 'off'}", err=False)
+            sys.stdout.flush()
+            stats = node.run(stop.is_set)
+    except (OSError, ValueError) as exc:
+        typer.echo(f"sitl-sim: {exc}", err=True)
+        raise typer.Exit(1) from None
+    out = logging.getLogger("sitl_sim")
+    out.info("stopped: %d steps, %d overruns (%.3f s dropped), %d messages received, %d contacts",
+             stats.steps, stats.overruns, stats.dropped_sim_s, stats.received, stats.contacts)
+    for link in stats.link_report():
+        out.info("link-stats %s", json.dumps(link))
 
 
 def main() -> None:

@@ -1,0 +1,328 @@
+"""The networked SITL: ``LockstepSim`` paced by the wall clock behind PX4-like MAVLink links.
+
+One process runs N vehicles: the lockstep simulation, one ``Autopilot`` per
+vehicle and two UDP links per vehicle, as PX4 SITL (vehicle *i*, sysid
+``first_sysid + i``, sends its offboard-API link to ``host:base_port + i`` and
+its GCS link to ``host:gcs_port``; each link answers whoever speaks to it).
+Detector counts (``radswarm/<fleet>/vehicle/<sysid>/counts``, 10 Hz, ``t0``/``t1``
+in Unix seconds) and the target track (``radswarm/<fleet>/target/track``,
+``track_hz``) go out on Zenoh through ``protocol.topics``.
+
+Real time: simulated time follows ``time.monotonic()``. The loop steps the
+simulation in ``1/loop_hz`` increments; when it falls behind it catches up with
+at most ``max_catchup_steps`` steps per pass and, beyond that, drops the
+backlog (counted in ``NodeStats.overruns`` and ``dropped_sim_s``) so it never
+spirals. Vehicle time (``time_boot_ms``, failsafe timers) is simulated time.
+
+The Zenoh session is a peer that connects to the given endpoints (the fleet's
+router): it opens without the router and joins it when it comes up. Samples
+published while no router is reachable are lost on the wire; their sequence
+numbers let subscribers see the gap.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import selectors
+import time
+from collections.abc import Callable, Sequence
+from contextlib import ExitStack
+from dataclasses import dataclass, field
+from typing import Any
+
+import msgspec
+import numpy as np
+
+from protocol.mavlink import SigningKey, mavlink
+from protocol.topics import FleetKeys, encode, open_session, session_config
+from protocol.world import Scenario
+from sitl_sim.autopilot import Autopilot, AutopilotConfig, VehicleSnapshot
+from sitl_sim.endpoint import LinkStats, MavEndpoint
+from sitl_sim.lockstep import Contact, DetectorModel, LockstepSim, SimConfig
+
+__all__ = ["NodeConfig", "NodeStats", "SitlNode"]
+
+log = logging.getLogger(__name__)
+
+_SEVERITY_LOG = {
+    mavlink.MAV_SEVERITY_EMERGENCY: logging.CRITICAL, mavlink.MAV_SEVERITY_ALERT: logging.CRITICAL,
+    mavlink.MAV_SEVERITY_CRITICAL: logging.ERROR, mavlink.MAV_SEVERITY_ERROR: logging.ERROR,
+    mavlink.MAV_SEVERITY_WARNING: logging.WARNING, mavlink.MAV_SEVERITY_NOTICE: logging.INFO,
+    mavlink.MAV_SEVERITY_INFO: logging.INFO, mavlink.MAV_SEVERITY_DEBUG: logging.DEBUG,
+}
+
+
+@dataclass(frozen=True)
+class NodeConfig:
+    """Everything ``sitl-sim`` needs to run a fleet (ports as PX4 SITL by default).
+
+    ``zenoh_connect``: Zenoh endpoints to connect to; empty: no Zenoh at all.
+    ``bind_host``: local address the links bind (their ports are ephemeral).
+    """
+
+    n_vehicles: int
+    scenario: Scenario
+    first_sysid: int = 1
+    host: str = "127.0.0.1"
+    base_port: int = 14540
+    gcs_port: int = 14550
+    bind_host: str = "0.0.0.0"
+    signing_key: SigningKey | None = None
+    fleet: str = "default"
+    hot: bool = True
+    seed: int = 0
+    zenoh_connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    loop_hz: float = 100.0
+    track_hz: float = 25.0
+    max_catchup_steps: int = 10
+    recv_budget: int = 2000
+
+    def __post_init__(self) -> None:
+        if self.n_vehicles < 1:
+            raise ValueError(f"n_vehicles = {self.n_vehicles}: need at least one vehicle")
+        last = self.first_sysid + self.n_vehicles - 1
+        if self.first_sysid < 1 or last > 254:
+            raise ValueError(f"sysids {self.first_sysid}..{last} must lie in 1..254")
+        lo, hi = self.offboard_port(0), self.offboard_port(self.n_vehicles - 1)
+        if lo < 1 or hi > 65535:
+            raise ValueError(f"offboard ports {lo}..{hi} leave 1..65535 (base_port {self.base_port})")
+        if not 1 <= self.gcs_port <= 65535:
+            raise ValueError(f"gcs_port {self.gcs_port} outside 1..65535")
+        if not (math.isfinite(self.loop_hz) and self.loop_hz > 0 and self.track_hz > 0):
+            raise ValueError("loop_hz and track_hz must be positive")
+        FleetKeys(self.fleet)
+
+    def offboard_port(self, k: int) -> int:
+        """Remote port of vehicle ``k``'s offboard link: base_port + (sysid - 1), as PX4's 14540 + i."""
+        return self.base_port + self.first_sysid - 1 + k
+
+
+@dataclass
+class NodeStats:
+    """Counters of a running node."""
+
+    loops: int = 0
+    steps: int = 0
+    overruns: int = 0
+    dropped_sim_s: float = 0.0
+    received: int = 0
+    count_batches: int = 0
+    tracks: int = 0
+    contacts: int = 0
+    publish_errors: int = 0
+    links: dict[str, LinkStats] = field(default_factory=dict)
+
+    def link_report(self) -> list[dict[str, Any]]:
+        """One flat dict of counters per link (with the signing counters when signing is on)."""
+        out = []
+        for name, st in self.links.items():
+            d: dict[str, Any] = {"name": name}
+            d.update({k: v for k, v in vars(st).items() if k != "signing"})
+            d["dropped"] = st.dropped
+            if st.signing is not None:
+                sg = st.signing
+                d.update(accepted_signed=sg.accepted_signed, accepted_unsigned=sg.accepted_unsigned,
+                         rejected_unsigned=sg.rejected_unsigned,
+                         rejected_bad_signature=sg.rejected_bad_signature, rejected_replay=sg.rejected_replay)
+            out.append(d)
+        return out
+
+
+class SitlNode:
+    """The networked runner (see the module docstring). Use as a context manager, then ``run``."""
+
+    def __init__(self, cfg: NodeConfig) -> None:
+        self.cfg = cfg
+        self.stats = NodeStats()
+        self.sim = LockstepSim(SimConfig(
+            n_vehicles=cfg.n_vehicles, scenario=cfg.scenario, first_sysid=cfg.first_sysid, seed=cfg.seed,
+            detector=DetectorModel(hot=cfg.hot)))
+        self._dt = round(self.sim.cfg.physics_hz / cfg.loop_hz) / self.sim.cfg.physics_hz
+        self.autopilots = [
+            Autopilot(AutopilotConfig.from_scenario(cfg.scenario, int(sid), self.sim.spawns_enu[k]))
+            for k, sid in enumerate(self.sim.sysids)
+        ]
+        self._keys = FleetKeys(cfg.fleet)
+        self._stack = ExitStack()
+        self._links: list[tuple[MavEndpoint, MavEndpoint]] = []
+        self._sel = selectors.DefaultSelector()
+        self._zenoh: Any = None
+        self._pub_counts: dict[int, Any] = {}
+        self._pub_track: Any = None
+        self._armed = np.zeros(cfg.n_vehicles, dtype=bool)
+        self._unix_offset = 0.0
+        self._next_track = 0.0
+        self._opened = False
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def __enter__(self) -> SitlNode:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def open(self) -> None:
+        """Bind every link and open the Zenoh session (``ValueError``/``OSError`` if a link cannot)."""
+        cfg = self.cfg
+        try:
+            for k, sid in enumerate(self.sim.sysids):
+                off = MavEndpoint(f"sysid {sid} offboard", (cfg.bind_host, 0),
+                                  (cfg.host, cfg.offboard_port(k)), int(sid), key=cfg.signing_key, link_id=0)
+                self._stack.callback(off.close)
+                gcs = MavEndpoint(f"sysid {sid} gcs", (cfg.bind_host, 0), (cfg.host, cfg.gcs_port), int(sid),
+                                  key=cfg.signing_key, link_id=1)
+                self._stack.callback(gcs.close)
+                self._links.append((off, gcs))
+                self.stats.links[off.name] = off.stats
+                self.stats.links[gcs.name] = gcs.stats
+                self._sel.register(off, selectors.EVENT_READ, k)
+                self._sel.register(gcs, selectors.EVENT_READ, k)
+            self._stack.callback(self._sel.close)
+            if cfg.zenoh_connect:
+                self._zenoh = self._stack.enter_context(
+                    open_session(session_config("peer", connect=cfg.zenoh_connect)))
+                self._stack.callback(self._undeclare)
+                for sid in self.sim.sysids:
+                    self._pub_counts[int(sid)] = self._zenoh.declare_publisher(self._keys.counts(int(sid)))
+                self._pub_track = self._zenoh.declare_publisher(self._keys.target_track)
+                self._token = self._zenoh.liveliness().declare_token(
+                    self._keys.alive(f"sitl-sim-{self.sim.sysids[0]}"))
+        except BaseException:
+            self._stack.close()
+            raise
+        self._opened = True
+
+    def _undeclare(self) -> None:
+        for p in (*self._pub_counts.values(), self._pub_track, getattr(self, "_token", None)):
+            if p is not None:
+                try:
+                    p.undeclare()
+                except Exception as exc:
+                    log.debug("undeclare: %s", exc)
+
+    def close(self) -> None:
+        self._stack.close()
+        self._opened = False
+
+    def link_addresses(self) -> list[tuple[tuple[str, int], tuple[str, int]]]:
+        """Local (offboard, gcs) addresses bound per vehicle."""
+        return [(a.local_address, b.local_address) for a, b in self._links]
+
+    # ------------------------------------------------------------------ the loop
+
+    def run(self, should_stop: Callable[[], bool], *, duration_s: float | None = None) -> NodeStats:
+        """Run in real time until ``should_stop()`` is true (checked every loop, <= 1/loop_hz s)."""
+        if not self._opened:
+            raise RuntimeError("SitlNode.run before open()")
+        dt = self._dt
+        t0 = time.monotonic()
+        self._unix_offset = time.time() - self.sim.t
+        while not should_stop():
+            now = time.monotonic()
+            if duration_s is not None and now - t0 >= duration_s:
+                break
+            self._receive_ready(0.0)
+            behind = (now - t0) - self.sim.t
+            steps = int(behind / dt + 1e-9)
+            if steps > self.cfg.max_catchup_steps:
+                skip = (steps - self.cfg.max_catchup_steps) * dt
+                t0 += skip
+                self._unix_offset += skip
+                self.stats.overruns += 1
+                self.stats.dropped_sim_s += skip
+                steps = self.cfg.max_catchup_steps
+            for _ in range(steps):
+                self._step(dt)
+            self.stats.loops += 1
+            wait = t0 + self.sim.t + dt - time.monotonic()
+            self._receive_ready(max(0.0, min(wait, dt)))
+        return self.stats
+
+    def _receive_ready(self, timeout: float) -> None:
+        for key, _ in self._sel.select(timeout):
+            ep: MavEndpoint = key.fileobj  # type: ignore[assignment]
+            ap = self.autopilots[key.data]
+            msgs = ep.receive(self.cfg.recv_budget)
+            self.stats.received += len(msgs)
+            now = self.sim.t
+            for m in msgs:
+                try:
+                    replies = ap.handle(m, now)
+                except Exception:
+                    # One bad message must not stop the fleet; it is logged with its content.
+                    log.exception("%s: handling %s failed", ep.name, m)
+                    continue
+                ep.send_all(replies)
+
+    def _snapshot(self, k: int) -> VehicleSnapshot:
+        s = self.sim
+        return VehicleSnapshot(s.pos_enu[k], s.vel_enu[k], s.R_enu_flu[k], s.omega_flu[k], bool(s.landed[k]))
+
+    def _step(self, dt: float) -> None:
+        sim = self.sim
+        t = sim.t
+        n = sim.n
+        pos = np.empty((n, 3))
+        vel = np.empty((n, 3))
+        acc = np.empty((n, 3))
+        yaw = np.empty(n)
+        rate = np.empty(n)
+        for k, ap in enumerate(self.autopilots):
+            out = ap.tick(t, self._snapshot(k))
+            off, gcs = self._links[k]
+            off.send_all(out.messages)
+            gcs.send_all(out.messages)
+            if out.armed != self._armed[k]:
+                sim.set_armed(k, out.armed)
+                self._armed[k] = out.armed
+            sp = out.setpoint
+            pos[k], vel[k], acc[k] = sp.pos_enu, sp.vel_enu, sp.acc_enu
+            yaw[k], rate[k] = sp.yaw_enu, sp.yaw_rate_enu
+            for line in ap.pop_log():
+                log.log(_SEVERITY_LOG.get(line.severity, logging.INFO), "sysid %d t=%.3f: %s", ap.sysid,
+                        line.t, line.text)
+        sim.set_setpoints(pos, vel, acc, yaw, rate)
+        sim.step(dt)
+        self.stats.steps += 1
+        self._contacts(sim.pop_contacts())
+        self._publish(sim)
+
+    def _contacts(self, contacts: Sequence[Contact]) -> None:
+        for c in contacts:
+            self.stats.contacts += 1
+            k = int(c.sysid) - self.cfg.first_sysid
+            x, y, z = c.pos_enu
+            text = f"Contact: {c.kind} at ({x:.2f}, {y:.2f}, {z:.2f}) ENU: {c.detail}"
+            if 0 <= k < len(self.autopilots):
+                # Logged with the vehicle's other log lines on the next step, and sent as STATUSTEXT.
+                self.autopilots[k].notify(text, mavlink.MAV_SEVERITY_CRITICAL, now_s=c.t)
+            else:
+                log.error("sysid %d t=%.3f: %s", c.sysid, c.t, text)
+
+    def _publish(self, sim: LockstepSim) -> None:
+        batches = sim.pop_count_batches()
+        if self._zenoh is None:
+            return
+        off = self._unix_offset
+        for b in batches:
+            pub = self._pub_counts.get(b.sysid)
+            if pub is None:
+                continue
+            try:
+                pub.put(encode(msgspec.structs.replace(b, t0=b.t0 + off, t1=b.t1 + off)))
+                self.stats.count_batches += 1
+            except Exception as exc:
+                self.stats.publish_errors += 1
+                log.warning("publishing counts of sysid %d failed: %s", b.sysid, exc)
+        if sim.t + 1e-9 >= self._next_track:
+            self._next_track = sim.t + 1.0 / self.cfg.track_hz
+            tr = sim.target_track()
+            try:
+                self._pub_track.put(encode(msgspec.structs.replace(tr, t=tr.t + off)))
+                self.stats.tracks += 1
+            except Exception as exc:
+                self.stats.publish_errors += 1
+                log.warning("publishing the target track failed: %s", exc)
