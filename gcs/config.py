@@ -7,7 +7,7 @@ A deployment file (SI units; ENU where a frame applies)::
 
     [[vehicles]]                  # at least one; sysids and endpoints unique
     sysid = 1
-    endpoint = "udpin:127.0.0.1:14541"
+    endpoint = "udpin:127.0.0.1:14540"
     cross_section_m2 = 2.77e-6
 
     [detection]                   # eqs. (1)-(3)

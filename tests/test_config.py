@@ -247,7 +247,7 @@ def test_sim_toml_is_the_paper_team() -> None:
     assert cfg.fleet == "default"
     assert cfg.sysids == [1, 2, 3]
     assert [v.parsed_endpoint().url() for v in cfg.vehicles] == [
-        f"udpin:127.0.0.1:{p}" for p in (14541, 14542, 14543)]
+        f"udpin:127.0.0.1:{p}" for p in (14540, 14541, 14542)]
     assert {v.cross_section_m2 for v in cfg.vehicles} == {2.77e-6}
     d, s = cfg.detection, cfg.safety
     assert (d.beta_cps, d.a, d.alpha) == (0.00583, 1.7e4, 1e-3)
