@@ -8,7 +8,7 @@ up to snap and a heading ψ_d(t):
     F   = −k_x e_x − k_v e_v + m g e3 + m a_d + R D Rᵀ v                     (10a, force)
     f   = F · R e3                                                          (10a)
     b3d = F/‖F‖, b1d = (cos ψ_d, sin ψ_d, 0), b2d = b3d × b1d/‖·‖, R_d = [b2d × b3d, b2d, b3d]
-    Ω_d = (R_dᵀ Ṙ_d)∨,  Ω̇_d = (R_dᵀ R̈_d − Ω̂_d²)∨
+    Ω_d = (R_dᵀ Ṙ_d)∨,  Ω̇_d = (R_dᵀ R̈_d − Ω̂_d²)∨   (closed form below)
     e_R = ½ (R_dᵀ R − Rᵀ R_d)∨,  e_Ω = Ω − Rᵀ R_d Ω_d
     M   = −k_R e_R − k_Ω e_Ω + Ω × JΩ − J (Ω̂ Rᵀ R_d Ω_d − Rᵀ R_d Ω̇_d)        (10b, in full)
 
@@ -18,7 +18,18 @@ are computed in closed form by differentiating the construction of R_d, using
     Ḟ = −k_x e_v − k_v e_a + m j_d + R D Rᵀ a
     F̈ = −k_x e_a + m s_d
 
-with the reference jerk j_d and snap s_d (``Reference``). Two terms are dropped
+with the reference jerk j_d and snap s_d (``Reference``), from which ḃ3 and b̈3 follow
+by differentiating b3 = F/‖F‖. With b_i the columns of R_d, Ṙ_d = R_d Ω̂_d gives
+ḃ3 = Ω_y b1 − Ω_x b2, so Ω_x = −b2·ḃ3 and Ω_y = b1·ḃ3; differentiating the yaw
+constraint b2·b1d = 0 gives Ω_z = (Ω_x (b3·b1d) + b2·ḃ1d)/(b1·b1d). One more time
+derivative of the same two relations, with R_dᵀb̈_i = Ω_d × (Ω_d × e_i) + Ω̇_d × e_i,
+gives Ω̇_d:
+
+    Ω̇_x = Ω_y Ω_z − b2·b̈3,   Ω̇_y = b1·b̈3 − Ω_x Ω_z,
+    Ω̇_z = [Ω_x Ω_y (b1·b1d) + (Ω_z Ω_y + Ω̇_x)(b3·b1d) + 2 ḃ2·ḃ1d + b2·b̈1d] / (b1·b1d),
+    ḃ2 = −Ω_z b1 + Ω_x b3.
+
+The tilt limit keeps b1·b1d >= cos(max_tilt) > 0, so nothing divides by zero. Two terms are dropped
 because they need the vehicle's own jerk, which no sensor gives: −k_v ė_a in F̈,
 and the rotation of the drag term. Both are small next to m s_d on smooth
 references. ``R D Rᵀ v`` feeds the airframe's modelled linear drag forward
@@ -45,8 +56,8 @@ __all__ = ["ControlOutput", "GeometricController", "Reference", "vee"]
 
 FloatArray = NDArray[np.float64]
 
-_I1 = [1, 2, 0]
-_I2 = [2, 0, 1]
+_I1 = np.array([1, 2, 0])
+_I2 = np.array([2, 0, 1])
 
 
 def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
@@ -170,37 +181,38 @@ class GeometricController:
             ddF = np.where(limited[:, None], 0.0, ddF)
 
         b3, db3, ddb3 = _unit_derivs(F, dF, ddF)
+        n = len(b3)
         c, s = np.cos(ref.yaw_enu), np.sin(ref.yaw_enu)
-        z = np.zeros_like(c)
-        b1d = np.stack([c, s, z], axis=1)
-        h = np.stack([-s, c, z], axis=1)          # d b1d / d yaw
-        wy, ay = ref.yaw_rate[:, None], ref.yaw_acc[:, None]
-        db1d = wy * h
-        ddb1d = ay * h - wy * wy * b1d
-
-        C = _cross(b3, b1d)
-        dC = _cross(db3, b1d) + _cross(b3, db1d)
-        ddC = _cross(ddb3, b1d) + 2.0 * _cross(db3, db1d) + _cross(b3, ddb1d)
-        b2, db2, ddb2 = _unit_derivs(C, dC, ddC)
-        b1 = _cross(b2, b3)
-        db1 = _cross(db2, b3) + _cross(b2, db3)
-        ddb1 = _cross(ddb2, b3) + 2.0 * _cross(db2, db3) + _cross(b2, ddb3)
-
-        Rd = np.stack([b1, b2, b3], axis=2)
-        dRd = np.stack([db1, db2, db3], axis=2)
-        ddRd = np.stack([ddb1, ddb2, ddb3], axis=2)
-        RdT = np.swapaxes(Rd, 1, 2)
-        Wd_hat = RdT @ dRd
-        Wd = vee(Wd_hat)
-        dWd = vee(RdT @ ddRd - Wd_hat @ Wd_hat)
+        wy, ay = ref.yaw_rate, ref.yaw_acc
+        V = np.zeros((n, 3, 5))        # columns: ḃ3, b̈3, b1d, ḃ1d, b̈1d
+        V[:, :, 0] = db3
+        V[:, :, 1] = ddb3
+        V[:, 0, 2], V[:, 1, 2] = c, s
+        V[:, 0, 3], V[:, 1, 3] = -wy * s, wy * c
+        V[:, 0, 4], V[:, 1, 4] = -ay * s - wy * wy * c, ay * c - wy * wy * s
+        b2 = _cross(b3, V[:, :, 2])
+        b2 /= np.linalg.norm(b2, axis=1)[:, None]
+        Rd = np.stack([_cross(b2, b3), b2, b3], axis=2)
+        Q = np.swapaxes(Rd, 1, 2) @ V   # Q[:, i, k] = b_i · V[:, :, k]
+        # Ṙ_d = R_d Ω̂_d gives ḃ3 = Ω_y b1 − Ω_x b2; b2 ⊥ b1d for all t fixes Ω_z; one more
+        # derivative of both gives Ω̇_d (derivation in the module docstring).
+        Wx, Wy = -Q[:, 1, 0], Q[:, 0, 0]
+        be1, be3 = Q[:, 0, 2], Q[:, 2, 2]
+        Wz = (Wx * be3 + Q[:, 1, 3]) / be1
+        dWx = Wy * Wz - Q[:, 1, 1]
+        dWy = Q[:, 0, 1] - Wx * Wz
+        db2_db1d = -Wz * Q[:, 0, 3] + Wx * Q[:, 2, 3]
+        dWz = (Wx * Wy * be1 + (Wz * Wy + dWx) * be3 + 2.0 * db2_db1d + Q[:, 1, 4]) / be1
+        Wd = np.stack([Wx, Wy, Wz], axis=1)
+        dWd = np.stack([dWx, dWy, dWz], axis=1)
 
         RtRd = np.swapaxes(R, 1, 2) @ Rd
         e_R = 0.5 * vee(np.swapaxes(RtRd, 1, 2) - RtRd)
-        Wd_b = _mv(RtRd, Wd)
+        WW = RtRd @ np.stack([Wd, dWd], axis=2)     # Ω_d and Ω̇_d in the body frame
+        Wd_b, dWd_b = WW[:, :, 0], WW[:, :, 1]
         e_W = W - Wd_b
-        JW = W * self._J
-        M = (-self._kR * e_R - self._kW * e_W + _cross(W, JW)
-             - self._J * (_cross(W, Wd_b) - _mv(RtRd, dWd)))
+        M = (-self._kR * e_R - self._kW * e_W + _cross(W, W * self._J)
+             - self._J * (_cross(W, Wd_b) - dWd_b))
         f = np.einsum("ij,ij->i", F, R[:, :, 2])
         return ControlOutput(thrust_n=f, moment_flu=M, R_d=Rd, omega_d=Wd, omega_dot_d=dWd,
                              e_x=e_x, e_R=e_R, limited=limited)

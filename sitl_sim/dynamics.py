@@ -111,7 +111,11 @@ class QuadDynamics:
         self._g = airframe.gravity_m_s2
         self._J = np.asarray(airframe.inertia_kg_m2, float)
         self._D = np.asarray(airframe.drag_n_s_m, float)
-        self._tau = airframe.motor_tau_s
+        self._inv_tau = 1.0 / airframe.motor_tau_s
+        scale = np.concatenate([[1.0 / self._m], 1.0 / self._J])
+        self._A_T_scaled = self._A_T * scale
+        self._negD_m = -self._D / self._m
+        self._g_vec = np.array([0.0, 0.0, self._g])
         self._tmin = airframe.rotor_thrust_min_n
         self._tmax = airframe.rotor_thrust_max_n
 
@@ -138,25 +142,18 @@ class QuadDynamics:
         """Ẋ of eq. (9) with motor lag, (N, 22)."""
         n = X.shape[0]
         R = X[:, _R].reshape(n, 3, 3)
-        v = X[:, _V, None]
         w = X[:, _W]
         T = X[:, _T]
-        fm = T @ self._A_T
-        # body force: thrust along +z_b and linear drag on the body-axis velocity
-        Fb = (np.swapaxes(R, 1, 2) @ v)[:, :, 0] * -self._D
-        Fb[:, 2] += fm[:, 0]
-        acc = (R @ Fb[:, :, None])[:, :, 0] / self._m
-        acc[:, 2] -= self._g
+        # rotor thrusts to (f/m, M/J): the allocation is pre-scaled so no division is needed here
+        fm = T @ self._A_T_scaled
+        vR = (X[:, None, _V] @ R)[:, 0, :]           # (Rᵀ v)ᵀ: velocity in body axes
+        Fb_m = vR * self._negD_m                      # body drag / m ...
+        Fb_m[:, 2] += fm[:, 0]                        # ... plus thrust / m along +z_b
+        acc = (R @ Fb_m[:, :, None])[:, :, 0] - self._g_vec
         H = (w @ _HAT).reshape(n, 3, 3)
-        Jw = w * self._J
-        wdot = (fm[:, 1:] - (H @ Jw[:, :, None])[:, :, 0]) / self._J
-        out = np.empty_like(X)
-        out[:, _P] = X[:, _V]
-        out[:, _V] = acc
-        out[:, _R] = (R @ H).reshape(n, 9)
-        out[:, _W] = wdot
-        out[:, _T] = (rotor_cmd - T) / self._tau
-        return out
+        wdot = fm[:, 1:] - (H @ (w * self._J)[:, :, None])[:, :, 0] / self._J
+        return np.concatenate([X[:, _V], acc, (R @ H).reshape(n, 9), wdot,
+                               (rotor_cmd - T) * self._inv_tau], axis=1)
 
     def step(self, X: FloatArray, rotor_cmd: FloatArray, dt: float) -> tuple[FloatArray, StepResult]:
         """One classical RK4 step of ``dt`` s with rotor commands held, then SO(3) and ground.
@@ -168,14 +165,19 @@ class QuadDynamics:
         dt : step, s.
         """
         f = self.derivative
-        k1 = f(X, rotor_cmd)
-        k2 = f(X + (0.5 * dt) * k1, rotor_cmd)
-        k3 = f(X + (0.5 * dt) * k2, rotor_cmd)
-        k4 = f(X + dt * k3, rotor_cmd)
-        Xn = X + (dt / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+        h2 = 0.5 * dt
+        k = f(X, rotor_cmd)
+        ksum = k.copy()
+        k = f(X + h2 * k, rotor_cmd)
+        ksum += 2.0 * k
+        k = f(X + h2 * k, rotor_cmd)
+        ksum += 2.0 * k
+        k = f(X + dt * k, rotor_cmd)
+        ksum += k
+        Xn = X + (dt / 6.0) * ksum
         n = X.shape[0]
         R = Xn[:, _R].reshape(n, 3, 3)
-        Xn[:, _R] = (R @ (1.5 * np.eye(3) - 0.5 * (np.swapaxes(R, 1, 2) @ R))).reshape(n, 9)
+        Xn[:, _R] = (1.5 * R - 0.5 * (R @ (np.swapaxes(R, 1, 2) @ R))).reshape(n, 9)
 
         ground = Xn[:, 2] <= 0.0
         impact = np.zeros(n)

@@ -386,6 +386,28 @@ class LockstepSim:
         self._sp_t[rows] = self.t
         self._sp_given[rows] = True
 
+    def reset_state(self, idx: object, pos_enu: ArrayLike, vel_enu: ArrayLike | None = None,
+                    R_enu_flu: ArrayLike | None = None, omega_flu: ArrayLike | None = None) -> None:
+        """Put vehicles ``idx`` into a given true state (initial conditions for tests and Monte Carlo).
+
+        Armed vehicles get rotor thrusts balancing their weight, disarmed ones none; the
+        acceleration estimate is cleared. Positions must be finite and inside the workspace.
+        """
+        rows = self._rows(idx)
+        k = len(rows)
+        pos = np.broadcast_to(np.asarray(pos_enu, dtype=float), (k, 3))
+        if not np.all(np.isfinite(pos)) or not all(self.cfg.scenario.workspace.contains(p) for p in pos):
+            raise ValueError(f"reset_state: pos_enu {pos.tolist()} must be finite and inside the workspace")
+        R = np.broadcast_to(np.eye(3) if R_enu_flu is None else np.asarray(R_enu_flu, float), (k, 3, 3))
+        vel = None if vel_enu is None else np.broadcast_to(vel_enu, (k, 3))
+        omega = None if omega_flu is None else np.broadcast_to(omega_flu, (k, 3))
+        X = make_state(pos, vel_enu=vel, R_enu_flu=R, omega_flu=omega)
+        X[:, 18:22] = np.where(self._armed[rows, None], self._weight / 4.0, 0.0)
+        self._X[rows] = X
+        self._acc[rows] = 0.0
+        self._on_ground[rows] = X[:, 2] <= 0.0
+        self._rotor_cmd[rows] = X[:, 18:22]
+
     # ------------------------------------------------------------------ stepping
 
     def step(self, dt: float) -> None:

@@ -1,0 +1,126 @@
+"""Geometric controller (eq. 10, in full) on the eq. (9) dynamics: derivatives, hover, tracking."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from protocol.world import load_scenario
+from sitl_sim.airframe import load_airframe
+from sitl_sim.controller import GeometricController, Reference, vee
+from sitl_sim.lockstep import LockstepSim, SimConfig
+
+PAPER = load_scenario("paper")
+FIREFLY = load_airframe()
+
+
+def _sin_derivs(amp: float, k: float, t: np.ndarray, phase: float = 0.0) -> np.ndarray:
+    """amp sin(k t + phase) and its first four time derivatives, shape (5, len(t))."""
+    return np.stack([amp * k**n * np.sin(k * t + phase + n * math.pi / 2) for n in range(5)])
+
+
+def figure_eight(t: np.ndarray, v_max: float = 2.0, centre=(0.0, 0.0, 3.0)) -> dict[str, np.ndarray]:
+    """Gerono lemniscate x = A sin wt, y = B/2 sin 2wt, peak speed v_max (at the crossing), yaw swinging."""
+    A, B = 2.5, 1.5
+    w = v_max / math.hypot(A, B)
+    x = _sin_derivs(A, w, t)
+    y = _sin_derivs(B / 2, 2 * w, t)
+    z = np.zeros_like(x)
+    xyz = np.stack([x, y, z], axis=-1)          # (5, T, 3)
+    xyz[0] += centre
+    yaw = _sin_derivs(0.5, w, t)
+    return {"pos": xyz[0], "vel": xyz[1], "acc": xyz[2], "jerk": xyz[3], "snap": xyz[4],
+            "yaw": yaw[0], "yaw_rate": yaw[1], "yaw_acc": yaw[2], "period": 2 * math.pi / w}
+
+
+def helix(t: np.ndarray, speed: float = 2.0, radius: float = 2.0, climb: float = 0.3,
+          centre=(0.0, 0.0, 1.5)) -> dict[str, np.ndarray]:
+    """Circle of ``radius`` climbing at ``climb`` m/s, at constant ``speed``; yaw along the path."""
+    w = math.sqrt(speed**2 - climb**2) / radius
+    x = _sin_derivs(radius, w, t, math.pi / 2)
+    y = _sin_derivs(radius, w, t)
+    z = np.zeros_like(x)
+    z[0] = climb * t
+    z[1] = climb
+    xyz = np.stack([x, y, z], axis=-1)
+    xyz[0] += centre
+    return {"pos": xyz[0], "vel": xyz[1], "acc": xyz[2], "jerk": xyz[3], "snap": xyz[4],
+            "yaw": w * t + math.pi, "yaw_rate": np.full_like(t, w), "yaw_acc": np.zeros_like(t),
+            "period": 2 * math.pi / w}
+
+
+def _ref(tr: dict[str, np.ndarray], sl=slice(None)) -> Reference:
+    return Reference(pos_enu=tr["pos"][sl], vel_enu=tr["vel"][sl], acc_enu=tr["acc"][sl],
+                     jerk_enu=tr["jerk"][sl], snap_enu=tr["snap"][sl], yaw_enu=tr["yaw"][sl],
+                     yaw_rate=tr["yaw_rate"][sl], yaw_acc=tr["yaw_acc"][sl])
+
+
+@pytest.mark.parametrize("traj", [figure_eight, helix])
+def test_commanded_rate_and_its_derivative_are_the_derivatives_of_r_d(traj) -> None:
+    # On the reference with no drag, F = m (a_d + g e3) exactly, so Ω_d and Ω̇_d must be the
+    # true derivatives of R_d(t): check them against central differences, vectorised over
+    # 200 instants treated as 200 vehicles.
+    af = dataclasses.replace(FIREFLY, drag_n_s_m=(0.0, 0.0, 0.0))
+    ctl = GeometricController(af)
+    t = np.linspace(0.0, 12.0, 200)
+    h = 1e-4
+    outs = []
+    for dt in (-h, 0.0, h):
+        tr = traj(t + dt)
+        R = np.broadcast_to(np.eye(3), (len(t), 3, 3))
+        outs.append(ctl(tr["pos"], tr["vel"], tr["acc"], R, np.zeros((len(t), 3)), _ref(tr)))
+    lo, mid, hi = outs
+    W_fd = vee(np.swapaxes(mid.R_d, 1, 2) @ (hi.R_d - lo.R_d) / (2 * h))
+    dW_fd = (hi.omega_d - lo.omega_d) / (2 * h)
+    assert not mid.limited.any()
+    assert np.abs(mid.omega_d).max() > 0.3   # the test means something: the rates are not small
+    np.testing.assert_allclose(mid.omega_d, W_fd, atol=1e-6)
+    np.testing.assert_allclose(mid.omega_dot_d, dW_fd, atol=1e-5)
+    # R_d is a rotation with the commanded heading
+    np.testing.assert_allclose(np.swapaxes(mid.R_d, 1, 2) @ mid.R_d, np.broadcast_to(np.eye(3), (200, 3, 3)),
+                               atol=1e-12)
+
+
+def test_hover_holds_within_1_cm() -> None:
+    sim = LockstepSim(SimConfig(n_vehicles=3, scenario=PAPER))
+    sim.set_armed(None, True)
+    goal = sim.pos_enu + np.array([0.0, 0.0, 2.5])
+    sim.set_setpoints(goal, 0.0, 0.0, [0.0, 1.0, -2.0])
+    sim.step(8.0)
+    worst = 0.0
+    for _ in range(50):
+        sim.step(0.1)
+        worst = max(worst, float(np.linalg.norm(sim.pos_enu - goal, axis=1).max()))
+    assert worst <= 0.01
+    np.testing.assert_allclose(sim.yaw_enu, [0.0, 1.0, -2.0], atol=1e-3)
+
+
+def _track(traj, explicit_derivatives: bool, laps: float = 1.0) -> tuple[float, float]:
+    """Fly ``traj`` in lockstep from its own initial state; RMS and max position error (m)."""
+    sim = LockstepSim(SimConfig(n_vehicles=1, scenario=PAPER, spawns_enu=((0.0, -2.0, 0.0),)))
+    sim.set_armed(0, True)
+    tr0 = traj(np.zeros(1))
+    ctl = GeometricController(sim.cfg.airframe)
+    start = ctl(tr0["pos"], tr0["vel"], tr0["acc"], np.eye(3)[None], np.zeros((1, 3)), _ref(tr0))
+    sim.reset_state(0, tr0["pos"], tr0["vel"], start.R_d, start.omega_d)
+    dt = 1.0 / sim.cfg.control_hz
+    n = round(laps * tr0["period"] / dt)
+    err = np.empty(n)
+    for k in range(n):
+        tr = traj(np.array([k * dt]))
+        kw = {"jerk_enu": tr["jerk"], "snap_enu": tr["snap"]} if explicit_derivatives else {}
+        sim.set_setpoints(tr["pos"], tr["vel"], tr["acc"], tr["yaw"], tr["yaw_rate"], **kw)
+        err[k] = np.linalg.norm(sim.pos_enu[0] - tr["pos"][0])
+        sim.step(dt)
+    assert not sim.pop_contacts()
+    return float(np.sqrt(np.mean(err**2))), float(err.max())
+
+
+@pytest.mark.parametrize(("traj", "explicit"), [(figure_eight, True), (figure_eight, False), (helix, True)])
+def test_tracks_2_m_s_trajectories_with_feed_forward(traj, explicit: bool) -> None:
+    rms, worst = _track(traj, explicit)
+    assert rms <= 0.05, (rms, worst)
+    assert worst <= 0.10, (rms, worst)

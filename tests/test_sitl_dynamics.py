@@ -1,0 +1,149 @@
+"""Rigid-body dynamics (eq. 9): exact solutions, invariants, SO(3), motor lag, limits, ground."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from sitl_sim.airframe import AirframeError, load_airframe, parse_airframe
+from sitl_sim.dynamics import QuadDynamics, make_state, orthonormality_error, yaw_of
+
+AF = load_airframe("firefly")
+DT = 1.0 / 500.0
+
+
+def _rotz(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def test_firefly_airframe_is_the_papers() -> None:
+    assert AF.mass_kg == 1.56779
+    assert AF.inertia_kg_m2 == (0.0347563, 0.0458929, 0.0977)
+    assert AF.gains.k_x == (6.0, 6.0, 6.0) and AF.gains.k_v == (4.7, 4.7, 4.7)
+    assert AF.gains.k_R == (3.0, 3.0, 0.15) and AF.gains.k_Omega == (0.52, 0.52, 0.18)
+    A = AF.allocation()
+    np.testing.assert_allclose(A @ np.full(4, 2.0), [8.0, 0.0, 0.0, 0.0], atol=1e-12)
+
+
+def test_bad_airframe_files_are_refused_with_the_key() -> None:
+    good = (b'name = "x"\nmass_kg = 1.0\ninertia_kg_m2 = [0.01, 0.01, 0.02]\narm_length_m = 0.2\n'
+            b'rotor_thrust_max_n = 5.0\nmoment_coeff_m = 0.016\nmotor_tau_s = 0.02\n')
+    assert parse_airframe(good).mass_kg == 1.0
+    with pytest.raises(AirframeError, match="mass_kg"):
+        parse_airframe(good.replace(b"mass_kg = 1.0", b"mass_kg = -1.0"))
+    with pytest.raises(AirframeError, match="lift"):
+        parse_airframe(good.replace(b"rotor_thrust_max_n = 5.0", b"rotor_thrust_max_n = 2.0"))
+    with pytest.raises(AirframeError, match="unknown"):
+        parse_airframe(good + b"wingspan = 3.0\n")
+    with pytest.raises(AirframeError, match="gains"):
+        parse_airframe(good + b"[gains]\nk_x = [1.0, 0.0, 1.0]\n")
+    with pytest.raises(AirframeError, match="unknown airframe"):
+        load_airframe("no-such-frame")
+
+
+def test_free_fall_is_exact_and_stops_at_the_ground() -> None:
+    dyn = QuadDynamics(dataclasses.replace(AF, drag_n_s_m=(0.0, 0.0, 0.0)))
+    X = make_state([[0.0, 0.0, 5.0], [1.0, 2.0, 3.0]])
+    cmd = np.zeros((2, 4))
+    g = AF.gravity_m_s2
+    for _ in range(300):
+        X, res = dyn.step(X, cmd, DT)
+    t = 300 * DT
+    # RK4 integrates the quadratic exactly
+    np.testing.assert_allclose(X[:, 2], [5.0 - 0.5 * g * t * t, 3.0 - 0.5 * g * t * t], atol=1e-9)
+    np.testing.assert_allclose(res.acc_enu, [[0.0, 0.0, -g]] * 2, atol=1e-9)
+    touch = []
+    for _ in range(1000):
+        X, res = dyn.step(X, cmd, DT)
+        touch.append(res.impact_speed_m_s)
+        assert (X[:, 2] >= 0.0).all()
+    assert res.on_ground.all()
+    np.testing.assert_allclose(X[:, 3:6], 0.0)
+    impacts = np.array(touch).max(axis=0)
+    np.testing.assert_allclose(impacts, np.sqrt(2 * g * np.array([5.0, 3.0])), rtol=0.01)
+
+
+def test_linear_drag_decays_velocity_exponentially() -> None:
+    dyn = QuadDynamics(AF)
+    hover = np.full((1, 4), AF.weight_n / 4)
+    X = make_state([[0.0, 0.0, 5.0]], vel_enu=[[2.0, 0.0, 0.0]], R_enu_flu=_rotz(0.0)[None], rotor_n=hover)
+    for _ in range(500):
+        X, _ = dyn.step(X, hover, DT)
+    t = 500 * DT
+    assert X[0, 3] == pytest.approx(2.0 * math.exp(-AF.drag_n_s_m[0] / AF.mass_kg * t), rel=1e-9)
+
+
+def test_hover_thrust_is_an_equilibrium_and_more_lifts_off() -> None:
+    dyn = QuadDynamics(AF)
+    hover = np.full((1, 4), AF.weight_n / 4)
+    X = make_state([[0.0, 0.0, 2.0]], R_enu_flu=_rotz(0.7)[None], rotor_n=hover)
+    for _ in range(500):
+        X, res = dyn.step(X, hover, DT)
+    np.testing.assert_allclose(X[0, :3], [0.0, 0.0, 2.0], atol=1e-12)
+    assert yaw_of(X[:, 6:15].reshape(1, 3, 3))[0] == pytest.approx(0.7, abs=1e-12)
+    G = make_state([[0.0, 0.0, 0.0]])
+    lift = np.full((1, 4), 1.1 * AF.weight_n / 4)
+    for _ in range(50):
+        G, res = dyn.step(G, lift, DT)
+    assert G[0, 2] > 0.0 and not res.on_ground[0]
+
+
+def test_motor_lag_is_first_order_and_mixer_respects_limits() -> None:
+    dyn = QuadDynamics(AF)
+    X = make_state([[0.0, 0.0, 5.0]])
+    cmd = np.array([[1.0, 2.0, 3.0, 4.0]])
+    for _ in range(10):
+        X, _ = dyn.step(X, cmd, DT)
+    t = 10 * DT
+    np.testing.assert_allclose(X[0, 18:22], cmd[0] * (1 - math.exp(-t / AF.motor_tau_s)), rtol=1e-5)
+    T = dyn.mix([100.0, 0.0], [[0.0, 0.0, 0.0], [5.0, 0.0, 0.0]])
+    assert T.min() >= AF.rotor_thrust_min_n and T.max() <= AF.rotor_thrust_max_n
+    np.testing.assert_allclose(T[0], AF.rotor_thrust_max_n)
+    w = dyn.wrench(make_state([[0, 0, 1]], rotor_n=dyn.mix([10.0], [[0.1, -0.2, 0.05]])))
+    np.testing.assert_allclose(w[0], [10.0, 0.1, -0.2, 0.05], atol=1e-12)
+
+
+def test_torque_free_tumbling_conserves_momentum_and_stays_on_so3_for_10_minutes() -> None:
+    # Eight bodies tumbling fast about all axes (near the unstable middle axis too), vectorised,
+    # 10 simulated minutes. Torque-free and weightless (g = 0) so the exact invariants are known:
+    # world-frame angular momentum R J Ω and kinetic energy ½ Ωᵀ J Ω.
+    af = dataclasses.replace(AF, gravity_m_s2=1e-30, drag_n_s_m=(0.0, 0.0, 0.0))
+    dyn = QuadDynamics(af)
+    rng = np.random.default_rng(7)
+    n = 8
+    omega = rng.normal(0.0, 2.0, (n, 3))
+    omega[0] = [0.01, 4.0, 0.01]
+    X = make_state(np.tile([0.0, 0.0, 1e6], (n, 1)), omega_flu=omega)
+    J = np.asarray(af.inertia_kg_m2)
+
+    def invariants(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        R = X[:, 6:15].reshape(n, 3, 3)
+        w = X[:, 15:18]
+        return (R @ (J * w)[:, :, None])[:, :, 0], 0.5 * np.sum(J * w * w, axis=1)
+
+    L0, E0 = invariants(X)
+    zero = np.zeros((n, 4))
+    dt = 1.0 / 50.0   # 10x coarser than physics_hz: RK4's own drift off SO(3) per step is larger
+    for _ in range(round(600.0 / dt)):
+        X, _ = dyn.step(X, zero, dt)
+    R = X[:, 6:15].reshape(n, 3, 3)
+    assert orthonormality_error(R).max() <= 1e-9
+    L1, E1 = invariants(X)
+    np.testing.assert_allclose(L1, L0, rtol=1e-3, atol=1e-5)
+    np.testing.assert_allclose(E1, E0, rtol=1e-3)
+
+
+def test_rows_are_independent() -> None:
+    dyn = QuadDynamics(AF)
+    rng = np.random.default_rng(3)
+    X = make_state(rng.uniform(1, 5, (5, 3)), vel_enu=rng.normal(size=(5, 3)),
+                   omega_flu=rng.normal(size=(5, 3)), rotor_n=rng.uniform(2, 5, (5, 4)))
+    cmd = rng.uniform(0, 9, (5, 4))
+    together, _ = dyn.step(X, cmd, DT)
+    for i in range(5):
+        alone, _ = dyn.step(X[i:i + 1], cmd[i:i + 1], DT)
+        np.testing.assert_allclose(together[i], alone[0], rtol=0, atol=1e-14)
