@@ -81,7 +81,9 @@ __all__ = [
     "chernoff_p",
     "deadline_for_pmd",
     "earliest_feasible_deadline",
+    "fast_bound",
     "log_pmd_gradient_mu",
+    "log_pmd_gradient_sq_distance",
     "mu_of_distance",
     "objective_j",
     "pfa_exponent_f",
@@ -219,16 +221,16 @@ def objective_j(p: float, mu: ArrayLike, exposure: ArrayLike) -> float:
     return float(np.dot(w, L * np.exp(p * L) - np.expm1(L)))
 
 
-def _solve_p(L: NDArray[np.float64], w: NDArray[np.float64], c: float) -> float:
-    """Root of F(p) = c on (0, 1), given F(1) > c > 0."""
+def _solve_p(L: NDArray[np.float64], w: NDArray[np.float64], c: float, p_start: float = 1.0) -> float:
+    """Root of F(p) = c on (0, 1), given F(1) > c > 0; Newton starts at ``p_start``."""
     informative = (w > 0) & (L > 0)
     L, w = L[informative], w[informative]
-    if np.ptp(L) <= 1e-12 * L[0]:
+    if p_start >= 1.0 and np.ptp(L) <= 1e-12 * L[0]:
         # Equal SNRs: (x - 1) e^x = c/W - 1 with x = pL, so x - 1 = W0((c/W - 1)/e).
         W = float(w.sum())
         x = 1.0 + float(np.real(lambertw((c / W - 1.0) / math.e, 0)))
         return min(max(x / float(L[0]), 0.0), 1.0)
-    lo, hi, p = 0.0, 1.0, 1.0
+    lo, hi, p = 0.0, 1.0, min(max(p_start, 1e-6), 1.0)
     for _ in range(200):
         e = np.exp(p * L)
         f = float(np.dot(w, _g(p * L))) - c
@@ -260,6 +262,39 @@ def chernoff_p(mu: ArrayLike, exposure: ArrayLike, alpha: float) -> float:
         PFA bound in (0, 1).
     """
     return chernoff_bound(mu, exposure, alpha).p
+
+
+def fast_bound(log_mu: NDArray[np.float64], exposure: float, alpha: float,
+               p_start: float = 1.0) -> tuple[float, float]:
+    """``(p, log PMD bound)`` for static detectors, for a solver's inner loop: no input checks.
+
+    ``log_mu`` (N,) are log SNRs (>= 0), ``exposure`` is ``beta * T`` shared by all. Safeguarded
+    Newton on (3b) from ``p_start`` (the previous cycle's p converges in one or two steps).
+    Infeasible gives ``(nan, 0.0)`` (PMD bound 1). Same mathematics as :func:`chernoff_bound`.
+    """
+    c = -math.log(alpha) / exposure
+    em1 = np.expm1(log_mu)
+    if not float(np.dot(log_mu, em1 + 1.0)) - float(em1.sum()) > c:
+        return math.nan, 0.0
+    lo, hi = 0.0, 1.0
+    p = p_start if 0.0 < p_start < 1.0 else 1.0
+    for _ in range(100):
+        x = p * log_mu
+        e = np.exp(x)
+        f = float(np.dot(x, e)) - float(np.expm1(x).sum()) - c
+        if abs(f) <= 1e-13 * c:
+            break
+        if f > 0:
+            hi = p
+        else:
+            lo = p
+        if hi - lo < _P_TOL:
+            break
+        fp = float(np.dot(x * log_mu, e))
+        step = p - f / fp if fp > 0 else -1.0
+        p = step if lo < step < hi else 0.5 * (lo + hi)
+    J = exposure * (float(np.dot(log_mu, np.exp(p * log_mu))) - float(em1.sum()))
+    return p, min(0.0, math.log(alpha) + J)
 
 
 def chernoff_bound(mu: ArrayLike, exposure: ArrayLike, alpha: float) -> ChernoffBound:
@@ -318,6 +353,26 @@ def log_pmd_gradient_mu(mu: ArrayLike, exposure: ArrayLike, p: float) -> NDArray
     m = np.asarray(mu, dtype=float)
     w = np.asarray(exposure, dtype=float)
     return w * np.expm1((p - 1.0) * np.log(m))
+
+
+def log_pmd_gradient_sq_distance(
+    sq_dist_m2: ArrayLike, model: DetectionModel, deadline_s: float
+) -> tuple[ChernoffBound, NDArray[np.float64]]:
+    """Bound of a static formation and d log(PMD bound) / d(d_i^2) (1/m^2, >= 0) for each detector.
+
+    Chain rule on eq. (2c): ``d mu / d(d^2) = -chi a / (beta (2 chi + d^2)^2)``, times
+    :func:`log_pmd_gradient_mu` with exposure ``beta * deadline_s``. Where the deadline is
+    infeasible the PMD bound is flat at 1; the gradient returned there is that of the information
+    deficit ``-log(alpha) - F(1)`` instead (``d F(1) / d mu = w log mu``), which still points to
+    the formations that become feasible sooner.
+    """
+    s = np.asarray(sq_dist_m2, dtype=float)
+    mu = mu_of_distance(np.sqrt(np.maximum(s, 0.0)), model.chi_m2, model.beta_cps, model.a)
+    w = model.beta_cps * deadline_s
+    bound = chernoff_bound(mu, w, model.alpha)
+    dmu_ds = -model.chi_m2 * model.a / (model.beta_cps * (2.0 * model.chi_m2 + s) ** 2)
+    dlog_dmu = log_pmd_gradient_mu(mu, w, bound.p) if bound.feasible else -w * np.log(mu)
+    return bound, dlog_dmu * dmu_ds
 
 
 def earliest_feasible_deadline(mu: ArrayLike, beta_cps: float, alpha: float) -> float:

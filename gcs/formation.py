@@ -1,0 +1,463 @@
+r"""Detection-optimal formation around a moving target: the convex restriction QP of eq. (4).
+
+Decision variables are the offsets :math:`o_i = x_i - x_t` (ENU, m) of the N vehicles from
+the target. Each cycle solves
+
+.. math::
+    \min_o \sum_i w_i \|o_i\|^2 \quad (4a) \qquad\text{s.t.}\quad
+    a_{ij}^T (o_i - o_j) \ge d_1\ (4b),\quad b_i^T o_i \ge d_2\ (4c),\quad o_{iz} \ge h\ (4d),
+
+with unit directions :math:`a_{ij}, b_i` taken from the previous solution :math:`\hat o`
+(:math:`a_{ij} = (\hat o_i - \hat o_j)/\|\cdot\|`, :math:`b_i = \hat o_i/\|\hat o_i\|`). Because
+:math:`a^T v \le \|v\|` for a unit a, every QP-feasible point satisfies the true, non-convex
+separation constraints (3d)(3e): the QP is a convex *restriction*, and the previous solution is
+always feasible for it, so it never becomes infeasible.
+
+Weighting (the design of this module)
+-------------------------------------
+"The most sensitive sensor weighted higher" leaves the weights open, and fixed weights (the
+authors' code used 0.8/0.1/0.1) land far from the nonlinear optimum once the altitude floor
+binds. Here the weights are the gradient of the true objective, refreshed every solve:
+
+.. math:: w_i = \frac{\partial \log \mathrm{PMD_{bound}}}{\partial \|o_i\|^2}\Big|_{\hat o}
+          = \beta T\,(1 - \hat\mu_i^{\,p-1})\,\frac{\chi a}{\beta(2\chi + \|\hat o_i\|^2)^2} > 0,
+
+from :func:`gcs.detection.log_pmd_gradient_sq_distance` (envelope theorem on (3b)), normalised
+to max 1 (the minimiser does not depend on scale). Then (4a) is the first-order model of
+:math:`\log\mathrm{PMD_{bound}}` in the squared distances, and its gradient
+:math:`2 w_i o_i` equals the true gradient at :math:`\hat o`. At a fixed point of the cycle
+(:math:`o = \hat o`) the linearised constraints have the true constraints' values and
+gradients, so the QP's KKT conditions *are* the KKT conditions of the nonlinear problem (3)
+with (4d): the formation converges to a stationary point of the nonlinear problem -- a
+sequential convex programme that costs one warm QP per cycle. The detector closest to the
+target gets the largest weight (the (mu - 1)^2 factor), which is the paper's structure made
+quantitative.
+
+First solution
+--------------
+With no previous solution the paper's QP had no directions and returned a poor triangle. Here
+a deterministic greedy packing supplies them: vehicle 0 at the closest allowed point
+(``max(d2, h)`` straight above the target), then each next vehicle at the closest candidate
+point (a fixed Fibonacci-sphere grid of directions times a geometric grid of radii) that keeps
+``d1`` from those already placed and the floor. From it the QP is iterated (sequential convex
+steps, at most ``cold_iterations``) until the formation stops moving; later cycles do one
+warm-started step each.
+
+Degenerate geometry and failures
+--------------------------------
+A linearisation point whose vehicles coincide, or that puts a vehicle on the target, has no
+direction; it is nudged deterministically towards the greedy packing until every direction is
+defined. A solver failure (not solved, or a solution violating a constraint by more than
+``1e-6`` m) returns the last feasible formation moved with the target and ``fallback=True``;
+non-finite input does the same. ``solve`` never raises.
+
+The OSQP workspace is set up once (fixed sparsity) and updated in place each cycle:
+``Px`` (weights), ``Ax`` (directions), warm start from the previous primal/dual solution, with
+solution polishing so constraints hold to ~1e-9 m.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+from numpy.typing import ArrayLike, NDArray
+
+from gcs.detection import DetectionModel, fast_bound
+
+__all__ = ["FormationResult", "FormationSolver", "initial_formation"]
+
+log = logging.getLogger(__name__)
+
+_TOL_M = 1e-6
+_DEGENERATE_M = 1e-6
+
+
+@dataclass(frozen=True)
+class FormationResult:
+    """One formation update.
+
+    Attributes
+    ----------
+    positions_enu : ndarray (N, 3)
+        Goal positions, absolute ENU (m).
+    offsets : ndarray (N, 3)
+        Goals relative to the target, ENU (m).
+    weights : ndarray (N,)
+        Weights w_i of (4a) used in this solve (max 1).
+    status : str
+        ``"solved"``, or why the fallback was used.
+    solve_ms : float
+        Wall time of this update (ms).
+    pmd_bound : float
+        PMD bound of the formation held for the deadline (1 if infeasible).
+    fallback : bool
+        True when the result is the last feasible formation, not a new solution.
+    """
+
+    positions_enu: NDArray[np.float64]
+    offsets: NDArray[np.float64]
+    weights: NDArray[np.float64]
+    status: str
+    solve_ms: float
+    pmd_bound: float
+    fallback: bool
+
+
+def _fibonacci_directions(k: int) -> NDArray[np.float64]:
+    """k unit vectors spread over the sphere, starting at +z (straight up), deterministic."""
+    i = np.arange(k)
+    z = 1.0 - 2.0 * i / (k - 1)
+    r = np.sqrt(np.clip(1.0 - z * z, 0.0, None))
+    phi = i * math.pi * (3.0 - math.sqrt(5.0))
+    return np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
+
+
+def initial_formation(n: int, d1_m: float, d2_m: float, h_m: float | None,
+                      compact: bool = True) -> NDArray[np.float64]:
+    """Deterministic greedy packing (N, 3) of offsets: one vehicle as close as allowed, then each
+    next one at the closest candidate point keeping ``d1_m`` from the others (m, ENU); with
+    ``compact``, ties go to the candidate nearest the vehicles placed after the first.
+
+    Feasible for (3d), (3e) and the floor by construction (candidates are on a grid, so spacing
+    is slightly above the minimum); used as the first linearisation point of the QP.
+    """
+    r0 = max(d2_m, h_m or 0.0, 1e-3)
+    dirs = _fibonacci_directions(800)
+    r_max = r0 + (d1_m + r0) * (2.0 + 1.5 * n ** (1 / 3))
+    radii = r0 * 1.015 ** np.arange(int(math.log(r_max / r0) / math.log(1.015)) + 2)
+    cand = (radii[:, None, None] * dirs[None, :, :]).reshape(-1, 3)
+    if h_m is not None:
+        cand = cand[cand[:, 2] >= h_m - 1e-12]
+    radius = np.linalg.norm(cand, axis=1)
+    out = np.zeros((n, 3))
+    ok = np.ones(len(cand), dtype=bool)
+    for i in range(n):
+        idx = np.flatnonzero(ok)
+        if idx.size == 0:
+            # Candidate grid exhausted (very large N): extend straight up, which is always clear.
+            out[i] = out[i - 1] + (0.0, 0.0, d1_m * 1.01)
+            continue
+        # Among the (near-)closest candidates take the one nearest the vehicles already placed
+        # (after the first): the packing grows as one compact patch, the optimum's structure.
+        near = idx[radius[idx] <= radius[idx[0]] * (1 + 1e-9)]
+        if compact and i > 1:
+            centre = out[1:i].mean(axis=0)
+            near = near[[int(np.argmin(np.linalg.norm(cand[near] - centre, axis=1)))]]
+        out[i] = cand[near[0]]
+        ok &= np.einsum("ij,ij->i", cand - out[i], cand - out[i]) >= d1_m**2
+    return out
+
+
+class FormationSolver:
+    """Eq. (4) solved each cycle with a warm OSQP workspace (see the module docstring).
+
+    Parameters
+    ----------
+    n : int
+        Number of vehicles (>= 1).
+    d1_m : float
+        Minimum vehicle-vehicle distance (m), >= 0 (4b).
+    d2_m : float
+        Minimum vehicle-target distance (m), > 0 (4c).
+    h_m : float or None
+        Minimum height above the target (m) (4d); None for no floor.
+    model : DetectionModel
+        Detector/source model for the weights and the PMD bound.
+    deadline_s : float
+        Decision deadline T (s) the formation is optimised for, > 0.
+    cold_iterations : int
+        Sequential QP steps of the first solve (and after ``reset``).
+    polish : bool
+        OSQP solution polishing (active-set refinement): exact active constraints, costs time at
+        large N.
+    max_iter : int
+        OSQP iteration limit per solve; reaching it counts as a solver failure (fallback).
+    """
+
+    def __init__(self, n: int, d1_m: float, d2_m: float, h_m: float | None,
+                 model: DetectionModel, deadline_s: float, *, cold_iterations: int = 200,
+                 polish: bool = True, max_iter: int = 20000) -> None:
+        if not (isinstance(n, int | np.integer) and n >= 1):
+            raise ValueError(f"number of vehicles must be an integer >= 1, got {n!r}")
+        for name, value in (("d1_m", d1_m), ("d2_m", d2_m), ("deadline_s", deadline_s)):
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        if d2_m <= 0:
+            raise ValueError(f"d2_m must be > 0 (a direction to the target is needed), got {d2_m!r}")
+        if deadline_s <= 0:
+            raise ValueError(f"deadline_s must be > 0, got {deadline_s!r}")
+        if h_m is not None and not (isinstance(h_m, int | float) and math.isfinite(h_m) and h_m >= 0):
+            raise ValueError(f"h_m must be None or a finite number >= 0, got {h_m!r}")
+        if not isinstance(model, DetectionModel):
+            raise ValueError(f"model must be a DetectionModel, got {type(model).__name__}")
+        self.n = int(n)
+        self.d1_m, self.d2_m, self.h_m = float(d1_m), float(d2_m), h_m
+        self.model, self.deadline_s = model, float(deadline_s)
+        self.cold_iterations = int(cold_iterations)
+        self._polish = bool(polish)
+        if not (isinstance(max_iter, int) and max_iter >= 1):
+            raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
+        self._max_iter = max_iter
+        self._ones = np.ones(self.n)
+        self._exposure = model.beta_cps * self.deadline_s
+        self._templates = [initial_formation(self.n, self.d1_m, self.d2_m, h_m, compact=c)
+                           for c in (True, False)]
+        self._template = self._templates[0]
+        self._iu, self._ju = np.triu_indices(self.n, 1)
+        self._build_structure()
+        self._solver: osqp.OSQP | None = None
+        self.reset()
+
+    # ------------------------------------------------------------------ structure
+
+    def _build_structure(self) -> None:
+        n, m = self.n, self._iu.size
+        cols3 = np.arange(3)
+        rows = [np.repeat(np.arange(m), 3), np.repeat(np.arange(m), 3),
+                m + np.repeat(np.arange(n), 3)]
+        cols = [(3 * self._iu[:, None] + cols3).ravel(), (3 * self._ju[:, None] + cols3).ravel(),
+                (3 * np.arange(n)[:, None] + cols3).ravel()]
+        lower = [np.full(m, self.d1_m), np.full(n, self.d2_m)]
+        if self.h_m is not None:
+            rows.append(m + n + np.arange(n))
+            cols.append(3 * np.arange(n) + 2)
+            lower.append(np.full(n, float(self.h_m)))
+        r, c = np.concatenate(rows), np.concatenate(cols)
+        self._n_rows = int(r.max()) + 1 if r.size else 0
+        # Map the value order we compute (COO) onto OSQP's CSC order once; updates reuse it.
+        marker = sp.csc_matrix((np.arange(1, r.size + 1, dtype=float), (r, c)),
+                               shape=(self._n_rows, 3 * n))
+        marker.sort_indices()
+        self._A_indices, self._A_indptr = marker.indices.copy(), marker.indptr.copy()
+        self._coo_to_csc = marker.data.astype(np.int64) - 1
+        self._l = np.concatenate(lower)
+        self._u = np.full(self._n_rows, np.inf)
+
+    def _directions(self, lin: NDArray[np.float64]) -> NDArray[np.float64] | None:
+        """Ax values (CSC order) of (4b)(4c)(4d) linearised at ``lin``; None if a direction is undefined."""
+        diff = lin[self._iu] - lin[self._ju]
+        nd = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+        nb = np.sqrt(np.einsum("ij,ij->i", lin, lin))
+        if (nd.size and nd.min() < _DEGENERATE_M) or nb.min() < _DEGENERATE_M:
+            return None
+        a = (diff / nd[:, None]).ravel()
+        parts = [a, -a, (lin / nb[:, None]).ravel()]
+        if self.h_m is not None:
+            parts.append(self._ones)
+        return np.concatenate(parts)[self._coo_to_csc]
+
+    def _weights(self, lin: NDArray[np.float64]) -> tuple[NDArray[np.float64], float, float]:
+        """Gradient weights at ``lin`` and its (p, log PMD bound)."""
+        s = np.einsum("ij,ij->i", lin, lin)
+        m = self.model
+        ratio = m.chi_m2 * m.a / (m.beta_cps * (2.0 * m.chi_m2 + s))
+        log_mu = np.log1p(ratio)
+        p, log_pmd = fast_bound(log_mu, self._exposure, m.alpha, self._p)
+        dmu_ds = ratio / (2.0 * m.chi_m2 + s)
+        # Infeasible deadline: descend the information deficit instead (d F(1)/d mu = w log mu).
+        g = log_mu * dmu_ds if math.isnan(p) else -np.expm1((p - 1.0) * log_mu) * dmu_ds
+        top = float(g.max())
+        g = np.maximum(g, 1e-12 * top + 1e-300)
+        return g / top, p, log_pmd
+
+    def _repair(self, lin: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Nudge a degenerate linearisation point (coincident vehicles, a vehicle on the target)
+        along the greedy packing until every direction a_ij, b_i is defined; with its Ax values."""
+        out = lin.copy()
+        scale = max(self.d1_m, self.d2_m)
+        unit = self._template / np.linalg.norm(self._template, axis=1, keepdims=True)
+        for k in range(60):
+            bad_t = np.linalg.norm(out, axis=1) < _DEGENERATE_M
+            bad_p = np.linalg.norm(out[self._iu] - out[self._ju], axis=1) < _DEGENERATE_M
+            involved = bad_t.copy()
+            involved[self._iu[bad_p]] = True
+            involved[self._ju[bad_p]] = True
+            out[involved] += 1e-3 * scale * 2.0**k * unit[involved]
+            Ax = self._directions(out)
+            if Ax is not None:
+                return out, Ax
+        out = self._template.copy()
+        Ax = self._directions(out)
+        assert Ax is not None  # the packing has distinct points away from the target
+        return out, Ax
+
+    def _violation(self, o: NDArray[np.float64]) -> float:
+        """Largest violation (m) of the true constraints (3d)(3e)(4d) by offsets ``o``."""
+        worst = float(np.max(self.d2_m - np.linalg.norm(o, axis=1)))
+        if self.n > 1:
+            worst = max(worst, float(np.max(self.d1_m - np.linalg.norm(o[self._iu] - o[self._ju], axis=1))))
+        if self.h_m is not None:
+            worst = max(worst, float(np.max(self.h_m - o[:, 2])))
+        return worst
+
+    # ------------------------------------------------------------------ solving
+
+    def reset(self) -> None:
+        """Forget the previous solution; the next solve starts from the greedy packing."""
+        self._last: NDArray[np.float64] | None = None
+        self._last_feasible = self._template.copy()
+        self._last_target: NDArray[np.float64] | None = None
+        self._p = 1.0
+        self._weights_at: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+        self._x: NDArray[np.float64] | None = None
+        self._y: NDArray[np.float64] | None = None
+
+    def _qp_step(self, lin: NDArray[np.float64]) -> tuple[NDArray[np.float64] | None, str,
+                                                           NDArray[np.float64]]:
+        Ax = self._directions(lin)
+        if Ax is None:
+            lin, Ax = self._repair(lin)
+        cached = self._weights_at
+        if cached is not None and cached[0] is lin:
+            weights = cached[1]
+        else:
+            weights, p, _ = self._weights(lin)
+            if not math.isnan(p):
+                self._p = p
+        Px = 2.0 * np.repeat(weights, 3)
+        if self._solver is None:
+            self._solver = osqp.OSQP()
+            P = sp.diags(Px, format="csc")
+            self._A = sp.csc_matrix((Ax, self._A_indices, self._A_indptr), shape=(self._n_rows, 3 * self.n))
+            self._solver.setup(P, np.zeros(3 * self.n), self._A.copy(), self._l, self._u,
+                               verbose=False, eps_abs=1e-6, eps_rel=1e-6, polishing=self._polish,
+                               polish_refine_iter=4, max_iter=self._max_iter, warm_starting=True)
+        else:
+            self._solver.update(Px=Px, Ax=Ax)
+        self._solver.warm_start(x=lin.ravel() if self._x is None else self._x, y=self._y)
+        res = self._solver.solve(raise_error=False)
+        status = str(res.info.status)
+        if res.x is None or res.info.status_val not in (1, 2) or not np.all(np.isfinite(res.x)):
+            return None, status, weights
+        self._x, self._y = res.x, res.y
+        # OSQP meets the linear constraints only to its tolerance. They are homogeneous in o, so
+        # scaling o by max(l / Ax) >= 1 meets every one with l > 0 exactly, and with them the true
+        # separations (a^T v <= |v|); the scale is 1 + O(eps), a negligible change of (4a).
+        self._A.data = Ax
+        lhs = self._A @ res.x
+        pos = self._l > 0
+        x = res.x
+        if np.all(lhs[pos] > 0):
+            scale = max(1.0, float(np.max(self._l[pos] / lhs[pos], initial=1.0)))
+            x, lhs = x * scale, lhs * scale
+        violation = float(np.max(self._l - lhs))
+        if violation > _TOL_M:
+            return None, f"{status}, constraint violated by {violation:.2e} m", weights
+        return x.reshape(self.n, 3), "solved", weights
+
+    def solve(self, target_pos_enu: ArrayLike, prev_positions: ArrayLike | None = None) -> FormationResult:
+        """One formation update for the target at ``target_pos_enu`` (3,) ENU m.
+
+        Parameters
+        ----------
+        target_pos_enu : array_like (3,)
+            Target position, ENU (m).
+        prev_positions : array_like (N, 3) or None
+            Absolute ENU positions to linearise (4b)(4c) about instead of the previous solution
+            (for example the previous goals after a re-plan); None uses the solver's own.
+
+        Returns
+        -------
+        FormationResult
+            Never raises: failures give the last feasible formation with ``fallback=True``.
+        """
+        t0 = time.perf_counter()
+        try:
+            return self._solve(target_pos_enu, prev_positions, t0)
+        except Exception as exc:  # the loop must keep flying; report and hold the last formation
+            log.exception("formation solve failed")
+            return self._fallback(target_pos_enu, f"error: {exc}", t0)
+
+    def _fallback(self, target_pos_enu: ArrayLike, status: str, t0: float) -> FormationResult:
+        try:
+            target = np.asarray(target_pos_enu, dtype=float).reshape(3)
+        except (ValueError, TypeError):
+            target = np.full(3, np.nan)
+        if not np.all(np.isfinite(target)):
+            target = self._last_target if self._last_target is not None else np.zeros(3)
+        offsets = self._last_feasible.copy()
+        weights, _, log_pmd = self._weights(offsets)
+        return FormationResult(
+            positions_enu=target + offsets, offsets=offsets, weights=weights, status=status,
+            solve_ms=1e3 * (time.perf_counter() - t0), pmd_bound=math.exp(log_pmd), fallback=True,
+        )
+
+    def _solve(self, target_pos_enu: ArrayLike, prev_positions: ArrayLike | None,
+               t0: float) -> FormationResult:
+        target = np.asarray(target_pos_enu, dtype=float)
+        if target.shape != (3,) or not np.all(np.isfinite(target)):
+            return self._fallback(target_pos_enu, f"bad input: target {target_pos_enu!r}", t0)
+        if prev_positions is not None:
+            prev = np.asarray(prev_positions, dtype=float)
+            if prev.shape != (self.n, 3) or not np.all(np.isfinite(prev)):
+                return self._fallback(target, f"bad input: prev_positions shape {prev.shape}", t0)
+            lin, iterations = prev - target, 1
+        elif self._last is None:
+            return self._cold_solve(target, t0)
+        else:
+            lin, iterations = self._last, 1
+        o, status, weights = self._iterate(lin, iterations)
+        return self._finish(target, o, status, weights, t0)
+
+    def _iterate(self, lin: NDArray[np.float64], iterations: int
+                 ) -> tuple[NDArray[np.float64] | None, str, NDArray[np.float64]]:
+        o: NDArray[np.float64] | None = None
+        weights = np.ones(self.n)
+        status = "solved"
+        for _ in range(iterations):
+            step, step_status, weights = self._qp_step(lin)
+            if step is None:
+                status = step_status
+                break
+            status = step_status
+            moved = float(np.max(np.abs(step - lin)))
+            o = lin = step
+            if moved < 1e-10:
+                break
+        if o is not None:
+            status = "solved"
+        return o, status, weights
+
+    def _cold_solve(self, target: NDArray[np.float64], t0: float) -> FormationResult:
+        """First solve: iterate from each deterministic packing, keep the lowest PMD bound."""
+        best: tuple[float, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None,
+                    NDArray[np.float64] | None, float] | None = None
+        status = "solved"
+        for template in self._templates:
+            self._x = self._y = None
+            self._p = 1.0
+            self._weights_at = None
+            o, status, weights = self._iterate(template, max(1, self.cold_iterations))
+            if o is None:
+                continue
+            _, p, log_pmd = self._weights(o)
+            if best is None or log_pmd < best[0] - 1e-12:
+                best = (log_pmd, o, weights, self._x, self._y, p)
+        if best is None:
+            return self._finish(target, None, status, np.ones(self.n), t0)
+        _, o, weights, self._x, self._y, self._p = best
+        return self._finish(target, o, "solved", weights, t0)
+
+    def _finish(self, target: NDArray[np.float64], o: NDArray[np.float64] | None, status: str,
+                weights: NDArray[np.float64], t0: float) -> FormationResult:
+        if o is None:
+            log.warning("formation QP failed (%s); holding the last feasible formation", status)
+            self._last_target = target
+            return self._fallback(target, f"fallback: {status}", t0)
+        self._last = o
+        self._last_feasible = o
+        self._last_target = target
+        next_weights, p, log_pmd = self._weights(o)
+        self._weights_at = (o, next_weights)
+        if not math.isnan(p):
+            self._p = p
+        return FormationResult(
+            positions_enu=target + o, offsets=o.copy(), weights=weights, status=status,
+            solve_ms=1e3 * (time.perf_counter() - t0), pmd_bound=math.exp(log_pmd), fallback=False,
+        )
