@@ -1,4 +1,4 @@
-"""Record every Zenoh sample of a fleet into a run directory's ``zenoh.jsonl``.
+"""Record a run: every Zenoh sample of a fleet into ``zenoh.jsonl``, MAVLink into tlogs.
 
 One line per sample, appended and flushed as it arrives (``t`` is the
 recorder's receive time, Unix seconds, the clock the tlogs use)::
@@ -15,12 +15,21 @@ one that does not decode, is not a JSON object or is not UTF-8 is recorded as
 nothing is lost and nothing raises into Zenoh's thread. Liveliness tokens
 under ``radswarm/<fleet>/alive/*`` are recorded as they appear (including
 those already alive when the recorder starts) and disappear.
+
+``TlogWriter`` writes a vehicle's ``vehicle-<sysid>.tlog`` in pymavlink's
+format (8-byte big-endian Unix µs, then the raw packet as received, signature
+included). It exists because pymavlink 2.4.50's ``setup_logfile`` writes
+nothing on UDP links: ``mavudp.recv_msg`` bypasses the logging in
+``mavfile.recv_msg``. A link calls ``write(msg)`` for every message it parses.
 """
 
 from __future__ import annotations
 
 import logging
+import math
+import os
 import re
+import struct
 import threading
 import time
 from collections.abc import Callable
@@ -43,7 +52,7 @@ from protocol.topics import (
     decode,
 )
 
-__all__ = ["ZENOH_LOG", "Recorder", "RecorderStats", "payload_kind"]
+__all__ = ["ZENOH_LOG", "Recorder", "RecorderStats", "TlogWriter", "payload_kind", "tlog_name"]
 
 log = logging.getLogger(__name__)
 
@@ -207,3 +216,81 @@ class Recorder:
     def _count(self, counter: str) -> None:
         with self._lock:
             self._counts[counter] += 1
+
+
+# --------------------------------------------------------------------------- tlogs
+
+
+def tlog_name(sysid: int) -> str:
+    """File name of a vehicle's tlog inside a run directory: ``vehicle-<sysid>.tlog``."""
+    return f"vehicle-{int(sysid)}.tlog"
+
+
+class TlogWriter:
+    """Append received MAVLink messages to a pymavlink tlog, thread-safely; never raises from ``write``.
+
+    Parameters
+    ----------
+    path : str or Path
+        The tlog file (truncated when opened, as ``setup_logfile(mode="wb")``).
+    clock : callable, optional
+        Receive-time source, Unix seconds (default ``time.time``, as pymavlink and the recorder).
+
+    Each record is ``struct.pack(">Q", usec & ~3)`` followed by ``msg.get_msgbuf()``,
+    exactly what pymavlink writes (the two low bits carry a link number, 0 here)
+    and what ``mavutil.mavlink_connection(path)`` and MAVExplorer read.
+    ``BAD_DATA`` pseudo-messages are skipped, as pymavlink does. The file is
+    flushed at most every ``flush_interval_s`` (and on ``close``), so a killed
+    process loses at most that much of the end of the log.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], *, clock: Callable[[], float] = time.time,
+                 flush_interval_s: float = 0.25) -> None:
+        self.path = Path(path)
+        self._clock = clock
+        self._flush_interval_s = flush_interval_s
+        self._last_flush = -math.inf
+        self._lock = threading.Lock()
+        self._file: Any = open(self.path, "wb")  # noqa: SIM115 - closed in close(), used across threads
+        self.messages = 0
+        self.write_failures = 0
+
+    def __enter__(self) -> TlogWriter:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    def write(self, msg: Any) -> None:
+        """Record one parsed message (a pymavlink ``MAVLink_message``) at the current receive time."""
+        try:
+            if msg.get_type() == "BAD_DATA":
+                return
+            now = self._clock()
+            record = struct.pack(">Q", int(now * 1e6) & ~3) + bytes(msg.get_msgbuf())
+        except Exception:
+            log.exception("tlog %s: cannot serialise a message", self.path)
+            self.write_failures += 1
+            return
+        with self._lock:
+            if self._file is None:
+                return
+            try:
+                self._file.write(record)
+                if now - self._last_flush >= self._flush_interval_s:
+                    self._file.flush()
+                    self._last_flush = now
+            except OSError as exc:
+                self.write_failures += 1
+                if self.write_failures == 1:
+                    log.error("cannot write %s: %s (further failures are only counted)", self.path, exc)
+                return
+            self.messages += 1
+
+    def close(self) -> None:
+        """Close the file (idempotent); later writes are dropped."""
+        with self._lock:
+            if self._file is not None:
+                self._file.close()
+                self._file = None

@@ -582,8 +582,9 @@ def run_geometry(run: RunData, dt_s: float = DEFAULT_DT_S,
     vt = np.linalg.norm(pos - target[None], axis=-1)
     sys_arr = np.asarray(sysids, dtype=np.int64)
     return RunGeometry(grid_s=grid, sysids=sysids, pos_enu_m=pos, airborne=air, target_enu_m=target,
-                       pairs=sys_arr[pairs], inter_m=inter.reshape(-1, grid.size),
-                       both_airborne=both.reshape(-1, grid.size), vehicle_target_m=vt.reshape(-1, grid.size),
+                       pairs=sys_arr[pairs], inter_m=inter.reshape(len(pairs), grid.size),
+                       both_airborne=both.reshape(len(pairs), grid.size),
+                       vehicle_target_m=vt.reshape(len(sysids), grid.size),
                        dt_s=dt_s)
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from conftest import free_port, wait_for
 
-from gcs.recorder import ZENOH_LOG, Recorder, payload_kind
+from gcs.recorder import ZENOH_LOG, Recorder, TlogWriter, payload_kind, tlog_name
 from protocol.topics import (
     CountBatch,
     Detection,
@@ -140,3 +140,56 @@ def test_bad_fleet_name_is_refused_before_anything_is_opened(tmp_path) -> None:
     with pytest.raises(ValueError, match="fleet name"):
         Recorder(None, "bad/fleet", tmp_path)  # type: ignore[arg-type]
     assert not (tmp_path / ZENOH_LOG).exists()
+
+
+@pytest.mark.timeout(30)
+def test_tlog_writer_records_udp_traffic_that_pymavlink_reads_back(tmp_path) -> None:
+    from pymavlink import mavutil
+
+    from protocol.mavlink import connect, mavlink
+
+    port = free_port()
+    rx = connect(f"udpin:127.0.0.1:{port}")
+    tx = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=7, source_component=1)
+    # Signed packets carry a 13-byte trailer the tlog must keep and the reader must skip.
+    tx.setup_signing(bytes(range(32)), sign_outgoing=True)
+    clock = iter(1_765_700_000.0 + 0.5 * k for k in range(1000))
+    path = tmp_path / tlog_name(7)
+    sent = [(k, -1.0 - k) for k in range(20)]
+    got: list[object] = []
+    try:
+        with TlogWriter(path, clock=lambda: next(clock)) as tlog:
+            def pump() -> bool:
+                if len(got) < len(sent):
+                    tx.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 0, 0, 0)
+                msg = rx.recv_match(blocking=False)
+                while msg is not None:
+                    tlog.write(msg)
+                    if msg.get_type() == "HEARTBEAT" and len(got) < len(sent):
+                        k, z = sent[len(got)]
+                        tx.mav.local_position_ned_send(k, 1.0, 2.0, z, 0.0, 0.0, 0.0)
+                    elif msg.get_type() == "LOCAL_POSITION_NED":
+                        got.append(msg)
+                    msg = rx.recv_match(blocking=False)
+                return len(got) == len(sent)
+
+            wait_for(pump, 10, interval=0.02, what="positions over UDP")
+            written = tlog.messages
+        tlog.write(got[0])
+        assert tlog.messages == written
+    finally:
+        rx.close()
+        tx.close()
+    log = mavutil.mavlink_connection(str(path))
+    back = []
+    times = []
+    while (m := log.recv_match(type=["LOCAL_POSITION_NED", "HEARTBEAT"])) is not None:
+        times.append(m._timestamp)
+        if m.get_type() == "LOCAL_POSITION_NED":
+            signed = bool(m.get_msgbuf()[2] & mavlink.MAVLINK_IFLAG_SIGNED)
+            back.append((m.time_boot_ms, m.z, m.get_srcSystem(), signed))
+    log.close()
+    assert len(times) == written
+    assert times == sorted(times) and times[0] == pytest.approx(1_765_700_000.0, abs=1e-5)
+    assert [(t, z) for t, z, _, _ in back][:len(sent)] == [(k, pytest.approx(z)) for k, z in sent]
+    assert all(src == 7 and signed for _, _, src, signed in back)

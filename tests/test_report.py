@@ -297,3 +297,15 @@ def test_airborne_rule() -> None:
     armed = np.array([False, True, True, False, True, True])
     landed = np.array([air, ground, undefined, undefined, undefined, undefined])
     assert airborne_mask(z, armed, landed).tolist() == [True, False, True, False, False, False]
+
+
+def test_a_run_whose_only_vehicle_was_never_heard_renders_with_warnings(run_dir: Path) -> None:
+    for p in run_dir.glob("vehicle-*.tlog"):
+        p.unlink()
+    (run_dir / "vehicle-1.tlog").write_bytes(b"")
+    render(run_dir, "paper", 1.5, 0.5)
+    s = json.loads((run_dir / SUMMARY_FILE).read_text())
+    assert s["n_vehicles"] == 1 and s["vehicles"]["1"]["positions"] == 0
+    assert s["min_inter_vehicle_m"] is None and s["min_vehicle_target_m"] is None
+    assert s["radioactive"] is True
+    assert any("never heard" in w for w in s["warnings"])
