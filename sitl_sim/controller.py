@@ -56,24 +56,28 @@ __all__ = ["ControlOutput", "GeometricController", "Reference", "vee"]
 
 FloatArray = NDArray[np.float64]
 
-_I1 = np.array([1, 2, 0])
-_I2 = np.array([2, 0, 1])
+# Levi-Civita symbol: a × b = ε_ijk a_j b_k as one einsum (faster than slicing for small N).
+_EPS = np.zeros((3, 3, 3))
+_EPS[0, 1, 2] = _EPS[1, 2, 0] = _EPS[2, 0, 1] = 1.0
+_EPS[0, 2, 1] = _EPS[2, 1, 0] = _EPS[1, 0, 2] = -1.0
 
 
 def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
-    return a[:, _I1] * b[:, _I2] - a[:, _I2] * b[:, _I1]
+    return np.einsum("ijk,nj,nk->ni", _EPS, a, b)
+
+
+def _cols(*vs: FloatArray) -> FloatArray:
+    """(N, 3) vectors as the columns of (N, 3, k) matrices (np.stack is slow on small arrays)."""
+    return np.array(vs).transpose(1, 2, 0)
+
+
+def _rows(*xs: FloatArray) -> FloatArray:
+    """(N,) arrays as the columns of an (N, k) array."""
+    return np.array(xs).T
 
 
 def _dot(a: FloatArray, b: FloatArray) -> FloatArray:
     return np.einsum("ij,ij->i", a, b)[:, None]
-
-
-def _mv(M: FloatArray, v: FloatArray) -> FloatArray:
-    return (M @ v[:, :, None])[:, :, 0]
-
-
-def _mtv(M: FloatArray, v: FloatArray) -> FloatArray:
-    return (np.swapaxes(M, 1, 2) @ v[:, :, None])[:, :, 0]
 
 
 def vee(W: FloatArray) -> FloatArray:
@@ -85,7 +89,7 @@ def vee(W: FloatArray) -> FloatArray:
 def _unit_derivs(u: FloatArray, du: FloatArray, ddu: FloatArray
                  ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """e = u/‖u‖ and its first two time derivatives, rows of (N, 3)."""
-    n = np.linalg.norm(u, axis=1)[:, None]
+    n = np.sqrt(_dot(u, u))
     e = u / n
     ndot = _dot(e, du)
     de = (du - e * ndot) / n
@@ -143,9 +147,6 @@ class GeometricController:
         self._tan_tilt = math.tan(airframe.max_tilt_rad)
         self._fz_min = 0.1 * airframe.weight_n
 
-    def _drag_world(self, R: FloatArray, v: FloatArray) -> FloatArray:
-        return _mv(R, _mtv(R, v) * self._D)
-
     def __call__(self, pos_enu: FloatArray, vel_enu: FloatArray, acc_enu: FloatArray,
                  R_enu_flu: FloatArray, omega_flu: FloatArray, ref: Reference) -> ControlOutput:
         """Thrust and moment for N vehicles.
@@ -158,16 +159,22 @@ class GeometricController:
         ref : the reference (``Reference``).
         """
         m, R, W = self._m, R_enu_flu, omega_flu
-        pos_free = np.isnan(ref.pos_enu)
-        e_x = np.where(pos_free, 0.0, pos_enu - ref.pos_enu)
+        e_x = pos_enu - ref.pos_enu
         e_v = vel_enu - ref.vel_enu
         e_a = acc_enu - ref.acc_enu
-        e_v_x = np.where(pos_free, 0.0, e_v)   # derivative of the (masked) position error
-        e_a_x = np.where(pos_free, 0.0, e_a)
+        e_v_x, e_a_x = e_v, e_a          # derivatives of the (masked) position error
+        pos_free = np.isnan(e_x)
+        if pos_free.any():
+            e_x = np.where(pos_free, 0.0, e_x)
+            e_v_x = np.where(pos_free, 0.0, e_v)
+            e_a_x = np.where(pos_free, 0.0, e_a)
+        # modelled drag of the measured velocity and its rate, R D Rᵀ [v a], in one go
+        va = _cols(vel_enu, acc_enu)
+        drag = R @ ((np.swapaxes(R, 1, 2) @ va) * self._D[:, None])
 
-        F = -self._kx * e_x - self._kv * e_v + m * ref.acc_enu + self._drag_world(R, vel_enu)
+        F = -self._kx * e_x - self._kv * e_v + m * ref.acc_enu + drag[:, :, 0]
         F[:, 2] += m * self._g
-        dF = -self._kx * e_v_x - self._kv * e_a + m * ref.jerk_enu + self._drag_world(R, acc_enu)
+        dF = -self._kx * e_v_x - self._kv * e_a + m * ref.jerk_enu + drag[:, :, 1]
         ddF = -self._kx * e_a_x + m * ref.snap_enu
 
         fz = np.maximum(F[:, 2], self._fz_min)
@@ -176,7 +183,7 @@ class GeometricController:
         limited = (fz != F[:, 2]) | (fxy > fxy_max)
         if limited.any():
             scale = np.where(fxy > fxy_max, fxy_max / np.maximum(fxy, 1e-12), 1.0)
-            F = np.stack([F[:, 0] * scale, F[:, 1] * scale, fz], axis=1)
+            F = _rows(F[:, 0] * scale, F[:, 1] * scale, fz)
             dF = np.where(limited[:, None], 0.0, dF)
             ddF = np.where(limited[:, None], 0.0, ddF)
 
@@ -192,7 +199,7 @@ class GeometricController:
         V[:, 0, 4], V[:, 1, 4] = -ay * s - wy * wy * c, ay * c - wy * wy * s
         b2 = _cross(b3, V[:, :, 2])
         b2 /= np.linalg.norm(b2, axis=1)[:, None]
-        Rd = np.stack([_cross(b2, b3), b2, b3], axis=2)
+        Rd = _cols(_cross(b2, b3), b2, b3)
         Q = np.swapaxes(Rd, 1, 2) @ V   # Q[:, i, k] = b_i · V[:, :, k]
         # Ṙ_d = R_d Ω̂_d gives ḃ3 = Ω_y b1 − Ω_x b2; b2 ⊥ b1d for all t fixes Ω_z; one more
         # derivative of both gives Ω̇_d (derivation in the module docstring).
@@ -203,12 +210,13 @@ class GeometricController:
         dWy = Q[:, 0, 1] - Wx * Wz
         db2_db1d = -Wz * Q[:, 0, 3] + Wx * Q[:, 2, 3]
         dWz = (Wx * Wy * be1 + (Wz * Wy + dWx) * be3 + 2.0 * db2_db1d + Q[:, 1, 4]) / be1
-        Wd = np.stack([Wx, Wy, Wz], axis=1)
-        dWd = np.stack([dWx, dWy, dWz], axis=1)
+        Wd = _rows(Wx, Wy, Wz)
+        dWd = _rows(dWx, dWy, dWz)
 
         RtRd = np.swapaxes(R, 1, 2) @ Rd
-        e_R = 0.5 * vee(np.swapaxes(RtRd, 1, 2) - RtRd)
-        WW = RtRd @ np.stack([Wd, dWd], axis=2)     # Ω_d and Ω̇_d in the body frame
+        E = np.swapaxes(RtRd, 1, 2) - RtRd
+        e_R = 0.5 * _rows(E[:, 2, 1], E[:, 0, 2], E[:, 1, 0])   # ½(R_dᵀR − RᵀR_d)∨ of a skew E
+        WW = RtRd @ _cols(Wd, dWd)     # Ω_d and Ω̇_d in the body frame
         Wd_b, dWd_b = WW[:, :, 0], WW[:, :, 1]
         e_W = W - Wd_b
         M = (-self._kR * e_R - self._kW * e_W + _cross(W, W * self._J)

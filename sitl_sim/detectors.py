@@ -99,6 +99,16 @@ class DetectorBank:
         self._lam += (0.5 * dt) * (prev + rate)
         self._rate_prev = rate
 
+    def accumulate_samples(self, d2_m2: ArrayLike, dt: float) -> None:
+        """``accumulate`` for K consecutive steps at once: ``d2_m2`` (K, N) at the K step ends.
+
+        The same trapezoid sums, taken in one vectorised pass (the lockstep buffers a batch).
+        """
+        rate = count_rate(d2_m2, self.model)
+        prev = rate[0] if self._rate_prev is None else self._rate_prev
+        self._lam += dt * (0.5 * prev + rate[:-1].sum(axis=0) + 0.5 * rate[-1])
+        self._rate_prev = rate[-1]
+
     def close_batch(self, t0: float, t1: float) -> list[CountBatch]:
         """Draw every detector's counts for [t0, t1] s from Poisson(Λ) and open the next batch."""
         counts = self._rng.poisson(self._lam)

@@ -93,11 +93,13 @@ class StepResult:
     acc_enu: (N, 3) mean acceleration over the step, m/s² (Δv/Δt, contact included).
     on_ground: (N,) bool, resting on z = 0 after the step.
     impact_speed_m_s: (N,) downward speed at touch-down this step, 0 where none.
+    touchdown: some vehicle is on the ground after the step (else impact_speed_m_s is all 0).
     """
 
     acc_enu: FloatArray
     on_ground: NDArray[np.bool_]
     impact_speed_m_s: FloatArray
+    touchdown: bool = False
 
 
 class QuadDynamics:
@@ -181,7 +183,8 @@ class QuadDynamics:
 
         ground = Xn[:, 2] <= 0.0
         impact = np.zeros(n)
-        if ground.any():
+        touchdown = bool(ground.any())
+        if touchdown:
             airborne_before = X[:, 2] > 0.0
             impact = np.where(ground & airborne_before, np.maximum(-Xn[:, 5], 0.0), 0.0)
             g = Xn[ground]
@@ -194,4 +197,4 @@ class QuadDynamics:
             g[:, _R] = np.stack([c, -s, z, s, c, z, z, z, o], axis=1)
             Xn[ground] = g
         acc = (Xn[:, _V] - X[:, _V]) / dt
-        return Xn, StepResult(acc_enu=acc, on_ground=ground, impact_speed_m_s=impact)
+        return Xn, StepResult(acc_enu=acc, on_ground=ground, impact_speed_m_s=impact, touchdown=touchdown)

@@ -208,12 +208,15 @@ class LockstepSim:
         self._sp_t = np.full(n, np.nan)
         self._sp_jerk_ok = np.zeros(n, dtype=bool)
         self._sp_given = np.zeros(n, dtype=bool)
+        self._sp_yaw_hold = np.zeros(n, dtype=bool)
 
         det_seq, track_seq = np.random.SeedSequence(cfg.seed).spawn(2)
         self._track_rng = np.random.default_rng(track_seq)
         self._target = TargetPath(cfg.scenario.target)
         self._det = DetectorBank(self.sysids, cfg.detector, np.random.default_rng(det_seq))
         self._det.reset_rate(self._target_d2(0.0))
+        self._pos_buf = np.empty((self._batch_every, n, 3))
+        self._tgt_buf = np.empty((self._batch_every, 2))
         self._batches: list[CountBatch] = []
         self._contacts: list[Contact] = []
         self._in_obstacle = np.zeros(n, dtype=bool)
@@ -316,7 +319,8 @@ class LockstepSim:
         pos_enu, vel_enu, acc_enu : (k, 3) m, m/s, m/s² ENU (or (3,) for all rows). NaN in a
             position component: that axis is velocity-controlled; NaN velocity: 0; NaN
             acceleration: no feed-forward. None: all NaN.
-        yaw_enu : (k,) rad, ENU. NaN or None: hold the current heading.
+        yaw_enu : (k,) rad, ENU. NaN or None: hold the heading the vehicle had when the first
+            of a run of NaN yaws arrived.
         yaw_rate_enu : (k,) rad/s about ENU up. NaN or None: 0.
         jerk_enu, snap_enu : (k, 3) optional reference derivatives (m/s³, m/s⁴); estimated from
             consecutive setpoints when None (module docstring).
@@ -352,7 +356,11 @@ class LockstepSim:
         vel = np.nan_to_num(vec(vel_enu, "vel_enu"), nan=0.0)
         acc = np.nan_to_num(vec(acc_enu, "acc_enu"), nan=0.0)
         yaw = scal(yaw_enu, "yaw_enu")
-        yaw = np.where(np.isnan(yaw), self.yaw_enu[rows], yaw)
+        hold = np.isnan(yaw)
+        # latch the heading when holding starts, so a stream of NaN yaws holds one heading
+        latched = np.where(self._sp_yaw_hold[rows], self._sp_yaw[rows], self.yaw_enu[rows])
+        yaw = np.where(hold, latched, yaw)
+        self._sp_yaw_hold[rows] = hold
         yaw_rate = np.nan_to_num(scal(yaw_rate_enu, "yaw_rate_enu"), nan=0.0)
 
         dt = self.t - self._sp_t[rows]
@@ -444,11 +452,16 @@ class LockstepSim:
         self._on_ground = res.on_ground
         self._k += 1
         t = self.t
-        self._det.accumulate(self._target_d2(t), self._h)
-        if self._k % self._batch_every == 0:
+        # the detector trapezoid runs once per batch over the buffered true trajectory
+        j = (self._k - 1) % self._batch_every
+        self._pos_buf[j] = self._X[:, 0:3]
+        self._tgt_buf[j] = self._target.position_xy(t)
+        if j == self._batch_every - 1:
+            d = self._pos_buf.copy()
+            d[:, :, 0:2] -= self._tgt_buf[:, None, :]
+            self._det.accumulate_samples(np.einsum("kni,kni->kn", d, d), self._h)
             self._batches.extend(self._det.close_batch((self._k - self._batch_every) * self._h, t))
-        hard = res.impact_speed_m_s > self.cfg.hard_landing_m_s
-        if hard.any():
+        if res.touchdown and (hard := res.impact_speed_m_s > self.cfg.hard_landing_m_s).any():
             for i in np.flatnonzero(hard):
                 self._contact(i, "ground_hard", f"touch-down at {res.impact_speed_m_s[i]:.2f} m/s "
                               f"(hard above {self.cfg.hard_landing_m_s} m/s)")

@@ -128,3 +128,46 @@ def test_spawn_grid_for_many_vehicles() -> None:
     np.testing.assert_array_equal(pts, resolve_spawns(PAPER, 100))
     with pytest.raises(ValueError, match="room"):
         resolve_spawns(PAPER, 400)
+
+
+def test_nan_yaw_stream_holds_one_heading() -> None:
+    sim = _sim(1)
+    sim.set_armed(0, True)
+    goal = sim.pos_enu + np.array([0.0, 0.0, 2.0])
+    sim.set_setpoints(goal, 0, 0, [0.0])
+    sim.step(4.0)
+    sim.set_setpoints(goal, 0, 0, [1.2])
+    sim.step(1.0)
+    held = float(sim.yaw_enu[0])
+    assert abs(sim.omega_flu[0, 2]) > 0.2   # still turning when the NaN stream starts
+    for _ in range(300):   # as the autopilot streams: NaN yaw every tick
+        sim.set_setpoints(goal, 0, 0, [np.nan])
+        sim.step(0.02)
+    # back to the heading latched when the stream began (without the latch it coasts on)
+    assert abs(float(sim.yaw_enu[0]) - held) < 0.01
+
+
+def test_obstacle_and_geofence_contacts_are_reported_once_per_entry() -> None:
+    sim = _sim(1, spawns_enu=((0.0, -2.0, 0.0),))
+    sim.set_armed(0, True)
+    # through the box at (0, -4), 4 m tall, at 1.5 m height; then back out and in again
+    sim.set_setpoints([[0.0, -2.0, 1.5]], 0, 0, 0)
+    sim.step(5.0)
+    sim.set_setpoints([[0.0, -4.0, 1.5]], 0, 0, 0)
+    sim.step(5.0)
+    c = sim.pop_contacts()
+    assert [x.kind for x in c] == ["obstacle"]
+    assert c[0].sysid == 1 and "obstacles[2]" in c[0].detail and c[0].pos_enu[1] < -2.4
+    sim.step(2.0)
+    assert sim.pop_contacts() == []   # still inside: no repeat
+    sim.set_setpoints([[0.0, -2.0, 1.5]], 0, 0, 0)
+    sim.step(5.0)
+    sim.set_setpoints([[0.0, -4.0, 1.5]], 0, 0, 0)
+    sim.step(5.0)
+    assert [x.kind for x in sim.pop_contacts()] == ["obstacle"]
+    # above the ceiling of the geofence
+    sim.reset_state(0, [8.0, 8.0 + 1.5, 9.5])
+    sim.set_setpoints([[8.0, 9.5, 10.5]], 0, 0, 0)
+    sim.step(3.0)
+    kinds = [x.kind for x in sim.pop_contacts()]
+    assert kinds == ["geofence"]
