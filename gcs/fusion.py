@@ -1,0 +1,343 @@
+r"""Likelihood-ratio test fusing count batches of any number of detectors (paper eqs. 2-3).
+
+Each batch *k* of detector *i* covers ``[t0, t1]`` s with ``n_k`` counts. Under H0 the count
+is Poisson with mean :math:`w_k = \beta (t_1 - t_0)`; under H1 with mean :math:`w_k \bar\mu_k`,
+where :math:`\bar\mu_k` is the SNR (eq. 2c) averaged over the interval along the detector's
+measured trajectory relative to the target track (:func:`mean_mu_over_interval`). The exact
+log-likelihood ratio of the batched data is then
+
+.. math:: \Lambda = \sum_k n_k \log\bar\mu_k - w_k(\bar\mu_k - 1),
+
+accumulated as a sum of logs (the authors' code multiplied likelihoods, which overflows after
+a few hundred counts; this stays finite for any count). The Chernoff machinery of
+:mod:`gcs.detection` applies unchanged with ``(mu, exposure) = (mu_bar_k, w_k)``.
+
+Deadline rule (Neyman-Pearson, the paper's test)
+    At the deadline T: decide *radioactive* iff :math:`\Lambda \ge \gamma = J(p)`, p from (3b)
+    over the exposure actually collected. Then :math:`P_{FA} \le \alpha` and
+    :math:`P_{MD} \le \alpha e^{\gamma}`. If (3b) has no root the window held too little
+    information: decide *not radioactive* (PFA 0, PMD bound 1) and say so in ``reason``.
+    ``status(t)`` reports the same threshold and bounds for the data so far at any time.
+
+Sequential mode (beyond the paper)
+    Split the false-alarm budget, :math:`\alpha = \alpha_e + \alpha_T`, and pick an early
+    missed-detection budget :math:`\beta_e`. After every accepted batch:
+    decide *radioactive* as soon as :math:`\Lambda \ge \log(1/\alpha_e)`; decide *not
+    radioactive* as soon as :math:`\Lambda \le \log\beta_e`; otherwise at the deadline apply
+    the deadline rule at level :math:`\alpha_T`.
+
+    Guarantee: :math:`e^{\Lambda}` after each batch is a non-negative martingale of mean 1
+    under H0, and :math:`e^{-\Lambda}` one under H1, as long as the SNRs are fixed by the
+    trajectories and not by the counts (true here: the formation ignores the counts). Ville's
+    inequality gives :math:`P_0(\sup\Lambda \ge \log 1/\alpha_e) \le \alpha_e` and
+    :math:`P_1(\inf\Lambda \le \log\beta_e) \le \beta_e`, for any arrival order and any
+    stopping. Hence overall :math:`P_{FA} \le \alpha_e + \alpha_T = \alpha` and
+    :math:`P_{MD} \le \beta_e + \alpha_T e^{\gamma_T}` -- the bounds ``status`` reports in
+    this mode. Defaults: :math:`\alpha_e = \alpha/2`, :math:`\beta_e = 0.01`.
+
+Sequence gaps
+    Each detector's ``seq`` increases by one per batch. A missing batch is left out of both
+    sums (its exposure is not counted, so it is not read as zero counts) and counted in
+    ``gaps``; if it arrives late it is accepted and the gap closes. Duplicates, batches outside
+    the window and batches with an unusable SNR are refused with a reason and counted.
+
+Feeding it from the 100 Hz loop
+    Keep, per vehicle, a short history of ``(t, pos_enu)`` and one of the target track; on each
+    :class:`protocol.topics.CountBatch` call ``add_batch_along(batch, det_t, det_pos_enu,
+    tgt_t, tgt_pos_enu)`` (or compute the SNR yourself and call ``add_batch``); call
+    ``status(t)`` when publishing and ``status(t).to_detection()`` gives the Zenoh payload.
+    Times are the senders' clock (s); the window is ``[start_s, start_s + deadline_s]``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from gcs.detection import ChernoffBound, DetectionModel, chernoff_bound, mu_of_distance
+from protocol.topics import CountBatch, Detection
+
+__all__ = ["FusionStatus", "LrtFusion", "mean_mu_over_interval"]
+
+Decision = Literal["pending", "radioactive", "not_radioactive"]
+
+_EDGE_TOL_S = 1e-9
+
+
+def mean_mu_over_interval(
+    t0: float, t1: float,
+    det_t: ArrayLike, det_pos_enu: ArrayLike,
+    tgt_t: ArrayLike, tgt_pos_enu: ArrayLike,
+    model: DetectionModel, chi_m2: float | None = None, samples: int = 17,
+) -> float:
+    """Mean SNR (eq. 2c) over ``[t0, t1]`` s along a detector trajectory relative to the target.
+
+    Parameters
+    ----------
+    t0, t1 : float
+        Interval (s), ``t1 >= t0``.
+    det_t, det_pos_enu : array_like (K,), (K, 3)
+        Detector position history, ENU (m), times increasing.
+    tgt_t, tgt_pos_enu : array_like (M,), (M, 3)
+        Target track history, ENU (m), times increasing.
+    model : DetectionModel
+        Background, intensity and default cross-section.
+    chi_m2 : float, optional
+        The detector's cross-section (m^2), e.g. ``CountBatch.cross_section_m2``.
+    samples : int
+        Trapezoid nodes over the interval; positions are linearly interpolated (held constant
+        beyond the ends of a history).
+
+    Returns
+    -------
+    float
+        :math:`\\frac{1}{t_1 - t_0}\\int \\mu\\,dt` (mu at ``t0`` for an empty interval).
+    """
+    dt_ = np.asarray(det_t, dtype=float)
+    dp = np.asarray(det_pos_enu, dtype=float)
+    tt = np.asarray(tgt_t, dtype=float)
+    tp = np.asarray(tgt_pos_enu, dtype=float)
+    if dp.ndim != 2 or dp.shape != (dt_.size, 3) or tp.ndim != 2 or tp.shape != (tt.size, 3):
+        raise ValueError("histories must be times (K,) with positions (K, 3)")
+    if dt_.size == 0 or tt.size == 0:
+        raise ValueError("empty position history")
+    ts = np.linspace(t0, t1, max(2, samples)) if t1 > t0 else np.array([t0])
+    det = np.column_stack([np.interp(ts, dt_, dp[:, k]) for k in range(3)])
+    tgt = np.column_stack([np.interp(ts, tt, tp[:, k]) for k in range(3)])
+    chi = model.chi_m2 if chi_m2 is None else chi_m2
+    mu = mu_of_distance(np.linalg.norm(det - tgt, axis=1), chi, model.beta_cps, model.a)
+    if mu.size == 1:
+        return float(mu[0])
+    return float(np.trapezoid(mu, ts) / (t1 - t0))
+
+
+@dataclass(frozen=True)
+class FusionStatus:
+    """Test state at time ``t`` (sender clock, s); fields of the Detection payload plus details.
+
+    ``decided_at_s`` and ``elapsed_s`` are seconds since the window opened. ``pfa_bound`` and
+    ``pmd_bound`` are those of the rule in force (see the module docstring), for the data so
+    far until decided, then frozen.
+    """
+
+    t: float
+    elapsed_s: float
+    deadline_s: float
+    statistic: float
+    threshold: float
+    pfa_bound: float
+    pmd_bound: float
+    decision: Decision
+    decided_at_s: float | None
+    gaps: int
+    p: float
+    feasible: bool
+    reason: str
+    batches: int
+    refused: int
+
+    def to_detection(self) -> Detection:
+        """The ``radswarm/<fleet>/detection`` payload (non-finite threshold sent as 1e300)."""
+        threshold = self.threshold if math.isfinite(self.threshold) else math.copysign(1e300, self.threshold)
+        return Detection(
+            t=self.t, elapsed_s=self.elapsed_s, deadline_s=self.deadline_s,
+            statistic=self.statistic, threshold=threshold,
+            pfa_bound=self.pfa_bound, pmd_bound=self.pmd_bound, decision=self.decision,
+            decided_at_s=self.decided_at_s, gaps=self.gaps,
+        )
+
+
+class _Track:
+    __slots__ = ("first", "last", "seen")
+
+    def __init__(self, seq: int) -> None:
+        self.first = self.last = seq
+        self.seen: set[int] = set()
+
+    def gaps(self) -> int:
+        return self.last - self.first + 1 - len(self.seen)
+
+
+class LrtFusion:
+    """Fuses count batches into the LRT; decides at the deadline, or earlier in sequential mode.
+
+    Parameters
+    ----------
+    model : DetectionModel
+        beta, a, default chi and the PFA bound alpha.
+    deadline_s : float
+        Length T (s) of the decision window, > 0.
+    start_s : float, optional
+        Window start (sender clock, s); default: ``t0`` of the first accepted batch.
+    sequential : bool
+        Enable the early decision rule (module docstring).
+    early_pfa : float, optional
+        alpha_e, the share of alpha spent on early "radioactive" decisions; default alpha/2.
+    early_pmd : float
+        beta_e, the missed-detection budget of early "not radioactive" decisions.
+    grace_s : float
+        Wait this long after the deadline for batches still in flight before deciding.
+    """
+
+    def __init__(self, model: DetectionModel, deadline_s: float, *, start_s: float | None = None,
+                 sequential: bool = False, early_pfa: float | None = None, early_pmd: float = 0.01,
+                 grace_s: float = 0.0) -> None:
+        if not isinstance(model, DetectionModel):
+            raise ValueError(f"model must be a DetectionModel, got {type(model).__name__}")
+        if not (math.isfinite(deadline_s) and deadline_s > 0):
+            raise ValueError(f"deadline must be a finite number of seconds > 0, got {deadline_s!r}")
+        if start_s is not None and not math.isfinite(start_s):
+            raise ValueError(f"start_s must be finite, got {start_s!r}")
+        if not (math.isfinite(grace_s) and grace_s >= 0):
+            raise ValueError(f"grace_s must be >= 0, got {grace_s!r}")
+        alpha_e = model.alpha / 2 if early_pfa is None else early_pfa
+        if sequential:
+            if not 0 < alpha_e < model.alpha:
+                raise ValueError(f"early_pfa must be in (0, alpha={model.alpha}), got {alpha_e!r}")
+            if not 0 < early_pmd < 1:
+                raise ValueError(f"early_pmd must be in (0, 1), got {early_pmd!r}")
+        self.model, self.deadline_s, self.grace_s = model, float(deadline_s), float(grace_s)
+        self.sequential = sequential
+        self.start_s = start_s
+        self._alpha_e = alpha_e if sequential else 0.0
+        self._beta_e = early_pmd if sequential else 0.0
+        self._alpha_t = model.alpha - self._alpha_e
+        self._upper = -math.log(alpha_e) if sequential else math.inf
+        self._lower = math.log(early_pmd) if sequential else -math.inf
+        self._log_mu: list[float] = []
+        self._mu: list[float] = []
+        self._w: list[float] = []
+        self._stat = 0.0
+        self._tracks: dict[int, _Track] = {}
+        self._refused: dict[str, int] = {}
+        self._bound: ChernoffBound | None = None
+        self._decision: Decision = "pending"
+        self._decided_at: float | None = None
+        self._final: FusionStatus | None = None
+        self._reason = ""
+
+    # ------------------------------------------------------------------ input
+
+    @property
+    def end_s(self) -> float | None:
+        """Window end (sender clock, s), once the start is known."""
+        return None if self.start_s is None else self.start_s + self.deadline_s
+
+    @property
+    def refused(self) -> dict[str, int]:
+        """Refused batches by reason."""
+        return dict(self._refused)
+
+    def _refuse(self, why: str) -> str:
+        self._refused[why] = self._refused.get(why, 0) + 1
+        return why
+
+    def add_batch(self, batch: CountBatch, mean_mu: float) -> str:
+        """Fold one batch in, with its interval-mean SNR ``mean_mu`` (>= 1, eq. 2c).
+
+        Returns ``"accepted"`` or the reason it was refused (``"duplicate"``, ``"before window"``,
+        ``"after deadline"``, ``"after decision"``, ``"bad mu"``, ``"empty interval"``); refusals
+        are counted in ``status().refused``.
+        """
+        if not (isinstance(mean_mu, int | float) and math.isfinite(mean_mu) and mean_mu >= 1.0):
+            return self._refuse("bad mu")
+        if batch.t1 - batch.t0 <= 0:
+            return self._refuse("empty interval")
+        if self._final is not None:
+            return self._refuse("after decision")
+        if self.start_s is None:
+            self.start_s = batch.t0
+        if batch.t0 < self.start_s - _EDGE_TOL_S:
+            return self._refuse("before window")
+        if batch.t1 > self.start_s + self.deadline_s + _EDGE_TOL_S:
+            return self._refuse("after deadline")
+        track = self._tracks.get(batch.sysid)
+        if track is None:
+            track = self._tracks[batch.sysid] = _Track(batch.seq)
+        if batch.seq in track.seen:
+            return self._refuse("duplicate")
+        track.seen.add(batch.seq)
+        track.first = min(track.first, batch.seq)
+        track.last = max(track.last, batch.seq)
+        w = self.model.beta_cps * (batch.t1 - batch.t0)
+        log_mu = math.log(mean_mu)
+        self._log_mu.append(log_mu)
+        self._mu.append(float(mean_mu))
+        self._w.append(w)
+        self._stat += batch.counts * log_mu - w * (mean_mu - 1.0)
+        self._bound = None
+        if self.sequential and self._decision == "pending":
+            if self._stat >= self._upper:
+                self._decide("radioactive", batch.t1, "sequential: statistic above log(1/alpha_e)")
+            elif self._stat <= self._lower:
+                self._decide("not_radioactive", batch.t1, "sequential: statistic below log(beta_e)")
+        return "accepted"
+
+    def add_batch_along(self, batch: CountBatch, det_t: ArrayLike, det_pos_enu: ArrayLike,
+                        tgt_t: ArrayLike, tgt_pos_enu: ArrayLike) -> str:
+        """``add_batch`` with the SNR averaged along measured histories (see :func:`mean_mu_over_interval`).
+
+        The batch's own ``cross_section_m2`` is used. A history that cannot be used is refused
+        (``"bad history"``) rather than raised.
+        """
+        try:
+            mu = mean_mu_over_interval(batch.t0, batch.t1, det_t, det_pos_enu, tgt_t, tgt_pos_enu,
+                                       self.model, batch.cross_section_m2)
+        except ValueError:
+            return self._refuse("bad history")
+        return self.add_batch(batch, mu)
+
+    # ------------------------------------------------------------------ output
+
+    def _current_bound(self) -> ChernoffBound:
+        if self._bound is None:
+            self._bound = chernoff_bound(np.asarray(self._mu), np.asarray(self._w), self._alpha_t) \
+                if self._w else chernoff_bound(np.ones(1), np.zeros(1), self._alpha_t)
+        return self._bound
+
+    def _decide(self, decision: Decision, t: float, reason: str) -> None:
+        self._decision = decision
+        assert self.start_s is not None
+        self._decided_at = max(0.0, min(t - self.start_s, self.deadline_s))
+        self._reason = reason
+        self._final = self._snapshot(t)
+
+    def _snapshot(self, t: float) -> FusionStatus:
+        b = self._current_bound()
+        elapsed = 0.0 if self.start_s is None else max(0.0, t - self.start_s)
+        pmd = min(1.0, self._beta_e + b.pmd_bound)
+        return FusionStatus(
+            t=t, elapsed_s=elapsed, deadline_s=self.deadline_s, statistic=self._stat,
+            threshold=b.threshold, pfa_bound=self._alpha_e + b.pfa_bound, pmd_bound=pmd,
+            decision=self._decision, decided_at_s=self._decided_at, gaps=self.gaps,
+            p=b.p, feasible=b.feasible, reason=self._reason or b.reason,
+            batches=len(self._w), refused=sum(self._refused.values()),
+        )
+
+    @property
+    def gaps(self) -> int:
+        """Batches missing from the detectors' sequence numbers so far."""
+        return sum(t.gaps() for t in self._tracks.values())
+
+    def status(self, t: float) -> FusionStatus:
+        """State at time ``t`` (sender clock, s); decides by the deadline rule once
+        ``t >= start + deadline + grace``. After a decision the result is frozen (gaps and
+        refusals keep counting)."""
+        if self._final is None and self.start_s is not None and \
+                t >= self.start_s + self.deadline_s + self.grace_s:
+            b = self._current_bound()
+            if not b.feasible:
+                self._decide("not_radioactive", t, b.reason)
+            elif self._stat >= b.threshold:
+                self._decide("radioactive", t, "deadline: statistic >= threshold")
+            else:
+                self._decide("not_radioactive", t, "deadline: statistic < threshold")
+        if self._final is not None:
+            f = self._final
+            return FusionStatus(**{**f.__dict__, "t": t, "elapsed_s": max(0.0, t - (self.start_s or t)),
+                                   "gaps": self.gaps, "refused": sum(self._refused.values())})
+        return self._snapshot(t)
