@@ -100,6 +100,7 @@ __all__ = [
     "render_html",
     "run_geometry",
     "summarize",
+    "summary_line",
 ]
 
 SUMMARY_VERSION = 1
@@ -721,6 +722,26 @@ def summarize(run: RunData, d1_m: float, d2_m: float, *, scenario: str | None = 
     return out
 
 
+def summary_line(summary: Mapping[str, Any]) -> str:
+    """One line saying what a run decided and how close the vehicles came (for terminals and logs)."""
+    def m(key: str) -> str:
+        v = summary.get(key)
+        return "n/a" if v is None else f"{v:.2f} m"
+
+    decision = summary.get("decision", "none")
+    if decision in ("radioactive", "not_radioactive"):
+        at = summary.get("decided_at_s")
+        head = f"decided {'RADIOACTIVE' if decision == 'radioactive' else 'NOT radioactive'}" + (
+            f" at {at:.1f} s" if at is not None else "")
+        pfa, pmd = (math.nan if summary.get(k) is None else summary[k] for k in ("pfa_bound", "pmd_bound"))
+        bounds = f"PFA <= {pfa:.2g}, PMD <= {pmd:.2g}"
+    else:
+        head, bounds = "no decision", f"detection {decision}"
+    return (f"{head} ({bounds}); min inter-vehicle {m('min_inter_vehicle_m')} airborne "
+            f"(d1 {summary.get('d1_m')} m), min vehicle-target {m('min_vehicle_target_m')} "
+            f"(d2 {summary.get('d2_m')} m)")
+
+
 def _check_distances(d1_m: float, d2_m: float) -> None:
     for name, v in (("d1_m", d1_m), ("d2_m", d2_m)):
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -882,9 +903,18 @@ def _plot_detection(run: RunData, path: Path) -> Path:
 # --------------------------------------------------------------------------- HTML
 
 
+_CAPTIONS = {
+    "top_view.png": "Fig. 5: target and vehicle trajectories (x-y, ENU m), obstacles and geofence",
+    "inter_vehicle.png": "Fig. 6a: inter-vehicle distances against d1",
+    "vehicle_target.png": "Fig. 6b: vehicle-target distances against d2",
+    "navigation.png": "Fig. 6c: navigation-function values",
+    "detection.png": "LRT statistic against threshold; PFA and PMD bounds; decision time",
+}
+
+
 def _cell(v: Any) -> str:
     if isinstance(v, float):
-        return f"{v:.6g}"
+        return f"{v:.3f}" if abs(v) >= 1e6 else f"{v:.6g}"
     if isinstance(v, (dict, list)):
         return html.escape(json.dumps(v, sort_keys=True))
     return html.escape("—" if v is None else str(v))
@@ -906,7 +936,8 @@ def render_html(summary: Mapping[str, Any], images: Sequence[tuple[str, bytes]])
     warns = "".join(f"<li>{html.escape(str(w))}</li>" for w in summary.get("warnings") or [])
     figs = "\n".join(
         f'<figure><img alt="{html.escape(name)}" src="data:image/png;base64,'
-        f'{base64.b64encode(png).decode("ascii")}"><figcaption>{html.escape(name)}</figcaption></figure>'
+        f'{base64.b64encode(png).decode("ascii")}"><figcaption>{html.escape(_CAPTIONS.get(name, name))}'
+        '</figcaption></figure>'
         for name, png in images)
     return f"""<!DOCTYPE html>
 <html lang="en">

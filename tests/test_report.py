@@ -21,6 +21,7 @@ import struct
 from html.parser import HTMLParser
 from pathlib import Path
 
+import matplotlib.image
 import numpy as np
 import pytest
 
@@ -35,6 +36,7 @@ from gcs.report import (
     load_run,
     render,
     summarize,
+    summary_line,
 )
 from protocol.frames import enu_to_ned
 from protocol.mavlink import mavlink, px4_custom_mode
@@ -206,7 +208,9 @@ def test_render_writes_valid_pngs_a_self_contained_page_and_a_deterministic_summ
     assert [p.name for p in paths] == [SUMMARY_FILE, *PLOT_FILES, "report.html"]
     for name in PLOT_FILES:
         data = (run_dir / name).read_bytes()
-        assert data.startswith(PNG_MAGIC) and len(data) > 5000, name
+        assert data.startswith(PNG_MAGIC), name
+        height, width, _ = matplotlib.image.imread(run_dir / name).shape
+        assert height > 300 and width > 500, name
     page = (run_dir / "report.html").read_text(encoding="utf-8")
     parser = _Refs()
     parser.feed(page)
@@ -309,3 +313,12 @@ def test_a_run_whose_only_vehicle_was_never_heard_renders_with_warnings(run_dir:
     assert s["min_inter_vehicle_m"] is None and s["min_vehicle_target_m"] is None
     assert s["radioactive"] is True
     assert any("never heard" in w for w in s["warnings"])
+
+
+def test_summary_line_says_what_was_decided(run_dir: Path) -> None:
+    s = summarize(load_run(run_dir), 1.5, 0.5)
+    line = summary_line(s)
+    assert line.startswith("decided RADIOACTIVE at 8.0 s (PFA <= 0.001, PMD <= 0.025)")
+    assert "min inter-vehicle 3.00 m airborne" in line and "min vehicle-target 2.00 m" in line
+    undecided = summary_line({**s, "decision": "pending", "pfa_bound": None, "min_vehicle_target_m": None})
+    assert undecided.startswith("no decision (detection pending)") and "vehicle-target n/a" in undecided
