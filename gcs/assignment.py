@@ -5,7 +5,7 @@ ENU distances, m^2), solved with the Hungarian method (``scipy.optimize.linear_s
 
 Hysteresis (beyond the paper): goals move every cycle, and near-ties would make vehicles swap
 goals back and forth. The previous permutation is kept unless the optimal one lowers the cost
-by more than ``margin_m2``; with ``margin_m2 = 0`` this is plain eq. (5).
+by more than ``margin`` (m^2); with ``margin = 0`` this is plain eq. (5).
 """
 
 from __future__ import annotations
@@ -52,18 +52,18 @@ def optimal_assignment(vehicle_pos: ArrayLike, goals: ArrayLike) -> NDArray[np.i
 
 
 class Assigner:
-    """Eq. (5) with hysteresis: keeps the previous permutation unless a swap gains > ``margin_m2``.
+    """Eq. (5) with hysteresis: keeps the previous permutation unless a swap gains > ``margin`` m^2.
 
     Parameters
     ----------
-    margin_m2 : float
+    margin : float
         Minimum decrease of the eq. (5) cost (m^2) that justifies changing the assignment, >= 0.
     """
 
-    def __init__(self, margin_m2: float = 0.5) -> None:
-        if not (isinstance(margin_m2, int | float) and math.isfinite(margin_m2) and margin_m2 >= 0):
-            raise ValueError(f"assignment margin must be a finite number >= 0 m^2, got {margin_m2!r}")
-        self.margin_m2 = float(margin_m2)
+    def __init__(self, margin: float = 0.5) -> None:
+        if not (isinstance(margin, int | float) and math.isfinite(margin) and margin >= 0):
+            raise ValueError(f"assignment margin must be a finite number >= 0 m^2, got {margin!r}")
+        self.margin_m2 = float(margin)
         self._perm: NDArray[np.int64] | None = None
         self.changes = 0
 

@@ -45,8 +45,10 @@ Feeding it from the 100 Hz loop
     Keep, per vehicle, a short history of ``(t, pos_enu)`` and one of the target track; on each
     :class:`protocol.topics.CountBatch` call ``add_batch_along(batch, det_t, det_pos_enu,
     tgt_t, tgt_pos_enu)`` (or compute the SNR yourself and call ``add_batch``); call
-    ``status(t)`` when publishing and ``status(t).to_detection()`` gives the Zenoh payload.
-    Times are the senders' clock (s); the window is ``[start_s, start_s + deadline_s]``.
+    ``status(t)`` when publishing: it returns the :class:`protocol.topics.Detection` payload
+    (``report(t)`` adds p, feasibility, the reason and refusal counts). A batch that arrived but
+    cannot be placed (no trajectory for its interval) goes to ``add_gap``. Times are the
+    senders' clock (s); the window is ``[start_s, start_s + deadline_s]``.
 """
 
 from __future__ import annotations
@@ -152,14 +154,15 @@ class FusionStatus:
 
 
 class _Track:
-    __slots__ = ("first", "last", "seen")
+    __slots__ = ("first", "last", "seen", "unusable")
 
     def __init__(self, seq: int) -> None:
         self.first = self.last = seq
         self.seen: set[int] = set()
+        self.unusable = 0
 
     def gaps(self) -> int:
-        return self.last - self.first + 1 - len(self.seen)
+        return self.last - self.first + 1 - len(self.seen) + self.unusable
 
 
 class LrtFusion:
@@ -277,6 +280,23 @@ class LrtFusion:
                 self._decide("not_radioactive", batch.t1, "sequential: statistic below log(beta_e)")
         return "accepted"
 
+    def add_gap(self, batch: CountBatch) -> str:
+        """Record a batch that arrived but cannot be used (e.g. no trajectory for its interval).
+
+        Like a lost batch it is left out of both sums and counted in ``gaps``; its sequence
+        number is taken, so a copy arriving later is a duplicate.
+        """
+        track = self._tracks.get(batch.sysid)
+        if track is None:
+            track = self._tracks[batch.sysid] = _Track(batch.seq)
+        if batch.seq in track.seen:
+            return self._refuse("duplicate")
+        track.seen.add(batch.seq)
+        track.first = min(track.first, batch.seq)
+        track.last = max(track.last, batch.seq)
+        track.unusable += 1
+        return "gap"
+
     def add_batch_along(self, batch: CountBatch, det_t: ArrayLike, det_pos_enu: ArrayLike,
                         tgt_t: ArrayLike, tgt_pos_enu: ArrayLike) -> str:
         """``add_batch`` with the SNR averaged along measured histories (see :func:`mean_mu_over_interval`).
@@ -323,7 +343,11 @@ class LrtFusion:
         """Batches missing from the detectors' sequence numbers so far."""
         return sum(t.gaps() for t in self._tracks.values())
 
-    def status(self, t: float) -> FusionStatus:
+    def status(self, t: float) -> Detection:
+        """The ``radswarm/<fleet>/detection`` payload at time ``t`` (see :meth:`report`)."""
+        return self.report(t).to_detection()
+
+    def report(self, t: float) -> FusionStatus:
         """State at time ``t`` (sender clock, s); decides by the deadline rule once
         ``t >= start + deadline + grace``. After a decision the result is frozen (gaps and
         refusals keep counting)."""

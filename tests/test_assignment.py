@@ -27,7 +27,7 @@ def test_optimal_against_brute_force(n: int) -> None:
 
 def test_hysteresis_suppresses_swaps_below_margin() -> None:
     goals = np.array([[1.0, 0, 0], [-1.0, 0, 0]])
-    assigner = Assigner(margin_m2=0.5)
+    assigner = Assigner(margin=0.5)
     # Vehicle 0 near goal 0, vehicle 1 near goal 1.
     assert assigner.assign([[0.9, 0, 0], [-0.9, 0, 0]], goals).tolist() == [0, 1]
     # Both drift so that the swap is now optimal, but gains only 2 * (1.05^2 - 0.95^2) = 0.4 m^2 < 0.5.

@@ -22,7 +22,7 @@ def _run(model: DetectionModel, T: float, counts: np.ndarray, mu: np.ndarray, **
         for i in range(counts.shape[1]):
             fusion.add_batch(CountBatch(sysid=i + 1, seq=k, t0=k * BATCH_S, t1=(k + 1) * BATCH_S,
                                         counts=int(counts[k, i])), float(mu[i]))
-    fusion.status(T)
+    fusion.report(T)
     return fusion
 
 
@@ -34,7 +34,7 @@ def _simulate(model: DetectionModel, T: float, trials: int, seed: int, **kw):
     for hyp, rate in (("h0", model.beta_cps * BATCH_S * np.ones(3)),
                       ("h1", model.beta_cps * BATCH_S * mu)):
         counts = rng.poisson(rate, size=(trials, k, 3))
-        out[hyp] = [_run(model, T, counts[j], mu, **kw).status(T) for j in range(trials)]
+        out[hyp] = [_run(model, T, counts[j], mu, **kw).report(T) for j in range(trials)]
     return out
 
 
@@ -92,7 +92,7 @@ def test_log_domain_survives_a_million_counts() -> None:
     for k in range(n_batches):
         batch = CountBatch(seq=k, t0=10.0 * k, t1=10.0 * (k + 1), counts=per)
         assert fusion.add_batch(batch, mu) == "accepted"
-    s = fusion.status(100.0)
+    s = fusion.report(100.0)
     expected = n_batches * (per * math.log(mu) - model.beta_cps * 10.0 * (mu - 1))
     assert math.isfinite(s.statistic) and s.statistic == pytest.approx(expected, rel=1e-12)
     assert s.decision == "radioactive"
@@ -117,7 +117,7 @@ def test_gap_left_out_of_both_sums_and_reported() -> None:
             accepted_mu.append(mu[i])
             accepted_w.append(model.beta_cps)
             stat += c * math.log(mu[i]) - model.beta_cps * (mu[i] - 1)
-    s = fusion.status(5.0)
+    s = fusion.report(5.0)
     assert s.gaps == 2 and s.batches == 18
     assert s.statistic == pytest.approx(stat, rel=1e-12)
     b = chernoff_bound(accepted_mu, accepted_w, model.alpha)
@@ -131,10 +131,17 @@ def test_gap_left_out_of_both_sums_and_reported() -> None:
     # A late arrival closes the gap; a duplicate is refused and counted.
     assert fusion.add_batch(CountBatch(sysid=2, seq=3, t0=3.0, t1=4.0, counts=1), float(mu[1])) == "accepted"
     assert fusion.add_batch(CountBatch(sysid=2, seq=3, t0=3.0, t1=4.0, counts=1), float(mu[1])) == "duplicate"
-    s = fusion.status(6.0)
+    s = fusion.report(6.0)
     assert s.gaps == 1 and s.refused == 1 and fusion.refused == {"duplicate": 1}
-    payload = decode(encode(s.to_detection()), Detection)
+    payload = decode(encode(fusion.status(6.0)), Detection)
     assert isinstance(payload, Detection) and payload.gaps == 1 and payload.decision == "pending"
+    assert payload.statistic == pytest.approx(s.statistic) and payload.threshold == pytest.approx(s.threshold)
+    # A batch that arrived but could not be placed is a gap too, and its copy a duplicate.
+    unplaced = CountBatch(sysid=2, seq=4, t0=4.0, t1=5.0, counts=9)
+    assert fusion.add_gap(unplaced) == "gap"
+    assert fusion.add_batch(unplaced, float(mu[1])) == "duplicate"
+    after = fusion.report(6.0)
+    assert after.gaps == 1 and after.statistic == pytest.approx(s.statistic)
 
 
 def test_refusals_are_reasoned_and_counted() -> None:
@@ -147,15 +154,15 @@ def test_refusals_are_reasoned_and_counted() -> None:
     assert fusion.add_batch(CountBatch(seq=2, t0=6.0, t1=6.0), 2.0) == "empty interval"
     assert fusion.add_batch_along(CountBatch(seq=2, t0=6.0, t1=7.0), [], np.zeros((0, 3)),
                                   [0.0], np.zeros((1, 3))) == "bad history"
-    assert fusion.status(7.0).refused == 6
+    assert fusion.report(7.0).refused == 6
 
 
 def test_infeasible_deadline_decides_not_radioactive_with_reason() -> None:
     model = DetectionModel()
     fusion = LrtFusion(model, 10.0, start_s=0.0, grace_s=0.5)
     fusion.add_batch(CountBatch(seq=0, t0=0.0, t1=10.0, counts=3), float(model.mu(1.5)))
-    assert fusion.status(10.2).decision == "pending"  # still within the grace period
-    s = fusion.status(10.5)
+    assert fusion.report(10.2).decision == "pending"  # still within the grace period
+    s = fusion.report(10.5)
     assert s.decision == "not_radioactive" and not s.feasible and s.pmd_bound == 1.0
     assert "not enough information before the deadline" in s.reason
     assert s.decided_at_s == 10.0
