@@ -127,8 +127,12 @@ _LANDED_Z_M = 0.05
 _LANDED_SPEED_M_S = 0.1
 _AIRBORNE_Z_M = 0.3
 _FENCE_LOOKAHEAD_S = 0.5
-_REF_DECEL_M_S2 = 1.5
+_DECEL_SHARE = 0.8
+_SNAP_M = 0.005
+_SNAP_M_S = 0.05
+_FENCE_MARGIN_M = 0.3
 _SETTLED_SPEED_M_S = 0.2
+_RTL_ARRIVED_M = 0.3
 _NOTICE_MIN_INTERVAL_S = 1.0
 _STATUSTEXT_CHUNK = 50
 
@@ -275,7 +279,8 @@ class Autopilot:
         self._offboard = _Offboard()
         self._failsafe: _Failsafe | None = None
         self._goal: _Goal | None = None
-        self._ref: NDArray[np.float64] | None = None
+        self._ref: FloatArray | None = None
+        self._ref_vel: FloatArray | None = None
         self._hold_pos = self._home.copy()
         self._hold_yaw = math.nan
         self._land_xy: NDArray[np.float64] | None = None
@@ -290,6 +295,7 @@ class Autopilot:
         self._outbox: list[Any] = []
         self._log: list[LogLine] = []
         self._last_notice: dict[str, float] = {}
+        self._text_id = 0
 
     # ------------------------------------------------------------------ public
 
@@ -309,7 +315,8 @@ class Autopilot:
         """Queue a STATUSTEXT for every link (sent by the next ``tick``) and a log line."""
         t = self._now if now_s is None else now_s
         self._log.append(LogLine(t, severity, text))
-        self._outbox.extend(_statustext(text, severity, chunk_id=len(self._log) & 0xFFFF))
+        self._text_id = self._text_id % 0xFFFF + 1
+        self._outbox.extend(_statustext(text, severity, chunk_id=self._text_id))
 
     def pop_log(self) -> list[LogLine]:
         """Log lines (everything also sent as STATUSTEXT) since the last call."""
@@ -379,14 +386,18 @@ class Autopilot:
             self.mode_log.append((self._now, self.mode_name, reason))
         self._failsafe = None if reason != "failsafe" else self._failsafe
         self._goal = None
-        self._ref = None
+        self._ref = self._ref_vel = None
         pos = self._pos_now()
         self._hold_pos = pos
         self._hold_yaw = self._yaw_now()
         self._land_xy = pos[:2].copy() if mode == _LAND else None
 
     def _enter_hold(self, reason: str, goal: _Goal | None = None) -> None:
+        """Hold at ``goal``, or where the vehicle can stop from its current velocity."""
+        brake = self._brake_goal()
         self._set_mode(_HOLD, reason)
+        if goal is None and self.armed and not self._on_ground:
+            goal = _Goal(brake, self._p("MPC_XY_CRUISE"), self._p("MPC_Z_VEL_MAX_UP"), self._yaw_now())
         self._goal = goal
 
     def _enter_takeoff(self, alt_enu: float, xy: NDArray[np.float64] | None, yaw: float, reason: str) -> None:
@@ -444,7 +455,7 @@ class Autopilot:
             if silence > limit:
                 self.counters.failsafes += 1
                 self._failsafe = _Failsafe("offboard lost", now, now + self._p("COM_FAIL_ACT_T"))
-                self._set_mode(_HOLD, "failsafe")
+                self._enter_hold("failsafe")
                 self.notify(f"Failsafe: offboard lost, Hold at t={now:.3f} s, last setpoint "
                             f"t={self._offboard.t:.3f} s (COM_OF_LOSS_T {limit:g} s)",
                             M.MAV_SEVERITY_CRITICAL)
@@ -470,29 +481,67 @@ class Autopilot:
             if limit > 0 and now - max(self._ground_since, self._armed_since or now) >= limit:
                 self._arm(False, "auto-disarm, no takeoff")
 
-    def _follow(self, goal: _Goal, s: VehicleSnapshot, dt: float) -> tuple[FloatArray, FloatArray]:
-        """Move the reference toward ``goal``: (reference position, its velocity), ENU.
+    def _follow(self, goal: _Goal, s: VehicleSnapshot, dt: float
+                ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Advance the reference toward ``goal``: its (position, velocity, acceleration), ENU.
 
-        The reference travels at the goal's speed limits and slows down on the
-        last stretch (``v <= sqrt(2 a d)``, ``a = _REF_DECEL_M_S2``), so the
-        vehicle arrives without the overshoot of a velocity step.
+        Speed-limited (the goal's speeds), acceleration-limited (``MPC_ACC_HOR``;
+        vertically the smaller of ``MPC_ACC_UP_MAX`` and ``MPC_ACC_DOWN_MAX``) and
+        slowing down as ``v <= sqrt(2 a d)`` on the last stretch, so a position step
+        becomes a trajectory the controller can track with feed-forward instead of
+        a jump it overshoots. Starts from the vehicle's own position and velocity.
         """
-        if self._ref is None:
+        if self._ref is None or self._ref_vel is None:
             self._ref = np.array(s.pos_enu, dtype=float)
-        ref = self._ref
+            self._ref_vel = np.array(s.vel_enu, dtype=float)
+        ref, v = self._ref, self._ref_vel
+        a_xy = self._p("MPC_ACC_HOR")
+        a_z = min(self._p("MPC_ACC_UP_MAX"), self._p("MPC_ACC_DOWN_MAX"))
         d = goal.pos_enu - ref
-        step = np.zeros(3)
-        dxy = float(np.linalg.norm(d[:2]))
-        if dxy > 0:
-            v = min(goal.speed_xy, math.sqrt(2.0 * _REF_DECEL_M_S2 * dxy))
-            step[:2] = d[:2] * min(1.0, v * dt / dxy)
-        dz = abs(float(d[2]))
-        if dz > 0:
-            v = min(goal.speed_z, math.sqrt(2.0 * _REF_DECEL_M_S2 * dz))
-            step[2] = math.copysign(min(dz, v * dt), float(d[2]))
-        self._ref = ref + step
-        vel = step / dt if dt > 0 else np.zeros(3)
-        return self._ref, vel
+        v_des = np.zeros(3)
+        dxy = float(np.hypot(d[0], d[1]))
+        if dxy > 1e-9:
+            v_des[:2] = d[:2] / dxy * min(goal.speed_xy, math.sqrt(2.0 * _DECEL_SHARE * a_xy * dxy))
+        dz = float(d[2])
+        if abs(dz) > 1e-9:
+            v_des[2] = math.copysign(min(goal.speed_z, math.sqrt(2.0 * _DECEL_SHARE * a_z * abs(dz))), dz)
+        if dt <= 0:
+            return ref.copy(), v.copy(), np.zeros(3)
+        dv = v_des - v
+        nxy = float(np.hypot(dv[0], dv[1]))
+        if nxy > a_xy * dt:
+            dv[:2] *= a_xy * dt / nxy
+        dv[2] = float(np.clip(dv[2], -a_z * dt, a_z * dt))
+        v_new = v + dv
+        ref_new = ref + 0.5 * (v + v_new) * dt
+        acc = dv / dt
+        close = float(np.linalg.norm(goal.pos_enu - ref_new)) < _SNAP_M
+        if close and float(np.linalg.norm(v_new)) < _SNAP_M_S:
+            ref_new, v_new, acc = goal.pos_enu.copy(), np.zeros(3), np.zeros(3)
+        self._ref, self._ref_vel = ref_new, v_new
+        return ref_new.copy(), v_new.copy(), acc
+
+    def _at_goal(self, goal: _Goal) -> bool:
+        if self._ref is None or self._ref_vel is None:
+            return False
+        return bool(np.array_equal(self._ref, goal.pos_enu)) and not self._ref_vel.any()
+
+    def _brake_goal(self) -> FloatArray:
+        """Where the vehicle stops from its current velocity at the acceleration limits (inside the fence)."""
+        if self._state is None:
+            return self._pos_now()
+        p = np.array(self._state.pos_enu, dtype=float)
+        v = np.array(self._state.vel_enu, dtype=float)
+        a_z = min(self._p("MPC_ACC_UP_MAX"), self._p("MPC_ACC_DOWN_MAX"))
+        a = np.array([self._p("MPC_ACC_HOR"), self._p("MPC_ACC_HOR"), a_z])
+        stop = p + v * np.abs(v) / (2.0 * _DECEL_SHARE * a)
+        return self._clamp_fence(stop)
+
+    def _clamp_fence(self, p: FloatArray) -> FloatArray:
+        """``p`` clamped into the geofence shrunk by ``_FENCE_MARGIN_M`` (not at the ground)."""
+        lo = self._fence_min + np.array([_FENCE_MARGIN_M, _FENCE_MARGIN_M, 0.0])
+        hi = self._fence_max - _FENCE_MARGIN_M
+        return np.clip(p, lo, hi)
 
     def _guidance(self, s: VehicleSnapshot, dt: float) -> SimSetpoint:
         nan3 = (math.nan, math.nan, math.nan)
@@ -507,17 +556,17 @@ class Autopilot:
                                nan3, self._hold_yaw)
         if self.mode in (_TAKEOFF, _RTL, _HOLD) and self._goal is not None:
             goal = self._goal
-            ref, vel = self._follow(goal, s, dt)
-            reached = bool(np.allclose(ref, goal.pos_enu))
+            ref, vel, acc = self._follow(goal, s, dt)
             settled = (abs(float(pos_now[2]) - goal.pos_enu[2]) <= self._p("NAV_MC_ALT_RAD")
                        and abs(float(s.vel_enu[2])) <= _SETTLED_SPEED_M_S)
-            if self.mode == _TAKEOFF and reached and settled:
-                self._enter_hold("takeoff complete", _Goal(goal.pos_enu, goal.speed_xy, goal.speed_z,
-                                                            goal.yaw_enu))
-                self._ref = goal.pos_enu.copy()
-            elif self.mode == _RTL and reached and float(np.linalg.norm(pos_now - goal.pos_enu)) <= 0.3:
+            if self.mode == _TAKEOFF and self._at_goal(goal) and settled:
+                ref_state = (self._ref, self._ref_vel)
+                self._enter_hold("takeoff complete", goal)
+                self._ref, self._ref_vel = ref_state
+            elif (self.mode == _RTL and self._at_goal(goal)
+                  and float(np.linalg.norm(pos_now - goal.pos_enu)) <= _RTL_ARRIVED_M):
                 self._enter_land("RTL at home", xy=goal.pos_enu[:2])
-            return SimSetpoint(_t3(ref), _t3(vel), nan3, goal.yaw_enu)
+            return SimSetpoint(_t3(ref), _t3(vel), _t3(acc), goal.yaw_enu)
         return SimSetpoint(_t3(self._hold_pos), (0.0, 0.0, 0.0), nan3, self._hold_yaw)
 
     def _offboard_setpoint(self, sp: Setpoint, s: VehicleSnapshot, dt: float) -> SimSetpoint:
@@ -531,15 +580,13 @@ class Autopilot:
             if nxy > vxy_max > 0:
                 vel[:2] *= vxy_max / nxy
             vel[2] = float(np.clip(vel[2], -self._p("MPC_Z_VEL_MAX_DN"), self._p("MPC_Z_VEL_MAX_UP")))
-        if sp.pos_enu is not None:
+        if sp.pos_enu is not None and sp.vel_enu is None and sp.acc_enu is None:
+            # A bare position is a step: fly it as a trajectory. Setpoints with feed-forward
+            # already are one (the GCS streams them) and pass through untouched.
             goal = _Goal(pos, self._p("MPC_XY_CRUISE"), self._p("MPC_Z_VEL_MAX_UP"), nan)
-            ref, ref_vel = self._follow(goal, s, dt)
-            if not np.allclose(ref, pos):
-                pos = ref.copy()
-                vel = ref_vel
-                acc[:] = nan
+            pos, vel, acc = self._follow(goal, s, dt)
         else:
-            self._ref = None
+            self._ref = self._ref_vel = None
         # Keep velocity-driven axes from carrying the vehicle through the fence.
         p_now = np.asarray(s.pos_enu, dtype=float)
         for ax in range(3):
@@ -548,7 +595,7 @@ class Autopilot:
             ahead = p_now[ax] + vel[ax] * _FENCE_LOOKAHEAD_S
             lo, hi = self._fence_min[ax], self._fence_max[ax]
             if (ahead > hi and vel[ax] > 0) or (ahead < lo and vel[ax] < 0 and ax != 2):
-                pos[ax] = hi if vel[ax] > 0 else lo
+                pos[ax] = self._clamp_fence(np.where(vel > 0, self._fence_max, self._fence_min))[ax]
                 vel[ax] = 0.0
                 acc[ax] = nan
                 self.counters.setpoints_clamped += 1
@@ -847,7 +894,7 @@ class Autopilot:
             p = np.array(sp.pos_enu)
             if not self._inside_fence(p):
                 self.counters.setpoints_clamped += 1
-                c = np.clip(p, self._fence_min, self._fence_max)
+                c = self._clamp_fence(p)
                 self._notice("sp-fence", "Geofence: position setpoint clamped into the fence")
                 sp = Setpoint(_t3(c), sp.vel_enu, sp.acc_enu, sp.yaw_enu, sp.yaw_rate_enu)
         if sp.yaw_enu is not None:
@@ -901,7 +948,7 @@ def _statustext(text: str, severity: int, chunk_id: int) -> list[Any]:
     data = text.encode("ascii", "replace")
     if len(data) <= _STATUSTEXT_CHUNK:
         return [M.MAVLink_statustext_message(severity, data, 0, 0)]
-    cid = chunk_id or 1
+    cid = chunk_id
     chunks = [data[k:k + _STATUSTEXT_CHUNK] for k in range(0, len(data), _STATUSTEXT_CHUNK)]
     if len(chunks[-1]) == _STATUSTEXT_CHUNK:
         chunks.append(b"")
