@@ -67,6 +67,7 @@ _KINDS: list[tuple[re.Pattern[str], type]] = [
     (re.compile(r"^detection$"), Detection),
 ]
 
+
 def payload_kind(key: str, fleet: str) -> type | None:
     """The payload type of ``protocol.topics`` published on ``key`` of ``fleet``, or None."""
     prefix = FleetKeys(fleet).prefix + "/"

@@ -60,7 +60,7 @@ def tlog_record(mav, msg, t: float) -> bytes:
     return struct.pack(">Q", round(t * 1e6)) + msg.pack(mav)
 
 
-def write_tlog(path: Path, sysid: int) -> None:
+def write_tlog(path: Path, sysid: int, silent: tuple[float, float] | None = None) -> None:
     mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
     foreign = mavlink.MAVLink(None, srcSystem=9, srcComponent=1)
     armed = sysid in (1, 2)
@@ -68,6 +68,8 @@ def write_tlog(path: Path, sysid: int) -> None:
     out = bytearray()
     for k in range(201):
         t = k * 0.05
+        if silent is not None and silent[0] < t < silent[1]:
+            continue
         if k % 20 == 0:
             out += tlog_record(mav, mav.heartbeat_encode(
                 mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, px4_custom_mode(6),
@@ -322,3 +324,15 @@ def test_summary_line_says_what_was_decided(run_dir: Path) -> None:
     assert "min inter-vehicle 3.00 m airborne" in line and "min vehicle-target 2.00 m" in line
     undecided = summary_line({**s, "decision": "pending", "pfa_bound": None, "min_vehicle_target_m": None})
     assert undecided.startswith("no decision (detection pending)") and "vehicle-target n/a" in undecided
+
+
+def test_a_link_outage_leaves_a_hole_instead_of_made_up_positions(run_dir: Path) -> None:
+    # MAV 1 is silent between t = 2 and t = 6 s (its last and next samples); nothing is interpolated between.
+    write_tlog(run_dir / "vehicle-1.tlog", 1, silent=(2.0, 6.0))
+    s = summarize(load_run(run_dir), 1.5, 0.5)
+    assert s["vehicles"]["1"]["airborne_s"] == pytest.approx(6.0, abs=0.1)
+    assert s["vehicles"]["1"]["max_heartbeat_gap_s"] == pytest.approx(4.0)
+    assert s["min_inter_vehicle_m"] == pytest.approx(3.0, abs=1e-6)
+    # The target passes closest to MAV 1 at t = 5, inside the outage: the airborne minimum moves to
+    # the outage's edge at t = 6, sqrt(1 + 4 + 1) m.
+    assert s["min_vehicle_target_airborne_m"] == pytest.approx(math.sqrt(6.0), abs=1e-3)
