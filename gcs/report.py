@@ -768,14 +768,16 @@ def _no_data(ax: Any, text: str) -> None:
     ax.text(0.5, 0.5, text, transform=ax.transAxes, ha="center", va="center", color="0.4")
 
 
-def _save(fig: Figure, path: Path) -> Path:
+def _save(fig: Figure, path: Path, bottom: float = 0.1) -> Path:
+    # Fixed margins: matplotlib's constrained layout costs ~40 % more per figure and the sizes are fixed.
+    fig.subplots_adjust(left=0.12, right=0.97, bottom=bottom, top=0.93, hspace=0.12)
     fig.savefig(path, format="png", dpi=110, metadata=_PNG_META)
     return path
 
 
 def _plot_top_view(run: RunData, g: RunGeometry, scenario: Scenario, path: Path) -> Path:
     """Fig. 5: target and vehicle trajectories in the x-y plane (ENU m), obstacles and geofence."""
-    fig = Figure(figsize=(6.4, 6.4), layout="constrained")
+    fig = Figure(figsize=(6.4, 7.0))
     ax = fig.add_subplot()
     ws = scenario.workspace
     ax.add_patch(Rectangle((ws.min[0], ws.min[1]), ws.max[0] - ws.min[0], ws.max[1] - ws.min[1],
@@ -804,13 +806,13 @@ def _plot_top_view(run: RunData, g: RunGeometry, scenario: Scenario, path: Path)
     ax.set_xlabel("x east (m)")
     ax.set_ylabel("y north (m)")
     ax.set_title(f"Top view, scenario {scenario.name!r} (cf. Fig. 5); o start, x end")
-    ax.legend(loc="upper right", fontsize=8)
-    return _save(fig, path)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=6, fontsize=8, frameon=False)
+    return _save(fig, path, bottom=0.14)
 
 
 def _distance_plot(t: FloatArray, series: list[tuple[str, FloatArray, BoolArray]], limit: float,
                    limit_name: str, title: str, path: Path, empty: str) -> Path:
-    fig = Figure(figsize=_FIG_SIZE, layout="constrained")
+    fig = Figure(figsize=_FIG_SIZE)
     ax = fig.add_subplot()
     for i, (label, d, counted) in enumerate(series):
         ax.plot(t, d, color=_color(i), lw=0.8, alpha=0.35)
@@ -844,7 +846,7 @@ def _plot_vehicle_target(run: RunData, g: RunGeometry, d2_m: float, path: Path) 
 
 def _plot_navigation(run: RunData, g: RunGeometry, path: Path) -> Path:
     """Fig. 6c: navigation-function value phi (eq. 7) of each vehicle's planner over time."""
-    fig = Figure(figsize=_FIG_SIZE, layout="constrained")
+    fig = Figure(figsize=_FIG_SIZE)
     ax = fig.add_subplot()
     drawn = False
     order = {s: i for i, s in enumerate(g.sysids)}
@@ -875,7 +877,7 @@ def _decided_at(run: RunData) -> tuple[float, str] | None:
 def _plot_detection(run: RunData, path: Path) -> Path:
     """LRT statistic against its threshold (eqs. 2-3), PFA and PMD bounds on a log axis, decision time."""
     det = run.detection
-    fig = Figure(figsize=(7.0, 5.6), layout="constrained")
+    fig = Figure(figsize=(7.0, 5.6))
     ax1, ax2 = fig.subplots(2, 1, sharex=True)
     t = _rel(det.t_s, run.t0_s)
     if det.t_s.size:

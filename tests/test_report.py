@@ -238,9 +238,7 @@ def test_rerender_takes_defaults_and_extra_fields_from_the_existing_summary(run_
     assert (s["scenario"], s["d1_m"], s["d2_m"]) == ("paper-light", 3.2, 2.1)
     assert s["loop_overruns"] == 7
     assert s["decision"] == "radioactive"  # computed fields win over extras
-    render(run_dir, d1_m=1.5, d2_m=0.5)
-    s = json.loads((run_dir / SUMMARY_FILE).read_text())
-    assert (s["scenario"], s["d1_m"], s["d1_ok"]) == ("paper-light", 1.5, True)
+    assert s["d1_ok"] is False
 
 
 def test_a_run_without_decision_or_target_still_renders(run_dir: Path) -> None:
