@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Annotated
+
 import typer
 
 from gcs.config_cli import config_app
@@ -27,6 +30,22 @@ def _root() -> None:
 def demo() -> None:
     """Fly the bundled scenario end to end (not there yet)."""
     typer.echo("gcs demo is not there yet: it arrives with the 'gcs serve and gcs demo' issue.")
+
+
+@app.command()
+def plan(
+    config: Annotated[Path | None, typer.Option("--config", help="Deployment TOML file.")] = None,
+    vehicles: Annotated[int | None, typer.Option("--vehicles", help="Team size N [default: 3].")] = None,
+    deadline: Annotated[float | None, typer.Option(
+        "--deadline", help="Decision deadline T (s) [default: 50].")] = None,
+    altitude_floor: Annotated[float | None, typer.Option(
+        "--altitude-floor", help="Minimum height above the target h (m) [default: none].")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """Pre-flight plan: optimal formation (QP eq. 4 and nonlinear eq. 3), PMD bound, deadlines."""
+    from gcs.plan import run_plan
+
+    raise typer.Exit(run_plan(config, vehicles, deadline, altitude_floor, json_out))
 
 
 def main() -> None:

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from gcs.detection import ChernoffBound, DetectionModel, log_pmd_gradient_sq_distance, static_bound
+from gcs.detection import ChernoffBound, DetectionModel, fast_bound, static_bound
 from gcs.formation import initial_formation
 
 __all__ = ["ReferenceResult", "constraint_violation", "optimal_formation"]
@@ -160,13 +160,28 @@ def optimal_formation(
     # point; so remember the best feasible point evaluated.
     best_seen: list[tuple[float, NDArray[np.float64]]] = []
 
+    w = model.beta_cps * deadline_s
+    chi_a_beta = model.chi_m2 * model.a / model.beta_cps
+    p_warm = [1.0]
+
     def objective(x: NDArray[np.float64], grad: NDArray[np.float64]) -> float:
+        # log PMD bound and its gradient as in gcs.detection.log_pmd_gradient_sq_distance, on the
+        # lean path (fast_bound, warm-started p) because SLSQP evaluates it thousands of times.
         o = x.reshape(n, 3)
         s = np.einsum("ij,ij->i", o, o)
-        bound, ds = log_pmd_gradient_sq_distance(s, model, deadline_s)
+        ratio = chi_a_beta / (2.0 * model.chi_m2 + s)
+        log_mu = np.log1p(ratio)
+        p, log_pmd = fast_bound(log_mu, w, model.alpha, p_warm[0])
+        if math.isnan(p):
+            value = c_feas - w * float(np.sum(log_mu * (1.0 + ratio) - ratio))
+            dlog_dmu = -w * log_mu
+        else:
+            p_warm[0] = p
+            value = log_pmd
+            dlog_dmu = w * np.expm1((p - 1.0) * log_mu)
         if grad.size:
+            ds = -dlog_dmu * ratio / (2.0 * model.chi_m2 + s)
             grad[:] = (2.0 * ds[:, None] * o).ravel()
-        value = bound.log_pmd_bound if bound.feasible else c_feas - bound.information
         if (not best_seen or value < best_seen[0][0]) and \
                 constraint_violation(o, d1_m, d2_m, h_m) <= _ACCEPT_VIOLATION_M:
             best_seen[:] = [(value, o.copy())]
