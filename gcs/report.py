@@ -158,15 +158,16 @@ class VehicleSeries:
 
 @dataclass(frozen=True, eq=False)
 class StateSeries:
-    """The ground station's view of one vehicle (``vehicle/<sysid>/state``): navigation-function value.
+    """The ground station's view of one vehicle (``vehicle/<sysid>/state``) over receive time (Unix s).
 
-    ``phi`` is NaN where the planner gave none.
+    ``phi`` is the navigation-function value (eq. 7), NaN where the planner gave none.
     """
 
     sysid: int
     t_s: FloatArray
     phi: FloatArray
     in_formation: BoolArray
+    link_up: BoolArray
 
 
 @dataclass(frozen=True, eq=False)
@@ -436,7 +437,8 @@ def _read_zenoh(path: Path, directory: Path, fleet: str | None, vehicles: dict[i
         state_series[sysid] = StateSeries(
             sysid=sysid, t_s=np.array([t for t, _ in rows], float),
             phi=np.array([math.nan if p.phi is None else p.phi for _, p in rows], float),
-            in_formation=np.array([p.in_formation for _, p in rows], bool))
+            in_formation=np.array([p.in_formation for _, p in rows], bool),
+            link_up=np.array([p.link_up for _, p in rows], bool))
     count_stats = {sysid: _count_stats(batches) for sysid, batches in sorted(counts.items())}
     return RunData(
         directory=directory, fleet=fleet, vehicles=vehicles, states=state_series,
@@ -660,10 +662,9 @@ def summarize(run: RunData, d1_m: float, d2_m: float, *, scenario: str | None = 
         "deadline_s": _num(last.deadline_s) if last is not None else None,
         "elapsed_s": _num(last.elapsed_s) if last is not None else None,
         "gaps": last.gaps if last is not None else None,
-        "formation_pmd_bound": None,
+        "formation_pmd_bound": float(fin[-1]) if (fin := run.formation_pmd_bound[
+            np.isfinite(run.formation_pmd_bound)]).size else None,
     }
-    fin = run.formation_pmd_bound[np.isfinite(run.formation_pmd_bound)]
-    out["formation_pmd_bound"] = float(fin[-1]) if fin.size else None
 
     both = _argmin(g.inter_m, g.both_airborne)
     anyt = _argmin(g.inter_m)
@@ -698,14 +699,18 @@ def summarize(run: RunData, d1_m: float, d2_m: float, *, scenario: str | None = 
     for i, s in enumerate(g.sysids):
         v = run.vehicles[s]
         c = run.counts.get(s, CountStats())
-        gaps = np.diff(v.heartbeat_t_s)
+        hb_gaps, pos_gaps = np.diff(v.heartbeat_t_s), np.diff(v.t_s)
+        z = v.pos_enu_m[:, 2]
+        st = run.states.get(s)
+        link = st.link_up if st is not None else np.zeros(0, bool)
         vehicles[str(s)] = {
             "positions": int(v.t_s.size),
             "heartbeats": int(v.heartbeat_t_s.size),
             "airborne_s": round(float(g.airborne[i].sum()) * g.dt_s, 3),
-            "max_altitude_m": _num(float(np.nanmax(g.pos_enu_m[i, :, 2]))) if np.isfinite(
-                g.pos_enu_m[i, :, 2]).any() else None,
-            "max_heartbeat_gap_s": round(float(gaps.max()), 6) if gaps.size else None,
+            "max_altitude_m": float(np.nanmax(z)) if np.isfinite(z).any() else None,
+            "max_heartbeat_gap_s": round(float(hb_gaps.max()), 6) if hb_gaps.size else None,
+            "max_position_gap_s": round(float(pos_gaps.max()), 6) if pos_gaps.size else None,
+            "link_losses": int(np.sum(link[:-1] & ~link[1:])),
             "count_batches": c.batches,
             "counts": c.counts,
             "missing_count_batches": c.missing_batches,

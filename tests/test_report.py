@@ -105,7 +105,9 @@ def zenoh_lines() -> list[dict]:
                              weights=[0.5, 0.3, 0.2], status="solved", pmd_bound=0.02 + 0.001 * s)
             lines.append({"t": T0 + t, "key": f"{pre}/formation", "payload": json.loads(encode(form))})
             for sysid in (1, 2, 3):
-                st = VehicleState(t=T0 + t, sysid=sysid, pos_enu=vehicle_pos(sysid, t), phi=1.0 - 0.08 * t)
+                # MAV 2's link drops once, at t = 4 s.
+                st = VehicleState(t=T0 + t, sysid=sysid, pos_enu=vehicle_pos(sysid, t), phi=1.0 - 0.08 * t,
+                                  link_up=not (sysid == 2 and s == 4))
                 lines.append({"t": T0 + t, "key": f"{pre}/vehicle/{sysid}/state",
                               "payload": json.loads(encode(st))})
             if s != 5:  # batch 5 of MAV 1 is lost
@@ -175,6 +177,8 @@ def test_summary_matches_the_hand_computed_geometry(run_dir: Path) -> None:
     assert v["2"]["max_altitude_m"] == pytest.approx(1.0)
     assert v["1"]["count_batches"] == 10 and v["1"]["missing_count_batches"] == 1
     assert v["1"]["max_heartbeat_gap_s"] == pytest.approx(1.0)
+    assert v["1"]["max_position_gap_s"] == pytest.approx(0.05)
+    assert (v["1"]["link_losses"], v["2"]["link_losses"]) == (0, 1)
     assert s["liveliness"] == {"gcs": {"appeared": 1, "disappeared": 1}}
     assert s["zenoh_malformed"] == 1
 
@@ -330,6 +334,7 @@ def test_a_link_outage_leaves_a_hole_instead_of_made_up_positions(run_dir: Path)
     s = summarize(load_run(run_dir), 1.5, 0.5)
     assert s["vehicles"]["1"]["airborne_s"] == pytest.approx(6.0, abs=0.1)
     assert s["vehicles"]["1"]["max_heartbeat_gap_s"] == pytest.approx(4.0)
+    assert s["vehicles"]["1"]["max_position_gap_s"] == pytest.approx(4.0)
     assert s["min_inter_vehicle_m"] == pytest.approx(3.0, abs=1e-6)
     # The target passes closest to MAV 1 at t = 5, inside the outage: the airborne minimum moves to
     # the outage's edge at t = 6, sqrt(1 + 4 + 1) m.
