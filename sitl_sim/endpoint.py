@@ -35,6 +35,8 @@ DEFAULT_RCVBUF_BYTES = 8 << 20
 
 _MARKERS = (mavlink.PROTOCOL_MARKER_V1, mavlink.PROTOCOL_MARKER_V2)
 _IDLE_EXPECTED = mavlink.HEADER_LEN_V1 + 2
+_V2_MIN = 12  # header 10 + CRC 2, empty payload
+_V1_MIN = 8   # header 6 + CRC 2
 
 
 def resolve_host(host: str) -> str:
@@ -182,6 +184,15 @@ class MavEndpoint:
         if data.find(_MARKERS[1]) < 0 and data.find(_MARKERS[0]) < 0:
             st.garbage += 1
             return []
+        verdict = _precheck(data)
+        if verdict is not None:
+            if verdict == "truncated":
+                st.truncated += 1
+            elif verdict == "unknown_id":
+                st.unknown_id += 1
+            else:
+                st.bad_crc += 1
+            return []
         mav = self.mav
         mav.buf = bytearray()
         mav.buf_index = 0
@@ -217,3 +228,45 @@ class MavEndpoint:
                 good.append(m)
         st.messages += len(good)
         return good
+
+
+def _precheck(data: bytes) -> str | None:
+    """Cheap verdict on a datagram holding exactly one frame: why it must be dropped, or None.
+
+    Floods are mostly single bad frames; rejecting truncated frames, unknown ids
+    and bad CRCs here costs a few microseconds instead of a full pymavlink parse.
+    None means "parse it": a good frame, or anything else (several frames, a
+    garbage prefix, bad flags), which the full parser classifies.
+    """
+    n = len(data)
+    marker = data[0]
+    if marker == mavlink.PROTOCOL_MARKER_V2:
+        if n < _V2_MIN:
+            return "truncated"
+        plen, flags = data[1], data[2]
+        if flags & ~mavlink.MAVLINK_IFLAG_SIGNED:
+            return None
+        hdr = 10
+        expected = _V2_MIN + plen + (mavlink.MAVLINK_SIGNATURE_BLOCK_LEN if flags else 0)
+        msgid = data[7] | data[8] << 8 | data[9] << 16
+    elif marker == mavlink.PROTOCOL_MARKER_V1:
+        if n < _V1_MIN:
+            return "truncated"
+        plen = data[1]
+        hdr = 6
+        expected = _V1_MIN + plen
+        msgid = data[5]
+    else:
+        return None
+    if n < expected:
+        return "truncated"
+    if n > expected:
+        return None
+    cls = mavlink.mavlink_map.get(msgid)
+    if cls is None:
+        return "unknown_id"
+    end = hdr + plen
+    crc = mavlink.x25crc(data[1:end] + bytes((cls.crc_extra,))).crc
+    if crc != data[end] | data[end + 1] << 8:
+        return "bad_crc"
+    return None

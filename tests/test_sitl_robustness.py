@@ -1,0 +1,201 @@
+"""Malformed traffic is counted and dropped, never fatal; valid traffic keeps flowing during a flood.
+
+The first tests drive one ``MavEndpoint`` directly over real UDP loopback and check
+each kind of bad datagram lands in the right counter. The last one floods a running
+sitl-sim with 10^5 malformed packets while a pymavlink ground station keeps talking
+to it, and accounts for every flood packet: counted by the vehicle, or dropped by
+the kernel when the socket buffer was full (read from /proc/net/udp).
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from conftest import wait_for
+from sitl_helpers import MAV, SitlProcess, ack_of, heartbeat_of, recv_until, send_command
+
+from sitl_sim.endpoint import MavEndpoint
+
+AV = MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+Pair = tuple[MavEndpoint, socket.socket]
+
+
+def frame(msg: Any, src: int = 255, comp: int = 190, v1: bool = False) -> bytes:
+    return bytes(msg.pack(MAV.MAVLink(None, srcSystem=src, srcComponent=comp), force_mavlink1=v1))
+
+
+def heartbeat() -> Any:
+    return MAV.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3)
+
+
+def bad_crc(data: bytes) -> bytes:
+    b = bytearray(data)
+    b[-1] ^= 0xFF
+    return bytes(b)
+
+
+def unknown_id(data: bytes, msgid: int = 0xABCDE) -> bytes:
+    b = bytearray(data)
+    b[7:10] = msgid.to_bytes(3, "little")
+    return bytes(b)
+
+
+@pytest.fixture
+def endpoint() -> Iterator[Pair]:
+    client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    client.bind(("127.0.0.1", 0))
+    ep = MavEndpoint("test", ("127.0.0.1", 0), client.getsockname(), sysid=1)
+    try:
+        yield ep, client
+    finally:
+        ep.close()
+        client.close()
+
+
+def feed(ep: MavEndpoint, client: socket.socket, datagrams: list[bytes]) -> list[Any]:
+    before = ep.stats.datagrams
+    for d in datagrams:
+        client.sendto(d, ep.local_address)
+    got: list[Any] = []
+    wait_for(lambda: got.extend(ep.receive()) or ep.stats.datagrams - before >= len(datagrams), 5,
+             what="datagrams read")
+    return got
+
+
+@pytest.mark.timeout(30)
+def test_each_kind_of_bad_datagram_has_its_counter(endpoint: Pair) -> None:
+    ep, client = endpoint
+    good = frame(heartbeat())
+    assert [m.get_type() for m in feed(ep, client, [good])] == ["HEARTBEAT"]
+    assert feed(ep, client, [b"\x00\x01garbage" * 10, b"", bytes(65000)]) == []
+    assert ep.stats.garbage == 3
+    assert feed(ep, client, [good[: len(good) // 2]]) == []
+    assert ep.stats.truncated == 1
+    assert feed(ep, client, [bad_crc(good)]) == []
+    assert ep.stats.bad_crc == 1
+    assert feed(ep, client, [unknown_id(good)]) == []
+    assert ep.stats.unknown_id == 1
+    assert ep.stats.dropped == 6
+    assert ep.stats.messages == 1
+
+
+@pytest.mark.timeout(30)
+def test_truncated_frame_never_swallows_the_next_datagram(endpoint: Pair) -> None:
+    ep, client = endpoint
+    good = frame(heartbeat())
+    got = feed(ep, client, [good[:5], good, good[:-3], good])
+    assert [m.get_type() for m in got] == ["HEARTBEAT", "HEARTBEAT"]
+    assert ep.stats.truncated == 2
+
+
+@pytest.mark.timeout(30)
+def test_several_frames_garbage_prefix_and_mavlink1_in_one_datagram(endpoint: Pair) -> None:
+    ep, client = endpoint
+    hb = frame(heartbeat())
+    v1 = frame(heartbeat(), v1=True)
+    got = feed(ep, client, [hb + hb, b"junk" + hb, v1, hb + b"\x00\x00tail"])
+    assert [m.get_type() for m in got] == ["HEARTBEAT"] * 5
+    assert ep.stats.garbage == 2
+
+
+@pytest.mark.timeout(30)
+def test_peer_follows_the_last_valid_sender_only(endpoint: Pair) -> None:
+    ep, client = endpoint
+    other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    other.bind(("127.0.0.1", 0))
+    try:
+        feed(ep, other, [b"garbage from elsewhere", bad_crc(frame(heartbeat()))])
+        assert ep.peer == client.getsockname()
+        feed(ep, other, [frame(heartbeat())])
+        assert ep.peer == other.getsockname()
+    finally:
+        other.close()
+
+
+def kernel_drops(port: int) -> int | None:
+    """Datagrams the kernel dropped on the UDP socket bound to ``port`` (None without /proc/net/udp)."""
+    p = Path("/proc/net/udp")
+    if not p.exists():
+        return None
+    total = 0
+    for line in p.read_text().splitlines()[1:]:
+        cols = line.split()
+        if int(cols[1].split(":")[1], 16) == port:
+            total += int(cols[-1])
+    return total
+
+
+@pytest.mark.timeout(90)
+def test_flood_of_malformed_packets_leaves_the_vehicle_answering() -> None:
+    n_flood = 100_000
+    rng = np.random.default_rng(7)
+    hb = frame(heartbeat())
+    kinds = [
+        lambda: rng.bytes(int(rng.integers(1, 40))).replace(b"\xfd", b"").replace(b"\xfe", b"") or b"\x00",
+        lambda: hb[: int(rng.integers(1, len(hb) - 1))],
+        lambda: bad_crc(hb),
+        lambda: unknown_id(hb, int(rng.integers(20000, 0xFFFFFF))),
+    ]
+    packets = [kinds[k % 4]() for k in range(n_flood)]
+    with SitlProcess(1, listen_gcs=False) as sitl:
+        c = sitl.conns[0]
+        assert heartbeat_of(c, 1, timeout=15) is not None
+        (vehicle,) = c.clients
+        port = vehicle[1]
+        drops_before = kernel_drops(port) or 0
+        flooder = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        done = threading.Event()
+
+        def flood() -> None:
+            try:
+                for k in range(0, n_flood, 1000):
+                    for d in packets[k:k + 1000]:
+                        flooder.sendto(d, vehicle)
+                    time.sleep(0.02)  # ~50k packets/s: a flood, not a kernel-buffer benchmark
+            finally:
+                done.set()
+
+        t = threading.Thread(target=flood, daemon=True)
+        sent = acked_during = 0
+        boot_ms = []
+        t.start()
+        try:
+            while not done.is_set():
+                send_command(c, 1, MAV.MAV_CMD_REQUEST_MESSAGE, (AV,))
+                sent += 1
+                ack = ack_of(c, MAV.MAV_CMD_REQUEST_MESSAGE, timeout=0.2)
+                acked_during += ack is not None and not done.is_set()
+                lpn = recv_until(c, "LOCAL_POSITION_NED", timeout=0.05)
+                if lpn is not None:
+                    boot_ms.append(lpn.time_boot_ms)
+        finally:
+            t.join(30)
+            flooder.close()
+        assert acked_during >= 1, "no command answered during the flood"
+        assert len(boot_ms) >= 2 and boot_ms[-1] > boot_ms[0], "the simulation stalled"
+        # after the flood, the vehicle answers at once
+        send_command(c, 1, MAV.MAV_CMD_REQUEST_MESSAGE, (AV,))
+        ack = ack_of(c, MAV.MAV_CMD_REQUEST_MESSAGE, timeout=3)
+        assert ack is not None and ack.result == MAV.MAV_RESULT_ACCEPTED
+        assert heartbeat_of(c, 1, timeout=3) is not None
+        drops = kernel_drops(port)
+        assert sitl.stop() == 0
+        st = sitl.link_stats()["sysid 1 offboard"]
+    counted = st["garbage"] + st["truncated"] + st["bad_crc"] + st["unknown_id"] + st["malformed"]
+    assert st["bad_crc"] > 0 and st["truncated"] > 0 and st["unknown_id"] > 0 and st["garbage"] > 0
+    if drops is not None:
+        lost = drops - drops_before
+        print(f"flood of {n_flood}: {counted} counted by the vehicle, {lost} lost in the kernel, "
+              f"{acked_during} commands answered during the flood")
+        # every flood packet is accounted for: counted and dropped by the vehicle, or lost in the kernel
+        # (which may also have lost some of the ground station's own packets)
+        assert n_flood <= counted + lost <= n_flood + sent + 200
+    else:
+        assert counted >= n_flood // 2
