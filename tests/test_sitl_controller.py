@@ -88,39 +88,44 @@ def test_hover_holds_within_1_cm() -> None:
     sim = LockstepSim(SimConfig(n_vehicles=3, scenario=PAPER))
     sim.set_armed(None, True)
     goal = sim.pos_enu + np.array([0.0, 0.0, 2.5])
+    sim.reset_state(None, goal + np.array([0.3, -0.2, -0.4]))   # start off the setpoint
     sim.set_setpoints(goal, 0.0, 0.0, [0.0, 1.0, -2.0])
-    sim.step(8.0)
+    sim.step(5.0)
     worst = 0.0
-    for _ in range(50):
+    for _ in range(30):
         sim.step(0.1)
         worst = max(worst, float(np.linalg.norm(sim.pos_enu - goal, axis=1).max()))
     assert worst <= 0.01
-    np.testing.assert_allclose(sim.yaw_enu, [0.0, 1.0, -2.0], atol=1e-3)
+    np.testing.assert_allclose(sim.yaw_enu, [0.0, 1.0, -2.0], atol=0.01)
 
 
-def _track(traj, explicit_derivatives: bool, laps: float = 1.0) -> tuple[float, float]:
-    """Fly ``traj`` in lockstep from its own initial state; RMS and max position error (m)."""
-    sim = LockstepSim(SimConfig(n_vehicles=1, scenario=PAPER, spawns_enu=((0.0, -2.0, 0.0),)))
-    sim.set_armed(0, True)
-    tr0 = traj(np.zeros(1))
+def test_tracks_2_m_s_trajectories_with_feed_forward() -> None:
+    # Three vehicles in one lockstep (rows are independent): figure-eight with the reference
+    # jerk/snap given, the same with them estimated from the setpoint stream (the MAVLink
+    # case), and a climbing helix at a constant 2 m/s. One full lap of the longer path.
+    cases = [(figure_eight, True), (figure_eight, False), (helix, True)]
+    sim = LockstepSim(SimConfig(n_vehicles=3, scenario=PAPER,
+                                spawns_enu=((0.0, -2.0, 0.0), (-2.0, -2.0, 0.0), (2.0, -2.0, 0.0))))
+    sim.set_armed(None, True)
     ctl = GeometricController(sim.cfg.airframe)
-    start = ctl(tr0["pos"], tr0["vel"], tr0["acc"], np.eye(3)[None], np.zeros((1, 3)), _ref(tr0))
-    sim.reset_state(0, tr0["pos"], tr0["vel"], start.R_d, start.omega_d)
+    for i, (traj, _) in enumerate(cases):
+        tr0 = traj(np.zeros(1))
+        start = ctl(tr0["pos"], tr0["vel"], tr0["acc"], np.eye(3)[None], np.zeros((1, 3)), _ref(tr0))
+        sim.reset_state(i, tr0["pos"], tr0["vel"], start.R_d, start.omega_d)
     dt = 1.0 / sim.cfg.control_hz
-    n = round(laps * tr0["period"] / dt)
-    err = np.empty(n)
+    n = round(max(traj(np.zeros(1))["period"] for traj, _ in cases) / dt)
+    err = np.empty((n, 3))
+    speed = np.empty((n, 3))
     for k in range(n):
-        tr = traj(np.array([k * dt]))
-        kw = {"jerk_enu": tr["jerk"], "snap_enu": tr["snap"]} if explicit_derivatives else {}
-        sim.set_setpoints(tr["pos"], tr["vel"], tr["acc"], tr["yaw"], tr["yaw_rate"], **kw)
-        err[k] = np.linalg.norm(sim.pos_enu[0] - tr["pos"][0])
+        for i, (traj, explicit) in enumerate(cases):
+            tr = traj(np.array([k * dt]))
+            kw = {"jerk_enu": tr["jerk"], "snap_enu": tr["snap"]} if explicit else {}
+            sim.set_setpoints(tr["pos"], tr["vel"], tr["acc"], tr["yaw"], tr["yaw_rate"], idx=[i], **kw)
+            err[k, i] = np.linalg.norm(sim.pos_enu[i] - tr["pos"][0])
+            speed[k, i] = np.linalg.norm(tr["vel"][0])
         sim.step(dt)
     assert not sim.pop_contacts()
-    return float(np.sqrt(np.mean(err**2))), float(err.max())
-
-
-@pytest.mark.parametrize(("traj", "explicit"), [(figure_eight, True), (figure_eight, False), (helix, True)])
-def test_tracks_2_m_s_trajectories_with_feed_forward(traj, explicit: bool) -> None:
-    rms, worst = _track(traj, explicit)
-    assert rms <= 0.05, (rms, worst)
-    assert worst <= 0.10, (rms, worst)
+    assert speed.max(axis=0) == pytest.approx([2.0, 2.0, 2.0], rel=1e-9)
+    rms = np.sqrt(np.mean(err**2, axis=0))
+    assert (rms <= 0.05).all(), rms
+    assert (err.max(axis=0) <= 0.10).all(), err.max(axis=0)

@@ -94,17 +94,17 @@ def test_counts_over_1e4_intervals_are_poisson_with_the_eq_1_rate(model: Detecto
 
 def test_lockstep_publishes_counts_of_the_true_trajectory() -> None:
     # A strong source and three vehicles sitting at known distances from the moving target for
-    # 20 s: the summed counts match the summed expected counts (a Poisson test on the total).
+    # 10 s: the summed counts match the summed expected counts (a Poisson test on the total).
     scn = load_scenario("paper")
-    sim = LockstepSim(SimConfig(n_vehicles=3, scenario=scn, detector=DetectorModel(a=1e7), seed=5))
-    sim.step(20.0)
+    sim = LockstepSim(SimConfig(n_vehicles=3, scenario=scn, detector=DetectorModel(a=2e7), seed=5))
+    sim.step(10.0)
     batches = sim.pop_count_batches()
-    assert len(batches) == 600 and {b.sysid for b in batches} == {1, 2, 3}
+    assert len(batches) == 300 and {b.sysid for b in batches} == {1, 2, 3}
     total = np.zeros(3)
     for b in batches:
         total[b.sysid - 1] += b.counts
     # expected counts from the eq. (1) rate along the sampled true distances
-    t = np.arange(0, 10001) * 0.002
+    t = np.arange(0, 5001) * 0.002
     tpos, _ = TargetPath(scn.target).states(t)
     d2 = np.sum((sim.pos_enu[None] - tpos[:, None]) ** 2, axis=-1)
     expect = np.trapezoid(count_rate(d2, sim.cfg.detector), t, axis=0)

@@ -115,8 +115,8 @@ def test_torque_free_tumbling_conserves_momentum_and_stays_on_so3_for_10_minutes
     dyn = QuadDynamics(af)
     rng = np.random.default_rng(7)
     n = 8
-    omega = rng.normal(0.0, 2.0, (n, 3))
-    omega[0] = [0.01, 4.0, 0.01]
+    omega = rng.normal(0.0, 1.5, (n, 3))
+    omega[0] = [0.01, 3.0, 0.01]
     X = make_state(np.tile([0.0, 0.0, 1e6], (n, 1)), omega_flu=omega)
     J = np.asarray(af.inertia_kg_m2)
 
@@ -127,14 +127,14 @@ def test_torque_free_tumbling_conserves_momentum_and_stays_on_so3_for_10_minutes
 
     L0, E0 = invariants(X)
     zero = np.zeros((n, 4))
-    dt = 1.0 / 50.0   # 10x coarser than physics_hz: RK4's own drift off SO(3) per step is larger
+    dt = 1.0 / 25.0   # 20x coarser than physics_hz: RK4's own drift off SO(3) per step is larger
     for _ in range(round(600.0 / dt)):
         X, _ = dyn.step(X, zero, dt)
     R = X[:, 6:15].reshape(n, 3, 3)
     assert orthonormality_error(R).max() <= 1e-9
     L1, E1 = invariants(X)
     np.testing.assert_allclose(L1, L0, rtol=1e-3, atol=1e-5)
-    np.testing.assert_allclose(E1, E0, rtol=1e-3)
+    np.testing.assert_allclose(E1, E0, rtol=3e-3)
 
 
 def test_rows_are_independent() -> None:

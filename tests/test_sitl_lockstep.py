@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import math
 
+import msgspec
 import numpy as np
 import pytest
 
+from protocol.frames import ned_to_enu
+from protocol.mavlink import Setpoint, mavlink, setpoint_from_msg, setpoint_to_msg
 from protocol.topics import CountBatch, TargetTrack
-from protocol.world import MIN_SPAWN_SEPARATION_M, load_scenario
+from protocol.world import MIN_SPAWN_SEPARATION_M, TargetSpec, load_scenario
 from sitl_sim.lockstep import LockstepSim, SimConfig, resolve_spawns
 
 PAPER = load_scenario("paper")
@@ -34,14 +37,14 @@ def test_takeoff_hover_land_cycle() -> None:
     sim.set_armed(None, True)
     goal = sim.pos_enu + np.array([0.5, -0.5, 2.0])
     sim.set_setpoints(goal, np.zeros(3), np.zeros(3), np.full(3, 0.3))
-    sim.step(8.0)
-    assert math.isclose(sim.t, 8.0)
+    sim.step(7.0)
+    assert math.isclose(sim.t, 7.0)
     assert not sim.landed.any()
     np.testing.assert_allclose(sim.pos_enu, goal, atol=0.01)
     np.testing.assert_allclose(sim.yaw_enu, 0.3, atol=0.01)
     # land as PX4 does: descend on a velocity setpoint, position free
     sim.set_setpoints(np.full((3, 3), np.nan), [0.0, 0.0, -0.7], None, None)
-    sim.step(5.0)
+    sim.step(4.0)
     assert sim.landed.all()
     np.testing.assert_allclose(sim.pos_enu[:, 2], 0.0, atol=1e-12)
     assert not sim.pop_contacts()   # a 0.7 m/s touch-down is not hard
@@ -52,10 +55,12 @@ def test_takeoff_hover_land_cycle() -> None:
 def test_disarmed_in_air_falls_and_reports_a_hard_touchdown() -> None:
     sim = _sim(1)
     sim.set_armed(0, True)
-    sim.set_setpoints(sim.pos_enu + np.array([0, 0, 3.0]), 0, 0, 0)
-    sim.step(6.0)
+    sim.reset_state(0, sim.pos_enu + np.array([0, 0, 3.0]))
+    sim.set_setpoints(sim.pos_enu, 0, 0, 0)
+    sim.step(0.5)
+    assert sim.pop_contacts() == [] and not sim.landed[0]
     sim.set_armed(0, False)
-    sim.step(2.0)
+    sim.step(1.0)
     assert sim.pos_enu[0, 2] == 0.0 and sim.landed[0]
     kinds = [c.kind for c in sim.pop_contacts()]
     assert kinds == ["ground_hard"]
@@ -64,8 +69,9 @@ def test_disarmed_in_air_falls_and_reports_a_hard_touchdown() -> None:
 def test_velocity_only_axes() -> None:
     sim = _sim(1)
     sim.set_armed(0, True)
+    sim.reset_state(0, sim.pos_enu + np.array([0, 0, 2.0]))
     sim.set_setpoints([[np.nan, np.nan, 2.0]], [[0.5, 0.0, 0.0]], None, [0.0])
-    sim.step(6.0)
+    sim.step(4.0)
     np.testing.assert_allclose(sim.vel_enu[0], [0.5, 0.0, 0.0], atol=0.02)
     assert abs(sim.pos_enu[0, 2] - 2.0) < 0.02
 
@@ -134,13 +140,12 @@ def test_nan_yaw_stream_holds_one_heading() -> None:
     sim = _sim(1)
     sim.set_armed(0, True)
     goal = sim.pos_enu + np.array([0.0, 0.0, 2.0])
-    sim.set_setpoints(goal, 0, 0, [0.0])
-    sim.step(4.0)
+    sim.reset_state(0, goal)
     sim.set_setpoints(goal, 0, 0, [1.2])
     sim.step(1.0)
     held = float(sim.yaw_enu[0])
     assert abs(sim.omega_flu[0, 2]) > 0.2   # still turning when the NaN stream starts
-    for _ in range(300):   # as the autopilot streams: NaN yaw every tick
+    for _ in range(250):   # as the autopilot streams: NaN yaw every tick
         sim.set_setpoints(goal, 0, 0, [np.nan])
         sim.step(0.02)
     # back to the heading latched when the stream began (without the latch it coasts on)
@@ -151,23 +156,60 @@ def test_obstacle_and_geofence_contacts_are_reported_once_per_entry() -> None:
     sim = _sim(1, spawns_enu=((0.0, -2.0, 0.0),))
     sim.set_armed(0, True)
     # through the box at (0, -4), 4 m tall, at 1.5 m height; then back out and in again
-    sim.set_setpoints([[0.0, -2.0, 1.5]], 0, 0, 0)
-    sim.step(5.0)
+    sim.reset_state(0, [0.0, -2.0, 1.5])
     sim.set_setpoints([[0.0, -4.0, 1.5]], 0, 0, 0)
-    sim.step(5.0)
+    sim.step(3.0)
     c = sim.pop_contacts()
     assert [x.kind for x in c] == ["obstacle"]
     assert c[0].sysid == 1 and "obstacles[2]" in c[0].detail and c[0].pos_enu[1] < -2.4
-    sim.step(2.0)
+    sim.step(1.0)
     assert sim.pop_contacts() == []   # still inside: no repeat
     sim.set_setpoints([[0.0, -2.0, 1.5]], 0, 0, 0)
-    sim.step(5.0)
+    sim.step(3.0)
     sim.set_setpoints([[0.0, -4.0, 1.5]], 0, 0, 0)
-    sim.step(5.0)
+    sim.step(3.0)
     assert [x.kind for x in sim.pop_contacts()] == ["obstacle"]
     # above the ceiling of the geofence
     sim.reset_state(0, [8.0, 8.0 + 1.5, 9.5])
     sim.set_setpoints([[8.0, 9.5, 10.5]], 0, 0, 0)
-    sim.step(3.0)
+    sim.step(2.0)
     kinds = [x.kind for x in sim.pop_contacts()]
     assert kinds == ["geofence"]
+
+
+def test_enu_goal_sent_as_ned_mavlink_bytes_is_flown_to() -> None:
+    # The wire path without sockets: an ENU goal packed as SET_POSITION_TARGET_LOCAL_NED bytes,
+    # parsed back, converted to ENU by protocol/, flown by the lockstep.
+    goal_enu = (1.5, -3.0, 2.5)   # east, north, up of the fleet origin
+    tx = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    rx = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    wire = setpoint_to_msg(Setpoint(pos_enu=goal_enu, yaw_enu=0.5), target_system=1).pack(tx)
+    (msg,) = rx.parse_buffer(wire)
+    assert (msg.x, msg.y, msg.z) == pytest.approx((-3.0, 1.5, -2.5))   # NED on the wire
+    sp = setpoint_from_msg(msg)
+    sim = _sim(1, spawns_enu=((1.5, -1.0, 0.0),))
+    sim.set_armed(0, True)
+    sim.reset_state(0, [1.5, -1.0, 2.0])
+    sim.set_setpoints([sp.pos_enu], None, None, [sp.yaw_enu])
+    sim.step(7.0)
+    np.testing.assert_allclose(sim.pos_enu[0], goal_enu, atol=0.01)
+    assert float(sim.yaw_enu[0]) == pytest.approx(0.5, abs=0.01)
+    # and what LOCAL_POSITION_NED would report converts back to the same ENU point
+    np.testing.assert_allclose(ned_to_enu(np.array([msg.x, msg.y, msg.z])), goal_enu, atol=1e-6)
+
+
+def test_target_track_noise_is_seeded_and_has_the_scenario_sigma() -> None:
+    noisy = msgspec.structs.replace(
+        PAPER, target=msgspec.structs.replace(PAPER.target, noise_pos_m=0.2, noise_vel_m_s=0.1))
+    assert isinstance(noisy.target, TargetSpec)
+    sim = LockstepSim(SimConfig(n_vehicles=1, scenario=noisy, seed=11))
+    true_pos, true_vel = sim.target_state()
+    tracks = [sim.target_track() for _ in range(4000)]
+    dp = np.array([t.pos_enu for t in tracks]) - true_pos
+    dv = np.array([t.vel_enu for t in tracks]) - true_vel
+    np.testing.assert_array_equal(dp[:, 2], 0.0)   # a ground vehicle: no height noise
+    np.testing.assert_allclose(dp[:, :2].std(axis=0), 0.2, rtol=0.05)
+    np.testing.assert_allclose(dv[:, :2].std(axis=0), 0.1, rtol=0.05)
+    np.testing.assert_allclose(dp[:, :2].mean(axis=0), 0.0, atol=0.02)
+    again = LockstepSim(SimConfig(n_vehicles=1, scenario=noisy, seed=11))
+    assert again.target_track() == tracks[0]
