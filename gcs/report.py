@@ -9,8 +9,10 @@ and the link manager) holds::
 
 and ``render`` adds ``summary.json``, ``top_view.png`` (Fig. 5),
 ``inter_vehicle.png`` (Fig. 6a), ``vehicle_target.png`` (Fig. 6b),
-``navigation.png`` (Fig. 6c), ``detection.png`` and one self-contained
-``report.html``. ``gcs report DIR`` calls ``render`` again on a finished run.
+``navigation.png`` (Fig. 6c), ``detection.png``, one self-contained
+``report.html``, and ``scenario.json`` (the world the run was judged in, so
+the directory re-renders on any machine). ``gcs report DIR`` calls ``render``
+again on a finished run.
 
 Time and frames
 ---------------
@@ -82,6 +84,8 @@ __all__ = [
     "DEFAULT_DT_S",
     "DEFAULT_MAX_GAP_S",
     "PLOT_FILES",
+    "REPORT_FILE",
+    "SCENARIO_FILE",
     "SUMMARY_FILE",
     "SUMMARY_VERSION",
     "CountStats",
@@ -106,6 +110,7 @@ __all__ = [
 SUMMARY_VERSION = 1
 SUMMARY_FILE = "summary.json"
 REPORT_FILE = "report.html"
+SCENARIO_FILE = "scenario.json"
 PLOT_FILES = ("top_view.png", "inter_vehicle.png", "vehicle_target.png", "navigation.png", "detection.png")
 
 AIRBORNE_MIN_Z_M = 0.1
@@ -993,6 +998,25 @@ def _previous_summary(d: Path) -> dict[str, Any]:
     return prev if isinstance(prev, dict) else {}
 
 
+def _json_safe(obj: Any) -> Any:
+    """Infinite floats (a target phase that lasts for ever) as the strings ``"inf"``/``"-inf"``."""
+    if isinstance(obj, float) and math.isinf(obj):
+        return "inf" if obj > 0 else "-inf"
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_json_safe(v) for v in obj]
+    return obj
+
+
+def _load_saved_scenario(path: Path) -> Scenario:
+    try:
+        # strict=False reads the "inf" strings of _json_safe back as floats.
+        return msgspec.json.decode(path.read_bytes(), type=Scenario, strict=False)
+    except (OSError, msgspec.DecodeError) as exc:
+        raise RunDataError(f"{str(path)!r} is corrupt: {exc}; pass the scenario explicitly") from None
+
+
 def render(directory: str | Path, scenario: Scenario | str | Path | None = None,
            d1_m: float | None = None, d2_m: float | None = None, *,
            extra: Mapping[str, Any] | None = None, fleet: str | None = None,
@@ -1004,8 +1028,10 @@ def render(directory: str | Path, scenario: Scenario | str | Path | None = None,
     directory : str or Path
         The run directory (tlogs and ``zenoh.jsonl``).
     scenario : Scenario, str or Path, optional
-        The world flown (built-in name or scenario file). Default: the one the
-        run's existing ``summary.json`` names, else ``"paper"``.
+        The world flown (a Scenario, a built-in name or a scenario file). It is
+        saved as ``scenario.json`` in the run directory, so the run re-renders
+        anywhere. Default: that saved world, else the one the run's
+        ``summary.json`` names, else ``"paper"``.
     d1_m, d2_m : float, optional
         Safety distances (m) of eqs. (3d), (3e). Default: the existing
         summary's, else the paper's 1.5 and 0.5.
@@ -1020,7 +1046,8 @@ def render(directory: str | Path, scenario: Scenario | str | Path | None = None,
     Returns
     -------
     list of Path
-        The files written, ``summary.json`` first and ``report.html`` last.
+        The files written, ``summary.json`` first and ``report.html`` last
+        (``scenario.json`` is written too, and not listed).
 
     Raises
     ------
@@ -1031,12 +1058,16 @@ def render(directory: str | Path, scenario: Scenario | str | Path | None = None,
     """
     d = Path(directory)
     prev = _previous_summary(d) if d.is_dir() else {}
-    if scenario is None:
-        scenario = prev.get("scenario") or DEFAULT_SCENARIO
-    if isinstance(scenario, Scenario):
-        scn, scn_name = scenario, scenario.name
+    saved = d / SCENARIO_FILE
+    if scenario is None and saved.is_file():
+        scn, scn_name = _load_saved_scenario(saved), prev.get("scenario")
     else:
-        scn, scn_name = load_scenario(scenario), str(scenario)
+        if scenario is None:
+            scenario = prev.get("scenario") or DEFAULT_SCENARIO
+        if isinstance(scenario, Scenario):
+            scn, scn_name = scenario, scenario.name
+        else:
+            scn, scn_name = load_scenario(scenario), str(scenario)
     d1 = float(d1_m if d1_m is not None else prev.get("d1_m", DEFAULT_D1_M))
     d2 = float(d2_m if d2_m is not None else prev.get("d2_m", DEFAULT_D2_M))
     _check_distances(d1, d2)
@@ -1046,6 +1077,8 @@ def render(directory: str | Path, scenario: Scenario | str | Path | None = None,
     summary = {**{k: v for k, v in prev.items() if k not in computed}, **(extra or {}), **computed}
     summary_path = d / SUMMARY_FILE
     summary_path.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
+    saved.write_bytes(msgspec.json.format(msgspec.json.encode(_json_safe(msgspec.to_builtins(scn))),
+                                          indent=2) + b"\n")
     pngs = [
         _plot_top_view(run, g, scn, d / PLOT_FILES[0]),
         _plot_inter_vehicle(run, g, d1, d / PLOT_FILES[1]),

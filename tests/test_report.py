@@ -22,12 +22,14 @@ from html.parser import HTMLParser
 from pathlib import Path
 
 import matplotlib.image
+import msgspec
 import numpy as np
 import pytest
 
 from gcs.recorder import ZENOH_LOG
 from gcs.report import (
     PLOT_FILES,
+    SCENARIO_FILE,
     SUMMARY_FILE,
     RunDataError,
     airborne_mask,
@@ -41,7 +43,7 @@ from gcs.report import (
 from protocol.frames import enu_to_ned
 from protocol.mavlink import mavlink, px4_custom_mode
 from protocol.topics import CountBatch, Detection, Formation, TargetTrack, VehicleState, encode
-from protocol.world import load_scenario
+from protocol.world import Cylinder, Scenario, load_scenario
 
 T0 = 1_765_700_000.0
 FLEET = "synth"
@@ -235,14 +237,22 @@ def test_render_writes_valid_pngs_a_self_contained_page_and_a_deterministic_summ
     assert (run_dir / SUMMARY_FILE).read_bytes() == first
 
 
-def test_rerender_takes_defaults_and_extra_fields_from_the_existing_summary(run_dir: Path) -> None:
-    render(run_dir, load_scenario("paper-light"), 3.2, 2.1, extra={"loop_overruns": 7, "decision": "x"})
+def test_rerender_takes_world_defaults_and_extra_fields_from_the_run(run_dir: Path) -> None:
+    # A world that exists nowhere but in the run directory once rendered.
+    world = msgspec.structs.replace(load_scenario("paper-light"), name="field-site",
+                                    obstacles=[Cylinder(center=(2.0, 2.0, 1.0), radius=0.7, height=2.0)])
+    render(run_dir, world, 3.2, 2.1, extra={"loop_overruns": 7, "decision": "x"})
+    assert msgspec.json.decode((run_dir / SCENARIO_FILE).read_bytes(), type=Scenario, strict=False) == world
     render(run_dir)
+    assert msgspec.json.decode((run_dir / SCENARIO_FILE).read_bytes(), type=Scenario, strict=False) == world
     s = json.loads((run_dir / SUMMARY_FILE).read_text())
-    assert (s["scenario"], s["d1_m"], s["d2_m"]) == ("paper-light", 3.2, 2.1)
+    assert (s["scenario"], s["d1_m"], s["d2_m"]) == ("field-site", 3.2, 2.1)
     assert s["loop_overruns"] == 7
     assert s["decision"] == "radioactive"  # computed fields win over extras
     assert s["d1_ok"] is False
+    (run_dir / SCENARIO_FILE).write_text('{"workspace": ')
+    with pytest.raises(RunDataError, match=SCENARIO_FILE):
+        render(run_dir)
 
 
 def test_a_run_without_decision_or_target_still_renders(run_dir: Path) -> None:
