@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import json
 import socket
+import threading
 from pathlib import Path
 
 import pytest
+import zenoh
 from conftest import free_port, wait_for
 
 from gcs.recorder import ZENOH_LOG, Recorder, TlogWriter, payload_kind, tlog_name
@@ -193,3 +195,33 @@ def test_tlog_writer_records_udp_traffic_that_pymavlink_reads_back(tmp_path) -> 
     assert times == sorted(times) and times[0] == pytest.approx(1_765_700_000.0, abs=1e-5)
     assert [(t, z) for t, z, _, _ in back][:len(sent)] == [(k, pytest.approx(z)) for k, z in sent]
     assert all(src == 7 and signed for _, _, src, signed in back)
+
+
+@pytest.mark.timeout(60)
+def test_concurrent_publishers_give_whole_lines_and_lose_nothing(endpoint, tmp_path) -> None:
+    keys = FleetKeys(FLEET)
+    per_publisher = 300
+    with open_session(session_config("client", connect=(endpoint,))) as a, \
+            open_session(session_config("client", connect=(endpoint,))) as b, \
+            open_session(session_config("client", connect=(endpoint,))) as rec_s, \
+            Recorder(rec_s, FLEET, tmp_path) as rec:
+        # BLOCK: the default congestion control may drop samples of a burst before they reach the recorder.
+        pubs = [s.declare_publisher(keys.state(k + 1), congestion_control=zenoh.CongestionControl.BLOCK)
+                for k, s in enumerate((a, b))]
+        for pub in pubs:
+            wait_for(lambda pub=pub: pub.matching_status.matching, 10, what="recorder subscribed")
+
+        def burst(k: int) -> None:
+            for n in range(per_publisher):
+                pubs[k].put(encode(VehicleState(t=float(n), sysid=k + 1, mode="x" * (n % 50))))
+
+        threads = [threading.Thread(target=burst, args=(k,)) for k in range(2)]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join()
+        wait_for(lambda: rec.stats.samples == 2 * per_publisher, 20, what="every sample recorded")
+    lines = read_lines(tmp_path / ZENOH_LOG)
+    for k in (1, 2):
+        assert [r["payload"]["t"] for r in lines if r["key"] == keys.state(k)] == [
+            float(n) for n in range(per_publisher)]
