@@ -52,8 +52,10 @@ defined. A solver failure (not solved, or a solution violating a constraint by m
 non-finite input does the same. ``solve`` never raises.
 
 The OSQP workspace is set up once (fixed sparsity) and updated in place each cycle:
-``Px`` (weights), ``Ax`` (directions), warm start from the previous primal/dual solution, with
-solution polishing so constraints hold to ~1e-9 m.
+``Px`` (weights), ``Ax`` (directions), warm start from the previous primal/dual solution. OSQP
+meets constraints only to its tolerance; because (4b)-(4d) are homogeneous in the offsets, the
+solution is scaled by ``max(l / Ax) >= 1`` afterwards, which satisfies every linearised -- and
+hence every true -- constraint to rounding error, at a cost of O(eps) in the objective.
 """
 
 from __future__ import annotations
@@ -174,15 +176,21 @@ class FormationSolver:
     cold_iterations : int
         Sequential QP steps of the first solve (and after ``reset``).
     polish : bool
-        OSQP solution polishing (active-set refinement): exact active constraints, costs time at
-        large N.
+        OSQP solution polishing (active-set refinement). Off by default: feasibility does not
+        need it (see the scaling step), and it costs more than the solve in steady state.
+    eps : float
+        OSQP absolute and relative tolerance.
+    refresh_tol : float
+        Directions (and relative weights) that changed by less than this since they were last
+        pushed to OSQP are not pushed again (no refactorisation); 0 pushes every cycle.
     max_iter : int
         OSQP iteration limit per solve; reaching it counts as a solver failure (fallback).
     """
 
     def __init__(self, n: int, d1_m: float, d2_m: float, h_m: float | None,
                  model: DetectionModel, deadline_s: float, *, cold_iterations: int = 200,
-                 polish: bool = True, max_iter: int = 20000) -> None:
+                 polish: bool = False, max_iter: int = 20000, eps: float = 1e-5,
+                 refresh_tol: float = 1e-6) -> None:
         if not (isinstance(n, int | np.integer) and n >= 1):
             raise ValueError(f"number of vehicles must be an integer >= 1, got {n!r}")
         for name, value in (("d1_m", d1_m), ("d2_m", d2_m), ("deadline_s", deadline_s)):
@@ -204,6 +212,12 @@ class FormationSolver:
         if not (isinstance(max_iter, int) and max_iter >= 1):
             raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
         self._max_iter = max_iter
+        if not (isinstance(eps, float) and 0 < eps < 1):
+            raise ValueError(f"eps must be a float in (0, 1), got {eps!r}")
+        self._eps = eps
+        if not (isinstance(refresh_tol, int | float) and 0 <= refresh_tol < 1):
+            raise ValueError(f"refresh_tol must be in [0, 1), got {refresh_tol!r}")
+        self._refresh_tol = float(refresh_tol)
         self._ones = np.ones(self.n)
         self._exposure = model.beta_cps * self.deadline_s
         self._templates = [initial_formation(self.n, self.d1_m, self.d2_m, h_m, compact=c)
@@ -326,10 +340,17 @@ class FormationSolver:
             P = sp.diags(Px, format="csc")
             self._A = sp.csc_matrix((Ax, self._A_indices, self._A_indptr), shape=(self._n_rows, 3 * self.n))
             self._solver.setup(P, np.zeros(3 * self.n), self._A.copy(), self._l, self._u,
-                               verbose=False, eps_abs=1e-6, eps_rel=1e-6, polishing=self._polish,
-                               polish_refine_iter=4, max_iter=self._max_iter, warm_starting=True)
-        else:
+                               verbose=False, eps_abs=self._eps, eps_rel=self._eps,
+                               polishing=self._polish, polish_refine_iter=4, max_iter=self._max_iter,
+                               warm_starting=True)
+            self._Px = Px
+        elif (float(np.max(np.abs(Ax - self._A.data))) > self._refresh_tol
+              or float(np.max(np.abs(Px - self._Px))) > self._refresh_tol * float(Px.max())):
+            # Any unit directions give a valid restriction, so directions and weights that moved
+            # less than refresh_tol are kept: a converged formation then costs no refactorisation.
             self._solver.update(Px=Px, Ax=Ax)
+            self._A.data = Ax
+            self._Px = Px
         self._solver.warm_start(x=lin.ravel() if self._x is None else self._x, y=self._y)
         res = self._solver.solve(raise_error=False)
         status = str(res.info.status)
@@ -339,7 +360,6 @@ class FormationSolver:
         # OSQP meets the linear constraints only to its tolerance. They are homogeneous in o, so
         # scaling o by max(l / Ax) >= 1 meets every one with l > 0 exactly, and with them the true
         # separations (a^T v <= |v|); the scale is 1 + O(eps), a negligible change of (4a).
-        self._A.data = Ax
         lhs = self._A @ res.x
         pos = self._l > 0
         x = res.x
@@ -418,7 +438,7 @@ class FormationSolver:
             status = step_status
             moved = float(np.max(np.abs(step - lin)))
             o = lin = step
-            if moved < 1e-10:
+            if moved < 1e-7:
                 break
         if o is not None:
             status = "solved"
