@@ -289,8 +289,10 @@ class LockstepSim:
     def _rows(self, idx: object) -> NDArray[np.intp]:
         if idx is None:
             return np.arange(self.n)
-        rows = np.atleast_1d(np.arange(self.n)[idx])  # type: ignore[index]
-        return rows
+        try:
+            return np.atleast_1d(np.arange(self.n)[idx])  # type: ignore[index]
+        except (IndexError, TypeError):
+            raise ValueError(f"vehicle index {idx!r} does not select rows of {self.n} vehicles") from None
 
     def set_armed(self, idx: object, armed: bool) -> None:
         """Arm or disarm vehicles ``idx`` (index, indices, slice, mask or None for all).

@@ -121,6 +121,10 @@ def test_bad_config_and_setpoints_are_refused() -> None:
         sim.set_setpoints(np.zeros((2, 3)), 0, 0, 0)
     with pytest.raises(ValueError, match="dt"):
         sim.step(-1.0)
+    with pytest.raises(ValueError, match="vehicle index"):
+        sim.set_armed(5, True)
+    with pytest.raises(ValueError, match="workspace"):
+        sim.reset_state(0, [0.0, 0.0, 50.0])
 
 
 def test_spawn_grid_for_many_vehicles() -> None:
