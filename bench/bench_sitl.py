@@ -218,11 +218,11 @@ def main() -> None:
     args = ap.parse_args()
 
     print("## Lockstep real-time factor (500 Hz RK4 physics, 250 Hz controller)\n")
-    print("| N | real-time factor | vehicle-seconds per wall second |")
-    print("|---|---|---|")
+    print("| N | real-time factor | vehicle-seconds per wall second | wall µs per physics step |")
+    print("|---|---|---|---|")
     for n in (1, 3, 10, 100):
         rtf = lockstep_rtf(n, args.sim_s)
-        print(f"| {n} | {rtf:.1f}x | {rtf * n:.0f} |", flush=True)
+        print(f"| {n} | {rtf:.1f}x | {rtf * n:.0f} | {1e6 / (500.0 * rtf):.0f} |", flush=True)
 
     print("\n## One vehicle, radswarm LockstepSim vs rotorpy Multirotor + SE3Control (500 Hz)\n")
     if not ROTORPY:

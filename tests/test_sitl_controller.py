@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from protocol.world import load_scenario
 from sitl_sim.airframe import load_airframe
@@ -129,3 +131,32 @@ def test_tracks_2_m_s_trajectories_with_feed_forward() -> None:
     rms = np.sqrt(np.mean(err**2, axis=0))
     assert (rms <= 0.05).all(), rms
     assert (err.max(axis=0) <= 0.10).all(), err.max(axis=0)
+
+
+@settings(max_examples=60, deadline=None, derandomize=True)
+@given(st.integers(0, 2**32 - 1), st.floats(0.0, 30.0))
+def test_output_is_finite_and_r_d_a_rotation_for_any_finite_state(seed: int, scale: float) -> None:
+    # Large errors, tumbling attitudes, violent references: the controller never divides by
+    # zero (the tilt limit keeps ‖F‖ and b1·b1d away from 0), whatever the state.
+    rng = np.random.default_rng(seed)
+    n = 16
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1)[:, None]
+    w, x, y, z = q.T
+    R = np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+                  np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+                  np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], axis=1)
+    pos_d = rng.normal(0, scale, (n, 3))
+    pos_d[rng.random((n, 3)) < 0.2] = np.nan
+    ref = Reference(pos_enu=pos_d, vel_enu=rng.normal(0, scale, (n, 3)), acc_enu=rng.normal(0, scale, (n, 3)),
+                    jerk_enu=rng.normal(0, scale, (n, 3)), snap_enu=rng.normal(0, scale, (n, 3)),
+                    yaw_enu=rng.uniform(-10, 10, n), yaw_rate=rng.normal(0, scale, n),
+                    yaw_acc=rng.normal(0, scale, n))
+    out = GeometricController(FIREFLY)(rng.normal(0, scale, (n, 3)), rng.normal(0, scale, (n, 3)),
+                                       rng.normal(0, scale, (n, 3)), R, rng.normal(0, scale, (n, 3)), ref)
+    for a in (out.thrust_n, out.moment_flu, out.R_d, out.omega_d, out.omega_dot_d):
+        assert np.all(np.isfinite(a))
+    np.testing.assert_allclose(np.swapaxes(out.R_d, 1, 2) @ out.R_d, np.broadcast_to(np.eye(3), (n, 3, 3)),
+                               atol=1e-9)
+    tilt = np.arccos(np.clip(out.R_d[:, 2, 2], -1, 1))
+    assert tilt.max() <= FIREFLY.max_tilt_rad + 1e-9
