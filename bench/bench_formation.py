@@ -1,0 +1,86 @@
+"""Formation update time per cycle (eq. 4 QP, warm OSQP workspace) against the nlopt reference (eq. 3).
+
+Run: ``.venv/bin/python bench/bench_formation.py [--quick]``. For each team size the QP is
+solved cold once (deterministic first solution, iterated to convergence), then for a number of
+100 Hz cycles with the target moving at 1.5 m/s on a circle; the table gives the median and
+95th percentile of the warm cycle time. In the same run nlopt SLSQP solves eq. (3) for N = 3
+and 6 (seeded multistart; time per local solve and in total), and the last columns give the
+speed ratio at equal PMD bound (the QP's bound over nlopt's, which should be <= 1.01).
+Parameters: the paper's detector and source, d1 = 1.5 m, d2 = 0.5 m, h = 0.5 m, T = 100 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import numpy as np
+
+from gcs.detection import DetectionModel
+from gcs.formation import FormationSolver
+from gcs.reference import optimal_formation
+
+SIZES = (3, 6, 12, 25, 50, 100)
+NLOPT_SIZES = (3, 6)
+D1, D2, H, T = 1.5, 0.5, 0.5, 100.0
+
+
+def _cycles(n: int, quick: bool) -> int:
+    base = 400 if n <= 12 else 200 if n <= 50 else 60
+    return max(20, base // 4) if quick else base
+
+
+def bench_qp(n: int, model: DetectionModel, cycles: int, refresh_tol: float) -> dict[str, float]:
+    cold_iterations = 200 if n <= 12 else 30 if n <= 25 else 10
+    solver = FormationSolver(n, D1, D2, H, model, T, cold_iterations=cold_iterations, refresh_tol=refresh_tol)
+    t0 = time.perf_counter()
+    first = solver.solve(np.zeros(3))
+    cold_ms = 1e3 * (time.perf_counter() - t0)
+    times, fallbacks = [], 0
+    res = first
+    for k in range(1, cycles + 1):
+        ang = 0.01 * k  # 1.5 m/s on a circle of radius 1.5 m, 100 Hz cycles
+        target = np.array([1.5 * math.sin(ang), 1.5 * (1 - math.cos(ang)), 0.0])
+        t0 = time.perf_counter()
+        res = solver.solve(target)
+        times.append(1e3 * (time.perf_counter() - t0))
+        fallbacks += res.fallback
+    return {"cold_ms": cold_ms, "median_ms": float(np.median(times)),
+            "p95_ms": float(np.percentile(times, 95)), "pmd": res.pmd_bound, "fallbacks": fallbacks}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer cycles")
+    args = parser.parse_args()
+    model = DetectionModel()
+    ref = {}
+    for n in NLOPT_SIZES:
+        r = optimal_formation(n, T, D1, D2, H, model, starts=8, seed=0)
+        ref[n] = r
+    rows = [(n, bench_qp(n, model, _cycles(n, args.quick), 1e-6),
+             bench_qp(n, model, _cycles(n, args.quick), 0.0)) for n in SIZES]
+    print(f"Formation QP (eq. 4), warm OSQP, h = {H} m, T = {T:g} s; nlopt SLSQP reference (eq. 3)")
+    print("warm = default (directions pushed to OSQP when they move > 1e-6); every = pushed every cycle")
+    print()
+    cols = ["N", "warm median ms", "warm p95 ms", "every median ms", "cold ms", "fallbacks", "PMD bound",
+            "nlopt ms/start", "nlopt total ms", "QP/nlopt PMD", "nlopt/QP time"]
+    print("| " + " | ".join(cols) + " |")
+    print("|" + "|".join("-" * (len(c) + 2) for c in cols) + "|")
+    for n, q, every in rows:
+        cells = [f"{n}", f"{q['median_ms']:.3f}", f"{q['p95_ms']:.3f}", f"{every['median_ms']:.3f}",
+                 f"{q['cold_ms']:.0f}", f"{q['fallbacks'] + every['fallbacks']}", f"{q['pmd']:.3e}"]
+        if n in ref:
+            r = ref[n]
+            per_start = r.solve_ms / r.starts
+            cells += [f"{per_start:.1f}", f"{r.solve_ms:.0f}", f"{q['pmd'] / r.pmd_bound:.5f}",
+                      f"{per_start / q['median_ms']:.0f}x per start, "
+                      f"{r.solve_ms / q['median_ms']:.0f}x total"]
+        else:
+            cells += ["", "", "", ""]
+        print("| " + " | ".join(cells) + " |")
+
+
+if __name__ == "__main__":
+    main()
