@@ -239,7 +239,7 @@ def run_plan(config: Path | None, vehicles: int | None, deadline_s: float | None
              altitude_floor_m: float | None, as_json: bool) -> int:
     """The ``gcs plan`` command: print the plan (rich table, or one JSON object); exit code.
 
-    Bad arguments print ``error: ...`` on stderr and give exit code 2.
+    Bad arguments print ``error: ...`` on stderr and give exit code 2; a missing nlopt gives 1.
     """
     import json
     import sys
@@ -251,6 +251,10 @@ def run_plan(config: Path | None, vehicles: int | None, deadline_s: float | None
     except PlanError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except ImportError as exc:
+        print(f"error: the nonlinear reference needs nlopt ({exc}); install it with `pip install nlopt`",
+              file=sys.stderr)
+        return 1
     if as_json:
         print(json.dumps(plan_to_json(plan)))
     else:

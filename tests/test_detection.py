@@ -98,6 +98,25 @@ def test_pmd_bound_decreases_with_mu_and_deadline() -> None:  # Lemma 2
     assert np.all(np.diff(by_t) < 0)
 
 
+def test_trajectory_form_sums_over_detectors_and_slices() -> None:
+    """mu_ik along trajectories (N, K) with exposure beta*dt_k (K,): the discretised (3a)/(3b)."""
+    rng = np.random.default_rng(5)
+    d = rng.uniform(0.5, 2.5, size=(3, 400))
+    dt = rng.uniform(0.05, 0.3, size=400)
+    mu = MODEL.mu(d)
+    b = chernoff_bound(mu, MODEL.beta_cps * dt, MODEL.alpha)
+    flat = chernoff_bound(mu.ravel(), np.tile(MODEL.beta_cps * dt, 3), MODEL.alpha)
+    assert b.p == pytest.approx(flat.p, rel=1e-12) and b.pmd_bound == pytest.approx(flat.pmd_bound, rel=1e-12)
+    f_value = float(np.sum(MODEL.beta_cps * dt * (b.p * mu**b.p * np.log(mu) - mu**b.p + 1)))
+    assert f_value == pytest.approx(-math.log(MODEL.alpha), rel=1e-10)
+    # Holding constant distances along the trajectory is the static case.
+    const = chernoff_bound(np.repeat(MODEL.mu([0.5, 1.5, 1.5])[:, None], 400, axis=1),
+                           np.full(400, MODEL.beta_cps * 0.25), MODEL.alpha)
+    static = static_bound(MODEL.mu([0.5, 1.5, 1.5]), MODEL.beta_cps, 100.0, MODEL.alpha)
+    assert const.p == pytest.approx(static.p, rel=1e-9)
+    assert const.pmd_bound == pytest.approx(static.pmd_bound, rel=1e-9)
+
+
 def test_infeasible_is_reported_with_condition() -> None:
     mu = MODEL.mu([0.5, 1.5, 1.5])
     t_star = earliest_feasible_deadline(mu, MODEL.beta_cps, MODEL.alpha)
