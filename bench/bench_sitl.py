@@ -16,8 +16,9 @@ Prints three markdown tables:
 3. CPU per networked vehicle: ``sitl-sim --vehicles N`` running in real time (MAVLink
    endpoints up, Zenoh off), CPU seconds per wall second per vehicle from /proc.
 
-Timings are wall-clock on whatever else the machine is doing; the ratios in table 2
-come from the same run and are the numbers to compare.
+Wall-clock timings include whatever else the machine is doing; table 1 also gives the
+rate per CPU second of this process, which sharing the machine disturbs less. The
+ratios in table 2 come from the same run and are the numbers to compare.
 """
 
 from __future__ import annotations
@@ -79,14 +80,15 @@ def hover(t: float, centre=(0.0, -2.0, 2.0)) -> dict[str, np.ndarray | float]:
 # ----------------------------------------------------------------------------- radswarm
 
 
-def lockstep_rtf(n: int, sim_s: float) -> float:
+def lockstep_rtf(n: int, sim_s: float) -> tuple[float, float]:
+    """(simulated s per wall s, simulated s per CPU s of this process) for N vehicles."""
     sim = LockstepSim(SimConfig(n_vehicles=n, scenario=PAPER))
     sim.set_armed(None, True)
     home = sim.spawns_enu + np.array([0.0, 0.0, 2.0])
     sim.reset_state(None, home)
     phase = np.arange(n) * 0.7
     dt_sp = 0.01
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for k in range(round(sim_s / dt_sp)):
         t = k * dt_sp
         # small circles (r = 0.3 m, 0.6 m/s) keep every vehicle moving and clear of the others
@@ -96,8 +98,7 @@ def lockstep_rtf(n: int, sim_s: float) -> float:
         acc = -1.2 * np.stack([c, s, np.zeros(n)], axis=1)
         sim.set_setpoints(pos, vel, acc, np.zeros(n))
         sim.step(dt_sp)
-    wall = time.perf_counter() - t0
-    return sim_s / wall
+    return sim_s / (time.perf_counter() - t0), sim_s / (time.process_time() - c0)
 
 
 def radswarm_track(traj, sim_s: float) -> tuple[float, float]:
@@ -218,11 +219,12 @@ def main() -> None:
     args = ap.parse_args()
 
     print("## Lockstep real-time factor (500 Hz RK4 physics, 250 Hz controller)\n")
-    print("| N | real-time factor | vehicle-seconds per wall second | wall µs per physics step |")
-    print("|---|---|---|---|")
+    print("| N | real-time factor (wall) | per CPU second | vehicle-s per wall s | CPU µs per physics step |")
+    print("|---|---|---|---|---|")
     for n in (1, 3, 10, 100):
-        rtf = lockstep_rtf(n, args.sim_s)
-        print(f"| {n} | {rtf:.1f}x | {rtf * n:.0f} | {1e6 / (500.0 * rtf):.0f} |", flush=True)
+        rtf, rtf_cpu = lockstep_rtf(n, args.sim_s)
+        print(f"| {n} | {rtf:.1f}x | {rtf_cpu:.1f}x | {rtf * n:.0f} | {1e6 / (500.0 * rtf_cpu):.0f} |",
+              flush=True)
 
     print("\n## One vehicle, radswarm LockstepSim vs rotorpy Multirotor + SE3Control (500 Hz)\n")
     if not ROTORPY:
