@@ -10,7 +10,7 @@ An airframe is a TOML file (SI units, FLU body frame)::
     rotor_thrust_max_n = 9.0          # per rotor
     moment_coeff_m = 0.016            # rotor drag torque per newton of thrust
     motor_tau_s = 0.0125              # first-order motor lag
-    drag_n_s_m = [0.26, 0.26, 0.05]   # linear drag, body axes, N per m/s
+    drag_n_s_m = [0.26, 0.26, 0.05]   # linear drag on the ENU velocity (x, y, z), N per m/s
     max_tilt_rad = 0.785              # controller tilt limit
     body_radius_m = 0.35              # for obstacle contact
     [gains]                           # eq. (10); per axis

@@ -5,7 +5,7 @@ attitude R (FLU→ENU) and body rate Ω, tracking a reference x_d(t) with deriva
 up to snap and a heading ψ_d(t):
 
     e_x = x − x_d,  e_v = v − v_d,  e_a = a − a_d
-    F   = −k_x e_x − k_v e_v + m g e3 + m a_d + R D Rᵀ v                     (10a, force)
+    F   = −k_x e_x − k_v e_v + m g e3 + m a_d + D v                          (10a, force)
     f   = F · R e3                                                          (10a)
     b3d = F/‖F‖, b1d = (cos ψ_d, sin ψ_d, 0), b2d = b3d × b1d/‖·‖, R_d = [b2d × b3d, b2d, b3d]
     Ω_d = (R_dᵀ Ṙ_d)∨,  Ω̇_d = (R_dᵀ R̈_d − Ω̂_d²)∨   (closed form below)
@@ -15,7 +15,7 @@ up to snap and a heading ψ_d(t):
 The paper's (10b) and its code drop the last term and set Ω_d = 0; here Ṙ_d and R̈_d
 are computed in closed form by differentiating the construction of R_d, using
 
-    Ḟ = −k_x e_v − k_v e_a + m j_d + R D Rᵀ a
+    Ḟ = −k_x e_v − k_v e_a + m j_d + D a
     F̈ = −k_x e_a + m s_d
 
 with the reference jerk j_d and snap s_d (``Reference``), from which ḃ3 and b̈3 follow
@@ -29,12 +29,11 @@ gives Ω̇_d:
     Ω̇_z = [Ω_x Ω_y (b1·b1d) + (Ω_z Ω_y + Ω̇_x)(b3·b1d) + 2 ḃ2·ḃ1d + b2·b̈1d] / (b1·b1d),
     ḃ2 = −Ω_z b1 + Ω_x b3.
 
-The tilt limit keeps b1·b1d >= cos(max_tilt) > 0, so nothing divides by zero. Two terms are dropped
-because they need the vehicle's own jerk, which no sensor gives: −k_v ė_a in F̈,
-and the rotation of the drag term. Both are small next to m s_d on smooth
-references. ``R D Rᵀ v`` feeds the airframe's modelled linear drag forward
-(it cancels the drag of eq. 9), so the position loop does not need an integrator
-to track at speed.
+The tilt limit keeps b1·b1d >= cos(max_tilt) > 0, so nothing divides by zero. Two
+terms of F̈ are dropped because they need the vehicle's own jerk, which no sensor
+gives: −k_v ė_a and D ȧ; both are small next to m s_d on smooth references.
+``D v`` feeds the airframe's modelled linear drag forward (it cancels the drag of
+eq. 9), so the position loop does not need an integrator to track at speed.
 
 Axes whose position setpoint is NaN are velocity-controlled: their position error
 is zero (PX4's behaviour with a velocity setpoint). The commanded force is limited
@@ -168,13 +167,9 @@ class GeometricController:
             e_x = np.where(pos_free, 0.0, e_x)
             e_v_x = np.where(pos_free, 0.0, e_v)
             e_a_x = np.where(pos_free, 0.0, e_a)
-        # modelled drag of the measured velocity and its rate, R D Rᵀ [v a], in one go
-        va = _cols(vel_enu, acc_enu)
-        drag = R @ ((np.swapaxes(R, 1, 2) @ va) * self._D[:, None])
-
-        F = -self._kx * e_x - self._kv * e_v + m * ref.acc_enu + drag[:, :, 0]
+        F = -self._kx * e_x - self._kv * e_v + m * ref.acc_enu + self._D * vel_enu
         F[:, 2] += m * self._g
-        dF = -self._kx * e_v_x - self._kv * e_a + m * ref.jerk_enu + drag[:, :, 1]
+        dF = -self._kx * e_v_x - self._kv * e_a + m * ref.jerk_enu + self._D * acc_enu
         ddF = -self._kx * e_a_x + m * ref.snap_enu
 
         fz = np.maximum(F[:, 2], self._fz_min)

@@ -2,7 +2,7 @@
 
 World frame ENU (z up, gravity −g e3), body frame FLU, SI units. For each vehicle
 
-    m ẍ = −m g e3 + f R e3 + F_drag               (9a), F_drag = −R D Rᵀ ẋ (linear drag)
+    m ẍ = −m g e3 + f R e3 − D ẋ                  (9a), D = diag(drag_n_s_m): linear drag
     Ṙ  = R Ω̂                                      (9b)
     J Ω̇ = M − Ω × J Ω                              (9c; the paper prints J Ω for J Ω̇)
     Ṫ_k = (T_k,cmd − T_k) / τ                      first-order motor lag, k = 1..4
@@ -11,7 +11,9 @@ World frame ENU (z up, gravity −g e3), body frame FLU, SI units. For each vehi
 ``R`` maps FLU body vectors to ENU world vectors. Inputs are a total thrust and a
 body moment; ``QuadDynamics.mix`` turns them into rotor thrust commands clipped to
 the rotor limits (the actuator limits), and the rotor thrusts are part of the state,
-so the lag is integrated with everything else.
+so the lag is integrated with everything else. The drag acts on the ENU velocity
+(horizontal and vertical coefficients); at the tilts this mission flies it equals
+rotor drag in the body plane to within cos(tilt).
 
 The state of N vehicles is one float array ``X`` of shape (N, 22)::
 
@@ -19,7 +21,14 @@ The state of N vehicles is one float array ``X`` of shape (N, 22)::
     X[:, 3:6]   vel_enu (m/s)        X[:, 18:22] rotor thrusts (N)
     X[:, 6:15]  R_enu_flu, row-major
 
-packed so that one RK4 step is a handful of whole-array operations whatever N is.
+With this state the right-hand side of (9) is a polynomial of degree two: linear
+terms (ẋ, drag, moments from thrusts, motor lag) and products of two state
+components (R_ik Ω_l in Ṙ, R_i3 T_k in the thrust, Ω_j Ω_k in the gyroscopic term).
+``QuadDynamics`` spells each equation out once, as coefficient matrices, so one
+evaluation for all N vehicles is Ẋ = X L + (X_a ⊙ X_b) B + u L_u + c — a handful of
+whole-array operations whatever N is (tests/test_sitl_dynamics.py checks it against
+the equations written out term by term).
+
 After each RK4 step R is pulled back onto SO(3) by one Newton–Schulz polar step
 R ← R (3I − RᵀR)/2, which squares the (already ~1e-13) orthogonality error, so it
 never accumulates. Ground contact (z = 0 is the ground, never below) is resolved
@@ -102,24 +111,67 @@ class StepResult:
     touchdown: bool = False
 
 
+def _idx_rot(i: int, j: int) -> int:
+    return 6 + 3 * i + j
+
+
+_EPS = np.zeros((3, 3, 3))
+_EPS[0, 1, 2] = _EPS[1, 2, 0] = _EPS[2, 0, 1] = 1.0
+_EPS[0, 2, 1] = _EPS[2, 1, 0] = _EPS[1, 0, 2] = -1.0
+
+
 class QuadDynamics:
     """Eq. (9) for one airframe; pure: arrays in, arrays out, no state of its own."""
 
     def __init__(self, airframe: Airframe) -> None:
         self.airframe = airframe
-        self._A_T = airframe.allocation().T.copy()
-        self._A_inv_T = np.linalg.inv(airframe.allocation()).T.copy()
-        self._m = airframe.mass_kg
-        self._g = airframe.gravity_m_s2
-        self._J = np.asarray(airframe.inertia_kg_m2, float)
-        self._D = np.asarray(airframe.drag_n_s_m, float)
-        self._inv_tau = 1.0 / airframe.motor_tau_s
-        scale = np.concatenate([[1.0 / self._m], 1.0 / self._J])
-        self._A_T_scaled = self._A_T * scale
-        self._negD_m = -self._D / self._m
-        self._g_vec = np.array([0.0, 0.0, self._g])
+        A = airframe.allocation()
+        self._A_T = A.T.copy()
+        self._A_inv_T = np.linalg.inv(A).T.copy()
         self._tmin = airframe.rotor_thrust_min_n
         self._tmax = airframe.rotor_thrust_max_n
+        m, g = airframe.mass_kg, airframe.gravity_m_s2
+        J = np.asarray(airframe.inertia_kg_m2, float)
+        D = np.asarray(airframe.drag_n_s_m, float)
+        tau = airframe.motor_tau_s
+
+        L = np.zeros((STATE_DIM, STATE_DIM))     # Ẋ_out += X_in L[in, out]
+        Lu = np.zeros((4, STATE_DIM))            # Ẋ_out += u_k Lu[k, out]
+        c = np.zeros(STATE_DIM)
+        products: dict[tuple[int, int], NDArray[np.float64]] = {}
+
+        def term(a: int, b: int, out: int, coef: float) -> None:
+            key = (min(a, b), max(a, b))
+            products.setdefault(key, np.zeros(STATE_DIM))[out] += coef
+
+        for i in range(3):
+            # (9a) ṗ = v;  v̇ = (f R e3 − D v)/m − g e3 with f = Σ_k T_k
+            L[3 + i, i] = 1.0
+            L[3 + i, 3 + i] = -D[i] / m
+            for k in range(4):
+                term(_idx_rot(i, 2), 18 + k, 3 + i, 1.0 / m)
+            # (9b) Ṙ_ij = Σ_k R_ik Ω̂_kj, with Ω̂_kj = Σ_l Ω_l _HAT[l, 3k + j]
+            for j in range(3):
+                for k in range(3):
+                    for l_ in range(3):
+                        if _HAT[l_, 3 * k + j]:
+                            term(_idx_rot(i, k), 15 + l_, _idx_rot(i, j), _HAT[l_, 3 * k + j])
+            # (9c) Ω̇_i = (M_i − (Ω × JΩ)_i)/J_i with M = A[1:] T and (Ω × JΩ)_i = ε_ijk Ω_j J_k Ω_k
+            for k in range(4):
+                L[18 + k, 15 + i] = A[1 + i, k] / J[i]
+            for j in range(3):
+                for k in range(3):
+                    if _EPS[i, j, k]:
+                        term(15 + j, 15 + k, 15 + i, -_EPS[i, j, k] * J[k] / J[i])
+        c[5] = -g
+        for k in range(4):   # motor lag
+            L[18 + k, 18 + k] = -1.0 / tau
+            Lu[k, 18 + k] = 1.0 / tau
+        keys = sorted(products)
+        self._L, self._Lu, self._c = L, Lu, c
+        self._ia = np.array([a for a, _ in keys])
+        self._ib = np.array([b for _, b in keys])
+        self._B = np.array([products[k] for k in keys])
 
     # ------------------------------------------------------------------ inputs
 
@@ -141,21 +193,11 @@ class QuadDynamics:
     # ------------------------------------------------------------------ model
 
     def derivative(self, X: FloatArray, rotor_cmd: FloatArray) -> FloatArray:
-        """Ẋ of eq. (9) with motor lag, (N, 22)."""
-        n = X.shape[0]
-        R = X[:, _R].reshape(n, 3, 3)
-        w = X[:, _W]
-        T = X[:, _T]
-        # rotor thrusts to (f/m, M/J): the allocation is pre-scaled so no division is needed here
-        fm = T @ self._A_T_scaled
-        vR = (X[:, None, _V] @ R)[:, 0, :]           # (Rᵀ v)ᵀ: velocity in body axes
-        Fb_m = vR * self._negD_m                      # body drag / m ...
-        Fb_m[:, 2] += fm[:, 0]                        # ... plus thrust / m along +z_b
-        acc = (R @ Fb_m[:, :, None])[:, :, 0] - self._g_vec
-        H = (w @ _HAT).reshape(n, 3, 3)
-        wdot = fm[:, 1:] - (H @ (w * self._J)[:, :, None])[:, :, 0] / self._J
-        return np.concatenate([X[:, _V], acc, (R @ H).reshape(n, 9), wdot,
-                               (rotor_cmd - T) * self._inv_tau], axis=1)
+        """Ẋ of eq. (9) with motor lag, (N, 22), for rotor commands (N, 4) N."""
+        return self._rhs(X, rotor_cmd @ self._Lu + self._c)
+
+    def _rhs(self, X: FloatArray, forcing: FloatArray) -> FloatArray:
+        return X @ self._L + (X[:, self._ia] * X[:, self._ib]) @ self._B + forcing
 
     def step(self, X: FloatArray, rotor_cmd: FloatArray, dt: float) -> tuple[FloatArray, StepResult]:
         """One classical RK4 step of ``dt`` s with rotor commands held, then SO(3) and ground.
@@ -166,15 +208,16 @@ class QuadDynamics:
         rotor_cmd : (N, 4) rotor thrust commands, N (from ``mix``), held over the step.
         dt : step, s.
         """
-        f = self.derivative
+        f = self._rhs
+        u = rotor_cmd @ self._Lu + self._c     # the input is held over the step
         h2 = 0.5 * dt
-        k = f(X, rotor_cmd)
+        k = f(X, u)
         ksum = k.copy()
-        k = f(X + h2 * k, rotor_cmd)
+        k = f(X + h2 * k, u)
         ksum += 2.0 * k
-        k = f(X + h2 * k, rotor_cmd)
+        k = f(X + h2 * k, u)
         ksum += 2.0 * k
-        k = f(X + dt * k, rotor_cmd)
+        k = f(X + dt * k, u)
         ksum += k
         Xn = X + (dt / 6.0) * ksum
         n = X.shape[0]

@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from protocol.frames import quat_to_rotmat
 from sitl_sim.airframe import AirframeError, load_airframe, parse_airframe
 from sitl_sim.dynamics import QuadDynamics, make_state, orthonormality_error, yaw_of
 
@@ -135,6 +136,36 @@ def test_torque_free_tumbling_conserves_momentum_and_stays_on_so3_for_10_minutes
     L1, E1 = invariants(X)
     np.testing.assert_allclose(L1, L0, rtol=1e-3, atol=1e-5)
     np.testing.assert_allclose(E1, E0, rtol=3e-3)
+
+
+def _eq9_term_by_term(X: np.ndarray, rotor_cmd: np.ndarray) -> np.ndarray:
+    """Eq. (9) with motor lag written out the plain way, one vehicle at a time (the reference)."""
+    m, g = AF.mass_kg, AF.gravity_m_s2
+    J = np.diag(AF.inertia_kg_m2)
+    D = np.diag(AF.drag_n_s_m)
+    A = AF.allocation()
+    out = np.empty_like(X)
+    for n, x in enumerate(X):
+        v, R, w, T = x[3:6], x[6:15].reshape(3, 3), x[15:18], x[18:22]
+        f, M = (A @ T)[0], (A @ T)[1:]
+        W = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+        out[n, 0:3] = v
+        out[n, 3:6] = (f * R[:, 2] - D @ v) / m - np.array([0.0, 0.0, g])
+        out[n, 6:15] = (R @ W).reshape(9)
+        out[n, 15:18] = np.linalg.solve(J, M - np.cross(w, J @ w))
+        out[n, 18:22] = (rotor_cmd[n] - T) / AF.motor_tau_s
+    return out
+
+
+def test_polynomial_right_hand_side_is_eq_9_term_by_term() -> None:
+    dyn = QuadDynamics(AF)
+    rng = np.random.default_rng(12)
+    q = rng.normal(size=(20, 4))
+    q /= np.linalg.norm(q, axis=1)[:, None]
+    X = make_state(rng.normal(0, 3, (20, 3)), vel_enu=rng.normal(0, 3, (20, 3)), R_enu_flu=quat_to_rotmat(q),
+                   omega_flu=rng.normal(0, 4, (20, 3)), rotor_n=rng.uniform(0, 9, (20, 4)))
+    cmd = rng.uniform(0, 9, (20, 4))
+    np.testing.assert_allclose(dyn.derivative(X, cmd), _eq9_term_by_term(X, cmd), rtol=1e-12, atol=1e-10)
 
 
 def test_rows_are_independent() -> None:
