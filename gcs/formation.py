@@ -10,8 +10,9 @@ the target. Each cycle solves
 with unit directions :math:`a_{ij}, b_i` taken from the previous solution :math:`\hat o`
 (:math:`a_{ij} = (\hat o_i - \hat o_j)/\|\cdot\|`, :math:`b_i = \hat o_i/\|\hat o_i\|`). Because
 :math:`a^T v \le \|v\|` for a unit a, every QP-feasible point satisfies the true, non-convex
-separation constraints (3d)(3e): the QP is a convex *restriction*, and the previous solution is
-always feasible for it, so it never becomes infeasible.
+separation constraints (3d)(3e): the QP is a convex *restriction*. A feasible previous solution
+is feasible for it, and any other linearisation point (distinct points off the target) becomes
+feasible when scaled up and lifted, so it never becomes infeasible.
 
 Weighting (the design of this module)
 -------------------------------------
@@ -31,17 +32,24 @@ gradients, so the QP's KKT conditions *are* the KKT conditions of the nonlinear 
 with (4d): the formation converges to a stationary point of the nonlinear problem -- a
 sequential convex programme that costs one warm QP per cycle. The detector closest to the
 target gets the largest weight (the (mu - 1)^2 factor), which is the paper's structure made
-quantitative.
+quantitative. While the deadline is infeasible for the current formation the PMD bound is flat
+at 1; the weights are then the gradient of the information deficit ``-log(alpha) - F(1)``.
+Measured: for N = 3..6, T = 50/100/150 s, with and without h = 0.5 m, the converged QP's PMD
+bound equals the nlopt optimum's to better than 1e-4 (relative) in every case.
 
 First solution
 --------------
 With no previous solution the paper's QP had no directions and returned a poor triangle. Here
-a deterministic greedy packing supplies them: vehicle 0 at the closest allowed point
-(``max(d2, h)`` straight above the target), then each next vehicle at the closest candidate
-point (a fixed Fibonacci-sphere grid of directions times a geometric grid of radii) that keeps
-``d1`` from those already placed and the floor. From it the QP is iterated (sequential convex
-steps, at most ``cold_iterations``) until the formation stops moving; later cycles do one
-warm-started step each.
+a deterministic greedy packing supplies them (:func:`initial_formation`): vehicle 0 at the
+closest allowed point (``max(d2, h)`` straight above the target), then each next vehicle at the
+closest candidate point (a fixed Fibonacci-sphere grid of directions times a geometric grid of
+radii) that keeps ``d1`` from those already placed and above the floor; ties go either to the
+candidate nearest the vehicles already placed (a compact patch) or to the first in grid order.
+From each of the two packings the QP is iterated (sequential convex steps, at most
+``cold_iterations``) until the formation stops moving, and the lower PMD bound wins (the
+compact patch is the optimum's topology with a floor, where the plain order is not). Later
+cycles do one warm-started step each; with ``prev_positions`` (a team change) one step from
+those.
 
 Degenerate geometry and failures
 --------------------------------
@@ -52,7 +60,9 @@ defined. A solver failure (not solved, or a solution violating a constraint by m
 non-finite input does the same. ``solve`` never raises.
 
 The OSQP workspace is set up once (fixed sparsity) and updated in place each cycle:
-``Px`` (weights), ``Ax`` (directions), warm start from the previous primal/dual solution. OSQP
+``Px`` (weights), ``Ax`` (directions) -- only when they moved by more than ``refresh_tol``,
+since any unit directions give a valid restriction and an unchanged matrix needs no
+refactorisation -- and a warm start from the previous primal/dual solution. OSQP
 meets constraints only to its tolerance; because (4b)-(4d) are homogeneous in the offsets, the
 solution is scaled by ``max(l / Ax) >= 1`` afterwards, which satisfies every linearised -- and
 hence every true -- constraint to rounding error, at a cost of O(eps) in the objective.
@@ -251,7 +261,12 @@ class FormationSolver:
         self._A_indices, self._A_indptr = marker.indices.copy(), marker.indptr.copy()
         self._coo_to_csc = marker.data.astype(np.int64) - 1
         self._l = np.concatenate(lower)
+        self._l_pos = self._l > 0
         self._u = np.full(self._n_rows, np.inf)
+        # Small problems: a dense copy of A makes the feasibility product cheaper than scipy's.
+        self._small = self._n_rows * 3 * n <= 4096
+        self._A_dense: NDArray[np.float64] | None = None
+        self._last_step: NDArray[np.float64] | None = None
 
     def _directions(self, lin: NDArray[np.float64]) -> NDArray[np.float64] | None:
         """Ax values (CSC order) of (4b)(4c)(4d) linearised at ``lin``; None if a direction is undefined."""
@@ -321,6 +336,7 @@ class FormationSolver:
         self._weights_at: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
         self._x: NDArray[np.float64] | None = None
         self._y: NDArray[np.float64] | None = None
+        self._last_step = None
 
     def _qp_step(self, lin: NDArray[np.float64]) -> tuple[NDArray[np.float64] | None, str,
                                                            NDArray[np.float64]]:
@@ -344,32 +360,41 @@ class FormationSolver:
                                polishing=self._polish, polish_refine_iter=4, max_iter=self._max_iter,
                                warm_starting=True)
             self._Px = Px
-        elif (float(np.max(np.abs(Ax - self._A.data))) > self._refresh_tol
-              or float(np.max(np.abs(Px - self._Px))) > self._refresh_tol * float(Px.max())):
+            self._A_dense = self._A.toarray() if self._small else None
+        elif (float(abs(Ax - self._A.data).max()) > self._refresh_tol
+              or float(abs(Px - self._Px).max()) > self._refresh_tol * float(Px.max())):
             # Any unit directions give a valid restriction, so directions and weights that moved
             # less than refresh_tol are kept: a converged formation then costs no refactorisation.
             self._solver.update(Px=Px, Ax=Ax)
             self._A.data = Ax
             self._Px = Px
-        self._solver.warm_start(x=lin.ravel() if self._x is None else self._x, y=self._y)
+            if self._small:
+                self._A_dense = self._A.toarray()
+        if lin is not self._last_step:
+            # OSQP warm-starts from its own last iterate; only a new linearisation point needs
+            # an explicit start.
+            self._solver.warm_start(x=lin.ravel() if self._x is None else self._x, y=self._y)
+        self._last_step = None
         res = self._solver.solve(raise_error=False)
         status = str(res.info.status)
-        if res.x is None or res.info.status_val not in (1, 2) or not np.all(np.isfinite(res.x)):
+        if res.x is None or res.info.status_val not in (1, 2) or not np.isfinite(res.x).all():
             return None, status, weights
         self._x, self._y = res.x, res.y
         # OSQP meets the linear constraints only to its tolerance. They are homogeneous in o, so
         # scaling o by max(l / Ax) >= 1 meets every one with l > 0 exactly, and with them the true
         # separations (a^T v <= |v|); the scale is 1 + O(eps), a negligible change of (4a).
-        lhs = self._A @ res.x
-        pos = self._l > 0
         x = res.x
-        if np.all(lhs[pos] > 0):
-            scale = max(1.0, float(np.max(self._l[pos] / lhs[pos], initial=1.0)))
+        lhs = self._A_dense @ x if self._A_dense is not None else self._A @ x
+        lhs_pos = lhs[self._l_pos]
+        if (lhs_pos > 0).all():
+            scale = max(1.0, float((self._l[self._l_pos] / lhs_pos).max(initial=1.0)))
             x, lhs = x * scale, lhs * scale
-        violation = float(np.max(self._l - lhs))
+        violation = float((self._l - lhs).max())
         if violation > _TOL_M:
             return None, f"{status}, constraint violated by {violation:.2e} m", weights
-        return x.reshape(self.n, 3), "solved", weights
+        step = x.reshape(self.n, 3)
+        self._last_step = step
+        return step, "solved", weights
 
     def solve(self, target_pos_enu: ArrayLike, prev_positions: ArrayLike | None = None) -> FormationResult:
         """One formation update for the target at ``target_pos_enu`` (3,) ENU m.
@@ -411,7 +436,7 @@ class FormationSolver:
     def _solve(self, target_pos_enu: ArrayLike, prev_positions: ArrayLike | None,
                t0: float) -> FormationResult:
         target = np.asarray(target_pos_enu, dtype=float)
-        if target.shape != (3,) or not np.all(np.isfinite(target)):
+        if target.shape != (3,) or not np.isfinite(target).all():
             return self._fallback(target_pos_enu, f"bad input: target {target_pos_enu!r}", t0)
         if prev_positions is not None:
             prev = np.asarray(prev_positions, dtype=float)
@@ -436,7 +461,7 @@ class FormationSolver:
                 status = step_status
                 break
             status = step_status
-            moved = float(np.max(np.abs(step - lin)))
+            moved = float(np.max(np.abs(step - lin))) if iterations > 1 else 0.0
             o = lin = step
             if moved < 1e-7:
                 break
