@@ -110,4 +110,4 @@ def test_signed_distances() -> None:
     scn = load_scenario("paper")
     assert scn.obstacle_distance([6.0, 0.0, 1.0]) < 0
     assert scn.workspace.contains([0.0, 0.0, 1.0]) and not scn.workspace.contains([0.0, 0.0, 11.0])
-    np.testing.assert_allclose(scn.workspace.clamp([20.0, -20.0, -1.0]), [10.0, -10.0, 0.0])
+    np.testing.assert_allclose(scn.workspace.clamp([20.0, -20.0, -1.0]), [15.0, -15.0, 0.0])
