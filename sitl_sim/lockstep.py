@@ -32,14 +32,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from protocol.topics import CountBatch, TargetTrack
-from protocol.world import MIN_SPAWN_SEPARATION_M, Scenario, signed_distance
+from protocol.world import MIN_SPAWN_SEPARATION_M, Box, Cylinder, Obstacle, Scenario, Sphere
 from sitl_sim.airframe import Airframe, load_airframe
 from sitl_sim.controller import GeometricController, Reference
 from sitl_sim.detectors import DetectorBank, DetectorModel, snr_mu
 from sitl_sim.dynamics import QuadDynamics, make_state, yaw_of
 from sitl_sim.target import TargetPath
 
-__all__ = ["Contact", "DetectorModel", "LockstepSim", "SimConfig", "resolve_spawns"]
+__all__ = ["Contact", "DetectorModel", "LockstepSim", "ObstacleField", "SimConfig", "resolve_spawns"]
 
 log = logging.getLogger(__name__)
 
@@ -175,6 +175,48 @@ def resolve_spawns(scenario: Scenario, n: int, spawns_enu: ArrayLike | None = No
     return np.array(chosen)
 
 
+class ObstacleField:
+    """Signed distances from N points to K obstacles at once, (N, K) m (< 0 inside).
+
+    The same distances as ``protocol.world.signed_distance``, evaluated for every
+    obstacle in a few whole-array operations (the contact check runs at ``contact_hz``).
+    Boxes and vertical cylinders are the box-SDF of their half-extents; spheres the
+    distance to the centre minus the radius. Columns follow the scenario's order.
+    """
+
+    def __init__(self, obstacles: list[Obstacle]) -> None:
+        self.obstacles = list(obstacles)
+        kinds = [type(o) for o in self.obstacles]
+        self._box = np.array([i for i, k in enumerate(kinds) if k is Box], dtype=int)
+        self._cyl = np.array([i for i, k in enumerate(kinds) if k is Cylinder], dtype=int)
+        self._sph = np.array([i for i, k in enumerate(kinds) if k is Sphere], dtype=int)
+        obs = self.obstacles
+        self._box_c = np.array([obs[i].center for i in self._box]).reshape(-1, 3)
+        self._box_h = np.array([np.asarray(obs[i].size) / 2 for i in self._box]).reshape(-1, 3)
+        self._cyl_c = np.array([obs[i].center for i in self._cyl]).reshape(-1, 3)
+        self._cyl_rh = np.array([(obs[i].radius, obs[i].height / 2) for i in self._cyl]).reshape(-1, 2)
+        self._sph_c = np.array([obs[i].center for i in self._sph]).reshape(-1, 3)
+        self._sph_r = np.array([obs[i].radius for i in self._sph])
+
+    @staticmethod
+    def _box_sdf(q: FloatArray) -> FloatArray:
+        return np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(q.max(axis=-1), 0.0)
+
+    def distances(self, points: FloatArray) -> FloatArray:
+        """(N, K) signed distances, m, from ``points`` (N, 3) ENU."""
+        p = points[:, None, :]
+        out = np.empty((len(points), len(self.obstacles)))
+        if len(self._box):
+            out[:, self._box] = self._box_sdf(np.abs(p - self._box_c) - self._box_h)
+        if len(self._cyl):
+            d = p - self._cyl_c
+            q = np.stack([np.hypot(d[..., 0], d[..., 1]), np.abs(d[..., 2])], axis=-1) - self._cyl_rh
+            out[:, self._cyl] = self._box_sdf(q)
+        if len(self._sph):
+            out[:, self._sph] = np.linalg.norm(p - self._sph_c, axis=-1) - self._sph_r
+        return out
+
+
 class LockstepSim:
     """N vehicles, the target and the detectors, stepped on a simulated clock (see the module doc)."""
 
@@ -221,7 +263,7 @@ class LockstepSim:
         self._contacts: list[Contact] = []
         self._in_obstacle = np.zeros(n, dtype=bool)
         self._outside = np.zeros(n, dtype=bool)
-        self._obstacles = list(cfg.scenario.obstacles)
+        self._obstacles = ObstacleField(cfg.scenario.obstacles)
         self._ws_min = np.asarray(cfg.scenario.workspace.min, float)
         self._ws_max = np.asarray(cfg.scenario.workspace.max, float)
 
@@ -480,13 +522,13 @@ class LockstepSim:
 
     def _check_contacts(self) -> None:
         pos = self._X[:, 0:3]
-        if self._obstacles:
-            d = np.array([signed_distance(o, pos) for o in self._obstacles]) - self.cfg.airframe.body_radius_m
+        if self._obstacles.obstacles:
+            d = self._obstacles.distances(pos).T - self.cfg.airframe.body_radius_m
             dmin = d.min(axis=0)
             new = (dmin < 0.0) & ~self._in_obstacle
             for i in np.flatnonzero(new):
                 j = int(np.argmin(d[:, i]))
-                o = self._obstacles[j]
+                o = self._obstacles.obstacles[j]
                 self._contact(i, "obstacle", f"obstacles[{j}] ({type(o).__name__.lower()} at "
                               f"{list(o.center)}): body {-dmin[i]:.3f} m inside")
             self._in_obstacle = (dmin < 0.0) | (self._in_obstacle & (dmin < _CONTACT_HYSTERESIS_M))

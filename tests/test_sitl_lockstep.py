@@ -11,8 +11,16 @@ import pytest
 from protocol.frames import ned_to_enu
 from protocol.mavlink import Setpoint, mavlink, setpoint_from_msg, setpoint_to_msg
 from protocol.topics import CountBatch, TargetTrack
-from protocol.world import MIN_SPAWN_SEPARATION_M, TargetSpec, load_scenario
-from sitl_sim.lockstep import LockstepSim, SimConfig, resolve_spawns
+from protocol.world import (
+    MIN_SPAWN_SEPARATION_M,
+    Box,
+    Cylinder,
+    Sphere,
+    TargetSpec,
+    load_scenario,
+    signed_distance,
+)
+from sitl_sim.lockstep import LockstepSim, ObstacleField, SimConfig, resolve_spawns
 
 PAPER = load_scenario("paper")
 
@@ -217,3 +225,14 @@ def test_target_track_noise_is_seeded_and_has_the_scenario_sigma() -> None:
     np.testing.assert_allclose(dp[:, :2].mean(axis=0), 0.0, atol=0.02)
     again = LockstepSim(SimConfig(n_vehicles=1, scenario=noisy, seed=11))
     assert again.target_track() == tracks[0]
+
+
+def test_obstacle_field_matches_the_scenario_signed_distance() -> None:
+    obstacles = [*PAPER.obstacles, Sphere(center=(1.0, 2.0, 3.0), radius=0.7),
+                 Cylinder(center=(-2.0, 5.0, 1.0), radius=0.4, height=2.0),
+                 Box(center=(3.0, 3.0, 0.5), size=(0.5, 1.0, 1.0))]
+    pts = np.random.default_rng(4).uniform([-10, -10, 0], [10, 10, 10], (500, 3))
+    field = ObstacleField(obstacles)
+    expect = np.stack([signed_distance(o, pts) for o in obstacles], axis=1)
+    np.testing.assert_allclose(field.distances(pts), expect, atol=1e-12)
+    assert (expect < 0).any() and (expect > 0).any()
