@@ -1,0 +1,308 @@
+"""Per-vehicle reference generator: desired velocity (eq. 8), position, acceleration.
+
+Each cycle (100 Hz in ``gcs serve``) the planner of one vehicle
+
+1. evaluates the navigation function φ (eq. 7, ``gcs.navigation``) at its
+   reference position ``x_d`` for the assigned goal ``g`` (eq. 5),
+2. forms the desired velocity of eq. (8),
+   ``v_nav = −erf(k_φ ‖x_d − g‖) v_max ∇φ/‖∇φ‖``, blended with the goal's velocity
+   (beyond the paper): ``v = v_nav + (1 − erf(k_φ ‖x_d − g‖)) v_g``. Far from the
+   goal this is eq. (8); at the goal it is exactly ``v_g``, so a vehicle in
+   formation moves with the target instead of lagging behind it (eq. 8 alone
+   is zero at the goal and needs a standing error ‖x − g‖ ≈ v_g / (1.13 k_φ v_max)
+   to keep up); near it the error decays at a rate of at least
+   ``1.13 k_φ (v_max − ‖v_g‖)``. The speed is bounded by v_max.
+3. passes it through the safety filter (``gcs.safety``): the other vehicles
+   (separation d1, reciprocal barriers) and the inflated obstacles and geofence,
+4. smooths it into a velocity reference with a bounded acceleration,
+   ``a = clip((v_safe − v_d)/τ, a_max)``, ``v_d ← v_d + a dt``,
+   ``x_d ← x_d + v_d dt + a dt²/2``. The acceleration set-point is the exact
+   derivative of the velocity reference (no finite differences of measured
+   signals), continuous where ``v_safe`` is, and ‖a‖ ≤ a_max.
+
+The reference starts at the vehicle's measured state and is re-anchored there
+if the vehicle falls more than ``reanchor_m`` behind it (a gust, a saturated
+motor), so it never runs away from a vehicle that cannot follow.
+
+Positions m, velocities m/s, accelerations m/s², yaw rad, all ENU.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.special import erf
+
+from gcs.navigation import DEFAULT_CLEARANCE_M, DEFAULT_SQUIRCLE_S, NavigationFunction
+from gcs.safety import barrier_rows, project_velocity, vehicle_rows
+from protocol.world import Scenario
+
+__all__ = [
+    "Planner",
+    "PlannerOutput",
+    "PlannerParams",
+    "ReferenceState",
+    "desired_velocity",
+    "reference_step",
+]
+
+
+@dataclass(frozen=True)
+class PlannerParams:
+    """Planner parameters; defaults from the paper's range and the authors' code.
+
+    Attributes
+    ----------
+    kappa : float
+        κ of eq. (7), ≥ 1 (50 in the authors' code for 8 obstacles).
+    lam : float
+        λ of eq. (7), > 0 (1e16 there).
+    lam_sq : float
+        λ_sq of the star-to-sphere switches, > 0. The authors' 4e5 belongs to their
+        unnormalised switch products; with the capped products of ``gcs.navigation``
+        1.0 gives switches some decimetres wide (see its docstring).
+    k_phi : float
+        Gain of the erf slow-down of eq. (8), 1/m.
+    v_max : float
+        Speed bound of eq. (8), m/s.
+    a_max : float
+        Bound on the acceleration set-point, m/s².
+    tau_s : float
+        Time constant of the velocity smoothing, s.
+    d1_m : float
+        Inter-vehicle separation kept by the safety filter, m (eq. 3d).
+    alpha_vehicle : float
+        Barrier rate for other vehicles, 1/s.
+    alpha_static : float
+        Barrier rate for obstacles and geofence, 1/s.
+    keep_right : float
+        Tangential tie-break gain of the safety filter (0 disables it).
+    clearance_m : float
+        Inflation of obstacles / shrinking of the geofence in φ, m.
+    squircle_s : float
+        Squircle parameter of boxes and cylinders, in (0, 1).
+    reanchor_m : float
+        Reference re-anchored at the vehicle when it is farther than this, m.
+    yaw_enu : float
+        Heading set-point, rad, ENU (the paper holds a constant heading).
+    """
+
+    kappa: float = 50.0
+    lam: float = 1e16
+    lam_sq: float = 1.0
+    k_phi: float = 1.0
+    v_max: float = 3.0
+    a_max: float = 6.0
+    tau_s: float = 0.1
+    d1_m: float = 1.5
+    alpha_vehicle: float = 2.0
+    alpha_static: float = 3.0
+    keep_right: float = 0.5
+    clearance_m: float = DEFAULT_CLEARANCE_M
+    squircle_s: float = DEFAULT_SQUIRCLE_S
+    reanchor_m: float = 1.0
+    yaw_enu: float = 0.0
+
+    def __post_init__(self) -> None:
+        rules = {
+            "kappa": self.kappa >= 1.0, "lam": self.lam > 0.0, "lam_sq": self.lam_sq > 0.0,
+            "k_phi": self.k_phi > 0.0, "v_max": self.v_max > 0.0, "a_max": self.a_max > 0.0,
+            "tau_s": self.tau_s > 0.0, "d1_m": self.d1_m >= 0.0, "alpha_vehicle": self.alpha_vehicle > 0.0,
+            "alpha_static": self.alpha_static > 0.0,
+            "keep_right": self.keep_right >= 0.0, "clearance_m": self.clearance_m >= 0.0,
+            "squircle_s": 0.0 < self.squircle_s < 1.0, "reanchor_m": self.reanchor_m > 0.0,
+            "yaw_enu": True,
+        }
+        for f in fields(self):
+            val = getattr(self, f.name)
+            if isinstance(val, bool) or not isinstance(val, int | float) or not math.isfinite(val):
+                raise ValueError(f"PlannerParams: {f.name} = {val!r}: must be a finite number")
+            if not rules[f.name]:
+                raise ValueError(f"PlannerParams: {f.name} = {val!r} is out of range")
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, float]) -> PlannerParams:
+        """Parameters from a deployment-config mapping (e.g. its ``[planner]`` section and v_max).
+
+        Raises ValueError naming an unknown key, so a typo never falls back to a default silently.
+        """
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"PlannerParams: unknown parameter(s) {', '.join(unknown)}; "
+                             f"known: {', '.join(sorted(known))}")
+        return cls(**{k: float(v) for k, v in values.items()})
+
+
+@dataclass(frozen=True)
+class PlannerOutput:
+    """One set-point (ENU): position m, velocity m/s, acceleration m/s², yaw rad, and φ there."""
+
+    pos_enu: NDArray[np.float64]
+    vel_enu: NDArray[np.float64]
+    acc_enu: NDArray[np.float64]
+    yaw_enu: float
+    phi: float
+
+
+def desired_velocity(descent_enu: ArrayLike, dist_to_goal_m: ArrayLike, goal_vel_enu: ArrayLike,
+                     k_phi: float, v_max: float) -> NDArray[np.float64]:
+    """Eq. (8) with goal-velocity feed-forward, vectorised over points.
+
+    ``v = erf(k_φ d) v_max (−∇φ/‖∇φ‖) + (1 − erf(k_φ d)) v_g``, scaled down to ‖v‖ ≤ v_max.
+
+    Parameters
+    ----------
+    descent_enu : (..., 3) unit descent direction −∇φ/‖∇φ‖ (``NavEval.descent_enu``).
+    dist_to_goal_m : (...,) ‖x − g‖, m.
+    goal_vel_enu : (..., 3) goal velocity, m/s.
+    k_phi : 1/m.  v_max : m/s.
+    """
+    s = erf(k_phi * np.asarray(dist_to_goal_m, float))[..., None]
+    v = s * v_max * np.asarray(descent_enu, float) + (1.0 - s) * np.asarray(goal_vel_enu, float)
+    speed = np.linalg.norm(v, axis=-1, keepdims=True)
+    return np.where(speed > v_max, v * (v_max / np.maximum(speed, 1e-300)), v)
+
+
+@dataclass(frozen=True)
+class ReferenceState:
+    """References of a batch of vehicles: position m (P, 3) and velocity m/s (P, 3), ENU."""
+
+    pos_enu: NDArray[np.float64]
+    vel_enu: NDArray[np.float64]
+
+
+def reference_step(nav: NavigationFunction, params: PlannerParams, ref: ReferenceState, dt: float,
+                   goal_enu: ArrayLike, goal_vel_enu: ArrayLike,
+                   vehicle_A: ArrayLike | None = None, vehicle_b: ArrayLike | None = None,
+                   ) -> tuple[ReferenceState, NDArray[np.float64], NDArray[np.float64]]:
+    """One planner cycle for a batch of P independent references (steps 1-4 above).
+
+    Parameters
+    ----------
+    nav : the navigation function of the world.
+    params : gains and bounds.
+    ref : references at the start of the step.
+    dt : step, s.
+    goal_enu, goal_vel_enu : (P, 3) goals m and their velocities m/s.
+    vehicle_A, vehicle_b : (P, K, 3), (P, K) inter-vehicle barrier rows (``gcs.safety.vehicle_rows``),
+        or None when no other vehicle is near.
+
+    Returns
+    -------
+    (new references, acceleration set-points (P, 3) m/s², φ at the references (P,))
+    """
+    p = params
+    x, v = ref.pos_enu, ref.vel_enu
+    goal = np.asarray(goal_enu, float)
+    ev = nav.evaluate(x, goal)
+    v_nom = desired_velocity(ev.descent_enu, np.linalg.norm(x - goal, axis=-1), goal_vel_enu,
+                             p.k_phi, p.v_max)
+    # Outside the inflated free space φ has no gradient; the static barriers (negative
+    # there) alone push the reference back out.
+    v_nom = np.where(ev.free[:, None], v_nom, 0.0)
+    A_s, b_s = barrier_rows(ev.clearance_m, ev.clearance_grad, p.alpha_static, _barrier_range(p))
+    n_veh = 0
+    if vehicle_A is not None and vehicle_b is not None:
+        A_v = np.asarray(vehicle_A, float).reshape(len(x), -1, 3)
+        b_v = np.asarray(vehicle_b, float).reshape(len(x), -1)
+        n_veh = b_v.shape[1]
+        A_s, b_s = np.concatenate([A_v, A_s], axis=1), np.concatenate([b_v, b_s], axis=1)
+    safe = project_velocity(v_nom, A_s, b_s, p.v_max, keep_right=p.keep_right,
+                            n_reciprocal=n_veh)
+    acc = (safe.vel_enu - v) / p.tau_s
+    amag = np.linalg.norm(acc, axis=-1, keepdims=True)
+    acc = np.where(amag > p.a_max, acc * (p.a_max / np.maximum(amag, 1e-300)), acc)
+    new = ReferenceState(x + v * dt + 0.5 * acc * dt * dt, v + acc * dt)
+    return new, acc, ev.phi
+
+
+def _barrier_range(p: PlannerParams) -> float:
+    """Static barriers farther than this (m) cannot become active: ``α c > 2 v_max`` (the
+    speed after the tie-break shift stays below 2 v_max, and ‖∇c‖ ≤ 1)."""
+    return 2.0 * p.v_max / p.alpha_static
+
+
+def _neighbour_range(p: PlannerParams) -> float:
+    """Neighbours farther than this (m) cannot make a reciprocal barrier active."""
+    return p.d1_m + 4.0 * p.v_max / p.alpha_vehicle
+
+
+def _vec3(name: str, value: ArrayLike) -> NDArray[np.float64]:
+    a = np.asarray(value, dtype=float)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"Planner.step: {name} must be 3 finite numbers; got {value!r}")
+    return a
+
+
+class Planner:
+    """The navigation-function planner of one vehicle, stepped at the control rate.
+
+    Parameters
+    ----------
+    world : Scenario
+        The known world (geofence and obstacles), ``protocol.world.load_scenario``.
+    params : PlannerParams
+        Gains and bounds.
+    navigation : NavigationFunction, optional
+        Share one (it is immutable) between the planners of a fleet; built from
+        ``world`` and ``params`` when omitted.
+    """
+
+    def __init__(self, world: Scenario, params: PlannerParams | None = None, *,
+                 navigation: NavigationFunction | None = None) -> None:
+        self.params = params if params is not None else PlannerParams()
+        p = self.params
+        self.navigation = navigation if navigation is not None else NavigationFunction(
+            world, p.kappa, p.lam, p.lam_sq, clearance_m=p.clearance_m, squircle_s=p.squircle_s)
+        self._ref: ReferenceState | None = None
+
+    def reset(self) -> None:
+        """Forget the reference; the next step starts from the measured state."""
+        self._ref = None
+
+    def step(self, dt: float, pos_enu: ArrayLike, vel_enu: ArrayLike, goal_enu: ArrayLike,
+             goal_vel_enu: ArrayLike, others_pos_enu: ArrayLike) -> PlannerOutput:
+        """Advance the reference by ``dt`` s and return the set-point for the vehicle.
+
+        Parameters
+        ----------
+        dt : step, s, in (0, 1].
+        pos_enu, vel_enu : (3,) measured position m and velocity m/s of this vehicle.
+        goal_enu, goal_vel_enu : (3,) its goal (eq. 5) m and the goal's velocity m/s.
+        others_pos_enu : (M, 3) positions of the other vehicles, m (M may be 0).
+
+        Raises
+        ------
+        ValueError
+            ``dt`` outside (0, 1] or a non-finite / wrongly shaped vector.
+        """
+        ok = isinstance(dt, int | float) and not isinstance(dt, bool) and math.isfinite(dt)
+        if not (ok and 0.0 < dt <= 1.0):
+            raise ValueError(f"Planner.step: dt = {dt!r} s must be in (0, 1]")
+        p = self.params
+        pos = _vec3("pos_enu", pos_enu)
+        vel = _vec3("vel_enu", vel_enu)
+        goal = _vec3("goal_enu", goal_enu)
+        goal_vel = _vec3("goal_vel_enu", goal_vel_enu)
+        others = np.asarray(others_pos_enu, dtype=float)
+        if others.size == 0:
+            others = np.zeros((0, 3))
+        if others.ndim != 2 or others.shape[1] != 3 or not np.all(np.isfinite(others)):
+            raise ValueError("Planner.step: others_pos_enu must be finite with shape (M, 3); "
+                             f"got shape {others.shape}")
+        ref = self._ref
+        if ref is None or np.linalg.norm(ref.pos_enu[0] - pos) > p.reanchor_m:
+            speed = float(np.linalg.norm(vel))
+            ref = ReferenceState(pos[None].copy(), (vel * min(1.0, p.v_max / speed) if speed > 0.0
+                                                    else np.zeros(3))[None])
+        A_v, b_v = vehicle_rows(pos, others, p.d1_m, p.alpha_vehicle, _neighbour_range(p))
+        ref, acc, phi = reference_step(self.navigation, p, ref, dt, goal[None], goal_vel[None],
+                                       A_v[None], b_v[None])
+        self._ref = ref
+        return PlannerOutput(ref.pos_enu[0].copy(), ref.vel_enu[0].copy(), acc[0], float(p.yaw_enu),
+                             float(phi[0]))

@@ -1,0 +1,225 @@
+"""Minimally invasive safety filter on a vehicle's commanded velocity (beyond the paper).
+
+In the paper the navigation functions ignore the other vehicles, and two of them
+came closer than d1 while approaching the target. Here every vehicle's planner
+passes its desired velocity (eq. 8) through this filter, which returns the
+velocity closest to it (least squares) that satisfies a set of control-barrier
+half-spaces ``a_k · v ≥ b_k``:
+
+* **Other vehicles, reciprocal.** With ``h_j = ‖p − p_j‖ − d1`` the pair stays
+  apart if ``ḣ_j = u_j · (v − v_j) ≥ −α h_j`` (``u_j`` the unit vector from j to
+  this vehicle). Neighbours' velocities are not known, so each vehicle takes
+  half: ``u_j · v ≥ −(α/2) h_j``; as every vehicle runs the same filter, the two
+  halves add up to the pair's condition. ``v = 0`` always satisfies it while
+  ``h_j ≥ 0``, so the problem is feasible whenever the vehicles are apart.
+* **Static boundaries.** A barrier ``c_i`` (a conservative distance to an
+  inflated obstacle or to the shrunk geofence, ``NavigationFunction.clearance``)
+  gives ``∇c_i · v ≥ −α_s c_i``. The navigation function alone keeps its flow
+  lines out of the obstacles only in continuous time; with κ = 50 its
+  repulsive layer is centimetres thin, thinner than one 100 Hz step at 3 m/s,
+  and the acceleration bound of the planner would carry the reference through it.
+
+Why a filter and not moving obstacles in φ: a moving obstacle would have to be
+a sphere of radius d1 around every neighbour in the navigation function,
+changing the topology of the free space at 100 Hz (goals of a formation sit
+exactly d1 apart, on each other's boundaries, where φ is not defined), and the
+neighbours' spheres would overlap the static obstacles whenever a neighbour
+flies close to one, so the world would stop being a valid sphere world. The
+filter leaves φ and its convergence untouched whenever no constraint is
+active, its correction is the smallest possible, it is a projection on a
+convex polyhedron (solved exactly by Hildreth's dual coordinate ascent, a few
+microseconds for the handful of active rows), and its feasibility is known.
+A tangential "keep right" term (a turn about +z) breaks the symmetric
+dead-locks of head-on encounters without loosening any constraint.
+
+All vectors ENU, metres and m/s; arrays in, arrays out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = [
+    "SafetyResult",
+    "barrier_rows",
+    "project_velocity",
+    "vehicle_rows",
+]
+
+_UP = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class SafetyResult:
+    """Output of the filter.
+
+    Attributes
+    ----------
+    vel_enu : ndarray (..., 3)
+        Filtered velocity, m/s, ENU, with ‖v‖ ≤ v_max.
+    active : ndarray of int (...)
+        Number of constraints active (multiplier > 0) at the solution.
+    residual_m_s : ndarray (...)
+        Largest constraint violation left, m/s (0 when the constraints are jointly
+        feasible; > 0 only when the vehicle is already inside a barrier and boxed in).
+    """
+
+    vel_enu: NDArray[np.float64]
+    active: NDArray[np.int_]
+    residual_m_s: NDArray[np.float64]
+
+
+def vehicle_rows(pos_enu: ArrayLike, others_pos_enu: ArrayLike, d_min_m: float, alpha: float,
+                 range_m: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Reciprocal barrier rows ``u_j · v ≥ −(α/2)(‖p − p_j‖ − d_min)`` for neighbours within ``range_m``.
+
+    Parameters
+    ----------
+    pos_enu : (3,) own position, m.
+    others_pos_enu : (M, 3) other vehicles' positions, m (M may be 0).
+    d_min_m : separation to keep (d1 of eq. 3d), m.
+    alpha : barrier rate α, 1/s.
+    range_m : neighbours farther than this are ignored, m.
+
+    Returns
+    -------
+    A : (K, 3) unit rows; b : (K,) m/s.
+    """
+    p = np.asarray(pos_enu, float)
+    o = np.asarray(others_pos_enu, float).reshape(-1, 3)
+    d = p - o
+    dist = np.linalg.norm(d, axis=1)
+    near = (dist < range_m) & (dist > 0.0)
+    u = d[near] / dist[near, None]
+    return u, -0.5 * alpha * (dist[near] - d_min_m)
+
+
+def barrier_rows(c: ArrayLike, grad_c: ArrayLike, alpha: float,
+                 range_m: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Rows ``∇c_i · v ≥ −α c_i`` for static barriers ``c_i`` (m), batched over leading axes.
+
+    ``c`` is (..., K) and ``grad_c`` (..., K, 3). Barriers farther than ``range_m`` become
+    inactive rows (zero row, ``b = −inf``) so that batches keep one shape.
+    """
+    c = np.asarray(c, float)
+    g = np.asarray(grad_c, float)
+    near = c < range_m
+    return np.where(near[..., None], g, 0.0), np.where(near, -alpha * c, -np.inf)
+
+
+def project_velocity(vel_nom_enu: ArrayLike, A: ArrayLike, b: ArrayLike, v_max: float, *,
+                     keep_right: float = 0.0, n_reciprocal: int = 0, max_sweeps: int = 100,
+                     tol: float = 1e-9) -> SafetyResult:
+    """The velocity nearest to ``vel_nom_enu`` with ``A v ≥ b`` and ‖v‖ ≤ v_max; batched.
+
+    Parameters
+    ----------
+    vel_nom_enu : (..., 3) nominal velocity, m/s.
+    A, b : (..., K, 3), (..., K) constraint rows; a zero row with ``b = −inf`` is inactive.
+        The first ``n_reciprocal`` rows are other vehicles, the rest static barriers.
+    v_max : speed bound, m/s. Scaling towards 0 keeps every row with b ≤ 0 satisfied.
+    keep_right : gain of the tangential tie-break. Each active row adds
+        ``keep_right μ_k t_k`` to the nominal, ``t_k = e_z × a_k``: for other vehicles
+        always this way round (both vehicles of a pair then turn the same way about
+        each other), for static barriers signed along the nominal's own tangential
+        component (so it never opposes the way the navigation function slides round
+        an obstacle, and only chooses at a saddle). The projection is then solved
+        again from the shifted nominal, so no constraint is loosened.
+    max_sweeps, tol : Hildreth iteration limit and tolerance (m/s).
+
+    Returns
+    -------
+    SafetyResult with arrays of the batch shape (``vel_enu`` (..., 3)).
+    """
+    v0 = np.asarray(vel_nom_enu, float)
+    A = np.asarray(A, float)
+    b = np.asarray(b, float)
+    shape = v0.shape[:-1]
+    K = b.shape[-1] if b.ndim else 0
+    v0 = v0.reshape(-1, 3)
+    A = A.reshape(-1, K, 3)
+    b = b.reshape(-1, K)
+    if not (np.all(np.isfinite(v0)) and np.all(np.isfinite(A)) and not np.any(np.isnan(b))
+            and not np.any(b == np.inf)):
+        raise ValueError("project_velocity: non-finite input")
+    v, mu = _hildreth(v0, A, b, max_sweeps, tol)
+    if keep_right > 0.0 and np.any(mu > 0.0):
+        t = np.cross(_UP, A)
+        sign = np.sign(np.einsum("pkj,pj->pk", t, v0))
+        sign[:, :n_reciprocal] = 1.0
+        sign = np.where(sign == 0.0, 1.0, sign)
+        v, mu = _hildreth(v0 + keep_right * np.einsum("pk,pkj->pj", mu * sign, t), A, b, max_sweeps, tol)
+    speed = np.linalg.norm(v, axis=1, keepdims=True)
+    v = np.where(speed > v_max, v * (v_max / np.maximum(speed, 1e-300)), v)
+    resid = np.max(b - np.einsum("pkj,pj->pk", A, v), axis=1, initial=0.0)
+    resid = np.where(resid > tol, resid, 0.0)
+    return SafetyResult(v.reshape(*shape, 3), np.count_nonzero(mu > 0.0, axis=1).reshape(shape),
+                        resid.reshape(shape))
+
+
+def _hildreth(v0: NDArray, A: NDArray, b: NDArray, max_sweeps: int, tol: float) -> tuple[NDArray, NDArray]:
+    """Dual coordinate ascent for min ½‖v − v0‖² s.t. A v ≥ b: v = v0 + Aᵀ μ, μ ≥ 0 (batched).
+
+    Only rows with a non-zero normal are swept; the loop stops when no multiplier
+    moves by more than ``tol``. A single problem (the 100 Hz planner call) runs on
+    Python floats, where a sweep over a handful of rows costs microseconds.
+    """
+    P, K = b.shape
+    mu = np.zeros((P, K))
+    if K == 0:
+        return v0.copy(), mu
+    if not np.any(np.einsum("pkj,pj->pk", A, v0) < b - tol):
+        return v0.copy(), mu
+    if P == 1:
+        v1, mu1 = _hildreth_one(v0[0].tolist(), A[0].tolist(), b[0].tolist(), max_sweeps, tol)
+        return np.array([v1]), np.array([mu1])
+    v = v0.copy()
+    nrm2 = np.einsum("pkj,pkj->pk", A, A)
+    inv = np.where(nrm2 > 0.0, 1.0 / np.where(nrm2 > 0.0, nrm2, 1.0), 0.0)
+    bb = np.where(np.isfinite(b), b, -1e300)
+    rows = [k for k in range(K) if np.any(nrm2[:, k] > 0.0)]
+    for _ in range(max_sweeps):
+        change = 0.0
+        for k in rows:
+            ak = A[:, k]
+            step = (bb[:, k] - np.einsum("pj,pj->p", ak, v)) * inv[:, k]
+            new = np.maximum(0.0, mu[:, k] + step)
+            dm = new - mu[:, k]
+            v += dm[:, None] * ak
+            mu[:, k] = new
+            change = max(change, float(np.max(np.abs(dm) * np.sqrt(nrm2[:, k]))))
+        if change < tol:
+            break
+    return v, mu
+
+
+def _hildreth_one(v: list[float], A: list[list[float]], b: list[float], max_sweeps: int,
+                  tol: float) -> tuple[list[float], list[float]]:
+    """``_hildreth`` for one problem, on Python floats."""
+    K = len(b)
+    mu = [0.0] * K
+    rows = []
+    for k in range(K):
+        a = A[k]
+        n2 = a[0] * a[0] + a[1] * a[1] + a[2] * a[2]
+        if n2 > 0.0 and b[k] > -np.inf:
+            rows.append((k, a, n2, n2**0.5))
+    v = list(v)
+    for _ in range(max_sweeps):
+        change = 0.0
+        for k, a, n2, n in rows:
+            new = mu[k] + (b[k] - (a[0] * v[0] + a[1] * v[1] + a[2] * v[2])) / n2
+            new = max(new, 0.0)
+            dm = new - mu[k]
+            if dm != 0.0:
+                v[0] += dm * a[0]
+                v[1] += dm * a[1]
+                v[2] += dm * a[2]
+                mu[k] = new
+                change = max(change, abs(dm) * n)
+        if change < tol:
+            break
+    return v, mu
