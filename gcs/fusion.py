@@ -122,8 +122,11 @@ class FusionStatus:
     """Test state at time ``t`` (sender clock, s); fields of the Detection payload plus details.
 
     ``decided_at_s`` and ``elapsed_s`` are seconds since the window opened. ``pfa_bound`` and
-    ``pmd_bound`` are those of the rule in force (see the module docstring), for the data so
-    far until decided, then frozen.
+    ``pmd_bound`` are those of the rule in force (see the module docstring) for the exposure
+    collected so far; they freeze with the decision. After an early (sequential) decision
+    ``pmd_bound`` is therefore ``beta_e`` plus the deadline test's bound on the data up to then,
+    often 1 -- the guarantee of the early decision itself is ``alpha_e`` (radioactive) or
+    ``beta_e`` (not radioactive).
     """
 
     t: float
