@@ -160,8 +160,10 @@ class ChernoffBound:
 
     @property
     def log_pmd_bound(self) -> float:
-        """Natural log of ``pmd_bound``."""
-        return math.log(self.pmd_bound)
+        """Natural log of ``pmd_bound``, ``log(alpha) + gamma`` (exact where ``pmd_bound`` underflows)."""
+        if not self.feasible:
+            return 0.0
+        return min(0.0, math.log(self.pfa_bound) + self.threshold)
 
 
 def mu_of_distance(d_m: ArrayLike, chi_m2: float, beta_cps: float, a: float) -> NDArray[np.float64]:

@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.stats import poisson
 
 from gcs.detection import (
@@ -220,3 +222,26 @@ def test_bounds_hold_against_monte_carlo(n: int) -> None:
     assert abs(pmd_mc - exact_pmd) <= 5 * math.sqrt(exact_pmd / trials) + 1e-5
     assert pfa_mc <= b.pfa_bound
     assert pmd_mc <= b.pmd_bound
+
+
+@settings(derandomize=True, max_examples=200, deadline=None)
+@given(
+    d=st.lists(st.floats(0.3, 6.0), min_size=1, max_size=8),
+    T=st.floats(1.0, 2000.0),
+    alpha=st.sampled_from([1e-6, 1e-3, 0.05, 0.3]),
+)
+def test_p_root_and_bounds_for_any_formation(d: list[float], T: float, alpha: float) -> None:
+    mu = MODEL.mu(d)
+    w = MODEL.beta_cps * T
+    b = chernoff_bound(mu, w, alpha)
+    info = float(np.sum(w * (mu * np.log(mu) - mu + 1)))
+    assert b.feasible == (info > -math.log(alpha))
+    if b.feasible:
+        assert 0 < b.p < 1
+        assert pfa_exponent_f(b.p, mu, w) == pytest.approx(-math.log(alpha), rel=1e-8)
+        assert 0 <= b.pmd_bound <= 1  # may underflow to 0 at huge exposures; the log does not
+        assert b.log_pmd_bound == pytest.approx(min(0.0, math.log(alpha) + objective_j(b.p, mu, w)),
+                                                rel=1e-8, abs=1e-10)
+        assert b.pmd_bound == pytest.approx(math.exp(b.log_pmd_bound), rel=1e-9, abs=1e-300)
+    else:
+        assert b.pmd_bound == 1.0 and b.reason

@@ -107,6 +107,19 @@ def test_solver_failure_falls_back_to_last_feasible_formation() -> None:
     assert not moved.fallback
 
 
+@pytest.mark.parametrize("target,prev", [
+    ("north", None), (None, None), ([1.0, 2.0, 3.0, 4.0], None), ([[1.0, 2.0, 3.0]], None),
+    ([0.0, 0.0, math.inf], None), ([0.0, 0.0, 0.0], "here"), ([0.0, 0.0, 0.0], [[math.nan] * 3] * 3),
+])
+def test_garbage_input_never_raises(target: object, prev: object) -> None:
+    solver = FormationSolver(3, D1, D2, 0.5, MODEL, 100.0)
+    good = solver.solve(np.zeros(3))
+    res = solver.solve(target, prev_positions=prev)  # type: ignore[arg-type]
+    assert res.fallback and res.status
+    np.testing.assert_allclose(res.offsets, good.offsets)
+    assert np.all(np.isfinite(res.positions_enu))
+
+
 @pytest.mark.parametrize("h", [None, 0.5])
 def test_one_and_two_vehicles(h: float | None) -> None:
     one = FormationSolver(1, D1, D2, h, MODEL, 100.0).solve(np.zeros(3))
