@@ -1,0 +1,180 @@
+"""Planner (eq. 8 + feed-forward + bounded acceleration) flown through a double integrator."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from gcs.navigation import NavigationFunction
+from gcs.planner import (
+    Planner,
+    PlannerOutput,
+    PlannerParams,
+    ReferenceState,
+    desired_velocity,
+    reference_step,
+)
+from protocol.world import Scenario, load_scenario
+
+DT = 0.01
+KP, KD = 16.0, 8.0     # position loop of the stand-in vehicle (critically damped, 4 rad/s)
+
+
+@pytest.fixture(scope="module")
+def world() -> Scenario:
+    return load_scenario("paper")
+
+
+def _fly(x: np.ndarray, v: np.ndarray, pos_d: np.ndarray, vel_d: np.ndarray,
+         acc_d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One step of a double integrator tracking the set-point with acceleration feed-forward."""
+    a = acc_d + KP * (pos_d - x) + KD * (vel_d - v)
+    return x + v * DT + 0.5 * a * DT * DT, v + a * DT
+
+
+def _sample_free(world: Scenario, rng: np.random.Generator, n: int) -> np.ndarray:
+    """Points in the geofence, 0.75 m from its walls and from every obstacle."""
+    lo = np.add(world.workspace.min, 0.75)
+    hi = np.subtract(world.workspace.max, 0.75)
+    out = np.empty((0, 3))
+    while len(out) < n:
+        p = rng.uniform(lo, hi, (4 * n, 3))
+        out = np.vstack([out, p[world.obstacle_distance(p) > 0.75]])
+    return out[:n]
+
+
+@pytest.mark.timeout(120)
+def test_200_random_pairs_reach_static_goals_without_collision(world: Scenario) -> None:
+    params = PlannerParams()
+    nav = NavigationFunction(world, params.kappa, params.lam, params.lam_sq)
+    rng = np.random.default_rng(2026)
+    n = 200
+    start, goal = _sample_free(world, rng, n), _sample_free(world, rng, n)
+    x, v = start.copy(), np.zeros((n, 3))
+    ref = ReferenceState(x.copy(), v.copy())
+    reached = np.zeros(n, bool)
+    min_clear = np.full(n, np.inf)
+    max_acc = 0.0
+    for _ in range(4000):
+        ref, acc, _ = reference_step(nav, params, ref, DT, goal, np.zeros((n, 3)))
+        max_acc = max(max_acc, float(np.linalg.norm(acc, axis=1).max()))
+        x, v = _fly(x, v, ref.pos_enu, ref.vel_enu, acc)
+        min_clear = np.minimum(min_clear, world.obstacle_distance(x))
+        assert np.all(x >= world.workspace.min) and np.all(x <= world.workspace.max)
+        reached |= np.linalg.norm(x - goal, axis=1) < 0.1
+        if reached.all():
+            break
+    assert reached.all(), f"{(~reached).sum()} paths stalled: {start[~reached]} -> {goal[~reached]}"
+    assert min_clear.min() > 0.0
+    assert max_acc <= params.a_max * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("path", ["line", "circle"])
+def test_moving_goal_is_tracked_without_lag(world: Scenario, path: str) -> None:
+    planner = Planner(world, PlannerParams())
+    speed = 1.8
+    x, v = np.array([-8.0, -3.0, 3.0]), np.zeros(3)
+    errors = []
+    for k in range(2000):
+        t = k * DT
+        if path == "line":
+            heading = np.array([0.6, 0.8, 0.0])
+            g, gv = np.array([-8.0, -2.0, 3.0]) + speed * t * heading, speed * heading
+            if g[1] > 8.0:
+                break
+        else:
+            radius, centre = 3.0, np.array([-3.0, -1.5, 6.0])
+            w = speed / radius
+            g = centre + radius * np.array([math.cos(w * t), math.sin(w * t), 0.0])
+            gv = speed * np.array([-math.sin(w * t), math.cos(w * t), 0.0])
+        out = planner.step(DT, x, v, g, gv, np.zeros((0, 3)))
+        x, v = _fly(x, v, out.pos_enu, out.vel_enu, out.acc_enu)
+        errors.append(float(np.linalg.norm(x - g)))
+    steady = np.array(errors[500:])        # after the 5 s approach
+    assert len(steady) > 100
+    assert steady.max() <= 0.1
+
+
+def test_plain_eq8_would_lag_and_feed_forward_removes_it() -> None:
+    # At the goal eq. (8) alone commands zero; with the feed-forward it commands the goal's velocity.
+    gv = np.array([1.8, 0.0, 0.0])
+    descent = np.array([1.0, 0.0, 0.0])
+    np.testing.assert_allclose(desired_velocity(descent, 0.0, gv, 1.0, 3.0), gv)
+    np.testing.assert_allclose(desired_velocity(descent, 0.0, np.zeros(3), 1.0, 3.0), 0.0)
+    far = desired_velocity(descent, 10.0, gv, 1.0, 3.0)
+    np.testing.assert_allclose(far, 3.0 * descent, rtol=1e-9)           # eq. (8) far away
+    fast = desired_velocity(-descent, 0.2, np.array([5.0, 0.0, 0.0]), 1.0, 3.0)
+    assert np.linalg.norm(fast) <= 3.0 + 1e-12                           # v_max holds
+
+
+def test_setpoints_are_consistent_and_bounded(world: Scenario) -> None:
+    params = PlannerParams(a_max=4.0)
+    planner = Planner(world, params)
+    x, v = np.array([-8.0, -3.0, 0.5]), np.zeros(3)
+    goal = np.array([7.5, 4.0, 6.0])
+    prev: PlannerOutput | None = None
+    for _ in range(600):
+        out = planner.step(DT, x, v, goal, np.zeros(3), np.zeros((0, 3)))
+        assert np.linalg.norm(out.acc_enu) <= params.a_max * (1 + 1e-9)
+        assert np.linalg.norm(out.vel_enu) <= params.v_max * (1 + 1e-9)
+        assert out.yaw_enu == params.yaw_enu and 0.0 <= out.phi <= 1.0
+        if prev is not None:
+            # The velocity is the integral of the acceleration, the position of the velocity.
+            np.testing.assert_allclose(out.vel_enu, prev.vel_enu + out.acc_enu * DT, atol=1e-12)
+            np.testing.assert_allclose(out.pos_enu, prev.pos_enu + prev.vel_enu * DT
+                                       + 0.5 * out.acc_enu * DT * DT, atol=1e-12)
+        prev = out
+        x, v = _fly(x, v, out.pos_enu, out.vel_enu, out.acc_enu)
+
+
+def test_reference_is_reanchored_when_the_vehicle_falls_behind(world: Scenario) -> None:
+    planner = Planner(world, PlannerParams(reanchor_m=1.0))
+    goal = np.array([5.0, 5.0, 3.0])
+    pos = np.array([-8.0, -3.0, 3.0])
+    for _ in range(100):                       # the vehicle does not move (stuck on the ground)
+        out = planner.step(DT, pos, np.zeros(3), goal, np.zeros(3), np.zeros((0, 3)))
+    assert np.linalg.norm(out.pos_enu - pos) <= 1.0 + 3.0 * DT
+
+
+def test_reference_started_inside_the_inflated_margin_is_pushed_out(world: Scenario) -> None:
+    params = PlannerParams()
+    planner = Planner(world, params)
+    nav = planner.navigation
+    pos = np.array([0.0, -4.0 + 0.8 + 0.1, 2.0])       # 10 cm from the box face at (0, -4)
+    assert not nav.evaluate(pos, pos).free
+    goal = np.array([0.0, 1.0, 2.0])
+    x, v = pos.copy(), np.zeros(3)
+    for _ in range(300):
+        out = planner.step(DT, x, v, goal, np.zeros(3), np.zeros((0, 3)))
+        assert np.all(np.isfinite(out.pos_enu)) and np.all(np.isfinite(out.acc_enu))
+        x, v = _fly(x, v, out.pos_enu, out.vel_enu, out.acc_enu)
+    assert nav.evaluate(x, goal).free
+    assert world.obstacle_distance(x) > 0.0
+
+
+def test_params_validate_and_load_from_a_mapping() -> None:
+    p = PlannerParams.from_mapping({"kappa": 14, "lam": 1e6, "lam_sq": 2.0, "k_phi": 0.8, "v_max": 2.5})
+    assert (p.kappa, p.lam, p.lam_sq, p.k_phi, p.v_max) == (14.0, 1e6, 2.0, 0.8, 2.5)
+    with pytest.raises(ValueError, match=r"unknown parameter.*kapa"):
+        PlannerParams.from_mapping({"kapa": 14})
+    for field, bad in (("v_max", -1.0), ("kappa", 0.5), ("a_max", math.inf), ("squircle_s", 1.0),
+                       ("tau_s", 0.0), ("lam", float("nan"))):
+        with pytest.raises(ValueError, match=field):
+            PlannerParams(**{field: bad})
+
+
+def test_step_refuses_bad_input(world: Scenario) -> None:
+    planner = Planner(world)
+    ok = dict(pos_enu=np.array([0.0, 0.0, 3.0]), vel_enu=np.zeros(3), goal_enu=np.array([1.0, 1.0, 3.0]),
+              goal_vel_enu=np.zeros(3), others_pos_enu=np.zeros((0, 3)))
+    for dt in (0.0, -0.01, math.nan, 2.0, True):
+        with pytest.raises(ValueError, match="dt"):
+            planner.step(dt, **ok)
+    for key, bad in (("pos_enu", [0.0, math.nan, 1.0]), ("goal_enu", [1.0, 2.0]),
+                     ("goal_vel_enu", [math.inf, 0.0, 0.0]), ("others_pos_enu", np.zeros((2, 2)))):
+        with pytest.raises(ValueError, match=key):
+            planner.step(DT, **(ok | {key: bad}))
+    out = planner.step(DT, **ok)               # and it still works after refusals
+    assert np.all(np.isfinite(out.pos_enu))

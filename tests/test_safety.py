@@ -1,0 +1,139 @@
+"""Inter-vehicle safety: the reciprocal barrier filter, alone and inside three planners."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import qpsolvers
+from scipy import sparse
+
+from gcs.navigation import NavigationFunction
+from gcs.planner import Planner, PlannerParams
+from gcs.safety import barrier_rows, project_velocity, vehicle_rows
+from protocol.world import Scenario, load_scenario
+
+DT = 0.01
+KP, KD = 16.0, 8.0
+
+
+@pytest.fixture(scope="module")
+def world() -> Scenario:
+    return load_scenario("paper")
+
+
+def _fly_team(world: Scenario, params: PlannerParams, starts: np.ndarray, goals: np.ndarray,
+              steps: int) -> tuple[float, np.ndarray]:
+    """Planners per vehicle, double integrators as vehicles; min pairwise distance and final errors."""
+    nav = NavigationFunction(world, params.kappa, params.lam, params.lam_sq)
+    planners = [Planner(world, params, navigation=nav) for _ in starts]
+    x, v = starts.astype(float).copy(), np.zeros_like(starts, dtype=float)
+    d_min = math.inf
+    n = len(starts)
+    for _ in range(steps):
+        outs = [planners[i].step(DT, x[i], v[i], goals[i], np.zeros(3), np.delete(x, i, axis=0))
+                for i in range(n)]
+        for i, o in enumerate(outs):
+            a = o.acc_enu + KP * (o.pos_enu - x[i]) + KD * (o.vel_enu - v[i])
+            x[i], v[i] = x[i] + v[i] * DT + 0.5 * a * DT * DT, v[i] + a * DT
+        d = min(np.linalg.norm(x[i] - x[j]) for i in range(n) for j in range(i))
+        d_min = min(d_min, d)
+    return d_min, np.linalg.norm(x - goals, axis=1)
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("turn", [0.0, 0.3, 1.0])
+def test_three_planners_with_crossing_paths_keep_d1(world: Scenario, turn: float) -> None:
+    params = PlannerParams()
+    centre = np.array([0.0, 0.0, 6.0])
+    ang = np.deg2rad([90.0, 210.0, 330.0]) + turn
+    u = np.stack([np.cos(ang), np.sin(ang), np.zeros(3)], axis=1)
+    goals = centre + (1.5 / math.sqrt(3)) * u      # an equilateral triangle of side d1 = 1.5 m
+    starts = centre - 4.0 * u                      # straight paths cross at the centre
+    assert np.isclose(np.linalg.norm(goals[0] - goals[1]), params.d1_m)
+    d_min, err = _fly_team(world, params, starts, goals, 1500)
+    assert d_min >= params.d1_m - 0.05
+    assert np.all(err < 0.1)
+
+
+@pytest.mark.timeout(120)
+def test_head_on_pair_swaps_without_deadlock(world: Scenario) -> None:
+    params = PlannerParams()
+    starts = np.array([[-4.0, 1.0, 5.0], [4.0, 1.0, 5.0]])
+    d_min, err = _fly_team(world, params, starts, starts[::-1].copy(), 1500)
+    assert d_min >= params.d1_m - 0.05
+    assert np.all(err < 0.1)          # the keep-right turn breaks the symmetric dead-lock
+
+
+def test_feasible_nominal_is_left_alone() -> None:
+    A, b = vehicle_rows([0.0, 0.0, 3.0], [[5.0, 0.0, 3.0]], 1.5, 2.0, 20.0)
+    v = np.array([-1.0, 0.5, 0.0])                   # moving away
+    res = project_velocity(v, A, b, 3.0, keep_right=0.5)
+    np.testing.assert_array_equal(res.vel_enu, v)
+    assert res.active == 0 and res.residual_m_s == 0.0
+
+
+def test_single_constraint_is_the_euclidean_projection() -> None:
+    A, b = vehicle_rows([0.0, 0.0, 3.0], [[2.0, 0.0, 3.0]], 1.5, 2.0, 20.0)
+    assert A.shape == (1, 3) and math.isclose(b[0], -0.5)       # u·v ≥ −(α/2)(2 − 1.5)
+    v0 = np.array([3.0, 1.0, 0.0])
+    res = project_velocity(v0, A, b, 10.0)
+    np.testing.assert_allclose(res.vel_enu, [0.5, 1.0, 0.0], atol=1e-12)
+    assert res.active == 1
+
+
+@pytest.mark.filterwarnings("ignore::PendingDeprecationWarning")   # osqp's raise_error default
+def test_filter_matches_a_qp_solver_on_random_problems() -> None:
+    rng = np.random.default_rng(17)
+    for _ in range(200):
+        k = int(rng.integers(1, 7))
+        A = rng.normal(size=(k, 3))
+        b = -rng.uniform(0.0, 2.0, k)             # 0 is feasible, as for barriers with h ≥ 0
+        v0 = rng.normal(scale=3.0, size=3)
+        res = project_velocity(v0, A, b, 100.0, tol=1e-12, max_sweeps=10000)
+        ref = qpsolvers.solve_qp(sparse.eye(3, format="csc"), -v0, sparse.csc_matrix(-A), -b, solver="osqp",
+                                 eps_abs=1e-10, eps_rel=1e-10, polishing=True)
+        assert ref is not None
+        np.testing.assert_allclose(res.vel_enu, ref, atol=1e-5)
+        assert np.all(A @ res.vel_enu >= b - 1e-9)
+
+
+def test_batch_equals_single_problems() -> None:
+    rng = np.random.default_rng(9)
+    A = rng.normal(size=(20, 4, 3))
+    b = -rng.uniform(0.0, 1.0, (20, 4))
+    v0 = rng.normal(scale=2.0, size=(20, 3))
+    batch = project_velocity(v0, A, b, 3.0, keep_right=0.5, n_reciprocal=2)
+    for i in range(20):
+        one = project_velocity(v0[i], A[i], b[i], 3.0, keep_right=0.5, n_reciprocal=2)
+        np.testing.assert_allclose(batch.vel_enu[i], one.vel_enu, atol=1e-9)
+    assert np.all(np.linalg.norm(batch.vel_enu, axis=1) <= 3.0 + 1e-12)
+
+
+def test_keep_right_never_loosens_a_constraint() -> None:
+    A, b = vehicle_rows([0.0, 0.0, 3.0], [[2.0, 0.0, 3.0], [0.0, 1.8, 3.0]], 1.5, 2.0, 20.0)
+    res = project_velocity(np.array([3.0, 3.0, 0.0]), A, b, 3.0, keep_right=1.0, n_reciprocal=2)
+    assert np.all(A @ res.vel_enu >= b - 1e-9)
+    assert res.residual_m_s == 0.0
+
+
+def test_rows_are_reciprocal_and_far_vehicles_ignored() -> None:
+    p, q = np.array([1.0, 2.0, 3.0]), np.array([2.0, 3.0, 3.5])
+    A_p, b_p = vehicle_rows(p, [q, q + 50.0], 1.5, 2.0, 10.0)
+    A_q, b_q = vehicle_rows(q, [p], 1.5, 2.0, 10.0)
+    assert len(b_p) == 1                           # the vehicle 50 m away is out of range
+    np.testing.assert_allclose(A_p, -A_q)
+    np.testing.assert_allclose(b_p, b_q)
+    # Each takes half: if both move at their bound, the pair's distance obeys ḣ = −α h.
+    assert math.isclose(-2 * b_p[0], 2.0 * (np.linalg.norm(p - q) - 1.5))
+
+
+def test_static_rows_drop_far_barriers_and_bad_input_is_refused() -> None:
+    A, b = barrier_rows([0.5, 9.0], [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], 3.0, 2.0)
+    np.testing.assert_array_equal(A[1], 0.0)
+    assert b[1] == -np.inf and math.isclose(b[0], -1.5)
+    res = project_velocity([-3.0, 0.0, 0.0], A, b, 3.0)
+    np.testing.assert_allclose(res.vel_enu, [-1.5, 0.0, 0.0])
+    with pytest.raises(ValueError, match="non-finite"):
+        project_velocity([math.nan, 0.0, 0.0], A, b, 3.0)
