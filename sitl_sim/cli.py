@@ -20,10 +20,6 @@ from typing import Annotated
 
 import typer
 
-from protocol.mavlink import SigningKey, SigningKeyError, load_signing_key
-from protocol.topics import DEFAULT_ROUTER, FleetKeys
-from protocol.world import ScenarioError, load_scenario
-
 __all__ = ["app", "main"]
 
 app = typer.Typer(
@@ -33,6 +29,9 @@ app = typer.Typer(
 )
 
 _NO_ZENOH = ("none", "off")
+# Heavy imports (pymavlink, zenoh, numpy) wait until the options parse, so a mistyped
+# command line fails fast; the default router itself comes from protocol.topics.
+_ROUTER_HELP = "Zenoh endpoint to connect to (repeatable; 'none': off); default tcp/127.0.0.1:7447"
 
 
 def _fail(option: str, message: str) -> typer.BadParameter:
@@ -61,18 +60,19 @@ def run(
                     ] = False,
     seed: Annotated[int, typer.Option("--seed", min=0, help="seed of every random number generator")] = 0,
     zenoh: Annotated[list[str] | None, typer.Option(
-        "--zenoh", help=f"Zenoh endpoint to connect to (repeatable; 'none': off); default {DEFAULT_ROUTER}")
+        "--zenoh", help=_ROUTER_HELP)
     ] = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="log every event")] = False,
 ) -> None:
     """Run the simulated fleet in real time until SIGINT or SIGTERM."""
+    from protocol.mavlink import SigningKey, SigningKeyError, load_signing_key
+    from protocol.topics import DEFAULT_ROUTER, FleetKeys
+    from protocol.world import ScenarioError, load_scenario
     from sitl_sim.node import NodeConfig, SitlNode
 
     if sysid is not None and vehicles != 1:
         raise _fail("--sysid", f"--sysid runs one vehicle alone; it needs --vehicles 1, not {vehicles}")
     first = 1 if sysid is None else sysid
-    if first + vehicles - 1 > 254:
-        raise _fail("--vehicles", f"sysids {first}..{first + vehicles - 1} exceed 254")
     if base_port + first - 1 + vehicles - 1 > 65535:
         raise _fail("--base-port", f"offboard ports {base_port + first - 1}.. exceed 65535")
     try:
