@@ -1,0 +1,246 @@
+"""``gcs demo``: the embedded default. Router, simulator and ground station on one machine.
+
+It opens the Zenoh router (a session in router mode on the config's endpoint),
+starts ``sitl-sim`` and ``gcs serve`` as separate processes on loopback, records
+every Zenoh sample of the fleet, shows live progress, and when the ground
+station has decided and landed, renders the run report. Everything a run
+produces lands in one directory (default ``runs/<timestamp>``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import msgspec
+import numpy as np
+from rich.console import Console
+from rich.live import Live
+from rich.table import Table
+
+from gcs.config import DeploymentConfig, VehicleConfig
+from gcs.config_cli import render_toml
+from protocol.mavlink import parse_endpoint
+from protocol.topics import (
+    DecodeError,
+    Detection,
+    TargetTrack,
+    VehicleState,
+    decode,
+    open_session,
+    session_config,
+)
+
+__all__ = ["DEFAULT_CONFIG", "DemoResult", "run_demo"]
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "sim.toml"
+"""``configs/sim.toml`` of the source tree: 3 SITL vehicles, the paper's parameters and world."""
+
+WALL_LIMIT_S = 120.0
+
+
+@dataclass(frozen=True)
+class DemoResult:
+    """How a demo ended: the decision (None if none was reached) and where the run was written."""
+
+    out_dir: Path
+    decision: str | None
+    decided_at_s: float | None
+    exit_code: int
+    message: str
+
+
+@dataclass
+class _Progress:
+    """What the live display shows, updated from Zenoh callbacks."""
+
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    states: dict[int, VehicleState] = field(default_factory=dict)
+    detection: Detection | None = None
+    track: TargetTrack | None = None
+
+    def on_sample(self, sample: object) -> None:
+        key = str(sample.key_expr)  # type: ignore[attr-defined]
+        data = sample.payload.to_bytes()  # type: ignore[attr-defined]
+        if key.endswith("/state"):
+            st = decode(data, VehicleState)
+            if not isinstance(st, DecodeError):
+                with self.lock:
+                    self.states[st.sysid] = st
+        elif key.endswith("/detection"):
+            det = decode(data, Detection)
+            if not isinstance(det, DecodeError):
+                with self.lock:
+                    self.detection = det
+        elif key.endswith("/target/track"):
+            tr = decode(data, TargetTrack)
+            if not isinstance(tr, DecodeError):
+                with self.lock:
+                    self.track = tr
+
+    def phase(self) -> str:
+        with self.lock:
+            states = list(self.states.values())
+            det = self.detection
+        if det is not None and det.decision != "pending":
+            if any(s.mode == "AUTO.LAND" for s in states):
+                return f"decided ({det.decision}), landing"
+            return f"decided ({det.decision})"
+        if not states or not any(s.armed for s in states):
+            return "starting"
+        modes = {s.mode for s in states}
+        if "AUTO.TAKEOFF" in modes:
+            return "take-off"
+        if states and all(s.in_formation for s in states if s.link_up):
+            return "in formation"
+        if "OFFBOARD" in modes:
+            return "approach"
+        return ", ".join(sorted(modes))
+
+    def table(self, elapsed_s: float) -> Table:
+        t = Table(title=f"radswarm demo  {elapsed_s:5.1f} s", expand=False)
+        t.add_column("phase")
+        t.add_column("distance to formation")
+        t.add_column("LRT statistic / threshold")
+        t.add_column("bounds PFA / PMD")
+        t.add_column("time to deadline")
+        with self.lock:
+            states = list(self.states.values())
+            det = self.detection
+        gaps = [float(np.linalg.norm(np.subtract(s.pos_enu, s.goal_enu)))
+                for s in states if s.goal_enu is not None and s.link_up]
+        dist = f"{max(gaps):.2f} m (worst of {len(gaps)})" if gaps else "-"
+        if det is None:
+            lrt = bounds = left = "-"
+        else:
+            lrt = f"{det.statistic:8.3f} / {det.threshold:.3f}"
+            bounds = f"{det.pfa_bound:.1e} / {det.pmd_bound:.1e}"
+            left = f"{max(det.deadline_s - det.elapsed_s, 0.0):5.1f} s"
+        t.add_row(self.phase(), dist, lrt, bounds, left)
+        return t
+
+
+def _script(name: str) -> str:
+    exe = Path(sys.executable).parent / name
+    if not exe.exists():
+        raise FileNotFoundError(f"{name} is not installed beside {sys.executable}; run `make demo`")
+    return str(exe)
+
+
+def _demo_config(cfg: DeploymentConfig, n_vehicles: int | None, out_dir: Path) -> Path:
+    """The config the ground station flies: the given one, with N SITL vehicles if asked."""
+    if n_vehicles is not None and n_vehicles != len(cfg.vehicles):
+        first = cfg.vehicles[0]
+        base = parse_endpoint(first.endpoint)
+        vehicles = [VehicleConfig(sysid=k + 1, endpoint=f"udpin:{base.host}:{14540 + k}",
+                                  cross_section_m2=first.cross_section_m2) for k in range(n_vehicles)]
+        cfg = msgspec.structs.replace(cfg, vehicles=vehicles)
+    path = out_dir / "config.toml"
+    path.write_text(render_toml(cfg))
+    return path
+
+
+def _stop(proc: subprocess.Popen[bytes], grace_s: float = 5.0) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(grace_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def run_demo(cfg: DeploymentConfig, *, out_dir: Path, cold: bool = False, n_vehicles: int | None = None,
+             seed: int = 0, console: Console | None = None, live: bool = True) -> DemoResult:
+    """Fly the scenario end to end; return how it ended. Never leaves a process behind."""
+    from gcs.recorder import Recorder
+    from gcs.report import render
+
+    console = console or Console()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    config_path = _demo_config(cfg, n_vehicles, out_dir)
+    n = n_vehicles or len(cfg.vehicles)
+    router_ep = cfg.zenoh.endpoints[0]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    progress = _Progress()
+    t_start = time.monotonic()
+    try:
+        router = open_session(session_config("router", connect=(), listen=(router_ep,)))
+        session = router.__enter__()
+    except Exception as exc:
+        return DemoResult(out_dir, None, None, 1,
+                          f"cannot open the Zenoh router on {router_ep}: {exc} (is another demo running?)")
+    procs: list[subprocess.Popen[bytes]] = []
+    try:
+        with Recorder(session, cfg.fleet, out_dir):
+            session.declare_subscriber(cfg.keys.everything, progress.on_sample)
+            sitl_cmd = [_script("sitl-sim"), "--vehicles", str(n), "--fleet", cfg.fleet,
+                        "--scenario", str(cfg.world.scenario), "--zenoh", router_ep, "--seed", str(seed)]
+            if cold:
+                sitl_cmd.append("--cold")
+            with open(out_dir / "sitl-sim.log", "wb") as sitl_log, \
+                    open(out_dir / "gcs-serve.log", "wb") as gcs_log:
+                procs.append(subprocess.Popen(sitl_cmd, stdout=sitl_log, stderr=subprocess.STDOUT, env=env))
+                serve = subprocess.Popen([_script("gcs"), "serve", "--config", str(config_path),
+                                          "--out", str(out_dir)],
+                                         stdout=gcs_log, stderr=subprocess.STDOUT, env=env)
+                procs.append(serve)
+                code = _watch(serve, procs[0], progress, console, t_start, live)
+    finally:
+        for p in reversed(procs):
+            _stop(p)
+        router.__exit__(None, None, None)
+
+    det = progress.detection
+    decision = det.decision if det is not None and det.decision != "pending" else None
+    if code != 0 or decision is None:
+        why = {None: "no decision was reached"}.get(decision, "")
+        return DemoResult(out_dir, decision, None, 1,
+                          f"demo failed: gcs serve exited with {code}; {why}; logs in {out_dir}")
+    render(out_dir, cfg.scenario, cfg.safety.d1_m, cfg.safety.d2_m, fleet=cfg.fleet,
+           extra={"cold": cold, "seed": seed, "wall_time_s": round(time.monotonic() - t_start, 2)})
+    assert det is not None
+    word = "RADIOACTIVE" if decision == "radioactive" else "NOT radioactive"
+    return DemoResult(
+        out_dir, decision, det.decided_at_s, 0,
+        f"decided: target is {word} at t = {det.decided_at_s:.1f} s "
+        f"(PFA <= {det.pfa_bound:.1e}, PMD <= {det.pmd_bound:.1e}); run written to {out_dir}",
+    )
+
+
+def _watch(serve: subprocess.Popen[bytes], sitl: subprocess.Popen[bytes], progress: _Progress,
+           console: Console, t_start: float, live: bool) -> int:
+    """Show progress until ``gcs serve`` exits; stop everything at the wall limit."""
+    def running() -> bool:
+        return serve.poll() is None and sitl.poll() is None and time.monotonic() - t_start < WALL_LIMIT_S
+
+    if live and console.is_terminal:
+        with Live(progress.table(0.0), console=console, refresh_per_second=4) as view:
+            while running():
+                view.update(progress.table(time.monotonic() - t_start))
+                serve_wait(serve, 0.25)
+    else:
+        last = ""
+        while running():
+            line = progress.phase()
+            if line != last:
+                console.print(f"[{time.monotonic() - t_start:5.1f} s] {line}")
+                last = line
+            serve_wait(serve, 0.25)
+    if serve.poll() is None:
+        why = "sitl-sim exited" if sitl.poll() is not None else f"wall limit {WALL_LIMIT_S:.0f} s reached"
+        console.print(f"stopping: {why}")
+        return 1
+    return serve.returncode
+
+
+def serve_wait(proc: subprocess.Popen[bytes], timeout: float) -> None:
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        proc.wait(timeout)

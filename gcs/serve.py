@@ -1,0 +1,289 @@
+"""``gcs serve``: the networked ground station (DESIGN.md, "The loop").
+
+The I/O shell around :class:`gcs.station.GroundStation`: MAVLink links to the
+vehicles (:mod:`gcs.links`), Zenoh in and out (:mod:`protocol.topics`), a
+bring-up sequencer per vehicle (arm, take-off, offboard through the command
+protocol), the 100 Hz loop, the decision and what follows it.
+
+Setpoints are sent only when the loop has just produced them: if this process
+hangs, the stream stops and each vehicle's own offboard-loss failsafe takes
+over. On a decision with ``on_decision = "land"``, on Ctrl-C or SIGTERM,
+every vehicle is told to land before the process exits.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from gcs.config import DeploymentConfig
+from gcs.links import LinkConfig, VehicleLink, VehicleSnapshot
+from gcs.station import GroundStation, StationStep
+from protocol.mavlink import Setpoint
+from protocol.topics import (
+    CountBatch,
+    TargetTrack,
+    VehicleState,
+    encode,
+    open_session,
+    safe_handler,
+)
+
+__all__ = ["ServeResult", "serve"]
+
+log = logging.getLogger(__name__)
+
+_TAKEOFF_TIMEOUT_S = 30.0
+_OFFBOARD_TIMEOUT_S = 5.0
+_LAND_TIMEOUT_S = 40.0
+_STREAM_BEFORE_OFFBOARD = 10  # setpoints streamed before asking for OFFBOARD, as PX4 requires a stream
+
+
+@dataclass(frozen=True)
+class ServeResult:
+    """How ``gcs serve`` ended."""
+
+    decision: str | None
+    decided_at_s: float | None
+    overruns: int
+    ticks: int
+    exit_code: int
+
+
+class _Vehicle:
+    """Per-vehicle bring-up state shared by its sequencer thread and the loop."""
+
+    def __init__(self, link: VehicleLink) -> None:
+        self.link = link
+        self.sysid = link.cfg.sysid
+        self.ready = threading.Event()    # hovering; the loop may stream setpoints
+        self.active = threading.Event()   # in OFFBOARD under our setpoints: part of the team
+        self.thread: threading.Thread | None = None
+
+
+def _wait(cond: Callable[[], bool], timeout_s: float, stop: threading.Event) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not stop.is_set():
+        if cond():
+            return True
+        if time.monotonic() > deadline:
+            return False
+        stop.wait(0.05)
+    return False
+
+
+def _bring_up(v: _Vehicle, stop: threading.Event) -> None:
+    """Arm, take off and hand over to offboard; again whenever the vehicle drops out."""
+    link = v.link
+    while not stop.is_set():
+        if not link.wait_until(lambda s: s.link_up, 0.5):
+            continue
+        snap = link.snapshot()
+        if snap.mode == "OFFBOARD" and snap.armed:
+            v.ready.set()
+        else:
+            v.active.clear()
+            v.ready.clear()
+            if not _airborne(snap):
+                if not snap.armed:
+                    out = link.arm()
+                    if not out.ok:
+                        log.warning("vehicle %d: arm %s; retrying", v.sysid, out.name)
+                        stop.wait(1.0)
+                        continue
+                out = link.takeoff()
+                if not out.ok:
+                    log.warning("vehicle %d: take-off %s; retrying", v.sysid, out.name)
+                    stop.wait(1.0)
+                    continue
+                # The ACK comes before the mode changes: first see the take-off start, then end.
+                if not _wait(lambda: link.snapshot().mode == "AUTO.TAKEOFF", 5.0, stop) or \
+                        not _wait(lambda: link.snapshot().mode == "AUTO.LOITER", _TAKEOFF_TIMEOUT_S, stop):
+                    log.warning("vehicle %d: did not reach the take-off altitude; retrying", v.sysid)
+                    continue
+            v.ready.set()
+            sent = link.snapshot().setpoints_sent
+            if not _wait(lambda sent=sent: link.snapshot().setpoints_sent >= sent + _STREAM_BEFORE_OFFBOARD,
+                         2.0, stop):
+                continue
+            out = link.offboard()
+            if not out.ok or not _wait(lambda: link.snapshot().mode == "OFFBOARD", _OFFBOARD_TIMEOUT_S, stop):
+                log.warning("vehicle %d: offboard %s; retrying", v.sysid, out.name)
+                v.ready.clear()
+                stop.wait(0.5)
+                continue
+        log.info("vehicle %d: in offboard, joining the formation", v.sysid)
+        v.active.set()
+        _wait(lambda: (s := link.snapshot()).mode != "OFFBOARD" or not s.link_up, 1e9, stop)
+        if not stop.is_set():
+            log.warning("vehicle %d: left offboard (%s); leaving the formation", v.sysid,
+                        link.snapshot().mode)
+        v.active.clear()
+        v.ready.clear()
+
+
+def _airborne(s: VehicleSnapshot) -> bool:
+    return s.armed and s.landed_state in ("in_air", "takeoff") and s.mode in ("AUTO.LOITER", "OFFBOARD")
+
+
+def _land_all(vehicles: list[_Vehicle]) -> None:
+    """Command LAND to every reachable vehicle in parallel and wait for them to disarm."""
+    def land(v: _Vehicle) -> None:
+        snap = v.link.snapshot()
+        if not snap.link_up or not snap.armed:
+            return
+        out = v.link.land()
+        log.info("vehicle %d: land %s", v.sysid, out.name)
+        v.link.wait_until(lambda s: not s.armed or not s.link_up, _LAND_TIMEOUT_S)
+
+    threads = [threading.Thread(target=land, args=(v,), daemon=True) for v in vehicles]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(_LAND_TIMEOUT_S + 5)
+
+
+def _state_payload(t: float, snap: VehicleSnapshot, step: StationStep | None, active: bool) -> VehicleState:
+    goal = step.goals.get(snap.sysid) if step else None
+    return VehicleState(
+        t=t, sysid=snap.sysid,
+        pos_enu=snap.pos_enu or (0.0, 0.0, 0.0), vel_enu=snap.vel_enu or (0.0, 0.0, 0.0),
+        yaw_enu=snap.yaw_enu or 0.0, armed=snap.armed, mode=snap.mode, link_up=snap.link_up,
+        in_formation=bool(step and step.in_formation.get(snap.sysid, False)) and active,
+        goal_enu=goal, phi=step.phi.get(snap.sysid) if step else None,
+    )
+
+
+def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
+          stop: threading.Event | None = None) -> ServeResult:
+    """Run the ground station until it has decided (and landed, if so configured) or is stopped."""
+    stop = stop or threading.Event()
+    station = GroundStation(cfg)
+    keys = cfg.keys
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    links = [VehicleLink(LinkConfig(
+        sysid=v.sysid, endpoint=v.endpoint, link_loss_s=cfg.safety.link_loss_s,
+        signing_key=cfg.signing_key,
+        tlog_path=out_dir / f"vehicle-{v.sysid}.tlog" if out_dir is not None else None,
+    )) for v in cfg.vehicles]
+    vehicles = [_Vehicle(link) for link in links]
+    lock = threading.Lock()
+    inbox: dict[str, Any] = {"track": None, "batches": []}
+
+    def on_track(_key: str, track: TargetTrack) -> None:
+        with lock:
+            inbox["track"] = track
+
+    def on_counts(_key: str, batch: CountBatch) -> None:
+        with lock:
+            inbox["batches"].append(batch)
+
+    period = 1.0 / cfg.rates.loop_hz
+    ticks = overruns = 0
+    decided_step: StationStep | None = None
+    try:
+        with open_session(cfg.zenoh_session_config()) as session:
+            token = session.liveliness().declare_token(keys.alive("gcs"))
+            session.declare_subscriber(keys.target_track, safe_handler(TargetTrack, on_track))
+            session.declare_subscriber(keys.counts("*"), safe_handler(CountBatch, on_counts))
+            pub_state = {v.sysid: session.declare_publisher(keys.state(v.sysid)) for v in vehicles}
+            pub_formation = session.declare_publisher(keys.formation)
+            pub_detection = session.declare_publisher(keys.detection,
+                                                      congestion_control=zenoh.CongestionControl.BLOCK)
+            for link in links:
+                link.start()
+            for v in vehicles:
+                v.thread = threading.Thread(target=_bring_up, args=(v, stop), name=f"bringup-{v.sysid}",
+                                            daemon=True)
+                v.thread.start()
+            next_tick = time.monotonic()
+            last_report = last_tick = next_tick
+            while not stop.is_set():
+                now_wall = time.time()
+                tick_start = time.monotonic()
+                # The planners integrate over the time that really passed, overruns included.
+                dt = min(max(tick_start - last_tick, 0.2 * period), 10 * period)
+                last_tick = tick_start
+                with lock:
+                    track, batches = inbox["track"], inbox["batches"]
+                    inbox["batches"] = []
+                snaps = {v.sysid: v.link.snapshot() for v in vehicles}
+                if track is not None:
+                    station.observe_target(track)
+                for sysid, s in snaps.items():
+                    if s.pos_enu is not None and s.vel_enu is not None and s.pos_time_s is not None:
+                        station.observe_vehicle(sysid, now_wall - (time.monotonic() - s.pos_time_s),
+                                                s.pos_enu, s.vel_enu)
+                for b in batches:
+                    if b.sysid in snaps:
+                        station.add_counts(b)
+                streaming = [v.sysid for v in vehicles if v.ready.is_set() and snaps[v.sysid].link_up]
+                active = [v.sysid for v in vehicles if v.active.is_set() and snaps[v.sysid].link_up]
+                step = station.step(now_wall, dt, streaming, active)
+                for v in vehicles:
+                    out = step.setpoints.get(v.sysid)
+                    if out is not None:
+                        v.link.send_setpoint(Setpoint(pos_enu=out.pos_enu, vel_enu=out.vel_enu,
+                                                      acc_enu=out.acc_enu, yaw_enu=out.yaw_enu))
+                if ticks % max(1, int(cfg.rates.loop_hz / 10)) == 0:
+                    for sysid, s in snaps.items():
+                        pub_state[sysid].put(encode(_state_payload(now_wall, s, step, sysid in active)))
+                    if step.formation is not None:
+                        pub_formation.put(encode(step.formation))
+                    pub_detection.put(encode(step.detection))
+                ticks += 1
+                if step.detection.decision != "pending" and decided_step is None:
+                    decided_step = step
+                    d = step.detection
+                    log.warning("DECISION: %s at %.1f s (statistic %.3f vs threshold %.3f; "
+                                "PFA <= %.2e, PMD <= %.2e)", d.decision, d.decided_at_s or d.elapsed_s,
+                                d.statistic, d.threshold, d.pfa_bound, d.pmd_bound)
+                    pub_detection.put(encode(d))
+                    if cfg.on_decision == "land":
+                        break
+                now = time.monotonic()
+                if now - last_report > 5.0:
+                    log.info("loop: %d ticks, %d overruns, team %s", ticks, overruns, active)
+                    last_report = now
+                next_tick += period
+                delay = next_tick - time.monotonic()
+                if delay < 0:
+                    overruns += 1
+                    if delay < -10 * period:
+                        next_tick = time.monotonic()
+                else:
+                    stop.wait(delay)
+            stop.set()
+            _land_all(vehicles)
+            for sysid, s in {v.sysid: v.link.snapshot() for v in vehicles}.items():
+                pub_state[sysid].put(encode(_state_payload(time.time(), s, decided_step, False)))
+            token.undeclare()
+    finally:
+        stop.set()
+        for v in vehicles:
+            if v.thread is not None:
+                v.thread.join(2.0)
+        for link in links:
+            link.close()
+    log.info("loop ended: %d ticks, %d overruns", ticks, overruns)
+    det = decided_step.detection if decided_step else None
+    return ServeResult(det.decision if det else None, det.decided_at_s if det else None, overruns, ticks, 0)
+
+
+def install_signal_handlers(stop: threading.Event) -> None:
+    """SIGINT and SIGTERM end the loop (the vehicles then land)."""
+    def handler(signum: int, _frame: object) -> None:
+        log.warning("signal %d: stopping, landing every vehicle", signum)
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)

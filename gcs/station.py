@@ -1,0 +1,264 @@
+"""The ground station's loop body, pure: one call per 10 ms tick, no sockets and no clocks.
+
+``GroundStation`` joins the algorithms in the order of DESIGN.md ("The loop"):
+formation (eq. 4) for the current team around the target, assignment (eq. 5),
+one navigation-function planner (eqs. 7, 8) per vehicle, and LRT fusion of the
+count batches (eqs. 1-3) with the decision. ``gcs serve`` feeds it from MAVLink
+and Zenoh; lockstep runs feed it from ``sitl_sim.lockstep``; both pass the
+time in, on the same clock as the count batches' ``t0``/``t1``.
+
+Team and re-planning: the *team* is the set of vehicles the caller reports as
+active (link up, flying under our offboard setpoints). When it changes -- a
+vehicle lost or back -- the formation is re-solved for the new team size in
+that same tick (linearised about the surviving goals), so the others re-plan
+immediately. Vehicles that are streaming but not yet active (being handed over
+to offboard) are held where they were when they started streaming.
+
+Detection window: it opens at the first tick with a non-empty team (the
+interception starts) and the deadline counts from there. A count batch enters
+the LRT with the mean SNR over its interval, computed from the vehicle's
+recorded trajectory and the target track (for batch counts that is the exact
+likelihood ratio of eq. (2c)'s Poisson rates). A batch the station cannot place
+(no trajectory or track over its interval) is left out and counted as a gap.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gcs.assignment import Assigner
+from gcs.config import DeploymentConfig
+from gcs.detection import DetectionModel
+from gcs.formation import FormationResult, FormationSolver
+from gcs.fusion import LrtFusion
+from gcs.navigation import NavigationFunction
+from gcs.planner import Planner, PlannerOutput, PlannerParams
+from protocol.topics import CountBatch, Detection, Formation, TargetTrack
+
+__all__ = ["GroundStation", "StationStep"]
+
+log = logging.getLogger(__name__)
+
+Vec3 = tuple[float, float, float]
+
+_HISTORY_S = 60.0
+_IN_FORMATION_M = 0.3
+_GRACE_S = 0.5  # batches still in flight at the deadline (10 Hz batches, one Zenoh hop)
+
+
+@dataclass(frozen=True)
+class StationStep:
+    """What one tick produced.
+
+    ``setpoints`` holds a fresh setpoint for every streaming vehicle (send each
+    exactly once); ``goals``/``phi``/``in_formation`` are per team member.
+    """
+
+    t: float
+    setpoints: dict[int, PlannerOutput]
+    goals: dict[int, Vec3]
+    phi: dict[int, float]
+    in_formation: dict[int, bool]
+    formation: Formation | None
+    detection: Detection
+    team: tuple[int, ...]
+
+
+@dataclass
+class _Track:
+    """Time-stamped ENU positions (a bounded history), for interpolation."""
+
+    t: deque[float] = field(default_factory=deque)
+    pos: deque[Vec3] = field(default_factory=deque)
+    vel: deque[Vec3] = field(default_factory=deque)
+
+    def add(self, t: float, pos: Sequence[float], vel: Sequence[float]) -> None:
+        if self.t and t <= self.t[-1]:
+            return
+        self.t.append(t)
+        self.pos.append((float(pos[0]), float(pos[1]), float(pos[2])))
+        self.vel.append((float(vel[0]), float(vel[1]), float(vel[2])))
+        while self.t and self.t[0] < t - _HISTORY_S:
+            self.t.popleft()
+            self.pos.popleft()
+            self.vel.popleft()
+
+    def covers(self, t0: float, t1: float, slack: float) -> bool:
+        return bool(self.t) and self.t[0] <= t0 + slack and self.t[-1] >= t1 - slack
+
+    def latest(self) -> tuple[float, NDArray[np.float64], NDArray[np.float64]] | None:
+        if not self.t:
+            return None
+        return self.t[-1], np.asarray(self.pos[-1]), np.asarray(self.vel[-1])
+
+
+class GroundStation:
+    """The 100 Hz loop body of ``gcs serve`` for one deployment (see the module docstring)."""
+
+    def __init__(self, cfg: DeploymentConfig) -> None:
+        self.cfg = cfg
+        det, safety = cfg.detection, cfg.safety
+        self.model = DetectionModel(chi_m2=cfg.vehicles[0].cross_section_m2, beta_cps=det.beta_cps,
+                                    a=det.a, alpha=det.alpha)
+        self._chi = {v.sysid: v.cross_section_m2 for v in cfg.vehicles}
+        self._floor = max(safety.h_m, safety.min_altitude_m)
+        p = cfg.planner
+        self.planner_params = PlannerParams(kappa=p.kappa, lam=p.lam, lam_sq=p.lam_sq, k_phi=p.k_phi,
+                                            v_max=safety.v_max_m_s, d1_m=safety.d1_m)
+        self._nav = NavigationFunction(cfg.scenario, p.kappa, p.lam, p.lam_sq,
+                                       clearance_m=self.planner_params.clearance_m,
+                                       squircle_s=self.planner_params.squircle_s)
+        self._planners = {s: Planner(cfg.scenario, self.planner_params, navigation=self._nav)
+                          for s in cfg.sysids}
+        self._solvers: dict[int, FormationSolver] = {}
+        self._assigner = Assigner()
+        self._team: tuple[int, ...] = ()
+        self._last: FormationResult | None = None
+        self._goals: dict[int, NDArray[np.float64]] = {}
+        self._hold: dict[int, NDArray[np.float64]] = {}
+        self._tracks = {s: _Track() for s in cfg.sysids}
+        self._target = _Track()
+        self._fusion: LrtFusion | None = None
+        self._window_start: float | None = None
+        self._pending: list[CountBatch] = []
+
+    # ------------------------------------------------------------------ inputs
+
+    def observe_target(self, track: TargetTrack) -> None:
+        """A target track sample (ENU, sender's clock)."""
+        self._target.add(track.t, track.pos_enu, track.vel_enu)
+
+    def observe_vehicle(self, sysid: int, t: float, pos_enu: Sequence[float],
+                        vel_enu: Sequence[float]) -> None:
+        """A vehicle's measured position (m) and velocity (m/s), ENU, at time ``t``."""
+        if sysid in self._tracks:
+            self._tracks[sysid].add(t, pos_enu, vel_enu)
+
+    def add_counts(self, batch: CountBatch) -> None:
+        """A detector count batch; folded into the LRT once its interval can be placed."""
+        if batch.sysid in self._tracks:
+            self._pending.append(batch)
+
+    # ------------------------------------------------------------------ the tick
+
+    def step(self, t: float, dt: float, streaming: Sequence[int], active: Sequence[int]) -> StationStep:
+        """One tick at time ``t`` (s): new setpoints for ``streaming``, the formation of ``active``."""
+        team = tuple(s for s in self.cfg.sysids if s in set(active) and self._tracks[s].latest())
+        target = self._target_now(t)
+        if team and self._window_start is None and target is not None:
+            self._window_start = t
+            self._fusion = LrtFusion(self.model, self.cfg.detection.deadline_s, start_s=t,
+                                     sequential=self.cfg.detection.sequential, grace_s=_GRACE_S)
+        self._fold_counts()
+        formation_payload = None
+        setpoints: dict[int, PlannerOutput] = {}
+        goals: dict[int, Vec3] = {}
+        phi: dict[int, float] = {}
+        in_form: dict[int, bool] = {}
+        if team and target is not None:
+            tgt_pos, tgt_vel = target
+            result = self._formation(team, tgt_pos)
+            positions = np.asarray([self._tracks[s].latest()[1] for s in team])  # type: ignore[index]
+            perm = self._assigner.assign(positions, result.positions_enu)
+            for k, s in enumerate(team):
+                self._goals[s] = result.positions_enu[perm[k]]
+            formation_payload = Formation(
+                t=t, sysids=list(team), goals_enu=[_v3(self._goals[s]) for s in team],
+                weights=[float(result.weights[perm[k]]) for k in range(len(team))],
+                status=result.status, solve_ms=result.solve_ms, pmd_bound=float(result.pmd_bound))
+            for s in team:
+                _, pos, vel = self._tracks[s].latest()  # type: ignore[misc]
+                others = self._others(s)
+                out = self._planners[s].step(dt, pos, vel, self._goals[s], tgt_vel, others)
+                setpoints[s] = out
+                goals[s] = _v3(self._goals[s])
+                phi[s] = float(out.phi)
+                in_form[s] = bool(np.linalg.norm(pos - self._goals[s]) < _IN_FORMATION_M)
+        for s in streaming:
+            if s in setpoints:
+                continue
+            latest = self._tracks[s].latest()
+            if latest is None:
+                continue
+            if s not in self._hold:
+                self._hold[s] = latest[1].copy()
+                self._planners[s].reset()
+            hold = self._hold[s]
+            setpoints[s] = PlannerOutput(pos_enu=hold, vel_enu=np.zeros(3), acc_enu=np.zeros(3),
+                                         yaw_enu=self.planner_params.yaw_enu, phi=float("nan"))
+        for s in list(self._hold):
+            if s in team or s not in streaming:
+                del self._hold[s]
+        return StationStep(t=t, setpoints=setpoints, goals=goals, phi=phi, in_formation=in_form,
+                           formation=formation_payload, detection=self._detection(t), team=team)
+
+    # ------------------------------------------------------------------ parts
+
+    def _target_now(self, t: float) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        latest = self._target.latest()
+        if latest is None:
+            return None
+        t_track, pos, vel = latest
+        # The track is one Zenoh hop old; carry it forward to now (bounded, for a stale track).
+        return pos + vel * min(max(t - t_track, 0.0), 0.5), vel
+
+    def _formation(self, team: tuple[int, ...], target_pos: NDArray[np.float64]) -> FormationResult:
+        n = len(team)
+        solver = self._solvers.get(n)
+        if solver is None:
+            solver = self._solvers[n] = FormationSolver(
+                n, self.cfg.safety.d1_m, self.cfg.safety.d2_m, self._floor, self.model,
+                self.cfg.detection.deadline_s)
+        prev = None
+        if team != self._team:
+            log.info("team is now %s: re-planning the formation for %d vehicle(s)", list(team), n)
+            known = [self._goals[s] for s in team if s in self._goals]
+            prev = np.asarray(known) if len(known) == n else None
+            self._assigner.reset()
+            self._team = team
+        result = solver.solve(target_pos, prev)
+        if result.fallback:
+            log.warning("formation: %s (holding the last feasible formation)", result.status)
+        self._last = result
+        return result
+
+    def _others(self, sysid: int) -> NDArray[np.float64]:
+        pts = [lt[1] for s, tr in self._tracks.items() if s != sysid and (lt := tr.latest()) is not None]
+        return np.asarray(pts) if pts else np.zeros((0, 3))
+
+    def _fold_counts(self) -> None:
+        if self._fusion is None or self._window_start is None:
+            return
+        keep: list[CountBatch] = []
+        for b in self._pending:
+            if b.t0 < self._window_start:
+                continue
+            tr = self._tracks[b.sysid]
+            slack = 0.2
+            if not (tr.covers(b.t0, b.t1, slack) and self._target.covers(b.t0, b.t1, slack)):
+                newest = min(tr.t[-1] if tr.t else -math.inf,
+                             self._target.t[-1] if self._target.t else -math.inf)
+                if newest < b.t1 and newest > b.t1 - 2.0:
+                    keep.append(b)  # the trajectory for this interval has not all arrived yet
+                else:
+                    self._fusion.add_gap(b)
+                continue
+            self._fusion.add_batch_along(b, np.fromiter(tr.t, float), np.asarray(tr.pos),
+                                         np.fromiter(self._target.t, float), np.asarray(self._target.pos))
+        self._pending = keep
+
+    def _detection(self, t: float) -> Detection:
+        if self._fusion is None or self._window_start is None:
+            return Detection(t=t, deadline_s=self.cfg.detection.deadline_s)
+        return self._fusion.status(t)
+
+
+def _v3(a: NDArray[np.float64]) -> Vec3:
+    return float(a[0]), float(a[1]), float(a[2])
