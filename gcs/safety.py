@@ -45,6 +45,7 @@ from numpy.typing import ArrayLike, NDArray
 __all__ = [
     "SafetyResult",
     "barrier_rows",
+    "fleet_vehicle_rows",
     "project_velocity",
     "vehicle_rows",
 ]
@@ -95,6 +96,29 @@ def vehicle_rows(pos_enu: ArrayLike, others_pos_enu: ArrayLike, d_min_m: float, 
     near = (dist < range_m) & (dist > 0.0)
     u = d[near] / dist[near, None]
     return u, -0.5 * alpha * (dist[near] - d_min_m)
+
+
+def fleet_vehicle_rows(pos_enu: ArrayLike, d_min_m: float, alpha: float,
+                       range_m: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``vehicle_rows`` for a whole fleet at once, for a batched planner cycle.
+
+    Parameters
+    ----------
+    pos_enu : (N, 3) positions of all vehicles, m.
+
+    Returns
+    -------
+    A : (N, N − 1, 3); b : (N, N − 1). Row j of vehicle i is about the j-th other vehicle;
+    pairs farther than ``range_m`` (or coincident) are inactive rows (zero, ``b = −inf``).
+    """
+    p = np.asarray(pos_enu, float).reshape(-1, 3)
+    n = len(p)
+    others = ~np.eye(n, dtype=bool)
+    d = (p[:, None, :] - p[None, :, :])[others].reshape(n, n - 1, 3)
+    dist = np.linalg.norm(d, axis=-1)
+    near = (dist < range_m) & (dist > 0.0)
+    u = np.where(near[..., None], d / np.where(near, dist, 1.0)[..., None], 0.0)
+    return u, np.where(near, -0.5 * alpha * (dist - d_min_m), -np.inf)
 
 
 def barrier_rows(c: ArrayLike, grad_c: ArrayLike, alpha: float,
@@ -163,42 +187,28 @@ def project_velocity(vel_nom_enu: ArrayLike, A: ArrayLike, b: ArrayLike, v_max: 
 def _hildreth(v0: NDArray, A: NDArray, b: NDArray, max_sweeps: int, tol: float) -> tuple[NDArray, NDArray]:
     """Dual coordinate ascent for min ½‖v − v0‖² s.t. A v ≥ b: v = v0 + Aᵀ μ, μ ≥ 0 (batched).
 
-    Only rows with a non-zero normal are swept; the loop stops when no multiplier
-    moves by more than ``tol``. A single problem (the 100 Hz planner call) runs on
-    Python floats, where a sweep over a handful of rows costs microseconds.
+    Members whose nominal already satisfies every row are returned as they are; the others
+    are solved one by one on Python floats, where a sweep over a handful of rows costs
+    microseconds (a sweep vectorised over the batch would run as many Python-level row
+    updates as the slowest member needs, for every member).
     """
     P, K = b.shape
     mu = np.zeros((P, K))
-    if K == 0:
-        return v0.copy(), mu
-    if not np.any(np.einsum("pkj,pj->pk", A, v0) < b - tol):
-        return v0.copy(), mu
-    if P == 1:
-        v1, mu1 = _hildreth_one(v0[0].tolist(), A[0].tolist(), b[0].tolist(), max_sweeps, tol)
-        return np.array([v1]), np.array([mu1])
     v = v0.copy()
-    nrm2 = np.einsum("pkj,pkj->pk", A, A)
-    inv = np.where(nrm2 > 0.0, 1.0 / np.where(nrm2 > 0.0, nrm2, 1.0), 0.0)
-    bb = np.where(np.isfinite(b), b, -1e300)
-    rows = [k for k in range(K) if np.any(nrm2[:, k] > 0.0)]
-    for _ in range(max_sweeps):
-        change = 0.0
-        for k in rows:
-            ak = A[:, k]
-            step = (bb[:, k] - np.einsum("pj,pj->p", ak, v)) * inv[:, k]
-            new = np.maximum(0.0, mu[:, k] + step)
-            dm = new - mu[:, k]
-            v += dm[:, None] * ak
-            mu[:, k] = new
-            change = max(change, float(np.max(np.abs(dm) * np.sqrt(nrm2[:, k]))))
-        if change < tol:
-            break
+    if K == 0:
+        return v, mu
+    todo = np.flatnonzero(np.any(np.einsum("pkj,pj->pk", A, v0) < b - tol, axis=1))
+    for p in todo:
+        vp, mup = _hildreth_one(v0[p].tolist(), A[p].tolist(), b[p].tolist(), max_sweeps, tol)
+        v[p] = vp
+        mu[p] = mup
     return v, mu
 
 
 def _hildreth_one(v: list[float], A: list[list[float]], b: list[float], max_sweeps: int,
                   tol: float) -> tuple[list[float], list[float]]:
-    """``_hildreth`` for one problem, on Python floats."""
+    """``_hildreth`` for one problem, on Python floats; rows with ``b = −inf`` or a zero normal are
+    skipped. Stops when no multiplier moves by more than ``tol`` in a sweep."""
     K = len(b)
     mu = [0.0] * K
     rows = []

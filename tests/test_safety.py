@@ -11,7 +11,7 @@ from scipy import sparse
 
 from gcs.navigation import NavigationFunction
 from gcs.planner import Planner, PlannerParams
-from gcs.safety import barrier_rows, project_velocity, vehicle_rows
+from gcs.safety import barrier_rows, fleet_vehicle_rows, project_velocity, vehicle_rows
 from protocol.world import Scenario, load_scenario
 
 DT = 0.01
@@ -137,3 +137,15 @@ def test_static_rows_drop_far_barriers_and_bad_input_is_refused() -> None:
     np.testing.assert_allclose(res.vel_enu, [-1.5, 0.0, 0.0])
     with pytest.raises(ValueError, match="non-finite"):
         project_velocity([math.nan, 0.0, 0.0], A, b, 3.0)
+
+
+def test_fleet_rows_equal_per_vehicle_rows() -> None:
+    p = np.random.default_rng(0).uniform(-5.0, 5.0, (6, 3))
+    A, b = fleet_vehicle_rows(p, 1.5, 2.0, 6.0)
+    assert A.shape == (6, 5, 3) and b.shape == (6, 5)
+    for i in range(6):
+        A1, b1 = vehicle_rows(p[i], np.delete(p, i, axis=0), 1.5, 2.0, 6.0)
+        active = np.isfinite(b[i])
+        np.testing.assert_allclose(A[i][active], A1)
+        np.testing.assert_allclose(b[i][active], b1)
+        np.testing.assert_array_equal(A[i][~active], 0.0)
