@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from gcs.config_cli import config_app
+from gcs.run_cli import register
 
 __all__ = ["app", "main"]
 
@@ -19,17 +20,12 @@ app = typer.Typer(
 )
 
 app.add_typer(config_app, name="config")
+register(app)
 
 
 @app.callback()
 def _root() -> None:
     """radswarm ground station."""
-
-
-@app.command()
-def demo() -> None:
-    """Fly the bundled scenario end to end (not there yet)."""
-    typer.echo("gcs demo is not there yet: it arrives with the 'gcs serve and gcs demo' issue.")
 
 
 @app.command()
