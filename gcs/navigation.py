@@ -89,7 +89,6 @@ _WORKSPACE_S = 0.9999
 """The geofence squircle is sharper than the obstacles' (the authors' value): with s = 0.99 it
 would cut 0.6 m of free space off every vertical edge of a 20 m geofence."""
 _TINY = 1e-300
-_LOG_TINY = math.log(_TINY)
 _KIND_BOX, _KIND_CYL, _KIND_SPH = 0, 1, 2
 
 
@@ -212,14 +211,14 @@ class NavigationFunction:
             mergeable = np.array([kind == _KIND_BOX] * 2 + [kind != _KIND_SPH])
             low = mergeable & (lo - clearance_m < ws_min + _BOUNDARY_GAP_M)
             high = mergeable & (hi + clearance_m > ws_max - _BOUNDARY_GAP_M)
+            if np.any(~mergeable & ((lo - clearance_m < ws_min + _BOUNDARY_GAP_M)
+                                    | (hi + clearance_m > ws_max - _BOUNDARY_GAP_M))):
+                raise ValueError(f"NavigationFunction: obstacles[{i}] ({type(ob).__name__.lower()}) comes "
+                                 f"within {clearance_m} m of the geofence and cannot be merged with it")
             lo = np.where(low, ws_min - _MERGE_DEPTH_M, lo)
             hi = np.where(high, ws_max + _MERGE_DEPTH_M, hi)
-            half = self._cover((hi - lo) / 2, kind)
-            lo, hi = (lo + hi) / 2 - half, (lo + hi) / 2 + half
-            if np.any(hi <= lo):
-                raise ValueError(f"NavigationFunction: obstacles[{i}] lies outside the geofence")
             centres.append((lo + hi) / 2)
-            halves.append((hi - lo) / 2)
+            halves.append(self._cover((hi - lo) / 2, kind))
             kinds.append(kind)
             names.append(f"obstacles[{i}]")
         self._names = names

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from gcs.navigation import NavigationFunction
-from protocol.world import Box, Scenario, Workspace, load_scenario
+from protocol.world import Box, Cylinder, Scenario, Sphere, Workspace, load_scenario
 
 PAPER = (50.0, 1e16, 1.0)      # κ and λ of the authors' code, this module's λ_sq
 MODERATE = (4.0, 1e3, 1.0)     # where φ itself (not only log φ) resolves everywhere
@@ -182,3 +182,25 @@ def test_bad_input_is_refused(world: Scenario) -> None:
                                       Box(center=(1.2, 0.0, 2.0), size=(1.0, 1.0, 1.0))])
     with pytest.raises(ValueError, match="overlap"):
         NavigationFunction(overlapping, *PAPER)
+
+
+def test_cylinders_and_spheres_are_supported(world: Scenario) -> None:
+    scn = Scenario(workspace=Workspace(min=(-6.0, -6.0, 0.0), max=(6.0, 6.0, 6.0)),
+                   obstacles=[Cylinder(center=(2.0, 0.0, 1.5), radius=0.6, height=3.0),
+                              Sphere(center=(-2.0, 1.0, 3.0), radius=0.8),
+                              Box(center=(0.0, -3.0, 1.0), size=(1.0, 2.0, 2.0))])
+    nav = NavigationFunction(scn, *PAPER)
+    rng = np.random.default_rng(21)
+    x = _free_points(nav, rng, 200, margin=0.05)
+    g = _free_points(nav, rng, 200, margin=0.05)
+    keep = np.linalg.norm(x - g, axis=1) > 0.1
+    x, g = x[keep], g[keep]
+    ev = nav.evaluate(x, g)
+    assert ev.free.all() and np.all(scn.obstacle_distance(x) > 0.99 * nav.clearance_m)
+    fd_log = _fd_gradient(nav.log_value, x, g, 1e-5)
+    an_log = ev.gradient_enu / ev.phi[:, None]
+    rel = np.linalg.norm(fd_log - an_log, axis=1) / np.linalg.norm(an_log, axis=1)
+    assert rel.max() < 1e-6
+    floating = Scenario(workspace=scn.workspace, obstacles=[Sphere(center=(0.0, 0.0, 0.5), radius=0.4)])
+    with pytest.raises(ValueError, match="cannot be merged"):
+        NavigationFunction(floating, *PAPER)
