@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import wait_for
 from sitl_helpers import (
     MAV,
     SitlProcess,
@@ -341,7 +342,7 @@ def test_offboard_loss_failsafe_hold_then_land(sitl: SitlProcess) -> None:
 
 
 @pytest.mark.timeout(60)
-def test_enu_point_through_ned_messages_then_geofence(sitl: SitlProcess) -> None:
+def test_enu_point_through_ned_messages_then_geofence_and_contact(sitl: SitlProcess) -> None:
     c = sitl.conns[2]
     # ENU goal (x east, y north, z up) = (-1.0, 2.5, 2.0), facing north (ENU yaw pi/2).
     # Written by hand in NED: north = 2.5, east = -1.0, down = -2.0, yaw 0 (north).
@@ -378,5 +379,11 @@ def test_enu_point_through_ned_messages_then_geofence(sitl: SitlProcess) -> None
     push = Streamer(c, lambda: ned_velocity(3, 0.0, 2.0, 0.0, yaw=0.0))
     easts += [m.y for m in collect(c, "LOCAL_POSITION_NED", 2.0, each=push) if m.get_srcSystem() == 3]
     assert max(easts) < fence_x
-    assert command(c, 3, MAV.MAV_CMD_NAV_LAND, (), each=push) == 0
+
+    # into the side of the box at (6, 0): the contact is reported (STATUSTEXT and log), not passed silently
+    graze = Streamer(c, lambda: ned_setpoint(3, 1.0, 6.0, -2.0, yaw=0.0))
+    text = statustexts(c, "Contact: obstacle", timeout=15, each=graze)
+    assert text is not None and "obstacles[4]" in text
+    wait_for(lambda: "Contact: obstacle" in sitl.stderr(), 5, what="the contact in the log")
+    assert command(c, 3, MAV.MAV_CMD_NAV_LAND, (), each=graze) == 0
     assert heartbeat_of(c, 3, lambda i: i.mode == "AUTO.LAND", timeout=3) is not None
