@@ -24,6 +24,11 @@ The reference starts at the vehicle's measured state and is re-anchored there
 if the vehicle falls more than ``reanchor_m`` behind it (a gust, a saturated
 motor), so it never runs away from a vehicle that cannot follow.
 
+``Planner`` wraps one vehicle (validated inputs, its own reference state).
+``reference_step`` is the same cycle vectorised over a batch of references; with
+``gcs.safety.fleet_vehicle_rows`` it steps a whole fleet in one call, which is
+the fast way for large teams (see ``bench/bench_navigation.py``).
+
 Positions m, velocities m/s, accelerations m/s², yaw rad, all ENU.
 """
 

@@ -178,3 +178,15 @@ def test_step_refuses_bad_input(world: Scenario) -> None:
             planner.step(DT, **(ok | {key: bad}))
     out = planner.step(DT, **ok)               # and it still works after refusals
     assert np.all(np.isfinite(out.pos_enu))
+
+
+def test_goal_inside_an_obstacle_stops_the_vehicle_outside_it(world: Scenario) -> None:
+    planner = Planner(world)
+    x, v = np.array([0.0, 0.0, 2.0]), np.zeros(3)
+    goal = np.array([0.0, 4.0, 1.0])                  # inside the box at (0, 4)
+    for _ in range(800):
+        out = planner.step(DT, x, v, goal, np.zeros(3), np.zeros((0, 3)))
+        assert np.all(np.isfinite(out.pos_enu)) and np.all(np.isfinite(out.acc_enu))
+        x, v = _fly(x, v, out.pos_enu, out.vel_enu, out.acc_enu)
+        assert world.obstacle_distance(x) > 0.0
+    assert np.linalg.norm(v) < 0.05 and world.obstacle_distance(x) < 0.5   # parked at the face
