@@ -178,3 +178,24 @@ def test_rows_are_independent() -> None:
     for i in range(5):
         alone, _ = dyn.step(X[i:i + 1], cmd[i:i + 1], DT)
         np.testing.assert_allclose(together[i], alone[0], rtol=0, atol=1e-14)
+
+
+def test_integrator_converges_at_fourth_order() -> None:
+    # A thrusting, tumbling vehicle for 1 s with rotor lag in play; halving the step must cut the
+    # error about 16-fold (RK4), measured against a 4000 Hz solution.
+    dyn = QuadDynamics(AF)
+    rng = np.random.default_rng(5)
+    X0 = make_state([[0.0, 0.0, 50.0]], vel_enu=[[1.0, -2.0, 0.5]], omega_flu=[[2.0, -1.0, 3.0]],
+                    rotor_n=[[3.0, 4.0, 3.5, 4.5]])
+    cmd = rng.uniform(2.0, 6.0, (1, 4))
+
+    def run(hz: int) -> np.ndarray:
+        X = X0
+        for _ in range(hz):
+            X, _ = dyn.step(X, cmd, 1.0 / hz)
+        return X[0]
+
+    ref = run(4000)
+    errs = [np.abs(run(hz) - ref).max() for hz in (125, 250, 500)]
+    orders = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
+    assert (orders > 3.7).all() and (orders < 4.5).all(), (errs, orders)
