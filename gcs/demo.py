@@ -139,7 +139,7 @@ def _demo_config(cfg: DeploymentConfig, n_vehicles: int | None, out_dir: Path) -
     if n_vehicles is not None and n_vehicles != len(cfg.vehicles):
         first = cfg.vehicles[0]
         base = parse_endpoint(first.endpoint)
-        vehicles = [VehicleConfig(sysid=k + 1, endpoint=f"udpin:{base.host}:{14540 + k}",
+        vehicles = [VehicleConfig(sysid=k + 1, endpoint=f"udpin:{base.host}:{base.port + k}",
                                   cross_section_m2=first.cross_section_m2) for k in range(n_vehicles)]
         cfg = msgspec.structs.replace(cfg, vehicles=vehicles)
     path = out_dir / "config.toml"
@@ -181,7 +181,9 @@ def run_demo(cfg: DeploymentConfig, *, out_dir: Path, cold: bool = False, n_vehi
     try:
         with Recorder(session, cfg.fleet, out_dir):
             session.declare_subscriber(cfg.keys.everything, progress.on_sample)
+            first = parse_endpoint(cfg.vehicles[0].endpoint).port - (cfg.vehicles[0].sysid - 1)
             sitl_cmd = [_script("sitl-sim"), "--vehicles", str(n), "--fleet", cfg.fleet,
+                        "--base-port", str(first),
                         "--scenario", str(cfg.world.scenario), "--zenoh", router_ep, "--seed", str(seed)]
             if cold:
                 sitl_cmd.append("--cold")

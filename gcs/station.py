@@ -28,7 +28,7 @@ import logging
 import math
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -176,7 +176,7 @@ class GroundStation:
             for s in team:
                 _, pos, vel = self._tracks[s].latest()  # type: ignore[misc]
                 others = self._others(s)
-                out = self._planners[s].step(dt, pos, vel, self._goals[s], tgt_vel, others)
+                out = self._guard(self._planners[s].step(dt, pos, vel, self._goals[s], tgt_vel, others))
                 setpoints[s] = out
                 goals[s] = _v3(self._goals[s])
                 phi[s] = float(out.phi)
@@ -228,6 +228,17 @@ class GroundStation:
             log.warning("formation: %s (holding the last feasible formation)", result.status)
         self._last = result
         return result
+
+    def _guard(self, out: PlannerOutput) -> PlannerOutput:
+        """Never command below ``safety.min_altitude_m``: clamp the height, no further descent."""
+        floor = self.cfg.safety.min_altitude_m
+        if out.pos_enu[2] >= floor:
+            return out
+        pos, vel, acc = out.pos_enu.copy(), out.vel_enu.copy(), out.acc_enu.copy()
+        pos[2] = floor
+        vel[2] = max(vel[2], 0.0)
+        acc[2] = max(acc[2], 0.0)
+        return replace(out, pos_enu=pos, vel_enu=vel, acc_enu=acc)
 
     def _others(self, sysid: int) -> NDArray[np.float64]:
         pts = [lt[1] for s, tr in self._tracks.items() if s != sysid and (lt := tr.latest()) is not None]
