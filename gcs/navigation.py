@@ -78,8 +78,10 @@ __all__ = [
 DEFAULT_CLEARANCE_M = 0.25
 """Inflation of obstacles (and shrinking of the geofence), m: about a Firefly's arm length."""
 DEFAULT_SQUIRCLE_S = 0.99
-"""Squircle parameter s in (0, 1): 1 is a sharp box. 0.99 keeps corner curvature radii near 5 %
-of the box size, so the gradient field is smooth at the 3 cm steps of a 100 Hz, 3 m/s planner."""
+"""Squircle parameter s in (0, 1) of boxes and cylinders: 1 is a sharp box. 0.99 rounds the
+corners over a few percent of the box size (the authors' 0.9999 over a fraction of a percent),
+so the gradient field turns smoothly at the 3 cm steps of a 100 Hz, 3 m/s planner; the
+inflation is sized so that the rounded squircle still keeps ``clearance_m`` from the corners."""
 
 _BOUNDARY_GAP_M = 0.05
 """An inflated obstacle face closer than this to the shrunk geofence is merged with it."""

@@ -27,8 +27,9 @@ neighbours' spheres would overlap the static obstacles whenever a neighbour
 flies close to one, so the world would stop being a valid sphere world. The
 filter leaves φ and its convergence untouched whenever no constraint is
 active, its correction is the smallest possible, it is a projection on a
-convex polyhedron (solved exactly by Hildreth's dual coordinate ascent, a few
-microseconds for the handful of active rows), and its feasibility is known.
+convex polyhedron (solved by Hildreth's dual coordinate ascent, tens of
+microseconds for the handful of rows near a vehicle), and its feasibility is
+known.
 A tangential "keep right" term (a turn about +z) breaks the symmetric
 dead-locks of head-on encounters without loosening any constraint.
 
