@@ -35,6 +35,7 @@ Positions m, velocities m/s, accelerations m/s², yaw rad, all ENU.
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 
@@ -124,7 +125,7 @@ class PlannerParams:
         }
         for f in fields(self):
             val = getattr(self, f.name)
-            if isinstance(val, bool) or not isinstance(val, int | float) or not math.isfinite(val):
+            if isinstance(val, bool) or not isinstance(val, numbers.Real) or not math.isfinite(val):
                 raise ValueError(f"PlannerParams: {f.name} = {val!r}: must be a finite number")
             if not rules[f.name]:
                 raise ValueError(f"PlannerParams: {f.name} = {val!r} is out of range")
@@ -140,7 +141,12 @@ class PlannerParams:
         if unknown:
             raise ValueError(f"PlannerParams: unknown parameter(s) {', '.join(unknown)}; "
                              f"known: {', '.join(sorted(known))}")
-        return cls(**{k: float(v) for k, v in values.items()})
+        converted = {}
+        for key, value in values.items():
+            if isinstance(value, bool) or not isinstance(value, numbers.Real):
+                raise ValueError(f"PlannerParams: {key} = {value!r}: must be a finite number")
+            converted[key] = float(value)
+        return cls(**converted)
 
 
 @dataclass(frozen=True)
@@ -286,7 +292,7 @@ class Planner:
         ValueError
             ``dt`` outside (0, 1] or a non-finite / wrongly shaped vector.
         """
-        ok = isinstance(dt, int | float) and not isinstance(dt, bool) and math.isfinite(dt)
+        ok = isinstance(dt, numbers.Real) and not isinstance(dt, bool) and math.isfinite(dt)
         if not (ok and 0.0 < dt <= 1.0):
             raise ValueError(f"Planner.step: dt = {dt!r} s must be in (0, 1]")
         p = self.params

@@ -159,6 +159,9 @@ def test_params_validate_and_load_from_a_mapping() -> None:
     assert (p.kappa, p.lam, p.lam_sq, p.k_phi, p.v_max) == (14.0, 1e6, 2.0, 0.8, 2.5)
     with pytest.raises(ValueError, match=r"unknown parameter.*kapa"):
         PlannerParams.from_mapping({"kapa": 14})
+    with pytest.raises(ValueError, match="k_phi"):
+        PlannerParams.from_mapping({"k_phi": "fast"})
+    assert PlannerParams.from_mapping({"v_max": np.float32(2.0)}).v_max == 2.0
     for field, bad in (("v_max", -1.0), ("kappa", 0.5), ("a_max", math.inf), ("squircle_s", 1.0),
                        ("tau_s", 0.0), ("lam", float("nan"))):
         with pytest.raises(ValueError, match=field):
