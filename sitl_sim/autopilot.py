@@ -296,6 +296,7 @@ class Autopilot:
         self._log: list[LogLine] = []
         self._last_notice: dict[str, float] = {}
         self._text_id = 0
+        self._att_cache: tuple[float, FloatArray, FloatArray] | None = None
 
     # ------------------------------------------------------------------ public
 
@@ -437,7 +438,7 @@ class Autopilot:
     def _update_ground(self, s: VehicleSnapshot, now: float) -> None:
         pos, vel = s.pos_enu, s.vel_enu
         ground = bool(s.landed) or (
-            float(pos[2]) <= _LANDED_Z_M and float(np.linalg.norm(vel)) <= _LANDED_SPEED_M_S)
+            float(pos[2]) <= _LANDED_Z_M and math.hypot(*vel) <= _LANDED_SPEED_M_S)
         if float(pos[2]) > _AIRBORNE_Z_M and self.armed:
             self._has_flown = True
         if ground and not self._on_ground:
@@ -515,8 +516,7 @@ class Autopilot:
         v_new = v + dv
         ref_new = ref + 0.5 * (v + v_new) * dt
         acc = dv / dt
-        close = float(np.linalg.norm(goal.pos_enu - ref_new)) < _SNAP_M
-        if close and float(np.linalg.norm(v_new)) < _SNAP_M_S:
+        if math.dist(goal.pos_enu, ref_new) < _SNAP_M and math.hypot(*v_new) < _SNAP_M_S:
             ref_new, v_new, acc = goal.pos_enu.copy(), np.zeros(3), np.zeros(3)
         self._ref, self._ref_vel = ref_new, v_new
         return ref_new.copy(), v_new.copy(), acc
@@ -646,8 +646,7 @@ class Autopilot:
         if mid == M.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             p, v = enu_to_ned(s.pos_enu), enu_to_ned(s.vel_enu)
             return M.MAVLink_local_position_ned_message(tb, *map(float, p), *map(float, v))
-        q_ned = quat_enu_flu_to_ned_frd(rotmat_to_quat(s.R_enu_flu))
-        w_frd = flu_to_frd(s.omega_flu)
+        q_ned, w_frd = self._attitude_ned(now, s)
         if mid == M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
             return M.MAVLink_attitude_quaternion_message(tb, *map(float, q_ned), *map(float, w_frd),
                                                          [0.0, 0.0, 0.0, 0.0])
@@ -665,6 +664,13 @@ class Autopilot:
                 round((float(alt) - self._home_lla[2]) * 1000),
                 *(int(np.clip(round(c * 100), -32768, 32767)) for c in v_ned), int(hdg * 100) % 36000)
         raise KeyError(mid)
+
+    def _attitude_ned(self, now: float, s: VehicleSnapshot) -> tuple[FloatArray, FloatArray]:
+        """Attitude quaternion (FRD -> NED) and body rates (FRD), computed once per tick."""
+        if self._att_cache is None or self._att_cache[0] != now:
+            q = quat_enu_flu_to_ned_frd(rotmat_to_quat(s.R_enu_flu))
+            self._att_cache = (now, q, flu_to_frd(s.omega_flu))
+        return self._att_cache[1], self._att_cache[2]
 
     def _heartbeat(self) -> Any:
         base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED

@@ -257,10 +257,6 @@ class SitlNode:
                     continue
                 ep.send_all(replies)
 
-    def _snapshot(self, k: int) -> VehicleSnapshot:
-        s = self.sim
-        return VehicleSnapshot(s.pos_enu[k], s.vel_enu[k], s.R_enu_flu[k], s.omega_flu[k], bool(s.landed[k]))
-
     def _step(self, dt: float) -> None:
         sim = self.sim
         t = sim.t
@@ -270,8 +266,11 @@ class SitlNode:
         acc = np.empty((n, 3))
         yaw = np.empty(n)
         rate = np.empty(n)
+        # One read of the state per step: each LockstepSim property builds a fresh view.
+        p_all, v_all, r_all, w_all = sim.pos_enu, sim.vel_enu, sim.R_enu_flu, sim.omega_flu
+        landed = sim.landed.tolist()
         for k, ap in enumerate(self.autopilots):
-            out = ap.tick(t, self._snapshot(k))
+            out = ap.tick(t, VehicleSnapshot(p_all[k], v_all[k], r_all[k], w_all[k], landed[k]))
             off, gcs = self._links[k]
             off.send_all(out.messages)
             gcs.send_all(out.messages)

@@ -50,7 +50,10 @@ def near(pos: Any, target_ned: tuple[float, float, float]) -> float:
     return math.dist((pos.north_m, pos.east_m, pos.down_m), target_ned)
 
 
-async def fly(port: int, sysid: int, home_enu: tuple[float, float, float], takeoff_alt: float) -> dict[str, Any]:
+Vec3 = tuple[float, float, float]
+
+
+async def fly(port: int, sysid: int, home_enu: Vec3, takeoff_alt: float) -> dict[str, Any]:
     """The whole MAVSDK flight of one vehicle; returns what it measured."""
     out: dict[str, Any] = {}
     cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
@@ -59,10 +62,14 @@ async def fly(port: int, sysid: int, home_enu: tuple[float, float, float], takeo
         system = await sdk.first_autopilot(timeout_s=15.0)
         assert system is not None, f"sysid {sysid}: MAVSDK found no autopilot"
         out["sysid"] = await system.get_system_id()
-        tel, act, off, par = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system), ParamAsync(system)
+        tel, act = TelemetryAsync(system), ActionAsync(system)
+        off, par = OffboardAsync(system), ParamAsync(system)
 
-        await first(tel.subscribe_health(), lambda h: h.is_global_position_ok and h.is_local_position_ok
-                    and h.is_home_position_ok and h.is_armable and h.is_gyrometer_calibration_ok, 15, "health ok")
+        def healthy(h: Any) -> bool:
+            return bool(h.is_global_position_ok and h.is_local_position_ok and h.is_home_position_ok
+                        and h.is_armable and h.is_gyrometer_calibration_ok)
+
+        await first(tel.subscribe_health(), healthy, 15, "health ok")
 
         out["takeoff_alt_default"] = await act.get_takeoff_altitude()
         await act.set_takeoff_altitude(takeoff_alt)
@@ -76,7 +83,7 @@ async def fly(port: int, sysid: int, home_enu: tuple[float, float, float], takeo
         hx, hy, hz = home_enu
         await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD, 20, "Hold after takeoff")
         pv = await first(tel.subscribe_position_velocity_ned(), lambda p: True, 5, "position")
-        out["alt_after_takeoff"] = -pv.position.down_m - (-enu_to_ned(home_enu)[2])
+        out["alt_after_takeoff"] = -pv.position.down_m - hz
 
         # offboard position: 1.5 m east-ish (ENU +x) and up to 3 m; yaw north (0 deg NED)
         goal_enu = (hx + 1.5, hy, 3.0)
@@ -112,7 +119,7 @@ async def fly(port: int, sysid: int, home_enu: tuple[float, float, float], takeo
         await streamer
         await off.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
         await off.stop()
-        await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD, 5, "Hold after offboard stop")
+        await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD, 5, "Hold after stop")
 
         await act.land()
         await first(tel.subscribe_landed_state(), lambda s: s == LandedState.ON_GROUND, 30, "on the ground")
