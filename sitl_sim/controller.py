@@ -85,15 +85,23 @@ def vee(W: FloatArray) -> FloatArray:
                            W[..., 1, 0] - W[..., 0, 1]], axis=-1)
 
 
-def _unit_derivs(u: FloatArray, du: FloatArray, ddu: FloatArray
-                 ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """e = u/‖u‖ and its first two time derivatives, rows of (N, 3)."""
-    n = np.sqrt(_dot(u, u))
-    e = u / n
-    ndot = _dot(e, du)
-    de = (du - e * ndot) / n
-    nddot = _dot(de, du) + _dot(e, ddu)
-    dde = (ddu - 2.0 * de * ndot - e * nddot) / n
+def _unit_derivs(U: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """e = u/‖u‖ and its first two time derivatives from U = (u, u̇, ü), each (N, 3), stacked (3, N, 3).
+
+    With n = ‖u‖: ṅ = u·u̇/n, n̈ = (u̇·u̇ + u·ü − ṅ²)/n, ė = (u̇ − e ṅ)/n, ë = (ü − 2ė ṅ − e n̈)/n;
+    the dot products come from one Gram matrix.
+    """
+    u, du, ddu = U
+    Ut = U.transpose(1, 0, 2)
+    G = Ut @ U.transpose(1, 2, 0)
+    n = np.sqrt(G[:, 0, 0])
+    ndot = G[:, 0, 1] / n
+    nddot = (G[:, 1, 1] + G[:, 0, 2] - ndot * ndot) / n
+    inv = (1.0 / n)[:, None]
+    ndot, nddot = ndot[:, None], nddot[:, None]
+    e = u * inv
+    de = (du - e * ndot) * inv
+    dde = (ddu - 2.0 * de * ndot - e * nddot) * inv
     return e, de, dde
 
 
@@ -167,55 +175,56 @@ class GeometricController:
             e_x = np.where(pos_free, 0.0, e_x)
             e_v_x = np.where(pos_free, 0.0, e_v)
             e_a_x = np.where(pos_free, 0.0, e_a)
-        F = -self._kx * e_x - self._kv * e_v + m * ref.acc_enu + self._D * vel_enu
-        F[:, 2] += m * self._g
-        dF = -self._kx * e_v_x - self._kv * e_a + m * ref.jerk_enu + self._D * acc_enu
-        ddF = -self._kx * e_a_x + m * ref.snap_enu
+        zero = np.zeros_like(e_a)
+        # F, Ḟ, F̈ as one (3, N, 3) stack
+        Fs = (m * np.array([ref.acc_enu, ref.jerk_enu, ref.snap_enu])
+              - self._kx * np.array([e_x, e_v_x, e_a_x])
+              - self._kv * np.array([e_v, e_a, zero])
+              + self._D * np.array([vel_enu, acc_enu, zero]))
+        Fs[0, :, 2] += m * self._g
 
+        F = Fs[0]
         fz = np.maximum(F[:, 2], self._fz_min)
         fxy = np.hypot(F[:, 0], F[:, 1])
         fxy_max = self._tan_tilt * fz
         limited = (fz != F[:, 2]) | (fxy > fxy_max)
         if limited.any():
             scale = np.where(fxy > fxy_max, fxy_max / np.maximum(fxy, 1e-12), 1.0)
-            F = _rows(F[:, 0] * scale, F[:, 1] * scale, fz)
-            dF = np.where(limited[:, None], 0.0, dF)
-            ddF = np.where(limited[:, None], 0.0, ddF)
+            Fs[0] = _rows(F[:, 0] * scale, F[:, 1] * scale, fz)
+            Fs[1:, limited] = 0.0
+            F = Fs[0]
 
-        b3, db3, ddb3 = _unit_derivs(F, dF, ddF)
-        n = len(b3)
+        b3, db3, ddb3 = _unit_derivs(Fs)
         c, s = np.cos(ref.yaw_enu), np.sin(ref.yaw_enu)
         wy, ay = ref.yaw_rate, ref.yaw_acc
-        V = np.zeros((n, 3, 5))        # columns: ḃ3, b̈3, b1d, ḃ1d, b̈1d
-        V[:, :, 0] = db3
-        V[:, :, 1] = ddb3
-        V[:, 0, 2], V[:, 1, 2] = c, s
-        V[:, 0, 3], V[:, 1, 3] = -wy * s, wy * c
-        V[:, 0, 4], V[:, 1, 4] = -ay * s - wy * wy * c, ay * c - wy * wy * s
-        b2 = _cross(b3, V[:, :, 2])
-        b2 /= np.linalg.norm(b2, axis=1)[:, None]
+        zn = np.zeros_like(c)
+        b1d = _rows(c, s, zn)
+        h = _rows(-s, c, zn)          # d b1d / d yaw; ḃ1d = ψ̇ h, b̈1d = ψ̈ h − ψ̇² b1d
+        b2 = _cross(b3, b1d)
+        b2 /= np.sqrt(_dot(b2, b2))
         Rd = _cols(_cross(b2, b3), b2, b3)
-        Q = np.swapaxes(Rd, 1, 2) @ V   # Q[:, i, k] = b_i · V[:, :, k]
+        Q = np.swapaxes(Rd, 1, 2) @ _cols(db3, ddb3, b1d, h)   # Q[:, i, k]: b_i · (ḃ3, b̈3, b1d, h)
         # Ṙ_d = R_d Ω̂_d gives ḃ3 = Ω_y b1 − Ω_x b2; b2 ⊥ b1d for all t fixes Ω_z; one more
-        # derivative of both gives Ω̇_d (derivation in the module docstring).
+        # derivative of both gives Ω̇_d (derivation in the module docstring; b2·b1d = 0).
         Wx, Wy = -Q[:, 1, 0], Q[:, 0, 0]
-        be1, be3 = Q[:, 0, 2], Q[:, 2, 2]
-        Wz = (Wx * be3 + Q[:, 1, 3]) / be1
+        be1, be3, b2h = Q[:, 0, 2], Q[:, 2, 2], Q[:, 1, 3]
+        Wz = (Wx * be3 + wy * b2h) / be1
         dWx = Wy * Wz - Q[:, 1, 1]
         dWy = Q[:, 0, 1] - Wx * Wz
-        db2_db1d = -Wz * Q[:, 0, 3] + Wx * Q[:, 2, 3]
-        dWz = (Wx * Wy * be1 + (Wz * Wy + dWx) * be3 + 2.0 * db2_db1d + Q[:, 1, 4]) / be1
-        Wd = _rows(Wx, Wy, Wz)
-        dWd = _rows(dWx, dWy, dWz)
+        db2_db1d = wy * (Wx * Q[:, 2, 3] - Wz * Q[:, 0, 3])
+        dWz = (Wx * Wy * be1 + (Wz * Wy + dWx) * be3 + 2.0 * db2_db1d + ay * b2h) / be1
+        WdS = np.array([[Wx, Wy, Wz], [dWx, dWy, dWz]]).transpose(2, 1, 0)   # (N, 3, 2): Ω_d, Ω̇_d
+        Wd, dWd = WdS[:, :, 0], WdS[:, :, 1]
 
         RtRd = np.swapaxes(R, 1, 2) @ Rd
         E = np.swapaxes(RtRd, 1, 2) - RtRd
         e_R = 0.5 * _rows(E[:, 2, 1], E[:, 0, 2], E[:, 1, 0])   # ½(R_dᵀR − RᵀR_d)∨ of a skew E
-        WW = RtRd @ _cols(Wd, dWd)     # Ω_d and Ω̇_d in the body frame
+        WW = RtRd @ WdS                # Ω_d and Ω̇_d in the body frame
         Wd_b, dWd_b = WW[:, :, 0], WW[:, :, 1]
-        e_W = W - Wd_b
-        M = (-self._kR * e_R - self._kW * e_W + _cross(W, W * self._J)
-             - self._J * (_cross(W, Wd_b) - dWd_b))
+        # Ω × JΩ and Ω × (RᵀR_d Ω_d) in one product
+        X2 = np.einsum("ijk,nj,nkm->nim", _EPS, W, _cols(W * self._J, Wd_b))
+        M = (-self._kR * e_R - self._kW * (W - Wd_b) + X2[:, :, 0]
+             - self._J * (X2[:, :, 1] - dWd_b))
         f = np.einsum("ij,ij->i", F, R[:, :, 2])
         return ControlOutput(thrust_n=f, moment_flu=M, R_d=Rd, omega_d=Wd, omega_dot_d=dWd,
                              e_x=e_x, e_R=e_R, limited=limited)
