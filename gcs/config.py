@@ -24,6 +24,7 @@ A deployment file (SI units; ENU where a frame applies)::
     v_max_m_s = 3.0               # eq. (8)
     min_altitude_m = 0.3
     link_loss_s = 3.5
+    tracking_margin_m = 0.15      # formation designed for d1, d2 plus this
 
     [world]
     scenario = "paper"            # built-in name, or a path relative to this file
@@ -231,6 +232,10 @@ class SafetyConfig(_Section, frozen=True):
         Altitude floor (m above the fleet origin, ENU z), in [0, 100].
     link_loss_s : float
         A vehicle silent this long (s) is lost, in (1, 60] (longer than the 1 s heartbeat).
+    tracking_margin_m : float
+        Added to d1 and d2 when the formation is designed (m), in [0, 5]: the formation's goals
+        sit this much beyond the safety distances, so a vehicle that tracks its goal to within
+        the margin never breaks them (the QP's own constraints are active at the optimum).
     """
 
     d1_m: _fin(0.0, 100.0) = 1.5
@@ -239,6 +244,17 @@ class SafetyConfig(_Section, frozen=True):
     v_max_m_s: _fin(0.0, 30.0) = 3.0
     min_altitude_m: _fin(0.0, 100.0, gt=False) = 0.3
     link_loss_s: _fin(HEARTBEAT_PERIOD_S, 60.0) = 3.5
+    tracking_margin_m: _fin(0.0, 5.0, gt=False) = 0.15
+
+    @property
+    def formation_d1_m(self) -> float:
+        """Inter-vehicle distance the formation is designed for (m): d1 plus the tracking margin."""
+        return self.d1_m + self.tracking_margin_m
+
+    @property
+    def formation_d2_m(self) -> float:
+        """Vehicle-target distance the formation is designed for (m): d2 plus the tracking margin."""
+        return self.d2_m + self.tracking_margin_m
 
 
 class WorldConfig(_Section, frozen=True):
@@ -710,7 +726,7 @@ def _validate(cfg: _FileSchema, raw: Any, where: str, base_dir: Path) -> Deploym
     d = cfg.detection
     t_min = estimate_earliest_deadline(
         [v.cross_section_m2 for v in cfg.vehicles], beta_cps=d.beta_cps, a=d.a, alpha=d.alpha,
-        d1_m=s.d1_m, d2_m=s.d2_m, vertical_m=altitude,
+        d1_m=s.formation_d1_m, d2_m=s.formation_d2_m, vertical_m=altitude,
     )
     team = f"{len(cfg.vehicles)} vehicle(s) with d1 = {s.d1_m} m, d2 = {s.d2_m} m, altitude {altitude} m"
     if not math.isfinite(t_min):

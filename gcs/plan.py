@@ -222,7 +222,8 @@ def resolve_inputs(config: Path | None, vehicles: int | None, deadline_s: float 
         chi = min(v.cross_section_m2 for v in cfg.vehicles)
         base = PlanInputs(
             vehicles=len(cfg.vehicles), deadline_s=det.deadline_s,
-            altitude_floor_m=max(safety.h_m, safety.min_altitude_m), d1_m=safety.d1_m, d2_m=safety.d2_m,
+            altitude_floor_m=max(safety.h_m, safety.min_altitude_m),
+            d1_m=safety.formation_d1_m, d2_m=safety.formation_d2_m,
             model=DetectionModel(chi_m2=chi, beta_cps=det.beta_cps, a=det.a, alpha=det.alpha),
         )
     inputs = PlanInputs(

@@ -214,7 +214,7 @@ class GroundStation:
         solver = self._solvers.get(n)
         if solver is None:
             solver = self._solvers[n] = FormationSolver(
-                n, self.cfg.safety.d1_m, self.cfg.safety.d2_m, self._floor, self.model,
+                n, self.cfg.safety.formation_d1_m, self.cfg.safety.formation_d2_m, self._floor, self.model,
                 self.cfg.detection.deadline_s)
         prev = None
         if team != self._team:

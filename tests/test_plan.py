@@ -79,10 +79,12 @@ def test_config_file_supplies_defaults_and_options_override(tmp_path: Path) -> N
         "[[vehicles]]\nsysid = 1\nendpoint = 'udpin:127.0.0.1:14540'\ncross_section_m2 = 3e-6\n"
         "[[vehicles]]\nsysid = 2\nendpoint = 'udpin:127.0.0.1:14541'\ncross_section_m2 = 2.5e-6\n"
         "[detection]\ndeadline_s = 80.0\nalpha = 0.01\n"
-        "[safety]\nh_m = 0.6\nmin_altitude_m = 0.3\nd1_m = 1.4\n"
+        "[safety]\nh_m = 0.6\nmin_altitude_m = 0.3\nd1_m = 1.4\ntracking_margin_m = 0.1\n"
     )
     inputs = resolve_inputs(cfg, None, None, None)
-    assert (inputs.vehicles, inputs.deadline_s, inputs.altitude_floor_m, inputs.d1_m) == (2, 80.0, 0.6, 1.4)
+    # The plan is the formation the station flies: d1 and d2 plus the tracking margin.
+    assert (inputs.vehicles, inputs.deadline_s, inputs.altitude_floor_m) == (2, 80.0, 0.6)
+    assert (inputs.d1_m, inputs.d2_m) == pytest.approx((1.5, 0.6))
     assert inputs.model.chi_m2 == 2.5e-6 and inputs.model.alpha == 0.01
     over = resolve_inputs(cfg, 4, 120.0, 0.8)
     assert (over.vehicles, over.deadline_s, over.altitude_floor_m) == (4, 120.0, 0.8)
