@@ -66,11 +66,11 @@ def bench_batched(world, nav: NavigationFunction, params: PlannerParams, n: int,
     pos, goals = _spread(world, n, rng), _spread(world, n, rng)
     ref = ReferenceState(pos, np.zeros((n, 3)))
     zero = np.zeros((n, 3))
-    rng_v = params.d1_m + 4.0 * params.v_max / params.alpha_vehicle
+    rng_v = params.d1_m + 8.0 * params.v_max / params.alpha_vehicle
 
     def cycle() -> None:
         nonlocal ref
-        A, b = fleet_vehicle_rows(ref.pos_enu, params.d1_m, params.alpha_vehicle, rng_v)
+        A, b = fleet_vehicle_rows(ref.pos_enu, params.d1_m, params.alpha_vehicle, rng_v, zero)
         ref, _, _ = reference_step(nav, params, ref, DT, goals, zero, A, b)
 
     return _timed(cycle, cycles)

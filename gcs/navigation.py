@@ -51,7 +51,8 @@ direction is computed from the bracket alone, so it stays accurate where
 ``ρ_i² β̂_i + 2 (T_i − q_i)·δ_i + ‖δ_i‖²`` with ``δ_i = h − T_i`` summed without
 cancellation, which keeps ``φ = 1`` exact on the boundaries. The gradient is
 analytic: the chain rule through ``h`` with its Jacobian
-``Dh = I + Σ σ_i (DT_i − I) + Σ (T_i − x) ∇σ_iᵀ`` assembled from ``∇n_i``.
+``Dh = I + Σ σ_i (DT_i − I) + Σ (T_i − x) ∇σ_iᵀ``, applied to the sphere-world gradient
+as a product of vectors (``Dhᵀ u``) without forming the 3 × 3 matrices.
 
 Every function takes positions in the ENU world frame in metres, arrays of
 shape ``(..., 3)``; position and goal broadcast against each other.
@@ -405,14 +406,8 @@ class NavigationFunction:
         n = np.sqrt(np.maximum(m, 0.0))
         T = q[None] + (rho * n)[..., None] * e
         gn = gm / (2 * np.maximum(n, _TINY))[..., None]
-        eye = np.eye(3)
-        DT = rho[None, :, None, None] * (
-            e[..., :, None] * gn[..., None, :]
-            + (n / dist)[..., None, None] * (eye - e[..., :, None] * e[..., None, :]))
         Tx = T - x[:, None, :]
         h = x + np.einsum("pm,pmk->pk", sigma, Tx)
-        Dh = (eye[None] + np.einsum("pm,pmij->pij", sigma, DT - eye)
-              + np.einsum("pmi,pmj->pij", Tx, grad_sigma))
         # δ_i = h − T_i = (1 − σ_i)(x − T_i) + Σ_{j≠i} σ_j (T_j − x), without cancellation.
         delta = (-one_minus_sigma)[..., None] * Tx + np.einsum("im,pm,pmk->pik", self._offdiag, sigma, Tx)
         Tq = T - q[None]
@@ -431,7 +426,14 @@ class NavigationFunction:
         phi_over_J = np.exp(-np.logaddexp(kappa * lJ, llb) / kappa)
         u_y = 2 * yg - (J / kappa)[:, None] * Gt.sum(axis=1)
         G0 = gbeta0 / np.where(beta0 > 0.0, beta0, 1.0)[:, None]
-        u_x = np.einsum("pji,pj->pi", Dh, u_y) - (J / kappa)[:, None] * G0
+        # Dhᵀ u_y with Dh = I + Σ σ_i (DT_i − I) + Σ (T_i − x) ∇σ_iᵀ and
+        # DT_i = ρ_i (e_i ∇n_iᵀ + (n_i/‖x − q_i‖)(I − e_i e_iᵀ)), without forming matrices.
+        eu = np.einsum("pmk,pk->pm", e, u_y)
+        DTu = rho[None, :, None] * (gn * eu[..., None]
+                                    + (n / dist)[..., None] * (u_y[:, None, :] - e * eu[..., None]))
+        u_x = (u_y + np.einsum("pm,pmk->pk", sigma, DTu - u_y[:, None, :])
+               + np.einsum("pmk,pm->pk", grad_sigma, np.einsum("pmk,pk->pm", Tx, u_y))
+               - (J / kappa)[:, None] * G0)
         grad = (phi_over_J * w)[:, None] * u_x / self._scale
         un = np.linalg.norm(u_x, axis=1)
         descent = np.where((un > 0.0)[:, None], -u_x / np.where(un > 0.0, un, 1.0)[:, None], 0.0)

@@ -239,8 +239,9 @@ def _barrier_range(p: PlannerParams) -> float:
 
 
 def _neighbour_range(p: PlannerParams) -> float:
-    """Neighbours farther than this (m) cannot make a reciprocal barrier active."""
-    return p.d1_m + 4.0 * p.v_max / p.alpha_vehicle
+    """Neighbours farther than this (m) cannot make a reciprocal barrier active: ``(α/2) h`` exceeds
+    the largest relative speed, v_max plus the frame's (at most v_max), after the tie-break shift."""
+    return p.d1_m + 8.0 * p.v_max / p.alpha_vehicle
 
 
 def _vec3(name: str, value: ArrayLike) -> NDArray[np.float64]:
@@ -311,7 +312,7 @@ class Planner:
             speed = float(np.linalg.norm(vel))
             ref = ReferenceState(pos[None].copy(), (vel * min(1.0, p.v_max / speed) if speed > 0.0
                                                     else np.zeros(3))[None])
-        A_v, b_v = vehicle_rows(pos, others, p.d1_m, p.alpha_vehicle, _neighbour_range(p))
+        A_v, b_v = vehicle_rows(pos, others, p.d1_m, p.alpha_vehicle, _neighbour_range(p), goal_vel)
         ref, acc, phi = reference_step(self.navigation, p, ref, dt, goal[None], goal_vel[None],
                                        A_v[None], b_v[None])
         self._ref = ref

@@ -9,9 +9,12 @@ half-spaces ``a_k · v ≥ b_k``:
 * **Other vehicles, reciprocal.** With ``h_j = ‖p − p_j‖ − d1`` the pair stays
   apart if ``ḣ_j = u_j · (v − v_j) ≥ −α h_j`` (``u_j`` the unit vector from j to
   this vehicle). Neighbours' velocities are not known, so each vehicle takes
-  half: ``u_j · v ≥ −(α/2) h_j``; as every vehicle runs the same filter, the two
-  halves add up to the pair's condition. ``v = 0`` always satisfies it while
-  ``h_j ≥ 0``, so the problem is feasible whenever the vehicles are apart.
+  half, in the frame moving with its goal (the target, common to the formation):
+  ``u_j · (v − v_g) ≥ −(α/2) h_j``. As every vehicle runs the same filter, the two
+  halves add up to the pair's condition (up to the difference of the two goal
+  velocities, zero for a translating formation). ``v = v_g`` satisfies all of
+  them while ``h_j ≥ 0``, so the vehicle rows are feasible whenever the vehicles
+  are apart.
 * **Static boundaries.** A barrier ``c_i`` (a conservative distance to an
   inflated obstacle or to the shrunk geofence, ``NavigationFunction.clearance``)
   gives ``∇c_i · v ≥ −α_s c_i``. The navigation function alone keeps its flow
@@ -51,9 +54,6 @@ __all__ = [
     "vehicle_rows",
 ]
 
-_UP = np.array([0.0, 0.0, 1.0])
-
-
 @dataclass(frozen=True)
 class SafetyResult:
     """Output of the filter.
@@ -75,8 +75,9 @@ class SafetyResult:
 
 
 def vehicle_rows(pos_enu: ArrayLike, others_pos_enu: ArrayLike, d_min_m: float, alpha: float,
-                 range_m: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Reciprocal barrier rows ``u_j · v ≥ −(α/2)(‖p − p_j‖ − d_min)`` for neighbours within ``range_m``.
+                 range_m: float, frame_vel_enu: ArrayLike | None = None,
+                 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Reciprocal barrier rows ``u_j · (v − v_f) ≥ −(α/2)(‖p − p_j‖ − d_min)`` for neighbours within range.
 
     Parameters
     ----------
@@ -85,6 +86,11 @@ def vehicle_rows(pos_enu: ArrayLike, others_pos_enu: ArrayLike, d_min_m: float, 
     d_min_m : separation to keep (d1 of eq. 3d), m.
     alpha : barrier rate α, 1/s.
     range_m : neighbours farther than this are ignored, m.
+    frame_vel_enu : (3,) velocity ``v_f`` of the frame in which the neighbours are assumed
+        to hold still, m/s; the goal's velocity, i.e. the target's, which is common to
+        the whole formation (zero: the ground frame). Without it a formation moving at
+        the target's speed would be held back: the trailing vehicle may not close on the
+        leader, which "might be standing still", and would lag by ``2 ‖v_f‖/α`` metres.
 
     Returns
     -------
@@ -96,16 +102,21 @@ def vehicle_rows(pos_enu: ArrayLike, others_pos_enu: ArrayLike, d_min_m: float, 
     dist = np.linalg.norm(d, axis=1)
     near = (dist < range_m) & (dist > 0.0)
     u = d[near] / dist[near, None]
-    return u, -0.5 * alpha * (dist[near] - d_min_m)
+    b = -0.5 * alpha * (dist[near] - d_min_m)
+    if frame_vel_enu is not None:
+        b = b + u @ np.asarray(frame_vel_enu, float)
+    return u, b
 
 
-def fleet_vehicle_rows(pos_enu: ArrayLike, d_min_m: float, alpha: float,
-                       range_m: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def fleet_vehicle_rows(pos_enu: ArrayLike, d_min_m: float, alpha: float, range_m: float,
+                       frame_vel_enu: ArrayLike | None = None,
+                       ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """``vehicle_rows`` for a whole fleet at once, for a batched planner cycle.
 
     Parameters
     ----------
     pos_enu : (N, 3) positions of all vehicles, m.
+    frame_vel_enu : (N, 3) each vehicle's frame velocity (its goal's), m/s, or None.
 
     Returns
     -------
@@ -119,7 +130,10 @@ def fleet_vehicle_rows(pos_enu: ArrayLike, d_min_m: float, alpha: float,
     dist = np.linalg.norm(d, axis=-1)
     near = (dist < range_m) & (dist > 0.0)
     u = np.where(near[..., None], d / np.where(near, dist, 1.0)[..., None], 0.0)
-    return u, np.where(near, -0.5 * alpha * (dist - d_min_m), -np.inf)
+    b = -0.5 * alpha * (dist - d_min_m)
+    if frame_vel_enu is not None:
+        b = b + np.einsum("nkj,nj->nk", u, np.asarray(frame_vel_enu, float).reshape(n, 3))
+    return u, np.where(near, b, -np.inf)
 
 
 def barrier_rows(c: ArrayLike, grad_c: ArrayLike, alpha: float,
@@ -172,7 +186,7 @@ def project_velocity(vel_nom_enu: ArrayLike, A: ArrayLike, b: ArrayLike, v_max: 
         raise ValueError("project_velocity: non-finite input")
     v, mu = _hildreth(v0, A, b, max_sweeps, tol)
     if keep_right > 0.0 and np.any(mu > 0.0):
-        t = np.cross(_UP, A)
+        t = np.stack([-A[..., 1], A[..., 0], np.zeros(A.shape[:-1])], axis=-1)     # e_z × a
         sign = np.sign(np.einsum("pkj,pj->pk", t, v0))
         sign[:, :n_reciprocal] = 1.0
         sign = np.where(sign == 0.0, 1.0, sign)

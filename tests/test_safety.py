@@ -149,3 +149,31 @@ def test_fleet_rows_equal_per_vehicle_rows() -> None:
         np.testing.assert_allclose(A[i][active], A1)
         np.testing.assert_allclose(b[i][active], b1)
         np.testing.assert_array_equal(A[i][~active], 0.0)
+
+
+@pytest.mark.timeout(120)
+def test_formation_moving_at_target_speed_keeps_up_and_keeps_d1(world: Scenario) -> None:
+    # Goals d1 apart around a target moving at 1.8 m/s: the reciprocal barriers, taken in the
+    # goals' frame, neither hold the trailing vehicles back nor let the formation shrink.
+    params = PlannerParams()
+    nav = NavigationFunction(world, params.kappa, params.lam, params.lam_sq)
+    ang = np.deg2rad([0.0, 120.0, 240.0])
+    offsets = (params.d1_m / math.sqrt(3)) * np.stack([np.cos(ang), np.sin(ang), np.zeros(3)], axis=1)
+    target_vel = np.array([1.8, 0.0, 0.0])
+    planners = [Planner(world, params, navigation=nav) for _ in range(3)]
+    start = np.array([-8.0, 2.0, 6.0])
+    x = start + 2.0 * offsets + np.array([[-1.0, 0.0, 0.3], [-0.5, 0.3, -0.2], [0.3, 0.0, 0.0]])
+    assert min(np.linalg.norm(x[i] - x[j]) for i in range(3) for j in range(i)) > params.d1_m
+    v = np.zeros((3, 3))
+    d_min, errors = math.inf, []
+    for k in range(850):
+        goals = start + target_vel * k * DT + offsets
+        outs = [planners[i].step(DT, x[i], v[i], goals[i], target_vel, np.delete(x, i, axis=0))
+                for i in range(3)]
+        for i, o in enumerate(outs):
+            a = o.acc_enu + KP * (o.pos_enu - x[i]) + KD * (o.vel_enu - v[i])
+            x[i], v[i] = x[i] + v[i] * DT + 0.5 * a * DT * DT, v[i] + a * DT
+        d_min = min(d_min, min(np.linalg.norm(x[i] - x[j]) for i in range(3) for j in range(i)))
+        errors.append(np.linalg.norm(x - goals, axis=1).max())
+    assert d_min >= params.d1_m - 0.05
+    assert max(errors[400:]) <= 0.1          # steady state after 4 s
