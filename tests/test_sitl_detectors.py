@@ -93,22 +93,22 @@ def test_counts_over_1e4_intervals_are_poisson_with_the_eq_1_rate(model: Detecto
 
 
 def test_lockstep_publishes_counts_of_the_true_trajectory() -> None:
-    # A strong source and three vehicles sitting at known distances from the moving target for
-    # 10 s: the summed counts match the summed expected counts (a Poisson test on the total).
+    # A strong source and three vehicles standing at their spawns while the target drives by
+    # for 10 s: each vehicle's Λ is the eq. (1) rate integrated along the true distances, and
+    # the published counts are Poisson with that mean (one exact test on the fleet total).
     scn = load_scenario("paper")
-    sim = LockstepSim(SimConfig(n_vehicles=3, scenario=scn, detector=DetectorModel(a=2e7), seed=5))
+    sim = LockstepSim(SimConfig(n_vehicles=3, scenario=scn, detector=DetectorModel(a=2e8), seed=5))
     sim.step(10.0)
     batches = sim.pop_count_batches()
     assert len(batches) == 300 and {b.sysid for b in batches} == {1, 2, 3}
-    total = np.zeros(3)
-    for b in batches:
-        total[b.sysid - 1] += b.counts
-    # expected counts from the eq. (1) rate along the sampled true distances
+    total = sum(b.counts for b in batches)
     t = np.arange(0, 5001) * 0.002
     tpos, _ = TargetPath(scn.target).states(t)
     d2 = np.sum((sim.pos_enu[None] - tpos[:, None]) ** 2, axis=-1)
-    expect = np.trapezoid(count_rate(d2, sim.cfg.detector), t, axis=0)
-    for i in range(3):
-        s = total[i]
-        p = 2 * min(stats.poisson.cdf(s, expect[i]), stats.poisson.sf(s - 1, expect[i]))
-        assert p > ALPHA, (i, s, expect[i])
+    expect = float(np.trapezoid(count_rate(d2, sim.cfg.detector), t, axis=0).sum())
+    assert expect > 100   # enough counts for the test to tell a wrong rate
+    p = 2 * min(stats.poisson.cdf(total, expect), stats.poisson.sf(total - 1, expect))
+    assert p > ALPHA, (total, expect)
+    # the same test rejects the background-only mean (what --cold would give)
+    cold = 3 * 10.0 * sim.cfg.detector.beta_cps
+    assert 2 * min(stats.poisson.cdf(total, cold), stats.poisson.sf(total - 1, cold)) < ALPHA
