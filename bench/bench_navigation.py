@@ -66,7 +66,7 @@ def bench_batched(world, nav: NavigationFunction, params: PlannerParams, n: int,
     pos, goals = _spread(world, n, rng), _spread(world, n, rng)
     ref = ReferenceState(pos, np.zeros((n, 3)))
     zero = np.zeros((n, 3))
-    rng_v = params.d1_m + 8.0 * params.v_max / params.alpha_vehicle
+    rng_v = params.d1_m + 5.0 * params.v_max / params.alpha_vehicle
 
     def cycle() -> None:
         nonlocal ref

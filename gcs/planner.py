@@ -239,9 +239,9 @@ def _barrier_range(p: PlannerParams) -> float:
 
 
 def _neighbour_range(p: PlannerParams) -> float:
-    """Neighbours farther than this (m) cannot make a reciprocal barrier active: ``(α/2) h`` exceeds
-    the largest relative speed, v_max plus the frame's (at most v_max), after the tie-break shift."""
-    return p.d1_m + 8.0 * p.v_max / p.alpha_vehicle
+    """Neighbours farther than this (m) leave their barrier inactive: ``(α/2) h`` exceeds the largest
+    speed towards them, the frame's (≤ v_max) plus the nominal's after the tie-break (≤ 1.5 v_max)."""
+    return p.d1_m + 5.0 * p.v_max / p.alpha_vehicle
 
 
 def _vec3(name: str, value: ArrayLike) -> NDArray[np.float64]:
