@@ -10,7 +10,7 @@ import qpsolvers
 from scipy import sparse
 
 from gcs.navigation import NavigationFunction
-from gcs.planner import Planner, PlannerParams
+from gcs.planner import Planner, PlannerParams, ReferenceState, reference_step
 from gcs.safety import barrier_rows, fleet_vehicle_rows, project_velocity, vehicle_rows
 from protocol.world import Scenario, load_scenario
 
@@ -177,3 +177,38 @@ def test_formation_moving_at_target_speed_keeps_up_and_keeps_d1(world: Scenario)
         errors.append(np.linalg.norm(x - goals, axis=1).max())
     assert d_min >= params.d1_m - 0.05
     assert max(errors[400:]) <= 0.1          # steady state after 4 s
+
+
+@pytest.mark.timeout(120)
+def test_batched_fleet_crossing_through_the_centre_keeps_d1(world: Scenario) -> None:
+    # The vectorised cycle for large teams: every vehicle flies to the mirror image of its
+    # start through the world's vertical axis, so all paths cross near the middle.
+    params = PlannerParams()
+    nav = NavigationFunction(world, params.kappa, params.lam, params.lam_sq)
+    rng = np.random.default_rng(1)
+    lo, hi = np.add(world.workspace.min, 1.0), np.subtract(world.workspace.max, 1.0)
+    starts: list[np.ndarray] = []
+    while len(starts) < 14:
+        p = rng.uniform(lo, hi)
+        mirror = np.array([-p[0], -p[1], p[2]])
+        if (world.obstacle_distance(np.stack([p, mirror])).min() > 0.75
+                and all(np.linalg.norm(p - q) > 2.0 and np.linalg.norm(mirror + q * [1, 1, -1]) > 2.0
+                        for q in starts)):
+            starts.append(p)
+    x = np.array(starts)
+    goals = x * [-1.0, -1.0, 1.0]
+    n = len(x)
+    v, zero = np.zeros((n, 3)), np.zeros((n, 3))
+    ref = ReferenceState(x.copy(), v.copy())
+    reach = params.d1_m + 5.0 * params.v_max / params.alpha_vehicle
+    d_min = math.inf
+    for _ in range(2500):
+        A, b = fleet_vehicle_rows(x, params.d1_m, params.alpha_vehicle, reach, zero)
+        ref, acc, _ = reference_step(nav, params, ref, DT, goals, zero, A, b)
+        a = acc + KP * (ref.pos_enu - x) + KD * (ref.vel_enu - v)
+        x, v = x + v * DT + 0.5 * a * DT * DT, v + a * DT
+        dist = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(n) * 1e9
+        d_min = min(d_min, float(dist.min()))
+        assert world.obstacle_distance(x).min() > 0.0
+    assert d_min >= params.d1_m - 0.05
+    assert np.all(np.linalg.norm(x - goals, axis=1) < 0.1)
