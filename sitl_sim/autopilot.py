@@ -131,6 +131,8 @@ _DECEL_SHARE = 0.8
 _SNAP_M = 0.005
 _SNAP_M_S = 0.05
 _FENCE_MARGIN_M = 0.3
+_ACC_FF_MAX_M_S2 = 2.0 * 9.81
+_YAW_RATE_MAX_RAD_S = math.radians(200.0)  # PX4's MC_YAWRATE_MAX default
 _SETTLED_SPEED_M_S = 0.2
 _RTL_ARRIVED_M = 0.3
 _NOTICE_MIN_INTERVAL_S = 1.0
@@ -766,10 +768,12 @@ class Autopilot:
         return M.MAV_RESULT_ACCEPTED, None, []
 
     def _goal_from_global(self, lat: float, lon: float, alt: float) -> NDArray[np.float64]:
-        """ENU goal from optional (NaN: keep current) lat/lon deg and AMSL altitude m."""
+        """ENU goal from optional (NaN: keep current) lat/lon deg and AMSL altitude m; NaN if invalid."""
         pos = self._pos_now()
         o = self.cfg.origin
         if not (math.isnan(lat) or math.isnan(lon)):
+            if not (abs(lat) <= 90.0 and abs(lon) <= 180.0):
+                return np.full(3, math.nan)  # callers refuse a non-finite goal
             ned = geodetic_to_ned((lat, lon, o.alt_m), o.lat_deg, o.lon_deg, o.alt_m)
             pos[:2] = ned_to_enu(ned)[:2]
         if not math.isnan(alt):
@@ -783,12 +787,14 @@ class Autopilot:
         goal = self._goal_from_global(p[4], p[5], alt)
         if not self._inside_fence(goal):
             return M.MAV_RESULT_DENIED, "Takeoff denied: target outside geofence", []
-        yaw = math.nan if math.isnan(p[3]) else float(yaw_ned_to_enu(math.radians(p[3])))
+        yaw = math.nan if not math.isfinite(p[3]) else float(yaw_ned_to_enu(math.radians(p[3])))
         self._enter_takeoff(float(goal[2]), goal[:2], yaw, "takeoff command")
         return M.MAV_RESULT_ACCEPTED, None, []
 
     def _cmd_land(self, p: list[float]) -> tuple[int, str | None, list[Any]]:
         goal = self._goal_from_global(p[4], p[5], math.nan)
+        if not np.all(np.isfinite(goal[:2])) or not self._inside_fence(np.array([goal[0], goal[1], 0.0])):
+            return M.MAV_RESULT_DENIED, "Land denied: landing point outside geofence", []
         self._enter_land("land command", xy=goal[:2])
         return M.MAV_RESULT_ACCEPTED, None, []
 
@@ -805,7 +811,7 @@ class Autopilot:
         if not np.all(np.isfinite(goal)) or not self._inside_fence(goal):
             return M.MAV_RESULT_DENIED, "Reposition denied: target outside geofence", []
         speed = p[0] if math.isfinite(p[0]) and p[0] > 0 else self._p("MPC_XY_CRUISE")
-        yaw = self._yaw_now() if math.isnan(p[3]) else float(yaw_ned_to_enu(math.radians(p[3])))
+        yaw = self._yaw_now() if not math.isfinite(p[3]) else float(yaw_ned_to_enu(math.radians(p[3])))
         self._enter_hold("reposition", _Goal(goal, min(speed, self._p("MPC_XY_VEL_MAX")),
                                              self._p("MPC_Z_VEL_MAX_UP"), yaw))
         return M.MAV_RESULT_ACCEPTED, None, []
@@ -838,7 +844,8 @@ class Autopilot:
         return M.MAV_RESULT_ACCEPTED, None, []
 
     def _stream_id(self, value: float) -> int | None:
-        if not math.isfinite(value) or value != int(value):
+        """A message id from a command parameter: an integer in 0..65535 (MESSAGE_INTERVAL), else None."""
+        if not math.isfinite(value) or value != int(value) or not 0 <= value <= 0xFFFF:
             return None
         return int(value)
 
@@ -903,6 +910,17 @@ class Autopilot:
                 c = self._clamp_fence(p)
                 self._notice("sp-fence", "Geofence: position setpoint clamped into the fence")
                 sp = Setpoint(_t3(c), sp.vel_enu, sp.acc_enu, sp.yaw_enu, sp.yaw_rate_enu)
+        if sp.acc_enu is not None and math.hypot(*sp.acc_enu) > _ACC_FF_MAX_M_S2:
+            self.counters.setpoints_clamped += 1
+            k = _ACC_FF_MAX_M_S2 / math.hypot(*sp.acc_enu)
+            self._notice("sp-acc", f"Setpoint acceleration clamped to {_ACC_FF_MAX_M_S2:g} m/s^2")
+            acc = _t3([c * k for c in sp.acc_enu])
+            sp = Setpoint(sp.pos_enu, sp.vel_enu, acc, sp.yaw_enu, sp.yaw_rate_enu)
+        if sp.yaw_rate_enu is not None and abs(sp.yaw_rate_enu) > _YAW_RATE_MAX_RAD_S:
+            self.counters.setpoints_clamped += 1
+            self._notice("sp-yawrate", "Setpoint yaw rate clamped to 200 deg/s")
+            sp = Setpoint(sp.pos_enu, sp.vel_enu, sp.acc_enu, sp.yaw_enu,
+                          math.copysign(_YAW_RATE_MAX_RAD_S, sp.yaw_rate_enu))
         if sp.yaw_enu is not None:
             sp = Setpoint(sp.pos_enu, sp.vel_enu, sp.acc_enu, float(wrap_pi(sp.yaw_enu)), sp.yaw_rate_enu)
         self._offboard = _Offboard(sp, now)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import socket
+import struct
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -62,6 +63,7 @@ class LinkStats:
     rejected_signature: int = 0
     sent: int = 0
     send_errors: int = 0
+    pack_errors: int = 0
     peer_changes: int = 0
     signing: SigningStats | None = field(default=None, repr=False)
 
@@ -144,12 +146,20 @@ class MavEndpoint:
         return self._sock.fileno()
 
     def send(self, msg: Any) -> None:
-        """Pack (sequence number, signature) and send one message to the peer."""
-        self.mav.send(msg)
+        """Pack (sequence number, signature) and send one message to the peer.
+
+        A message whose fields do not pack (a bug upstream) is counted in
+        ``pack_errors`` and logged, not raised: one bad reply must not stop the link.
+        """
+        try:
+            self.mav.send(msg)
+        except (struct.error, ValueError, TypeError, OverflowError) as exc:
+            self.stats.pack_errors += 1
+            log.error("%s: cannot pack %s: %s", self.name, msg.get_type(), exc)
 
     def send_all(self, msgs: list[Any]) -> None:
         for m in msgs:
-            self.mav.send(m)
+            self.send(m)
 
     def receive(self, max_datagrams: int = 1000) -> list[Any]:
         """Read up to ``max_datagrams`` waiting datagrams; the valid messages they held, in order."""

@@ -283,7 +283,12 @@ class SitlNode:
             for line in ap.pop_log():
                 log.log(_SEVERITY_LOG.get(line.severity, logging.INFO), "sysid %d t=%.3f: %s", ap.sysid,
                         line.t, line.text)
-        sim.set_setpoints(pos, vel, acc, yaw, rate)
+        try:
+            sim.set_setpoints(pos, vel, acc, yaw, rate)
+        except ValueError as exc:
+            # The autopilots only hand out finite setpoints; should one slip through, the fleet
+            # keeps the previous setpoints instead of stopping.
+            log.error("setpoints refused by the simulation, previous ones held: %s", exc)
         sim.step(dt)
         self.stats.steps += 1
         self._contacts(sim.pop_contacts())

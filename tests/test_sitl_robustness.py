@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 import pytest
 from conftest import wait_for
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from sitl_helpers import MAV, SitlProcess, ack_of, heartbeat_of, recv_until, send_command
 
 from sitl_sim.endpoint import MavEndpoint
@@ -199,3 +201,74 @@ def test_flood_of_malformed_packets_leaves_the_vehicle_answering() -> None:
         assert n_flood <= counted + lost <= n_flood + sent + 200
     else:
         assert counted >= n_flood // 2
+
+
+# --------------------------------------------------------------------------- the autopilot on its own
+
+_FLOATS = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=32),
+                    st.sampled_from([0.0, 1.0, -1.0, 6.0, 4.0, 3.0, 21196.0, 1e38, -1e38]))
+_COMMANDS = [400, 22, 21, 20, 192, 176, 512, 511, 510, 410, 520, 246, 31010, 0, 65535]
+_PARAMS = [b"MIS_TAKEOFF_ALT", b"COM_OF_LOSS_T", b"MAV_SYS_ID", b"COM_OBL_ACT", b"NOPE", b"", b"\xff\xfe"]
+
+
+def _messages() -> st.SearchStrategy[Any]:
+    def cmd(c: int, target: int, ps: list[float]) -> Any:
+        return MAV.MAVLink_command_long_message(target, 1, c, 0, *ps)
+
+    def cmd_int(c: int, frame_: int, x: int, y: int, ps: list[float]) -> Any:
+        return MAV.MAVLink_command_int_message(1, 1, frame_, c, 0, 0, *ps[:4], x, y, ps[4])
+
+    def sp(mask: int, frame_: int, vals: list[float]) -> Any:
+        return MAV.MAVLink_set_position_target_local_ned_message(0, 1, 1, frame_, mask, *vals)
+
+    def pset(name: bytes, value: float, ptype: int) -> Any:
+        return MAV.MAVLink_param_set_message(1, 1, name, value, ptype)
+
+    def pread(name: bytes, index: int) -> Any:
+        return MAV.MAVLink_param_request_read_message(1, 1, name, index)
+
+    i32 = st.integers(-(2**31), 2**31 - 1)
+    return st.one_of(
+        st.builds(cmd, st.sampled_from(_COMMANDS), st.sampled_from([0, 1, 2]), st.lists(_FLOATS, min_size=7,
+                                                                                      max_size=7)),
+        st.builds(cmd_int, st.sampled_from(_COMMANDS), st.sampled_from([0, 1, 3, 5, 6, 8]), i32, i32,
+                  st.lists(_FLOATS, min_size=5, max_size=5)),
+        st.builds(sp, st.integers(0, 0xFFFF), st.sampled_from([1, 7, 8, 9]), st.lists(_FLOATS, min_size=11,
+                                                                                      max_size=11)),
+        st.builds(pset, st.sampled_from(_PARAMS), _FLOATS, st.sampled_from([0, 6, 9, 10])),
+        st.builds(pread, st.sampled_from(_PARAMS), st.integers(-3, 40)),
+        st.just(MAV.MAVLink_param_request_list_message(1, 1)),
+    )
+
+
+@settings(derandomize=True, max_examples=400, deadline=None)
+@given(msgs=st.lists(_messages(), min_size=1, max_size=25), landed=st.booleans(),
+       z=st.floats(0.0, 12.0), speed=st.floats(-30.0, 30.0))
+def test_autopilot_survives_any_command_sequence(msgs: list[Any], landed: bool, z: float,
+                                                 speed: float) -> None:
+    """Whatever arrives, the autopilot answers without raising, every reply packs, every setpoint is
+    finite or NaN (its "not used" value), and an armed vehicle never gets a position outside the fence."""
+    from protocol.world import load_scenario
+    from sitl_sim.autopilot import Autopilot, AutopilotConfig, VehicleSnapshot
+
+    scn = load_scenario("paper")
+    ap = Autopilot(AutopilotConfig.from_scenario(scn, 1, (-3.0, -2.0, 0.0)))
+    packer = MAV.MAVLink(None, srcSystem=1, srcComponent=1)
+    state = VehicleSnapshot(np.array([-3.0, -2.0, z]), np.array([speed, 0.0, 0.0]), np.eye(3), np.zeros(3),
+                            landed)
+    lo, hi = np.array(scn.workspace.min), np.array(scn.workspace.max)
+    t = 0.0
+    for m in msgs:
+        m.pack(MAV.MAVLink(None, srcSystem=255, srcComponent=190))  # as if received: header fields set
+        for reply in ap.handle(m, t):
+            reply.pack(packer)
+        t += 0.01
+        out = ap.tick(t, state)
+        for msg in out.messages:
+            msg.pack(packer)
+        sp = out.setpoint
+        vals = np.array([*sp.pos_enu, *sp.vel_enu, *sp.acc_enu, sp.yaw_enu, sp.yaw_rate_enu])
+        assert not np.isinf(vals).any()
+        pos = np.array(sp.pos_enu)
+        ok = np.isnan(pos) | ((pos >= lo - 1e-9) & (pos <= hi + 1e-9))
+        assert ok.all() or not out.armed, pos
