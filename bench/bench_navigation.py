@@ -15,18 +15,19 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Callable
 
 import numpy as np
 
 from gcs.navigation import NavigationFunction
 from gcs.planner import Planner, PlannerParams, ReferenceState, reference_step
 from gcs.safety import fleet_vehicle_rows
-from protocol.world import load_scenario
+from protocol.world import Scenario, load_scenario
 
 DT = 0.01
 
 
-def _spread(world, n: int, rng: np.random.Generator) -> np.ndarray:
+def _spread(world: Scenario, n: int, rng: np.random.Generator) -> np.ndarray:
     """n free points at least 1.6 m apart and 0.75 m from obstacles and walls."""
     lo, hi = np.add(world.workspace.min, 0.75), np.subtract(world.workspace.max, 0.75)
     pts: list[np.ndarray] = []
@@ -37,7 +38,7 @@ def _spread(world, n: int, rng: np.random.Generator) -> np.ndarray:
     return np.array(pts)
 
 
-def _timed(fn, reps: int) -> np.ndarray:
+def _timed(fn: Callable[[], object], reps: int) -> np.ndarray:
     out = np.empty(reps)
     for k in range(reps):
         t0 = time.perf_counter()
@@ -46,7 +47,8 @@ def _timed(fn, reps: int) -> np.ndarray:
     return out * 1e6
 
 
-def bench_planners(world, nav: NavigationFunction, params: PlannerParams, n: int, cycles: int) -> np.ndarray:
+def bench_planners(world: Scenario, nav: NavigationFunction, params: PlannerParams, n: int,
+                   cycles: int) -> np.ndarray:
     rng = np.random.default_rng(n)
     pos, goals = _spread(world, n, rng), _spread(world, n, rng)
     vel = np.zeros((n, 3))
@@ -61,7 +63,8 @@ def bench_planners(world, nav: NavigationFunction, params: PlannerParams, n: int
     return _timed(cycle, cycles)
 
 
-def bench_batched(world, nav: NavigationFunction, params: PlannerParams, n: int, cycles: int) -> np.ndarray:
+def bench_batched(world: Scenario, nav: NavigationFunction, params: PlannerParams, n: int,
+                  cycles: int) -> np.ndarray:
     rng = np.random.default_rng(n)
     pos, goals = _spread(world, n, rng), _spread(world, n, rng)
     ref = ReferenceState(pos, np.zeros((n, 3)))
