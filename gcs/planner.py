@@ -200,8 +200,9 @@ def reference_step(nav: NavigationFunction, params: PlannerParams, ref: Referenc
     ref : references at the start of the step.
     dt : step, s.
     goal_enu, goal_vel_enu : (P, 3) goals m and their velocities m/s.
-    vehicle_A, vehicle_b : (P, K, 3), (P, K) inter-vehicle barrier rows (``gcs.safety.vehicle_rows``),
-        or None when no other vehicle is near.
+    vehicle_A, vehicle_b : (P, K, 3), (P, K) inter-vehicle barrier rows, in the goals' frame
+        (``gcs.safety.fleet_vehicle_rows`` with the goal velocities), or None when no other
+        vehicle is near.
 
     Returns
     -------
