@@ -88,8 +88,11 @@ def test_signal_stops_cleanly_within_2_s(sig: int) -> None:
 
 
 @pytest.mark.timeout(60)
-def test_one_vehicle_alone_with_its_sysid() -> None:
-    with SitlProcess(1, first_sysid=4, args=["--sysid", "4"], listen_gcs=True) as sitl:
+def test_one_vehicle_alone_with_its_sysid_and_no_router() -> None:
+    # the Zenoh endpoint has no router behind it: the vehicle flies anyway, and still stops at once
+    nobody = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+    args = ["--sysid", "4", "--host", "localhost", "--cold"]
+    with SitlProcess(1, first_sysid=4, args=args, listen_gcs=True, zenoh=[nobody]) as sitl:
         c = sitl.conns[0]
         assert sitl.port(0) == sitl.base_port + 3
         assert heartbeat_of(c, 4, timeout=15) is not None
@@ -99,6 +102,9 @@ def test_one_vehicle_alone_with_its_sysid() -> None:
         assert pv is not None and decode_wire(pv.param_value, pv.param_type) == 4
         c.mav.param_request_read_send(1, 1, b"MAV_SYS_ID", -1)   # nobody is sysid 1 here
         assert recv_until(c, "PARAM_VALUE", timeout=0.7) is None
+        assert sitl.proc is not None
+        sitl.proc.send_signal(signal.SIGINT)
+        assert sitl.proc.wait(2.0) == 0
 
 
 @pytest.fixture
