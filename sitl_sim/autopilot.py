@@ -11,21 +11,33 @@ Behaviour, as PX4 (what MAVSDK, MAVProxy and pymavlink scripts rely on):
 
 - HEARTBEAT from compid 1, ``MAV_AUTOPILOT_PX4``, ``MAV_TYPE_QUADROTOR``,
   PX4 custom modes (``CUSTOM_MODE_ENABLED`` always set, honest armed bit).
-- Modes AUTO.LOITER (Hold, the boot mode), AUTO.TAKEOFF (climb to
-  ``MIS_TAKEOFF_ALT`` above home at ``MPC_TKO_SPEED``, then Hold), AUTO.LAND
-  (descend at ``MPC_LAND_SPEED``; auto-disarm ``COM_DISARM_LAND`` s after
-  touchdown), AUTO.RTL (home at the current altitude, then Land) and OFFBOARD.
-  Modes that need RC or a mission are refused.
+- Modes AUTO.LOITER (Hold, the boot mode; entered in flight, the vehicle brakes
+  to where it can stop), AUTO.TAKEOFF (climb to ``MIS_TAKEOFF_ALT`` above home
+  at ``MPC_TKO_SPEED``, then Hold), AUTO.LAND (descend at ``MPC_LAND_SPEED``),
+  AUTO.RTL (home at the current altitude, then Land), DO_REPOSITION (Hold at a
+  new point) and OFFBOARD. Modes that need RC or a mission are refused.
+  Auto-disarm ``COM_DISARM_LAND`` s after touchdown, or ``COM_DISARM_PRFLT`` s
+  after arming without taking off.
+- Goals (takeoff, Hold, reposition, RTL, a bare offboard position step) are
+  flown as trajectories: the reference is speed- and acceleration-limited
+  (``MPC_XY_CRUISE``, ``MPC_ACC_HOR``, ...) and carries velocity and
+  acceleration feed-forward, so the geometric controller tracks it instead of
+  overshooting a jump. Offboard setpoints that bring their own velocity or
+  acceleration (a planner's trajectory, as ``gcs serve`` streams) pass through
+  unchanged.
 - OFFBOARD is entered only while SET_POSITION_TARGET_LOCAL_NED setpoints stream
   (the last valid one at most ``COM_OF_LOSS_T`` s old). When the stream has been
   silent longer than ``COM_OF_LOSS_T`` the vehicle fails safe to Hold, then
-  after ``COM_FAIL_ACT_T`` s runs ``COM_OBL_ACT`` (0 Land, 1 stay in Hold).
-- Setpoints: non-finite values and unsupported frames are refused (not flown,
-  and they do not keep the stream alive); position setpoints outside the
-  geofence are clamped to it; velocity components that would carry the vehicle
-  through the geofence within ``_FENCE_LOOKAHEAD_S`` are replaced by holding the
-  fence. Discrete goals (takeoff altitude, DO_REPOSITION) outside the geofence
-  are refused with DENIED.
+  after ``COM_FAIL_ACT_T`` s runs ``COM_OBL_ACT`` (0 Land, 1 stay in Hold). The
+  STATUSTEXT announcing it carries both times (vehicle clock).
+- Setpoints: non-finite values, FORCE and frames other than LOCAL_NED are
+  refused (not flown, and they do not keep the stream alive); positions outside
+  the geofence are clamped into it, ``_FENCE_MARGIN_M`` inside; velocity
+  components that would carry the vehicle through the geofence within
+  ``_FENCE_LOOKAHEAD_S`` are replaced by holding at the fence; speeds,
+  acceleration feed-forward and yaw rate are clamped to limits. Discrete goals
+  (takeoff altitude, land point, DO_REPOSITION) outside the geofence are
+  refused with DENIED.
 - Commands: COMMAND_LONG and COMMAND_INT answered by COMMAND_ACK; NaN
   parameters mean "unset / keep current", as PX4 (MAVSDK sends NaN in unused
   parameters); unknown commands get UNSUPPORTED; messages addressed to another
