@@ -371,61 +371,57 @@ class LockstepSim:
 
         Raises ``ValueError`` for infinite values or shapes that do not fit.
         """
-        rows = self._rows(idx)
-        k = len(rows)
+        rows: object = slice(None) if idx is None else self._rows(idx)
+        k = self.n if idx is None else len(rows)  # type: ignore[arg-type]
 
-        def vec(a: ArrayLike | None, name: str) -> FloatArray:
+        def arr(a: ArrayLike | None, name: str, shape: tuple[int, ...], nan_to: float | None) -> FloatArray:
+            v = np.empty(shape)
             if a is None:
-                return np.full((k, 3), np.nan)
+                v.fill(np.nan if nan_to is None else nan_to)
+                return v
             try:
-                v = np.broadcast_to(np.asarray(a, dtype=float), (k, 3)).copy()
-            except ValueError:
-                raise ValueError(f"{name}: shape {np.shape(a)} does not fit {k} vehicles x 3") from None
+                v[...] = a
+            except (ValueError, TypeError):
+                raise ValueError(f"{name}: shape {np.shape(a)} does not fit {shape}") from None
             if np.isinf(v).any():
                 raise ValueError(f"{name}: infinite values are not a setpoint")
+            if nan_to is not None:
+                np.copyto(v, nan_to, where=np.isnan(v))
             return v
 
-        def scal(a: ArrayLike | None, name: str) -> FloatArray:
-            if a is None:
-                return np.full(k, np.nan)
-            try:
-                v = np.broadcast_to(np.asarray(a, dtype=float), (k,)).copy()
-            except ValueError:
-                raise ValueError(f"{name}: shape {np.shape(a)} does not fit {k} vehicles") from None
-            if np.isinf(v).any():
-                raise ValueError(f"{name}: infinite values are not a setpoint")
-            return v
-
-        pos = vec(pos_enu, "pos_enu")
-        vel = np.nan_to_num(vec(vel_enu, "vel_enu"), nan=0.0)
-        acc = np.nan_to_num(vec(acc_enu, "acc_enu"), nan=0.0)
-        yaw = scal(yaw_enu, "yaw_enu")
+        pos = arr(pos_enu, "pos_enu", (k, 3), None)
+        vel = arr(vel_enu, "vel_enu", (k, 3), 0.0)
+        acc = arr(acc_enu, "acc_enu", (k, 3), 0.0)
+        yaw = arr(yaw_enu, "yaw_enu", (k,), None)
+        yaw_rate = arr(yaw_rate_enu, "yaw_rate_enu", (k,), 0.0)
         hold = np.isnan(yaw)
-        # latch the heading when holding starts, so a stream of NaN yaws holds one heading
-        latched = np.where(self._sp_yaw_hold[rows], self._sp_yaw[rows], self.yaw_enu[rows])
-        yaw = np.where(hold, latched, yaw)
+        if hold.any():
+            # latch the heading when holding starts, so a stream of NaN yaws holds one heading
+            latched = np.where(self._sp_yaw_hold[rows], self._sp_yaw[rows], self.yaw_enu[rows])
+            yaw = np.where(hold, latched, yaw)
         self._sp_yaw_hold[rows] = hold
-        yaw_rate = np.nan_to_num(scal(yaw_rate_enu, "yaw_rate_enu"), nan=0.0)
 
         dt = self.t - self._sp_t[rows]
-        fresh = np.isfinite(dt) & (dt > 1e-9)
+        fresh = dt > 1e-9                  # NaN (no earlier setpoint) compares False
         ok = fresh & (dt <= _SP_GAP_S)
-        gap = ~np.isfinite(dt) | (dt > _SP_GAP_S)
-        dtc = np.where(ok, dt, 1.0)[:, None]
+        keep = dt <= 1e-9                  # same instant as the last call: keep the estimates
+        dtc = np.where(ok, dt, 1.0)
         if jerk_enu is None:
-            j_est = np.clip((acc - self._sp_acc[rows]) / dtc, -_JERK_MAX, _JERK_MAX)
-            s_est = np.clip((j_est - self._sp_jerk[rows]) / dtc, -_SNAP_MAX, _SNAP_MAX)
-            s_est = np.where((ok & self._sp_jerk_ok[rows])[:, None], s_est, 0.0)
-            j_est = np.where(ok[:, None], j_est, 0.0)
-            keep = ~fresh & ~gap   # same instant as the last call: keep the estimates
-            jerk = np.where(keep[:, None], self._sp_jerk[rows], j_est)
-            snap = np.where(keep[:, None], self._sp_snap[rows], s_est)
+            jerk = np.clip((acc - self._sp_acc[rows]) / dtc[:, None], -_JERK_MAX, _JERK_MAX)
+            snap = np.clip((jerk - self._sp_jerk[rows]) / dtc[:, None], -_SNAP_MAX, _SNAP_MAX)
+            snap[~(ok & self._sp_jerk_ok[rows])] = 0.0
+            jerk[~ok] = 0.0
+            if keep.any():
+                jerk[keep] = self._sp_jerk[rows][keep]
+                snap[keep] = self._sp_snap[rows][keep]
             self._sp_jerk_ok[rows] = ok | (keep & self._sp_jerk_ok[rows])
         else:
-            jerk = np.nan_to_num(vec(jerk_enu, "jerk_enu"), nan=0.0)
-            snap = np.nan_to_num(vec(snap_enu, "snap_enu"), nan=0.0)
-        ya = np.clip((yaw_rate - self._sp_yaw_rate[rows]) / dtc[:, 0], -_YAW_ACC_MAX, _YAW_ACC_MAX)
-        ya = np.where(ok, ya, np.where(~fresh & ~gap, self._sp_yaw_acc[rows], 0.0))
+            jerk = arr(jerk_enu, "jerk_enu", (k, 3), 0.0)
+            snap = arr(snap_enu, "snap_enu", (k, 3), 0.0)
+        ya = np.clip((yaw_rate - self._sp_yaw_rate[rows]) / dtc, -_YAW_ACC_MAX, _YAW_ACC_MAX)
+        ya[~ok] = 0.0
+        if keep.any():
+            ya[keep] = self._sp_yaw_acc[rows][keep]
 
         self._sp_pos[rows] = pos
         self._sp_vel[rows] = vel
