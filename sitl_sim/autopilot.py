@@ -56,6 +56,7 @@ quantity on the wire goes through ``protocol.frames`` / ``protocol.mavlink``.
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
@@ -149,6 +150,7 @@ _SETTLED_SPEED_M_S = 0.2
 _RTL_ARRIVED_M = 0.3
 _NOTICE_MIN_INTERVAL_S = 1.0
 _STATUSTEXT_CHUNK = 50
+_MODE_LOG_LEN = 1000
 
 
 # --------------------------------------------------------------------------- data in and out
@@ -281,7 +283,7 @@ class Autopilot:
         self.mode: tuple[int, int] = _HOLD
         self.armed = False
         self.counters = _Counters()
-        self.mode_log: list[tuple[float, str, str]] = []
+        self.mode_log: deque[tuple[float, str, str]] = deque(maxlen=_MODE_LOG_LEN)
         """(vehicle time s, mode name, reason) of every mode change."""
         self._now = 0.0
         self._home = np.array(config.home_enu, dtype=float)
@@ -374,7 +376,11 @@ class Autopilot:
         return ts in (0, self.cfg.sysid) and tc in (0, self.cfg.compid)
 
     def _notice(self, key: str, text: str, severity: int = M.MAV_SEVERITY_WARNING) -> None:
-        """A rate-limited ``notify`` (floods of bad setpoints must not flood STATUSTEXT)."""
+        """A rate-limited ``notify``: floods of bad input must not flood STATUSTEXT.
+
+        ``key`` must come from a small fixed set (never from wire data), so the
+        table of last notices stays bounded whatever arrives.
+        """
         last = self._last_notice.get(key, -math.inf)
         if self._now - last >= _NOTICE_MIN_INTERVAL_S:
             self._last_notice[key] = self._now
@@ -739,7 +745,7 @@ class Autopilot:
         if result != M.MAV_RESULT_ACCEPTED:
             self.counters.commands_denied += result != M.MAV_RESULT_UNSUPPORTED
             if why:
-                self._notice(f"cmd{command}:{why}", why)
+                self._notice(f"cmd{command}:{result}", why)
         return M.MAVLink_command_ack_message(command, result, 0, 0, msg.get_srcSystem(),
                                              msg.get_srcComponent())
 
@@ -959,13 +965,13 @@ class Autopilot:
         name = _param_name(msg.param_id)
         if name not in self.params:
             self.counters.params_unknown += 1
-            self._notice(f"param-unknown:{name}", f"Param set refused: unknown parameter {name}")
+            self._notice("param-unknown", f"Param set refused: unknown parameter {name}")
             return []
         try:
             self.params.set_from_wire(name, float(msg.param_value), int(msg.param_type))
         except ParamSetError as exc:
             self.counters.params_refused += 1
-            self.notify(f"Param set refused: {exc}", M.MAV_SEVERITY_WARNING)
+            self._notice(f"param-refused:{self.params.index(name)}", f"Param set refused: {exc}")
         return [self._param_value(name)]
 
 

@@ -219,6 +219,8 @@ def test_param_set_echoes_and_refuses_bad_values(sitl: SitlProcess) -> None:
     assert m is not None and m.param_value == pytest.approx(3.25)
     m = param_set(c, 1, "MIS_TAKEOFF_ALT", -5.0)   # below the range: echoes the unchanged value
     assert m is not None and m.param_value == pytest.approx(3.25)
+    # and explains the refusal in a STATUSTEXT that follows the echo
+    assert statustexts(c, "MIS_TAKEOFF_ALT = -5: outside [0, 80]", timeout=2) is not None
     m = param_set(c, 1, "MIS_TAKEOFF_ALT", NAN)
     assert m is not None and m.param_value == pytest.approx(3.25)
     m = param_set(c, 1, "MAV_SYS_ID", 9.0)         # read-only
@@ -228,9 +230,7 @@ def test_param_set_echoes_and_refuses_bad_values(sitl: SitlProcess) -> None:
     m = param_set(c, 1, "COM_OBL_ACT", 0.5)        # not an integer
     assert m is not None and decode_wire(m.param_value, m.param_type) == 1.0
     assert param_set(c, 1, "COM_OBL_ACT", 0.0) is not None
-    # the refusal is explained: STATUSTEXT follows the echo
     assert param_set(c, 1, "MIS_TAKEOFF_ALT", 99.0).param_value == pytest.approx(3.25)
-    assert statustexts(c, "MIS_TAKEOFF_ALT = 99: outside [0, 80]", timeout=2) is not None
     c.mav.param_set_send(1, 1, b"NO_SUCH_PARAM", 1.0, MAV.MAV_PARAM_TYPE_REAL32)
     got = collect(c, ["PARAM_VALUE", "STATUSTEXT"], 1.0)
     assert not [m for m in got if m.get_type() == "PARAM_VALUE"]
