@@ -141,6 +141,8 @@ def test_mavsdk_flies_three_vehicles_concurrently() -> None:
         code = sitl.stop()
     assert code == 0
     for k, r in enumerate(results):
+        print(f"sysid {k + 1}: takeoff alt {r['alt_after_takeoff']:.3f} m, offboard position error "
+              f"{r['pos_err']:.3f} m, north speed {r['vel_north']:.3f} m/s, down {r['landed_down']:.3f} m")
         assert r["sysid"] == k + 1
         assert r["takeoff_alt_default"] == pytest.approx(2.5)
         assert r["takeoff_alt_set"] == pytest.approx(2.0 + 0.5 * k)
