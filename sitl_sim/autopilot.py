@@ -597,7 +597,7 @@ class Autopilot:
         vxy_max = self._p("MPC_XY_VEL_MAX")
         if sp.vel_enu is not None:
             nxy = float(np.hypot(vel[0], vel[1]))
-            if nxy > vxy_max > 0:
+            if nxy > vxy_max:
                 vel[:2] *= vxy_max / nxy
             vel[2] = float(np.clip(vel[2], -self._p("MPC_Z_VEL_MAX_DN"), self._p("MPC_Z_VEL_MAX_UP")))
         if sp.pos_enu is not None and sp.vel_enu is None and sp.acc_enu is None:
