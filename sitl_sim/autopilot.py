@@ -923,11 +923,15 @@ class Autopilot:
             return []
         if sp.pos_enu is not None:
             p = np.array(sp.pos_enu)
-            if not self._inside_fence(p):
+            c = self._clamp_fence(p)
+            cut = c != p
+            if cut.any():
+                # Feed-forward along a clamped axis would carry the vehicle past the clamp: drop it.
                 self.counters.setpoints_clamped += 1
-                c = self._clamp_fence(p)
                 self._notice("sp-fence", "Geofence: position setpoint clamped into the fence")
-                sp = Setpoint(_t3(c), sp.vel_enu, sp.acc_enu, sp.yaw_enu, sp.yaw_rate_enu)
+                vel = None if sp.vel_enu is None else _t3(np.where(cut, 0.0, sp.vel_enu))
+                acc = None if sp.acc_enu is None else _t3(np.where(cut, 0.0, sp.acc_enu))
+                sp = Setpoint(_t3(c), vel, acc, sp.yaw_enu, sp.yaw_rate_enu)
         if sp.acc_enu is not None and math.hypot(*sp.acc_enu) > _ACC_FF_MAX_M_S2:
             self.counters.setpoints_clamped += 1
             k = _ACC_FF_MAX_M_S2 / math.hypot(*sp.acc_enu)
