@@ -150,6 +150,7 @@ class SitlNode:
         self._zenoh: Any = None
         self._pub_counts: dict[int, Any] = {}
         self._pub_track: Any = None
+        self._token: Any = None
         self._armed = np.zeros(cfg.n_vehicles, dtype=bool)
         self._unix_offset = 0.0
         self._next_track = 0.0
@@ -196,7 +197,7 @@ class SitlNode:
         self._opened = True
 
     def _undeclare(self) -> None:
-        for p in (*self._pub_counts.values(), self._pub_track, getattr(self, "_token", None)):
+        for p in (*self._pub_counts.values(), self._pub_track, self._token):
             if p is not None:
                 try:
                     p.undeclare()
@@ -207,13 +208,9 @@ class SitlNode:
         self._stack.close()
         self._opened = False
 
-    def link_addresses(self) -> list[tuple[tuple[str, int], tuple[str, int]]]:
-        """Local (offboard, gcs) addresses bound per vehicle."""
-        return [(a.local_address, b.local_address) for a, b in self._links]
-
     # ------------------------------------------------------------------ the loop
 
-    def run(self, should_stop: Callable[[], bool], *, duration_s: float | None = None) -> NodeStats:
+    def run(self, should_stop: Callable[[], bool]) -> NodeStats:
         """Run in real time until ``should_stop()`` is true (checked every loop, <= 1/loop_hz s)."""
         if not self._opened:
             raise RuntimeError("SitlNode.run before open()")
@@ -222,8 +219,6 @@ class SitlNode:
         self._unix_offset = time.time() - self.sim.t
         while not should_stop():
             now = time.monotonic()
-            if duration_s is not None and now - t0 >= duration_s:
-                break
             self._receive_ready(0.0)
             behind = (now - t0) - self.sim.t
             steps = int(behind / dt + 1e-9)
