@@ -7,7 +7,8 @@ Construction (Rimon & Koditschek; Li & Tanner for squircles and moving goals):
   ``q_i``): a 3D squircle for boxes (the 2D squircle of x and y, nested with z),
   a squircle of the radial and vertical coordinate for cylinders, the Euclidean
   norm for spheres, and a squircle for the workspace box (the geofence). Boxes
-  and cylinders are inflated and the geofence is shrunk by ``clearance_m``;
+  and cylinders are inflated and the geofence is shrunk by ``clearance_m``
+  (its floor raised by ``floor_clearance_m``);
   the squircle parameter ``s`` < 1 rounds corners, and the inflation is sized
   to cover the real solid. An inflated obstacle that reaches the shrunk
   geofence (a box standing on the ground) is merged with it: its face is
@@ -71,13 +72,17 @@ from protocol.world import Box, Cylinder, Scenario, Sphere
 
 __all__ = [
     "DEFAULT_CLEARANCE_M",
+    "DEFAULT_FLOOR_CLEARANCE_M",
     "DEFAULT_SQUIRCLE_S",
     "NavEval",
     "NavigationFunction",
 ]
 
-DEFAULT_CLEARANCE_M = 0.25
-"""Inflation of obstacles (and shrinking of the geofence), m: about a Firefly's arm length."""
+DEFAULT_CLEARANCE_M = 0.5
+"""Inflation of obstacles (and shrinking of the geofence), m: the SITL airframe's body radius (0.35 m)
+plus 0.15 m for tracking error."""
+DEFAULT_FLOOR_CLEARANCE_M = 0.2
+"""Raise of the floor, m: below the formation height above a ground target (h = 0.5 m)."""
 DEFAULT_SQUIRCLE_S = 0.99
 """Squircle parameter s in (0, 1) of boxes and cylinders: 1 is a sharp box. 0.99 rounds the
 corners over a few percent of the box size (the authors' 0.9999 over a fraction of a percent),
@@ -170,10 +175,13 @@ class NavigationFunction:
     """
 
     def __init__(self, world: Scenario, kappa: float, lam: float, lam_sq: float, *,
-                 clearance_m: float = DEFAULT_CLEARANCE_M, squircle_s: float = DEFAULT_SQUIRCLE_S) -> None:
+                 clearance_m: float = DEFAULT_CLEARANCE_M,
+                 floor_clearance_m: float = DEFAULT_FLOOR_CLEARANCE_M,
+                 squircle_s: float = DEFAULT_SQUIRCLE_S) -> None:
         for name, val, ok in (("kappa", kappa, kappa >= 1.0), ("lam", lam, lam > 0.0),
                               ("lam_sq", lam_sq, lam_sq > 0.0),
                               ("clearance_m", clearance_m, clearance_m >= 0.0),
+                              ("floor_clearance_m", floor_clearance_m, floor_clearance_m >= 0.0),
                               ("squircle_s", squircle_s, 0.0 < squircle_s < 1.0)):
             if not (math.isfinite(val) and ok):
                 raise ValueError(f"NavigationFunction: {name} = {val!r} is out of range")
@@ -181,9 +189,11 @@ class NavigationFunction:
         self.lam = float(lam)
         self.lam_sq = float(lam_sq)
         self.clearance_m = float(clearance_m)
+        self.floor_clearance_m = float(floor_clearance_m)
         self.squircle_s = float(squircle_s)
         self.world = world
-        ws_min = np.asarray(world.workspace.min, float) + clearance_m
+        shrink_min = np.array([clearance_m, clearance_m, floor_clearance_m])
+        ws_min = np.asarray(world.workspace.min, float) + shrink_min
         ws_max = np.asarray(world.workspace.max, float) - clearance_m
         if np.any(ws_max <= ws_min):
             raise ValueError(f"NavigationFunction: clearance_m = {clearance_m} leaves no free workspace")

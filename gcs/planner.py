@@ -43,7 +43,12 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.special import erf
 
-from gcs.navigation import DEFAULT_CLEARANCE_M, DEFAULT_SQUIRCLE_S, NavigationFunction
+from gcs.navigation import (
+    DEFAULT_CLEARANCE_M,
+    DEFAULT_FLOOR_CLEARANCE_M,
+    DEFAULT_SQUIRCLE_S,
+    NavigationFunction,
+)
 from gcs.safety import barrier_rows, project_velocity, vehicle_rows
 from protocol.world import Scenario
 
@@ -88,7 +93,9 @@ class PlannerParams:
     keep_right : float
         Tangential tie-break gain of the safety filter (0 disables it).
     clearance_m : float
-        Inflation of obstacles / shrinking of the geofence in φ, m.
+        Inflation of obstacles / shrinking of the geofence's walls and ceiling in φ, m.
+    floor_clearance_m : float
+        Raise of the floor in φ, m.
     squircle_s : float
         Squircle parameter of boxes and cylinders, in (0, 1).
     reanchor_m : float
@@ -102,13 +109,14 @@ class PlannerParams:
     lam_sq: float = 1.0
     k_phi: float = 1.0
     v_max: float = 3.0
-    a_max: float = 6.0
-    tau_s: float = 0.1
+    a_max: float = 5.0
+    tau_s: float = 0.15
     d1_m: float = 1.5
     alpha_vehicle: float = 2.0
     alpha_static: float = 3.0
     keep_right: float = 0.5
     clearance_m: float = DEFAULT_CLEARANCE_M
+    floor_clearance_m: float = DEFAULT_FLOOR_CLEARANCE_M
     squircle_s: float = DEFAULT_SQUIRCLE_S
     reanchor_m: float = 1.0
     yaw_enu: float = 0.0
@@ -120,6 +128,7 @@ class PlannerParams:
             "tau_s": self.tau_s > 0.0, "d1_m": self.d1_m >= 0.0, "alpha_vehicle": self.alpha_vehicle > 0.0,
             "alpha_static": self.alpha_static > 0.0,
             "keep_right": self.keep_right >= 0.0, "clearance_m": self.clearance_m >= 0.0,
+            "floor_clearance_m": self.floor_clearance_m >= 0.0,
             "squircle_s": 0.0 < self.squircle_s < 1.0, "reanchor_m": self.reanchor_m > 0.0,
             "yaw_enu": True,
         }
@@ -271,7 +280,8 @@ class Planner:
         self.params = params if params is not None else PlannerParams()
         p = self.params
         self.navigation = navigation if navigation is not None else NavigationFunction(
-            world, p.kappa, p.lam, p.lam_sq, clearance_m=p.clearance_m, squircle_s=p.squircle_s)
+            world, p.kappa, p.lam, p.lam_sq, clearance_m=p.clearance_m,
+            floor_clearance_m=p.floor_clearance_m, squircle_s=p.squircle_s)
         self._ref: ReferenceState | None = None
 
     def reset(self) -> None:

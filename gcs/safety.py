@@ -167,6 +167,9 @@ def project_velocity(vel_nom_enu: ArrayLike, A: ArrayLike, b: ArrayLike, v_max: 
         component (so it never opposes the way the navigation function slides round
         an obstacle, and only chooses at a saddle). The projection is then solved
         again from the shifted nominal, so no constraint is loosened.
+        If the rows conflict (they cannot all hold), Hildreth's sweeps end in a
+        compromise that violates each a little (``residual_m_s`` > 0): giving the
+        static rows precedence instead let a squeezed vehicle fly into its neighbour.
     max_sweeps, tol : Hildreth iteration limit and tolerance (m/s).
 
     Returns

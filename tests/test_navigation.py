@@ -29,11 +29,13 @@ def _free_points(nav: NavigationFunction, rng: np.random.Generator, n: int, marg
 
 
 def _fd_gradient(f, x: np.ndarray, g: np.ndarray, h: float) -> np.ndarray:
+    """Fourth-order central differences (truncation error O(h⁴), so h can stay large enough
+    for rounding not to matter)."""
     cols = []
     for k in range(3):
         dx = np.zeros(3)
         dx[k] = h
-        cols.append((f(x + dx, g) - f(x - dx, g)) / (2 * h))
+        cols.append((8 * (f(x + dx, g) - f(x - dx, g)) - (f(x + 2 * dx, g) - f(x - 2 * dx, g))) / (12 * h))
     return np.stack(cols, axis=-1)
 
 
@@ -49,12 +51,12 @@ def test_gradient_matches_central_differences(world: Scenario, params: tuple[flo
     assert ev.free.all()
     # log φ resolves the gradient even where φ rounds to 1 (κ = 50 far from the goal):
     # ∇ log φ = ∇φ / φ, with φ from an independent code path (the value).
-    fd_log = _fd_gradient(nav.log_value, x, g, 1e-5)
+    fd_log = _fd_gradient(nav.log_value, x, g, 1e-4)
     an_log = ev.gradient_enu / ev.phi[:, None]
     rel = np.linalg.norm(fd_log - an_log, axis=1) / np.linalg.norm(an_log, axis=1)
     assert rel.max() < 1e-6
     if params is MODERATE:
-        fd = _fd_gradient(nav.value, x, g, 1e-5)
+        fd = _fd_gradient(nav.value, x, g, 1e-4)
         rel = np.linalg.norm(fd - ev.gradient_enu, axis=1) / np.linalg.norm(ev.gradient_enu, axis=1)
         assert rel.max() < 1e-6
     # The unit descent direction is −∇φ/‖∇φ‖.
@@ -197,7 +199,7 @@ def test_cylinders_and_spheres_are_supported(world: Scenario) -> None:
     x, g = x[keep], g[keep]
     ev = nav.evaluate(x, g)
     assert ev.free.all() and np.all(scn.obstacle_distance(x) > 0.99 * nav.clearance_m)
-    fd_log = _fd_gradient(nav.log_value, x, g, 1e-5)
+    fd_log = _fd_gradient(nav.log_value, x, g, 1e-4)
     an_log = ev.gradient_enu / ev.phi[:, None]
     rel = np.linalg.norm(fd_log - an_log, axis=1) / np.linalg.norm(an_log, axis=1)
     assert rel.max() < 1e-6
