@@ -65,6 +65,8 @@ class LinkConfig:
     link_id: int = 0
     tlog_path: Path | None = None
     """Where to record every message received from the vehicle (pymavlink tlog, MAVExplorer reads it)."""
+    telemetry_hz: float = 50.0
+    """Rate asked for LOCAL_POSITION_NED and ATTITUDE_QUATERNION when the link comes up."""
 
 
 @dataclass(frozen=True)
@@ -215,6 +217,7 @@ class VehicleLink:
                 hb = decode_heartbeat(msg)
                 if not s.link_up:
                     log.info("vehicle %d: link up (%s)", self.cfg.sysid, hb.mode)
+                    self._request_telemetry()
                 s = replace(s, link_up=True, discovered=True, last_heartbeat_s=now, mode=hb.mode,
                             armed=hb.armed)
             elif kind == "LOCAL_POSITION_NED":
@@ -236,6 +239,20 @@ class VehicleLink:
                 return
             self._state.snap = s
             self._changed.notify_all()
+
+    def _request_telemetry(self) -> None:
+        """Ask for position and attitude at ``telemetry_hz`` (PX4 sends 30 Hz by default).
+
+        Fire and forget from the reader thread: the ACK goes to the command queue
+        and is drained by the next command; a vehicle that refuses keeps its rate.
+        """
+        interval_us = 1e6 / self.cfg.telemetry_hz
+        with self._send_lock:
+            for msg_id in (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                           mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION):
+                self._conn.mav.command_long_send(self.cfg.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1,
+                                                 mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                                 float(msg_id), interval_us, 0, 0, 0, 0, 0)
 
     # ------------------------------------------------------------------ commands
 

@@ -207,6 +207,7 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
                 v.thread.start()
             next_tick = time.monotonic()
             last_report = last_tick = next_tick
+            busy: list[float] = []
             while not stop.is_set():
                 now_wall = time.time()
                 tick_start = time.monotonic()
@@ -251,15 +252,20 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
                     if cfg.on_decision == "land":
                         break
                 now = time.monotonic()
+                busy.append(now - tick_start)
                 if now - last_report > 5.0:
-                    log.info("loop: %d ticks, %d overruns, team %s", ticks, overruns, active)
+                    b = sorted(busy)
+                    log.info("loop: %d ticks, %d overruns, tick compute p50 %.1f ms p99 %.1f ms, team %s",
+                             ticks, overruns, 1e3 * b[len(b) // 2], 1e3 * b[int(len(b) * 0.99)], active)
+                    busy.clear()
                     last_report = now
                 next_tick += period
                 delay = next_tick - time.monotonic()
                 if delay < 0:
+                    # Late: count it and start the next tick now, without a backlog of
+                    # catch-up ticks (the planners integrate the real elapsed time).
                     overruns += 1
-                    if delay < -10 * period:
-                        next_tick = time.monotonic()
+                    next_tick = time.monotonic()
                 else:
                     stop.wait(delay)
             stop.set()

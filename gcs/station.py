@@ -50,6 +50,7 @@ Vec3 = tuple[float, float, float]
 
 _HISTORY_S = 60.0
 _IN_FORMATION_M = 0.3
+_MAX_EXTRAPOLATION_S = 0.1
 _GRACE_S = 0.5  # batches still in flight at the deadline (10 Hz batches, one Zenoh hop)
 
 
@@ -174,7 +175,9 @@ class GroundStation:
                 weights=[float(result.weights[perm[k]]) for k in range(len(team))],
                 status=result.status, solve_ms=result.solve_ms, pmd_bound=float(result.pmd_bound))
             for s in team:
-                _, pos, vel = self._tracks[s].latest()  # type: ignore[misc]
+                t_pos, pos, vel = self._tracks[s].latest()  # type: ignore[misc]
+                # Telemetry is a few ms to a frame old: carry it to now.
+                pos = pos + vel * min(max(t - t_pos, 0.0), _MAX_EXTRAPOLATION_S)
                 others = self._others(s)
                 out = self._guard(self._planners[s].step(dt, pos, vel, self._goals[s], tgt_vel, others))
                 setpoints[s] = out
