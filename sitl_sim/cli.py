@@ -15,6 +15,7 @@ import logging
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import Annotated
 
@@ -62,6 +63,9 @@ def run(
     zenoh: Annotated[list[str] | None, typer.Option(
         "--zenoh", help=_ROUTER_HELP)
     ] = None,
+    target_epoch: Annotated[float | None, typer.Option(
+        "--target-epoch", min=0, help="Unix time (s) the target started its path; give every process of "
+        "one fleet the same value so they share the target (default: now)")] = None,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="log every event")] = False,
 ) -> None:
     """Run the simulated fleet in real time until SIGINT or SIGTERM."""
@@ -73,6 +77,8 @@ def run(
     if sysid is not None and vehicles != 1:
         raise _fail("--sysid", f"--sysid runs one vehicle alone; it needs --vehicles 1, not {vehicles}")
     first = 1 if sysid is None else sysid
+    if target_epoch is not None and target_epoch > time.time() + 1.0:
+        raise _fail("--target-epoch", f"{target_epoch} is in the future; give the time the target started")
     if base_port + first - 1 + vehicles - 1 > 65535:
         raise _fail("--base-port", f"offboard ports {base_port + first - 1}.. exceed 65535")
     try:
@@ -97,7 +103,7 @@ def run(
     try:
         cfg = NodeConfig(n_vehicles=vehicles, scenario=scn, first_sysid=first, host=host, base_port=base_port,
                          gcs_port=gcs_port, signing_key=key, fleet=fleet, hot=not cold, seed=seed,
-                         zenoh_connect=endpoints)
+                         zenoh_connect=endpoints, target_epoch=target_epoch)
     except ValueError as exc:
         raise _fail("options", str(exc)) from None
 

@@ -82,7 +82,8 @@ class SimConfig:
     ``spawns_enu`` None: the scenario's spawn points, extended by a deterministic grid
     (>= 1.5 m apart, clear of obstacles) when N exceeds them. ``contact_hz`` is how
     often obstacle/geofence contact is checked; a touch-down faster than
-    ``hard_landing_m_s`` is a ``ground_hard`` contact.
+    ``hard_landing_m_s`` is a ``ground_hard`` contact. ``target_t0_s`` shifts the target's
+    path time, so that processes started at different moments share one target.
     """
 
     n_vehicles: int
@@ -96,6 +97,8 @@ class SimConfig:
     spawns_enu: tuple[tuple[float, float, float], ...] | None = None
     contact_hz: float = 50.0
     hard_landing_m_s: float = 1.5
+    target_t0_s: float = 0.0
+    """Time (s) the target has already travelled along its path when the simulation starts."""
 
     def __post_init__(self) -> None:
         def fail(key: str, rule: str) -> None:
@@ -117,6 +120,8 @@ class SimConfig:
                                  "whole multiple of it")
         if not (math.isfinite(self.contact_hz) and 0 < self.contact_hz <= self.physics_hz):
             fail("contact_hz", "must be in (0, physics_hz]")
+        if not (math.isfinite(self.target_t0_s) and self.target_t0_s >= 0):
+            fail("target_t0_s", "must be finite and >= 0")
         if not (math.isfinite(self.hard_landing_m_s) and self.hard_landing_m_s > 0):
             fail("hard_landing_m_s", "must be finite and > 0")
 
@@ -232,7 +237,11 @@ class LockstepSim:
         self._dyn = QuadDynamics(cfg.airframe)
         self._ctl = GeometricController(cfg.airframe)
         self._weight = cfg.airframe.weight_n
-        self.spawns_enu = resolve_spawns(cfg.scenario, n, cfg.spawns_enu, cfg.airframe.body_radius_m)
+        # Vehicle k stands at spawn (first_sysid - 1 + k): single-vehicle processes run side by
+        # side (``sitl-sim --vehicles 1 --sysid K``) take distinct spawn points.
+        skip = 0 if cfg.spawns_enu is not None else cfg.first_sysid - 1
+        self.spawns_enu = resolve_spawns(cfg.scenario, skip + n, cfg.spawns_enu,
+                                         cfg.airframe.body_radius_m)[skip:]
         self._X = make_state(self.spawns_enu)
         self._rotor_cmd = np.zeros((n, 4))
         self._armed = np.zeros(n, dtype=bool)
@@ -255,6 +264,7 @@ class LockstepSim:
         det_seq, track_seq = np.random.SeedSequence(cfg.seed).spawn(2)
         self._track_rng = np.random.default_rng(track_seq)
         self._target = TargetPath(cfg.scenario.target)
+        self._target_t0 = cfg.target_t0_s
         self._det = DetectorBank(self.sysids, cfg.detector, np.random.default_rng(det_seq))
         self._det.reset_rate(self._target_d2(0.0))
         self._pos_buf = np.empty((self._batch_every, n, 3))
@@ -480,7 +490,7 @@ class LockstepSim:
         self._rotor_cmd = cmd
 
     def _target_d2(self, t: float) -> FloatArray:
-        tx, ty = self._target.position_xy(t)
+        tx, ty = self._target.position_xy(t + self._target_t0)
         p = self._X[:, 0:3] - (tx, ty, 0.0)
         return np.einsum("ij,ij->i", p, p)
 
@@ -495,7 +505,7 @@ class LockstepSim:
         # the detector trapezoid runs once per batch over the buffered true trajectory
         j = (self._k - 1) % self._batch_every
         self._pos_buf[j] = self._X[:, 0:3]
-        self._tgt_buf[j] = self._target.position_xy(t)
+        self._tgt_buf[j] = self._target.position_xy(t + self._target_t0)
         if j == self._batch_every - 1:
             d = self._pos_buf.copy()
             d[:, :, 0:2] -= self._tgt_buf[:, None, :]
@@ -540,7 +550,7 @@ class LockstepSim:
 
     def target_state(self) -> tuple[FloatArray, FloatArray]:
         """True target position (3,) m and velocity (3,) m/s, ENU, at ``t`` (z = 0)."""
-        return self._target.state(self.t)
+        return self._target.state(self.t + self._target_t0)
 
     def target_track(self, rng: np.random.Generator | None = None) -> TargetTrack:
         """The target track at ``t``, with the scenario's Gaussian noise on x and y."""

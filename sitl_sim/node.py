@@ -59,6 +59,8 @@ class NodeConfig:
 
     ``zenoh_connect``: Zenoh endpoints to connect to; empty: no Zenoh at all.
     ``bind_host``: local address the links bind (their ports are ephemeral).
+    ``target_epoch``: Unix time (s) at which the target started its path; processes given the
+    same epoch simulate the same target. None: when this process starts.
     """
 
     n_vehicles: int
@@ -73,6 +75,7 @@ class NodeConfig:
     hot: bool = True
     seed: int = 0
     zenoh_connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    target_epoch: float | None = None
     loop_hz: float = 100.0
     track_hz: float = 25.0
     max_catchup_steps: int = 10
@@ -135,9 +138,10 @@ class SitlNode:
     def __init__(self, cfg: NodeConfig) -> None:
         self.cfg = cfg
         self.stats = NodeStats()
+        target_t0 = 0.0 if cfg.target_epoch is None else max(0.0, time.time() - cfg.target_epoch)
         self.sim = LockstepSim(SimConfig(
             n_vehicles=cfg.n_vehicles, scenario=cfg.scenario, first_sysid=cfg.first_sysid, seed=cfg.seed,
-            detector=DetectorModel(hot=cfg.hot)))
+            detector=DetectorModel(hot=cfg.hot), target_t0_s=target_t0))
         self._dt = round(self.sim.cfg.physics_hz / cfg.loop_hz) / self.sim.cfg.physics_hz
         self.autopilots = [
             Autopilot(AutopilotConfig.from_scenario(cfg.scenario, int(sid), self.sim.spawns_enu[k]))

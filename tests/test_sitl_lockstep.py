@@ -236,3 +236,19 @@ def test_obstacle_field_matches_the_scenario_signed_distance() -> None:
     expect = np.stack([signed_distance(o, pts) for o in obstacles], axis=1)
     np.testing.assert_allclose(field.distances(pts), expect, atol=1e-12)
     assert (expect < 0).any() and (expect > 0).any()
+
+
+def test_target_t0_and_spawns_of_single_vehicle_processes() -> None:
+    """Processes of one fleet started apart share the target (target_t0_s) and spawn apart."""
+    scn = load_scenario("paper")
+    a = LockstepSim(SimConfig(n_vehicles=1, scenario=scn))
+    b = LockstepSim(SimConfig(n_vehicles=1, scenario=scn, first_sysid=2, target_t0_s=3.0))
+    a.step(3.0)
+    pa, va = a.target_state()
+    pb, vb = b.target_state()
+    np.testing.assert_allclose(pa, pb, atol=1e-9)
+    np.testing.assert_allclose(va, vb, atol=1e-9)
+    assert int(b.sysids[0]) == 2
+    np.testing.assert_allclose(b.spawns_enu[0], scn.spawns[1])
+    with pytest.raises(ValueError, match="target_t0_s"):
+        SimConfig(n_vehicles=1, scenario=scn, target_t0_s=-1.0)
