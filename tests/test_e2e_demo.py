@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 from conftest import free_port
+from sitl_helpers import free_port_block
 
 from gcs.config import load_config
 
@@ -71,7 +72,7 @@ def _port_free(port: int) -> bool:
 def _config_on_free_ports(tmp_path: Path) -> tuple[Path, int]:
     """configs/sim.toml with its Zenoh router and vehicle links moved to free ports."""
     text = (ROOT / "configs" / "sim.toml").read_text()
-    base = free_port()
+    base = free_port_block(3)
     for k in range(3):
         text = text.replace(f"udpin:127.0.0.1:{14540 + k}", f"udpin:127.0.0.1:{base + k}")
     zport = free_port(socket.SOCK_STREAM)
@@ -119,13 +120,14 @@ def test_hot_demo_decides_radioactive_and_a_plain_client_decodes_every_key(tmp_p
     ratio = summary["formation_pmd_bound"] / _plan_pmd(ROOT / "configs" / "sim.toml")
     assert abs(ratio - 1.0) <= 0.01, ratio
     for name in ("vehicle-1.tlog", "vehicle-2.tlog", "vehicle-3.tlog", "zenoh.jsonl", "report.html",
-                 "top_view.png", "inter_vehicle.png", "vehicle_target.png", "navigation.png", "detection.png"):
+                 "top_view.png", "inter_vehicle.png", "vehicle_target.png", "navigation.png",
+                 "detection.png"):
         assert (out_dir / name).stat().st_size > 0, name
 
     seen = json.loads(seen_text.strip().splitlines()[-1])
     assert seen["bad"] == [], seen["bad"]
-    expected = {"radswarm/default/target/track", "radswarm/default/formation", "radswarm/default/detection",
-                "radswarm/default/alive/gcs"}
+    expected = {"radswarm/default/target/track", "radswarm/default/formation",
+                "radswarm/default/detection", "radswarm/default/alive/gcs"}
     for sysid in (1, 2, 3):
         expected |= {f"radswarm/default/vehicle/{sysid}/counts", f"radswarm/default/vehicle/{sysid}/state"}
     assert expected <= set(seen["keys"]), (expected - set(seen["keys"]), client_err)
