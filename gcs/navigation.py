@@ -357,6 +357,30 @@ class NavigationFunction:
         ev = self.evaluate(x, x)
         return ev.clearance_m, ev.clearance_grad
 
+    def retract(self, x: ArrayLike, margin_m: float = 0.05, iterations: int = 8) -> NDArray[np.float64]:
+        """Points (..., 3) moved into the free space, at least ``margin_m`` inside every inflated boundary.
+
+        Points already there are returned unchanged; the others move along the gradient of
+        their most violated barrier (Newton steps on the conservative clearance, so each step
+        overshoots rather than falls short). A goal the formation places inside an obstacle's
+        margin thus becomes the nearest admissible point instead of a point the vehicle is
+        pressed against the barrier towards.
+        """
+        xa = np.array(x, dtype=float)
+        shape = xa.shape
+        pts = xa.reshape(-1, 3)
+        for _ in range(iterations):
+            c, gc = self.clearance(pts)
+            worst = np.argmin(c, axis=1)
+            rows = np.arange(len(pts))
+            short = margin_m - c[rows, worst]
+            if not np.any(short > 0.0):
+                break
+            g = gc[rows, worst]
+            n2 = np.maximum(np.einsum("pk,pk->p", g, g), _TINY)
+            pts = pts + np.where(short > 0.0, short / n2, 0.0)[:, None] * g
+        return pts.reshape(shape)
+
     def _clearance(self, m: NDArray, gm: NDArray) -> tuple[NDArray, NDArray]:
         n = np.sqrt(np.maximum(m, _TINY))
         k = self._sign * self._amin_m

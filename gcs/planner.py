@@ -3,7 +3,8 @@
 Each cycle (100 Hz in ``gcs serve``) the planner of one vehicle
 
 1. evaluates the navigation function φ (eq. 7, ``gcs.navigation``) at its
-   reference position ``x_d`` for the assigned goal ``g`` (eq. 5),
+   reference position ``x_d`` for the assigned goal ``g`` (eq. 5) -- retracted
+   into the free space if it lies inside an obstacle's margin,
 2. forms the desired velocity of eq. (8),
    ``v_nav = −erf(k_φ ‖x_d − g‖) v_max ∇φ/‖∇φ‖``, blended with the goal's velocity
    (beyond the paper): ``v = v_nav + (1 − erf(k_φ ‖x_d − g‖)) v_g``. Far from the
@@ -219,7 +220,10 @@ def reference_step(nav: NavigationFunction, params: PlannerParams, ref: Referenc
     """
     p = params
     x, v = ref.pos_enu, ref.vel_enu
-    goal = np.asarray(goal_enu, float)
+    # A goal inside an obstacle's margin (the formation does not know the obstacles) is
+    # replaced by the nearest admissible point, so that φ has its minimum there instead of
+    # the vehicle being pressed into the barrier (and slid along it into its neighbours).
+    goal = nav.retract(goal_enu, _GOAL_MARGIN_M)
     ev = nav.evaluate(x, goal)
     v_nom = desired_velocity(ev.descent_enu, np.linalg.norm(x - goal, axis=-1), goal_vel_enu,
                              p.k_phi, p.v_max)
@@ -240,6 +244,10 @@ def reference_step(nav: NavigationFunction, params: PlannerParams, ref: Referenc
     acc = np.where(amag > p.a_max, acc * (p.a_max / np.maximum(amag, 1e-300)), acc)
     new = ReferenceState(x + v * dt + 0.5 * acc * dt * dt, v + acc * dt)
     return new, acc, ev.phi
+
+
+_GOAL_MARGIN_M = 0.05
+"""How far inside the inflated free space a retracted goal is placed, m."""
 
 
 def _barrier_range(p: PlannerParams) -> float:

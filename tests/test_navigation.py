@@ -206,3 +206,19 @@ def test_cylinders_and_spheres_are_supported(world: Scenario) -> None:
     floating = Scenario(workspace=scn.workspace, obstacles=[Sphere(center=(0.0, 0.0, 0.5), radius=0.4)])
     with pytest.raises(ValueError, match="cannot be merged"):
         NavigationFunction(floating, *PAPER)
+
+
+def test_retract_moves_points_into_the_free_space_and_leaves_free_ones(world: Scenario) -> None:
+    nav = NavigationFunction(world, *PAPER)
+    rng = np.random.default_rng(6)
+    free = _free_points(nav, rng, 100, margin=0.05)
+    np.testing.assert_array_equal(nav.retract(free), free)
+    # Goals a formation may place next to a box: inside its 0.5 m margin, outside the box.
+    box = world.obstacles[3]
+    near = np.asarray(box.center) + np.stack([np.full(50, 0.8 + rng.uniform(0.05, 0.45, 50).mean()),
+                                              rng.uniform(-0.6, 0.6, 50), rng.uniform(-1.0, 1.0, 50)], 1)
+    assert np.all(nav.clearance(near)[0].min(axis=1) < 0.0)
+    moved = nav.retract(near)
+    c, _ = nav.clearance(moved)
+    assert np.all(c.min(axis=1) >= 0.05 - 1e-9)
+    assert np.all(np.linalg.norm(moved - near, axis=1) < 0.6)
