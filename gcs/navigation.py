@@ -354,8 +354,10 @@ class NavigationFunction:
         free space. Returns ``(c (..., M), ∇c (..., M, 3))`` with index 0 the workspace.
         Used by ``gcs.safety`` as control-barrier functions.
         """
-        ev = self.evaluate(x, x)
-        return ev.clearance_m, ev.clearance_grad
+        xn, _, shape = self._normalise(x, x)
+        m, gm, _ = self._gauges(xn)
+        c, gc = self._clearance(m, gm)
+        return c.reshape(shape + c.shape[1:]), gc.reshape(shape + gc.shape[1:])
 
     def retract(self, x: ArrayLike, margin_m: float = 0.05, iterations: int = 8) -> NDArray[np.float64]:
         """Points (..., 3) moved into the free space, at least ``margin_m`` inside every inflated boundary.
