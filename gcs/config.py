@@ -34,6 +34,7 @@ A deployment file (SI units; ENU where a frame applies)::
     lam = 1e16
     lam_sq = 4e5
     k_phi = 1.0
+    assignment_margin_m2 = 2.0    # eq. (5) hysteresis
 
     [zenoh]
     mode = "client"
@@ -284,12 +285,17 @@ class PlannerConfig(_Section, frozen=True):
         Squircle-to-sphere parameter λ_sq (4e5 in the authors' code), in (0, 1e300].
     k_phi : float
         Gain k_φ (1/m) of the erf slow-down in eq. (8), in (0, 100].
+    assignment_margin_m2 : float
+        Hysteresis of the assignment (eq. 5), m²: goals are swapped between vehicles only when
+        that lowers the summed squared distances by more than this, in [0, 100]. Every swap
+        sends vehicles across each other's paths, so small gains are not worth one.
     """
 
     kappa: _fin(1.0, 1000.0, gt=False) = 50.0
     lam: _fin(0.0, 1e300) = 1e16
     lam_sq: _fin(0.0, 1e300) = 4e5
     k_phi: _fin(0.0, 100.0) = 1.0
+    assignment_margin_m2: _fin(0.0, 100.0, gt=False) = 2.0
 
 
 class ZenohConfig(_Section, frozen=True):

@@ -119,7 +119,7 @@ class GroundStation:
         self._planners = {s: Planner(cfg.scenario, self.planner_params, navigation=self._nav)
                           for s in cfg.sysids}
         self._solvers: dict[int, FormationSolver] = {}
-        self._assigner = Assigner()
+        self._assigner = Assigner(margin=p.assignment_margin_m2)
         self._team: tuple[int, ...] = ()
         self._last: FormationResult | None = None
         self._goals: dict[int, NDArray[np.float64]] = {}

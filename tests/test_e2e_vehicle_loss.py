@@ -86,6 +86,8 @@ def test_killing_a_vehicle_replans_with_the_rest_and_still_decides(tmp_path: Pat
                                               stdout=serve_log, stderr=subprocess.STDOUT)
 
             def team_of(n: int) -> bool:
+                if procs["serve"].poll() is not None:
+                    pytest.fail("gcs serve exited early:\n" + (tmp_path / "serve.log").read_text()[-3000:])
                 with lock:
                     return any(len(f.sysids) == n for _, f in formations[-5:])
 
