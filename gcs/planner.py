@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import math
 import numbers
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -50,10 +50,11 @@ from gcs.navigation import (
     DEFAULT_SQUIRCLE_S,
     NavigationFunction,
 )
-from gcs.safety import barrier_rows, project_velocity, vehicle_rows
+from gcs.safety import barrier_rows, fleet_vehicle_rows, project_velocity, vehicle_rows
 from protocol.world import Scenario
 
 __all__ = [
+    "FleetPlanner",
     "Planner",
     "PlannerOutput",
     "PlannerParams",
@@ -326,14 +327,110 @@ class Planner:
         if others.ndim != 2 or others.shape[1] != 3 or not np.all(np.isfinite(others)):
             raise ValueError("Planner.step: others_pos_enu must be finite with shape (M, 3); "
                              f"got shape {others.shape}")
-        ref = self._ref
-        if ref is None or np.linalg.norm(ref.pos_enu[0] - pos) > p.reanchor_m:
-            speed = float(np.linalg.norm(vel))
-            ref = ReferenceState(pos[None].copy(), (vel * min(1.0, p.v_max / speed) if speed > 0.0
-                                                    else np.zeros(3))[None])
+        ref = _anchor(self._ref, pos[None], vel[None], p)
         A_v, b_v = vehicle_rows(pos, others, p.d1_m, p.alpha_vehicle, _neighbour_range(p), goal_vel)
         ref, acc, phi = reference_step(self.navigation, p, ref, dt, goal[None], goal_vel[None],
                                        A_v[None], b_v[None])
         self._ref = ref
         return PlannerOutput(ref.pos_enu[0].copy(), ref.vel_enu[0].copy(), acc[0], float(p.yaw_enu),
                              float(phi[0]))
+
+
+def _anchor(ref: ReferenceState | None, pos: NDArray[np.float64], vel: NDArray[np.float64],
+            p: PlannerParams) -> ReferenceState:
+    """References (P, 3), each restarted at its vehicle's measured state when missing or more
+    than ``reanchor_m`` away (velocity capped at v_max)."""
+    speed = np.linalg.norm(vel, axis=-1, keepdims=True)
+    start_vel = np.where(speed > p.v_max, vel * (p.v_max / np.maximum(speed, 1e-300)), vel)
+    if ref is None:
+        return ReferenceState(pos.copy(), start_vel)
+    far = (np.linalg.norm(ref.pos_enu - pos, axis=-1) > p.reanchor_m)[:, None]
+    return ReferenceState(np.where(far, pos, ref.pos_enu), np.where(far, start_vel, ref.vel_enu))
+
+
+class FleetPlanner:
+    """The planners of a whole team in one vectorised cycle.
+
+    The same references, re-anchoring and set-points as one :class:`Planner` per vehicle, but
+    the navigation function, the safety filter and the smoothing run once over the (P, 3)
+    batch (:func:`reference_step` with :func:`gcs.safety.fleet_vehicle_rows`): for three
+    vehicles about a third of the per-vehicle cost, and what lets fifty fit in a 10 ms cycle.
+    References are kept per vehicle id, so a team that changes keeps its members' references.
+    """
+
+    def __init__(self, world: Scenario, params: PlannerParams | None = None, *,
+                 navigation: NavigationFunction | None = None) -> None:
+        self.params = params if params is not None else PlannerParams()
+        p = self.params
+        self.navigation = navigation if navigation is not None else NavigationFunction(
+            world, p.kappa, p.lam, p.lam_sq, clearance_m=p.clearance_m,
+            floor_clearance_m=p.floor_clearance_m, squircle_s=p.squircle_s)
+        self._refs: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
+
+    def reset(self, ids: Sequence[int] | None = None) -> None:
+        """Forget the references of ``ids`` (all when None); they restart from the measured state."""
+        for i in list(self._refs) if ids is None else ids:
+            self._refs.pop(i, None)
+
+    def step(self, dt: float, ids: Sequence[int], pos_enu: ArrayLike, vel_enu: ArrayLike,
+             goal_enu: ArrayLike, goal_vel_enu: ArrayLike,
+             others_pos_enu: ArrayLike | None = None) -> list[PlannerOutput]:
+        """Advance the references of vehicles ``ids`` by ``dt`` s; one set-point per id, in order.
+
+        Parameters
+        ----------
+        dt : step, s, in (0, 1].
+        ids : (P,) vehicle ids (e.g. sysids), unique.
+        pos_enu, vel_enu : (P, 3) measured positions m and velocities m/s.
+        goal_enu, goal_vel_enu : (P, 3) goals m and their velocities m/s.
+        others_pos_enu : (M, 3) vehicles outside the batch to keep d1 from (not stepped), m.
+
+        Raises
+        ------
+        ValueError
+            ``dt`` outside (0, 1], repeated ids, or non-finite / wrongly shaped arrays.
+        """
+        ok = isinstance(dt, numbers.Real) and not isinstance(dt, bool) and math.isfinite(dt)
+        if not (ok and 0.0 < dt <= 1.0):
+            raise ValueError(f"FleetPlanner.step: dt = {dt!r} s must be in (0, 1]")
+        n = len(ids)
+        if len(set(ids)) != n:
+            raise ValueError(f"FleetPlanner.step: ids {list(ids)} repeat")
+        arrays = {}
+        for name, value in (("pos_enu", pos_enu), ("vel_enu", vel_enu), ("goal_enu", goal_enu),
+                            ("goal_vel_enu", goal_vel_enu)):
+            a = np.asarray(value, dtype=float)
+            if a.shape != (n, 3) or not np.all(np.isfinite(a)):
+                raise ValueError(f"FleetPlanner.step: {name} must be finite with shape ({n}, 3); "
+                                 f"got shape {a.shape}")
+            arrays[name] = a
+        others = np.zeros((0, 3)) if others_pos_enu is None else np.asarray(others_pos_enu, float)
+        others = others.reshape(-1, 3)
+        if not np.all(np.isfinite(others)):
+            raise ValueError("FleetPlanner.step: others_pos_enu must be finite")
+        if n == 0:
+            return []
+        p = self.params
+        pos, vel = arrays["pos_enu"], arrays["vel_enu"]
+        known = [i in self._refs for i in ids]
+        prev = None
+        if all(known):
+            prev = ReferenceState(np.stack([self._refs[i][0] for i in ids]),
+                                  np.stack([self._refs[i][1] for i in ids]))
+        ref = _anchor(prev, pos, vel, p)
+        if prev is None and any(known):
+            # Members that have a reference keep it; only new ones start from their state.
+            for k, i in enumerate(ids):
+                if known[k] and np.linalg.norm(self._refs[i][0] - pos[k]) <= p.reanchor_m:
+                    ref.pos_enu[k], ref.vel_enu[k] = self._refs[i]
+        everyone = np.concatenate([pos, others])
+        frames = np.concatenate([arrays["goal_vel_enu"], np.zeros_like(others)])
+        A_v, b_v = fleet_vehicle_rows(everyone, p.d1_m, p.alpha_vehicle, _neighbour_range(p), frames)
+        A_v, b_v = (A_v[:n], b_v[:n]) if len(everyone) > 1 else (None, None)
+        ref, acc, phi = reference_step(self.navigation, p, ref, dt, arrays["goal_enu"],
+                                       arrays["goal_vel_enu"], A_v, b_v)
+        for k, i in enumerate(ids):
+            self._refs[i] = (ref.pos_enu[k].copy(), ref.vel_enu[k].copy())
+        return [PlannerOutput(ref.pos_enu[k].copy(), ref.vel_enu[k].copy(), acc[k].copy(),
+                              float(p.yaw_enu), float(phi[k])) for k in range(n)]
+

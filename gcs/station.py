@@ -38,8 +38,7 @@ from gcs.config import DeploymentConfig
 from gcs.detection import DetectionModel
 from gcs.formation import FormationResult, FormationSolver
 from gcs.fusion import LrtFusion
-from gcs.navigation import NavigationFunction
-from gcs.planner import Planner, PlannerOutput, PlannerParams
+from gcs.planner import FleetPlanner, PlannerOutput, PlannerParams
 from protocol.topics import CountBatch, Detection, Formation, TargetTrack
 
 __all__ = ["GroundStation", "StationStep"]
@@ -113,11 +112,7 @@ class GroundStation:
         p = cfg.planner
         self.planner_params = PlannerParams(kappa=p.kappa, lam=p.lam, lam_sq=p.lam_sq, k_phi=p.k_phi,
                                             v_max=safety.v_max_m_s, d1_m=safety.d1_m)
-        self._nav = NavigationFunction(cfg.scenario, p.kappa, p.lam, p.lam_sq,
-                                       clearance_m=self.planner_params.clearance_m,
-                                       squircle_s=self.planner_params.squircle_s)
-        self._planners = {s: Planner(cfg.scenario, self.planner_params, navigation=self._nav)
-                          for s in cfg.sysids}
+        self._planner = FleetPlanner(cfg.scenario, self.planner_params)
         self._solvers: dict[int, FormationSolver] = {}
         self._assigner = Assigner(margin=p.assignment_margin_m2)
         self._team: tuple[int, ...] = ()
@@ -174,16 +169,20 @@ class GroundStation:
                 t=t, sysids=list(team), goals_enu=[_v3(self._goals[s]) for s in team],
                 weights=[float(result.weights[perm[k]]) for k in range(len(team))],
                 status=result.status, solve_ms=result.solve_ms, pmd_bound=float(result.pmd_bound))
-            for s in team:
-                t_pos, pos, vel = self._tracks[s].latest()  # type: ignore[misc]
-                # Telemetry is a few ms to a frame old: carry it to now.
-                pos = pos + vel * min(max(t - t_pos, 0.0), _MAX_EXTRAPOLATION_S)
-                others = self._others(s)
-                out = self._guard(self._planners[s].step(dt, pos, vel, self._goals[s], tgt_vel, others))
+            states = [self._tracks[s].latest() for s in team]
+            # Telemetry is a few ms to a frame old: carry it to now.
+            pos = np.asarray([p + v * min(max(t - tp, 0.0), _MAX_EXTRAPOLATION_S)
+                              for tp, p, v in states])  # type: ignore[misc]
+            vel = np.asarray([v for _, _, v in states])  # type: ignore[misc]
+            goal_arr = np.asarray([self._goals[s] for s in team])
+            outs = self._planner.step(dt, team, pos, vel, goal_arr, np.tile(tgt_vel, (len(team), 1)),
+                                      self._others(team))
+            for k, s in enumerate(team):
+                out = self._guard(outs[k])
                 setpoints[s] = out
                 goals[s] = _v3(self._goals[s])
                 phi[s] = float(out.phi)
-                in_form[s] = bool(np.linalg.norm(pos - self._goals[s]) < _IN_FORMATION_M)
+                in_form[s] = bool(np.linalg.norm(pos[k] - self._goals[s]) < _IN_FORMATION_M)
         for s in streaming:
             if s in setpoints:
                 continue
@@ -192,7 +191,7 @@ class GroundStation:
                 continue
             if s not in self._hold:
                 self._hold[s] = latest[1].copy()
-                self._planners[s].reset()
+                self._planner.reset([s])
             hold = self._hold[s]
             setpoints[s] = PlannerOutput(pos_enu=hold, vel_enu=np.zeros(3), acc_enu=np.zeros(3),
                                          yaw_enu=self.planner_params.yaw_enu, phi=float("nan"))
@@ -243,8 +242,9 @@ class GroundStation:
         acc[2] = max(acc[2], 0.0)
         return replace(out, pos_enu=pos, vel_enu=vel, acc_enu=acc)
 
-    def _others(self, sysid: int) -> NDArray[np.float64]:
-        pts = [lt[1] for s, tr in self._tracks.items() if s != sysid and (lt := tr.latest()) is not None]
+    def _others(self, team: tuple[int, ...]) -> NDArray[np.float64]:
+        """Last known positions of the vehicles outside the team (kept d1 from, not planned)."""
+        pts = [lt[1] for s, tr in self._tracks.items() if s not in team and (lt := tr.latest()) is not None]
         return np.asarray(pts) if pts else np.zeros((0, 3))
 
     def _fold_counts(self) -> None:

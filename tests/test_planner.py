@@ -9,6 +9,7 @@ import pytest
 
 from gcs.navigation import NavigationFunction
 from gcs.planner import (
+    FleetPlanner,
     Planner,
     PlannerOutput,
     PlannerParams,
@@ -193,3 +194,37 @@ def test_goal_inside_an_obstacle_stops_the_vehicle_outside_it(world: Scenario) -
         x, v = _fly(x, v, out.pos_enu, out.vel_enu, out.acc_enu)
         assert world.obstacle_distance(x) > 0.0
     assert world.obstacle_distance(x) < 0.8   # held at the inflated face, as close as it may
+
+
+def test_fleet_planner_matches_one_planner_per_vehicle(world: Scenario) -> None:
+    """The batched cycle gives the per-vehicle planners' set-points, with neighbours near enough
+    to engage the safety filter, a vehicle outside the batch and a re-anchor."""
+    rng = np.random.default_rng(11)
+    params = PlannerParams(d1_m=1.5)
+    fleet = FleetPlanner(world, params)
+    singles = {i: Planner(world, params, navigation=fleet.navigation) for i in (4, 7, 9)}
+    ids = [4, 7, 9]
+    x = np.array([[-3.0, 2.0, 1.0], [-2.0, 2.6, 1.2], [-2.6, 1.2, 0.9]])
+    v = np.zeros((3, 3))
+    outsider = np.array([[-2.5, 3.5, 1.0]])
+    goal_vel = np.array([1.0, -0.5, 0.0])
+    for k in range(150):
+        goals = np.array([[2.0, -2.0, 0.8], [3.5, -2.0, 0.8], [2.7, -3.2, 0.8]]) + goal_vel * k * DT
+        if k == 80:
+            x[1] += [1.5, 0.0, 0.0]   # a gust: vehicle 7 leaves its reference behind
+        outs = fleet.step(DT, ids, x, v, goals, np.tile(goal_vel, (3, 1)), outsider)
+        for j, i in enumerate(ids):
+            others = np.concatenate([np.delete(x, j, axis=0), outsider])
+            one = singles[i].step(DT, x[j], v[j], goals[j], goal_vel, others)
+            np.testing.assert_allclose(outs[j].pos_enu, one.pos_enu, atol=1e-9)
+            np.testing.assert_allclose(outs[j].vel_enu, one.vel_enu, atol=1e-9)
+            np.testing.assert_allclose(outs[j].acc_enu, one.acc_enu, atol=1e-7)
+            assert outs[j].phi == pytest.approx(one.phi, abs=1e-12)
+        for j in range(3):
+            x[j], v[j] = _fly(x[j], v[j], outs[j].pos_enu, outs[j].vel_enu, outs[j].acc_enu)
+        x += rng.normal(0.0, 1e-3, x.shape)
+    with pytest.raises(ValueError, match="repeat"):
+        fleet.step(DT, [1, 1], x[:2], v[:2], x[:2], v[:2])
+    with pytest.raises(ValueError, match="shape"):
+        fleet.step(DT, [1, 2], x, v[:2], x[:2], v[:2])
+
