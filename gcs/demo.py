@@ -209,11 +209,15 @@ def run_demo(cfg: DeploymentConfig, *, out_dir: Path, cold: bool = False, n_vehi
     render(out_dir, cfg.scenario, cfg.safety.d1_m, cfg.safety.d2_m, fleet=cfg.fleet,
            extra={"cold": cold, "seed": seed, "wall_time_s": round(time.monotonic() - t_start, 2)})
     assert det is not None
-    word = "RADIOACTIVE" if decision == "radioactive" else "NOT radioactive"
+    # The bound that qualifies a decision is the one on its own error: a false alarm for
+    # "radioactive", a missed detection for "not radioactive".
+    if decision == "radioactive":
+        word, bound = "RADIOACTIVE", f"probability of false alarm <= {det.pfa_bound:.1e}"
+    else:
+        word, bound = "NOT radioactive", f"probability of missed detection <= {det.pmd_bound:.1e}"
     return DemoResult(
         out_dir, decision, det.decided_at_s, 0,
-        f"decided: target is {word} at t = {det.decided_at_s:.1f} s "
-        f"(PFA <= {det.pfa_bound:.1e}, PMD <= {det.pmd_bound:.1e}); run written to {out_dir}",
+        f"decided: target is {word} at t = {det.decided_at_s:.1f} s ({bound}); run written to {out_dir}",
     )
 
 
