@@ -59,6 +59,41 @@ defined. A solver failure (not solved, or a solution violating a constraint by m
 ``1e-6`` m) returns the last feasible formation moved with the target and ``fallback=True``;
 non-finite input does the same. ``solve`` never raises.
 
+Obstacles
+---------
+The QP of the paper knows no obstacles, so around a target that passes close to one it puts
+goals where no vehicle can go. With ``obstacles`` every goal :math:`x_t + o_i` keeps at least
+:math:`c` = ``obstacle_clearance_m`` from every obstacle, by rows of the same kind as (4b)(4c).
+For vehicle i let :math:`p_i` be the point of an obstacle K nearest to its linearisation point
+:math:`q_i = x_t + \hat o_i` and :math:`n_i` the outward unit normal there; the row is
+
+.. math:: n_i^T (x_t + o_i - p_i) \ge c \quad\Longleftrightarrow\quad
+          n_i^T o_i \ge c + n_i^T (p_i - x_t).
+
+It is a supporting half-space: K is convex and :math:`p_i` is the projection of :math:`q_i`
+onto K (or, for :math:`q_i` on or inside K, a point of its nearest face with that face's
+normal), so :math:`n_i^T (k - p_i) \le 0` for every :math:`k \in K`. For any y meeting the row
+and any :math:`k \in K`, :math:`\|y - k\| \ge n_i^T (y - k) = n_i^T (y - p_i) + n_i^T (p_i - k)
+\ge c`: every point allowed by the row is at least c from K, so the QP stays a restriction of
+the true constraint. A linearisation point inside the clearance, or inside the obstacle, still
+gives a direction (the nearest face's normal: the row pushes the goal out through that face).
+Boxes and cylinders are treated as prisms without a bottom face (a convex superset, so still a
+restriction), which keeps a goal from being pushed out underneath a solid standing on the
+ground. Each vehicle has rows for its two nearest obstacles; one farther than
+``obstacle_range_m`` from the linearisation point leaves its row inactive (lower bound -inf).
+Two rows per vehicle keep the sparsity fixed, so obstacles change only values in the warm
+workspace (``l`` every cycle, ``Ax`` when a normal moved). In the paper's world the boxes'
+footprints are at least 4.4 m apart, so a goal is within reach of two obstacles at once at
+most (two rows suffice; one would let a goal that slides along one box into the other's range
+be caught only by the check below). A goal that still lands inside the clearance of an obstacle
+it had no row for is re-linearised where it landed (at most four extra steps, else fallback).
+The obstacle rows do not pass through the origin of offset space, so the scaling below does
+not meet them: OSQP gets them tightened by 1 mm (more than its residual plus what the
+scaling moves them), and the final check is against the untightened bound. When the
+restriction is infeasible (for example a target inside an obstacle's clearance with a vehicle
+linearised between it and the obstacle) the result is the last feasible formation moved with
+the target, ``fallback=True`` and OSQP's status.
+
 The OSQP workspace is set up once (fixed sparsity) and updated in place each cycle:
 ``Px`` (weights), ``Ax`` (directions) -- only when they moved by more than ``refresh_tol``,
 since any unit directions give a valid restriction and an unchanged matrix needs no
@@ -73,6 +108,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -81,6 +117,7 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from gcs.detection import DetectionModel, fast_bound
+from protocol.world import Box, Cylinder, Obstacle, Sphere
 
 __all__ = ["FormationResult", "FormationSolver", "initial_formation"]
 
@@ -88,6 +125,11 @@ log = logging.getLogger(__name__)
 
 _TOL_M = 1e-6
 _DEGENERATE_M = 1e-6
+_ON_SURFACE_M = 1e-9
+_OBSTACLE_ROWS = 2
+_OBSTACLE_MARGIN_M = 1e-3
+_RELINEARISE = 4
+_DEFAULT_RANGE_BEYOND_CLEARANCE_M = 2.0
 
 
 @dataclass(frozen=True)
@@ -166,6 +208,107 @@ def initial_formation(n: int, d1_m: float, d2_m: float, h_m: float | None,
     return out
 
 
+class _ObstacleGeometry:
+    """The scenario's convex obstacles as arrays, for nearest-surface queries (ENU, m).
+
+    Boxes and cylinders are taken as prisms without a bottom face (extended downwards without
+    bound). That is a convex superset of each solid, so a point ``c`` clear of it is ``c`` clear
+    of the solid too, and exact for the solids the scenario format describes (standing on the
+    ground: nothing flies beneath them); it also keeps the bottom face from ever being offered as
+    the way out of an obstacle.
+    """
+
+    def __init__(self, obstacles: Sequence[Obstacle]) -> None:
+        boxes = [o for o in obstacles if isinstance(o, Box)]
+        cyls = [o for o in obstacles if isinstance(o, Cylinder)]
+        spheres = [o for o in obstacles if isinstance(o, Sphere)]
+        self.box_c = np.array([o.center for o in boxes], dtype=float).reshape(-1, 3)
+        self.box_h = np.array([o.size for o in boxes], dtype=float).reshape(-1, 3) / 2.0
+        self.cyl_c = np.array([o.center for o in cyls], dtype=float).reshape(-1, 3)
+        self.cyl_r = np.array([o.radius for o in cyls], dtype=float)
+        self.cyl_h = np.array([o.height for o in cyls], dtype=float) / 2.0
+        self.sph_c = np.array([o.center for o in spheres], dtype=float).reshape(-1, 3)
+        self.sph_r = np.array([o.radius for o in spheres], dtype=float)
+        self.count = len(boxes) + len(cyls) + len(spheres)
+
+    def nearest(self, q: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64],
+                                                        NDArray[np.float64]]:
+        """Signed distance (N, M), nearest surface point (N, M, 3) and outward unit normal
+        (N, M, 3) of every obstacle to every point of ``q`` (N, 3) ENU m.
+
+        Outside an obstacle the point is its projection onto the solid and the normal points
+        from it to ``q``; on or inside the solid, the nearest face's point and outward normal.
+        Either way the obstacle lies in ``{y : n . (y - p) <= 0}`` (a supporting half-space).
+        """
+        parts = [f(q) for f, k in ((self._boxes, len(self.box_c)), (self._cylinders, len(self.cyl_c)),
+                                   (self._spheres, len(self.sph_c))) if k]
+        dist = np.concatenate([p[0] for p in parts], axis=1)
+        point = np.concatenate([p[1] for p in parts], axis=1)
+        normal = np.concatenate([p[2] for p in parts], axis=1)
+        return dist, point, normal
+
+    def _boxes(self, q: NDArray[np.float64]) -> tuple[NDArray[np.float64], ...]:
+        d = q[:, None, :] - self.box_c[None]
+        h = np.broadcast_to(self.box_h[None], d.shape)
+        lo = -h.copy()
+        lo[..., 2] = -np.inf
+        proj = np.clip(d, lo, h)
+        diff = d - proj
+        out = np.sqrt(np.einsum("nmk,nmk->nm", diff, diff))
+        inside = out < _ON_SURFACE_M
+        sign = np.where(d >= 0.0, 1.0, -1.0)
+        sign[..., 2] = 1.0  # no bottom face: the way out is up
+        depth = np.stack([h[..., 0] - np.abs(d[..., 0]), h[..., 1] - np.abs(d[..., 1]),
+                          h[..., 2] - d[..., 2]], axis=-1)
+        k = np.argmin(depth, axis=-1)
+        face = np.zeros_like(d)
+        np.put_along_axis(face, k[..., None], np.take_along_axis(sign, k[..., None], axis=-1), axis=-1)
+        on_face = np.where(face != 0.0, face * h, d)
+        safe = np.where(inside, 1.0, out)[..., None]
+        normal = np.where(inside[..., None], face, diff / safe)
+        point = np.where(inside[..., None], on_face, proj) + self.box_c[None]
+        dist = np.where(inside, -np.min(depth, axis=-1), out)
+        return dist, point, normal
+
+    def _cylinders(self, q: NDArray[np.float64]) -> tuple[NDArray[np.float64], ...]:
+        d = q[:, None, :] - self.cyl_c[None]
+        r = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)
+        radius, half = self.cyl_r[None], self.cyl_h[None]
+        # On the axis the radial direction is undefined; +x is as good as any (deterministic).
+        safe_r = np.where(r > _ON_SURFACE_M, r, 1.0)
+        u = np.stack([np.where(r > _ON_SURFACE_M, d[..., 0] / safe_r, 1.0),
+                      np.where(r > _ON_SURFACE_M, d[..., 1] / safe_r, 0.0), np.zeros_like(r)], axis=-1)
+        pr = np.minimum(r, radius)
+        proj = np.concatenate([u[..., :2] * pr[..., None], np.minimum(d[..., 2], half)[..., None]], axis=-1)
+        diff = d - proj
+        out = np.sqrt(np.einsum("nmk,nmk->nm", diff, diff))
+        inside = out < _ON_SURFACE_M
+        side_depth, top_depth = radius - r, half - d[..., 2]
+        side = side_depth < top_depth
+        up = np.zeros_like(d)
+        up[..., 2] = 1.0
+        face = np.where(side[..., None], u, up)
+        on_side = np.concatenate([u[..., :2] * radius[..., None], d[..., 2:]], axis=-1)
+        on_top = np.concatenate([d[..., :2], np.broadcast_to(half[..., None], (*r.shape, 1))], axis=-1)
+        on_face = np.where(side[..., None], on_side, on_top)
+        safe = np.where(inside, 1.0, out)[..., None]
+        normal = np.where(inside[..., None], face, diff / safe)
+        point = np.where(inside[..., None], on_face, proj) + self.cyl_c[None]
+        dist = np.where(inside, -np.minimum(side_depth, top_depth), out)
+        return dist, point, normal
+
+    def _spheres(self, q: NDArray[np.float64]) -> tuple[NDArray[np.float64], ...]:
+        d = q[:, None, :] - self.sph_c[None]
+        r = np.sqrt(np.einsum("nmk,nmk->nm", d, d))
+        # At the centre every direction is a way out; up is deterministic.
+        up = np.zeros_like(d)
+        up[..., 2] = 1.0
+        off_centre = r > _ON_SURFACE_M
+        normal = np.where(off_centre[..., None], d / np.where(off_centre, r, 1.0)[..., None], up)
+        point = self.sph_c[None] + normal * self.sph_r[None, :, None]
+        return r - self.sph_r[None], point, normal
+
+
 class FormationSolver:
     """Eq. (4) solved each cycle with a warm OSQP workspace (see the module docstring).
 
@@ -195,12 +338,22 @@ class FormationSolver:
         pushed to OSQP are not pushed again (no refactorisation); 0 pushes every cycle.
     max_iter : int
         OSQP iteration limit per solve; reaching it counts as a solver failure (fallback).
+    obstacles : sequence of protocol.world.Obstacle
+        Convex obstacles (Box, Cylinder, Sphere; ENU m, boxes and cylinders standing on the
+        ground) every goal keeps ``obstacle_clearance_m`` from (see "Obstacles" in the module
+        docstring). Empty: eq. (4) exactly as without obstacles.
+    obstacle_clearance_m : float
+        Smallest distance (m) from any goal to any obstacle's surface, >= 0.
+    obstacle_range_m : float or None
+        An obstacle farther than this (m) from a vehicle's linearisation point leaves its row
+        inactive; None is ``obstacle_clearance_m + 2`` m. Must be >= ``obstacle_clearance_m``.
     """
 
     def __init__(self, n: int, d1_m: float, d2_m: float, h_m: float | None,
                  model: DetectionModel, deadline_s: float, *, cold_iterations: int = 200,
                  polish: bool = False, max_iter: int = 20000, eps: float = 1e-5,
-                 refresh_tol: float = 1e-6) -> None:
+                 refresh_tol: float = 1e-6, obstacles: Sequence[Obstacle] = (),
+                 obstacle_clearance_m: float = 0.0, obstacle_range_m: float | None = None) -> None:
         if not (isinstance(n, int | np.integer) and n >= 1):
             raise ValueError(f"number of vehicles must be an integer >= 1, got {n!r}")
         for name, value in (("d1_m", d1_m), ("d2_m", d2_m), ("deadline_s", deadline_s)):
@@ -228,6 +381,7 @@ class FormationSolver:
         if not (isinstance(refresh_tol, int | float) and 0 <= refresh_tol < 1):
             raise ValueError(f"refresh_tol must be in [0, 1), got {refresh_tol!r}")
         self._refresh_tol = float(refresh_tol)
+        self._setup_obstacles(obstacles, obstacle_clearance_m, obstacle_range_m)
         self._ones = np.ones(self.n)
         self._exposure = model.beta_cps * self.deadline_s
         self._templates = [initial_formation(self.n, self.d1_m, self.d2_m, h_m, compact=c)
@@ -237,6 +391,30 @@ class FormationSolver:
         self._build_structure()
         self._solver: osqp.OSQP | None = None
         self.reset()
+
+    def _setup_obstacles(self, obstacles: Sequence[Obstacle], clearance_m: float,
+                         range_m: float | None) -> None:
+        try:
+            items = list(obstacles)
+        except TypeError:
+            raise ValueError(f"obstacles must be a sequence of Box/Cylinder/Sphere, "
+                             f"got {obstacles!r}") from None
+        for i, o in enumerate(items):
+            if not isinstance(o, Box | Cylinder | Sphere):
+                raise ValueError(f"obstacles[{i}] must be a Box, Cylinder or Sphere, got {type(o).__name__}")
+            if not all(math.isfinite(c) for c in o.center):
+                raise ValueError(f"obstacles[{i}].center must be finite, got {o.center!r}")
+        if not (isinstance(clearance_m, int | float) and math.isfinite(clearance_m) and clearance_m >= 0):
+            raise ValueError(f"obstacle_clearance_m must be a finite number >= 0, got {clearance_m!r}")
+        if range_m is None:
+            range_m = clearance_m + _DEFAULT_RANGE_BEYOND_CLEARANCE_M
+        if not (isinstance(range_m, int | float) and math.isfinite(range_m) and range_m >= clearance_m):
+            raise ValueError(f"obstacle_range_m must be a finite number >= obstacle_clearance_m "
+                             f"({clearance_m!r}), got {range_m!r}")
+        self.obstacle_clearance_m = float(clearance_m)
+        self.obstacle_range_m = float(range_m)
+        self._geom = _ObstacleGeometry(items) if items else None
+        self._k_obs = min(_OBSTACLE_ROWS, len(items))
 
     # ------------------------------------------------------------------ structure
 
@@ -252,6 +430,13 @@ class FormationSolver:
             rows.append(m + n + np.arange(n))
             cols.append(3 * np.arange(n) + 2)
             lower.append(np.full(n, float(self.h_m)))
+        self._n_base_rows = m + n + (n if self.h_m is not None else 0)
+        if self._k_obs:
+            # Row (i, slot) of vehicle i's slot-th nearest obstacle: n^T o_i >= l (three entries).
+            k = self._k_obs
+            rows.append(self._n_base_rows + np.repeat(np.arange(n * k), 3))
+            cols.append((3 * np.repeat(np.arange(n), k)[:, None] + cols3).ravel())
+            lower.append(np.full(n * k, -np.inf))
         r, c = np.concatenate(rows), np.concatenate(cols)
         self._n_rows = int(r.max()) + 1 if r.size else 0
         # Map the value order we compute (COO) onto OSQP's CSC order once; updates reuse it.
@@ -261,7 +446,10 @@ class FormationSolver:
         self._A_indices, self._A_indptr = marker.indices.copy(), marker.indptr.copy()
         self._coo_to_csc = marker.data.astype(np.int64) - 1
         self._l = np.concatenate(lower)
+        # Only the rows through the origin of offset space may be met by scaling (see _qp_step).
         self._l_pos = self._l > 0
+        self._l_check = self._l.copy()
+        self._obs_normals = np.tile(np.array([0.0, 0.0, 1.0]), (self.n, self._k_obs, 1))
         self._u = np.full(self._n_rows, np.inf)
         # Small problems: a dense copy of A makes the feasibility product cheaper than scipy's.
         self._small = self._n_rows * 3 * n <= 4096
@@ -279,7 +467,34 @@ class FormationSolver:
         parts = [a, -a, (lin / nb[:, None]).ravel()]
         if self.h_m is not None:
             parts.append(self._ones)
+        if self._k_obs:
+            parts.append(self._obs_normals.ravel())
         return np.concatenate(parts)[self._coo_to_csc]
+
+    def _obstacle_rows(self, lin: NDArray[np.float64], target: NDArray[np.float64]) -> None:
+        """Supporting half-spaces of the nearest obstacles of each goal ``target + lin``: sets the
+        normals (for Ax) and the lower bounds of the obstacle rows."""
+        assert self._geom is not None
+        dist, point, normal = self._geom.nearest(target + lin)
+        idx = np.argsort(dist, axis=1, kind="stable")[:, :self._k_obs]
+        d = np.take_along_axis(dist, idx, axis=1)
+        p = np.take_along_axis(point, idx[..., None], axis=1)
+        nrm = np.take_along_axis(normal, idx[..., None], axis=1)
+        active = d <= self.obstacle_range_m
+        # An inactive row keeps the normal OSQP already has: no refactorisation for it.
+        self._obs_normals = np.where(active[..., None], nrm, self._obs_normals)
+        rhs = self.obstacle_clearance_m + np.einsum("ikc,ikc->ik", nrm, p - target)
+        l_obs = np.where(active, rhs, -np.inf).ravel()
+        base = self._n_base_rows
+        self._l_check[base:] = l_obs
+        self._l[base:] = l_obs + _OBSTACLE_MARGIN_M
+
+    def _clearance_deficit(self, target: NDArray[np.float64], o: NDArray[np.float64]) -> float:
+        """How far (m) the closest goal ``target + o`` is inside the obstacle clearance (<= 0: clear)."""
+        if self._geom is None:
+            return -math.inf
+        dist, _, _ = self._geom.nearest(target + o)
+        return self.obstacle_clearance_m - float(dist.min())
 
     def _weights(self, lin: NDArray[np.float64]) -> tuple[NDArray[np.float64], float, float]:
         """Gradient weights at ``lin`` and its (p, log PMD bound)."""
@@ -338,11 +553,17 @@ class FormationSolver:
         self._y: NDArray[np.float64] | None = None
         self._last_step = None
 
-    def _qp_step(self, lin: NDArray[np.float64]) -> tuple[NDArray[np.float64] | None, str,
-                                                           NDArray[np.float64]]:
+    def _qp_step(self, lin: NDArray[np.float64], target: NDArray[np.float64]
+                 ) -> tuple[NDArray[np.float64] | None, str, NDArray[np.float64]]:
+        if self._geom is not None:
+            self._obstacle_rows(lin, target)
         Ax = self._directions(lin)
         if Ax is None:
             lin, Ax = self._repair(lin)
+            if self._geom is not None:
+                self._obstacle_rows(lin, target)
+                Ax = self._directions(lin)
+                assert Ax is not None  # the repaired point has every direction
         cached = self._weights_at
         if cached is not None and cached[0] is lin:
             weights = cached[1]
@@ -370,6 +591,8 @@ class FormationSolver:
             self._Px = Px
             if self._small:
                 self._A_dense = self._A.toarray()
+        if self._geom is not None:
+            self._solver.update(l=self._l)
         if lin is not self._last_step:
             # OSQP warm-starts from its own last iterate; only a new linearisation point needs
             # an explicit start.
@@ -380,16 +603,19 @@ class FormationSolver:
         if res.x is None or res.info.status_val not in (1, 2) or not np.isfinite(res.x).all():
             return None, status, weights
         self._x, self._y = res.x, res.y
-        # OSQP meets the linear constraints only to its tolerance. They are homogeneous in o, so
-        # scaling o by max(l / Ax) >= 1 meets every one with l > 0 exactly, and with them the true
-        # separations (a^T v <= |v|); the scale is 1 + O(eps), a negligible change of (4a).
+        # OSQP meets the linear constraints only to its tolerance. (4b)-(4d) are homogeneous in o,
+        # so scaling o by max(l / Ax) >= 1 meets every one with l > 0 exactly, and with them the
+        # true separations (a^T v <= |v|); the scale is 1 + O(eps), a negligible change of (4a).
+        # Obstacle rows are not homogeneous: they were tightened by _OBSTACLE_MARGIN_M, which
+        # covers both OSQP's residual and what the 1 + O(eps) scaling moves them, and are checked
+        # against their untightened bound below.
         x = res.x
         lhs = self._A_dense @ x if self._A_dense is not None else self._A @ x
         lhs_pos = lhs[self._l_pos]
         if (lhs_pos > 0).all():
             scale = max(1.0, float((self._l[self._l_pos] / lhs_pos).max(initial=1.0)))
             x, lhs = x * scale, lhs * scale
-        violation = float((self._l - lhs).max())
+        violation = float((self._l_check - lhs).max())
         if violation > _TOL_M:
             return None, f"{status}, constraint violated by {violation:.2e} m", weights
         step = x.reshape(self.n, 3)
@@ -447,16 +673,16 @@ class FormationSolver:
             return self._cold_solve(target, t0)
         else:
             lin, iterations = self._last, 1
-        o, status, weights = self._iterate(lin, iterations)
+        o, status, weights = self._iterate(lin, iterations, target)
         return self._finish(target, o, status, weights, t0)
 
-    def _iterate(self, lin: NDArray[np.float64], iterations: int
+    def _iterate(self, lin: NDArray[np.float64], iterations: int, target: NDArray[np.float64]
                  ) -> tuple[NDArray[np.float64] | None, str, NDArray[np.float64]]:
         o: NDArray[np.float64] | None = None
         weights = np.ones(self.n)
         status = "solved"
         for _ in range(iterations):
-            step, step_status, weights = self._qp_step(lin)
+            step, step_status, weights = self._qp_step(lin, target)
             if step is None:
                 status = step_status
                 break
@@ -465,9 +691,22 @@ class FormationSolver:
             o = lin = step
             if moved < 1e-7:
                 break
-        if o is not None:
-            status = "solved"
-        return o, status, weights
+        if o is None:
+            return None, status, weights
+        # The rows bound the distance to the obstacles nearest the linearisation point only; a
+        # goal that moved into another's clearance (out of range, or third-nearest) is
+        # re-linearised where it landed, which gives that obstacle a row.
+        for _ in range(_RELINEARISE):
+            if self._clearance_deficit(target, o) <= _TOL_M:
+                return o, "solved", weights
+            step, step_status, weights = self._qp_step(o, target)
+            if step is None:
+                return None, step_status, weights
+            o = step
+        deficit = self._clearance_deficit(target, o)
+        if deficit > _TOL_M:
+            return None, f"a goal is {deficit:.3g} m inside the obstacle clearance", weights
+        return o, "solved", weights
 
     def _cold_solve(self, target: NDArray[np.float64], t0: float) -> FormationResult:
         """First solve: iterate from each deterministic packing, keep the lowest PMD bound."""
@@ -478,7 +717,7 @@ class FormationSolver:
             self._x = self._y = None
             self._p = 1.0
             self._weights_at = None
-            o, status, weights = self._iterate(template, max(1, self.cold_iterations))
+            o, status, weights = self._iterate(template, max(1, self.cold_iterations), target)
             if o is None:
                 continue
             _, p, log_pmd = self._weights(o)
