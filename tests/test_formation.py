@@ -11,6 +11,8 @@ import pytest
 from gcs.detection import DetectionModel, static_bound
 from gcs.formation import FormationResult, FormationSolver, initial_formation
 from gcs.reference import constraint_violation, optimal_formation
+from protocol.world import Box, Cylinder, Sphere, load_scenario, signed_distance
+from sitl_sim.target import TargetPath
 
 MODEL = DetectionModel()
 D1, D2 = 1.5, 0.5
@@ -153,3 +155,119 @@ def test_bad_configuration_is_rejected(kwargs: dict, match: str) -> None:
     args = {"n": 3, "d1_m": D1, "d2_m": D2, "h_m": None, "model": MODEL, "deadline_s": 100.0} | kwargs
     with pytest.raises(ValueError, match=match):
         FormationSolver(**args)
+
+
+# ---------------------------------------------------------------------- obstacles
+
+PAPER = load_scenario("paper")
+CLEARANCE = 0.65  # the planner's 0.5 m inflation plus the 0.15 m tracking margin
+FD1, FD2, FH = 1.65, 0.65, 0.5  # d1, d2 plus the tracking margin; the formation floor
+BOX = PAPER.obstacles[3]  # the box at (-6, 0) the paper's target circles
+
+
+def _min_clearance(positions: np.ndarray) -> float:
+    return min(float(signed_distance(o, positions).min()) for o in PAPER.obstacles)
+
+
+def _circle(t: float) -> np.ndarray:
+    ang = 1.5 * t / 3.0  # 1.5 m/s on a circle of radius 3 m around the box at (-6, 0)
+    return np.array([-6.0 + 3.0 * math.cos(ang), 3.0 * math.sin(ang), 0.0])
+
+
+@pytest.mark.parametrize("n,path,seconds", [(3, "paper", 25.0), (4, "circle", 12.6), (6, "circle", 6.0)])
+def test_goals_keep_the_obstacle_clearance_around_a_box(n: int, path: str, seconds: float) -> None:
+    assert isinstance(BOX, Box) and BOX.center == (-6.0, 0.0, 1.55)
+    target_path = TargetPath(PAPER.target)
+    solver = FormationSolver(n, FD1, FD2, FH, MODEL, 100.0, obstacles=PAPER.obstacles,
+                             obstacle_clearance_m=CLEARANCE)
+    blind = FormationSolver(n, FD1, FD2, FH, MODEL, 100.0)
+    worst, blind_worst = math.inf, math.inf
+    for k in range(int(100 * seconds)):  # 100 Hz
+        t = 0.01 * k
+        target = target_path.state(t)[0] if path == "paper" else _circle(t)
+        res = solver.solve(target)
+        assert not res.fallback and res.status == "solved", (t, res.status)
+        np.testing.assert_allclose(res.positions_enu, target + res.offsets, atol=1e-12)
+        clearance = _min_clearance(res.positions_enu)
+        assert clearance >= CLEARANCE - 1e-6, (t, clearance)
+        assert constraint_violation(res.offsets, FD1, FD2, FH) <= 1e-6
+        assert math.isfinite(res.pmd_bound) and 0.0 < res.pmd_bound < 1.0
+        worst = min(worst, clearance)
+        blind_worst = min(blind_worst, _min_clearance(blind.solve(target).positions_enu))
+    # Without obstacle rows the same path puts goals inside the clearance: the rows are binding.
+    assert blind_worst < CLEARANCE - 0.1
+    assert worst == pytest.approx(CLEARANCE, abs=5e-3)
+
+
+def test_target_inside_a_box_clearance_with_an_infeasible_restriction_falls_back() -> None:
+    solver = FormationSolver(3, FD1, FD2, FH, MODEL, 100.0, obstacles=PAPER.obstacles,
+                             obstacle_clearance_m=CLEARANCE)
+    start = np.array([-6.0, 3.0, 0.0])
+    good = solver.solve(start)
+    assert not good.fallback and _min_clearance(good.positions_enu) >= CLEARANCE - 1e-6
+    # The target 0.3 m from the box's +x face, vehicle 0 linearised between them: (4c) asks it to
+    # move away from the target (towards the box), its obstacle row away from the box.
+    target = np.array([-6.0 + 0.8 + 0.3, 0.0, 0.0])
+    prev = target + np.array([[-0.2, 0.0, 0.0], [1.5, 1.5, 1.0], [1.5, -1.5, 1.0]])
+    res = solver.solve(target, prev_positions=prev)
+    assert res.fallback and "infeasible" in res.status
+    np.testing.assert_allclose(res.offsets, good.offsets)
+    np.testing.assert_allclose(res.positions_enu, target + good.offsets)
+    assert math.isfinite(res.pmd_bound)
+    # The next cycle linearises about the last feasible formation again and recovers.
+    after = solver.solve(start)
+    assert not after.fallback and _min_clearance(after.positions_enu) >= CLEARANCE - 1e-6
+
+
+@pytest.mark.parametrize("obstacle", [
+    BOX, Cylinder(center=(-6.0, 0.0, 1.5), radius=0.8, height=3.0),
+    Sphere(center=(-6.0, 0.0, 1.5), radius=1.2),
+])
+def test_goal_linearised_inside_the_clearance_is_pushed_out(obstacle: Box | Cylinder | Sphere) -> None:
+    solver = FormationSolver(3, FD1, FD2, FH, MODEL, 100.0, obstacles=[obstacle],
+                             obstacle_clearance_m=CLEARANCE)
+    target = np.array([-6.0, 3.0, 0.0])
+    solver.solve(target)
+    # Vehicle 1 inside the solid near its +y side, vehicle 2 inside the clearance off that side.
+    prev = np.array([[-6.0, 3.0, 0.65], [-6.0, 0.6, 1.0], [-6.0, 1.4, 1.5]])
+    assert signed_distance(obstacle, prev[1]) < 0 < signed_distance(obstacle, prev[2]) < CLEARANCE
+    res = solver.solve(target, prev_positions=prev)
+    assert not res.fallback, res.status
+    assert float(signed_distance(obstacle, res.positions_enu).min()) >= CLEARANCE - 1e-6
+    assert constraint_violation(res.offsets, FD1, FD2, FH) <= 1e-6
+    # Out through the nearest side (+y), not over the top or through the far side.
+    side = 0.8 if not isinstance(obstacle, Sphere) else 0.0
+    assert res.positions_enu[1, 1] >= side + CLEARANCE - 1e-6
+    assert res.positions_enu[1, 2] < 3.0
+
+
+def test_goal_linearised_inside_near_the_top_is_pushed_up() -> None:
+    solver = FormationSolver(2, FD1, FD2, FH, MODEL, 100.0, obstacles=[BOX], obstacle_clearance_m=CLEARANCE)
+    target = np.array([-6.0, 1.2, 0.0])  # 0.4 m from the +y face: inside the clearance
+    solver.solve(target)
+    prev = np.array([[-6.0, 1.2, 0.65], [-6.0, 0.0, 2.9]])  # vehicle 1 inside, 0.15 m below the top
+    res = solver.solve(target, prev_positions=prev)
+    assert not res.fallback, res.status
+    assert float(signed_distance(BOX, res.positions_enu).min()) >= CLEARANCE - 1e-6
+    assert res.positions_enu[1, 2] >= 3.05 + CLEARANCE - 1e-6
+    assert constraint_violation(res.offsets, FD1, FD2, FH) <= 1e-6
+
+
+def test_no_obstacles_gives_the_same_formation() -> None:
+    target = np.array([1.0, -2.0, 0.0])
+    a = FormationSolver(4, D1, D2, 0.5, MODEL, 100.0)
+    b = FormationSolver(4, D1, D2, 0.5, MODEL, 100.0, obstacles=(), obstacle_clearance_m=0.65)
+    for k in range(20):
+        ra, rb = a.solve(target + 0.015 * k), b.solve(target + 0.015 * k)
+        np.testing.assert_array_equal(ra.offsets, rb.offsets)
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    ({"obstacles": ["box"]}, "obstacles\\[0\\]"), ({"obstacles": 3}, "sequence"),
+    ({"obstacle_clearance_m": -0.1}, "obstacle_clearance_m"),
+    ({"obstacle_clearance_m": math.nan}, "obstacle_clearance_m"),
+    ({"obstacle_clearance_m": 1.0, "obstacle_range_m": 0.5}, "obstacle_range_m"),
+])
+def test_bad_obstacle_configuration_is_rejected(kwargs: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        FormationSolver(3, D1, D2, None, MODEL, 100.0, **kwargs)
