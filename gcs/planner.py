@@ -287,10 +287,7 @@ class Planner:
     def __init__(self, world: Scenario, params: PlannerParams | None = None, *,
                  navigation: NavigationFunction | None = None) -> None:
         self.params = params if params is not None else PlannerParams()
-        p = self.params
-        self.navigation = navigation if navigation is not None else NavigationFunction(
-            world, p.kappa, p.lam, p.lam_sq, clearance_m=p.clearance_m,
-            floor_clearance_m=p.floor_clearance_m, squircle_s=p.squircle_s)
+        self.navigation = navigation if navigation is not None else _navigation(world, self.params)
         self._ref: ReferenceState | None = None
 
     def reset(self) -> None:
@@ -336,6 +333,12 @@ class Planner:
                              float(phi[0]))
 
 
+def _navigation(world: Scenario, p: PlannerParams) -> NavigationFunction:
+    """The navigation function the parameters describe, for ``world``."""
+    return NavigationFunction(world, p.kappa, p.lam, p.lam_sq, clearance_m=p.clearance_m,
+                              floor_clearance_m=p.floor_clearance_m, squircle_s=p.squircle_s)
+
+
 def _anchor(ref: ReferenceState | None, pos: NDArray[np.float64], vel: NDArray[np.float64],
             p: PlannerParams) -> ReferenceState:
     """References (P, 3), each restarted at its vehicle's measured state when missing or more
@@ -361,10 +364,7 @@ class FleetPlanner:
     def __init__(self, world: Scenario, params: PlannerParams | None = None, *,
                  navigation: NavigationFunction | None = None) -> None:
         self.params = params if params is not None else PlannerParams()
-        p = self.params
-        self.navigation = navigation if navigation is not None else NavigationFunction(
-            world, p.kappa, p.lam, p.lam_sq, clearance_m=p.clearance_m,
-            floor_clearance_m=p.floor_clearance_m, squircle_s=p.squircle_s)
+        self.navigation = navigation if navigation is not None else _navigation(world, self.params)
         self._refs: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
 
     def reset(self, ids: Sequence[int] | None = None) -> None:

@@ -7,8 +7,10 @@ protocol), the 100 Hz loop, the decision and what follows it.
 
 Setpoints are sent only when the loop has just produced them: if this process
 hangs, the stream stops and each vehicle's own offboard-loss failsafe takes
-over. On a decision with ``on_decision = "land"``, on Ctrl-C or SIGTERM,
-every vehicle is told to land before the process exits.
+over. On a decision with ``on_decision = "land"`` the planners fly the team
+back to where each vehicle hovered after take-off (keeping d1 and clear of
+obstacles and of the target's path) and each lands there; on Ctrl-C or
+SIGTERM every vehicle lands where it is before the process exits.
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ log = logging.getLogger(__name__)
 _TAKEOFF_TIMEOUT_S = 30.0
 _OFFBOARD_TIMEOUT_S = 5.0
 _LAND_TIMEOUT_S = 40.0
+_RETURN_TIMEOUT_S = 60.0
 _STREAM_BEFORE_OFFBOARD = 10  # setpoints streamed before asking for OFFBOARD, as PX4 requires a stream
 
 
@@ -66,6 +69,7 @@ class _Vehicle:
         self.sysid = link.cfg.sysid
         self.ready = threading.Event()    # hovering; the loop may stream setpoints
         self.active = threading.Event()   # in OFFBOARD under our setpoints: part of the team
+        self.done = threading.Event()     # mission over for this vehicle: landing, never brought up again
         self.thread: threading.Thread | None = None
 
 
@@ -83,7 +87,7 @@ def _wait(cond: Callable[[], bool], timeout_s: float, stop: threading.Event) -> 
 def _bring_up(v: _Vehicle, stop: threading.Event) -> None:
     """Arm, take off and hand over to offboard; again whenever the vehicle drops out."""
     link = v.link
-    while not stop.is_set():
+    while not stop.is_set() and not v.done.is_set():
         if not link.wait_until(lambda s: s.link_up, 0.5):
             continue
         snap = link.snapshot()
@@ -122,7 +126,10 @@ def _bring_up(v: _Vehicle, stop: threading.Event) -> None:
                 continue
         log.info("vehicle %d: in offboard, joining the formation", v.sysid)
         v.active.set()
-        _wait(lambda: (s := link.snapshot()).mode != "OFFBOARD" or not s.link_up, 1e9, stop)
+        _wait(lambda: (s := link.snapshot()).mode != "OFFBOARD" or not s.link_up or v.done.is_set(), 1e9,
+              stop)
+        if v.done.is_set():
+            break
         if not stop.is_set():
             log.warning("vehicle %d: left offboard (%s); leaving the formation", v.sysid,
                         link.snapshot().mode)
@@ -130,21 +137,34 @@ def _bring_up(v: _Vehicle, stop: threading.Event) -> None:
         v.ready.clear()
 
 
+def _start(fn: Callable[[_Vehicle], None], v: _Vehicle) -> threading.Thread:
+    v.done.set()  # before the thread runs, so the next tick does not start a second one
+    t = threading.Thread(target=fn, args=(v,), name=f"{fn.__name__}-{v.sysid}", daemon=True)
+    t.start()
+    return t
+
+
 def _airborne(s: VehicleSnapshot) -> bool:
     return s.armed and s.landed_state in ("in_air", "takeoff") and s.mode in ("AUTO.LOITER", "OFFBOARD")
 
 
-def _land_all(vehicles: list[_Vehicle]) -> None:
-    """Command LAND to every reachable vehicle in parallel and wait for them to disarm."""
-    def land(v: _Vehicle) -> None:
-        snap = v.link.snapshot()
-        if not snap.link_up or not snap.armed:
-            return
-        out = v.link.land()
-        log.info("vehicle %d: land %s", v.sysid, out.name)
-        v.link.wait_until(lambda s: not s.armed or not s.link_up, _LAND_TIMEOUT_S)
+def _land(v: _Vehicle) -> None:
+    """LAND one vehicle (if reachable and armed) and wait for it to disarm; ends its mission."""
+    v.done.set()
+    v.active.clear()
+    v.ready.clear()
+    snap = v.link.snapshot()
+    if not snap.link_up or not snap.armed:
+        return
+    out = v.link.land()
+    log.info("vehicle %d: land %s", v.sysid, out.name)
+    v.link.wait_until(lambda s: not s.armed or not s.link_up, _LAND_TIMEOUT_S)
 
-    threads = [threading.Thread(target=land, args=(v,), daemon=True) for v in vehicles]
+
+def _land_all(vehicles: list[_Vehicle]) -> None:
+    """Land every vehicle whose landing has not started yet, in parallel; wait for them to disarm."""
+    threads = [threading.Thread(target=_land, args=(v,), daemon=True) for v in vehicles
+               if not v.done.is_set()]
     for t in threads:
         t.start()
     for t in threads:
@@ -190,6 +210,8 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
     period = 1.0 / cfg.rates.loop_hz
     ticks = overruns = 0
     decided_step: StationStep | None = None
+    returning_since: float | None = None
+    landers: list[threading.Thread] = []
     try:
         with open_session(cfg.zenoh_session_config()) as session:
             token = session.liveliness().declare_token(keys.alive("gcs"))
@@ -227,8 +249,10 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
                 for b in batches:
                     if b.sysid in snaps:
                         station.add_counts(b)
-                streaming = [v.sysid for v in vehicles if v.ready.is_set() and snaps[v.sysid].link_up]
-                active = [v.sysid for v in vehicles if v.active.is_set() and snaps[v.sysid].link_up]
+                streaming = [v.sysid for v in vehicles
+                             if v.ready.is_set() and not v.done.is_set() and snaps[v.sysid].link_up]
+                active = [v.sysid for v in vehicles
+                          if v.active.is_set() and not v.done.is_set() and snaps[v.sysid].link_up]
                 step = station.step(now_wall, dt, streaming, active)
                 for v in vehicles:
                     out = step.setpoints.get(v.sysid)
@@ -250,6 +274,21 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
                                 d.statistic, d.threshold, d.pfa_bound, d.pmd_bound)
                     pub_detection.put(encode(d))
                     if cfg.on_decision == "land":
+                        log.info("returning home to land")
+                        station.return_home()
+                        returning_since = time.monotonic()
+                        for v in vehicles:
+                            if v.sysid not in step.team:
+                                landers.append(_start(_land, v))
+                if returning_since is not None:
+                    for v in vehicles:
+                        if v.sysid in step.at_home and not v.done.is_set():
+                            landers.append(_start(_land, v))
+                    if all(v.done.is_set() for v in vehicles):
+                        break
+                    if time.monotonic() - returning_since > _RETURN_TIMEOUT_S:
+                        log.warning("not every vehicle got home in %.0f s: landing where they are",
+                                    _RETURN_TIMEOUT_S)
                         break
                 now = time.monotonic()
                 busy.append(now - tick_start)
@@ -270,6 +309,8 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
                     stop.wait(delay)
             stop.set()
             _land_all(vehicles)
+            for t in landers:
+                t.join(_LAND_TIMEOUT_S + 5)
             for sysid, s in {v.sysid: v.link.snapshot() for v in vehicles}.items():
                 pub_state[sysid].put(encode(_state_payload(time.time(), s, decided_step, False)))
             token.undeclare()

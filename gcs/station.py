@@ -69,6 +69,7 @@ class StationStep:
     formation: Formation | None
     detection: Detection
     team: tuple[int, ...]
+    at_home: frozenset[int] = frozenset()
 
 
 @dataclass
@@ -119,6 +120,8 @@ class GroundStation:
         self._last: FormationResult | None = None
         self._goals: dict[int, NDArray[np.float64]] = {}
         self._hold: dict[int, NDArray[np.float64]] = {}
+        self._home: dict[int, NDArray[np.float64]] = {}
+        self._returning = False
         self._tracks = {s: _Track() for s in cfg.sysids}
         self._target = _Track()
         self._fusion: LrtFusion | None = None
@@ -142,6 +145,14 @@ class GroundStation:
         if batch.sysid in self._tracks:
             self._pending.append(batch)
 
+    def return_home(self) -> None:
+        """From now on fly the team back to where each vehicle hovered after take-off.
+
+        The planners (obstacles, d1 between vehicles) fly the way back, so nobody lands
+        where the target, or another vehicle, may pass; ``StationStep.at_home`` says who is there.
+        """
+        self._returning = True
+
     # ------------------------------------------------------------------ the tick
 
     def step(self, t: float, dt: float, streaming: Sequence[int], active: Sequence[int]) -> StationStep:
@@ -158,17 +169,28 @@ class GroundStation:
         goals: dict[int, Vec3] = {}
         phi: dict[int, float] = {}
         in_form: dict[int, bool] = {}
-        if team and target is not None:
-            tgt_pos, tgt_vel = target
-            result = self._formation(team, tgt_pos)
-            positions = np.asarray([self._tracks[s].latest()[1] for s in team])  # type: ignore[index]
-            perm = self._assigner.assign(positions, result.positions_enu)
-            for k, s in enumerate(team):
-                self._goals[s] = result.positions_enu[perm[k]]
-            formation_payload = Formation(
-                t=t, sysids=list(team), goals_enu=[_v3(self._goals[s]) for s in team],
-                weights=[float(result.weights[perm[k]]) for k in range(len(team))],
-                status=result.status, solve_ms=result.solve_ms, pmd_bound=float(result.pmd_bound))
+        at_home: set[int] = set()
+        if self._returning:
+            team = tuple(s for s in team if s in self._home)
+        if team and (target is not None or self._returning):
+            if self._returning:
+                tgt_vel = np.zeros(3)
+                for s in team:
+                    self._goals[s] = self._home[s]
+                formation_payload = Formation(t=t, sysids=list(team),
+                                              goals_enu=[_v3(self._goals[s]) for s in team],
+                                              status="returning home")
+            else:
+                tgt_pos, tgt_vel = target  # type: ignore[misc]
+                result = self._formation(team, tgt_pos)
+                positions = np.asarray([self._tracks[s].latest()[1] for s in team])  # type: ignore[index]
+                perm = self._assigner.assign(positions, result.positions_enu)
+                for k, s in enumerate(team):
+                    self._goals[s] = result.positions_enu[perm[k]]
+                formation_payload = Formation(
+                    t=t, sysids=list(team), goals_enu=[_v3(self._goals[s]) for s in team],
+                    weights=[float(result.weights[perm[k]]) for k in range(len(team))],
+                    status=result.status, solve_ms=result.solve_ms, pmd_bound=float(result.pmd_bound))
             states = [self._tracks[s].latest() for s in team]
             # Telemetry is a few ms to a frame old: carry it to now.
             pos = np.asarray([p + v * min(max(t - tp, 0.0), _MAX_EXTRAPOLATION_S)
@@ -182,7 +204,10 @@ class GroundStation:
                 setpoints[s] = out
                 goals[s] = _v3(self._goals[s])
                 phi[s] = float(out.phi)
-                in_form[s] = bool(np.linalg.norm(pos[k] - self._goals[s]) < _IN_FORMATION_M)
+                near = bool(np.linalg.norm(pos[k] - self._goals[s]) < _IN_FORMATION_M)
+                in_form[s] = near and not self._returning
+                if near and self._returning:
+                    at_home.add(s)
         for s in streaming:
             if s in setpoints:
                 continue
@@ -191,6 +216,7 @@ class GroundStation:
                 continue
             if s not in self._hold:
                 self._hold[s] = latest[1].copy()
+                self._home.setdefault(s, latest[1].copy())
                 self._planner.reset([s])
             hold = self._hold[s]
             setpoints[s] = PlannerOutput(pos_enu=hold, vel_enu=np.zeros(3), acc_enu=np.zeros(3),
@@ -199,7 +225,8 @@ class GroundStation:
             if s in team or s not in streaming:
                 del self._hold[s]
         return StationStep(t=t, setpoints=setpoints, goals=goals, phi=phi, in_formation=in_form,
-                           formation=formation_payload, detection=self._detection(t), team=team)
+                           formation=formation_payload, detection=self._detection(t), team=team,
+                           at_home=frozenset(at_home))
 
     # ------------------------------------------------------------------ parts
 
