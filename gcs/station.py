@@ -19,7 +19,8 @@ interception starts) and the deadline counts from there. A count batch enters
 the LRT with the mean SNR over its interval, computed from the vehicle's
 recorded trajectory and the target track (for batch counts that is the exact
 likelihood ratio of eq. (2c)'s Poisson rates). A batch the station cannot place
-(no trajectory or track over its interval) is left out and counted as a gap.
+(no trajectory or track over its interval) is left out and counted as a gap;
+one from before the window is refused and counted by the fusion.
 """
 
 from __future__ import annotations
@@ -219,8 +220,8 @@ class GroundStation:
                 self._home.setdefault(s, latest[1].copy())
                 self._planner.reset([s])
             hold = self._hold[s]
-            setpoints[s] = PlannerOutput(pos_enu=hold, vel_enu=np.zeros(3), acc_enu=np.zeros(3),
-                                         yaw_enu=self.planner_params.yaw_enu, phi=float("nan"))
+            setpoints[s] = self._guard(PlannerOutput(pos_enu=hold, vel_enu=np.zeros(3), acc_enu=np.zeros(3),
+                                                     yaw_enu=self.planner_params.yaw_enu, phi=float("nan")))
         for s in list(self._hold):
             if s in team or s not in streaming:
                 del self._hold[s]
@@ -280,6 +281,7 @@ class GroundStation:
         keep: list[CountBatch] = []
         for b in self._pending:
             if b.t0 < self._window_start:
+                self._fusion.add_batch(b, 1.0)  # refused and counted as "before window"
                 continue
             tr = self._tracks[b.sysid]
             slack = 0.2

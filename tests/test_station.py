@@ -1,0 +1,119 @@
+"""gcs/station.py, the loop body, driven directly (pure: no sockets, no clock)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gcs.config import DeploymentConfig, load_config
+from gcs.station import GroundStation
+from protocol.topics import CountBatch, TargetTrack
+
+ROOT = Path(__file__).resolve().parent.parent
+DT = 0.01
+
+
+@pytest.fixture(scope="module")
+def cfg() -> DeploymentConfig:
+    return load_config(ROOT / "configs" / "sim.toml")
+
+
+def _feed(gs: GroundStation, t: float, pos: dict[int, np.ndarray], target: np.ndarray) -> None:
+    gs.observe_target(TargetTrack(t=t, pos_enu=tuple(target), vel_enu=(0.0, 0.0, 0.0)))
+    for s, p in pos.items():
+        gs.observe_vehicle(s, t, p, (0.0, 0.0, 0.0))
+
+
+def _hover(cfg: DeploymentConfig) -> dict[int, np.ndarray]:
+    return {s: np.array([*cfg.scenario.spawns[k][:2], 2.5]) for k, s in enumerate(cfg.sysids)}
+
+
+def test_streaming_vehicles_hold_then_the_team_gets_a_formation(cfg: DeploymentConfig) -> None:
+    gs = GroundStation(cfg)
+    pos = _hover(cfg)
+    target = np.array([5.0, -3.0, 0.0])
+    _feed(gs, 0.0, pos, target)
+    step = gs.step(0.0, DT, streaming=[1, 2, 3], active=[])
+    assert step.team == () and step.formation is None
+    for s in (1, 2, 3):
+        np.testing.assert_allclose(step.setpoints[s].pos_enu, pos[s])
+        np.testing.assert_allclose(step.setpoints[s].vel_enu, 0.0)
+    _feed(gs, DT, pos, target)
+    step = gs.step(DT, DT, streaming=[1, 2, 3], active=[1, 2, 3])
+    assert step.team == (1, 2, 3) and step.formation is not None
+    goals = np.asarray(step.formation.goals_enu)
+    assert step.formation.sysids == [1, 2, 3]
+    d_goal_target = np.linalg.norm(goals - target, axis=1)
+    assert d_goal_target.min() >= cfg.safety.formation_d2_m - 1e-6
+    pair = [np.linalg.norm(goals[i] - goals[j]) for i, j in ((0, 1), (0, 2), (1, 2))]
+    assert min(pair) >= cfg.safety.formation_d1_m - 1e-6
+    assert step.detection.decision == "pending" and step.detection.deadline_s == cfg.detection.deadline_s
+
+
+def test_a_lost_vehicle_leaves_the_formation_in_the_same_tick(cfg: DeploymentConfig) -> None:
+    gs = GroundStation(cfg)
+    pos = _hover(cfg)
+    target = np.array([5.0, -3.0, 0.0])
+    t = 0.0
+    for _ in range(3):
+        _feed(gs, t, pos, target)
+        step = gs.step(t, DT, [1, 2, 3], [1, 2, 3])
+        t += DT
+    assert step.formation.sysids == [1, 2, 3]
+    _feed(gs, t, pos, target)
+    step = gs.step(t, DT, [1, 2], [1, 2])
+    assert step.formation.sysids == [1, 2] and set(step.setpoints) == {1, 2}
+    goals = np.asarray(step.formation.goals_enu)
+    assert np.linalg.norm(goals[0] - goals[1]) >= cfg.safety.formation_d1_m - 1e-6
+
+
+def test_return_home_flies_back_to_the_hover_points(cfg: DeploymentConfig) -> None:
+    gs = GroundStation(cfg)
+    hover = _hover(cfg)
+    target = np.array([5.0, -3.0, 0.0])
+    _feed(gs, 0.0, hover, target)
+    gs.step(0.0, DT, [1, 2, 3], [])
+    away = {s: p + np.array([3.0, 0.0, -1.5]) for s, p in hover.items()}
+    _feed(gs, DT, away, target)
+    gs.step(DT, DT, [1, 2, 3], [1, 2, 3])
+    gs.return_home()
+    _feed(gs, 2 * DT, away, target)
+    step = gs.step(2 * DT, DT, [1, 2, 3], [1, 2, 3])
+    assert step.formation.status == "returning home" and step.at_home == frozenset()
+    for s in (1, 2, 3):
+        np.testing.assert_allclose(step.goals[s], hover[s])
+    _feed(gs, 3 * DT, hover, target)
+    step = gs.step(3 * DT, DT, [1, 2, 3], [1, 2, 3])
+    assert step.at_home == frozenset({1, 2, 3})
+
+
+def test_setpoints_never_go_below_the_altitude_floor(cfg: DeploymentConfig) -> None:
+    gs = GroundStation(cfg)
+    low = {s: np.array([*cfg.scenario.spawns[k][:2], 0.05]) for k, s in enumerate(cfg.sysids)}
+    target = np.array([5.0, -3.0, 0.0])
+    for k in range(50):
+        _feed(gs, k * DT, low, target)
+        step = gs.step(k * DT, DT, [1, 2, 3], [1, 2, 3] if k else [])
+        for out in step.setpoints.values():
+            assert out.pos_enu[2] >= cfg.safety.min_altitude_m - 1e-12
+            assert out.pos_enu[2] > cfg.safety.min_altitude_m or out.vel_enu[2] >= 0.0
+
+
+def test_counts_are_placed_along_the_trajectory_and_unplaceable_ones_are_gaps(cfg: DeploymentConfig) -> None:
+    gs = GroundStation(cfg)
+    pos = _hover(cfg)
+    target = np.array([5.0, -3.0, 0.0])
+    t = 100.0
+    for k in range(60):
+        _feed(gs, t + k * 0.05, pos, target)
+        gs.step(t + k * 0.05, 0.05, [1, 2, 3], [1, 2, 3])
+    gs.add_counts(CountBatch(sysid=1, seq=0, t0=t + 1.0, t1=t + 1.1, counts=1))   # placed
+    gs.add_counts(CountBatch(sysid=2, seq=0, t0=t + 5.0, t1=t + 5.1, counts=0))   # no trajectory: gap
+    gs.add_counts(CountBatch(sysid=3, seq=0, t0=t - 50.0, t1=t - 49.9, counts=0))  # before the window
+    step = gs.step(t + 3.0, 0.05, [1, 2, 3], [1, 2, 3])
+    d = step.detection
+    assert d.gaps == 1
+    assert d.statistic > 0.0  # one count where mu > 1
+    assert d.elapsed_s == pytest.approx(3.0, abs=1e-9)
