@@ -130,6 +130,7 @@ _OBSTACLE_ROWS = 2
 _OBSTACLE_MARGIN_M = 1e-3
 _RELINEARISE = 4
 _DEFAULT_RANGE_BEYOND_CLEARANCE_M = 2.0
+_UP = np.array([0.0, 0.0, 1.0])
 
 
 @dataclass(frozen=True)
@@ -208,6 +209,12 @@ def initial_formation(n: int, d1_m: float, d2_m: float, h_m: float | None,
     return out
 
 
+def _outside_plus_inside(e: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Signed distance from per-axis excesses ``e`` (..., k) over a convex solid's extents."""
+    out = np.maximum(e, 0.0)
+    return np.sqrt(np.einsum("...k,...k->...", out, out)) + np.minimum(e.max(axis=-1), 0.0)
+
+
 class _ObstacleGeometry:
     """The scenario's convex obstacles as arrays, for nearest-surface queries (ENU, m).
 
@@ -230,83 +237,78 @@ class _ObstacleGeometry:
         self.sph_c = np.array([o.center for o in spheres], dtype=float).reshape(-1, 3)
         self.sph_r = np.array([o.radius for o in spheres], dtype=float)
         self.count = len(boxes) + len(cyls) + len(spheres)
+        self._kinds = [k for k, items in (("box", boxes), ("cylinder", cyls), ("sphere", spheres)) if items]
 
-    def nearest(self, q: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64],
-                                                        NDArray[np.float64]]:
-        """Signed distance (N, M), nearest surface point (N, M, 3) and outward unit normal
-        (N, M, 3) of every obstacle to every point of ``q`` (N, 3) ENU m.
+    def nearest(self, q: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Signed distance (N, M) and outward unit normal (N, M, 3) of every obstacle to every
+        point of ``q`` (N, 3) ENU m; the nearest surface point is ``q - dist * normal``.
 
-        Outside an obstacle the point is its projection onto the solid and the normal points
-        from it to ``q``; on or inside the solid, the nearest face's point and outward normal.
-        Either way the obstacle lies in ``{y : n . (y - p) <= 0}`` (a supporting half-space).
+        Outside an obstacle the normal points from its projection onto the solid to ``q`` (the
+        gradient of the distance); on or inside the solid it is the nearest face's outward
+        normal. Either way the obstacle lies in ``{y : n . (y - p) <= 0}`` (a supporting
+        half-space at the surface point p).
         """
-        parts = [f(q) for f, k in ((self._boxes, len(self.box_c)), (self._cylinders, len(self.cyl_c)),
-                                   (self._spheres, len(self.sph_c))) if k]
-        dist = np.concatenate([p[0] for p in parts], axis=1)
-        point = np.concatenate([p[1] for p in parts], axis=1)
-        normal = np.concatenate([p[2] for p in parts], axis=1)
-        return dist, point, normal
+        parts = []
+        if len(self.box_c):
+            d = q[:, None, :] - self.box_c[None]
+            sign = np.where(d >= 0.0, 1.0, -1.0)
+            sign[..., 2] = 1.0  # no bottom face: the way out is up
+            e = d * sign - self.box_h[None]
+            parts.append((e, sign))
+        if len(self.cyl_c):
+            d = q[:, None, :] - self.cyl_c[None]
+            r = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)
+            # On the axis the radial direction is undefined; +x is as good as any (deterministic).
+            off_axis = r > _ON_SURFACE_M
+            safe_r = np.where(off_axis, r, 1.0)
+            radial = np.stack([np.where(off_axis, d[..., 0] / safe_r, 1.0), d[..., 1] / safe_r], axis=-1)
+            # Axis 0 is the radial direction, axis 1 up; expanded to 3D below.
+            parts.append((np.stack([r - self.cyl_r[None], d[..., 2] - self.cyl_h[None]], axis=-1), radial))
+        if len(self.sph_c):
+            d = q[:, None, :] - self.sph_c[None]
+            r = np.sqrt(np.einsum("nmk,nmk->nm", d, d))
+            # At the centre every direction is a way out; up is deterministic.
+            off_centre = r > _ON_SURFACE_M
+            normal = np.where(off_centre[..., None], d / np.where(off_centre, r, 1.0)[..., None], _UP)
+            parts.append((r - self.sph_r[None], normal))
+        dists, normals = [], []
+        for kind, (e, aux) in zip(self._kinds, parts, strict=True):
+            if kind == "sphere":
+                dists.append(e)
+                normals.append(aux)
+                continue
+            pos = np.maximum(e, 0.0)
+            out = np.sqrt(np.einsum("...k,...k->...", pos, pos))
+            inside = out < _ON_SURFACE_M
+            # Inside: the face of the largest (least negative) excess; outside: the gradient.
+            face = e == e.max(axis=-1, keepdims=True)
+            face &= np.cumsum(face, axis=-1) == 1  # ties: the first axis, deterministic
+            g = np.where(inside[..., None], face.astype(float), pos / np.where(inside, 1.0, out)[..., None])
+            if kind == "box":
+                normals.append(g * aux)
+            else:
+                normals.append(np.concatenate([g[..., :1] * aux, g[..., 1:]], axis=-1))
+            dists.append(out + np.minimum(e.max(axis=-1), 0.0))
+        return np.concatenate(dists, axis=1), np.concatenate(normals, axis=1)
 
-    def _boxes(self, q: NDArray[np.float64]) -> tuple[NDArray[np.float64], ...]:
-        d = q[:, None, :] - self.box_c[None]
-        h = np.broadcast_to(self.box_h[None], d.shape)
-        lo = -h.copy()
-        lo[..., 2] = -np.inf
-        proj = np.clip(d, lo, h)
-        diff = d - proj
-        out = np.sqrt(np.einsum("nmk,nmk->nm", diff, diff))
-        inside = out < _ON_SURFACE_M
-        sign = np.where(d >= 0.0, 1.0, -1.0)
-        sign[..., 2] = 1.0  # no bottom face: the way out is up
-        depth = np.stack([h[..., 0] - np.abs(d[..., 0]), h[..., 1] - np.abs(d[..., 1]),
-                          h[..., 2] - d[..., 2]], axis=-1)
-        k = np.argmin(depth, axis=-1)
-        face = np.zeros_like(d)
-        np.put_along_axis(face, k[..., None], np.take_along_axis(sign, k[..., None], axis=-1), axis=-1)
-        on_face = np.where(face != 0.0, face * h, d)
-        safe = np.where(inside, 1.0, out)[..., None]
-        normal = np.where(inside[..., None], face, diff / safe)
-        point = np.where(inside[..., None], on_face, proj) + self.box_c[None]
-        dist = np.where(inside, -np.min(depth, axis=-1), out)
-        return dist, point, normal
-
-    def _cylinders(self, q: NDArray[np.float64]) -> tuple[NDArray[np.float64], ...]:
-        d = q[:, None, :] - self.cyl_c[None]
-        r = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)
-        radius, half = self.cyl_r[None], self.cyl_h[None]
-        # On the axis the radial direction is undefined; +x is as good as any (deterministic).
-        safe_r = np.where(r > _ON_SURFACE_M, r, 1.0)
-        u = np.stack([np.where(r > _ON_SURFACE_M, d[..., 0] / safe_r, 1.0),
-                      np.where(r > _ON_SURFACE_M, d[..., 1] / safe_r, 0.0), np.zeros_like(r)], axis=-1)
-        pr = np.minimum(r, radius)
-        proj = np.concatenate([u[..., :2] * pr[..., None], np.minimum(d[..., 2], half)[..., None]], axis=-1)
-        diff = d - proj
-        out = np.sqrt(np.einsum("nmk,nmk->nm", diff, diff))
-        inside = out < _ON_SURFACE_M
-        side_depth, top_depth = radius - r, half - d[..., 2]
-        side = side_depth < top_depth
-        up = np.zeros_like(d)
-        up[..., 2] = 1.0
-        face = np.where(side[..., None], u, up)
-        on_side = np.concatenate([u[..., :2] * radius[..., None], d[..., 2:]], axis=-1)
-        on_top = np.concatenate([d[..., :2], np.broadcast_to(half[..., None], (*r.shape, 1))], axis=-1)
-        on_face = np.where(side[..., None], on_side, on_top)
-        safe = np.where(inside, 1.0, out)[..., None]
-        normal = np.where(inside[..., None], face, diff / safe)
-        point = np.where(inside[..., None], on_face, proj) + self.cyl_c[None]
-        dist = np.where(inside, -np.minimum(side_depth, top_depth), out)
-        return dist, point, normal
-
-    def _spheres(self, q: NDArray[np.float64]) -> tuple[NDArray[np.float64], ...]:
-        d = q[:, None, :] - self.sph_c[None]
-        r = np.sqrt(np.einsum("nmk,nmk->nm", d, d))
-        # At the centre every direction is a way out; up is deterministic.
-        up = np.zeros_like(d)
-        up[..., 2] = 1.0
-        off_centre = r > _ON_SURFACE_M
-        normal = np.where(off_centre[..., None], d / np.where(off_centre, r, 1.0)[..., None], up)
-        point = self.sph_c[None] + normal * self.sph_r[None, :, None]
-        return r - self.sph_r[None], point, normal
+    def distance(self, q: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Signed distance (N, M) of every point of ``q`` (N, 3) ENU m to every obstacle (m)."""
+        parts = []
+        if len(self.box_c):
+            d = q[:, None, :] - self.box_c[None]
+            e = np.abs(d)
+            e[..., 2] = d[..., 2]  # no bottom face
+            e -= self.box_h[None]
+            parts.append(_outside_plus_inside(e))
+        if len(self.cyl_c):
+            d = q[:, None, :] - self.cyl_c[None]
+            e = np.stack([np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2) - self.cyl_r[None],
+                          d[..., 2] - self.cyl_h[None]], axis=-1)
+            parts.append(_outside_plus_inside(e))
+        if len(self.sph_c):
+            d = q[:, None, :] - self.sph_c[None]
+            parts.append(np.sqrt(np.einsum("nmk,nmk->nm", d, d)) - self.sph_r[None])
+        return np.concatenate(parts, axis=1)
 
 
 class FormationSolver:
@@ -450,6 +452,10 @@ class FormationSolver:
         self._l_pos = self._l > 0
         self._l_check = self._l.copy()
         self._obs_normals = np.tile(np.array([0.0, 0.0, 1.0]), (self.n, self._k_obs, 1))
+        self._rows_at: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
+        self._vehicle_index = np.arange(self.n)[:, None]
+        self._certificate: tuple[NDArray[np.float64],
+                                 tuple[NDArray[np.float64], NDArray[np.float64]]] | None = None
         self._u = np.full(self._n_rows, np.inf)
         # Small problems: a dense copy of A makes the feasibility product cheaper than scipy's.
         self._small = self._n_rows * 3 * n <= 4096
@@ -475,26 +481,40 @@ class FormationSolver:
         """Supporting half-spaces of the nearest obstacles of each goal ``target + lin``: sets the
         normals (for Ax) and the lower bounds of the obstacle rows."""
         assert self._geom is not None
-        dist, point, normal = self._geom.nearest(target + lin)
-        idx = np.argsort(dist, axis=1, kind="stable")[:, :self._k_obs]
-        d = np.take_along_axis(dist, idx, axis=1)
-        p = np.take_along_axis(point, idx[..., None], axis=1)
-        nrm = np.take_along_axis(normal, idx[..., None], axis=1)
+        dist, normal = self._geom.nearest(target + lin)
+        order = np.argsort(dist, axis=1, kind="stable")
+        rows = self._vehicle_index
+        idx = order[:, :self._k_obs]
+        d, nrm = dist[rows, idx], normal[rows, idx]
         active = d <= self.obstacle_range_m
         # An inactive row keeps the normal OSQP already has: no refactorisation for it.
         self._obs_normals = np.where(active[..., None], nrm, self._obs_normals)
-        rhs = self.obstacle_clearance_m + np.einsum("ikc,ikc->ik", nrm, p - target)
+        # With the surface point p = x_t + lin - d n: c + n.(p - x_t) = c - d + n.lin.
+        rhs = self.obstacle_clearance_m - d + np.einsum("ikc,ic->ik", nrm, lin)
         l_obs = np.where(active, rhs, -np.inf).ravel()
         base = self._n_base_rows
         self._l_check[base:] = l_obs
         self._l[base:] = l_obs + _OBSTACLE_MARGIN_M
+        # Distance from each linearisation point to the nearest obstacle without an active row.
+        unrowed = np.where(active, np.inf, d).min(axis=1)
+        if dist.shape[1] > self._k_obs:
+            unrowed = np.minimum(unrowed, dist[rows[:, 0], order[:, self._k_obs]])
+        self._rows_at = (lin, unrowed)
 
     def _clearance_deficit(self, target: NDArray[np.float64], o: NDArray[np.float64]) -> float:
         """How far (m) the closest goal ``target + o`` is inside the obstacle clearance (<= 0: clear)."""
         if self._geom is None:
             return -math.inf
-        dist, _, _ = self._geom.nearest(target + o)
-        return self.obstacle_clearance_m - float(dist.min())
+        cert = self._certificate
+        if cert is not None and cert[0] is o:
+            # o met the rows of the obstacles that had one (checked in _qp_step); the distance
+            # is 1-Lipschitz, so the others are at least their distance at the linearisation
+            # point less how far the goal moved. Clear if that is enough: no distance evaluation.
+            lin, unrowed = cert[1]
+            moved = np.sqrt(np.einsum("ij,ij->i", o - lin, o - lin))
+            if float((unrowed - moved).min()) >= self.obstacle_clearance_m:
+                return -math.inf
+        return self.obstacle_clearance_m - float(self._geom.distance(target + o).min())
 
     def _weights(self, lin: NDArray[np.float64]) -> tuple[NDArray[np.float64], float, float]:
         """Gradient weights at ``lin`` and its (p, log PMD bound)."""
@@ -620,6 +640,8 @@ class FormationSolver:
             return None, f"{status}, constraint violated by {violation:.2e} m", weights
         step = x.reshape(self.n, 3)
         self._last_step = step
+        if self._geom is not None:
+            self._certificate = (step, self._rows_at)
         return step, "solved", weights
 
     def solve(self, target_pos_enu: ArrayLike, prev_positions: ArrayLike | None = None) -> FormationResult:
