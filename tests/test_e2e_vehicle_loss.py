@@ -1,7 +1,9 @@
 """Vehicle loss, end to end: one ``sitl-sim`` process per vehicle, one is killed mid-run.
 
 The ground station must drop the lost vehicle from the formation, re-plan with
-the rest within 1 s of declaring the link lost, and still decide.
+the rest within 1 s of declaring the link lost, take the vehicle back when it
+returns, and still decide. The target is cold, so the decision waits for the
+deadline and leaves time for the return.
 """
 
 from __future__ import annotations
@@ -75,12 +77,15 @@ def test_killing_a_vehicle_replans_with_the_rest_and_still_decides(tmp_path: Pat
         router.declare_subscriber("radswarm/default/formation", on_formation)
         router.declare_subscriber("radswarm/default/detection", on_detection)
         try:
-            for k in (1, 2, 3):
-                log = open(tmp_path / f"sitl-{k}.log", "wb")  # noqa: SIM115 - closed with the process
+            def start_vehicle(k: int, attempt: int = 0) -> None:
+                log = open(tmp_path / f"sitl-{k}-{attempt}.log", "wb")  # noqa: SIM115 - closed with the process
                 procs[f"sitl{k}"] = subprocess.Popen(
                     [str(BIN / "sitl-sim"), "--vehicles", "1", "--sysid", str(k), "--base-port", str(base),
-                     "--gcs-port", str(free_port()), "--zenoh", zenoh_ep, "--target-epoch", epoch],
+                     "--gcs-port", str(free_port()), "--zenoh", zenoh_ep, "--target-epoch", epoch, "--cold"],
                     stdout=log, stderr=subprocess.STDOUT)
+
+            for k in (1, 2, 3):
+                start_vehicle(k)
             serve_log = open(tmp_path / "serve.log", "wb")  # noqa: SIM115
             procs["serve"] = subprocess.Popen([str(BIN / "gcs"), "serve", "--config", str(config)],
                                               stdout=serve_log, stderr=subprocess.STDOUT)
@@ -104,6 +109,15 @@ def test_killing_a_vehicle_replans_with_the_rest_and_still_decides(tmp_path: Pat
             with lock:
                 t_replan = next(t for t, f in formations if t > t_kill and f.sysids == [1, 2])
             assert t_replan - t_kill <= LINK_LOSS_S + 1.0, (t_replan - t_kill)
+
+            # The vehicle comes back (on the ground at its spawn point): it is brought up again
+            # and rejoins the formation.
+            start_vehicle(3, attempt=1)
+            t_back = time.monotonic()
+            wait_for(lambda: team_of(3) and any(t > t_back and len(f.sysids) == 3 for t, f in formations),
+                     40, interval=0.1, what="vehicle 3 back in the formation")
+            with lock:
+                assert not detections or detections[-1].decision == "pending", "decided before the rejoin"
 
             def decided() -> bool:
                 with lock:
