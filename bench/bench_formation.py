@@ -7,6 +7,11 @@ solved cold once (deterministic first solution, iterated to convergence), then f
 and 6 (seeded multistart; time per local solve and in total), and the last columns give the
 speed ratio at equal PMD bound (the QP's bound over nlopt's, which should be <= 1.01).
 Parameters: the paper's detector and source, d1 = 1.5 m, d2 = 0.5 m, h = 0.5 m, T = 100 s.
+
+A second table runs the paper's 8-box world (protocol/worlds/paper.toml) with the target circling
+the box at (-6, 0) at radius 3 m, 1.5 m/s, goals kept 0.65 m from every obstacle, and gives the
+warm cycle time against the same solver and path without obstacles (ratio in the same run), the
+fallbacks and the smallest goal-obstacle distance over the run.
 """
 
 from __future__ import annotations
@@ -20,8 +25,11 @@ import numpy as np
 from gcs.detection import DetectionModel
 from gcs.formation import FormationSolver
 from gcs.reference import optimal_formation
+from protocol.world import load_scenario
 
 SIZES = (3, 6, 12, 25, 50, 100)
+OBSTACLE_SIZES = (3, 6, 12, 50)
+CLEARANCE = 0.65
 NLOPT_SIZES = (3, 6)
 D1, D2, H, T = 1.5, 0.5, 0.5, 100.0
 
@@ -32,8 +40,8 @@ def _cycles(n: int, quick: bool) -> int:
 
 
 def bench_qp(n: int, model: DetectionModel, cycles: int, refresh_tol: float) -> dict[str, float]:
-    cold_iterations = 200 if n <= 12 else 30 if n <= 25 else 10
-    solver = FormationSolver(n, D1, D2, H, model, T, cold_iterations=cold_iterations, refresh_tol=refresh_tol)
+    solver = FormationSolver(n, D1, D2, H, model, T, cold_iterations=_cold_iterations(n),
+                             refresh_tol=refresh_tol)
     t0 = time.perf_counter()
     first = solver.solve(np.zeros(3))
     cold_ms = 1e3 * (time.perf_counter() - t0)
@@ -48,6 +56,29 @@ def bench_qp(n: int, model: DetectionModel, cycles: int, refresh_tol: float) -> 
         fallbacks += res.fallback
     return {"cold_ms": cold_ms, "median_ms": float(np.median(times)),
             "p95_ms": float(np.percentile(times, 95)), "pmd": res.pmd_bound, "fallbacks": fallbacks}
+
+
+def _cold_iterations(n: int) -> int:
+    return 200 if n <= 12 else 30 if n <= 25 else 10
+
+
+def bench_obstacles(n: int, model: DetectionModel, cycles: int, with_obstacles: bool) -> dict[str, float]:
+    scenario = load_scenario("paper")
+    obstacles = scenario.obstacles if with_obstacles else ()
+    solver = FormationSolver(n, D1, D2, H, model, T, cold_iterations=_cold_iterations(n),
+                             obstacles=obstacles, obstacle_clearance_m=CLEARANCE)
+    solver.solve(np.array([-3.0, 0.0, 0.0]))
+    times, fallbacks, clearance = [], 0, math.inf
+    for k in range(1, cycles + 1):
+        ang = 0.005 * k  # 1.5 m/s on a circle of radius 3 m around the box at (-6, 0), 100 Hz
+        target = np.array([-6.0 + 3.0 * math.cos(ang), 3.0 * math.sin(ang), 0.0])
+        t0 = time.perf_counter()
+        res = solver.solve(target)
+        times.append(1e3 * (time.perf_counter() - t0))
+        fallbacks += res.fallback
+        clearance = min(clearance, float(scenario.obstacle_distance(res.positions_enu).min()))
+    return {"median_ms": float(np.median(times)), "p95_ms": float(np.percentile(times, 95)),
+            "fallbacks": fallbacks, "clearance_m": clearance}
 
 
 def main() -> None:
@@ -79,6 +110,20 @@ def main() -> None:
                       f"{r.solve_ms / q['median_ms']:.0f}x total"]
         else:
             cells += ["", "", "", ""]
+        print("| " + " | ".join(cells) + " |")
+    print()
+    print(f"Paper world (8 boxes), target circling the box at (-6, 0), clearance {CLEARANCE} m")
+    print()
+    cols = ["N", "obstacles median ms", "obstacles p95 ms", "none median ms", "median ratio",
+            "fallbacks", "min goal-obstacle m", "none: min goal-obstacle m"]
+    print("| " + " | ".join(cols) + " |")
+    print("|" + "|".join("-" * (len(c) + 2) for c in cols) + "|")
+    for n in OBSTACLE_SIZES:
+        cycles = (300 if n <= 12 else 60) if args.quick else (1257 if n <= 12 else 150)  # 1257: one lap
+        obs, none = bench_obstacles(n, model, cycles, True), bench_obstacles(n, model, cycles, False)
+        cells = [f"{n}", f"{obs['median_ms']:.3f}", f"{obs['p95_ms']:.3f}", f"{none['median_ms']:.3f}",
+                 f"{obs['median_ms'] / none['median_ms']:.2f}", f"{obs['fallbacks']}",
+                 f"{obs['clearance_m']:.3f}", f"{none['clearance_m']:.3f}"]
         print("| " + " | ".join(cells) + " |")
 
 

@@ -484,7 +484,7 @@ class FormationSolver:
         dist, normal = self._geom.nearest(target + lin)
         order = np.argsort(dist, axis=1, kind="stable")
         rows = self._vehicle_index
-        idx = order[:, :self._k_obs]
+        idx = np.sort(order[:, :self._k_obs], axis=1)  # slots in obstacle order: fewer swaps
         d, nrm = dist[rows, idx], normal[rows, idx]
         active = d <= self.obstacle_range_m
         # An inactive row keeps the normal OSQP already has: no refactorisation for it.
