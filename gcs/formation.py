@@ -627,8 +627,8 @@ class FormationSolver:
         # so scaling o by max(l / Ax) >= 1 meets every one with l > 0 exactly, and with them the
         # true separations (a^T v <= |v|); the scale is 1 + O(eps), a negligible change of (4a).
         # Obstacle rows are not homogeneous: they were tightened by _OBSTACLE_MARGIN_M, which
-        # covers both OSQP's residual and what the 1 + O(eps) scaling moves them, and are checked
-        # against their untightened bound below.
+        # covers OSQP's residual, what the 1 + O(eps) scaling moves them and a normal not pushed
+        # (moved < refresh_tol), and are checked against their untightened bound below.
         x = res.x
         lhs = self._A_dense @ x if self._A_dense is not None else self._A @ x
         lhs_pos = lhs[self._l_pos]
@@ -676,6 +676,11 @@ class FormationSolver:
             target = self._last_target if self._last_target is not None else np.zeros(3)
         offsets = self._last_feasible.copy()
         weights, _, log_pmd = self._weights(offsets)
+        deficit = self._clearance_deficit(target, offsets)
+        if deficit > _TOL_M:
+            # Moved with the target, the held formation can reach into an obstacle's clearance;
+            # the station has to know that it is not a safe goal set.
+            status = f"{status}; the held formation is {deficit:.3g} m inside the obstacle clearance"
         return FormationResult(
             positions_enu=target + offsets, offsets=offsets, weights=weights, status=status,
             solve_ms=1e3 * (time.perf_counter() - t0), pmd_bound=math.exp(log_pmd), fallback=True,

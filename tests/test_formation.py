@@ -211,6 +211,9 @@ def test_target_inside_a_box_clearance_with_an_infeasible_restriction_falls_back
     prev = target + np.array([[-0.2, 0.0, 0.0], [1.5, 1.5, 1.0], [1.5, -1.5, 1.0]])
     res = solver.solve(target, prev_positions=prev)
     assert res.fallback and "infeasible" in res.status
+    # Moved with the target, the held formation reaches into the clearance, and says so.
+    assert "inside the obstacle clearance" in res.status
+    assert _min_clearance(res.positions_enu) < CLEARANCE
     np.testing.assert_allclose(res.offsets, good.offsets)
     np.testing.assert_allclose(res.positions_enu, target + good.offsets)
     assert math.isfinite(res.pmd_bound)
