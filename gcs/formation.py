@@ -83,16 +83,25 @@ ground. Each vehicle has rows for its two nearest obstacles; one farther than
 ``obstacle_range_m`` from the linearisation point leaves its row inactive (lower bound -inf).
 Two rows per vehicle keep the sparsity fixed, so obstacles change only values in the warm
 workspace (``l`` every cycle, ``Ax`` when a normal moved). In the paper's world the boxes'
-footprints are at least 4.4 m apart, so a goal is within reach of two obstacles at once at
-most (two rows suffice; one would let a goal that slides along one box into the other's range
-be caught only by the check below). A goal that still lands inside the clearance of an obstacle
-it had no row for is re-linearised where it landed (at most four extra steps, else fallback).
+footprints are at least 5.0 m apart, so no point is within the clearance of two boxes, and two
+rows cover the gaps between neighbours (with one, a goal sliding along one box into the other's
+clearance would be caught only by the check below); the two rows are kept in obstacle order,
+so a swap of nearest and second-nearest does not swap rows. A goal that still lands inside the clearance of
+an obstacle it had no row for is re-linearised where it landed (at most four extra steps, else
+fallback). The distance is 1-Lipschitz, so a goal that moved by less than the distance of its
+nearest row-less obstacle at the linearisation point (minus c) is certified clear without
+evaluating the distance again: the usual cycle costs one nearest-surface query.
 The obstacle rows do not pass through the origin of offset space, so the scaling below does
 not meet them: OSQP gets them tightened by 1 mm (more than its residual plus what the
 scaling moves them), and the final check is against the untightened bound. When the
 restriction is infeasible (for example a target inside an obstacle's clearance with a vehicle
 linearised between it and the obstacle) the result is the last feasible formation moved with
-the target, ``fallback=True`` and OSQP's status.
+the target, ``fallback=True`` and OSQP's status (which also says when that held formation
+reaches into an obstacle's clearance). Measured (bench/bench_formation.py, target circling the
+box at (-6, 0) of the paper's world at 1.5 m/s, c = 0.65 m): warm cycles cost 2.5-3x those
+without obstacles up to N = 12 (0.3-0.8 ms); at N = 50 about 12x (~30 ms), because the
+formation then spans several boxes and its restricted optimum moves with the target, so each
+cycle is a new QP for OSQP (~500 iterations) rather than a repeat of the last one.
 
 The OSQP workspace is set up once (fixed sparsity) and updated in place each cycle:
 ``Px`` (weights), ``Ax`` (directions) -- only when they moved by more than ``refresh_tol``,
