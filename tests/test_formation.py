@@ -199,6 +199,20 @@ def test_goals_keep_the_obstacle_clearance_around_a_box(n: int, path: str, secon
     assert worst == pytest.approx(CLEARANCE, abs=5e-3)
 
 
+def test_goal_landing_in_a_clearance_without_a_row_is_relinearised() -> None:
+    # With the range equal to the clearance a row switches on only once its goal is inside the
+    # clearance, so the warm step regularly lands goals there: each must be re-linearised where
+    # it landed (without that step this path gives about one fallback per 50 cycles).
+    solver = FormationSolver(4, FD1, FD2, FH, MODEL, 100.0, obstacles=PAPER.obstacles,
+                             obstacle_clearance_m=CLEARANCE, obstacle_range_m=CLEARANCE)
+    for k in range(600):
+        target = _circle(0.01 * k)
+        res = solver.solve(target)
+        assert not res.fallback and res.status == "solved", (k, res.status)
+        assert _min_clearance(res.positions_enu) >= CLEARANCE - 1e-6
+        assert constraint_violation(res.offsets, FD1, FD2, FH) <= 1e-6
+
+
 def test_target_inside_a_box_clearance_with_an_infeasible_restriction_falls_back() -> None:
     solver = FormationSolver(3, FD1, FD2, FH, MODEL, 100.0, obstacles=PAPER.obstacles,
                              obstacle_clearance_m=CLEARANCE)
