@@ -243,9 +243,12 @@ class GroundStation:
         n = len(team)
         solver = self._solvers.get(n)
         if solver is None:
+            # Goals stay outside the planner's inflated obstacles, by the tracking margin: a goal
+            # the planner cannot reach sets its vehicle against its neighbours.
             solver = self._solvers[n] = FormationSolver(
                 n, self.cfg.safety.formation_d1_m, self.cfg.safety.formation_d2_m, self._floor, self.model,
-                self.cfg.detection.deadline_s)
+                self.cfg.detection.deadline_s, obstacles=self.cfg.scenario.obstacles,
+                obstacle_clearance_m=self.planner_params.clearance_m + self.cfg.safety.tracking_margin_m)
         prev = None
         if team != self._team:
             log.info("team is now %s: re-planning the formation for %d vehicle(s)", list(team), n)
