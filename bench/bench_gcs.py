@@ -7,7 +7,9 @@ Run: ``.venv/bin/python bench/bench_gcs.py [--quick]`` (Linux: reads /proc/<pid>
    ``GroundStation.step`` whose team is the whole fleet (take-off ticks left out). The baseline,
    run in the same process on the same seed, is the same station with one ``gcs.planner.Planner``
    per vehicle in a Python loop in place of the vectorised ``FleetPlanner``; the ratio is
-   baseline / fleet at the median.
+   baseline / fleet at the median. The step includes the formation QP (eq. 4; its one cold
+   solve falls on the first full-team tick), assignment (eq. 5), the planners (eqs. 6-8) and
+   the LRT fusion. ``contacts`` are the collisions ``LockstepSim`` counted in the FleetPlanner run.
 2. **Networked.** ``sitl-sim --vehicles N`` and ``gcs serve --config`` as two processes on loopback,
    a Zenoh router in this process. Once the log shows the whole fleet in the team, a window of
    ``--window`` s is measured: tick compute p50 / p99 as ``gcs serve`` logs them every 5 s (the
@@ -49,7 +51,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
@@ -107,6 +109,15 @@ def free_tcp() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def udp_bound(ports: Iterable[int]) -> bool:
+    """Whether every one of ``ports`` has a bound UDP socket (read from /proc, without binding)."""
+    bound = set()
+    for line in Path("/proc/net/udp").read_text().splitlines()[1:]:
+        local = line.split()[1]
+        bound.add(int(local.rsplit(":", 1)[1], 16))
+    return all(p in bound for p in ports)
 
 
 def cpu_s(pid: int) -> float:
@@ -238,18 +249,19 @@ def lockstep_cycles(n: int, per_vehicle: bool, ticks: int) -> tuple[NDArray[np.f
 
 def table_lockstep(quick: bool) -> None:
     # Take-off to 2.5 m is the first ~300 ticks; the rest fly the full team.
-    ticks = 600 if quick else 1500
+    ticks = 600 if quick else 1200
     print(f"## 1. Lockstep cycle time (GroundStation.step, full-team ticks of {ticks} at 100 Hz, seed 0)")
     print()
     print("| N | ticks | FleetPlanner median ms | p95 ms | p99 ms | per-vehicle Planner median ms | "
-          "p95 ms | p99 ms | ratio (median) | in 10 ms (FleetPlanner p99) |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "p95 ms | p99 ms | ratio (median) | in 10 ms (FleetPlanner p99) | contacts |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for n in LOCKSTEP_SIZES:
-        fleet, _ = lockstep_cycles(n, False, ticks)
+        fleet, res = lockstep_cycles(n, False, ticks)
         base, _ = lockstep_cycles(n, True, ticks)
         print(f"| {n} | {fleet.size} | {pct(fleet, 50):.2f} | {pct(fleet, 95):.2f} | {pct(fleet, 99):.2f} | "
               f"{pct(base, 50):.2f} | {pct(base, 95):.2f} | {pct(base, 99):.2f} | "
-              f"{pct(base, 50) / pct(fleet, 50):.1f}x | {'yes' if pct(fleet, 99) < 10.0 else 'NO'} |",
+              f"{pct(base, 50) / pct(fleet, 50):.1f}x | {'yes' if pct(fleet, 99) < 10.0 else 'NO'} | "
+              f"{res.contacts} |",
               flush=True)
     print()
 
@@ -259,8 +271,10 @@ def table_lockstep(quick: bool) -> None:
 
 def networked(n: int, window_s: float, tmp: Path) -> dict[str, float]:
     """sitl-sim and gcs serve as processes; the loop's log and both processes' CPU over a window."""
-    veh_base, sitl_gcs = free_base(n), free_base(1)
-    # sitl-sim sends vehicle k's offboard link to veh_base + k; gcs serve listens there.
+    # One block for every port (separately chosen blocks may overlap); sitl-sim sends vehicle k's
+    # offboard link to veh_base + k, where gcs serve listens.
+    veh_base = free_base(n + 1)
+    sitl_gcs = veh_base + n
     cfg_path = tmp / f"serve-{n}.toml"
     log_path = tmp / f"serve-{n}.log"
     with zenoh_router() as zport:
@@ -268,12 +282,15 @@ def networked(n: int, window_s: float, tmp: Path) -> dict[str, float]:
         sitl = gcs_proc = None
         with open(log_path, "w") as log:
             try:
+                gcs_proc = subprocess.Popen([GCS, "serve", "--config", str(cfg_path)],
+                                            stdout=subprocess.DEVNULL, stderr=log)
+                # The vehicles' ephemeral source ports must not take the ground station's ports first.
+                wait_for(lambda: gcs_proc.poll() is None and udp_bound(range(veh_base, veh_base + n)), 30.0,
+                         "gcs serve's link ports")
                 sitl = subprocess.Popen([SITL, "--vehicles", str(n), "--base-port", str(veh_base),
                                          "--gcs-port", str(sitl_gcs), "--zenoh", f"tcp/127.0.0.1:{zport}",
                                          "--seed", "0"],
                                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-                gcs_proc = subprocess.Popen([GCS, "serve", "--config", str(cfg_path)],
-                                            stdout=subprocess.DEVNULL, stderr=log)
 
                 def loop_lines() -> list[tuple[int, int, float, float, int]]:
                     out = []
@@ -285,7 +302,7 @@ def networked(n: int, window_s: float, tmp: Path) -> dict[str, float]:
 
                 def alive() -> bool:
                     for p, name in ((sitl, "sitl-sim"), (gcs_proc, "gcs serve")):
-                        if p.poll() is not None:
+                        if p is None or p.poll() is not None:
                             raise RuntimeError(f"{name} exited with {p.returncode}; log {log_path}")
                     return True
 
@@ -333,19 +350,19 @@ def table_networked(sizes: Sequence[int], window_s: float, tmp: Path) -> None:
 # ---------------------------------------------------------------------------- 3. latency
 
 
-def tap_main(pairs: list[tuple[int, int]], conn: Any) -> None:
-    """Forward every vehicle link (vehicle -> listen port, gcs port <- ephemeral socket) both ways.
+def tap_main(links: list[tuple[int, int, int]], stop: Any, out_path: str) -> None:
+    """Forward every vehicle link both ways: vehicle -> ``listen`` port, ``upstream`` port -> gcs port.
 
     Runs in its own process so its timestamps do not wait for the ground station's GIL. Records
     (vehicle index, time_boot_ms, monotonic at receipt) of every SET_POSITION_TARGET_LOCAL_NED
-    coming from the ground station; sends them over ``conn`` when told to stop.
+    coming from the ground station and saves them to ``out_path`` (.npy) once ``stop`` is set.
     """
-    from_vehicle, to_gcs, vehicle_addr = [], [], [None] * len(pairs)
-    for listen_port, gcs_port in pairs:
+    from_vehicle, to_gcs, vehicle_addr = [], [], [None] * len(links)
+    for listen_port, upstream_port, gcs_port in links:
         a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         a.bind(("127.0.0.1", listen_port))
         b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        b.bind(("127.0.0.1", 0))
+        b.bind(("127.0.0.1", upstream_port))
         b.connect(("127.0.0.1", gcs_port))
         from_vehicle.append(a)
         to_gcs.append(b)
@@ -354,15 +371,9 @@ def tap_main(pairs: list[tuple[int, int]], conn: Any) -> None:
     poller = select.poll()
     for fd in index:
         poller.register(fd, select.POLLIN)
-    poller.register(conn.fileno(), select.POLLIN)
     records: list[tuple[int, int, float]] = []
-    forwarded = 0
-    running = True
-    while running:
-        for fd, _ in poller.poll(1000):
-            if fd == conn.fileno():
-                running = False
-                continue
+    while not stop.is_set():
+        for fd, _ in poller.poll(100):
             k, up = index[fd]
             if up:
                 data, addr = from_vehicle[k].recvfrom(65535)
@@ -383,15 +394,15 @@ def tap_main(pairs: list[tuple[int, int]], conn: Any) -> None:
                 records.append((k, struct.unpack_from("<I", data, 10)[0], t))
             if vehicle_addr[k] is not None:
                 from_vehicle[k].sendto(data, vehicle_addr[k])
-                forwarded += 1
-    conn.recv()
-    conn.send(records)
-    conn.close()
+    np.save(out_path, np.asarray(records, dtype=float).reshape(-1, 3))
 
 
-def latency(n: int, window_s: float) -> dict[str, Any]:
+def latency(n: int, window_s: float, tmp: Path) -> dict[str, Any]:
     """In-process serve, real sitl-sim, a tap process between them; per-setpoint latencies, ms."""
-    veh_base, gcs_base, sitl_gcs = free_base(n), free_base(n), free_base(1)
+    # One block for every port: vehicles -> tap (n), ground station (n), tap -> ground station (n),
+    # the vehicles' GCS link (1).
+    veh_base = free_base(3 * n + 1)
+    gcs_base, up_base, sitl_gcs = veh_base + n, veh_base + 2 * n, veh_base + 3 * n
     ticks: list[float] = []           # monotonic at each station.step call
     sent: list[tuple[int, int, float, float]] = []  # (sysid, time_boot_ms, tick monotonic, sendto monotonic)
     team_size = [0]
@@ -419,29 +430,31 @@ def latency(n: int, window_s: float) -> dict[str, Any]:
             mav.send = stamped_send
 
     ctx = mp.get_context("spawn")
-    parent, child = ctx.Pipe()
-    tap = ctx.Process(target=tap_main, args=([(veh_base + k, gcs_base + k) for k in range(n)], child),
-                      daemon=True)
-    tap.start()
+    tap_stop = ctx.Event()
+    out_path = str(tmp / f"tap-{n}.npy")
+    tap = ctx.Process(target=tap_main, daemon=True, args=(
+        [(veh_base + k, up_base + k, gcs_base + k) for k in range(n)], tap_stop, out_path))
     stop = threading.Event()
-    result: dict[str, Any] = {}
+    sitl = th = None
     with zenoh_router() as zport:
         cfg = parse_config(config_text(n, gcs_base, zport), where=f"<bench latency N={n}>")
-        sitl = None
-        th = None
         try:
-            sitl = subprocess.Popen([SITL, "--vehicles", str(n), "--base-port", str(veh_base),
-                                     "--gcs-port", str(sitl_gcs), "--zenoh", f"tcp/127.0.0.1:{zport}",
-                                     "--seed", "0"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            tap.start()
+            wait_for(lambda: tap.is_alive() and udp_bound(range(veh_base, veh_base + n)), 30.0, "the tap")
             with patched(gcs.serve, "GroundStation", TickStation), \
                     patched(gcs.serve, "VehicleLink", StampedLink):
-                th = threading.Thread(target=lambda: result.update(r=gcs.serve.serve(cfg, stop=stop)),
+                th = threading.Thread(target=gcs.serve.serve, args=(cfg,), kwargs={"stop": stop},
                                       name="serve", daemon=True)
                 th.start()
+                wait_for(lambda: th.is_alive() and udp_bound(range(gcs_base, gcs_base + n)), 30.0,
+                         "the ground station's link ports")
+                sitl = subprocess.Popen([SITL, "--vehicles", str(n), "--base-port", str(veh_base),
+                                         "--gcs-port", str(sitl_gcs), "--zenoh", f"tcp/127.0.0.1:{zport}",
+                                         "--seed", "0"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
                 def full_team() -> bool:
-                    if sitl.poll() is not None or not th.is_alive():
-                        raise RuntimeError("sitl-sim or serve ended during bring-up")
+                    if sitl.poll() is not None or not th.is_alive() or not tap.is_alive():
+                        raise RuntimeError("sitl-sim, serve or the tap ended during bring-up")
                     return team_size[0] == n
 
                 wait_for(full_team, 90.0, f"all {n} vehicles in the team")
@@ -449,22 +462,23 @@ def latency(n: int, window_s: float) -> dict[str, Any]:
                 t0 = time.monotonic()
                 wait_for(lambda: time.monotonic() - t0 >= window_s, window_s + 5, "the window", 0.5)
                 measuring.clear()
-                result["sent"] = list(sent)
         finally:
             stop.set()
             if th is not None:
                 th.join(60.0)
             if sitl is not None:
                 stop_process(sitl, 10.0)
-            parent.send("stop")
-            records = parent.recv() if parent.poll(20.0) else []
-            tap.join(10.0)
+            tap_stop.set()
+            tap.join(20.0)
             if tap.is_alive():
                 tap.kill()
-    got = {(k + 1, ms): t for k, ms, t in records}
+                tap.join(5.0)
+    if tap.exitcode != 0 or not Path(out_path).exists():
+        raise RuntimeError(f"the tap process failed (exit code {tap.exitcode})")
+    got = {(int(k) + 1, int(ms)): t for k, ms, t in np.load(out_path)}
     tick_send, send_recv, tick_recv = [], [], []
     lost = 0
-    for sysid, ms, t_tick, t_send in result["sent"]:
+    for sysid, ms, t_tick, t_send in sent:
         t_recv = got.get((sysid, ms))
         if t_recv is None:
             lost += 1
@@ -472,11 +486,11 @@ def latency(n: int, window_s: float) -> dict[str, Any]:
         tick_send.append(1e3 * (t_send - t_tick))
         send_recv.append(1e3 * (t_recv - t_send))
         tick_recv.append(1e3 * (t_recv - t_tick))
-    return {"setpoints": len(result["sent"]), "lost": lost, "tick_send": np.asarray(tick_send),
+    return {"setpoints": len(sent), "lost": lost, "tick_send": np.asarray(tick_send),
             "send_recv": np.asarray(send_recv), "tick_recv": np.asarray(tick_recv)}
 
 
-def table_latency(sizes: Sequence[int], window_s: float) -> None:
+def table_latency(sizes: Sequence[int], window_s: float, tmp: Path) -> None:
     print(f"## 3. Setpoint latency, loop tick -> receipt at the vehicle's socket "
           f"(loopback, {window_s:g} s window)")
     print()
@@ -484,7 +498,7 @@ def table_latency(sizes: Sequence[int], window_s: float) -> None:
           "tick->receipt p50 ms | p99 ms | max ms | p99 <= 2 ms |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for n in sizes:
-        r = latency(n, window_s)
+        r = latency(n, window_s, tmp)
         a, b, c = r["tick_send"], r["send_recv"], r["tick_recv"]
         print(f"| {n} | {r['setpoints']} | {r['lost']} | {pct(a, 50):.3f} | {pct(a, 99):.3f} | "
               f"{pct(b, 50):.3f} | {pct(b, 99):.3f} | {pct(c, 50):.3f} | {pct(c, 99):.3f} | "
@@ -502,7 +516,7 @@ def main() -> None:
     # The lockstep take-off of 50 vehicles grazes obstacles; counted in table 1, not logged.
     logging.getLogger("sitl_sim").setLevel(logging.ERROR)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    window = args.window if args.window is not None else 8.0 if args.quick else 20.0
+    window = args.window if args.window is not None else 8.0 if args.quick else 15.0
     skip = {s.strip() for s in args.skip.split(",") if s.strip()}
     net_sizes = (3,) if args.quick else (3, 10)
     print(f"bench_gcs: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, "
@@ -513,8 +527,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench_gcs-") as tmp:
         if "2" not in skip:
             table_networked(net_sizes, window, Path(tmp))
-    if "3" not in skip:
-        table_latency(net_sizes, window)
+        if "3" not in skip:
+            table_latency(net_sizes, window, Path(tmp))
 
 
 if __name__ == "__main__":
