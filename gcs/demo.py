@@ -184,6 +184,9 @@ def run_demo(cfg: DeploymentConfig, *, out_dir: Path, cold: bool = False, n_vehi
             first = parse_endpoint(cfg.vehicles[0].endpoint).port - (cfg.vehicles[0].sysid - 1)
             sitl_cmd = [_script("sitl-sim"), "--vehicles", str(n), "--fleet", cfg.fleet,
                         "--base-port", str(first),
+                        "--source-intensity", repr(cfg.detection.a),
+                        "--background", repr(cfg.detection.beta_cps),
+                        "--cross-section", repr(cfg.vehicles[0].cross_section_m2),
                         "--scenario", str(cfg.world.scenario), "--zenoh", router_ep, "--seed", str(seed)]
             if cold:
                 sitl_cmd.append("--cold")

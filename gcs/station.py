@@ -113,7 +113,7 @@ class GroundStation:
         self._floor = max(safety.h_m, safety.min_altitude_m)
         p = cfg.planner
         self.planner_params = PlannerParams(kappa=p.kappa, lam=p.lam, lam_sq=p.lam_sq, k_phi=p.k_phi,
-                                            v_max=safety.v_max_m_s, d1_m=safety.d1_m)
+                                            v_max=safety.v_max_m_s, d1_m=safety.formation_d1_m)
         self._planner = FleetPlanner(cfg.scenario, self.planner_params)
         self._solvers: dict[int, FormationSolver] = {}
         self._assigner = Assigner(margin=p.assignment_margin_m2)

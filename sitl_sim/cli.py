@@ -59,6 +59,12 @@ def run(
     fleet: Annotated[str, typer.Option("--fleet", help="fleet name in the Zenoh keys")] = "default",
     cold: Annotated[bool, typer.Option("--cold", help="no radiation source: detectors count background only")
                     ] = False,
+    source_a: Annotated[float, typer.Option(
+        "--source-intensity", help="source intensity a of eq. (1) (1.7e4 ~ 5 uCi Cf-252)")] = 1.7e4,
+    background_cps: Annotated[float, typer.Option(
+        "--background", help="detector background rate beta, counts/s")] = 0.00583,
+    cross_section_m2: Annotated[float, typer.Option(
+        "--cross-section", help="detector cross-section chi, m^2")] = 2.77e-6,
     seed: Annotated[int, typer.Option("--seed", min=0, help="seed of every random number generator")] = 0,
     zenoh: Annotated[list[str] | None, typer.Option(
         "--zenoh", help=_ROUTER_HELP)
@@ -100,10 +106,16 @@ def run(
         endpoints = ()
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from sitl_sim.detectors import DetectorModel
+
+    try:
+        detector = DetectorModel(chi_m2=cross_section_m2, beta_cps=background_cps, a=source_a)
+    except ValueError as exc:
+        raise _fail("--source-intensity/--background/--cross-section", str(exc)) from None
     try:
         cfg = NodeConfig(n_vehicles=vehicles, scenario=scn, first_sysid=first, host=host, base_port=base_port,
                          gcs_port=gcs_port, signing_key=key, fleet=fleet, hot=not cold, seed=seed,
-                         zenoh_connect=endpoints, target_epoch=target_epoch)
+                         zenoh_connect=endpoints, target_epoch=target_epoch, detector=detector)
     except ValueError as exc:
         raise _fail("options", str(exc)) from None
 

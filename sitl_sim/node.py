@@ -22,6 +22,7 @@ numbers let subscribers see the gap.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import selectors
@@ -59,6 +60,7 @@ class NodeConfig:
 
     ``zenoh_connect``: Zenoh endpoints to connect to; empty: no Zenoh at all.
     ``bind_host``: local address the links bind (their ports are ephemeral).
+    ``detector``: the detectors and source of eq. (1) (``hot`` overrides its ``hot``).
     ``target_epoch``: Unix time (s) at which the target started its path; processes given the
     same epoch simulate the same target. None: when this process starts.
     """
@@ -73,6 +75,7 @@ class NodeConfig:
     signing_key: SigningKey | None = None
     fleet: str = "default"
     hot: bool = True
+    detector: DetectorModel = field(default_factory=DetectorModel)
     seed: int = 0
     zenoh_connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
     target_epoch: float | None = None
@@ -141,7 +144,7 @@ class SitlNode:
         target_t0 = 0.0 if cfg.target_epoch is None else max(0.0, time.time() - cfg.target_epoch)
         self.sim = LockstepSim(SimConfig(
             n_vehicles=cfg.n_vehicles, scenario=cfg.scenario, first_sysid=cfg.first_sysid, seed=cfg.seed,
-            detector=DetectorModel(hot=cfg.hot), target_t0_s=target_t0))
+            detector=dataclasses.replace(cfg.detector, hot=cfg.hot), target_t0_s=target_t0))
         self._dt = round(self.sim.cfg.physics_hz / cfg.loop_hz) / self.sim.cfg.physics_hz
         self._zeros = np.zeros((cfg.n_vehicles, 3))
         self.autopilots = [

@@ -82,6 +82,21 @@ def _config_on_free_ports(tmp_path: Path) -> tuple[Path, int]:
     return path, zport
 
 
+def _hot_config(tmp_path: Path) -> Path:
+    """configs/sim.toml with a four times stronger source (a = 6.8e4, ~20 uCi).
+
+    With the paper's 5 uCi the top detector sees ~0.12 counts/s: over a 50 s window the
+    decision needs about four counts, and a hot target is missed roughly one run in three
+    (the Chernoff PMD bound is 0.52). A test must not depend on that coin; the stronger
+    source makes the hot decision near certain, and everything else stays the paper's.
+    """
+    text = (ROOT / "configs" / "sim.toml").read_text()
+    assert "a = 1.7e4" in text
+    path = tmp_path / "hot.toml"
+    path.write_text(text.replace("a = 1.7e4", "a = 6.8e4"))
+    return path
+
+
 def _plan_pmd(config: Path) -> float:
     out = subprocess.run([GCS, "plan", "--config", str(config), "--json"], capture_output=True, text=True,
                          timeout=120, check=True)
@@ -98,12 +113,13 @@ def test_hot_demo_decides_radioactive_and_a_plain_client_decodes_every_key(tmp_p
     if not _port_free(7447):
         pytest.fail("tcp/127.0.0.1:7447 is taken: the demo's default router endpoint must be free")
     out_dir = tmp_path / "run"
+    config = _hot_config(tmp_path)
     client = subprocess.Popen([sys.executable, "-c", PLAIN_CLIENT, "200"], stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True)
     try:
         assert client.stdout is not None and client.stdout.readline().strip() == "ready"
-        demo = subprocess.run([GCS, "demo", "--out", str(out_dir)], capture_output=True, text=True,
-                              timeout=240)
+        demo = subprocess.run([GCS, "demo", "--config", str(config), "--out", str(out_dir)],
+                              capture_output=True, text=True, timeout=240)
         seen_text, client_err = client.communicate(timeout=60)
     finally:
         if client.poll() is None:
@@ -115,9 +131,9 @@ def test_hot_demo_decides_radioactive_and_a_plain_client_decodes_every_key(tmp_p
     summary = json.loads((out_dir / "summary.json").read_text())
     assert summary["v"] == 1 and summary["radioactive"] is True
     assert summary["pfa_bound"] <= 1e-3
-    cfg = load_config(ROOT / "configs" / "sim.toml")
+    cfg = load_config(config)
     _check_safety(summary, cfg.safety.d1_m, cfg.safety.d2_m)
-    ratio = summary["formation_pmd_bound"] / _plan_pmd(ROOT / "configs" / "sim.toml")
+    ratio = summary["formation_pmd_bound"] / _plan_pmd(config)
     assert abs(ratio - 1.0) <= 0.01, ratio
     for name in ("vehicle-1.tlog", "vehicle-2.tlog", "vehicle-3.tlog", "zenoh.jsonl", "report.html",
                  "top_view.png", "inter_vehicle.png", "vehicle_target.png", "navigation.png",
