@@ -18,18 +18,21 @@ Run: ``.venv/bin/python bench/bench_gcs.py [--quick]`` (Linux: reads /proc/<pid>
    (utime + stime from /proc over wall time; 100 % is one core).
 3. **Setpoint latency.** ``gcs.serve.serve`` runs in this process against ``sitl-sim`` with two
    bench-only wrappers: the station records ``time.monotonic()`` when the loop calls
-   ``station.step`` (the tick: the loop has woken and read the link snapshots a few tens of
-   microseconds before), and each link's pymavlink ``send`` records, for every
-   SET_POSITION_TARGET_LOCAL_NED, its ``time_boot_ms``, its tick and ``monotonic()`` just
-   before ``sendto``. A tap *process*
-   stands between ``sitl-sim`` and the ground station on every vehicle link, forwarding
-   datagrams both ways; it timestamps each setpoint datagram with ``time.monotonic()`` right
-   after ``recvfrom`` returns (CLOCK_MONOTONIC, one clock for all processes on Linux), at the
-   point the vehicle would receive it. Setpoints are matched per vehicle by ``time_boot_ms``
-   (one per vehicle per 10 ms tick, so unambiguous). Columns: tick -> sendto (the station's compute and
-   the sends to vehicles before it in the loop), sendto -> receipt (the kernel's loopback and
-   the receiver's wake-up), and tick -> receipt, which the 2 ms p99 target is about.
-   Setpoints sent and never seen by the tap are counted as lost.
+   ``station.step`` (the tick: the loop has just woken and read the link snapshots), and each
+   link's pymavlink ``send`` records, for every SET_POSITION_TARGET_LOCAL_NED, its
+   ``time_boot_ms``, its tick and ``monotonic()`` just before ``sendto``. A tap *process* stands
+   between ``sitl-sim`` and the ground station on every vehicle link, forwarding datagrams both
+   ways; it timestamps each setpoint datagram with ``time.monotonic()`` right after ``recv``
+   returns (CLOCK_MONOTONIC, one clock for all processes on Linux): the point where a vehicle
+   would receive it. Setpoints are matched per vehicle by ``time_boot_ms`` (one per vehicle per
+   10 ms tick, so unambiguous). Columns: tick -> sendto (the station's compute and the sends to
+   the vehicles before it in the loop), sendto -> receipt (loopback and the receiver's wake-up),
+   and tick -> receipt, which the 2 ms p99 target is about. Setpoints sent and never seen by
+   the tap are counted as lost. The tap's hop delays what ``sitl-sim`` itself receives (and its
+   telemetry) a little; it is not in the measured path, but it takes CPU on the same cores.
+
+``--quick`` runs 600 lockstep ticks and N = 3 only with 8 s windows (about 2 minutes); the
+default runs 1200 ticks, N = 3 and 10 networked with 15 s windows (about 7 minutes on 2 cores).
 
 The machine is shared (see the load average printed first): networked numbers include
 scheduling delay from whatever else runs.
@@ -38,6 +41,7 @@ scheduling delay from whatever else runs.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
 import multiprocessing as mp
 import os
@@ -75,6 +79,8 @@ GCS = str(Path(sys.executable).with_name("gcs"))
 TICK_HZ = os.sysconf("SC_CLK_TCK")
 LOCKSTEP_SIZES = (3, 10, 50)
 SET_POSITION_TARGET_LOCAL_NED = 84
+TAP_RECORD = np.dtype([("k", "<u4"), ("ms", "<u4"), ("t", "<f8")])
+"""One setpoint seen by the tap: vehicle index, time_boot_ms, monotonic s at receipt."""
 _LOOP_RE = re.compile(r"loop: (\d+) ticks, (\d+) overruns, tick compute p50 ([\d.]+) ms p99 ([\d.]+) ms, "
                       r"team \[([\d, ]*)\]")
 
@@ -353,10 +359,13 @@ def table_networked(sizes: Sequence[int], window_s: float, tmp: Path) -> None:
 def tap_main(links: list[tuple[int, int, int]], stop: Any, out_path: str) -> None:
     """Forward every vehicle link both ways: vehicle -> ``listen`` port, ``upstream`` port -> gcs port.
 
-    Runs in its own process so its timestamps do not wait for the ground station's GIL. Records
+    Runs in its own process so its timestamps do not wait for the ground station's GIL. Appends
     (vehicle index, time_boot_ms, monotonic at receipt) of every SET_POSITION_TARGET_LOCAL_NED
-    coming from the ground station and saves them to ``out_path`` (.npy) once ``stop`` is set.
+    coming from the ground station to ``out_path`` as it goes (``TAP_RECORD``), until ``stop``.
     """
+    # If the parent has to terminate it, say where it was.
+    faulthandler.register(signal.SIGTERM, chain=True)
+    out = open(out_path, "wb", buffering=0)  # noqa: SIM115 - written to until the loop ends
     from_vehicle, to_gcs, vehicle_addr = [], [], [None] * len(links)
     for listen_port, upstream_port, gcs_port in links:
         a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -371,7 +380,6 @@ def tap_main(links: list[tuple[int, int, int]], stop: Any, out_path: str) -> Non
     poller = select.poll()
     for fd in index:
         poller.register(fd, select.POLLIN)
-    records: list[tuple[int, int, float]] = []
     while not stop.is_set():
         for fd, _ in poller.poll(100):
             k, up = index[fd]
@@ -391,10 +399,10 @@ def tap_main(links: list[tuple[int, int, int]], stop: Any, out_path: str) -> Non
             # SET_POSITION_TARGET_LOCAL_NED's payload starts with time_boot_ms (uint32).
             if len(data) >= 14 and data[0] == 0xFD and int.from_bytes(data[7:10], "little") == \
                     SET_POSITION_TARGET_LOCAL_NED:
-                records.append((k, struct.unpack_from("<I", data, 10)[0], t))
+                out.write(struct.pack("<IId", k, struct.unpack_from("<I", data, 10)[0], t))
             if vehicle_addr[k] is not None:
                 from_vehicle[k].sendto(data, vehicle_addr[k])
-    np.save(out_path, np.asarray(records, dtype=float).reshape(-1, 3))
+    out.close()
 
 
 def latency(n: int, window_s: float, tmp: Path) -> dict[str, Any]:
@@ -431,7 +439,7 @@ def latency(n: int, window_s: float, tmp: Path) -> dict[str, Any]:
 
     ctx = mp.get_context("spawn")
     tap_stop = ctx.Event()
-    out_path = str(tmp / f"tap-{n}.npy")
+    out_path = str(tmp / f"tap-{n}.bin")
     tap = ctx.Process(target=tap_main, daemon=True, args=(
         [(veh_base + k, up_base + k, gcs_base + k) for k in range(n)], tap_stop, out_path))
     stop = threading.Event()
@@ -469,13 +477,18 @@ def latency(n: int, window_s: float, tmp: Path) -> dict[str, Any]:
             if sitl is not None:
                 stop_process(sitl, 10.0)
             tap_stop.set()
-            tap.join(20.0)
+            tap.join(10.0)
+            if tap.is_alive():
+                print("bench_gcs: the tap did not stop within 10 s; terminating it", file=sys.stderr)
+                tap.terminate()
+                tap.join(5.0)
             if tap.is_alive():
                 tap.kill()
                 tap.join(5.0)
-    if tap.exitcode != 0 or not Path(out_path).exists():
+    if not Path(out_path).exists():
         raise RuntimeError(f"the tap process failed (exit code {tap.exitcode})")
-    got = {(int(k) + 1, int(ms)): t for k, ms, t in np.load(out_path)}
+    rec = np.fromfile(out_path, dtype=TAP_RECORD)
+    got = {(int(k) + 1, int(ms)): float(t) for k, ms, t in zip(rec["k"], rec["ms"], rec["t"], strict=True)}
     tick_send, send_recv, tick_recv = [], [], []
     lost = 0
     for sysid, ms, t_tick, t_send in sent:
