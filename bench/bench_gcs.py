@@ -373,6 +373,9 @@ def tap_main(links: list[tuple[int, int, int]], stop: Any, out_path: str) -> Non
         b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         b.bind(("127.0.0.1", upstream_port))
         b.connect(("127.0.0.1", gcs_port))
+        # Non-blocking: poll also reports a socket whose ICMP error a send has consumed since.
+        a.setblocking(False)
+        b.setblocking(False)
         from_vehicle.append(a)
         to_gcs.append(b)
     index = {s.fileno(): (k, True) for k, s in enumerate(from_vehicle)}
@@ -384,15 +387,18 @@ def tap_main(links: list[tuple[int, int, int]], stop: Any, out_path: str) -> Non
         for fd, _ in poller.poll(100):
             k, up = index[fd]
             if up:
-                data, addr = from_vehicle[k].recvfrom(65535)
+                try:
+                    data, addr = from_vehicle[k].recvfrom(65535)
+                except (BlockingIOError, ConnectionRefusedError):
+                    continue
                 vehicle_addr[k] = addr
                 # Refused while the ground station is not listening yet; the vehicle repeats itself.
-                with suppress(ConnectionRefusedError):
+                with suppress(BlockingIOError, ConnectionRefusedError):
                     to_gcs[k].send(data)
                 continue
             try:
                 data = to_gcs[k].recv(65535)
-            except ConnectionRefusedError:
+            except (BlockingIOError, ConnectionRefusedError):
                 continue
             t = time.monotonic()
             # MAVLink 2: magic, len, incompat, compat, seq, sysid, compid, msgid (3 bytes), payload;
@@ -401,7 +407,8 @@ def tap_main(links: list[tuple[int, int, int]], stop: Any, out_path: str) -> Non
                     SET_POSITION_TARGET_LOCAL_NED:
                 out.write(struct.pack("<IId", k, struct.unpack_from("<I", data, 10)[0], t))
             if vehicle_addr[k] is not None:
-                from_vehicle[k].sendto(data, vehicle_addr[k])
+                with suppress(BlockingIOError, ConnectionRefusedError):
+                    from_vehicle[k].sendto(data, vehicle_addr[k])
     out.close()
 
 
