@@ -140,6 +140,18 @@ def test_hot_demo_decides_radioactive_and_a_plain_client_decodes_every_key(tmp_p
                  "detection.png"):
         assert (out_dir / name).stat().st_size > 0, name
 
+    # gcs report re-renders the run from its tlogs and recorded samples alone.
+    (out_dir / "top_view.png").unlink()
+    again = subprocess.run([GCS, "report", str(out_dir)], capture_output=True, text=True, timeout=120)
+    assert again.returncode == 0, again.stderr
+    assert (out_dir / "top_view.png").stat().st_size > 0
+    rerendered = json.loads((out_dir / "summary.json").read_text())
+    assert rerendered["radioactive"] is True
+    assert rerendered["min_inter_vehicle_m"] == pytest.approx(summary["min_inter_vehicle_m"])
+    bad = subprocess.run([GCS, "report", str(tmp_path / "no-such-run")], capture_output=True, text=True,
+                         timeout=60)
+    assert bad.returncode == 2 and "no-such-run" in bad.stderr
+
     seen = json.loads(seen_text.strip().splitlines()[-1])
     assert seen["bad"] == [], seen["bad"]
     expected = {"radswarm/default/target/track", "radswarm/default/formation",
