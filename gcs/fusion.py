@@ -261,14 +261,8 @@ class LrtFusion:
             return self._refuse("before window")
         if batch.t1 > self.start_s + self.deadline_s + _EDGE_TOL_S:
             return self._refuse("after deadline")
-        track = self._tracks.get(batch.sysid)
-        if track is None:
-            track = self._tracks[batch.sysid] = _Track(batch.seq)
-        if batch.seq in track.seen:
+        if self._take_seq(batch) is None:
             return self._refuse("duplicate")
-        track.seen.add(batch.seq)
-        track.first = min(track.first, batch.seq)
-        track.last = max(track.last, batch.seq)
         w = self.model.beta_cps * (batch.t1 - batch.t0)
         log_mu = math.log(mean_mu)
         self._log_mu.append(log_mu)
@@ -289,16 +283,23 @@ class LrtFusion:
         Like a lost batch it is left out of both sums and counted in ``gaps``; its sequence
         number is taken, so a copy arriving later is a duplicate.
         """
+        track = self._take_seq(batch)
+        if track is None:
+            return self._refuse("duplicate")
+        track.unusable += 1
+        return "gap"
+
+    def _take_seq(self, batch: CountBatch) -> _Track | None:
+        """Mark ``batch.seq`` seen on its detector's track; None if it was seen before."""
         track = self._tracks.get(batch.sysid)
         if track is None:
             track = self._tracks[batch.sysid] = _Track(batch.seq)
         if batch.seq in track.seen:
-            return self._refuse("duplicate")
+            return None
         track.seen.add(batch.seq)
         track.first = min(track.first, batch.seq)
         track.last = max(track.last, batch.seq)
-        track.unusable += 1
-        return "gap"
+        return track
 
     def add_batch_along(self, batch: CountBatch, det_t: ArrayLike, det_pos_enu: ArrayLike,
                         tgt_t: ArrayLike, tgt_pos_enu: ArrayLike) -> str:
