@@ -51,7 +51,8 @@ PLAIN_CLIENT = textwrap.dedent(
     print("ready", flush=True)
     with zenoh.open(cfg) as s:
         s.declare_subscriber("radswarm/default/**", on_sample)
-        s.liveliness().declare_subscriber("radswarm/default/alive/**", on_alive)
+        # history: tokens declared before this subscriber (gcs serve may be up first) count too
+        s.liveliness().declare_subscriber("radswarm/default/alive/**", on_alive, history=True)
         deadline = time.monotonic() + float(sys.argv[1])
         while time.monotonic() < deadline:
             det = seen.get("radswarm/default/detection")
