@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from conftest import free_port, wait_for
+from conftest import free_port, stop_process, wait_for
 from sitl_helpers import free_port_block
 
 from protocol.topics import DecodeError, Detection, Formation, decode, open_session, session_config
@@ -38,16 +38,6 @@ def _config(tmp_path: Path, base: int, zenoh_ep: str) -> Path:
     path = tmp_path / "loss.toml"
     path.write_text(text)
     return path
-
-
-def _stop(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
 
 
 @pytest.mark.timeout(240)
@@ -127,7 +117,7 @@ def test_killing_a_vehicle_replans_with_the_rest_and_still_decides(tmp_path: Pat
             assert procs["serve"].wait(60) == 0
         finally:
             for p in procs.values():
-                _stop(p)
+                stop_process(p, 15.0)
     serve_text = (tmp_path / "serve.log").read_text()
     assert "vehicle 3: link lost" in serve_text
     assert "team is now [1, 2]" in serve_text

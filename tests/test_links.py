@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import free_port, wait_for
+from conftest import free_port, stop_process, wait_for
 
 from gcs.links import LinkConfig, VehicleLink
 from protocol.mavlink import Setpoint, SigningKey, mavlink
@@ -26,16 +26,6 @@ def start_sitl(base: int, *extra: str) -> subprocess.Popen[bytes]:
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
-def stop(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
 @pytest.fixture
 def vehicle() -> Iterator[tuple[int, subprocess.Popen[bytes]]]:
     base = free_port()
@@ -43,7 +33,7 @@ def vehicle() -> Iterator[tuple[int, subprocess.Popen[bytes]]]:
     try:
         yield base, proc
     finally:
-        stop(proc)
+        stop_process(proc)
 
 
 @pytest.mark.timeout(90)
@@ -96,7 +86,7 @@ def test_link_loss_and_return(tmp_path: Path) -> None:
             assert link.wait_until(lambda s: s.link_up, 10)
             assert link.snapshot().link_losses == 1
     finally:
-        stop(proc)
+        stop_process(proc)
 
 
 @pytest.mark.timeout(60)
@@ -119,7 +109,7 @@ def test_signed_links(tmp_path: Path) -> None:
             assert out.result is None and out.name == "TIMEOUT"
             assert not wrong.snapshot().armed
     finally:
-        stop(proc)
+        stop_process(proc)
 
 
 def test_non_finite_setpoint_is_refused(vehicle) -> None:
