@@ -7,7 +7,13 @@ protocol), the 100 Hz loop, the decision and what follows it.
 
 Setpoints are sent only when the loop has just produced them: if this process
 hangs, the stream stops and each vehicle's own offboard-loss failsafe takes
-over. On a decision with ``on_decision = "land"`` the planners fly the team
+over. Each tick first sends what the previous tick computed and then computes
+the setpoints for the next tick's instant (telemetry and target carried forward
+one period): the send leaves at the tick, not after a compute time that varies
+with the team and the machine's load. The formation is solved on a thread of
+its own (``gcs.formation_worker``), so a long solve does not stall the loop.
+
+On a decision with ``on_decision = "land"`` the planners fly the team
 back to where each vehicle hovered after take-off (keeping d1 and clear of
 obstacles and of the target's path) and each lands there; on Ctrl-C or
 SIGTERM every vehicle lands where it is before the process exits.
@@ -27,6 +33,7 @@ from typing import Any
 import zenoh
 
 from gcs.config import DeploymentConfig
+from gcs.formation_worker import FormationWorker
 from gcs.links import LinkConfig, VehicleLink, VehicleSnapshot
 from gcs.station import GroundStation, StationStep
 from protocol.mavlink import Setpoint
@@ -186,7 +193,8 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
           stop: threading.Event | None = None) -> ServeResult:
     """Run the ground station until it has decided (and landed, if so configured) or is stopped."""
     stop = stop or threading.Event()
-    station = GroundStation(cfg)
+    worker = FormationWorker()
+    station = GroundStation(cfg, formation_worker=worker)
     keys = cfg.keys
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -230,9 +238,15 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
             next_tick = time.monotonic()
             last_report = last_tick = next_tick
             busy: list[float] = []
+            pending: dict[int, Setpoint] = {}
             while not stop.is_set():
                 now_wall = time.time()
                 tick_start = time.monotonic()
+                for v in vehicles:
+                    sp = pending.get(v.sysid)
+                    if sp is not None and not v.done.is_set():
+                        v.link.send_setpoint(sp)
+                pending = {}
                 # The planners integrate over the time that really passed, overruns included.
                 dt = min(max(tick_start - last_tick, 0.2 * period), 10 * period)
                 last_tick = tick_start
@@ -253,12 +267,10 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
                              if v.ready.is_set() and not v.done.is_set() and snaps[v.sysid].link_up]
                 active = [v.sysid for v in vehicles
                           if v.active.is_set() and not v.done.is_set() and snaps[v.sysid].link_up]
-                step = station.step(now_wall, dt, streaming, active)
-                for v in vehicles:
-                    out = step.setpoints.get(v.sysid)
-                    if out is not None:
-                        v.link.send_setpoint(Setpoint(pos_enu=out.pos_enu, vel_enu=out.vel_enu,
-                                                      acc_enu=out.acc_enu, yaw_enu=out.yaw_enu))
+                step = station.step(now_wall + period, dt, streaming, active)
+                pending = {sysid: Setpoint(pos_enu=out.pos_enu, vel_enu=out.vel_enu, acc_enu=out.acc_enu,
+                                           yaw_enu=out.yaw_enu)
+                           for sysid, out in step.setpoints.items()}
                 if ticks % max(1, int(cfg.rates.loop_hz / 10)) == 0:
                     for sysid, s in snaps.items():
                         pub_state[sysid].put(encode(_state_payload(now_wall, s, step, sysid in active)))
@@ -316,6 +328,7 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
             token.undeclare()
     finally:
         stop.set()
+        worker.close()
         for v in vehicles:
             if v.thread is not None:
                 v.thread.join(2.0)

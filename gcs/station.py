@@ -14,6 +14,13 @@ that same tick (linearised about the surviving goals), so the others re-plan
 immediately. Vehicles that are streaming but not yet active (being handed over
 to offboard) are held where they were when they started streaming.
 
+Formation rate: without a ``formation_worker`` the formation is solved inline,
+every tick (lockstep runs: deterministic). With one (``gcs serve``), the tick
+submits the newest target position to the worker's thread and takes its newest
+finished formation, so a solve longer than the loop period (50 vehicles among
+obstacles) never stalls the loop; the goals are the current target plus those
+offsets (``gcs.formation_worker``). A team change is still solved in its own tick.
+
 Detection window: it opens at the first tick with a non-empty team (the
 interception starts) and the deadline counts from there. A count batch enters
 the LRT with the mean SNR over its interval, computed from the vehicle's
@@ -38,6 +45,7 @@ from gcs.assignment import Assigner
 from gcs.config import DeploymentConfig
 from gcs.detection import DetectionModel
 from gcs.formation import FormationResult, FormationSolver
+from gcs.formation_worker import FormationWorker
 from gcs.fusion import LrtFusion
 from gcs.planner import FleetPlanner, PlannerOutput, PlannerParams
 from protocol.topics import CountBatch, Detection, Formation, TargetTrack
@@ -104,8 +112,11 @@ class _Track:
 class GroundStation:
     """The 100 Hz loop body of ``gcs serve`` for one deployment (see the module docstring)."""
 
-    def __init__(self, cfg: DeploymentConfig) -> None:
+    def __init__(self, cfg: DeploymentConfig, *, formation_worker: FormationWorker | None = None) -> None:
         self.cfg = cfg
+        self._worker = formation_worker
+        self._team_gen = 0
+        self._seen_seq = -1
         det, safety = cfg.detection, cfg.safety
         self.model = DetectionModel(chi_m2=cfg.vehicles[0].cross_section_m2, beta_cps=det.beta_cps,
                                     a=det.a, alpha=det.alpha)
@@ -249,14 +260,32 @@ class GroundStation:
                 n, self.cfg.safety.formation_d1_m, self.cfg.safety.formation_d2_m, self._floor, self.model,
                 self.cfg.detection.deadline_s, obstacles=self.cfg.scenario.obstacles,
                 obstacle_clearance_m=self.planner_params.clearance_m + self.cfg.safety.tracking_margin_m)
-        prev = None
         if team != self._team:
             log.info("team is now %s: re-planning the formation for %d vehicle(s)", list(team), n)
             known = [self._goals[s] for s in team if s in self._goals]
             prev = np.asarray(known) if len(known) == n else None
             self._assigner.reset()
             self._team = team
-        result = solver.solve(target_pos, prev)
+            self._team_gen += 1
+            # A new team is planned in this very tick, whoever else uses the solver.
+            if self._worker is None:
+                result = solver.solve(target_pos, prev)
+            else:
+                self._worker.cancel()
+                with self._worker.solver_lock:
+                    result = solver.solve(target_pos, prev)
+        elif self._worker is None:
+            result = solver.solve(target_pos)
+        else:
+            key = (self._team_gen, team)
+            self._worker.submit(key, solver, target_pos)
+            done = self._worker.latest(key)
+            if done is None or done.seq == self._seen_seq:
+                assert self._last is not None  # the team change above solved it
+                # Offsets of a feasible formation keep d1 and d2 wherever the target is.
+                return replace(self._last, positions_enu=target_pos + self._last.offsets)
+            self._seen_seq = done.seq
+            result = replace(done.result, positions_enu=target_pos + done.result.offsets)
         if result.fallback:
             log.warning("formation: %s (holding the last feasible formation)", result.status)
         self._last = result
