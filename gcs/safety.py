@@ -41,8 +41,10 @@ All vectors ENU, metres and m/s; arrays in, arrays out.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -206,48 +208,61 @@ def _hildreth(v0: NDArray, A: NDArray, b: NDArray, max_sweeps: int, tol: float) 
     """Dual coordinate ascent for min ½‖v − v0‖² s.t. A v ≥ b: v = v0 + Aᵀ μ, μ ≥ 0 (batched).
 
     Members whose nominal already satisfies every row are returned as they are; the others
-    are solved one by one on Python floats, where a sweep over a handful of rows costs
-    microseconds (a sweep vectorised over the batch would run as many Python-level row
-    updates as the slowest member needs, for every member).
+    get Hildreth's sweeps over their rows (those with ``b = −inf`` or a zero normal skipped):
+    ``μ_k ← max(0, μ_k + (b_k − a_k · v)/‖a_k‖²)``, ``v ← v + Δμ_k a_k``, until no
+    multiplier moves by more than ``tol`` (as a velocity, ``|Δμ_k| ‖a_k‖``) in a sweep or
+    ``max_sweeps`` sweeps are done. Compiled (``_hildreth_kernel``): a formation of fifty
+    vehicles, packed d1 apart, keeps dozens of conflicting rows active every cycle, whose
+    sweeps cost tens of milliseconds per cycle on Python floats.
     """
     P, K = b.shape
-    mu = np.zeros((P, K))
-    v = v0.copy()
     if K == 0:
-        return v, mu
-    todo = np.flatnonzero(np.any(np.einsum("pkj,pj->pk", A, v0) < b - tol, axis=1))
-    for p in todo:
-        vp, mup = _hildreth_one(v0[p].tolist(), A[p].tolist(), b[p].tolist(), max_sweeps, tol)
-        v[p] = vp
-        mu[p] = mup
-    return v, mu
+        return v0.copy(), np.zeros((P, K))
+    return _hildreth_kernel(np.ascontiguousarray(v0), np.ascontiguousarray(A), np.ascontiguousarray(b),
+                            int(max_sweeps), float(tol))
 
 
-def _hildreth_one(v: list[float], A: list[list[float]], b: list[float], max_sweeps: int,
-                  tol: float) -> tuple[list[float], list[float]]:
-    """``_hildreth`` for one problem, on Python floats; rows with ``b = −inf`` or a zero normal are
-    skipped. Stops when no multiplier moves by more than ``tol`` in a sweep."""
-    K = len(b)
-    mu = [0.0] * K
-    rows = []
-    for k in range(K):
-        a = A[k]
-        n2 = a[0] * a[0] + a[1] * a[1] + a[2] * a[2]
-        if n2 > 0.0 and b[k] > -np.inf:
-            rows.append((k, a, n2, n2**0.5))
-    v = list(v)
-    for _ in range(max_sweeps):
-        change = 0.0
-        for k, a, n2, n in rows:
-            new = mu[k] + (b[k] - (a[0] * v[0] + a[1] * v[1] + a[2] * v[2])) / n2
-            new = max(new, 0.0)
-            dm = new - mu[k]
-            if dm != 0.0:
-                v[0] += dm * a[0]
-                v[1] += dm * a[1]
-                v[2] += dm * a[2]
-                mu[k] = new
-                change = max(change, abs(dm) * n)
-        if change < tol:
-            break
+@numba.njit(cache=True, nogil=True)
+def _hildreth_kernel(v0: NDArray, A: NDArray, b: NDArray, max_sweeps: int,
+                     tol: float) -> tuple[NDArray, NDArray]:  # pragma: no cover - compiled
+    P, K = b.shape
+    v = v0.copy()
+    mu = np.zeros((P, K))
+    rows = np.empty(K, np.int64)
+    norm = np.empty(K)
+    for p in range(P):
+        x, y, z = v0[p, 0], v0[p, 1], v0[p, 2]
+        violated = False
+        for k in range(K):
+            if A[p, k, 0] * x + A[p, k, 1] * y + A[p, k, 2] * z < b[p, k] - tol:
+                violated = True
+                break
+        if not violated:
+            continue
+        n_rows = 0
+        for k in range(K):
+            n2 = A[p, k, 0] * A[p, k, 0] + A[p, k, 1] * A[p, k, 1] + A[p, k, 2] * A[p, k, 2]
+            if n2 > 0.0 and b[p, k] > -np.inf:
+                rows[n_rows] = k
+                norm[n_rows] = n2
+                n_rows += 1
+        for _ in range(max_sweeps):
+            change = 0.0
+            for r in range(n_rows):
+                k = rows[r]
+                n2 = norm[r]
+                a0, a1, a2 = A[p, k, 0], A[p, k, 1], A[p, k, 2]
+                new = mu[p, k] + (b[p, k] - (a0 * x + a1 * y + a2 * z)) / n2
+                if new < 0.0:
+                    new = 0.0
+                dm = new - mu[p, k]
+                if dm != 0.0:
+                    x += dm * a0
+                    y += dm * a1
+                    z += dm * a2
+                    mu[p, k] = new
+                    change = max(change, abs(dm) * math.sqrt(n2))
+            if change < tol:
+                break
+        v[p, 0], v[p, 1], v[p, 2] = x, y, z
     return v, mu

@@ -11,7 +11,7 @@ from scipy import sparse
 
 from gcs.navigation import NavigationFunction
 from gcs.planner import Planner, PlannerParams, ReferenceState, reference_step
-from gcs.safety import barrier_rows, fleet_vehicle_rows, project_velocity, vehicle_rows
+from gcs.safety import _hildreth, barrier_rows, fleet_vehicle_rows, project_velocity, vehicle_rows
 from protocol.world import Scenario, load_scenario
 
 DT = 0.01
@@ -212,3 +212,49 @@ def test_batched_fleet_crossing_through_the_centre_keeps_d1(world: Scenario) -> 
         assert world.obstacle_distance(x).min() > 0.0
     assert d_min >= params.d1_m - 0.05
     assert np.all(np.linalg.norm(x - goals, axis=1) < 0.1)
+
+
+def _hildreth_oracle(v0: np.ndarray, A: np.ndarray, b: np.ndarray, max_sweeps: int,
+                     tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """Hildreth's sweeps on Python floats, one member at a time: the reference for the compiled kernel."""
+    v_out, mu_out = v0.copy(), np.zeros(b.shape)
+    for p in range(len(b)):
+        if not np.any(A[p] @ v0[p] < b[p] - tol):
+            continue
+        v, mu = v0[p].tolist(), [0.0] * b.shape[1]
+        rows = [(k, A[p, k].tolist(), float(A[p, k] @ A[p, k])) for k in range(b.shape[1])
+                if A[p, k] @ A[p, k] > 0.0 and b[p, k] > -np.inf]
+        for _ in range(max_sweeps):
+            change = 0.0
+            for k, a, n2 in rows:
+                new = max(mu[k] + (b[p, k] - (a[0] * v[0] + a[1] * v[1] + a[2] * v[2])) / n2, 0.0)
+                dm = new - mu[k]
+                if dm != 0.0:
+                    v = [v[j] + dm * a[j] for j in range(3)]
+                    mu[k] = new
+                    change = max(change, abs(dm) * math.sqrt(n2))
+            if change < tol:
+                break
+        v_out[p], mu_out[p] = v, mu
+    return v_out, mu_out
+
+
+@pytest.mark.parametrize("max_sweeps", [3, 100])
+def test_compiled_projection_equals_the_python_oracle(max_sweeps: int) -> None:
+    # Feasible and conflicting rows (b > 0 as for vehicles already closer than d1), inactive
+    # rows (b = −inf), zero rows and members that need no correction, in one batch.
+    rng = np.random.default_rng(23)
+    P, K = 64, 9
+    A = rng.normal(size=(P, K, 3))
+    b = rng.uniform(-2.0, 1.0, (P, K))
+    b[rng.random((P, K)) < 0.2] = -np.inf
+    A[rng.random((P, K)) < 0.1] = 0.0
+    v0 = rng.normal(scale=3.0, size=(P, 3))
+    v0[:8] = 0.0
+    b[:8] = np.minimum(b[:8], -0.1)
+    v, mu = _hildreth(v0, A, b, max_sweeps, 1e-9)
+    v_ref, mu_ref = _hildreth_oracle(v0, A, b, max_sweeps, 1e-9)
+    np.testing.assert_allclose(v, v_ref, rtol=0.0, atol=1e-12)
+    np.testing.assert_allclose(mu, mu_ref, rtol=0.0, atol=1e-12)
+    assert np.count_nonzero(mu > 0.0) > P       # many rows engaged, several per member
+    np.testing.assert_array_equal(v[:8], 0.0)
