@@ -4,12 +4,16 @@ Run: ``.venv/bin/python bench/bench_gcs.py [--quick]`` (Linux: reads /proc/<pid>
 
 1. **Lockstep cycle time.** ``gcs.lockstep.run_lockstep`` flies N = 3, 10, 50 vehicles of
    ``sitl_sim.lockstep.LockstepSim`` (no sockets, one process) and times every
-   ``GroundStation.step`` whose team is the whole fleet (take-off ticks left out). The baseline,
-   run in the same process on the same seed, is the same station with one ``gcs.planner.Planner``
-   per vehicle in a Python loop in place of the vectorised ``FleetPlanner``; the ratio is
-   baseline / fleet at the median. The step includes the formation QP (eq. 4; its one cold
-   solve falls on the first full-team tick), assignment (eq. 5), the planners (eqs. 6-8) and
-   the LRT fusion. ``contacts`` are the collisions ``LockstepSim`` counted in the FleetPlanner run.
+   ``GroundStation.step`` whose team is the whole fleet (take-off ticks left out), three ways on
+   the same seed in the same process: as ``gcs serve`` runs it (formation QP on a
+   ``gcs.formation_worker.FormationWorker`` thread; the tick takes its newest result), with the
+   formation solved inline every tick (what lockstep runs do), and the baseline: inline, with one
+   ``gcs.planner.Planner`` per vehicle in a Python loop in place of the vectorised
+   ``FleetPlanner``. The step includes the formation (eq. 4; the team's first solve falls on the
+   first full-team tick, in that tick, in every mode), assignment (eq. 5), the planners (eqs. 6-8)
+   and the LRT fusion. Lockstep ticks follow each other without waiting, so the worker's
+   formation is more ticks old than in real time. ``contacts`` are the collisions
+   ``LockstepSim`` counted in the worker run.
 2. **Networked.** ``sitl-sim --vehicles N`` and ``gcs serve --config`` as two processes on loopback,
    a Zenoh router in this process. Once the log shows the whole fleet in the team, a window of
    ``--window`` s is measured: tick compute p50 / p99 as ``gcs serve`` logs them every 5 s (the
@@ -17,16 +21,17 @@ Run: ``.venv/bin/python bench/bench_gcs.py [--quick]`` (Linux: reads /proc/<pid>
    ticks (difference of the log's counters over the window) and the CPU of each process
    (utime + stime from /proc over wall time; 100 % is one core).
 3. **Setpoint latency.** ``gcs.serve.serve`` runs in this process against ``sitl-sim`` with two
-   bench-only wrappers: the station records ``time.monotonic()`` when the loop calls
-   ``station.step`` (the tick: the loop has just woken and read the link snapshots), and each
+   bench-only wrappers: the loop's stop event records ``time.monotonic()`` when the loop thread
+   asks it, first thing in every iteration (the tick: the loop has just woken; it then sends
+   the setpoints the previous tick computed for this instant), and each
    link's pymavlink ``send`` records, for every SET_POSITION_TARGET_LOCAL_NED, its
    ``time_boot_ms``, its tick and ``monotonic()`` just before ``sendto``. A tap *process* stands
    between ``sitl-sim`` and the ground station on every vehicle link, forwarding datagrams both
    ways; it timestamps each setpoint datagram with ``time.monotonic()`` right after ``recv``
    returns (CLOCK_MONOTONIC, one clock for all processes on Linux): the point where a vehicle
    would receive it. Setpoints are matched per vehicle by ``time_boot_ms`` (one per vehicle per
-   10 ms tick, so unambiguous). Columns: tick -> sendto (the station's compute and the sends to
-   the vehicles before it in the loop), sendto -> receipt (loopback and the receiver's wake-up),
+   10 ms tick, so unambiguous). Columns: tick -> sendto (the sends to the vehicles before it in
+   the loop, and any wait for the GIL), sendto -> receipt (loopback and the receiver's wake-up),
    and tick -> receipt, which the 2 ms p99 target is about. Setpoints sent and never seen by
    the tap are counted as lost. The tap's hop delays what ``sitl-sim`` itself receives (and its
    telemetry) a little; it is not in the measured path, but it takes CPU on the same cores.
@@ -56,7 +61,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Iterable, Iterator, Sequence
-from contextlib import contextmanager, suppress
+from contextlib import contextmanager, nullcontext, suppress
 from pathlib import Path
 from typing import Any
 
@@ -66,6 +71,7 @@ from numpy.typing import ArrayLike, NDArray
 import gcs.lockstep
 import gcs.serve
 from gcs.config import DeploymentConfig, parse_config
+from gcs.formation_worker import FormationWorker
 from gcs.links import LinkConfig, VehicleLink
 from gcs.planner import Planner, PlannerOutput, PlannerParams
 from gcs.station import GroundStation, StationStep
@@ -223,12 +229,14 @@ class PerVehiclePlanners:
         return outs
 
 
-def timed_station(per_vehicle: bool, record: list[tuple[int, float]]) -> type[GroundStation]:
-    """A GroundStation that records (team size, step ms) per tick; optionally the baseline planner."""
+def timed_station(per_vehicle: bool, record: list[tuple[int, float]],
+                  worker: FormationWorker | None = None) -> type[GroundStation]:
+    """A GroundStation that records (team size, step ms) per tick; optionally the baseline planner,
+    optionally with the formation on ``worker``'s thread (as ``gcs serve`` runs it)."""
 
     class TimedStation(GroundStation):
         def __init__(self, cfg: DeploymentConfig) -> None:
-            super().__init__(cfg)
+            super().__init__(cfg, formation_worker=worker)
             if per_vehicle:
                 # Bench-only: the station's planner slot takes the per-vehicle baseline.
                 self._planner = PerVehiclePlanners(cfg.scenario, self.planner_params)  # type: ignore[assignment]
@@ -242,11 +250,13 @@ def timed_station(per_vehicle: bool, record: list[tuple[int, float]]) -> type[Gr
     return TimedStation
 
 
-def lockstep_cycles(n: int, per_vehicle: bool, ticks: int) -> tuple[NDArray[np.float64], Any]:
+def lockstep_cycles(n: int, per_vehicle: bool, ticks: int,
+                    threaded: bool = False) -> tuple[NDArray[np.float64], Any]:
     """Step times (ms) of the full-team ticks of a lockstep run of n vehicles, and the result."""
     cfg = parse_config(config_text(n, 20000, None), where=f"<bench N={n}>")
     record: list[tuple[int, float]] = []
-    with patched(gcs.lockstep, "GroundStation", timed_station(per_vehicle, record)):
+    with FormationWorker() if threaded else nullcontext() as worker, \
+            patched(gcs.lockstep, "GroundStation", timed_station(per_vehicle, record, worker)):
         res = gcs.lockstep.run_lockstep(cfg, hot=True, seed=0, max_time_s=600.0, stop_at_decision=False,
                                         max_ticks=ticks)
     full = np.asarray([ms for team, ms in record if team == n])
@@ -258,17 +268,21 @@ def table_lockstep(quick: bool) -> None:
     ticks = 600 if quick else 1200
     print(f"## 1. Lockstep cycle time (GroundStation.step, full-team ticks of {ticks} at 100 Hz, seed 0)")
     print()
-    print("| N | ticks | FleetPlanner median ms | p95 ms | p99 ms | per-vehicle Planner median ms | "
-          "p95 ms | p99 ms | ratio (median) | in 10 ms (FleetPlanner p99) | contacts |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| N | ticks | formation worker (as gcs serve) median / p95 / p99 ms | "
+          "inline formation median / p95 / p99 ms | per-vehicle Planner, inline, median / p95 / p99 ms | "
+          "inline / worker (median) | per-vehicle / inline (median) | worker p99 in 10 ms | contacts |")
+    print("|---|---|---|---|---|---|---|---|---|")
+
+    def trio(a: NDArray[np.float64]) -> str:
+        return f"{pct(a, 50):.2f} / {pct(a, 95):.2f} / {pct(a, 99):.2f}"
+
     for n in LOCKSTEP_SIZES:
-        fleet, res = lockstep_cycles(n, False, ticks)
+        threaded, res = lockstep_cycles(n, False, ticks, threaded=True)
+        fleet, _ = lockstep_cycles(n, False, ticks)
         base, _ = lockstep_cycles(n, True, ticks)
-        print(f"| {n} | {fleet.size} | {pct(fleet, 50):.2f} | {pct(fleet, 95):.2f} | {pct(fleet, 99):.2f} | "
-              f"{pct(base, 50):.2f} | {pct(base, 95):.2f} | {pct(base, 99):.2f} | "
-              f"{pct(base, 50) / pct(fleet, 50):.1f}x | {'yes' if pct(fleet, 99) < 10.0 else 'NO'} | "
-              f"{res.contacts} |",
-              flush=True)
+        print(f"| {n} | {threaded.size} | {trio(threaded)} | {trio(fleet)} | {trio(base)} | "
+              f"{pct(fleet, 50) / pct(threaded, 50):.1f}x | {pct(base, 50) / pct(fleet, 50):.1f}x | "
+              f"{'yes' if pct(threaded, 99) < 10.0 else 'NO'} | {res.contacts} |", flush=True)
     print()
 
 
@@ -418,14 +432,21 @@ def latency(n: int, window_s: float, tmp: Path) -> dict[str, Any]:
     # the vehicles' GCS link (1).
     veh_base = free_base(3 * n + 1)
     gcs_base, up_base, sitl_gcs = veh_base + n, veh_base + 2 * n, veh_base + 3 * n
-    ticks: list[float] = []           # monotonic at each station.step call
+    ticks: list[float] = []           # monotonic at the top of each loop iteration (the wake-up)
     sent: list[tuple[int, int, float, float]] = []  # (sysid, time_boot_ms, tick monotonic, sendto monotonic)
     team_size = [0]
     measuring = threading.Event()
 
+    class TickEvent(threading.Event):
+        """The loop's stop event; the loop asks it once per tick, first thing after waking."""
+
+        def is_set(self) -> bool:
+            if threading.current_thread() is th:
+                ticks.append(time.monotonic())
+            return super().is_set()
+
     class TickStation(GroundStation):
         def step(self, t: float, dt: float, streaming: Sequence[int], active: Sequence[int]) -> StationStep:
-            ticks.append(time.monotonic())
             out = super().step(t, dt, streaming, active)
             team_size[0] = len(out.team)
             return out
@@ -449,7 +470,7 @@ def latency(n: int, window_s: float, tmp: Path) -> dict[str, Any]:
     out_path = str(tmp / f"tap-{n}.bin")
     tap = ctx.Process(target=tap_main, daemon=True, args=(
         [(veh_base + k, up_base + k, gcs_base + k) for k in range(n)], tap_stop, out_path))
-    stop = threading.Event()
+    stop = TickEvent()
     sitl = th = None
     with zenoh_router() as zport:
         cfg = parse_config(config_text(n, gcs_base, zport), where=f"<bench latency N={n}>")
