@@ -39,70 +39,30 @@ Axes whose position setpoint is NaN are velocity-controlled: their position erro
 is zero (PX4's behaviour with a velocity setpoint). The commanded force is limited
 to ``max_tilt_rad`` from vertical and to at least 10 % of the weight upward; where a
 limit acts, the Ω_d/Ω̇_d feed-forward is dropped because it no longer describes R_d.
+
+``GeometricController`` evaluates all this per vehicle in compiled scalar code
+(``sitl_sim.kernels``), the code the lockstep runs inside its physics loop;
+tests/test_sitl_controller.py checks it against a plain numpy transcription.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
+from sitl_sim import kernels
 from sitl_sim.airframe import Airframe
 
 __all__ = ["ControlOutput", "GeometricController", "Reference", "vee"]
 
 FloatArray = NDArray[np.float64]
 
-# Levi-Civita symbol: a × b = ε_ijk a_j b_k as one einsum (faster than slicing for small N).
-_EPS = np.zeros((3, 3, 3))
-_EPS[0, 1, 2] = _EPS[1, 2, 0] = _EPS[2, 0, 1] = 1.0
-_EPS[0, 2, 1] = _EPS[2, 1, 0] = _EPS[1, 0, 2] = -1.0
-
-
-def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
-    return np.einsum("ijk,nj,nk->ni", _EPS, a, b)
-
-
-def _cols(*vs: FloatArray) -> FloatArray:
-    """(N, 3) vectors as the columns of (N, 3, k) matrices (np.stack is slow on small arrays)."""
-    return np.array(vs).transpose(1, 2, 0)
-
-
-def _rows(*xs: FloatArray) -> FloatArray:
-    """(N,) arrays as the columns of an (N, k) array."""
-    return np.array(xs).T
-
-
-def _dot(a: FloatArray, b: FloatArray) -> FloatArray:
-    return np.einsum("ij,ij->i", a, b)[:, None]
-
-
 def vee(W: FloatArray) -> FloatArray:
     """so(3) → R³ of the skew part of (..., 3, 3) matrices."""
     return 0.5 * np.stack([W[..., 2, 1] - W[..., 1, 2], W[..., 0, 2] - W[..., 2, 0],
                            W[..., 1, 0] - W[..., 0, 1]], axis=-1)
-
-
-def _unit_derivs(U: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """e = u/‖u‖ and its first two time derivatives from U = (u, u̇, ü), each (N, 3), stacked (3, N, 3).
-
-    With n = ‖u‖: ṅ = u·u̇/n, n̈ = (u̇·u̇ + u·ü − ṅ²)/n, ė = (u̇ − e ṅ)/n, ë = (ü − 2ė ṅ − e n̈)/n;
-    the dot products come from one Gram matrix.
-    """
-    u, du, ddu = U
-    Ut = U.transpose(1, 0, 2)
-    G = Ut @ U.transpose(1, 2, 0)
-    n = np.sqrt(G[:, 0, 0])
-    ndot = G[:, 0, 1] / n
-    nddot = (G[:, 1, 1] + G[:, 0, 2] - ndot * ndot) / n
-    inv = (1.0 / n)[:, None]
-    ndot, nddot = ndot[:, None], nddot[:, None]
-    e = u * inv
-    de = (du - e * ndot) * inv
-    dde = (ddu - 2.0 * de * ndot - e * nddot) * inv
-    return e, de, dde
 
 
 @dataclass(frozen=True)
@@ -142,17 +102,9 @@ class GeometricController:
     """Eq. (10) in full for one airframe and its gains; pure (holds constants only)."""
 
     def __init__(self, airframe: Airframe) -> None:
-        g = airframe.gains
-        self._kx = np.asarray(g.k_x, float)
-        self._kv = np.asarray(g.k_v, float)
-        self._kR = np.asarray(g.k_R, float)
-        self._kW = np.asarray(g.k_Omega, float)
-        self._m = airframe.mass_kg
-        self._g = airframe.gravity_m_s2
-        self._J = np.asarray(airframe.inertia_kg_m2, float)
-        self._D = np.asarray(airframe.drag_n_s_m, float)
-        self._tan_tilt = math.tan(airframe.max_tilt_rad)
-        self._fz_min = 0.1 * airframe.weight_n
+        self.airframe = airframe
+        self.params = kernels.airframe_params(airframe)
+        """The airframe's constants and gains as ``sitl_sim.kernels`` reads them."""
 
     def __call__(self, pos_enu: FloatArray, vel_enu: FloatArray, acc_enu: FloatArray,
                  R_enu_flu: FloatArray, omega_flu: FloatArray, ref: Reference) -> ControlOutput:
@@ -165,66 +117,17 @@ class GeometricController:
         omega_flu : (N, 3) body rates, rad/s.
         ref : the reference (``Reference``).
         """
-        m, R, W = self._m, R_enu_flu, omega_flu
-        e_x = pos_enu - ref.pos_enu
-        e_v = vel_enu - ref.vel_enu
-        e_a = acc_enu - ref.acc_enu
-        e_v_x, e_a_x = e_v, e_a          # derivatives of the (masked) position error
-        pos_free = np.isnan(e_x)
-        if pos_free.any():
-            e_x = np.where(pos_free, 0.0, e_x)
-            e_v_x = np.where(pos_free, 0.0, e_v)
-            e_a_x = np.where(pos_free, 0.0, e_a)
-        zero = np.zeros_like(e_a)
-        # F, Ḟ, F̈ as one (3, N, 3) stack
-        Fs = (m * np.array([ref.acc_enu, ref.jerk_enu, ref.snap_enu])
-              - self._kx * np.array([e_x, e_v_x, e_a_x])
-              - self._kv * np.array([e_v, e_a, zero])
-              + self._D * np.array([vel_enu, acc_enu, zero]))
-        Fs[0, :, 2] += m * self._g
-
-        F = Fs[0]
-        fz = np.maximum(F[:, 2], self._fz_min)
-        fxy = np.hypot(F[:, 0], F[:, 1])
-        fxy_max = self._tan_tilt * fz
-        limited = (fz != F[:, 2]) | (fxy > fxy_max)
-        if limited.any():
-            scale = np.where(fxy > fxy_max, fxy_max / np.maximum(fxy, 1e-12), 1.0)
-            Fs[0] = _rows(F[:, 0] * scale, F[:, 1] * scale, fz)
-            Fs[1:, limited] = 0.0
-            F = Fs[0]
-
-        b3, db3, ddb3 = _unit_derivs(Fs)
-        c, s = np.cos(ref.yaw_enu), np.sin(ref.yaw_enu)
-        wy, ay = ref.yaw_rate, ref.yaw_acc
-        zn = np.zeros_like(c)
-        b1d = _rows(c, s, zn)
-        h = _rows(-s, c, zn)          # d b1d / d yaw; ḃ1d = ψ̇ h, b̈1d = ψ̈ h − ψ̇² b1d
-        b2 = _cross(b3, b1d)
-        b2 /= np.sqrt(_dot(b2, b2))
-        Rd = _cols(_cross(b2, b3), b2, b3)
-        Q = np.swapaxes(Rd, 1, 2) @ _cols(db3, ddb3, b1d, h)   # Q[:, i, k]: b_i · (ḃ3, b̈3, b1d, h)
-        # Ṙ_d = R_d Ω̂_d gives ḃ3 = Ω_y b1 − Ω_x b2; b2 ⊥ b1d for all t fixes Ω_z; one more
-        # derivative of both gives Ω̇_d (derivation in the module docstring; b2·b1d = 0).
-        Wx, Wy = -Q[:, 1, 0], Q[:, 0, 0]
-        be1, be3, b2h = Q[:, 0, 2], Q[:, 2, 2], Q[:, 1, 3]
-        Wz = (Wx * be3 + wy * b2h) / be1
-        dWx = Wy * Wz - Q[:, 1, 1]
-        dWy = Q[:, 0, 1] - Wx * Wz
-        db2_db1d = wy * (Wx * Q[:, 2, 3] - Wz * Q[:, 0, 3])
-        dWz = (Wx * Wy * be1 + (Wz * Wy + dWx) * be3 + 2.0 * db2_db1d + ay * b2h) / be1
-        WdS = np.array([[Wx, Wy, Wz], [dWx, dWy, dWz]]).transpose(2, 1, 0)   # (N, 3, 2): Ω_d, Ω̇_d
-        Wd, dWd = WdS[:, :, 0], WdS[:, :, 1]
-
-        RtRd = np.swapaxes(R, 1, 2) @ Rd
-        E = np.swapaxes(RtRd, 1, 2) - RtRd
-        e_R = 0.5 * _rows(E[:, 2, 1], E[:, 0, 2], E[:, 1, 0])   # ½(R_dᵀR − RᵀR_d)∨ of a skew E
-        WW = RtRd @ WdS                # Ω_d and Ω̇_d in the body frame
-        Wd_b, dWd_b = WW[:, :, 0], WW[:, :, 1]
-        # Ω × JΩ and Ω × (RᵀR_d Ω_d) in one product
-        X2 = np.einsum("ijk,nj,nkm->nim", _EPS, W, _cols(W * self._J, Wd_b))
-        M = (-self._kR * e_R - self._kW * (W - Wd_b) + X2[:, :, 0]
-             - self._J * (X2[:, :, 1] - dWd_b))
-        f = np.einsum("ij,ij->i", F, R[:, :, 2])
-        return ControlOutput(thrust_n=f, moment_flu=M, R_d=Rd, omega_d=Wd, omega_dot_d=dWd,
-                             e_x=e_x, e_R=e_R, limited=limited)
+        pos = kernels.carray(pos_enu)
+        n = pos.shape[0]
+        X = np.zeros((n, 22))
+        X[:, 6:15] = np.reshape(R_enu_flu, (n, 9))
+        X[:, 15:18] = omega_flu
+        r = np.empty((n, kernels.REF_DIM))
+        r[:, 0:3], r[:, 3:6], r[:, 6:9] = ref.pos_enu, ref.vel_enu, ref.acc_enu
+        r[:, 9:12], r[:, 12:15] = ref.jerk_enu, ref.snap_enu
+        r[:, 15], r[:, 16], r[:, 17] = ref.yaw_enu, ref.yaw_rate, ref.yaw_acc
+        out = np.empty((n, kernels.CTRL_OUT_DIM))
+        kernels.control_rows(pos, kernels.carray(vel_enu), kernels.carray(acc_enu), X, r, self.params, out)
+        return ControlOutput(thrust_n=out[:, 0], moment_flu=out[:, 1:4], R_d=out[:, 4:13].reshape(n, 3, 3),
+                             omega_d=out[:, 13:16], omega_dot_d=out[:, 16:19], e_x=out[:, 19:22],
+                             e_R=out[:, 22:25], limited=out[:, 25] != 0.0)

@@ -33,8 +33,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from protocol.topics import CountBatch, TargetTrack
 from protocol.world import MIN_SPAWN_SEPARATION_M, Box, Cylinder, Obstacle, Scenario, Sphere
+from sitl_sim import kernels
 from sitl_sim.airframe import Airframe, load_airframe
-from sitl_sim.controller import GeometricController, Reference
 from sitl_sim.detectors import DetectorBank, DetectorModel, snr_mu
 from sitl_sim.dynamics import QuadDynamics, make_state, yaw_of
 from sitl_sim.target import TargetPath
@@ -54,6 +54,22 @@ _GRID_MARGIN_M = 0.7
 _CONTACT_HYSTERESIS_M = 0.05
 _LANDED_SPEED_M_S = 0.1
 _LANDED_THRUST_FRACTION = 0.95
+
+
+def _setpoint_array(a: ArrayLike | None, name: str, like: FloatArray) -> FloatArray:
+    """``a`` broadcast to the shape of ``like`` as a C-ordered float array (``like`` itself when None)."""
+    if a is None:
+        return like
+    shape = like.shape
+    if (isinstance(a, np.ndarray) and a.shape == shape and a.dtype == np.float64 and a.flags.c_contiguous
+            and a.flags.writeable):
+        return a
+    v = np.empty(shape)
+    try:
+        v[...] = a
+    except (ValueError, TypeError):
+        raise ValueError(f"{name}: shape {np.shape(a)} does not fit {shape}") from None
+    return v
 
 
 @functools.cache
@@ -191,34 +207,25 @@ class ObstacleField:
 
     def __init__(self, obstacles: list[Obstacle]) -> None:
         self.obstacles = list(obstacles)
-        kinds = [type(o) for o in self.obstacles]
-        self._box = np.array([i for i, k in enumerate(kinds) if k is Box], dtype=int)
-        self._cyl = np.array([i for i, k in enumerate(kinds) if k is Cylinder], dtype=int)
-        self._sph = np.array([i for i, k in enumerate(kinds) if k is Sphere], dtype=int)
-        obs = self.obstacles
-        self._box_c = np.array([obs[i].center for i in self._box]).reshape(-1, 3)
-        self._box_h = np.array([np.asarray(obs[i].size) / 2 for i in self._box]).reshape(-1, 3)
-        self._cyl_c = np.array([obs[i].center for i in self._cyl]).reshape(-1, 3)
-        self._cyl_rh = np.array([(obs[i].radius, obs[i].height / 2) for i in self._cyl]).reshape(-1, 2)
-        self._sph_c = np.array([obs[i].center for i in self._sph]).reshape(-1, 3)
-        self._sph_r = np.array([obs[i].radius for i in self._sph])
-
-    @staticmethod
-    def _box_sdf(q: FloatArray) -> FloatArray:
-        return np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(q.max(axis=-1), 0.0)
+        rows = np.zeros((len(self.obstacles), kernels.OBSTACLE_DIM))
+        for k, o in enumerate(self.obstacles):
+            rows[k, 1:4] = o.center
+            if isinstance(o, Box):
+                rows[k, 4:7] = np.asarray(o.size, float) / 2
+            elif isinstance(o, Cylinder):
+                rows[k, 0], rows[k, 4], rows[k, 5] = 1.0, o.radius, o.height / 2
+            elif isinstance(o, Sphere):
+                rows[k, 0], rows[k, 4] = 2.0, o.radius
+            else:
+                raise ValueError(f"obstacles[{k}]: unknown obstacle type {type(o).__name__}")
+        self.rows = rows
+        """(K, 7) the obstacles as ``sitl_sim.kernels`` reads them."""
 
     def distances(self, points: FloatArray) -> FloatArray:
         """(N, K) signed distances, m, from ``points`` (N, 3) ENU."""
-        p = points[:, None, :]
-        out = np.empty((len(points), len(self.obstacles)))
-        if len(self._box):
-            out[:, self._box] = self._box_sdf(np.abs(p - self._box_c) - self._box_h)
-        if len(self._cyl):
-            d = p - self._cyl_c
-            q = np.stack([np.hypot(d[..., 0], d[..., 1]), np.abs(d[..., 2])], axis=-1) - self._cyl_rh
-            out[:, self._cyl] = self._box_sdf(q)
-        if len(self._sph):
-            out[:, self._sph] = np.linalg.norm(p - self._sph_c, axis=-1) - self._sph_r
+        pts = kernels.carray(np.reshape(points, (-1, 3)))
+        out = np.empty((len(pts), len(self.obstacles)))
+        kernels.obstacle_distances(pts, self.rows, out)
         return out
 
 
@@ -235,7 +242,6 @@ class LockstepSim:
         self._contact_every = max(1, round(cfg.physics_hz / cfg.contact_hz))
         self._k = 0
         self._dyn = QuadDynamics(cfg.airframe)
-        self._ctl = GeometricController(cfg.airframe)
         self._weight = cfg.airframe.weight_n
         # Vehicle k stands at spawn (first_sysid - 1 + k): single-vehicle processes run side by
         # side (``sitl-sim --vehicles 1 --sysid K``) take distinct spawn points.
@@ -248,18 +254,15 @@ class LockstepSim:
         self._acc = np.zeros((n, 3))
         self._on_ground = self.spawns_enu[:, 2] <= 0.0
 
-        self._sp_pos = self.spawns_enu.copy()
-        self._sp_vel = np.zeros((n, 3))
-        self._sp_acc = np.zeros((n, 3))
-        self._sp_jerk = np.zeros((n, 3))
-        self._sp_snap = np.zeros((n, 3))
-        self._sp_yaw = np.zeros(n)
-        self._sp_yaw_rate = np.zeros(n)
-        self._sp_yaw_acc = np.zeros(n)
+        # the held setpoints, one reference row per vehicle (layout: sitl_sim.kernels)
+        self._ref = np.zeros((n, kernels.REF_DIM))
+        self._ref[:, 0:3] = self.spawns_enu
         self._sp_t = np.full(n, np.nan)
         self._sp_jerk_ok = np.zeros(n, dtype=bool)
         self._sp_given = np.zeros(n, dtype=bool)
         self._sp_yaw_hold = np.zeros(n, dtype=bool)
+        self._all_rows = np.arange(n)
+        self._fill_cache: dict[int, tuple[FloatArray, FloatArray, FloatArray, FloatArray]] = {}
 
         det_seq, track_seq = np.random.SeedSequence(cfg.seed).spawn(2)
         self._track_rng = np.random.default_rng(track_seq)
@@ -268,14 +271,16 @@ class LockstepSim:
         self._det = DetectorBank(self.sysids, cfg.detector, np.random.default_rng(det_seq))
         self._det.reset_rate(self._target_d2(0.0))
         self._pos_buf = np.empty((self._batch_every, n, 3))
-        self._tgt_buf = np.empty((self._batch_every, 2))
+        self._tgt_cache: tuple[int, FloatArray] = (0, np.empty((0, 2)))
         self._batches: list[CountBatch] = []
         self._contacts: list[Contact] = []
         self._in_obstacle = np.zeros(n, dtype=bool)
         self._outside = np.zeros(n, dtype=bool)
+        self._events = np.zeros((n, kernels.EV_DIM))
         self._obstacles = ObstacleField(cfg.scenario.obstacles)
         self._ws_min = np.asarray(cfg.scenario.workspace.min, float)
         self._ws_max = np.asarray(cfg.scenario.workspace.max, float)
+        self._ws = np.concatenate([self._ws_min, self._ws_max])
 
     # ------------------------------------------------------------------ state views
 
@@ -355,8 +360,8 @@ class LockstepSim:
         rows = self._rows(idx)
         if armed:
             fresh = rows[~self._sp_given[rows]]
-            self._sp_pos[fresh] = self._X[fresh, 0:3]
-            self._sp_yaw[fresh] = self.yaw_enu[fresh]
+            self._ref[fresh, 0:3] = self._X[fresh, 0:3]
+            self._ref[fresh, 15] = self.yaw_enu[fresh]
         else:
             self._rotor_cmd[rows] = 0.0
             self._X[np.ix_(rows, range(18, 22))] = 0.0
@@ -381,68 +386,32 @@ class LockstepSim:
 
         Raises ``ValueError`` for infinite values or shapes that do not fit.
         """
-        rows: object = slice(None) if idx is None else self._rows(idx)
-        k = self.n if idx is None else len(rows)  # type: ignore[arg-type]
+        rows = self._all_rows if idx is None else np.ascontiguousarray(self._rows(idx))
+        k = len(rows)
+        explicit = jerk_enu is not None
+        nan3, zero3, nan1, zero1 = self._fills(k)
+        args = (_setpoint_array(pos_enu, "pos_enu", nan3), _setpoint_array(vel_enu, "vel_enu", zero3),
+                _setpoint_array(acc_enu, "acc_enu", zero3), _setpoint_array(yaw_enu, "yaw_enu", nan1),
+                _setpoint_array(yaw_rate_enu, "yaw_rate_enu", zero1),
+                _setpoint_array(jerk_enu, "jerk_enu", zero3) if explicit else zero3,
+                _setpoint_array(snap_enu, "snap_enu", zero3) if explicit else zero3)
+        bad = kernels.update_setpoints(self._ref, self._sp_t, self._sp_jerk_ok, self._sp_yaw_hold,
+                                       self._sp_given, rows, self._X, self.t, *args, explicit,
+                                       _JERK_MAX, _SNAP_MAX, _YAW_ACC_MAX, _SP_GAP_S)
+        if bad >= 0:
+            names = ("pos_enu", "vel_enu", "acc_enu", "yaw_enu", "yaw_rate_enu", "jerk_enu", "snap_enu")
+            raise ValueError(f"{names[bad]}: infinite values are not a setpoint")
 
-        def arr(a: ArrayLike | None, name: str, shape: tuple[int, ...], nan_to: float | None) -> FloatArray:
-            v = np.empty(shape)
-            if a is None:
-                v.fill(np.nan if nan_to is None else nan_to)
-                return v
-            try:
-                v[...] = a
-            except (ValueError, TypeError):
-                raise ValueError(f"{name}: shape {np.shape(a)} does not fit {shape}") from None
-            if np.isinf(v).any():
-                raise ValueError(f"{name}: infinite values are not a setpoint")
-            if nan_to is not None:
-                np.copyto(v, nan_to, where=np.isnan(v))
-            return v
+    def _fills(self, k: int) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """(k, 3) NaN, (k, 3) zero, (k,) NaN, (k,) zero arrays standing in for absent setpoints.
 
-        pos = arr(pos_enu, "pos_enu", (k, 3), None)
-        vel = arr(vel_enu, "vel_enu", (k, 3), 0.0)
-        acc = arr(acc_enu, "acc_enu", (k, 3), 0.0)
-        yaw = arr(yaw_enu, "yaw_enu", (k,), None)
-        yaw_rate = arr(yaw_rate_enu, "yaw_rate_enu", (k,), 0.0)
-        hold = np.isnan(yaw)
-        if hold.any():
-            # latch the heading when holding starts, so a stream of NaN yaws holds one heading
-            latched = np.where(self._sp_yaw_hold[rows], self._sp_yaw[rows], self.yaw_enu[rows])
-            yaw = np.where(hold, latched, yaw)
-        self._sp_yaw_hold[rows] = hold
-
-        dt = self.t - self._sp_t[rows]
-        fresh = dt > 1e-9                  # NaN (no earlier setpoint) compares False
-        ok = fresh & (dt <= _SP_GAP_S)
-        keep = dt <= 1e-9                  # same instant as the last call: keep the estimates
-        dtc = np.where(ok, dt, 1.0)
-        if jerk_enu is None:
-            jerk = np.clip((acc - self._sp_acc[rows]) / dtc[:, None], -_JERK_MAX, _JERK_MAX)
-            snap = np.clip((jerk - self._sp_jerk[rows]) / dtc[:, None], -_SNAP_MAX, _SNAP_MAX)
-            snap[~(ok & self._sp_jerk_ok[rows])] = 0.0
-            jerk[~ok] = 0.0
-            if keep.any():
-                jerk[keep] = self._sp_jerk[rows][keep]
-                snap[keep] = self._sp_snap[rows][keep]
-            self._sp_jerk_ok[rows] = ok | (keep & self._sp_jerk_ok[rows])
-        else:
-            jerk = arr(jerk_enu, "jerk_enu", (k, 3), 0.0)
-            snap = arr(snap_enu, "snap_enu", (k, 3), 0.0)
-        ya = np.clip((yaw_rate - self._sp_yaw_rate[rows]) / dtc, -_YAW_ACC_MAX, _YAW_ACC_MAX)
-        ya[~ok] = 0.0
-        if keep.any():
-            ya[keep] = self._sp_yaw_acc[rows][keep]
-
-        self._sp_pos[rows] = pos
-        self._sp_vel[rows] = vel
-        self._sp_acc[rows] = acc
-        self._sp_jerk[rows] = jerk
-        self._sp_snap[rows] = snap
-        self._sp_yaw[rows] = yaw
-        self._sp_yaw_rate[rows] = yaw_rate
-        self._sp_yaw_acc[rows] = ya
-        self._sp_t[rows] = self.t
-        self._sp_given[rows] = True
+        Cached (the kernels only read them): the 100 Hz setpoint stream allocates nothing for them.
+        """
+        f = self._fill_cache.get(k)
+        if f is None:
+            f = (np.full((k, 3), np.nan), np.zeros((k, 3)), np.full(k, np.nan), np.zeros(k))
+            self._fill_cache[k] = f
+        return f
 
     def reset_state(self, idx: object, pos_enu: ArrayLike, vel_enu: ArrayLike | None = None,
                     R_enu_flu: ArrayLike | None = None, omega_flu: ArrayLike | None = None) -> None:
@@ -469,54 +438,74 @@ class LockstepSim:
     # ------------------------------------------------------------------ stepping
 
     def step(self, dt: float) -> None:
-        """Advance by ``dt`` simulated s, rounded to a whole number of physics steps."""
+        """Advance by ``dt`` simulated s, rounded to a whole number of physics steps.
+
+        The physics steps run in compiled code (``sitl_sim.kernels.advance``); Python takes
+        over only where a count batch closes or a contact happens.
+        """
         if not (math.isfinite(dt) and dt >= 0):
             raise ValueError(f"step: dt = {dt!r} must be finite and >= 0")
-        for _ in range(round(dt * self.cfg.physics_hz)):
-            self._substep()
-
-    def _control(self) -> None:
-        if not self._armed.any():
-            self._rotor_cmd[:] = 0.0
+        left = round(dt * self.cfg.physics_hz)
+        if left == 0:
             return
-        ref = Reference(pos_enu=self._sp_pos, vel_enu=self._sp_vel, acc_enu=self._sp_acc,
-                        jerk_enu=self._sp_jerk, snap_enu=self._sp_snap, yaw_enu=self._sp_yaw,
-                        yaw_rate=self._sp_yaw_rate, yaw_acc=self._sp_yaw_acc)
-        X = self._X
-        out = self._ctl(X[:, 0:3], X[:, 3:6], self._acc, X[:, 6:15].reshape(self.n, 3, 3),
-                        X[:, 15:18], ref)
-        cmd = self._dyn.mix(out.thrust_n, out.moment_flu)
-        cmd[~self._armed] = 0.0
-        self._rotor_cmd = cmd
+        # New arrays: views handed out before (pos_enu, ...) keep showing the state they showed.
+        self._X = self._X.copy()
+        self._acc = self._acc.copy()
+        self._on_ground = self._on_ground.copy()
+        af = self.cfg.airframe
+        while left > 0:
+            done, event = kernels.advance(
+                self._X, self._acc, self._on_ground, self._rotor_cmd, self._armed, self._ref,
+                self._dyn.params, self._k, left, self._ctrl_every, self._batch_every, self._contact_every,
+                self._h, self._pos_buf, self._obstacles.rows, af.body_radius_m, self._ws,
+                _CONTACT_HYSTERESIS_M, self.cfg.hard_landing_m_s, self._in_obstacle, self._outside,
+                self._events)
+            self._k += done
+            left -= done
+            if self._k % self._batch_every == 0:
+                self._close_batch()
+            if event:
+                self._report_events()
 
     def _target_d2(self, t: float) -> FloatArray:
         tx, ty = self._target.position_xy(t + self._target_t0)
         p = self._X[:, 0:3] - (tx, ty, 0.0)
         return np.einsum("ij,ij->i", p, p)
 
-    def _substep(self) -> None:
-        if self._k % self._ctrl_every == 0:
-            self._control()
-        self._X, res = self._dyn.step(self._X, self._rotor_cmd, self._h)
-        self._acc = res.acc_enu
-        self._on_ground = res.on_ground
-        self._k += 1
-        t = self.t
-        # the detector trapezoid runs once per batch over the buffered true trajectory
-        j = (self._k - 1) % self._batch_every
-        self._pos_buf[j] = self._X[:, 0:3]
-        self._tgt_buf[j] = self._target.position_xy(t + self._target_t0)
-        if j == self._batch_every - 1:
-            d = self._pos_buf.copy()
-            d[:, :, 0:2] -= self._tgt_buf[:, None, :]
-            self._det.accumulate_samples(np.einsum("kni,kni->kn", d, d), self._h)
-            self._batches.extend(self._det.close_batch((self._k - self._batch_every) * self._h, t))
-        if res.touchdown and (hard := res.impact_speed_m_s > self.cfg.hard_landing_m_s).any():
-            for i in np.flatnonzero(hard):
-                self._contact(i, "ground_hard", f"touch-down at {res.impact_speed_m_s[i]:.2f} m/s "
-                              f"(hard above {self.cfg.hard_landing_m_s} m/s)")
-        if self._k % self._contact_every == 0:
-            self._check_contacts()
+    def _close_batch(self) -> None:
+        # the detector trapezoid over the batch's true trajectory, sampled at every physics step
+        k0 = self._k - self._batch_every
+        d = self._pos_buf.copy()
+        d[:, :, 0:2] -= self._target_xy(k0 + 1, self._batch_every)[:, None, :]
+        self._det.accumulate_samples(np.einsum("kni,kni->kn", d, d), self._h)
+        self._batches.extend(self._det.close_batch(k0 * self._h, self.t))
+
+    def _target_xy(self, k: int, count: int) -> FloatArray:
+        """Target (x, y) at the ends of physics steps k .. k + count - 1, (count, 2) m.
+
+        Evaluated for a second of steps at a time (the path is a pure function of time).
+        """
+        k_first, xy = self._tgt_cache
+        if not (k_first <= k and k + count <= k_first + len(xy)):
+            k_first = k
+            ks = k + np.arange(max(count, round(self.cfg.physics_hz)))
+            xy = self._target.positions_xy(ks * self._h + self._target_t0)
+            self._tgt_cache = (k_first, xy)
+        return xy[k - k_first:k - k_first + count]
+
+    def _report_events(self) -> None:
+        ev = self._events
+        for i in np.flatnonzero(ev[:, 0] > 0.0):
+            self._contact(i, "ground_hard", f"touch-down at {ev[i, 0]:.2f} m/s "
+                          f"(hard above {self.cfg.hard_landing_m_s} m/s)")
+        for i in np.flatnonzero(ev[:, 1] >= 0.0):
+            j = int(ev[i, 1])
+            o = self._obstacles.obstacles[j]
+            self._contact(i, "obstacle", f"obstacles[{j}] ({type(o).__name__.lower()} at "
+                          f"{list(o.center)}): body {ev[i, 2]:.3f} m inside")
+        for i in np.flatnonzero(ev[:, 3] > 0.0):
+            self._contact(i, "geofence",
+                          f"outside the workspace {tuple(self._ws_min)}..{tuple(self._ws_max)}")
 
     def _contact(self, i: int, kind: str, detail: str) -> None:
         p = self._X[i, 0:3]
@@ -525,26 +514,6 @@ class LockstepSim:
         log.warning("contact: vehicle %d %s at t=%.3f s, pos_enu=(%.2f, %.2f, %.2f): %s",
                     c.sysid, kind, c.t, *c.pos_enu, detail)
         self._contacts.append(c)
-
-    def _check_contacts(self) -> None:
-        pos = self._X[:, 0:3]
-        if self._obstacles.obstacles:
-            d = self._obstacles.distances(pos).T - self.cfg.airframe.body_radius_m
-            dmin = d.min(axis=0)
-            new = (dmin < 0.0) & ~self._in_obstacle
-            for i in np.flatnonzero(new):
-                j = int(np.argmin(d[:, i]))
-                o = self._obstacles.obstacles[j]
-                self._contact(i, "obstacle", f"obstacles[{j}] ({type(o).__name__.lower()} at "
-                              f"{list(o.center)}): body {-dmin[i]:.3f} m inside")
-            self._in_obstacle = (dmin < 0.0) | (self._in_obstacle & (dmin < _CONTACT_HYSTERESIS_M))
-        out = (pos < self._ws_min - 1e-6) | (pos > self._ws_max + 1e-6)
-        out[:, 2] &= pos[:, 2] > 0.0   # the floor of the geofence is the ground
-        outside = out.any(axis=1)
-        for i in np.flatnonzero(outside & ~self._outside):
-            self._contact(i, "geofence",
-                          f"outside the workspace {tuple(self._ws_min)}..{tuple(self._ws_max)}")
-        self._outside = outside
 
     # ------------------------------------------------------------------ outputs
 

@@ -58,6 +58,7 @@ class TargetPath:
                 knots.append((t, x, y, th, 0.0, 0.0))
         self._knots = knots
         self._knot_t = [k[0] for k in knots]
+        self._knot_arr = np.asarray(knots, dtype=float).reshape(-1, 6)
 
     @staticmethod
     def _advance(x: float, y: float, th: float, v: float, w: float, tau: float
@@ -75,6 +76,27 @@ class TargetPath:
         """(x, y) m at ``t`` s; the cheap scalar path the detectors call at physics rate."""
         x, y, _, _ = self._state_xy(float(t))
         return x, y
+
+    def positions_xy(self, t: ArrayLike) -> FloatArray:
+        """(x, y) m at times ``t`` (K,) s, (K, 2): ``position_xy`` for a run of times at once."""
+        ts = np.atleast_1d(np.asarray(t, dtype=float))
+        if not self._knots:
+            wp = self._waypoints
+            # np.interp holds the end values outside the waypoint times, as the path does
+            return np.stack([np.interp(ts, wp[:, 0], wp[:, 1]), np.interp(ts, wp[:, 0], wp[:, 2])], axis=1)
+        knots = self._knot_arr
+        kn = knots[np.maximum(np.searchsorted(knots[:, 0], ts, side="right") - 1, 0)]
+        tau = np.maximum(ts - kn[:, 0], 0.0)
+        half = 0.5 * kn[:, 5] * tau
+        # v τ sinc(ω τ / 2) = v sin(ω τ / 2) / (ω / 2), and v τ where ω τ is ~0
+        small = np.abs(half) < 1e-9
+        speed = np.where(ts < 0.0, 0.0, kn[:, 4])
+        s = speed * np.where(small, tau, np.sin(half) / np.where(small, 1.0, 0.5 * kn[:, 5]))
+        th = kn[:, 3] + half
+        out = np.empty((len(ts), 2))
+        out[:, 0] = kn[:, 1] + s * np.cos(th)
+        out[:, 1] = kn[:, 2] + s * np.sin(th)
+        return out
 
     def states(self, t: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Positions (K, 3) and velocities (K, 3) at times ``t`` (K,)."""

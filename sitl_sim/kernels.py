@@ -1,0 +1,557 @@
+"""Compiled per-vehicle loops behind the SITL's physics, controller and lockstep (numba).
+
+This module is the one implementation of eq. (9) (``QuadDynamics``), eq. (10)
+(``GeometricController``) and the obstacle signed distances (``ObstacleField``); the
+equations, frames and units are written out in the docstrings of those public classes
+(sitl_sim/dynamics.py, sitl_sim/controller.py, sitl_sim/lockstep.py) and the tests check
+these loops against plain transcriptions of the equations. Everything here is scalar
+code over one vehicle at a time, so that ``advance`` can run many physics steps of N
+vehicles in one call: numpy's per-call overhead (~1 µs per operation, hundreds of
+operations per step) is what limited the lockstep before.
+
+Layouts (all float64, C order):
+
+- state row (22): pos_enu 0:3, vel_enu 3:6, R_enu_flu row-major 6:15, omega_flu 15:18,
+  rotor thrusts 18:22 (``sitl_sim.dynamics``);
+- reference row (18): pos 0:3 (NaN: velocity-controlled axis), vel 3:6, acc 6:9,
+  jerk 9:12, snap 12:15, yaw 15, yaw rate 16, yaw acceleration 17 (``Reference``);
+- airframe parameters (``PARAM_DIM``): see ``airframe_params``;
+- control output row (``CTRL_OUT_DIM``): thrust 0, moment 1:4, R_d row-major 4:13,
+  Ω_d 13:16, Ω̇_d 16:19, e_x 19:22, e_R 22:25, limited 25 (0/1);
+- obstacle row (7): kind (0 box, 1 vertical cylinder, 2 sphere), centre 1:4, then
+  box half-extents 4:7 | cylinder radius 4 and half-height 5 | sphere radius 4.
+
+All functions are pure: arrays in, arrays (or the ``out`` arguments) out. They are
+compiled on first use and cached beside this file (``__pycache__``), so later
+processes load machine code instead of compiling.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numpy.typing import NDArray
+
+from sitl_sim.airframe import Airframe
+
+__all__ = [
+    "CTRL_OUT_DIM",
+    "EV_DIM",
+    "OBSTACLE_DIM",
+    "PARAM_DIM",
+    "REF_DIM",
+    "advance",
+    "airframe_params",
+    "carray",
+    "control_rows",
+    "derivative_rows",
+    "mix_rows",
+    "obstacle_distances",
+    "step_rows",
+    "update_setpoints",
+]
+
+REF_DIM = 18
+CTRL_OUT_DIM = 26
+OBSTACLE_DIM = 7
+EV_DIM = 4
+
+# airframe parameter vector
+_M, _G, _J, _D, _TAU, _TMIN, _TMAX = 0, 1, 2, 5, 8, 9, 10
+_AINV, _A = 11, 27            # 4x4 row-major each
+_KX, _KV, _KR, _KW = 43, 46, 49, 52
+_TAN_TILT, _FZ_MIN = 55, 56
+PARAM_DIM = 57
+_SCRATCH = 33
+
+_jit = numba.njit(cache=True, error_model="numpy")
+
+
+def carray(a: object) -> NDArray[np.float64]:
+    """``a`` as a writeable C-ordered float64 array, copied only when it is not one already.
+
+    Every kernel argument goes through this, so each kernel compiles for one array type
+    (numba specialises on layout and on read-only-ness).
+    """
+    if isinstance(a, np.ndarray) and a.dtype == np.float64 and a.flags.c_contiguous and a.flags.writeable:
+        return a
+    return np.array(a, dtype=np.float64, order="C")
+
+
+def airframe_params(airframe: Airframe) -> NDArray[np.float64]:
+    """The airframe's constants as the flat parameter vector the kernels read (SI)."""
+    p = np.zeros(PARAM_DIM)
+    A = airframe.allocation()
+    g = airframe.gains
+    p[_M], p[_G] = airframe.mass_kg, airframe.gravity_m_s2
+    p[_J:_J + 3] = airframe.inertia_kg_m2
+    p[_D:_D + 3] = airframe.drag_n_s_m
+    p[_TAU] = airframe.motor_tau_s
+    p[_TMIN], p[_TMAX] = airframe.rotor_thrust_min_n, airframe.rotor_thrust_max_n
+    p[_AINV:_AINV + 16] = np.linalg.inv(A).reshape(16)
+    p[_A:_A + 16] = A.reshape(16)
+    p[_KX:_KX + 3], p[_KV:_KV + 3] = g.k_x, g.k_v
+    p[_KR:_KR + 3], p[_KW:_KW + 3] = g.k_R, g.k_Omega
+    p[_TAN_TILT] = math.tan(airframe.max_tilt_rad)
+    p[_FZ_MIN] = 0.1 * airframe.weight_n
+    return p
+
+
+# ----------------------------------------------------------------------------- eq. (9)
+
+
+@_jit
+def _rhs(x, cmd, p, out):
+    """Ẋ of eq. (9) with motor lag for one state row ``x`` and rotor commands ``cmd``."""
+    m = p[_M]
+    f = 0.0
+    M0 = 0.0
+    M1 = 0.0
+    M2 = 0.0
+    for k in range(4):
+        T = x[18 + k]
+        f += p[_A + k] * T
+        M0 += p[_A + 4 + k] * T
+        M1 += p[_A + 8 + k] * T
+        M2 += p[_A + 12 + k] * T
+    wx, wy, wz = x[15], x[16], x[17]
+    for i in range(3):
+        out[i] = x[3 + i]
+        out[3 + i] = (f * x[6 + 3 * i + 2] - p[_D + i] * x[3 + i]) / m
+        # (9b) row i of R Ω̂, Ω̂ = [[0, -wz, wy], [wz, 0, -wx], [-wy, wx, 0]]
+        r0, r1, r2 = x[6 + 3 * i], x[7 + 3 * i], x[8 + 3 * i]
+        out[6 + 3 * i] = r1 * wz - r2 * wy
+        out[7 + 3 * i] = -r0 * wz + r2 * wx
+        out[8 + 3 * i] = r0 * wy - r1 * wx
+    out[5] -= p[_G]
+    Jx, Jy, Jz = p[_J], p[_J + 1], p[_J + 2]
+    # (9c) J Ω̇ = M − Ω × JΩ
+    out[15] = (M0 - (wy * Jz * wz - wz * Jy * wy)) / Jx
+    out[16] = (M1 - (wz * Jx * wx - wx * Jz * wz)) / Jy
+    out[17] = (M2 - (wx * Jy * wy - wy * Jx * wx)) / Jz
+    tau = p[_TAU]
+    for k in range(4):
+        out[18 + k] = (cmd[k] - x[18 + k]) / tau
+
+
+@_jit
+def _step_row(x, cmd, p, dt, k1, ks, xt):
+    """One RK4 step of row ``x`` in place, SO(3) re-projection, ground; returns (on_ground, impact)."""
+    airborne = x[2] > 0.0
+    h2 = 0.5 * dt
+    _rhs(x, cmd, p, k1)
+    for i in range(22):
+        ks[i] = k1[i]
+        xt[i] = x[i] + h2 * k1[i]
+    _rhs(xt, cmd, p, k1)
+    for i in range(22):
+        ks[i] += 2.0 * k1[i]
+        xt[i] = x[i] + h2 * k1[i]
+    _rhs(xt, cmd, p, k1)
+    for i in range(22):
+        ks[i] += 2.0 * k1[i]
+        xt[i] = x[i] + dt * k1[i]
+    _rhs(xt, cmd, p, k1)
+    c6 = dt / 6.0
+    for i in range(22):
+        x[i] += c6 * (ks[i] + k1[i])
+    # R ← R (3I − RᵀR)/2: one Newton–Schulz polar step
+    for i in range(9):
+        xt[i] = x[6 + i]
+    for i in range(3):
+        for j in range(3):
+            s = 0.0
+            for k in range(3):
+                s += xt[3 * k + i] * xt[3 * k + j]
+            xt[9 + 3 * i + j] = s          # (RᵀR)_ij
+    for i in range(3):
+        for j in range(3):
+            s = 0.0
+            for k in range(3):
+                s += xt[3 * i + k] * xt[9 + 3 * k + j]
+            x[6 + 3 * i + j] = 1.5 * xt[3 * i + j] - 0.5 * s
+    impact = 0.0
+    ground = x[2] <= 0.0
+    if ground:
+        if airborne:
+            impact = max(-x[5], 0.0)
+        x[2] = 0.0
+        for i in range(3, 6):
+            x[i] = 0.0
+        for i in range(15, 18):
+            x[i] = 0.0
+        yaw = math.atan2(x[9], x[6])
+        c, s = math.cos(yaw), math.sin(yaw)
+        x[6], x[7], x[8] = c, -s, 0.0
+        x[9], x[10], x[11] = s, c, 0.0
+        x[12], x[13], x[14] = 0.0, 0.0, 1.0
+    return ground, impact
+
+
+@_jit
+def derivative_rows(X, cmd, p, out):
+    """Ẋ of eq. (9) for every row of ``X`` (N, 22) with rotor commands ``cmd`` (N, 4), into ``out``."""
+    for n in range(X.shape[0]):
+        _rhs(X[n], cmd[n], p, out[n])
+
+
+@_jit
+def step_rows(X, cmd, p, dt, acc, on_ground, impact):
+    """``_step_row`` for every row of ``X`` (N, 22) in place; acc (N, 3), on_ground, impact (N,) out."""
+    k1 = np.empty(22)
+    ks = np.empty(22)
+    xt = np.empty(22)
+    v0 = np.empty(3)
+    for n in range(X.shape[0]):
+        x = X[n]
+        for i in range(3):
+            v0[i] = x[3 + i]
+        on_ground[n], impact[n] = _step_row(x, cmd[n], p, dt, k1, ks, xt)
+        for i in range(3):
+            acc[n, i] = (x[3 + i] - v0[i]) / dt
+
+
+@_jit
+def _mix_row(f, m0, m1, m2, p, cmd):
+    for k in range(4):
+        b = _AINV + 4 * k
+        c = f * p[b] + m0 * p[b + 1] + m1 * p[b + 2] + m2 * p[b + 3]
+        cmd[k] = min(max(c, p[_TMIN]), p[_TMAX])
+
+
+@_jit
+def mix_rows(wrench, p, cmd):
+    """Rotor commands ``cmd`` (N, 4) N, clipped to the rotor limits, for wrenches (N, 4) (f, M_flu)."""
+    for n in range(wrench.shape[0]):
+        w = wrench[n]
+        _mix_row(w[0], w[1], w[2], w[3], p, cmd[n])
+
+
+# ----------------------------------------------------------------------------- eq. (10)
+
+
+@_jit
+def _control_row(pos, vel, acc, x, ref, p, out, sc):
+    """Eq. (10) for one vehicle: state row ``x`` (R at 6:15, Ω at 15:18), reference row ``ref``.
+
+    ``sc`` is scratch space (``_SCRATCH`` floats), so the loop allocates nothing.
+    """
+    m = p[_M]
+    F = sc[0:3]
+    dF = sc[3:6]
+    ddF = sc[6:9]
+    for i in range(3):
+        ex = pos[i] - ref[i]
+        ev = vel[i] - ref[3 + i]
+        ea = acc[i] - ref[6 + i]
+        evx, eax = ev, ea
+        if math.isnan(ex):
+            ex = 0.0
+            evx = 0.0
+            eax = 0.0
+        out[19 + i] = ex
+        kx, kv, D = p[_KX + i], p[_KV + i], p[_D + i]
+        F[i] = m * ref[6 + i] - kx * ex - kv * ev + D * vel[i]
+        dF[i] = m * ref[9 + i] - kx * evx - kv * ea + D * acc[i]
+        ddF[i] = m * ref[12 + i] - kx * eax
+    F[2] += m * p[_G]
+    fz = max(F[2], p[_FZ_MIN])
+    fxy = math.hypot(F[0], F[1])
+    fxy_max = p[_TAN_TILT] * fz
+    limited = (fz != F[2]) or (fxy > fxy_max)
+    if limited:
+        scale = fxy_max / max(fxy, 1e-12) if fxy > fxy_max else 1.0
+        F[0] *= scale
+        F[1] *= scale
+        F[2] = fz
+        for i in range(3):
+            dF[i] = 0.0
+            ddF[i] = 0.0
+    # b3 = F/‖F‖ and its two time derivatives
+    n2 = F[0] * F[0] + F[1] * F[1] + F[2] * F[2]
+    nrm = math.sqrt(n2)
+    ndot = (F[0] * dF[0] + F[1] * dF[1] + F[2] * dF[2]) / nrm
+    nddot = (dF[0] * dF[0] + dF[1] * dF[1] + dF[2] * dF[2]
+             + F[0] * ddF[0] + F[1] * ddF[1] + F[2] * ddF[2] - ndot * ndot) / nrm
+    inv = 1.0 / nrm
+    b3 = sc[9:12]
+    db3 = sc[12:15]
+    ddb3 = sc[15:18]
+    for i in range(3):
+        b3[i] = F[i] * inv
+        db3[i] = (dF[i] - b3[i] * ndot) * inv
+        ddb3[i] = (ddF[i] - 2.0 * db3[i] * ndot - b3[i] * nddot) * inv
+    c, s = math.cos(ref[15]), math.sin(ref[15])
+    wy_, ay_ = ref[16], ref[17]
+    # b2 = b3 × b1d / ‖·‖ with b1d = (c, s, 0); b1 = b2 × b3
+    b2x, b2y, b2z = -b3[2] * s, b3[2] * c, b3[0] * s - b3[1] * c
+    nb = math.sqrt(b2x * b2x + b2y * b2y + b2z * b2z)
+    b2x /= nb
+    b2y /= nb
+    b2z /= nb
+    b1x = b2y * b3[2] - b2z * b3[1]
+    b1y = b2z * b3[0] - b2x * b3[2]
+    b1z = b2x * b3[1] - b2y * b3[0]
+    Rd = out[4:13]
+    Rd[0], Rd[1], Rd[2] = b1x, b2x, b3[0]
+    Rd[3], Rd[4], Rd[5] = b1y, b2y, b3[1]
+    Rd[6], Rd[7], Rd[8] = b1z, b2z, b3[2]
+    b1_db3 = b1x * db3[0] + b1y * db3[1] + b1z * db3[2]
+    b2_db3 = b2x * db3[0] + b2y * db3[1] + b2z * db3[2]
+    b1_ddb3 = b1x * ddb3[0] + b1y * ddb3[1] + b1z * ddb3[2]
+    b2_ddb3 = b2x * ddb3[0] + b2y * ddb3[1] + b2z * ddb3[2]
+    be1 = b1x * c + b1y * s
+    be3 = b3[0] * c + b3[1] * s
+    b2h = -b2x * s + b2y * c
+    b1h = -b1x * s + b1y * c
+    b3h = -b3[0] * s + b3[1] * c
+    Wx = -b2_db3
+    Wy = b1_db3
+    Wz = (Wx * be3 + wy_ * b2h) / be1
+    dWx = Wy * Wz - b2_ddb3
+    dWy = b1_ddb3 - Wx * Wz
+    db2_db1d = wy_ * (Wx * b3h - Wz * b1h)
+    dWz = (Wx * Wy * be1 + (Wz * Wy + dWx) * be3 + 2.0 * db2_db1d + ay_ * b2h) / be1
+    out[13], out[14], out[15] = Wx, Wy, Wz
+    out[16], out[17], out[18] = dWx, dWy, dWz
+    # RᵀR_d, e_R = ½ (R_dᵀR − RᵀR_d)∨, Ω_d and Ω̇_d in the body frame
+    RtRd = sc[18:27]
+    for i in range(3):
+        for j in range(3):
+            RtRd[3 * i + j] = (x[6 + i] * Rd[j] + x[9 + i] * Rd[3 + j] + x[12 + i] * Rd[6 + j])
+    out[22] = 0.5 * (RtRd[5] - RtRd[7])
+    out[23] = 0.5 * (RtRd[6] - RtRd[2])
+    out[24] = 0.5 * (RtRd[1] - RtRd[3])
+    Wb = sc[27:30]
+    dWb = sc[30:33]
+    for i in range(3):
+        Wb[i] = RtRd[3 * i] * Wx + RtRd[3 * i + 1] * Wy + RtRd[3 * i + 2] * Wz
+        dWb[i] = RtRd[3 * i] * dWx + RtRd[3 * i + 1] * dWy + RtRd[3 * i + 2] * dWz
+    w0, w1, w2 = x[15], x[16], x[17]
+    J0, J1, J2 = p[_J], p[_J + 1], p[_J + 2]
+    # Ω × JΩ and Ω × (RᵀR_d Ω_d)
+    g0 = w1 * J2 * w2 - w2 * J1 * w1
+    g1 = w2 * J0 * w0 - w0 * J2 * w2
+    g2 = w0 * J1 * w1 - w1 * J0 * w0
+    q0 = w1 * Wb[2] - w2 * Wb[1]
+    q1 = w2 * Wb[0] - w0 * Wb[2]
+    q2 = w0 * Wb[1] - w1 * Wb[0]
+    out[1] = -p[_KR] * out[22] - p[_KW] * (w0 - Wb[0]) + g0 - J0 * (q0 - dWb[0])
+    out[2] = -p[_KR + 1] * out[23] - p[_KW + 1] * (w1 - Wb[1]) + g1 - J1 * (q1 - dWb[1])
+    out[3] = -p[_KR + 2] * out[24] - p[_KW + 2] * (w2 - Wb[2]) + g2 - J2 * (q2 - dWb[2])
+    out[0] = F[0] * x[8] + F[1] * x[11] + F[2] * x[14]
+    out[25] = 1.0 if limited else 0.0
+
+
+@_jit
+def control_rows(pos, vel, acc, X, ref, p, out):
+    """Eq. (10) for N vehicles: pos/vel/acc (N, 3), state rows X (N, 22), ref (N, 18) → out (N, 26)."""
+    sc = np.empty(_SCRATCH)
+    for n in range(X.shape[0]):
+        _control_row(pos[n], vel[n], acc[n], X[n], ref[n], p, out[n], sc)
+
+
+# ----------------------------------------------------------------------------- contacts
+
+
+@_jit
+def _obstacle_sdf(o, x, y, z):
+    dx, dy, dz = x - o[1], y - o[2], z - o[3]
+    kind = o[0]
+    if kind == 2.0:
+        return math.sqrt(dx * dx + dy * dy + dz * dz) - o[4]
+    if kind == 1.0:
+        q0 = math.hypot(dx, dy) - o[4]
+        q1 = abs(dz) - o[5]
+        a0, a1 = max(q0, 0.0), max(q1, 0.0)
+        return math.sqrt(a0 * a0 + a1 * a1) + min(max(q0, q1), 0.0)
+    q0, q1, q2 = abs(dx) - o[4], abs(dy) - o[5], abs(dz) - o[6]
+    a0, a1, a2 = max(q0, 0.0), max(q1, 0.0), max(q2, 0.0)
+    return math.sqrt(a0 * a0 + a1 * a1 + a2 * a2) + min(max(q0, max(q1, q2)), 0.0)
+
+
+@_jit
+def obstacle_distances(points, obstacles, out):
+    """Signed distances (N, K) m from points (N, 3) ENU to obstacle rows (K, 7), into ``out``."""
+    for n in range(points.shape[0]):
+        for k in range(obstacles.shape[0]):
+            out[n, k] = _obstacle_sdf(obstacles[k], points[n, 0], points[n, 1], points[n, 2])
+
+
+# ----------------------------------------------------------------------------- lockstep
+
+
+@_jit
+def advance(X, acc, on_ground, cmd, armed, ref, p, k, n_steps, ctrl_every, batch_every, contact_every, h,
+            pos_buf, obstacles, body_radius, ws, hysteresis, hard_landing, in_obstacle, outside, ev):
+    """Run up to ``n_steps`` lockstep physics steps of N vehicles in place, from step count ``k``.
+
+    Each step: every ``ctrl_every`` steps eq. (10) and the mixer recompute ``cmd`` for armed
+    rows (0 for disarmed); one ``_step_row`` per vehicle; the position at the step end goes
+    to ``pos_buf[(k - 1) % batch_every]``; every ``contact_every`` steps obstacle (with
+    ``hysteresis`` m to leave) and geofence (``ws`` = min 0:3, max 3:6) contacts are checked.
+    Stops after the step that fills ``pos_buf`` (a count batch closes) or that has an event:
+    ``ev[n]`` = (impact speed if above ``hard_landing``, else 0; obstacle index of a new
+    obstacle contact or -1; its depth, m; 1 for a new geofence exit). Returns (steps run,
+    any event).
+    """
+    n = X.shape[0]
+    k1 = np.empty(22)
+    ks = np.empty(22)
+    xt = np.empty(22)
+    v0 = np.empty(3)
+    co = np.empty(CTRL_OUT_DIM)
+    sc = np.empty(_SCRATCH)
+    n_obs = obstacles.shape[0]
+    for s in range(n_steps):
+        if k % ctrl_every == 0:
+            for i in range(n):
+                if armed[i]:
+                    x = X[i]
+                    _control_row(x[0:3], x[3:6], acc[i], x, ref[i], p, co, sc)
+                    _mix_row(co[0], co[1], co[2], co[3], p, cmd[i])
+                else:
+                    for j in range(4):
+                        cmd[i, j] = 0.0
+        event = False
+        for i in range(n):
+            x = X[i]
+            for j in range(3):
+                v0[j] = x[3 + j]
+            g, imp = _step_row(x, cmd[i], p, h, k1, ks, xt)
+            on_ground[i] = g
+            for j in range(3):
+                acc[i, j] = (x[3 + j] - v0[j]) / h
+            ev[i, 0] = 0.0
+            ev[i, 1] = -1.0
+            ev[i, 2] = 0.0
+            ev[i, 3] = 0.0
+            if imp > hard_landing:
+                ev[i, 0] = imp
+                event = True
+        k += 1
+        jb = (k - 1) % batch_every
+        for i in range(n):
+            for j in range(3):
+                pos_buf[jb, i, j] = X[i, j]
+        if k % contact_every == 0:
+            for i in range(n):
+                px, py, pz = X[i, 0], X[i, 1], X[i, 2]
+                if n_obs > 0:
+                    dmin = np.inf
+                    jmin = 0
+                    for o in range(n_obs):
+                        d = _obstacle_sdf(obstacles[o], px, py, pz) - body_radius
+                        if d < dmin:
+                            dmin = d
+                            jmin = o
+                    if dmin < 0.0 and not in_obstacle[i]:
+                        ev[i, 1] = jmin
+                        ev[i, 2] = -dmin
+                        event = True
+                    in_obstacle[i] = (dmin < 0.0) or (in_obstacle[i] and dmin < hysteresis)
+                out = (px < ws[0] - 1e-6 or px > ws[3] + 1e-6 or py < ws[1] - 1e-6 or py > ws[4] + 1e-6
+                       or ((pz < ws[2] - 1e-6 or pz > ws[5] + 1e-6) and pz > 0.0))
+                if out and not outside[i]:
+                    ev[i, 3] = 1.0
+                    event = True
+                outside[i] = out
+        if event or jb == batch_every - 1:
+            return s + 1, event
+    return n_steps, False
+
+
+@_jit
+def _has_inf(a):
+    for v in a.flat:  # noqa: SIM110 (numba compiles no generator expressions)
+        if math.isinf(v):
+            return True
+    return False
+
+
+@_jit
+def update_setpoints(ref, sp_t, jerk_ok, yaw_hold, given, rows, X, t, pos, vel, acc, yaw, yaw_rate,
+                     jerk, snap, explicit, jerk_max, snap_max, yaw_acc_max, gap_s):
+    """Write setpoints of vehicles ``rows`` into ``ref`` (N, 18), estimating jerk/snap/yaw acc.
+
+    The rules are ``LockstepSim.set_setpoints``'s (sitl_sim/lockstep.py). Inputs are (k, 3)
+    / (k,) in row order; ``jerk``/``snap`` are used when ``explicit``. Returns -1, or the
+    index (0 pos, 1 vel, 2 acc, 3 yaw, 4 yaw_rate, 5 jerk, 6 snap) of the first input with
+    an infinite value, in which case nothing is written.
+    """
+    kn = rows.shape[0]
+    if _has_inf(pos):
+        return 0
+    if _has_inf(vel):
+        return 1
+    if _has_inf(acc):
+        return 2
+    if _has_inf(yaw):
+        return 3
+    if _has_inf(yaw_rate):
+        return 4
+    if explicit and _has_inf(jerk):
+        return 5
+    if explicit and _has_inf(snap):
+        return 6
+    for r in range(kn):
+        row = rows[r]
+        rf = ref[row]
+        y = yaw[r]
+        hold = math.isnan(y)
+        if hold:
+            # latch the heading when holding starts, so a stream of NaN yaws holds one heading
+            y = rf[15] if yaw_hold[row] else math.atan2(X[row, 9], X[row, 6])
+        yaw_hold[row] = hold
+        dt = t - sp_t[row]
+        ok = dt > 1e-9 and dt <= gap_s       # NaN (no earlier setpoint) compares False
+        keep = dt <= 1e-9                    # same instant as the last call: keep the estimates
+        dtc = dt if ok else 1.0
+        yr = yaw_rate[r]
+        if math.isnan(yr):
+            yr = 0.0
+        ya = min(max((yr - rf[16]) / dtc, -yaw_acc_max), yaw_acc_max)
+        if not ok:
+            ya = 0.0
+        if keep:
+            ya = rf[17]
+        jok = jerk_ok[row]
+        for i in range(3):
+            a = acc[r, i]
+            if math.isnan(a):
+                a = 0.0
+            if explicit:
+                je = jerk[r, i]
+                sn = snap[r, i]
+                if math.isnan(je):
+                    je = 0.0
+                if math.isnan(sn):
+                    sn = 0.0
+            else:
+                je = min(max((a - rf[6 + i]) / dtc, -jerk_max), jerk_max)
+                sn = min(max((je - rf[9 + i]) / dtc, -snap_max), snap_max)
+                if not (ok and jok):
+                    sn = 0.0
+                if not ok:
+                    je = 0.0
+                if keep:
+                    je = rf[9 + i]
+                    sn = rf[12 + i]
+            v = vel[r, i]
+            if math.isnan(v):
+                v = 0.0
+            rf[i] = pos[r, i]
+            rf[3 + i] = v
+            rf[6 + i] = a
+            rf[9 + i] = je
+            rf[12 + i] = sn
+        if not explicit:
+            jerk_ok[row] = ok or (keep and jok)
+        rf[15] = y
+        rf[16] = yr
+        rf[17] = ya
+        sp_t[row] = t
+        given[row] = True
+    return -1
