@@ -71,6 +71,7 @@ from numpy.typing import ArrayLike, NDArray
 import gcs.lockstep
 import gcs.serve
 from gcs.config import DeploymentConfig, parse_config
+from gcs.demo import stop_process
 from gcs.formation_worker import FormationWorker
 from gcs.links import LinkConfig, VehicleLink
 from gcs.planner import Planner, PlannerOutput, PlannerParams
@@ -152,17 +153,6 @@ def config_text(n: int, base_port: int, zenoh_port: int | None, on_decision: str
     if zenoh_port is not None:
         lines += ["[zenoh]", 'mode = "client"', f'endpoints = ["tcp/127.0.0.1:{zenoh_port}"]', ""]
     return "\n".join(lines)
-
-
-def stop_process(proc: subprocess.Popen[Any], grace_s: float) -> None:
-    """SIGINT, then SIGKILL after ``grace_s``."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(grace_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5.0)
 
 
 def wait_for(cond: Any, timeout_s: float, what: str, period_s: float = 0.1) -> None:

@@ -18,6 +18,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import msgspec
 import numpy as np
@@ -38,7 +39,7 @@ from protocol.topics import (
     session_config,
 )
 
-__all__ = ["DEFAULT_CONFIG", "DemoResult", "run_demo"]
+__all__ = ["DEFAULT_CONFIG", "DemoResult", "run_demo", "stop_process"]
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "sim.toml"
 """``configs/sim.toml`` of the source tree: 3 SITL vehicles, the paper's parameters and world."""
@@ -147,7 +148,8 @@ def _demo_config(cfg: DeploymentConfig, n_vehicles: int | None, out_dir: Path) -
     return path
 
 
-def _stop(proc: subprocess.Popen[bytes], grace_s: float = 5.0) -> None:
+def stop_process(proc: subprocess.Popen[Any], grace_s: float = 5.0) -> None:
+    """SIGINT a child process (a clean stop), and kill it if it has not exited after ``grace_s``."""
     if proc.poll() is None:
         proc.send_signal(signal.SIGINT)
         try:
@@ -200,7 +202,7 @@ def run_demo(cfg: DeploymentConfig, *, out_dir: Path, cold: bool = False, n_vehi
                 code = _watch(serve, procs[0], progress, console, t_start, live)
     finally:
         for p in reversed(procs):
-            _stop(p)
+            stop_process(p)
         router.__exit__(None, None, None)
 
     det = progress.detection

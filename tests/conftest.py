@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
-import signal
 import socket
-import subprocess
 import time
 from collections.abc import Callable
 
 import pytest
+
+from gcs.demo import stop_process
+
+__all__ = ["free_port", "stop_process", "wait_for"]
 
 
 def free_port(kind: int = socket.SOCK_DGRAM) -> int:
@@ -29,14 +31,3 @@ def wait_for(cond: Callable[[], object], timeout: float, interval: float = 0.01,
         if time.monotonic() > deadline:
             pytest.fail(f"timed out after {timeout} s waiting for {what}")
         time.sleep(interval)
-
-
-def stop_process(proc: subprocess.Popen[bytes], grace_s: float = 5.0) -> None:
-    """SIGINT a child process (a clean stop), and kill it if it has not exited after ``grace_s``."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(grace_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
