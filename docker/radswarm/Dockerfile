@@ -1,0 +1,38 @@
+# The radswarm image: the `gcs` and `sitl-sim` console scripts, nothing else.
+#
+# Build from the repository root (the context is the source tree):
+#   docker build -f docker/radswarm/Dockerfile -t radswarm .
+#
+# No key or site config is baked in: mount the deployment TOML and the MAVLink
+# signing key at run time (see docker/README.md).
+
+FROM python:3.11-slim AS build
+# A compiler for any dependency without a wheel for this platform (e.g. arm64 boards).
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends build-essential \
+    && rm -rf /var/lib/apt/lists/*
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY protocol protocol
+COPY gcs gcs
+COPY sitl_sim sitl_sim
+RUN pip wheel --no-cache-dir --wheel-dir /wheels .
+
+FROM python:3.11-slim
+COPY --from=build /wheels /wheels
+RUN pip install --no-cache-dir --no-index --find-links /wheels radswarm \
+    && rm -rf /wheels
+
+RUN useradd --create-home --uid 10001 radswarm \
+    && mkdir -p /var/lib/radswarm \
+    && chown radswarm:radswarm /var/lib/radswarm
+USER radswarm
+WORKDIR /home/radswarm
+# numba's compile cache: site-packages is not writable by this user.
+ENV NUMBA_CACHE_DIR=/home/radswarm/.cache/numba \
+    PYTHONUNBUFFERED=1
+
+# MAVLink offboard links (gcs serve listens, one port per vehicle) and the GCS link.
+EXPOSE 14540-14549/udp 14550/udp
+
+CMD ["gcs", "--help"]
