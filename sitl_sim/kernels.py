@@ -67,6 +67,9 @@ PARAM_DIM = 57
 _SCRATCH = 33
 
 _jit = numba.njit(cache=True, error_model="numpy")
+# Helpers called only from compiled code need no Python entry point; skipping those wrappers
+# saves a good part of the first (cold-cache) compile.
+_inner = numba.njit(cache=True, error_model="numpy", no_cpython_wrapper=True, no_cfunc_wrapper=True)
 
 
 def carray(a: object) -> NDArray[np.float64]:
@@ -102,7 +105,7 @@ def airframe_params(airframe: Airframe) -> NDArray[np.float64]:
 # ----------------------------------------------------------------------------- eq. (9)
 
 
-@_jit
+@_inner
 def _rhs(x, cmd, p, out):
     """Ẋ of eq. (9) with motor lag for one state row ``x`` and rotor commands ``cmd``."""
     m = p[_M]
@@ -136,7 +139,7 @@ def _rhs(x, cmd, p, out):
         out[18 + k] = (cmd[k] - x[18 + k]) / tau
 
 
-@_jit
+@_inner
 def _step_row(x, cmd, p, dt, k1, ks, xt):
     """One RK4 step of row ``x`` in place, SO(3) re-projection, ground; returns (on_ground, impact)."""
     airborne = x[2] > 0.0
@@ -213,7 +216,7 @@ def step_rows(X, cmd, p, dt, acc, on_ground, impact):
             acc[n, i] = (x[3 + i] - v0[i]) / dt
 
 
-@_jit
+@_inner
 def _mix_row(f, m0, m1, m2, p, cmd):
     for k in range(4):
         b = _AINV + 4 * k
@@ -232,7 +235,7 @@ def mix_rows(wrench, p, cmd):
 # ----------------------------------------------------------------------------- eq. (10)
 
 
-@_jit
+@_inner
 def _control_row(pos, vel, acc, x, ref, p, out, sc):
     """Eq. (10) for one vehicle: state row ``x`` (R at 6:15, Ω at 15:18), reference row ``ref``.
 
@@ -356,7 +359,7 @@ def control_rows(pos, vel, acc, X, ref, p, out):
 # ----------------------------------------------------------------------------- contacts
 
 
-@_jit
+@_inner
 def _obstacle_sdf(o, x, y, z):
     dx, dy, dz = x - o[1], y - o[2], z - o[3]
     kind = o[0]
@@ -463,7 +466,7 @@ def advance(X, acc, on_ground, cmd, armed, ref, p, k, n_steps, ctrl_every, batch
     return n_steps, False
 
 
-@_jit
+@_inner
 def _has_inf(a):
     for v in a.flat:  # noqa: SIM110 (numba compiles no generator expressions)
         if math.isinf(v):

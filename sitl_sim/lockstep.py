@@ -504,8 +504,8 @@ class LockstepSim:
             self._contact(i, "obstacle", f"obstacles[{j}] ({type(o).__name__.lower()} at "
                           f"{list(o.center)}): body {ev[i, 2]:.3f} m inside")
         for i in np.flatnonzero(ev[:, 3] > 0.0):
-            self._contact(i, "geofence",
-                          f"outside the workspace {tuple(self._ws_min)}..{tuple(self._ws_max)}")
+            lo, hi = tuple(self._ws_min.tolist()), tuple(self._ws_max.tolist())
+            self._contact(i, "geofence", f"outside the workspace {lo}..{hi}")
 
     def _contact(self, i: int, kind: str, detail: str) -> None:
         p = self._X[i, 0:3]

@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from protocol.frames import quat_to_rotmat
 from protocol.world import load_scenario
 from sitl_sim.airframe import load_airframe
 from sitl_sim.controller import GeometricController, Reference, vee
@@ -160,3 +161,103 @@ def test_output_is_finite_and_r_d_a_rotation_for_any_finite_state(seed: int, sca
                                atol=1e-9)
     tilt = np.arccos(np.clip(out.R_d[:, 2, 2], -1, 1))
     assert tilt.max() <= FIREFLY.max_tilt_rad + 1e-9
+
+
+# ----------------------------------------------------------------------------- the numpy oracle
+# Eq. (10) as whole-array numpy, the controller's former implementation: a second, independent
+# transcription of the module docstring that the compiled per-vehicle code must reproduce.
+
+_EPS = np.zeros((3, 3, 3))
+_EPS[0, 1, 2] = _EPS[1, 2, 0] = _EPS[2, 0, 1] = 1.0
+_EPS[0, 2, 1] = _EPS[2, 1, 0] = _EPS[1, 0, 2] = -1.0
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.einsum("ijk,nj,nk->ni", _EPS, a, b)
+
+
+def _cols(*vs: np.ndarray) -> np.ndarray:
+    return np.array(vs).transpose(1, 2, 0)
+
+
+def _unit_derivs(U: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    u, du, ddu = U
+    n = np.linalg.norm(u, axis=1)
+    ndot = np.einsum("ij,ij->i", u, du) / n
+    nddot = (np.einsum("ij,ij->i", du, du) + np.einsum("ij,ij->i", u, ddu) - ndot**2) / n
+    e = u / n[:, None]
+    de = (du - e * ndot[:, None]) / n[:, None]
+    dde = (ddu - 2.0 * de * ndot[:, None] - e * nddot[:, None]) / n[:, None]
+    return e, de, dde
+
+
+def _eq10_numpy(af, pos, vel, acc, R, W, ref: Reference) -> dict[str, np.ndarray]:
+    g = af.gains
+    kx, kv, kR, kW = (np.asarray(v, float) for v in (g.k_x, g.k_v, g.k_R, g.k_Omega))
+    m, J, D = af.mass_kg, np.asarray(af.inertia_kg_m2), np.asarray(af.drag_n_s_m)
+    e_x, e_v, e_a = pos - ref.pos_enu, vel - ref.vel_enu, acc - ref.acc_enu
+    free = np.isnan(e_x)
+    e_x, e_v_x, e_a_x = (np.where(free, 0.0, a) for a in (e_x, e_v, e_a))
+    zero = np.zeros_like(e_a)
+    Fs = (m * np.array([ref.acc_enu, ref.jerk_enu, ref.snap_enu]) - kx * np.array([e_x, e_v_x, e_a_x])
+          - kv * np.array([e_v, e_a, zero]) + D * np.array([vel, acc, zero]))
+    Fs[0, :, 2] += m * af.gravity_m_s2
+    F = Fs[0]
+    fz = np.maximum(F[:, 2], 0.1 * af.weight_n)
+    fxy = np.hypot(F[:, 0], F[:, 1])
+    fxy_max = math.tan(af.max_tilt_rad) * fz
+    limited = (fz != F[:, 2]) | (fxy > fxy_max)
+    scale = np.where(fxy > fxy_max, fxy_max / np.maximum(fxy, 1e-12), 1.0)
+    Fs[0] = np.where(limited[:, None], np.stack([F[:, 0] * scale, F[:, 1] * scale, fz], axis=1), F)
+    Fs[1:, limited] = 0.0
+    F = Fs[0]
+    b3, db3, ddb3 = _unit_derivs(Fs)
+    c, s = np.cos(ref.yaw_enu), np.sin(ref.yaw_enu)
+    wy, ay = ref.yaw_rate, ref.yaw_acc
+    b1d = np.stack([c, s, 0 * c], axis=1)
+    h = np.stack([-s, c, 0 * c], axis=1)
+    b2 = _cross(b3, b1d)
+    b2 /= np.linalg.norm(b2, axis=1)[:, None]
+    Rd = _cols(_cross(b2, b3), b2, b3)
+    Q = np.swapaxes(Rd, 1, 2) @ _cols(db3, ddb3, b1d, h)
+    Wx, Wy = -Q[:, 1, 0], Q[:, 0, 0]
+    be1, be3, b2h = Q[:, 0, 2], Q[:, 2, 2], Q[:, 1, 3]
+    Wz = (Wx * be3 + wy * b2h) / be1
+    dWx = Wy * Wz - Q[:, 1, 1]
+    dWy = Q[:, 0, 1] - Wx * Wz
+    dWz = (Wx * Wy * be1 + (Wz * Wy + dWx) * be3 + 2.0 * wy * (Wx * Q[:, 2, 3] - Wz * Q[:, 0, 3])
+           + ay * b2h) / be1
+    Wd, dWd = np.stack([Wx, Wy, Wz], axis=1), np.stack([dWx, dWy, dWz], axis=1)
+    RtRd = np.swapaxes(R, 1, 2) @ Rd
+    e_R = 0.5 * vee(np.swapaxes(RtRd, 1, 2) - RtRd)   # vee takes the skew part: E∨ for a skew E
+    Wd_b = (RtRd @ Wd[:, :, None])[:, :, 0]
+    dWd_b = (RtRd @ dWd[:, :, None])[:, :, 0]
+    M = -kR * e_R - kW * (W - Wd_b) + _cross(W, J * W) - J * (_cross(W, Wd_b) - dWd_b)
+    f = np.einsum("ij,ij->i", F, R[:, :, 2])
+    return {"thrust_n": f, "moment_flu": M, "R_d": Rd, "omega_d": Wd, "omega_dot_d": dWd, "e_x": e_x,
+            "e_R": e_R, "limited": limited}
+
+
+def test_compiled_controller_equals_the_numpy_transcription() -> None:
+    # Random states and references, some far enough off to hit the tilt and thrust limits,
+    # some with velocity-controlled (NaN) axes, with drag: every output of the controller.
+    rng = np.random.default_rng(21)
+    n = 400
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1)[:, None]
+    R = quat_to_rotmat(q)
+    scale = np.repeat([0.3, 3.0, 20.0, 60.0], n // 4)[:, None]
+    pos_d = rng.normal(0, 1, (n, 3)) * scale
+    pos_d[rng.random((n, 3)) < 0.15] = np.nan
+    ref = Reference(pos_enu=pos_d, vel_enu=rng.normal(0, 1, (n, 3)) * scale,
+                    acc_enu=rng.normal(0, 1, (n, 3)) * scale, jerk_enu=rng.normal(0, 1, (n, 3)) * scale,
+                    snap_enu=rng.normal(0, 1, (n, 3)) * scale, yaw_enu=rng.uniform(-4, 4, n),
+                    yaw_rate=rng.normal(0, 1, n), yaw_acc=rng.normal(0, 1, n))
+    state = [rng.normal(0, 1, (n, 3)) * scale for _ in range(3)]
+    W = rng.normal(0, 2, (n, 3))
+    out = GeometricController(FIREFLY)(*state, R, W, ref)
+    expect = _eq10_numpy(FIREFLY, *state, R, W, ref)
+    assert expect["limited"].any() and not expect["limited"].all()
+    np.testing.assert_array_equal(out.limited, expect["limited"])
+    for key in ("thrust_n", "moment_flu", "R_d", "omega_d", "omega_dot_d", "e_x", "e_R"):
+        np.testing.assert_allclose(getattr(out, key), expect[key], rtol=1e-9, atol=1e-9, err_msg=key)

@@ -20,6 +20,9 @@ from protocol.world import (
     load_scenario,
     signed_distance,
 )
+from sitl_sim.controller import GeometricController, Reference
+from sitl_sim.detectors import DetectorModel
+from sitl_sim.dynamics import QuadDynamics, make_state
 from sitl_sim.lockstep import LockstepSim, ObstacleField, SimConfig, resolve_spawns
 
 PAPER = load_scenario("paper")
@@ -252,3 +255,99 @@ def test_target_t0_and_spawns_of_single_vehicle_processes() -> None:
     np.testing.assert_allclose(b.spawns_enu[0], scn.spawns[1])
     with pytest.raises(ValueError, match="target_t0_s"):
         SimConfig(n_vehicles=1, scenario=scn, target_t0_s=-1.0)
+
+
+def _figure_eight(t: float) -> dict[str, np.ndarray]:
+    """Gerono lemniscate, 2 m/s peak, with its derivatives up to snap and a swinging yaw."""
+    A, B = 2.5, 1.5
+    w = 2.0 / math.hypot(A, B)
+    d = [np.array([A * w**n * math.sin(w * t + n * math.pi / 2),
+                   B / 2 * (2 * w) ** n * math.sin(2 * w * t + n * math.pi / 2), 0.0]) for n in range(5)]
+    d[0] = d[0] + [0.0, -2.0, 2.0]
+    return {"pos": d[0], "vel": d[1], "acc": d[2], "jerk": d[3], "snap": d[4],
+            "yaw": 0.5 * math.sin(w * t), "yaw_rate": 0.5 * w * math.cos(w * t)}
+
+
+def test_compiled_lockstep_equals_the_step_by_step_public_api() -> None:
+    # The lockstep runs many physics steps per call in compiled code; the reference here steps
+    # the public per-step API (GeometricController at 250 Hz, mix, QuadDynamics.step at 500 Hz)
+    # through the same 3 s of two vehicles on a figure-eight (one offset, one velocity-controlled
+    # in z). The lockstep estimates the yaw acceleration from the yaw-rate stream: so does this.
+    sim = _sim(2, spawns_enu=((0.0, -2.0, 0.0), (3.0, -2.0, 0.0)))
+    sim.set_armed(None, True)
+    off = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.5]])
+    r0 = _figure_eight(0.0)
+    sim.reset_state(None, r0["pos"] + off, np.tile(r0["vel"], (2, 1)))
+    dyn, ctl = QuadDynamics(sim.cfg.airframe), GeometricController(sim.cfg.airframe)
+    X = make_state(sim.pos_enu.copy(), vel_enu=sim.vel_enu.copy(),
+                   rotor_n=np.full((2, 4), sim.cfg.airframe.weight_n / 4))
+    acc = np.zeros((2, 3))
+    dt = 1.0 / sim.cfg.control_hz
+    yaw_rate_prev = None
+    top_speed = 0.0
+    for k in range(round(3.0 / dt)):
+        r = _figure_eight(k * dt)
+        pos = r["pos"] + off
+        pos[1, 2] = np.nan
+        vel = np.tile(r["vel"], (2, 1))
+        ys = np.full(2, r["yaw"])
+        rates = np.full(2, r["yaw_rate"])
+        sim.set_setpoints(pos, vel, np.tile(r["acc"], (2, 1)), ys, rates,
+                          jerk_enu=np.tile(r["jerk"], (2, 1)), snap_enu=np.tile(r["snap"], (2, 1)))
+        yaw_acc = np.zeros(2) if yaw_rate_prev is None else np.clip((rates - yaw_rate_prev) / dt, -50, 50)
+        yaw_rate_prev = rates
+        ref = Reference(pos_enu=pos, vel_enu=vel, acc_enu=np.tile(r["acc"], (2, 1)),
+                        jerk_enu=np.tile(r["jerk"], (2, 1)), snap_enu=np.tile(r["snap"], (2, 1)),
+                        yaw_enu=ys, yaw_rate=rates, yaw_acc=yaw_acc)
+        out = ctl(X[:, 0:3], X[:, 3:6], acc, X[:, 6:15].reshape(2, 3, 3), X[:, 15:18], ref)
+        cmd = dyn.mix(out.thrust_n, out.moment_flu)
+        for _ in range(round(sim.cfg.physics_hz / sim.cfg.control_hz)):
+            X, res = dyn.step(X, cmd, 1.0 / sim.cfg.physics_hz)
+            acc = res.acc_enu
+        sim.step(dt)
+        top_speed = max(top_speed, float(np.linalg.norm(sim.vel_enu, axis=1).max()))
+    assert top_speed > 1.5   # it flew the figure-eight
+    np.testing.assert_allclose(sim.pos_enu, X[:, 0:3], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(sim.vel_enu, X[:, 3:6], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(sim.R_enu_flu, X[:, 6:15].reshape(2, 3, 3), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(sim.omega_flu, X[:, 15:18], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(sim.acc_enu, acc, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(sim.thrust_n, dyn.wrench(X)[:, 0], rtol=0, atol=1e-12)
+
+
+def _eventful_run(seed: int) -> tuple[np.ndarray, list[CountBatch], list[object]]:
+    """Ten vehicles for 4 s: circles, one into a box, one over the geofence, one dropped."""
+    sim = _sim(10, seed=seed, detector=DetectorModel(beta_cps=40.0))   # a few counts per batch
+    sim.set_armed(None, True)
+    home = sim.spawns_enu + np.array([0.0, 0.0, 1.5])
+    sim.reset_state(None, home)
+    sim.reset_state(1, [0.0, -2.0, 1.5])
+    sim.reset_state(2, [8.0, 9.5, 9.5])
+    batches, contacts = [], []
+    for k in range(400):
+        t = k * 0.01
+        pos = home + 0.3 * np.stack([np.cos(2 * t + np.arange(10)), np.sin(2 * t + np.arange(10)),
+                                     np.zeros(10)], axis=1)
+        pos[1] = [0.0, -4.0, 1.5]
+        pos[2] = [8.0, 9.5, 10.5]
+        sim.set_setpoints(pos, None, None, np.full(10, 0.2))
+        if k == 100:
+            sim.set_armed(3, False)
+        sim.step(0.01)
+        batches += sim.pop_count_batches()
+        contacts += sim.pop_contacts()
+    state = np.concatenate([sim.pos_enu, sim.vel_enu, sim.R_enu_flu.reshape(10, 9), sim.omega_flu,
+                            sim.acc_enu, sim.thrust_n[:, None]], axis=1)
+    return state, batches, contacts
+
+
+def test_one_seed_gives_bit_identical_runs() -> None:
+    a, b = _eventful_run(5), _eventful_run(5)
+    assert {c.kind for c in a[2]} == {"obstacle", "geofence", "ground_hard"}
+    assert len(a[1]) == 10 * 40 and sum(x.counts for x in a[1]) > 0
+    np.testing.assert_array_equal(a[0], b[0])
+    assert a[1] == b[1]
+    assert a[2] == b[2]
+    other = _eventful_run(6)
+    np.testing.assert_array_equal(other[0], a[0])   # the seed draws counts, not physics
+    assert [x.counts for x in other[1]] != [x.counts for x in a[1]]

@@ -95,3 +95,17 @@ def test_waypoints_are_followed_piecewise_linearly() -> None:
     np.testing.assert_allclose(pos, [2.0, 4.0, 0.0])
     np.testing.assert_array_equal(vel, 0.0)
     assert path.heading(3.0) == pytest.approx(math.pi / 2)
+
+
+def test_vectorised_positions_equal_the_scalar_path() -> None:
+    # The lockstep takes the target for a second of physics steps at once (positions_xy); it must
+    # be the same path as position_xy: unicycle phases (turning, straight, stopped, before t = 0)
+    # and waypoints (before, between, on and after the knots).
+    spec = TargetSpec(start=(1.0, -2.0), heading_rad=0.3,
+                      phases=[TargetPhase(duration_s=2.0, speed_m_s=1.0, turn_rate_rad_s=0.0),
+                              TargetPhase(duration_s=3.0, speed_m_s=1.5, turn_rate_rad_s=-0.6)])
+    waypoints = TargetSpec(waypoints=[(1.0, 0.0, 0.0), (3.0, 4.0, -2.0), (4.0, 4.0, 1.0)])
+    t = np.concatenate([np.linspace(-1.0, 80.0, 4001), [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]])
+    for path in (TargetPath(PAPER.target), TargetPath(spec), TargetPath(waypoints)):
+        scalar = np.array([path.position_xy(x) for x in t])
+        np.testing.assert_allclose(path.positions_xy(t), scalar, rtol=0, atol=1e-12)
