@@ -281,6 +281,10 @@ class LockstepSim:
         self._ws_min = np.asarray(cfg.scenario.workspace.min, float)
         self._ws_max = np.asarray(cfg.scenario.workspace.max, float)
         self._ws = np.concatenate([self._ws_min, self._ws_max])
+        # Compile (first process on a clean checkout) or load from the cache now, with zero work,
+        # so that a networked node pays it before its links open rather than in its first tick.
+        self.step(0.0)
+        self.set_setpoints(self._ref[:0, 0:3].copy(), idx=self._all_rows[:0])
 
     # ------------------------------------------------------------------ state views
 
@@ -446,14 +450,12 @@ class LockstepSim:
         if not (math.isfinite(dt) and dt >= 0):
             raise ValueError(f"step: dt = {dt!r} must be finite and >= 0")
         left = round(dt * self.cfg.physics_hz)
-        if left == 0:
-            return
         # New arrays: views handed out before (pos_enu, ...) keep showing the state they showed.
         self._X = self._X.copy()
         self._acc = self._acc.copy()
         self._on_ground = self._on_ground.copy()
         af = self.cfg.airframe
-        while left > 0:
+        while True:
             done, event = kernels.advance(
                 self._X, self._acc, self._on_ground, self._rotor_cmd, self._armed, self._ref,
                 self._dyn.params, self._k, left, self._ctrl_every, self._batch_every, self._contact_every,
@@ -462,10 +464,12 @@ class LockstepSim:
                 self._events)
             self._k += done
             left -= done
-            if self._k % self._batch_every == 0:
+            if done and self._k % self._batch_every == 0:
                 self._close_batch()
             if event:
                 self._report_events()
+            if left <= 0:
+                break
 
     def _target_d2(self, t: float) -> FloatArray:
         tx, ty = self._target.position_xy(t + self._target_t0)
