@@ -16,8 +16,10 @@ Prints three markdown tables:
 3. CPU per networked vehicle: ``sitl-sim --vehicles N`` running in real time (MAVLink
    endpoints up, Zenoh off), CPU seconds per wall second per vehicle from /proc.
 
-Wall-clock timings include whatever else the machine is doing; table 1 also gives the
-rate per CPU second of this process, which sharing the machine disturbs less. The
+Wall-clock timings include whatever else the machine is doing; table 1 gives the best of
+three runs and also the rate per CPU second of this process, which sharing the machine
+disturbs less. Each table-1 case starts with a short untimed run, so that loading (or, on
+a clean checkout, compiling) the numba kernels is not in the numbers. The
 ratios in table 2 come from the same run and are the numbers to compare.
 """
 
@@ -80,8 +82,13 @@ def hover(t: float, centre=(0.0, -2.0, 2.0)) -> dict[str, np.ndarray | float]:
 # ----------------------------------------------------------------------------- radswarm
 
 
-def lockstep_rtf(n: int, sim_s: float) -> tuple[float, float]:
-    """(simulated s per wall s, simulated s per CPU s of this process) for N vehicles."""
+def lockstep_rtf(n: int, sim_s: float, repeat: int = 3) -> tuple[float, float]:
+    """(simulated s per wall s, simulated s per CPU s of this process) for N vehicles, best of ``repeat``."""
+    runs = [_lockstep_run(n, sim_s) for _ in range(repeat)]
+    return max(r[0] for r in runs), max(r[1] for r in runs)
+
+
+def _lockstep_run(n: int, sim_s: float) -> tuple[float, float]:
     sim = LockstepSim(SimConfig(n_vehicles=n, scenario=PAPER))
     sim.set_armed(None, True)
     home = sim.spawns_enu + np.array([0.0, 0.0, 2.0])
@@ -224,6 +231,7 @@ def main() -> None:
     print("## Lockstep real-time factor (500 Hz RK4 physics, 250 Hz controller)\n")
     print("| N | real-time factor (wall) | per CPU second | vehicle-s per wall s | CPU µs per physics step |")
     print("|---|---|---|---|---|")
+    _lockstep_run(1, 0.2)
     for n in (1, 3, 10, 100):
         rtf, rtf_cpu = lockstep_rtf(n, args.sim_s)
         print(f"| {n} | {rtf:.1f}x | {rtf_cpu:.1f}x | {rtf * n:.0f} | {1e6 / (500.0 * rtf_cpu):.0f} |",

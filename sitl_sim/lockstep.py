@@ -8,6 +8,11 @@ from the held setpoints. Detector counts (eq. 1) are integrated at physics rate 
 closed into batches at ``batch_hz``; vehicle–obstacle and geofence contacts are checked
 at ``contact_hz`` and hard touch-downs at physics rate.
 
+The physics and control steps, the contact checks and the setpoint bookkeeping run in
+compiled loops (``sitl_sim.kernels``, the same code behind ``QuadDynamics`` and
+``GeometricController``): one ``step(dt)`` is one compiled call, and Python takes over
+only where a count batch closes (the Poisson draws) or a contact is reported.
+
 ENU world, FLU body, SI throughout. Tests, benchmarks and Monte-Carlo runs use this
 directly; ``sitl_sim.node`` runs it against the wall clock behind MAVLink endpoints.
 
