@@ -64,9 +64,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.special import expit
 
 from protocol.world import Box, Cylinder, Scenario, Sphere
 
@@ -147,6 +147,92 @@ def _squircle_sq(U: NDArray, V: NDArray, s: NDArray) -> tuple[NDArray, NDArray, 
     rU = np.where(D > 0.0, (diff + 0.5 * c * V) / safe, 0.0)
     rV = np.where(D > 0.0, (-diff + 0.5 * c * U) / safe, 0.0)
     return 0.5 * (U + V + D), 0.5 * (1.0 + rU), 0.5 * (1.0 + rV)
+
+
+@numba.njit(cache=True, nogil=True)
+def _clearance_kernel(xn: NDArray, q: NDArray, a: NDArray, kind: NDArray, s: NDArray, k_c: NDArray,
+                      scale: float) -> tuple[NDArray, NDArray]:  # pragma: no cover - compiled
+    """Clearances ``c = k_c (√m − 1)`` (m, (P, M)) of normalised points ``xn`` (P, 3) and their gradients
+    (P, M, 3) for lengths ``scale`` m, ``m`` the squared gauges in the squircles / spheres (centres ``q``,
+    half-sizes ``a``, kinds ``kind``, parameters ``s``; normalised units).
+
+    Written out per point: a batch of tens of points in a handful of obstacles is too small for
+    array operations to pay for their overhead.
+    """
+    P, M = xn.shape[0], q.shape[0]
+    c = np.empty((P, M))
+    gc = np.empty((P, M, 3))
+    for p in range(P):
+        for i in range(M):
+            m, g0, g1, g2 = _gauge_one(xn[p, 0], xn[p, 1], xn[p, 2], q[i], a[i], kind[i], s[i])
+            c[p, i], gc[p, i, 0], gc[p, i, 1], gc[p, i, 2] = _clearance_one(m, g0, g1, g2, k_c[i], scale)
+    return c, gc
+
+
+@numba.njit(cache=True, nogil=True)
+def _retract_kernel(pts: NDArray, origin: NDArray, q: NDArray, a: NDArray, kind: NDArray, s: NDArray,
+                    k_c: NDArray, scale: float, margin_m: float, iterations: int) -> None:  # pragma: no cover
+    """``NavigationFunction.retract`` in place on ``pts`` (P, 3), ENU m: Newton steps on the most
+    violated clearance until every clearance is at least ``margin_m``."""
+    M = q.shape[0]
+    for p in range(pts.shape[0]):
+        for _ in range(iterations):
+            x0, x1, x2 = (pts[p, 0] - origin[0]) / scale, (pts[p, 1] - origin[1]) / scale, \
+                (pts[p, 2] - origin[2]) / scale
+            worst_c, w0, w1, w2 = np.inf, 0.0, 0.0, 0.0
+            for i in range(M):
+                m, g0, g1, g2 = _gauge_one(x0, x1, x2, q[i], a[i], kind[i], s[i])
+                ci, c0, c1, c2 = _clearance_one(m, g0, g1, g2, k_c[i], scale)
+                if ci < worst_c:
+                    worst_c, w0, w1, w2 = ci, c0, c1, c2
+            short = margin_m - worst_c
+            if not short > 0.0:
+                break
+            step = short / max(w0 * w0 + w1 * w1 + w2 * w2, _TINY)
+            pts[p, 0] += step * w0
+            pts[p, 1] += step * w1
+            pts[p, 2] += step * w2
+
+
+@numba.njit(cache=True, inline="always")
+def _gauge_one(x0: float, x1: float, x2: float, q: NDArray, a: NDArray, kind: int,
+               s: float) -> tuple[float, float, float, float]:  # pragma: no cover - compiled
+    """Squared gauge m of the normalised point (x0, x1, x2) in one squircle / sphere, and ∇m.
+
+    Boxes nest the 2D squircle of (x, y) with z, cylinders the radial coordinate with z
+    (``_squircle_sq``); spheres are Euclidean.
+    """
+    y0, y1, y2 = (x0 - q[0]) / a[0], (x1 - q[1]) / a[1], (x2 - q[2]) / a[2]
+    Y0, Y1, Y2 = y0 * y0, y1 * y1, y2 * y2
+    if kind == _KIND_SPH:
+        return Y0 + Y1 + Y2, 2 * y0 / a[0], 2 * y1 / a[1], 2 * y2 / a[2]
+    cs = 4.0 * (1.0 - s * s)
+    if kind == _KIND_BOX:
+        m1, r1u, r1v = _squircle_one(Y0, Y1, cs)
+    else:
+        m1, r1u, r1v = Y0 + Y1, 1.0, 1.0
+    m3, dU, dV = _squircle_one(m1, Y2, cs)
+    return m3, dU * r1u * 2 * y0 / a[0], dU * r1v * 2 * y1 / a[1], dV * 2 * y2 / a[2]
+
+
+@numba.njit(cache=True, inline="always")
+def _clearance_one(m: float, g0: float, g1: float, g2: float, k_c: float,
+                   scale: float) -> tuple[float, float, float, float]:  # pragma: no cover - compiled
+    """Clearance ``k_c (√m − 1)`` (m) from a squared gauge and its gradient (``clearance``)."""
+    n = math.sqrt(max(m, _TINY))
+    kn, n2 = k_c / scale, 2 * n
+    return k_c * (n - 1.0), kn * g0 / n2, kn * g1 / n2, kn * g2 / n2
+
+
+@numba.njit(cache=True, inline="always")
+def _squircle_one(U: float, V: float, c: float) -> tuple[float, float, float]:  # pragma: no cover
+    """``_squircle_sq`` for one pair, with ``c = 4 (1 − s²)``."""
+    diff = U - V
+    D = math.sqrt(diff * diff + c * U * V)
+    if D > 0.0:
+        rU, rV = (diff + 0.5 * c * V) / D, (-diff + 0.5 * c * U) / D
+        return 0.5 * (U + V + D), 0.5 * (1.0 + rU), 0.5 * (1.0 + rV)
+    return 0.5 * (U + V + D), 0.5, 0.5
 
 
 class NavigationFunction:
@@ -244,10 +330,6 @@ class NavigationFunction:
         self._amin_m = a.min(axis=1) * L
         self._sign = np.ones(len(kinds))
         self._sign[0] = -1.0
-        self._box = np.flatnonzero(self._kind == _KIND_BOX)
-        self._cyl = np.flatnonzero(self._kind == _KIND_CYL)
-        self._sph = np.flatnonzero(self._kind == _KIND_SPH)
-        self._offdiag = 1.0 - np.eye(len(kinds) - 1)
         self._s = np.full(len(kinds), self.squircle_s)
         self._s[0] = _WORKSPACE_S
         self._check_star_world()
@@ -301,37 +383,6 @@ class NavigationFunction:
 
     # -- geometry ---------------------------------------------------------------------------
 
-    def _gauges(self, xn: NDArray) -> tuple[NDArray, NDArray, NDArray]:
-        """Squared gauges m (P, M), ∇m (P, M, 3) in normalised units, and d = x − q_i (P, M, 3)."""
-        d = xn[:, None, :] - self._q[None]
-        y = d / self._a[None]
-        Y2 = y * y
-        P, M = d.shape[:2]
-        m = np.empty((P, M))
-        gy = np.empty((P, M, 3))
-        if self._box.size:
-            b = self._box
-            yb, Yb = y[:, b], Y2[:, b]
-            m1, d1u, d1v = _squircle_sq(Yb[..., 0], Yb[..., 1], self._s[b])
-            m3, dU, dV = _squircle_sq(m1, Yb[..., 2], self._s[b])
-            m[:, b] = m3
-            gy[:, b, 0] = dU * d1u * 2 * yb[..., 0]
-            gy[:, b, 1] = dU * d1v * 2 * yb[..., 1]
-            gy[:, b, 2] = dV * 2 * yb[..., 2]
-        if self._cyl.size:
-            c = self._cyl
-            yc, Yc = y[:, c], Y2[:, c]
-            m3, dU, dV = _squircle_sq(Yc[..., 0] + Yc[..., 1], Yc[..., 2], self._s[c])
-            m[:, c] = m3
-            gy[:, c, 0] = dU * 2 * yc[..., 0]
-            gy[:, c, 1] = dU * 2 * yc[..., 1]
-            gy[:, c, 2] = dV * 2 * yc[..., 2]
-        if self._sph.size:
-            p = self._sph
-            m[:, p] = Y2[:, p].sum(axis=-1)
-            gy[:, p] = 2 * y[:, p]
-        return m, gy / self._a[None], d
-
     def _normalise(self, x: ArrayLike, g: ArrayLike) -> tuple[NDArray, NDArray, tuple[int, ...]]:
         x = np.asarray(x, dtype=float)
         g = np.asarray(g, dtype=float)
@@ -355,8 +406,8 @@ class NavigationFunction:
         Used by ``gcs.safety`` as control-barrier functions.
         """
         xn, _, shape = self._normalise(x, x)
-        m, gm, _ = self._gauges(xn)
-        c, gc = self._clearance(m, gm)
+        c, gc = _clearance_kernel(np.ascontiguousarray(xn), self._q, self._a, self._kind, self._s,
+                                  self._sign * self._amin_m, self._scale)
         return c.reshape(shape + c.shape[1:]), gc.reshape(shape + gc.shape[1:])
 
     def retract(self, x: ArrayLike, margin_m: float = 0.05, iterations: int = 8) -> NDArray[np.float64]:
@@ -370,23 +421,11 @@ class NavigationFunction:
         """
         xa = np.array(x, dtype=float)
         shape = xa.shape
-        pts = xa.reshape(-1, 3)
-        for _ in range(iterations):
-            c, gc = self.clearance(pts)
-            worst = np.argmin(c, axis=1)
-            rows = np.arange(len(pts))
-            short = margin_m - c[rows, worst]
-            if not np.any(short > 0.0):
-                break
-            g = gc[rows, worst]
-            n2 = np.maximum(np.einsum("pk,pk->p", g, g), _TINY)
-            pts = pts + np.where(short > 0.0, short / n2, 0.0)[:, None] * g
+        pts = np.ascontiguousarray(xa.reshape(-1, 3))
+        self._normalise(pts, pts)
+        _retract_kernel(pts, self._origin, self._q, self._a, self._kind, self._s, self._sign * self._amin_m,
+                        self._scale, float(margin_m), int(iterations))
         return pts.reshape(shape)
-
-    def _clearance(self, m: NDArray, gm: NDArray) -> tuple[NDArray, NDArray]:
-        n = np.sqrt(np.maximum(m, _TINY))
-        k = self._sign * self._amin_m
-        return k * (n - 1.0), (k / self._scale)[None, :, None] * gm / (2 * n[..., None])
 
     # -- the navigation function ----------------------------------------------------------------
 
@@ -409,72 +448,155 @@ class NavigationFunction:
         return self.evaluate(x, g).gradient_enu
 
     def _evaluate(self, x: NDArray, g: NDArray) -> tuple[NDArray, ...]:
-        kappa = self.kappa
-        m_all, gm_all, d = self._gauges(x)
-        m, gm = m_all, gm_all
-        beta_all = self._sign * (m - 1.0)                    # star-world β_i / ρ_i², (P, M)
-        free = np.all(beta_all > 0.0, axis=1)
-        # Workspace (index 0): its star-world function enters the product directly.
-        beta0 = np.maximum(beta_all[:, 0], 0.0)
-        gbeta0 = -gm[:, 0]
-        # Obstacles (1..M-1): mapped onto spheres by h.
-        rho, q, d, m, gm = self._rho[1:], self._q[1:], d[:, 1:], m[:, 1:], gm[:, 1:]
-        beta = beta_all[:, 1:]
-        lb = np.log(np.maximum(beta, _TINY))
-        ls = lb - np.log1p(np.maximum(beta, 0.0))            # log of the capped factor β/(1 + β)
-        LS = ls.sum(axis=1, keepdims=True)
-        xg = x - g
-        gamma = np.einsum("pk,pk->p", xg, xg)
-        lgam = np.log(np.maximum(gamma, _TINY))[:, None]
-        # Analytic switches σ_i = 1 / (1 + exp(r_i)), r_i = log(λ_sq β_i / (γ β̄_i)).
-        r = math.log(self.lam_sq) + lb - lgam - (LS - ls)
-        sigma = expit(-r)
-        one_minus_sigma = expit(r)
-        csig = sigma * one_minus_sigma
-        G = gm / np.where(beta > 0.0, beta, 1.0)[..., None]
-        Gs = G / (1.0 + np.maximum(beta, 0.0))[..., None]
-        Ss = Gs.sum(axis=1, keepdims=True)
-        Gam = (2 * xg / np.maximum(gamma, _TINY)[:, None])[:, None, :]
-        grad_sigma = -csig[..., None] * (G - Gam - (Ss - Gs))  # (P, K, 3)
-        # Radial maps T_i and their Jacobians.
-        dist = np.maximum(np.sqrt(np.einsum("pmk,pmk->pm", d, d)), _TINY)
-        e = d / dist[..., None]
-        n = np.sqrt(np.maximum(m, 0.0))
-        T = q[None] + (rho * n)[..., None] * e
-        gn = gm / (2 * np.maximum(n, _TINY))[..., None]
-        Tx = T - x[:, None, :]
-        h = x + np.einsum("pm,pmk->pk", sigma, Tx)
-        # δ_i = h − T_i = (1 − σ_i)(x − T_i) + Σ_{j≠i} σ_j (T_j − x), without cancellation.
-        delta = (-one_minus_sigma)[..., None] * Tx + np.einsum("im,pm,pmk->pik", self._offdiag, sigma, Tx)
-        Tq = T - q[None]
-        bt = rho**2 * beta + 2 * np.einsum("pmk,pmk->pm", Tq, delta) + np.einsum("pmk,pmk->pm", delta, delta)
-        free &= np.all(bt > 0.0, axis=1)
-        Gt = 2 * (h[:, None, :] - q[None]) / np.where(bt > 0.0, bt, 1.0)[..., None]
-        yg = h - g
-        J = np.einsum("pk,pk->p", yg, yg)
-        with np.errstate(divide="ignore"):
-            lJ = np.log(J)
-        llb = (math.log(self.lam) + np.log(np.maximum(beta0, _TINY))
-               + np.log(np.maximum(bt, _TINY)).sum(axis=1))
+        return _evaluate_kernel(np.ascontiguousarray(x), np.ascontiguousarray(g), self._q, self._a,
+                                self._kind, self._s, self._sign, self._rho, self._sign * self._amin_m,
+                                self._scale, self.kappa, math.log(self.lam), math.log(self.lam_sq))
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _evaluate_kernel(x: NDArray, g: NDArray, q: NDArray, a: NDArray, kind: NDArray, s: NDArray,
+                     sign: NDArray, rho: NDArray, k_c: NDArray, scale: float, kappa: float, log_lam: float,
+                     log_lam_sq: float) -> tuple[NDArray, ...]:  # pragma: no cover - compiled
+    """φ, log φ, ∇φ (1/m), descent, free, clearance, ∇clearance at normalised points ``x`` for goals ``g``.
+
+    The equations of the module docstring, point by point (index 0 the workspace, 1.. the
+    obstacles mapped onto spheres by h); see ``NavigationFunction.evaluate``.
+    """
+    P, M = x.shape[0], q.shape[0]
+    K = M - 1
+    phi, log_phi, free = np.empty(P), np.empty(P), np.empty(P, np.bool_)
+    grad, descent = np.empty((P, 3)), np.empty((P, 3))
+    c_all, gc_all = np.empty((P, M)), np.empty((P, M, 3))
+    m, gm, d = np.empty(M), np.empty((M, 3)), np.empty((M, 3))
+    beta, ls, sig, oms = np.empty(K), np.empty(K), np.empty(K), np.empty(K)
+    G, Gs, Tx, Tq = np.empty((K, 3)), np.empty((K, 3)), np.empty((K, 3)), np.empty((K, 3))
+    e, gn, dist, n = np.empty((K, 3)), np.empty((K, 3)), np.empty(K), np.empty(K)
+    bt, lb = np.empty(K), np.empty(K)
+    for p in range(P):
+        x0, x1, x2 = x[p, 0], x[p, 1], x[p, 2]
+        ok = True
+        for i in range(M):
+            d[i, 0], d[i, 1], d[i, 2] = x0 - q[i, 0], x1 - q[i, 1], x2 - q[i, 2]
+            m[i], gm[i, 0], gm[i, 1], gm[i, 2] = _gauge_one(x0, x1, x2, q[i], a[i], kind[i], s[i])
+            c_all[p, i], gc_all[p, i, 0], gc_all[p, i, 1], gc_all[p, i, 2] = _clearance_one(
+                m[i], gm[i, 0], gm[i, 1], gm[i, 2], k_c[i], scale)
+            ok &= sign[i] * (m[i] - 1.0) > 0.0
+        # Workspace: its star-world function enters the product directly.
+        beta0 = max(sign[0] * (m[0] - 1.0), 0.0)
+        xg0, xg1, xg2 = x0 - g[p, 0], x1 - g[p, 1], x2 - g[p, 2]
+        gamma = xg0 * xg0 + xg1 * xg1 + xg2 * xg2
+        lgam = math.log(max(gamma, _TINY))
+        LS = 0.0
+        for j in range(K):
+            beta[j] = sign[j + 1] * (m[j + 1] - 1.0)
+            lb[j] = math.log(max(beta[j], _TINY))
+            ls[j] = lb[j] - math.log1p(max(beta[j], 0.0))      # log of the capped factor β/(1 + β)
+            LS += ls[j]
+        # Analytic switches σ_j = 1 / (1 + exp(r_j)), r_j = log(λ_sq β_j / (γ β̄_j)).
+        Ss0 = Ss1 = Ss2 = 0.0
+        h0, h1, h2 = x0, x1, x2
+        for j in range(K):
+            r = log_lam_sq + lb[j] - lgam - (LS - ls[j])
+            sig[j] = _expit(-r)
+            oms[j] = _expit(r)
+            bpos = beta[j] if beta[j] > 0.0 else 1.0
+            cap = 1.0 + max(beta[j], 0.0)
+            for k in range(3):
+                G[j, k] = gm[j + 1, k] / bpos
+                Gs[j, k] = G[j, k] / cap
+            Ss0, Ss1, Ss2 = Ss0 + Gs[j, 0], Ss1 + Gs[j, 1], Ss2 + Gs[j, 2]
+            # Radial map T_j onto the sphere of radius ρ_j.
+            dd = d[j + 1]
+            dist[j] = max(math.sqrt(dd[0] * dd[0] + dd[1] * dd[1] + dd[2] * dd[2]), _TINY)
+            n[j] = math.sqrt(max(m[j + 1], 0.0))
+            rn = rho[j + 1] * n[j]
+            n2 = 2 * max(n[j], _TINY)
+            for k in range(3):
+                e[j, k] = dd[k] / dist[j]
+                T = q[j + 1, k] + rn * e[j, k]
+                gn[j, k] = gm[j + 1, k] / n2
+                Tx[j, k] = T - x[p, k]
+                Tq[j, k] = T - q[j + 1, k]
+        for j in range(K):
+            h0, h1, h2 = h0 + sig[j] * Tx[j, 0], h1 + sig[j] * Tx[j, 1], h2 + sig[j] * Tx[j, 2]
+        llb = log_lam + math.log(max(beta0, _TINY))
+        sGt0 = sGt1 = sGt2 = 0.0
+        for j in range(K):
+            # δ_j = h − T_j = (1 − σ_j)(x − T_j) + Σ_{i≠j} σ_i (T_i − x), without cancellation.
+            dl0, dl1, dl2 = -oms[j] * Tx[j, 0], -oms[j] * Tx[j, 1], -oms[j] * Tx[j, 2]
+            o0 = o1 = o2 = 0.0
+            for i in range(K):
+                if i != j:
+                    o0, o1, o2 = o0 + sig[i] * Tx[i, 0], o1 + sig[i] * Tx[i, 1], o2 + sig[i] * Tx[i, 2]
+            dl0, dl1, dl2 = dl0 + o0, dl1 + o1, dl2 + o2
+            rj = rho[j + 1]
+            bt[j] = (rj * rj * beta[j] + 2 * (Tq[j, 0] * dl0 + Tq[j, 1] * dl1 + Tq[j, 2] * dl2)
+                     + (dl0 * dl0 + dl1 * dl1 + dl2 * dl2))
+            ok &= bt[j] > 0.0
+            btp = bt[j] if bt[j] > 0.0 else 1.0
+            sGt0 += 2 * (h0 - q[j + 1, 0]) / btp
+            sGt1 += 2 * (h1 - q[j + 1, 1]) / btp
+            sGt2 += 2 * (h2 - q[j + 1, 2]) / btp
+            llb += math.log(max(bt[j], _TINY))
+        yg0, yg1, yg2 = h0 - g[p, 0], h1 - g[p, 1], h2 - g[p, 2]
+        J = yg0 * yg0 + yg1 * yg1 + yg2 * yg2
+        lJ = math.log(J) if J > 0.0 else -np.inf
         sarg = llb - kappa * lJ
-        log_phi = -np.logaddexp(0.0, sarg) / kappa
-        w = expit(sarg)
-        phi_over_J = np.exp(-np.logaddexp(kappa * lJ, llb) / kappa)
-        u_y = 2 * yg - (J / kappa)[:, None] * Gt.sum(axis=1)
-        G0 = gbeta0 / np.where(beta0 > 0.0, beta0, 1.0)[:, None]
-        # Dhᵀ u_y with Dh = I + Σ σ_i (DT_i − I) + Σ (T_i − x) ∇σ_iᵀ and
-        # DT_i = ρ_i (e_i ∇n_iᵀ + (n_i/‖x − q_i‖)(I − e_i e_iᵀ)), without forming matrices.
-        eu = np.einsum("pmk,pk->pm", e, u_y)
-        DTu = rho[None, :, None] * (gn * eu[..., None]
-                                    + (n / dist)[..., None] * (u_y[:, None, :] - e * eu[..., None]))
-        u_x = (u_y + np.einsum("pm,pmk->pk", sigma, DTu - u_y[:, None, :])
-               + np.einsum("pmk,pm->pk", grad_sigma, np.einsum("pmk,pk->pm", Tx, u_y))
-               - (J / kappa)[:, None] * G0)
-        grad = (phi_over_J * w)[:, None] * u_x / self._scale
-        un = np.linalg.norm(u_x, axis=1)
-        descent = np.where((un > 0.0)[:, None], -u_x / np.where(un > 0.0, un, 1.0)[:, None], 0.0)
-        phi = np.where(free, np.exp(log_phi), 1.0)
-        log_phi = np.where(free, log_phi, 0.0)
-        grad = np.where(free[:, None], grad, np.nan)
-        descent = np.where(free[:, None], descent, 0.0)
-        return (phi, log_phi, grad, descent, free, *self._clearance(m_all, gm_all))
+        lphi = -_logaddexp(0.0, sarg) / kappa
+        w = _expit(sarg)
+        phi_over_J = math.exp(-_logaddexp(kappa * lJ, llb) / kappa)
+        Jk = J / kappa
+        uy0, uy1, uy2 = 2 * yg0 - Jk * sGt0, 2 * yg1 - Jk * sGt1, 2 * yg2 - Jk * sGt2
+        # Dhᵀ u_y with Dh = I + Σ σ_j (DT_j − I) + Σ (T_j − x) ∇σ_jᵀ, without forming matrices.
+        gam = max(gamma, _TINY)
+        Gam0, Gam1, Gam2 = 2 * xg0 / gam, 2 * xg1 / gam, 2 * xg2 / gam
+        sd0 = sd1 = sd2 = 0.0
+        gs0 = gs1 = gs2 = 0.0
+        for j in range(K):
+            eu = e[j, 0] * uy0 + e[j, 1] * uy1 + e[j, 2] * uy2
+            nd = n[j] / dist[j]
+            rj = rho[j + 1]
+            sd0 += sig[j] * (rj * (gn[j, 0] * eu + nd * (uy0 - e[j, 0] * eu)) - uy0)
+            sd1 += sig[j] * (rj * (gn[j, 1] * eu + nd * (uy1 - e[j, 1] * eu)) - uy1)
+            sd2 += sig[j] * (rj * (gn[j, 2] * eu + nd * (uy2 - e[j, 2] * eu)) - uy2)
+            csig = sig[j] * oms[j]
+            txu = Tx[j, 0] * uy0 + Tx[j, 1] * uy1 + Tx[j, 2] * uy2
+            gs0 += -csig * (G[j, 0] - Gam0 - (Ss0 - Gs[j, 0])) * txu
+            gs1 += -csig * (G[j, 1] - Gam1 - (Ss1 - Gs[j, 1])) * txu
+            gs2 += -csig * (G[j, 2] - Gam2 - (Ss2 - Gs[j, 2])) * txu
+        b0 = beta0 if beta0 > 0.0 else 1.0
+        ux0 = uy0 + sd0 + gs0 - Jk * (-gm[0, 0] / b0)
+        ux1 = uy1 + sd1 + gs1 - Jk * (-gm[0, 1] / b0)
+        ux2 = uy2 + sd2 + gs2 - Jk * (-gm[0, 2] / b0)
+        un = math.sqrt(ux0 * ux0 + ux1 * ux1 + ux2 * ux2)
+        free[p] = ok
+        if ok:
+            phi[p], log_phi[p] = math.exp(lphi), lphi
+            f = phi_over_J * w
+            grad[p, 0], grad[p, 1], grad[p, 2] = f * ux0 / scale, f * ux1 / scale, f * ux2 / scale
+            if un > 0.0:
+                descent[p, 0], descent[p, 1], descent[p, 2] = -ux0 / un, -ux1 / un, -ux2 / un
+            else:
+                descent[p, 0] = descent[p, 1] = descent[p, 2] = 0.0
+        else:
+            phi[p], log_phi[p] = 1.0, 0.0
+            grad[p, 0] = grad[p, 1] = grad[p, 2] = np.nan
+            descent[p, 0] = descent[p, 1] = descent[p, 2] = 0.0
+    return phi, log_phi, grad, descent, free, c_all, gc_all
+
+
+@numba.njit(cache=True, inline="always")
+def _expit(v: float) -> float:  # pragma: no cover - compiled
+    """The logistic function ``1 / (1 + exp(−v))`` (as scipy.special.expit computes it)."""
+    return 1.0 / (1.0 + math.exp(-v))
+
+
+@numba.njit(cache=True, inline="always")
+def _logaddexp(u: float, v: float) -> float:  # pragma: no cover - compiled
+    """``log(exp(u) + exp(v))`` without overflow (as numpy.logaddexp computes it)."""
+    if u == v:
+        return u + math.log(2.0)
+    t = u - v
+    if t > 0.0:
+        return u + math.log1p(math.exp(-t))
+    return v + math.log1p(math.exp(t))

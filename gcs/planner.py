@@ -429,8 +429,10 @@ class FleetPlanner:
         A_v, b_v = (A_v[:n], b_v[:n]) if len(everyone) > 1 else (None, None)
         ref, acc, phi = reference_step(self.navigation, p, ref, dt, arrays["goal_enu"],
                                        arrays["goal_vel_enu"], A_v, b_v)
-        for k, i in enumerate(ids):
-            self._refs[i] = (ref.pos_enu[k].copy(), ref.vel_enu[k].copy())
-        return [PlannerOutput(ref.pos_enu[k].copy(), ref.vel_enu[k].copy(), acc[k].copy(),
-                              float(p.yaw_enu), float(phi[k])) for k in range(n)]
+        # Rows of fresh arrays: the stored references and the set-points share no memory, and
+        # one copy per array replaces one per vehicle.
+        self._refs.update(zip(ids, zip(ref.pos_enu.copy(), ref.vel_enu.copy(), strict=True), strict=True))
+        yaw = float(p.yaw_enu)
+        return [PlannerOutput(x_k, v_k, a_k, yaw, phi_k)
+                for x_k, v_k, a_k, phi_k in zip(ref.pos_enu, ref.vel_enu, acc, phi.tolist(), strict=True)]
 

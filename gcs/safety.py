@@ -125,17 +125,33 @@ def fleet_vehicle_rows(pos_enu: ArrayLike, d_min_m: float, alpha: float, range_m
     A : (N, N − 1, 3); b : (N, N − 1). Row j of vehicle i is about the j-th other vehicle;
     pairs farther than ``range_m`` (or coincident) are inactive rows (zero, ``b = −inf``).
     """
-    p = np.asarray(pos_enu, float).reshape(-1, 3)
-    n = len(p)
-    others = ~np.eye(n, dtype=bool)
-    d = (p[:, None, :] - p[None, :, :])[others].reshape(n, n - 1, 3)
-    dist = np.linalg.norm(d, axis=-1)
-    near = (dist < range_m) & (dist > 0.0)
-    u = np.where(near[..., None], d / np.where(near, dist, 1.0)[..., None], 0.0)
-    b = -0.5 * alpha * (dist - d_min_m)
-    if frame_vel_enu is not None:
-        b = b + np.einsum("nkj,nj->nk", u, np.asarray(frame_vel_enu, float).reshape(n, 3))
-    return u, np.where(near, b, -np.inf)
+    p = np.ascontiguousarray(np.asarray(pos_enu, float).reshape(-1, 3))
+    frames = (np.zeros((0, 3)) if frame_vel_enu is None
+              else np.ascontiguousarray(np.asarray(frame_vel_enu, float).reshape(len(p), 3)))
+    return _fleet_rows_kernel(p, float(d_min_m), float(alpha), float(range_m), frames)
+
+
+@numba.njit(cache=True, nogil=True)
+def _fleet_rows_kernel(p: NDArray, d_min_m: float, alpha: float, range_m: float,
+                       frames: NDArray) -> tuple[NDArray, NDArray]:  # pragma: no cover - compiled
+    """``fleet_vehicle_rows`` (no frame velocities when ``frames`` has no rows)."""
+    n = p.shape[0]
+    m = max(n - 1, 0)
+    A = np.zeros((n, m, 3))
+    b = np.full((n, m), -np.inf)
+    for i in range(n):
+        for k in range(m):
+            j = k if k < i else k + 1
+            d0, d1, d2 = p[i, 0] - p[j, 0], p[i, 1] - p[j, 1], p[i, 2] - p[j, 2]
+            dist = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            if dist < range_m and dist > 0.0:
+                u0, u1, u2 = d0 / dist, d1 / dist, d2 / dist
+                A[i, k, 0], A[i, k, 1], A[i, k, 2] = u0, u1, u2
+                bk = -0.5 * alpha * (dist - d_min_m)
+                if frames.shape[0] > 0:
+                    bk = bk + (u0 * frames[i, 0] + u1 * frames[i, 1] + u2 * frames[i, 2])
+                b[i, k] = bk
+    return A, b
 
 
 def barrier_rows(c: ArrayLike, grad_c: ArrayLike, alpha: float,
@@ -189,80 +205,102 @@ def project_velocity(vel_nom_enu: ArrayLike, A: ArrayLike, b: ArrayLike, v_max: 
     if not (np.all(np.isfinite(v0)) and np.all(np.isfinite(A)) and not np.any(np.isnan(b))
             and not np.any(b == np.inf)):
         raise ValueError("project_velocity: non-finite input")
-    v, mu = _hildreth(v0, A, b, max_sweeps, tol)
-    if keep_right > 0.0 and np.any(mu > 0.0):
-        t = np.stack([-A[..., 1], A[..., 0], np.zeros(A.shape[:-1])], axis=-1)     # e_z × a
-        sign = np.sign(np.einsum("pkj,pj->pk", t, v0))
-        sign[:, :n_reciprocal] = 1.0
-        sign = np.where(sign == 0.0, 1.0, sign)
-        v, mu = _hildreth(v0 + keep_right * np.einsum("pk,pkj->pj", mu * sign, t), A, b, max_sweeps, tol)
-    speed = np.linalg.norm(v, axis=1, keepdims=True)
-    v = np.where(speed > v_max, v * (v_max / np.maximum(speed, 1e-300)), v)
-    resid = np.max(b - np.einsum("pkj,pj->pk", A, v), axis=1, initial=0.0)
-    resid = np.where(resid > tol, resid, 0.0)
-    return SafetyResult(v.reshape(*shape, 3), np.count_nonzero(mu > 0.0, axis=1).reshape(shape),
-                        resid.reshape(shape))
+    v, active, resid = _project_kernel(np.ascontiguousarray(v0), np.ascontiguousarray(A),
+                                       np.ascontiguousarray(b), float(v_max), float(keep_right),
+                                       int(n_reciprocal), int(max_sweeps), float(tol))
+    return SafetyResult(v.reshape(*shape, 3), active.reshape(shape), resid.reshape(shape))
 
 
-def _hildreth(v0: NDArray, A: NDArray, b: NDArray, max_sweeps: int, tol: float) -> tuple[NDArray, NDArray]:
-    """Dual coordinate ascent for min ½‖v − v0‖² s.t. A v ≥ b: v = v0 + Aᵀ μ, μ ≥ 0 (batched).
+# The filter runs compiled: a formation of fifty vehicles, packed d1 apart, keeps dozens of
+# conflicting rows per vehicle engaged every cycle, and their sweeps took tens of milliseconds
+# per cycle on Python floats. The equations are those of ``project_velocity``'s docstring.
 
-    Members whose nominal already satisfies every row are returned as they are; the others
-    get Hildreth's sweeps over their rows (those with ``b = −inf`` or a zero normal skipped):
-    ``μ_k ← max(0, μ_k + (b_k − a_k · v)/‖a_k‖²)``, ``v ← v + Δμ_k a_k``, until no
-    multiplier moves by more than ``tol`` (as a velocity, ``|Δμ_k| ‖a_k‖``) in a sweep or
-    ``max_sweeps`` sweeps are done. Compiled (``_hildreth_kernel``): a formation of fifty
-    vehicles, packed d1 apart, keeps dozens of conflicting rows active every cycle, whose
-    sweeps cost tens of milliseconds per cycle on Python floats.
-    """
+@numba.njit(cache=True, nogil=True)
+def _project_kernel(v0: NDArray, A: NDArray, b: NDArray, v_max: float, keep_right: float,
+                    n_reciprocal: int, max_sweeps: int, tol: float,
+                    ) -> tuple[NDArray, NDArray, NDArray]:  # pragma: no cover - compiled
+    """``project_velocity`` on (P, 3), (P, K, 3), (P, K): velocities, active counts, residuals."""
     P, K = b.shape
-    if K == 0:
-        return v0.copy(), np.zeros((P, K))
-    return _hildreth_kernel(np.ascontiguousarray(v0), np.ascontiguousarray(A), np.ascontiguousarray(b),
-                            int(max_sweeps), float(tol))
+    v = np.empty((P, 3))
+    active = np.zeros(P, np.int64)
+    resid = np.zeros(P)
+    mu = np.zeros(K)
+    rows = np.empty(K, np.int64)
+    scratch = np.empty((2, K))
+    for p in range(P):
+        Ap, bp = A[p], b[p]
+        x, y, z = _hildreth_member(v0[p, 0], v0[p, 1], v0[p, 2], Ap, bp, mu, rows, scratch, max_sweeps, tol)
+        if keep_right > 0.0 and np.any(mu > 0.0):
+            # Tie-break: shift the nominal along t_k = e_z × a_k of the active rows and solve again.
+            sx, sy = 0.0, 0.0
+            for k in range(K):
+                if mu[k] > 0.0:
+                    tx, ty = -Ap[k, 1], Ap[k, 0]
+                    sign = 1.0
+                    if k >= n_reciprocal and tx * v0[p, 0] + ty * v0[p, 1] < 0.0:
+                        sign = -1.0
+                    sx += mu[k] * sign * tx
+                    sy += mu[k] * sign * ty
+            x, y, z = _hildreth_member(v0[p, 0] + keep_right * sx, v0[p, 1] + keep_right * sy, v0[p, 2],
+                                       Ap, bp, mu, rows, scratch, max_sweeps, tol)
+        speed = math.sqrt(x * x + y * y + z * z)
+        if speed > v_max:
+            scale = v_max / max(speed, 1e-300)
+            x, y, z = x * scale, y * scale, z * scale
+        v[p, 0], v[p, 1], v[p, 2] = x, y, z
+        worst = 0.0
+        for k in range(K):
+            worst = max(worst, bp[k] - (Ap[k, 0] * x + Ap[k, 1] * y + Ap[k, 2] * z))
+        resid[p] = worst if worst > tol else 0.0
+        active[p] = np.count_nonzero(mu > 0.0)
+    return v, active, resid
 
 
 @numba.njit(cache=True, nogil=True)
-def _hildreth_kernel(v0: NDArray, A: NDArray, b: NDArray, max_sweeps: int,
-                     tol: float) -> tuple[NDArray, NDArray]:  # pragma: no cover - compiled
-    P, K = b.shape
-    v = v0.copy()
-    mu = np.zeros((P, K))
-    rows = np.empty(K, np.int64)
-    norm = np.empty(K)
-    for p in range(P):
-        x, y, z = v0[p, 0], v0[p, 1], v0[p, 2]
-        violated = False
-        for k in range(K):
-            if A[p, k, 0] * x + A[p, k, 1] * y + A[p, k, 2] * z < b[p, k] - tol:
-                violated = True
-                break
-        if not violated:
-            continue
-        n_rows = 0
-        for k in range(K):
-            n2 = A[p, k, 0] * A[p, k, 0] + A[p, k, 1] * A[p, k, 1] + A[p, k, 2] * A[p, k, 2]
-            if n2 > 0.0 and b[p, k] > -np.inf:
-                rows[n_rows] = k
-                norm[n_rows] = n2
-                n_rows += 1
-        for _ in range(max_sweeps):
-            change = 0.0
-            for r in range(n_rows):
-                k = rows[r]
-                n2 = norm[r]
-                a0, a1, a2 = A[p, k, 0], A[p, k, 1], A[p, k, 2]
-                new = mu[p, k] + (b[p, k] - (a0 * x + a1 * y + a2 * z)) / n2
-                if new < 0.0:
-                    new = 0.0
-                dm = new - mu[p, k]
-                if dm != 0.0:
-                    x += dm * a0
-                    y += dm * a1
-                    z += dm * a2
-                    mu[p, k] = new
-                    change = max(change, abs(dm) * math.sqrt(n2))
-            if change < tol:
-                break
-        v[p, 0], v[p, 1], v[p, 2] = x, y, z
-    return v, mu
+def _hildreth_member(x: float, y: float, z: float, A: NDArray, b: NDArray, mu: NDArray, rows: NDArray,
+                     scratch: NDArray, max_sweeps: int, tol: float,
+                     ) -> tuple[float, float, float]:  # pragma: no cover - compiled
+    """Hildreth's dual coordinate ascent for min ½‖v − v0‖² s.t. A v ≥ b, v0 = (x, y, z): v = v0 + Aᵀ μ.
+
+    ``μ_k ← max(0, μ_k + (b_k − a_k · v)/‖a_k‖²)``, ``v ← v + Δμ_k a_k`` over the rows (those with
+    ``b = −inf`` or a zero normal skipped), until no multiplier moves by more than ``tol`` (as a
+    velocity, ``|Δμ_k| ‖a_k‖``) in a sweep or ``max_sweeps`` sweeps are done. A nominal that
+    already satisfies every row is returned as it is. Writes μ into ``mu`` (K,); ``rows`` (K,)
+    and ``scratch`` (2, K) are work space.
+    """
+    K = b.shape[0]
+    mu[:] = 0.0
+    violated = False
+    for k in range(K):
+        if A[k, 0] * x + A[k, 1] * y + A[k, 2] * z < b[k] - tol:
+            violated = True
+            break
+    if not violated:
+        return x, y, z
+    norm2, norm = scratch[0], scratch[1]
+    n_rows = 0
+    for k in range(K):
+        n2 = A[k, 0] * A[k, 0] + A[k, 1] * A[k, 1] + A[k, 2] * A[k, 2]
+        if n2 > 0.0 and b[k] > -np.inf:
+            rows[n_rows] = k
+            norm2[n_rows] = n2
+            norm[n_rows] = math.sqrt(n2)
+            n_rows += 1
+    for _ in range(max_sweeps):
+        change = 0.0
+        for r in range(n_rows):
+            k = rows[r]
+            a0, a1, a2 = A[k, 0], A[k, 1], A[k, 2]
+            new = mu[k] + (b[k] - (a0 * x + a1 * y + a2 * z)) / norm2[r]
+            if new < 0.0:
+                new = 0.0
+            dm = new - mu[k]
+            if dm != 0.0:
+                x += dm * a0
+                y += dm * a1
+                z += dm * a2
+                mu[k] = new
+                change = max(change, abs(dm) * norm[r])
+        if change < tol:
+            break
+    return x, y, z

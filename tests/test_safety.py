@@ -11,7 +11,7 @@ from scipy import sparse
 
 from gcs.navigation import NavigationFunction
 from gcs.planner import Planner, PlannerParams, ReferenceState, reference_step
-from gcs.safety import _hildreth, barrier_rows, fleet_vehicle_rows, project_velocity, vehicle_rows
+from gcs.safety import barrier_rows, fleet_vehicle_rows, project_velocity, vehicle_rows
 from protocol.world import Scenario, load_scenario
 
 DT = 0.01
@@ -239,8 +239,25 @@ def _hildreth_oracle(v0: np.ndarray, A: np.ndarray, b: np.ndarray, max_sweeps: i
     return v_out, mu_out
 
 
-@pytest.mark.parametrize("max_sweeps", [3, 100])
-def test_compiled_projection_equals_the_python_oracle(max_sweeps: int) -> None:
+def _project_oracle(v0: np.ndarray, A: np.ndarray, b: np.ndarray, v_max: float, keep_right: float,
+                    n_reciprocal: int, max_sweeps: int, tol: float) -> tuple[np.ndarray, ...]:
+    """``project_velocity`` as it was before it was compiled: velocities, active counts, residuals."""
+    v, mu = _hildreth_oracle(v0, A, b, max_sweeps, tol)
+    if keep_right > 0.0 and np.any(mu > 0.0):
+        t = np.stack([-A[..., 1], A[..., 0], np.zeros(A.shape[:-1])], axis=-1)
+        sign = np.sign(np.einsum("pkj,pj->pk", t, v0))
+        sign[:, :n_reciprocal] = 1.0
+        sign = np.where(sign == 0.0, 1.0, sign)
+        shifted = v0 + keep_right * np.einsum("pk,pkj->pj", mu * sign, t)
+        v, mu = _hildreth_oracle(shifted, A, b, max_sweeps, tol)
+    speed = np.linalg.norm(v, axis=1, keepdims=True)
+    v = np.where(speed > v_max, v * (v_max / np.maximum(speed, 1e-300)), v)
+    resid = np.max(b - np.einsum("pkj,pj->pk", A, v), axis=1, initial=0.0)
+    return v, np.count_nonzero(mu > 0.0, axis=1), np.where(resid > tol, resid, 0.0)
+
+
+@pytest.mark.parametrize(("max_sweeps", "keep_right"), [(3, 0.0), (100, 0.0), (100, 0.5)])
+def test_compiled_projection_equals_the_python_oracle(max_sweeps: int, keep_right: float) -> None:
     # Feasible and conflicting rows (b > 0 as for vehicles already closer than d1), inactive
     # rows (b = −inf), zero rows and members that need no correction, in one batch.
     rng = np.random.default_rng(23)
@@ -252,9 +269,10 @@ def test_compiled_projection_equals_the_python_oracle(max_sweeps: int) -> None:
     v0 = rng.normal(scale=3.0, size=(P, 3))
     v0[:8] = 0.0
     b[:8] = np.minimum(b[:8], -0.1)
-    v, mu = _hildreth(v0, A, b, max_sweeps, 1e-9)
-    v_ref, mu_ref = _hildreth_oracle(v0, A, b, max_sweeps, 1e-9)
-    np.testing.assert_allclose(v, v_ref, rtol=0.0, atol=1e-12)
-    np.testing.assert_allclose(mu, mu_ref, rtol=0.0, atol=1e-12)
-    assert np.count_nonzero(mu > 0.0) > P       # many rows engaged, several per member
-    np.testing.assert_array_equal(v[:8], 0.0)
+    res = project_velocity(v0, A, b, 4.0, keep_right=keep_right, n_reciprocal=4, max_sweeps=max_sweeps)
+    v_ref, active_ref, resid_ref = _project_oracle(v0, A, b, 4.0, keep_right, 4, max_sweeps, 1e-9)
+    np.testing.assert_allclose(res.vel_enu, v_ref, rtol=0.0, atol=1e-12)
+    np.testing.assert_array_equal(res.active, active_ref)
+    np.testing.assert_allclose(res.residual_m_s, resid_ref, rtol=0.0, atol=1e-12)
+    assert np.sum(active_ref) > P and np.count_nonzero(resid_ref) > 0   # engaged and conflicting rows
+    np.testing.assert_array_equal(res.vel_enu[:8], 0.0)
