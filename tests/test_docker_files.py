@@ -88,6 +88,7 @@ def _options(argv: list[str]) -> dict[str, str]:
     return opts
 
 
+@pytest.mark.timeout(120)
 @pytest.mark.parametrize("name", COMPOSE_FILES)
 def test_compose_commands_name_installed_scripts_and_listed_flags(name: str) -> None:
     commands = _service_commands((DOCKER / name).read_text())
@@ -136,6 +137,7 @@ def test_compose_wiring_matches_the_mounted_gcs_config() -> None:
         assert opts["--fleet"] == cfg.fleet
         assert opts["--target-epoch"].startswith("${TARGET_EPOCH"), "every vehicle shares one target epoch"
         zenoh_hosts.add(opts["--zenoh"])
+    assert {int(o["--sysid"]) for o in sitl.values()} == set(listen_ports)
     # The Zenoh endpoint names the router service on the port its config listens on.
     router = zenoh.Config.from_file(str(DOCKER / "zenohd" / "router.json5"))
     (listen,) = json.loads(router.get_json("listen/endpoints"))
@@ -145,7 +147,12 @@ def test_compose_wiring_matches_the_mounted_gcs_config() -> None:
 
 def test_signed_overlay_keeps_the_commands_and_adds_the_key() -> None:
     base = _service_commands((DOCKER / "compose.yaml").read_text())
-    signed = _service_commands((DOCKER / "compose.signed.yaml").read_text())
+    signed_text = (DOCKER / "compose.signed.yaml").read_text()
+    signed = _service_commands(signed_text)
+    # gcs reads the key through the signed config, which names it relative to itself.
+    assert "./compose-sim-signed.toml:/etc/radswarm/gcs.toml:ro" in signed_text
+    assert "./keys/fleet.key:/etc/radswarm/keys/fleet.key:ro" in signed_text
+    assert signed_text.count("./keys/fleet.key:/run/secrets/fleet.key:ro") == len(signed)
     assert set(signed) == {s for s, a in base.items() if a[0] == "sitl-sim"}
     for service, argv in signed.items():
         assert argv[:-2] == base[service], f"{service}: the overlay must only add --signing-key"
@@ -162,12 +169,14 @@ def _config_check(path: Path) -> subprocess.CompletedProcess[str]:
                           timeout=60)
 
 
+@pytest.mark.timeout(120)
 def test_compose_sim_config_passes_gcs_config_check() -> None:
     out = _config_check(DOCKER / "compose-sim.toml")
     assert out.returncode == 0, out.stdout + out.stderr
     assert out.stdout.startswith("OK ")
 
 
+@pytest.mark.timeout(120)
 def test_signed_config_passes_gcs_config_check_with_a_key_beside_it(tmp_path: Path) -> None:
     shutil.copy(DOCKER / "compose-sim-signed.toml", tmp_path / "gcs.toml")
     with pytest.raises(ConfigError, match=r"signing\.key_file"):
@@ -179,6 +188,7 @@ def test_signed_config_passes_gcs_config_check_with_a_key_beside_it(tmp_path: Pa
     assert "signed" in out.stdout and "unsigned" not in out.stdout
 
 
+@pytest.mark.timeout(120)
 def test_router_config_is_a_zenoh_router_without_scouting_that_routes() -> None:
     cfg = zenoh.Config.from_file(str(DOCKER / "zenohd" / "router.json5"))
     assert json.loads(cfg.get_json("mode")) == "router"
@@ -220,3 +230,18 @@ def test_images_pin_the_zenoh_release_line_the_project_uses() -> None:
     assert re.search(r"^USER radswarm$", project, re.M), "the project image must not run as root"
     assert not re.search(r"\.key\b|secret|token", project.replace("no key", ""), re.I), \
         "no key material may be copied into the image"
+    ignore = [ln for ln in (DOCKER / "radswarm" / "Dockerfile.dockerignore").read_text().splitlines()
+              if ln and not ln.startswith("#")]
+    assert ignore[0] == "*" and "**/*.key" in ignore, "the build context must admit the sources only"
+    admitted = {p[1:].rstrip("/") for p in ignore if p.startswith("!")}
+    copies = re.findall(r"^COPY (?!--from)(.+)$", project, re.M)
+    copied = {src for line in copies for src in line.split()[:-1]}
+    assert copied and copied <= admitted, (copied, admitted)
+
+@pytest.mark.timeout(120)
+def test_image_cache_warm_up_step_starts_and_stops_sitl_sim(tmp_path: Path) -> None:
+    env = {**os.environ, "PATH": f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}"}
+    ports = ["--base-port", str(free_port()), "--gcs-port", str(free_port())]
+    out = subprocess.run([sys.executable, str(DOCKER / "radswarm" / "warm_cache.py"), *ports],
+                         capture_output=True, text=True, timeout=120, env=env, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-3000:]

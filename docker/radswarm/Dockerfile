@@ -26,11 +26,14 @@ RUN pip install --no-cache-dir --no-index --find-links /wheels radswarm \
 RUN useradd --create-home --uid 10001 radswarm \
     && mkdir -p /var/lib/radswarm \
     && chown radswarm:radswarm /var/lib/radswarm
+COPY docker/radswarm/warm_cache.py /usr/local/lib/radswarm/warm_cache.py
 USER radswarm
 WORKDIR /home/radswarm
-# numba's compile cache: site-packages is not writable by this user.
+# numba's compile cache: site-packages is not writable by this user. Filled here, once,
+# so a container loads sitl-sim's kernels instead of compiling them at every start.
 ENV NUMBA_CACHE_DIR=/home/radswarm/.cache/numba \
     PYTHONUNBUFFERED=1
+RUN python /usr/local/lib/radswarm/warm_cache.py
 
 # MAVLink offboard links (gcs serve listens, one port per vehicle) and the GCS link.
 EXPOSE 14540-14549/udp 14550/udp
