@@ -1,10 +1,11 @@
 """Nodes reconnect when the Zenoh router comes back (DESIGN.md, "Zenoh key space").
 
 The router runs as its own process (as zenohd does in the field), ``sitl-sim``
-publishes the target track through it, and a plain client subscriber in the
-test reads the track. The router is killed (SIGKILL: no goodbye to the
-clients) and started again on the same port; the *same* subscriber session and
-the *same* sitl-sim process must receive and send samples again.
+(started before the router: start order does not matter) publishes the target
+track through it, and a plain client subscriber in the test reads the track.
+The router is killed (SIGKILL: no goodbye to the clients) and started again on
+the same port; the *same* subscriber session and the *same* sitl-sim process
+must receive and send samples again.
 """
 
 from __future__ import annotations
@@ -69,12 +70,13 @@ def test_sitl_and_a_subscriber_reconnect_when_the_router_restarts(tmp_path: Path
     procs: list[subprocess.Popen[bytes]] = []
     with open(tmp_path / "sitl.log", "wb") as sitl_log:
         try:
-            procs.append(_start_router(endpoint, tmp_path / "router-0.log"))
+            # sitl-sim first: start order must not matter, a node waits for its router.
             sitl = subprocess.Popen(
                 [SITL, "--vehicles", "1", "--zenoh", endpoint, "--base-port", str(free_port()),
                  "--gcs-port", str(free_port()), "--seed", "1"],
                 stdout=sitl_log, stderr=subprocess.STDOUT)
             procs.append(sitl)
+            procs.insert(0, _start_router(endpoint, tmp_path / "router-0.log"))
             with open_session(session_config("client", connect=(endpoint,))) as session:
                 session.declare_subscriber(FleetKeys("default").target_track, on_track)
 
