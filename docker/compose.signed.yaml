@@ -17,6 +17,8 @@ services:
       - ./keys/fleet.key:/run/secrets/fleet.key:ro
     command: ["sitl-sim", "--vehicles", "1", "--sysid", "1", "--host", "gcs", "--base-port", "14540",
               "--gcs-port", "14550", "--zenoh", "tcp/zenohd:7447", "--fleet", "default",
+              "--scenario", "paper", "--source-intensity", "17000.0", "--background", "0.00583",
+              "--cross-section", "2.77e-06", "--seed", "0",
               "--target-epoch", "${TARGET_EPOCH:?export TARGET_EPOCH (Unix seconds) for every vehicle}",
               "--signing-key", "/run/secrets/fleet.key"]
 
@@ -25,6 +27,8 @@ services:
       - ./keys/fleet.key:/run/secrets/fleet.key:ro
     command: ["sitl-sim", "--vehicles", "1", "--sysid", "2", "--host", "gcs", "--base-port", "14540",
               "--gcs-port", "14550", "--zenoh", "tcp/zenohd:7447", "--fleet", "default",
+              "--scenario", "paper", "--source-intensity", "17000.0", "--background", "0.00583",
+              "--cross-section", "2.77e-06", "--seed", "0",
               "--target-epoch", "${TARGET_EPOCH:?export TARGET_EPOCH (Unix seconds) for every vehicle}",
               "--signing-key", "/run/secrets/fleet.key"]
 
@@ -33,5 +37,7 @@ services:
       - ./keys/fleet.key:/run/secrets/fleet.key:ro
     command: ["sitl-sim", "--vehicles", "1", "--sysid", "3", "--host", "gcs", "--base-port", "14540",
               "--gcs-port", "14550", "--zenoh", "tcp/zenohd:7447", "--fleet", "default",
+              "--scenario", "paper", "--source-intensity", "17000.0", "--background", "0.00583",
+              "--cross-section", "2.77e-06", "--seed", "0",
               "--target-epoch", "${TARGET_EPOCH:?export TARGET_EPOCH (Unix seconds) for every vehicle}",
               "--signing-key", "/run/secrets/fleet.key"]

@@ -43,12 +43,16 @@ services:
       - gcs-data:/var/lib/radswarm
     depends_on: [zenohd]
 
+  # Vehicle K. The world, fleet and detector model are compose-sim.toml's; one seed and
+  # one TARGET_EPOCH for all, so every vehicle simulates (and publishes) the same target.
   # sitl-sim resolves the gcs host name once at start, so the vehicles start after gcs.
   # No restart policy: a stopped vehicle stays lost until `docker compose start sitlK`.
   sitl1:
     <<: *radswarm
     command: ["sitl-sim", "--vehicles", "1", "--sysid", "1", "--host", "gcs", "--base-port", "14540",
               "--gcs-port", "14550", "--zenoh", "tcp/zenohd:7447", "--fleet", "default",
+              "--scenario", "paper", "--source-intensity", "17000.0", "--background", "0.00583",
+              "--cross-section", "2.77e-06", "--seed", "0",
               "--target-epoch", "${TARGET_EPOCH:?export TARGET_EPOCH (Unix seconds) for every vehicle}"]
     depends_on: [zenohd, gcs]
 
@@ -56,6 +60,8 @@ services:
     <<: *radswarm
     command: ["sitl-sim", "--vehicles", "1", "--sysid", "2", "--host", "gcs", "--base-port", "14540",
               "--gcs-port", "14550", "--zenoh", "tcp/zenohd:7447", "--fleet", "default",
+              "--scenario", "paper", "--source-intensity", "17000.0", "--background", "0.00583",
+              "--cross-section", "2.77e-06", "--seed", "0",
               "--target-epoch", "${TARGET_EPOCH:?export TARGET_EPOCH (Unix seconds) for every vehicle}"]
     depends_on: [zenohd, gcs]
 
@@ -63,6 +69,8 @@ services:
     <<: *radswarm
     command: ["sitl-sim", "--vehicles", "1", "--sysid", "3", "--host", "gcs", "--base-port", "14540",
               "--gcs-port", "14550", "--zenoh", "tcp/zenohd:7447", "--fleet", "default",
+              "--scenario", "paper", "--source-intensity", "17000.0", "--background", "0.00583",
+              "--cross-section", "2.77e-06", "--seed", "0",
               "--target-epoch", "${TARGET_EPOCH:?export TARGET_EPOCH (Unix seconds) for every vehicle}"]
     depends_on: [zenohd, gcs]
 

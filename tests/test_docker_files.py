@@ -136,8 +136,15 @@ def test_compose_wiring_matches_the_mounted_gcs_config() -> None:
         assert [opts["--zenoh"]] == cfg.zenoh.endpoints
         assert opts["--fleet"] == cfg.fleet
         assert opts["--target-epoch"].startswith("${TARGET_EPOCH"), "every vehicle shares one target epoch"
+        # The simulated world and detector are the ones the ground station plans and decides with.
+        assert opts["--scenario"] == cfg.world.scenario
+        assert float(opts["--source-intensity"]) == cfg.detection.a
+        assert float(opts["--background"]) == cfg.detection.beta_cps
+        vehicle = next(v for v in cfg.vehicles if v.sysid == sysid)
+        assert float(opts["--cross-section"]) == vehicle.cross_section_m2
         zenoh_hosts.add(opts["--zenoh"])
     assert {int(o["--sysid"]) for o in sitl.values()} == set(listen_ports)
+    assert len({o["--seed"] for o in sitl.values()}) == 1, "one seed: every process simulates the same target"
     # The Zenoh endpoint names the router service on the port its config listens on.
     router = zenoh.Config.from_file(str(DOCKER / "zenohd" / "router.json5"))
     (listen,) = json.loads(router.get_json("listen/endpoints"))
