@@ -151,22 +151,18 @@ def _squircle_sq(U: NDArray, V: NDArray, s: NDArray) -> tuple[NDArray, NDArray, 
 
 @numba.njit(cache=True, nogil=True)
 def _clearance_kernel(xn: NDArray, q: NDArray, a: NDArray, kind: NDArray, s: NDArray, k_c: NDArray,
-                      scale: float) -> tuple[NDArray, NDArray]:  # pragma: no cover - compiled
+                      scale: float, c: NDArray, gc: NDArray) -> None:  # pragma: no cover - compiled
     """Clearances ``c = k_c (√m − 1)`` (m, (P, M)) of normalised points ``xn`` (P, 3) and their gradients
     (P, M, 3) for lengths ``scale`` m, ``m`` the squared gauges in the squircles / spheres (centres ``q``,
-    half-sizes ``a``, kinds ``kind``, parameters ``s``; normalised units).
+    half-sizes ``a``, kinds ``kind``, parameters ``s``; normalised units), written into ``c`` and ``gc``.
 
     Written out per point: a batch of tens of points in a handful of obstacles is too small for
     array operations to pay for their overhead.
     """
-    P, M = xn.shape[0], q.shape[0]
-    c = np.empty((P, M))
-    gc = np.empty((P, M, 3))
-    for p in range(P):
-        for i in range(M):
+    for p in range(xn.shape[0]):
+        for i in range(q.shape[0]):
             m, g0, g1, g2 = _gauge_one(xn[p, 0], xn[p, 1], xn[p, 2], q[i], a[i], kind[i], s[i])
             c[p, i], gc[p, i, 0], gc[p, i, 1], gc[p, i, 2] = _clearance_one(m, g0, g1, g2, k_c[i], scale)
-    return c, gc
 
 
 @numba.njit(cache=True, nogil=True)
@@ -194,7 +190,7 @@ def _retract_kernel(pts: NDArray, origin: NDArray, q: NDArray, a: NDArray, kind:
             pts[p, 2] += step * w2
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _gauge_one(x0: float, x1: float, x2: float, q: NDArray, a: NDArray, kind: int,
                s: float) -> tuple[float, float, float, float]:  # pragma: no cover - compiled
     """Squared gauge m of the normalised point (x0, x1, x2) in one squircle / sphere, and ∇m.
@@ -215,7 +211,7 @@ def _gauge_one(x0: float, x1: float, x2: float, q: NDArray, a: NDArray, kind: in
     return m3, dU * r1u * 2 * y0 / a[0], dU * r1v * 2 * y1 / a[1], dV * 2 * y2 / a[2]
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _clearance_one(m: float, g0: float, g1: float, g2: float, k_c: float,
                    scale: float) -> tuple[float, float, float, float]:  # pragma: no cover - compiled
     """Clearance ``k_c (√m − 1)`` (m) from a squared gauge and its gradient (``clearance``)."""
@@ -224,7 +220,7 @@ def _clearance_one(m: float, g0: float, g1: float, g2: float, k_c: float,
     return k_c * (n - 1.0), kn * g0 / n2, kn * g1 / n2, kn * g2 / n2
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _squircle_one(U: float, V: float, c: float) -> tuple[float, float, float]:  # pragma: no cover
     """``_squircle_sq`` for one pair, with ``c = 4 (1 − s²)``."""
     diff = U - V
@@ -406,8 +402,9 @@ class NavigationFunction:
         Used by ``gcs.safety`` as control-barrier functions.
         """
         xn, _, shape = self._normalise(x, x)
-        c, gc = _clearance_kernel(np.ascontiguousarray(xn), self._q, self._a, self._kind, self._s,
-                                  self._sign * self._amin_m, self._scale)
+        c, gc = np.empty((len(xn), len(self._q))), np.empty((len(xn), len(self._q), 3))
+        _clearance_kernel(np.ascontiguousarray(xn), self._q, self._a, self._kind, self._s,
+                          self._sign * self._amin_m, self._scale, c, gc)
         return c.reshape(shape + c.shape[1:]), gc.reshape(shape + gc.shape[1:])
 
     def retract(self, x: ArrayLike, margin_m: float = 0.05, iterations: int = 8) -> NDArray[np.float64]:
@@ -448,30 +445,36 @@ class NavigationFunction:
         return self.evaluate(x, g).gradient_enu
 
     def _evaluate(self, x: NDArray, g: NDArray) -> tuple[NDArray, ...]:
-        return _evaluate_kernel(np.ascontiguousarray(x), np.ascontiguousarray(g), self._q, self._a,
-                                self._kind, self._s, self._sign, self._rho, self._sign * self._amin_m,
-                                self._scale, self.kappa, math.log(self.lam), math.log(self.lam_sq))
+        P, M = len(x), len(self._q)
+        phi, log_phi, free = np.empty(P), np.empty(P), np.empty(P, bool)
+        grad, descent = np.empty((P, 3)), np.empty((P, 3))
+        c, gc = np.empty((P, M)), np.empty((P, M, 3))
+        _evaluate_kernel(np.ascontiguousarray(x), np.ascontiguousarray(g), self._q, self._a, self._kind,
+                         self._s, self._sign, self._rho, self._sign * self._amin_m, self._scale, self.kappa,
+                         math.log(self.lam), math.log(self.lam_sq), phi, log_phi, grad, descent, free, c, gc,
+                         np.empty((10, M)), np.empty((8, M, 3)))
+        return phi, log_phi, grad, descent, free, c, gc
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _evaluate_kernel(x: NDArray, g: NDArray, q: NDArray, a: NDArray, kind: NDArray, s: NDArray,
                      sign: NDArray, rho: NDArray, k_c: NDArray, scale: float, kappa: float, log_lam: float,
-                     log_lam_sq: float) -> tuple[NDArray, ...]:  # pragma: no cover - compiled
-    """φ, log φ, ∇φ (1/m), descent, free, clearance, ∇clearance at normalised points ``x`` for goals ``g``.
+                     log_lam_sq: float, phi: NDArray, log_phi: NDArray, grad: NDArray, descent: NDArray,
+                     free: NDArray, c_all: NDArray, gc_all: NDArray, work: NDArray,
+                     work3: NDArray) -> None:  # pragma: no cover - compiled
+    """φ, log φ, ∇φ (1/m), descent, free, clearance, ∇clearance at normalised points ``x`` for goals ``g``,
+    written into the arrays passed (the kernel allocates nothing, which keeps its compilation short);
+    ``work`` (10, M) and ``work3`` (8, M, 3) are scratch space.
 
     The equations of the module docstring, point by point (index 0 the workspace, 1.. the
     obstacles mapped onto spheres by h); see ``NavigationFunction.evaluate``.
     """
     P, M = x.shape[0], q.shape[0]
     K = M - 1
-    phi, log_phi, free = np.empty(P), np.empty(P), np.empty(P, np.bool_)
-    grad, descent = np.empty((P, 3)), np.empty((P, 3))
-    c_all, gc_all = np.empty((P, M)), np.empty((P, M, 3))
-    m, gm, d = np.empty(M), np.empty((M, 3)), np.empty((M, 3))
-    beta, ls, sig, oms = np.empty(K), np.empty(K), np.empty(K), np.empty(K)
-    G, Gs, Tx, Tq = np.empty((K, 3)), np.empty((K, 3)), np.empty((K, 3)), np.empty((K, 3))
-    e, gn, dist, n = np.empty((K, 3)), np.empty((K, 3)), np.empty(K), np.empty(K)
-    bt, lb = np.empty(K), np.empty(K)
+    m, beta, ls, sig, oms, dist, n, bt, lb = (work[0], work[1], work[2], work[3], work[4], work[5], work[6],
+                                              work[7], work[8])
+    gm, d, G, Gs = work3[0], work3[1], work3[2], work3[3]
+    Tx, Tq, e, gn = work3[4], work3[5], work3[6], work3[7]
     for p in range(P):
         x0, x1, x2 = x[p, 0], x[p, 1], x[p, 2]
         ok = True
@@ -582,16 +585,15 @@ def _evaluate_kernel(x: NDArray, g: NDArray, q: NDArray, a: NDArray, kind: NDArr
             phi[p], log_phi[p] = 1.0, 0.0
             grad[p, 0] = grad[p, 1] = grad[p, 2] = np.nan
             descent[p, 0] = descent[p, 1] = descent[p, 2] = 0.0
-    return phi, log_phi, grad, descent, free, c_all, gc_all
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _expit(v: float) -> float:  # pragma: no cover - compiled
     """The logistic function ``1 / (1 + exp(−v))`` (as scipy.special.expit computes it)."""
     return 1.0 / (1.0 + math.exp(-v))
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _logaddexp(u: float, v: float) -> float:  # pragma: no cover - compiled
     """``log(exp(u) + exp(v))`` without overflow (as numpy.logaddexp computes it)."""
     if u == v:

@@ -288,6 +288,7 @@ class Planner:
                  navigation: NavigationFunction | None = None) -> None:
         self.params = params if params is not None else PlannerParams()
         self.navigation = navigation if navigation is not None else _navigation(world, self.params)
+        _compile(self.navigation, self.params)
         self._ref: ReferenceState | None = None
 
     def reset(self) -> None:
@@ -333,6 +334,18 @@ class Planner:
                              float(phi[0]))
 
 
+def _compile(nav: NavigationFunction, p: PlannerParams) -> None:
+    """One cycle of two dummy references, so that the compiled kernels of ``gcs.navigation`` and
+    ``gcs.safety`` are built (or loaded from numba's cache) at construction, not in the first
+    control cycle (a cold build takes seconds)."""
+    centre = (np.asarray(nav.world.workspace.min, float) + np.asarray(nav.world.workspace.max, float)) / 2
+    x = centre + np.array([[0.0, 0.0, 0.0], [p.d1_m, 0.0, 0.0]])
+    zero = np.zeros((2, 3))
+    A, b = fleet_vehicle_rows(x, p.d1_m, p.alpha_vehicle, _neighbour_range(p), zero)
+    reference_step(nav, p, ReferenceState(x, zero), 0.01, x[::-1], zero, A, b)
+    nav.clearance(x)
+
+
 def _navigation(world: Scenario, p: PlannerParams) -> NavigationFunction:
     """The navigation function the parameters describe, for ``world``."""
     return NavigationFunction(world, p.kappa, p.lam, p.lam_sq, clearance_m=p.clearance_m,
@@ -365,6 +378,7 @@ class FleetPlanner:
                  navigation: NavigationFunction | None = None) -> None:
         self.params = params if params is not None else PlannerParams()
         self.navigation = navigation if navigation is not None else _navigation(world, self.params)
+        _compile(self.navigation, self.params)
         self._refs: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
 
     def reset(self, ids: Sequence[int] | None = None) -> None:

@@ -128,17 +128,18 @@ def fleet_vehicle_rows(pos_enu: ArrayLike, d_min_m: float, alpha: float, range_m
     p = np.ascontiguousarray(np.asarray(pos_enu, float).reshape(-1, 3))
     frames = (np.zeros((0, 3)) if frame_vel_enu is None
               else np.ascontiguousarray(np.asarray(frame_vel_enu, float).reshape(len(p), 3)))
-    return _fleet_rows_kernel(p, float(d_min_m), float(alpha), float(range_m), frames)
+    n = len(p)
+    A, b = np.zeros((n, max(n - 1, 0), 3)), np.full((n, max(n - 1, 0)), -np.inf)
+    _fleet_rows_kernel(p, float(d_min_m), float(alpha), float(range_m), frames, A, b)
+    return A, b
 
 
 @numba.njit(cache=True, nogil=True)
-def _fleet_rows_kernel(p: NDArray, d_min_m: float, alpha: float, range_m: float,
-                       frames: NDArray) -> tuple[NDArray, NDArray]:  # pragma: no cover - compiled
-    """``fleet_vehicle_rows`` (no frame velocities when ``frames`` has no rows)."""
-    n = p.shape[0]
-    m = max(n - 1, 0)
-    A = np.zeros((n, m, 3))
-    b = np.full((n, m), -np.inf)
+def _fleet_rows_kernel(p: NDArray, d_min_m: float, alpha: float, range_m: float, frames: NDArray,
+                       A: NDArray, b: NDArray) -> None:  # pragma: no cover - compiled
+    """``fleet_vehicle_rows`` into ``A`` (zeros) and ``b`` (−inf) (no frame velocities when ``frames``
+    has no rows)."""
+    n, m = A.shape[0], A.shape[1]
     for i in range(n):
         for k in range(m):
             j = k if k < i else k + 1
@@ -151,7 +152,6 @@ def _fleet_rows_kernel(p: NDArray, d_min_m: float, alpha: float, range_m: float,
                 if frames.shape[0] > 0:
                     bk = bk + (u0 * frames[i, 0] + u1 * frames[i, 1] + u2 * frames[i, 2])
                 b[i, k] = bk
-    return A, b
 
 
 def barrier_rows(c: ArrayLike, grad_c: ArrayLike, alpha: float,
@@ -205,9 +205,11 @@ def project_velocity(vel_nom_enu: ArrayLike, A: ArrayLike, b: ArrayLike, v_max: 
     if not (np.all(np.isfinite(v0)) and np.all(np.isfinite(A)) and not np.any(np.isnan(b))
             and not np.any(b == np.inf)):
         raise ValueError("project_velocity: non-finite input")
-    v, active, resid = _project_kernel(np.ascontiguousarray(v0), np.ascontiguousarray(A),
-                                       np.ascontiguousarray(b), float(v_max), float(keep_right),
-                                       int(n_reciprocal), int(max_sweeps), float(tol))
+    P = len(v0)
+    v, active, resid = np.empty((P, 3)), np.empty(P, np.int64), np.empty(P)
+    _project_kernel(np.ascontiguousarray(v0), np.ascontiguousarray(A), np.ascontiguousarray(b), float(v_max),
+                    float(keep_right), int(n_reciprocal), int(max_sweeps), float(tol), v, active, resid,
+                    np.empty(K), np.empty(K, np.int64), np.empty((2, K)))
     return SafetyResult(v.reshape(*shape, 3), active.reshape(shape), resid.reshape(shape))
 
 
@@ -217,20 +219,18 @@ def project_velocity(vel_nom_enu: ArrayLike, A: ArrayLike, b: ArrayLike, v_max: 
 
 @numba.njit(cache=True, nogil=True)
 def _project_kernel(v0: NDArray, A: NDArray, b: NDArray, v_max: float, keep_right: float,
-                    n_reciprocal: int, max_sweeps: int, tol: float,
-                    ) -> tuple[NDArray, NDArray, NDArray]:  # pragma: no cover - compiled
-    """``project_velocity`` on (P, 3), (P, K, 3), (P, K): velocities, active counts, residuals."""
+                    n_reciprocal: int, max_sweeps: int, tol: float, v: NDArray, active: NDArray,
+                    resid: NDArray, mu: NDArray, rows: NDArray,
+                    scratch: NDArray) -> None:  # pragma: no cover - compiled
+    """``project_velocity`` on (P, 3), (P, K, 3), (P, K), written into velocities ``v`` (P, 3), active
+    counts ``active`` (P,) and residuals ``resid`` (P,) (the kernel allocates nothing, which keeps its
+    compilation short); ``mu``, ``rows`` (K,) and ``scratch`` (2, K) are work space."""
     P, K = b.shape
-    v = np.empty((P, 3))
-    active = np.zeros(P, np.int64)
-    resid = np.zeros(P)
-    mu = np.zeros(K)
-    rows = np.empty(K, np.int64)
-    scratch = np.empty((2, K))
     for p in range(P):
         Ap, bp = A[p], b[p]
-        x, y, z = _hildreth_member(v0[p, 0], v0[p, 1], v0[p, 2], Ap, bp, mu, rows, scratch, max_sweeps, tol)
-        if keep_right > 0.0 and np.any(mu > 0.0):
+        x, y, z, n_active = _hildreth_member(v0[p, 0], v0[p, 1], v0[p, 2], Ap, bp, mu, rows, scratch,
+                                             max_sweeps, tol)
+        if keep_right > 0.0 and n_active > 0:
             # Tie-break: shift the nominal along t_k = e_z × a_k of the active rows and solve again.
             sx, sy = 0.0, 0.0
             for k in range(K):
@@ -241,8 +241,8 @@ def _project_kernel(v0: NDArray, A: NDArray, b: NDArray, v_max: float, keep_righ
                         sign = -1.0
                     sx += mu[k] * sign * tx
                     sy += mu[k] * sign * ty
-            x, y, z = _hildreth_member(v0[p, 0] + keep_right * sx, v0[p, 1] + keep_right * sy, v0[p, 2],
-                                       Ap, bp, mu, rows, scratch, max_sweeps, tol)
+            x, y, z, n_active = _hildreth_member(v0[p, 0] + keep_right * sx, v0[p, 1] + keep_right * sy,
+                                                 v0[p, 2], Ap, bp, mu, rows, scratch, max_sweeps, tol)
         speed = math.sqrt(x * x + y * y + z * z)
         if speed > v_max:
             scale = v_max / max(speed, 1e-300)
@@ -252,31 +252,32 @@ def _project_kernel(v0: NDArray, A: NDArray, b: NDArray, v_max: float, keep_righ
         for k in range(K):
             worst = max(worst, bp[k] - (Ap[k, 0] * x + Ap[k, 1] * y + Ap[k, 2] * z))
         resid[p] = worst if worst > tol else 0.0
-        active[p] = np.count_nonzero(mu > 0.0)
+        active[p] = n_active
     return v, active, resid
 
 
 @numba.njit(cache=True, nogil=True)
 def _hildreth_member(x: float, y: float, z: float, A: NDArray, b: NDArray, mu: NDArray, rows: NDArray,
                      scratch: NDArray, max_sweeps: int, tol: float,
-                     ) -> tuple[float, float, float]:  # pragma: no cover - compiled
+                     ) -> tuple[float, float, float, int]:  # pragma: no cover - compiled
     """Hildreth's dual coordinate ascent for min ½‖v − v0‖² s.t. A v ≥ b, v0 = (x, y, z): v = v0 + Aᵀ μ.
 
     ``μ_k ← max(0, μ_k + (b_k − a_k · v)/‖a_k‖²)``, ``v ← v + Δμ_k a_k`` over the rows (those with
     ``b = −inf`` or a zero normal skipped), until no multiplier moves by more than ``tol`` (as a
     velocity, ``|Δμ_k| ‖a_k‖``) in a sweep or ``max_sweeps`` sweeps are done. A nominal that
-    already satisfies every row is returned as it is. Writes μ into ``mu`` (K,); ``rows`` (K,)
-    and ``scratch`` (2, K) are work space.
+    already satisfies every row is returned as it is. Returns v and the number of rows with
+    μ_k > 0; writes μ into ``mu`` (K,); ``rows`` (K,) and ``scratch`` (2, K) are work space.
     """
     K = b.shape[0]
-    mu[:] = 0.0
+    for k in range(K):
+        mu[k] = 0.0
     violated = False
     for k in range(K):
         if A[k, 0] * x + A[k, 1] * y + A[k, 2] * z < b[k] - tol:
             violated = True
             break
     if not violated:
-        return x, y, z
+        return x, y, z, 0
     norm2, norm = scratch[0], scratch[1]
     n_rows = 0
     for k in range(K):
@@ -303,4 +304,7 @@ def _hildreth_member(x: float, y: float, z: float, A: NDArray, b: NDArray, mu: N
                 change = max(change, abs(dm) * norm[r])
         if change < tol:
             break
-    return x, y, z
+    n_active = 0
+    for k in range(K):
+        n_active += mu[k] > 0.0
+    return x, y, z, n_active
