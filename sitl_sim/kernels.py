@@ -53,6 +53,9 @@ __all__ = [
     "update_setpoints",
 ]
 
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
 REF_DIM = 18
 CTRL_OUT_DIM = 26
 OBSTACLE_DIM = 7
@@ -72,7 +75,7 @@ _jit = numba.njit(cache=True, error_model="numpy")
 _inner = numba.njit(cache=True, error_model="numpy", no_cpython_wrapper=True, no_cfunc_wrapper=True)
 
 
-def carray(a: object) -> NDArray[np.float64]:
+def carray(a: object) -> FloatArray:
     """``a`` as a writeable C-ordered float64 array, copied only when it is not one already.
 
     Every kernel argument goes through this, so each kernel compiles for one array type
@@ -83,7 +86,7 @@ def carray(a: object) -> NDArray[np.float64]:
     return np.array(a, dtype=np.float64, order="C")
 
 
-def airframe_params(airframe: Airframe) -> NDArray[np.float64]:
+def airframe_params(airframe: Airframe) -> FloatArray:
     """The airframe's constants as the flat parameter vector the kernels read (SI)."""
     p = np.zeros(PARAM_DIM)
     A = airframe.allocation()
@@ -194,14 +197,15 @@ def _step_row(x, cmd, p, dt, k1, ks, xt):
 
 
 @_jit
-def derivative_rows(X, cmd, p, out):
+def derivative_rows(X: FloatArray, cmd: FloatArray, p: FloatArray, out: FloatArray) -> None:
     """Ẋ of eq. (9) for every row of ``X`` (N, 22) with rotor commands ``cmd`` (N, 4), into ``out``."""
     for n in range(X.shape[0]):
         _rhs(X[n], cmd[n], p, out[n])
 
 
 @_jit
-def step_rows(X, cmd, p, dt, acc, on_ground, impact):
+def step_rows(X: FloatArray, cmd: FloatArray, p: FloatArray, dt: float, acc: FloatArray,
+              on_ground: BoolArray, impact: FloatArray) -> None:
     """``_step_row`` for every row of ``X`` (N, 22) in place; acc (N, 3), on_ground, impact (N,) out."""
     k1 = np.empty(22)
     ks = np.empty(22)
@@ -225,7 +229,7 @@ def _mix_row(f, m0, m1, m2, p, cmd):
 
 
 @_jit
-def mix_rows(wrench, p, cmd):
+def mix_rows(wrench: FloatArray, p: FloatArray, cmd: FloatArray) -> None:
     """Rotor commands ``cmd`` (N, 4) N, clipped to the rotor limits, for wrenches (N, 4) (f, M_flu)."""
     for n in range(wrench.shape[0]):
         w = wrench[n]
@@ -349,7 +353,8 @@ def _control_row(pos, vel, acc, x, ref, p, out, sc):
 
 
 @_jit
-def control_rows(pos, vel, acc, X, ref, p, out):
+def control_rows(pos: FloatArray, vel: FloatArray, acc: FloatArray, X: FloatArray, ref: FloatArray,
+                 p: FloatArray, out: FloatArray) -> None:
     """Eq. (10) for N vehicles: pos/vel/acc (N, 3), state rows X (N, 22), ref (N, 18) → out (N, 26)."""
     sc = np.empty(_SCRATCH)
     for n in range(X.shape[0]):
@@ -376,7 +381,7 @@ def _obstacle_sdf(o, x, y, z):
 
 
 @_jit
-def obstacle_distances(points, obstacles, out):
+def obstacle_distances(points: FloatArray, obstacles: FloatArray, out: FloatArray) -> None:
     """Signed distances (N, K) m from points (N, 3) ENU to obstacle rows (K, 7), into ``out``."""
     for n in range(points.shape[0]):
         for k in range(obstacles.shape[0]):
@@ -387,8 +392,11 @@ def obstacle_distances(points, obstacles, out):
 
 
 @_jit
-def advance(X, acc, on_ground, cmd, armed, ref, p, k, n_steps, ctrl_every, batch_every, contact_every, h,
-            pos_buf, obstacles, body_radius, ws, hysteresis, hard_landing, in_obstacle, outside, ev):
+def advance(X: FloatArray, acc: FloatArray, on_ground: BoolArray, cmd: FloatArray, armed: BoolArray,
+            ref: FloatArray, p: FloatArray, k: int, n_steps: int, ctrl_every: int, batch_every: int,
+            contact_every: int, h: float, pos_buf: FloatArray, obstacles: FloatArray, body_radius: float,
+            ws: FloatArray, hysteresis: float, hard_landing: float, in_obstacle: BoolArray,
+            outside: BoolArray, ev: FloatArray) -> tuple[int, bool]:
     """Run up to ``n_steps`` lockstep physics steps of N vehicles in place, from step count ``k``.
 
     Each step: every ``ctrl_every`` steps eq. (10) and the mixer recompute ``cmd`` for armed
@@ -475,8 +483,11 @@ def _has_inf(a):
 
 
 @_jit
-def update_setpoints(ref, sp_t, jerk_ok, yaw_hold, given, rows, X, t, pos, vel, acc, yaw, yaw_rate,
-                     jerk, snap, explicit, jerk_max, snap_max, yaw_acc_max, gap_s):
+def update_setpoints(ref: FloatArray, sp_t: FloatArray, jerk_ok: BoolArray, yaw_hold: BoolArray,
+                     given: BoolArray, rows: NDArray[np.int64], X: FloatArray, t: float,
+                     pos: FloatArray, vel: FloatArray, acc: FloatArray, yaw: FloatArray, yaw_rate: FloatArray,
+                     jerk: FloatArray, snap: FloatArray, explicit: bool, jerk_max: float, snap_max: float,
+                     yaw_acc_max: float, gap_s: float) -> int:
     """Write setpoints of vehicles ``rows`` into ``ref`` (N, 18), estimating jerk/snap/yaw acc.
 
     The rules are ``LockstepSim.set_setpoints``'s (sitl_sim/lockstep.py). Inputs are (k, 3)
