@@ -55,6 +55,11 @@ analytic: the chain rule through ``h`` with its Jacobian
 ``Dh = I + Σ σ_i (DT_i − I) + Σ (T_i − x) ∇σ_iᵀ``, applied to the sphere-world gradient
 as a product of vectors (``Dhᵀ u``) without forming the 3 × 3 matrices.
 
+Evaluation. φ, its gradient, the clearances and the retraction run as numba kernels,
+point by point over a batch (``@numba.njit(cache=True)``: compiled on first use, then
+loaded from ``__pycache__``). A planner cycle evaluates a few dozen points against a
+handful of obstacles, where numpy's per-call overhead, not arithmetic, set the cost.
+
 Every function takes positions in the ENU world frame in metres, arrays of
 shape ``(..., 3)``; position and goal broadcast against each other.
 """

@@ -30,9 +30,10 @@ neighbours' spheres would overlap the static obstacles whenever a neighbour
 flies close to one, so the world would stop being a valid sphere world. The
 filter leaves φ and its convergence untouched whenever no constraint is
 active, its correction is the smallest possible, it is a projection on a
-convex polyhedron (solved by Hildreth's dual coordinate ascent, tens of
-microseconds for the handful of rows near a vehicle), and its feasibility is
-known.
+convex polyhedron (solved by Hildreth's dual coordinate ascent, compiled with
+numba: a formation of fifty vehicles packed d1 apart keeps dozens of conflicting
+rows per vehicle engaged, and their sweeps cost tens of milliseconds per cycle
+in Python), and its feasibility is known.
 A tangential "keep right" term (a turn about +z) breaks the symmetric
 dead-locks of head-on encounters without loosening any constraint.
 
@@ -212,10 +213,6 @@ def project_velocity(vel_nom_enu: ArrayLike, A: ArrayLike, b: ArrayLike, v_max: 
                     np.empty(K), np.empty(K, np.int64), np.empty((2, K)))
     return SafetyResult(v.reshape(*shape, 3), active.reshape(shape), resid.reshape(shape))
 
-
-# The filter runs compiled: a formation of fifty vehicles, packed d1 apart, keeps dozens of
-# conflicting rows per vehicle engaged every cycle, and their sweeps took tens of milliseconds
-# per cycle on Python floats. The equations are those of ``project_velocity``'s docstring.
 
 @numba.njit(cache=True, nogil=True)
 def _project_kernel(v0: NDArray, A: NDArray, b: NDArray, v_max: float, keep_right: float,
