@@ -155,22 +155,6 @@ def _squircle_sq(U: NDArray, V: NDArray, s: NDArray) -> tuple[NDArray, NDArray, 
 
 
 @numba.njit(cache=True, nogil=True)
-def _clearance_kernel(xn: NDArray, q: NDArray, a: NDArray, kind: NDArray, s: NDArray, k_c: NDArray,
-                      scale: float, c: NDArray, gc: NDArray) -> None:  # pragma: no cover - compiled
-    """Clearances ``c = k_c (√m − 1)`` (m, (P, M)) of normalised points ``xn`` (P, 3) and their gradients
-    (P, M, 3) for lengths ``scale`` m, ``m`` the squared gauges in the squircles / spheres (centres ``q``,
-    half-sizes ``a``, kinds ``kind``, parameters ``s``; normalised units), written into ``c`` and ``gc``.
-
-    Written out per point: a batch of tens of points in a handful of obstacles is too small for
-    array operations to pay for their overhead.
-    """
-    for p in range(xn.shape[0]):
-        for i in range(q.shape[0]):
-            m, g0, g1, g2 = _gauge_one(xn[p, 0], xn[p, 1], xn[p, 2], q[i], a[i], kind[i], s[i])
-            c[p, i], gc[p, i, 0], gc[p, i, 1], gc[p, i, 2] = _clearance_one(m, g0, g1, g2, k_c[i], scale)
-
-
-@numba.njit(cache=True, nogil=True)
 def _retract_kernel(pts: NDArray, origin: NDArray, q: NDArray, a: NDArray, kind: NDArray, s: NDArray,
                     k_c: NDArray, scale: float, margin_m: float, iterations: int) -> None:  # pragma: no cover
     """``NavigationFunction.retract`` in place on ``pts`` (P, 3), ENU m: Newton steps on the most
@@ -407,9 +391,7 @@ class NavigationFunction:
         Used by ``gcs.safety`` as control-barrier functions.
         """
         xn, _, shape = self._normalise(x, x)
-        c, gc = np.empty((len(xn), len(self._q))), np.empty((len(xn), len(self._q), 3))
-        _clearance_kernel(np.ascontiguousarray(xn), self._q, self._a, self._kind, self._s,
-                          self._sign * self._amin_m, self._scale, c, gc)
+        c, gc = self._evaluate(xn, xn)[5:]
         return c.reshape(shape + c.shape[1:]), gc.reshape(shape + gc.shape[1:])
 
     def retract(self, x: ArrayLike, margin_m: float = 0.05, iterations: int = 8) -> NDArray[np.float64]:

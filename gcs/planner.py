@@ -343,7 +343,6 @@ def _compile(nav: NavigationFunction, p: PlannerParams) -> None:
     zero = np.zeros((2, 3))
     A, b = fleet_vehicle_rows(x, p.d1_m, p.alpha_vehicle, _neighbour_range(p), zero)
     reference_step(nav, p, ReferenceState(x, zero), 0.01, x[::-1], zero, A, b)
-    nav.clearance(x)
 
 
 def _navigation(world: Scenario, p: PlannerParams) -> NavigationFunction:
