@@ -90,9 +90,12 @@ def run_lockstep(cfg: DeploymentConfig, *, hot: bool = True, seed: int = 0, max_
         if last.setpoints:
             idx = [sysids.index(s) for s in last.setpoints]
             outs = list(last.setpoints.values())
+            # As over MAVLink (sitl_sim.node): no jerk or snap feed-forward. Differenced from
+            # the planner's acceleration steps they asked for more moment than the rotors have.
+            zero = np.zeros((len(idx), 3))
             sim.set_setpoints(np.asarray([o.pos_enu for o in outs]), np.asarray([o.vel_enu for o in outs]),
                               np.asarray([o.acc_enu for o in outs]), np.asarray([o.yaw_enu for o in outs]),
-                              idx=idx)
+                              idx=idx, jerk_enu=zero, snap_enu=zero)
         target_pos, _ = sim.target_state()
         airborne = pos[:, 2] > 0.1
         if airborne.sum() >= 2:
