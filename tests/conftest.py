@@ -9,8 +9,23 @@ from collections.abc import Callable
 import pytest
 
 from gcs.demo import stop_process
+from gcs.planner import FleetPlanner, PlannerParams
+from protocol.world import load_scenario
+from sitl_sim.lockstep import LockstepSim, SimConfig
 
 __all__ = ["free_port", "stop_process", "wait_for"]
+
+
+@pytest.fixture(scope="session", autouse=True)
+def compiled_kernels() -> None:
+    """Compile the numba kernels (or load them from __pycache__) once, before any test runs.
+
+    On a clean clone the first user compiles them, several seconds; without this that would
+    be whichever test first starts a sitl-sim or gcs serve, inside its own time limits.
+    """
+    world = load_scenario("paper")
+    LockstepSim(SimConfig(n_vehicles=1, scenario=world))
+    FleetPlanner(world, PlannerParams())
 
 
 def free_port(kind: int = socket.SOCK_DGRAM) -> int:
