@@ -194,6 +194,14 @@ def project_velocity(vel_nom_enu: ArrayLike, A: ArrayLike, b: ArrayLike, v_max: 
     Returns
     -------
     SafetyResult with arrays of the batch shape (``vel_enu`` (..., 3)).
+
+    Notes
+    -----
+    Hildreth's dual coordinate ascent for min ½‖v − v0‖² s.t. A v ≥ b: ``v = v0 + Aᵀ μ``,
+    ``μ ≥ 0``; each sweep takes the rows in order, ``μ_k ← max(0, μ_k + (b_k − a_k · v)/‖a_k‖²)``,
+    ``v ← v + Δμ_k a_k``, until no multiplier moves by more than ``tol`` (as a velocity,
+    ``|Δμ_k| ‖a_k‖``) in a sweep. A member whose nominal satisfies every row is left as it is.
+    Rows with ``b = −inf`` or a zero normal are skipped. Compiled (numba), one call for the batch.
     """
     v0 = np.asarray(vel_nom_enu, float)
     A = np.asarray(A, float)
