@@ -9,11 +9,11 @@ World frame ENU (z up, gravity −g e3), body frame FLU, SI units. For each vehi
     (f, M) = A T                                   rotor thrusts to thrust and moments
 
 ``R`` maps FLU body vectors to ENU world vectors. Inputs are a total thrust and a
-body moment; ``QuadDynamics.mix`` turns them into rotor thrust commands clipped to
-the rotor limits (the actuator limits), and the rotor thrusts are part of the state,
-so the lag is integrated with everything else. The drag acts on the ENU velocity
-(horizontal and vertical coefficients); at the tilts this mission flies it equals
-rotor drag in the body plane to within cos(tilt).
+body moment; ``QuadDynamics.mix`` turns them into rotor thrust commands within the
+rotor limits (the actuator limits; yaw gives way first, then thrust, as in PX4), and
+the rotor thrusts are part of the state, so the lag is integrated with everything
+else. The drag acts on the ENU velocity (horizontal and vertical coefficients); at
+the tilts this mission flies it equals rotor drag in the body plane to within cos(tilt).
 
 The state of N vehicles is one float array ``X`` of shape (N, 22)::
 
@@ -114,11 +114,23 @@ class QuadDynamics:
     # ------------------------------------------------------------------ inputs
 
     def mix(self, thrust_n: ArrayLike, moment_flu: ArrayLike) -> FloatArray:
-        """Rotor thrust commands (N, 4) for total thrust (N,) N and body moment (N, 3) N m.
+        """Rotor thrust commands (N, 4) for total thrust (N,) N and body moment (N, 3) N m (FLU).
 
-        T = A⁻¹ (f, M), each rotor clipped to [rotor_thrust_min_n, rotor_thrust_max_n]; near
-        the limits the achieved wrench therefore differs from the asked one, as on a real
-        airframe.
+        Within the rotor limits this is T = A⁻¹ (f, M), reproducing the wrench exactly. A
+        wrench the rotors cannot make is desaturated with PX4's multirotor priorities (its
+        mixer with airmode off, and the control allocator's desaturation): roll and pitch
+        first, then thrust, yaw last. Per rotor, A⁻¹ (f, M) = u_f + u_rp + u_y, the collective,
+        roll/pitch and yaw parts. The roll/pitch parts are scaled down only when their spread
+        over the rotors exceeds the rotor range [rotor_thrust_min_n, rotor_thrust_max_n]; then
+        the collective is shifted, up or down, by the least amount that brings u_f + u_rp
+        inside the range (the total thrust gives way, not the attitude); last the largest
+        fraction k ∈ [0, 1] of the yaw part that keeps every rotor inside the range is added.
+
+        Why: clipping each rotor on its own turns a yaw demand beyond the airframe's (a
+        quadrotor's yaw moment comes from drag torque, an order of magnitude weaker than its
+        roll/pitch moments) or a collective near the top into lost roll/pitch moment and extra
+        thrust, so the vehicle tips over while tracking a reference it could fly; yaw is the
+        axis the vehicle can afford to lose for a moment.
         """
         w = np.concatenate([np.asarray(thrust_n, float).reshape(-1, 1),
                             np.asarray(moment_flu, float).reshape(-1, 3)], axis=1)

@@ -222,15 +222,54 @@ def step_rows(X: FloatArray, cmd: FloatArray, p: FloatArray, dt: float, acc: Flo
 
 @_inner
 def _mix_row(f, m0, m1, m2, p, cmd):
+    """Rotor commands for wrench (f, M) with PX4's priorities: thrust and roll/pitch, then yaw.
+
+    Per rotor k, A⁻¹ (f, M) splits into a collective part f a_k0, a roll/pitch part
+    u_k = M_x a_k1 + M_y a_k2 and a yaw part y_k = M_z a_k3. The roll/pitch parts are
+    scaled down only when their spread exceeds the rotor range; the collective is then
+    shifted (up or down) so that collective plus roll/pitch fits; last the largest fraction
+    of the yaw part that fits is added. ``cmd`` (4,) N.
+    """
+    tmin, tmax = p[_TMIN], p[_TMAX]
+    lo = math.inf
+    hi = -math.inf
     for k in range(4):
         b = _AINV + 4 * k
-        c = f * p[b] + m0 * p[b + 1] + m1 * p[b + 2] + m2 * p[b + 3]
-        cmd[k] = min(max(c, p[_TMIN]), p[_TMAX])
+        u = m0 * p[b + 1] + m1 * p[b + 2]
+        cmd[k] = u
+        lo = min(lo, u)
+        hi = max(hi, u)
+    span = hi - lo
+    scale = (tmax - tmin) / span if span > tmax - tmin else 1.0
+    lo = math.inf
+    hi = -math.inf
+    for k in range(4):
+        u = f * p[_AINV + 4 * k] + scale * cmd[k]
+        cmd[k] = u
+        lo = min(lo, u)
+        hi = max(hi, u)
+    shift = 0.0
+    if lo < tmin:
+        shift = tmin - lo
+    elif hi > tmax:
+        shift = tmax - hi
+    ky = 1.0
+    for k in range(4):
+        cmd[k] += shift
+        y = m2 * p[_AINV + 4 * k + 3]
+        if y > 0.0:
+            ky = min(ky, (tmax - cmd[k]) / y)
+        elif y < 0.0:
+            ky = min(ky, (tmin - cmd[k]) / y)
+    ky = max(ky, 0.0)
+    for k in range(4):
+        c = cmd[k] + ky * m2 * p[_AINV + 4 * k + 3]
+        cmd[k] = min(max(c, tmin), tmax)
 
 
 @_jit
 def mix_rows(wrench: FloatArray, p: FloatArray, cmd: FloatArray) -> None:
-    """Rotor commands ``cmd`` (N, 4) N, clipped to the rotor limits, for wrenches (N, 4) (f, M_flu)."""
+    """Rotor commands ``cmd`` (N, 4) N for wrenches (N, 4) (f, M_flu), desaturated (``QuadDynamics.mix``)."""
     for n in range(wrench.shape[0]):
         w = wrench[n]
         _mix_row(w[0], w[1], w[2], w[3], p, cmd[n])
@@ -483,19 +522,16 @@ def _has_inf(a):
 
 
 @_jit
-def update_setpoints(ref: FloatArray, sp_t: FloatArray, jerk_ok: BoolArray, yaw_hold: BoolArray,
-                     given: BoolArray, rows: NDArray[np.int64], X: FloatArray, t: float,
-                     pos: FloatArray, vel: FloatArray, acc: FloatArray, yaw: FloatArray, yaw_rate: FloatArray,
-                     jerk: FloatArray, snap: FloatArray, explicit: bool, jerk_max: float, snap_max: float,
-                     yaw_acc_max: float, gap_s: float) -> int:
-    """Write setpoints of vehicles ``rows`` into ``ref`` (N, 18), estimating jerk/snap/yaw acc.
+def update_setpoints(ref: FloatArray, yaw_hold: BoolArray, given: BoolArray, rows: NDArray[np.int64],
+                     X: FloatArray, pos: FloatArray, vel: FloatArray, acc: FloatArray, yaw: FloatArray,
+                     yaw_rate: FloatArray, jerk: FloatArray, snap: FloatArray) -> int:
+    """Write setpoints of vehicles ``rows`` into ``ref`` (N, 18); the yaw acceleration is 0.
 
     The rules are ``LockstepSim.set_setpoints``'s (sitl_sim/lockstep.py). Inputs are (k, 3)
-    / (k,) in row order; ``jerk``/``snap`` are used when ``explicit``. Returns -1, or the
-    index (0 pos, 1 vel, 2 acc, 3 yaw, 4 yaw_rate, 5 jerk, 6 snap) of the first input with
-    an infinite value, in which case nothing is written.
+    / (k,) in row order. Returns -1, or the index (0 pos, 1 vel, 2 acc, 3 yaw, 4 yaw_rate,
+    5 jerk, 6 snap) of the first input with an infinite value, in which case nothing is
+    written.
     """
-    kn = rows.shape[0]
     if _has_inf(pos):
         return 0
     if _has_inf(vel):
@@ -506,11 +542,11 @@ def update_setpoints(ref: FloatArray, sp_t: FloatArray, jerk_ok: BoolArray, yaw_
         return 3
     if _has_inf(yaw_rate):
         return 4
-    if explicit and _has_inf(jerk):
+    if _has_inf(jerk):
         return 5
-    if explicit and _has_inf(snap):
+    if _has_inf(snap):
         return 6
-    for r in range(kn):
+    for r in range(rows.shape[0]):
         row = rows[r]
         rf = ref[row]
         y = yaw[r]
@@ -519,53 +555,17 @@ def update_setpoints(ref: FloatArray, sp_t: FloatArray, jerk_ok: BoolArray, yaw_
             # latch the heading when holding starts, so a stream of NaN yaws holds one heading
             y = rf[15] if yaw_hold[row] else math.atan2(X[row, 9], X[row, 6])
         yaw_hold[row] = hold
-        dt = t - sp_t[row]
-        ok = dt > 1e-9 and dt <= gap_s       # NaN (no earlier setpoint) compares False
-        keep = dt <= 1e-9                    # same instant as the last call: keep the estimates
-        dtc = dt if ok else 1.0
-        yr = yaw_rate[r]
-        if math.isnan(yr):
-            yr = 0.0
-        ya = min(max((yr - rf[16]) / dtc, -yaw_acc_max), yaw_acc_max)
-        if not ok:
-            ya = 0.0
-        if keep:
-            ya = rf[17]
-        jok = jerk_ok[row]
         for i in range(3):
-            a = acc[r, i]
-            if math.isnan(a):
-                a = 0.0
-            if explicit:
-                je = jerk[r, i]
-                sn = snap[r, i]
-                if math.isnan(je):
-                    je = 0.0
-                if math.isnan(sn):
-                    sn = 0.0
-            else:
-                je = min(max((a - rf[6 + i]) / dtc, -jerk_max), jerk_max)
-                sn = min(max((je - rf[9 + i]) / dtc, -snap_max), snap_max)
-                if not (ok and jok):
-                    sn = 0.0
-                if not ok:
-                    je = 0.0
-                if keep:
-                    je = rf[9 + i]
-                    sn = rf[12 + i]
-            v = vel[r, i]
-            if math.isnan(v):
-                v = 0.0
             rf[i] = pos[r, i]
-            rf[3 + i] = v
-            rf[6 + i] = a
-            rf[9 + i] = je
-            rf[12 + i] = sn
-        if not explicit:
-            jerk_ok[row] = ok or (keep and jok)
+            # NaN velocity, acceleration, jerk, snap: 0 (no feed-forward)
+            v, a, je, sn = vel[r, i], acc[r, i], jerk[r, i], snap[r, i]
+            rf[3 + i] = 0.0 if math.isnan(v) else v
+            rf[6 + i] = 0.0 if math.isnan(a) else a
+            rf[9 + i] = 0.0 if math.isnan(je) else je
+            rf[12 + i] = 0.0 if math.isnan(sn) else sn
+        yr = yaw_rate[r]
         rf[15] = y
-        rf[16] = yr
-        rf[17] = ya
-        sp_t[row] = t
+        rf[16] = 0.0 if math.isnan(yr) else yr
+        rf[17] = 0.0
         given[row] = True
     return -1

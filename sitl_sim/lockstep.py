@@ -17,13 +17,12 @@ ENU world, FLU body, SI throughout. Tests, benchmarks and Monte-Carlo runs use t
 directly; ``sitl_sim.node`` runs it against the wall clock behind MAVLink endpoints.
 
 Setpoint derivatives. The controller feeds forward the reference jerk and snap (for
-the commanded body rate and its derivative). ``set_setpoints`` accepts them
-explicitly (``jerk_enu``/``snap_enu``); when they are not given — the MAVLink case,
-where SET_POSITION_TARGET_LOCAL_NED carries no jerk — they are estimated from
-consecutive setpoints by backward differences of the acceleration (jerk) and of the
-jerk estimate (snap), each clipped to ±30 m/s³ / ±300 m/s⁴ and reset to zero when the
-stream has a gap longer than 0.25 s, so a jump in the setpoint cannot command a
-violent body rate. The yaw acceleration is estimated from the yaw rate the same way.
+the commanded body rate Ω_d and its derivative, eq. 10) and the yaw acceleration.
+``set_setpoints`` takes jerk and snap explicitly (``jerk_enu``/``snap_enu``, for
+references known in closed form); when they are not given they are zero, as over
+MAVLink (SET_POSITION_TARGET_LOCAL_NED carries neither and PX4 feeds neither forward).
+The yaw acceleration is always zero. Differencing them from a setpoint stream instead
+turns every acceleration step of a planner into a moment the rotors cannot make.
 """
 
 from __future__ import annotations
@@ -50,10 +49,6 @@ log = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
 
-_JERK_MAX = 30.0
-_SNAP_MAX = 300.0
-_YAW_ACC_MAX = 50.0
-_SP_GAP_S = 0.25
 _GRID_SPACING_M = 1.6
 _GRID_MARGIN_M = 0.7
 _CONTACT_HYSTERESIS_M = 0.05
@@ -262,8 +257,6 @@ class LockstepSim:
         # the held setpoints, one reference row per vehicle (layout: sitl_sim.kernels)
         self._ref = np.zeros((n, kernels.REF_DIM))
         self._ref[:, 0:3] = self.spawns_enu
-        self._sp_t = np.full(n, np.nan)
-        self._sp_jerk_ok = np.zeros(n, dtype=bool)
         self._sp_given = np.zeros(n, dtype=bool)
         self._sp_yaw_hold = np.zeros(n, dtype=bool)
         self._all_rows = np.arange(n)
@@ -390,23 +383,19 @@ class LockstepSim:
         yaw_enu : (k,) rad, ENU. NaN or None: hold the heading the vehicle had when the first
             of a run of NaN yaws arrived.
         yaw_rate_enu : (k,) rad/s about ENU up. NaN or None: 0.
-        jerk_enu, snap_enu : (k, 3) optional reference derivatives (m/s³, m/s⁴); estimated from
-            consecutive setpoints when None (module docstring).
+        jerk_enu, snap_enu : (k, 3) optional reference derivatives (m/s³, m/s⁴), fed forward;
+            None or NaN: 0 (module docstring).
 
         Raises ``ValueError`` for infinite values or shapes that do not fit.
         """
         rows = self._all_rows if idx is None else np.ascontiguousarray(self._rows(idx))
         k = len(rows)
-        explicit = jerk_enu is not None
         nan3, zero3, nan1, zero1 = self._fills(k)
         args = (_setpoint_array(pos_enu, "pos_enu", nan3), _setpoint_array(vel_enu, "vel_enu", zero3),
                 _setpoint_array(acc_enu, "acc_enu", zero3), _setpoint_array(yaw_enu, "yaw_enu", nan1),
                 _setpoint_array(yaw_rate_enu, "yaw_rate_enu", zero1),
-                _setpoint_array(jerk_enu, "jerk_enu", zero3) if explicit else zero3,
-                _setpoint_array(snap_enu, "snap_enu", zero3) if explicit else zero3)
-        bad = kernels.update_setpoints(self._ref, self._sp_t, self._sp_jerk_ok, self._sp_yaw_hold,
-                                       self._sp_given, rows, self._X, self.t, *args, explicit,
-                                       _JERK_MAX, _SNAP_MAX, _YAW_ACC_MAX, _SP_GAP_S)
+                _setpoint_array(jerk_enu, "jerk_enu", zero3), _setpoint_array(snap_enu, "snap_enu", zero3))
+        bad = kernels.update_setpoints(self._ref, self._sp_yaw_hold, self._sp_given, rows, self._X, *args)
         if bad >= 0:
             names = ("pos_enu", "vel_enu", "acc_enu", "yaw_enu", "yaw_rate_enu", "jerk_enu", "snap_enu")
             raise ValueError(f"{names[bad]}: infinite values are not a setpoint")

@@ -146,7 +146,6 @@ class SitlNode:
             n_vehicles=cfg.n_vehicles, scenario=cfg.scenario, first_sysid=cfg.first_sysid, seed=cfg.seed,
             detector=dataclasses.replace(cfg.detector, hot=cfg.hot), target_t0_s=target_t0))
         self._dt = round(self.sim.cfg.physics_hz / cfg.loop_hz) / self.sim.cfg.physics_hz
-        self._zeros = np.zeros((cfg.n_vehicles, 3))
         self.autopilots = [
             Autopilot(AutopilotConfig.from_scenario(cfg.scenario, int(sid), self.sim.spawns_enu[k]))
             for k, sid in enumerate(self.sim.sysids)
@@ -287,10 +286,8 @@ class SitlNode:
                 log.log(_SEVERITY_LOG.get(line.severity, logging.INFO), "sysid %d t=%.3f: %s", ap.sysid,
                         line.t, line.text)
         try:
-            # MAVLink setpoints carry no jerk or snap, and estimating them by differencing what
-            # arrives over UDP turns packet jitter into attitude noise (0.3-0.6 m tracking
-            # errors at 100 Hz streams); PX4 does not feed them forward either.
-            sim.set_setpoints(pos, vel, acc, yaw, rate, jerk_enu=self._zeros, snap_enu=self._zeros)
+            # No jerk or snap: MAVLink setpoints carry none and PX4 feeds none forward.
+            sim.set_setpoints(pos, vel, acc, yaw, rate)
         except ValueError as exc:
             # The autopilots only hand out finite setpoints; should one slip through, the fleet
             # keeps the previous setpoints instead of stopping.

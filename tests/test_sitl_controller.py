@@ -104,8 +104,8 @@ def test_hover_holds_within_1_cm() -> None:
 
 def test_tracks_2_m_s_trajectories_with_feed_forward() -> None:
     # Three vehicles in one lockstep (rows are independent): figure-eight with the reference
-    # jerk/snap given, the same with them estimated from the setpoint stream (the MAVLink
-    # case), and a climbing helix at a constant 2 m/s. One full lap of the longer path.
+    # jerk/snap given, the same without them (the MAVLink case: no feed-forward of either),
+    # and a climbing helix at a constant 2 m/s. One full lap of the longer path.
     cases = [(figure_eight, True), (figure_eight, False), (helix, True)]
     sim = LockstepSim(SimConfig(n_vehicles=3, scenario=PAPER,
                                 spawns_enu=((0.0, -2.0, 0.0), (-2.0, -2.0, 0.0), (2.0, -2.0, 0.0))))
@@ -130,8 +130,11 @@ def test_tracks_2_m_s_trajectories_with_feed_forward() -> None:
     assert not sim.pop_contacts()
     assert speed.max(axis=0) == pytest.approx([2.0, 2.0, 2.0], rel=1e-9)
     rms = np.sqrt(np.mean(err**2, axis=0))
-    assert (rms <= 0.05).all(), rms
-    assert (err.max(axis=0) <= 0.10).all(), err.max(axis=0)
+    full = [0, 2]
+    assert (rms[full] <= 0.05).all(), rms
+    assert (err.max(axis=0)[full] <= 0.10).all(), err.max(axis=0)
+    # without jerk/snap the body rate lags the reference: centimetres, not millimetres
+    assert rms[1] <= 0.08 and err[:, 1].max() <= 0.15 and rms[1] > 10 * rms[0], (rms, err.max(axis=0))
 
 
 @settings(max_examples=60, deadline=None, derandomize=True)

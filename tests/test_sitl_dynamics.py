@@ -199,3 +199,43 @@ def test_integrator_converges_at_fourth_order() -> None:
     errs = [np.abs(run(hz) - ref).max() for hz in (125, 250, 500)]
     orders = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
     assert (orders > 3.7).all() and (orders < 4.5).all(), (errs, orders)
+
+
+def _achieved(dyn: QuadDynamics, thrust: float, moment: list[float]) -> np.ndarray:
+    T = dyn.mix([thrust], [moment])
+    assert AF.rotor_thrust_min_n <= T.min() and T.max() <= AF.rotor_thrust_max_n
+    return dyn.wrench(make_state([[0.0, 0.0, 1.0]], rotor_n=T))[0]
+
+
+def test_mixer_reproduces_a_wrench_within_the_rotor_limits_exactly() -> None:
+    dyn = QuadDynamics(AF)
+    rng = np.random.default_rng(7)
+    for _ in range(50):
+        f = rng.uniform(8.0, 28.0)
+        M = rng.uniform(-1, 1, 3) * [0.3, 0.3, 0.05]
+        np.testing.assert_allclose(_achieved(dyn, f, M.tolist()), [f, *M], atol=1e-12)
+
+
+def test_mixer_gives_up_yaw_before_roll() -> None:
+    # 1 N m of yaw is several times what drag torque can make; the roll moment must survive whole
+    # (clipping each rotor on its own kept 0-15 % of it), the yaw one keeps the largest part that fits.
+    dyn = QuadDynamics(AF)
+    w = _achieved(dyn, 15.0, [0.6, 0.0, 1.0])
+    np.testing.assert_allclose(w[:3], [15.0, 0.6, 0.0], atol=1e-12)
+    assert 0.05 < w[3] < 1.0
+    T = dyn.mix([15.0], [[0.6, 0.0, 1.0]])[0]
+    assert np.isclose(T, AF.rotor_thrust_min_n).any() or np.isclose(T, AF.rotor_thrust_max_n).any()
+    w_neg = _achieved(dyn, 15.0, [0.6, 0.0, -1.0])
+    np.testing.assert_allclose(w_neg[:3], [15.0, 0.6, 0.0], atol=1e-12)
+    assert w_neg[3] == pytest.approx(-w[3])
+
+
+def test_mixer_lowers_the_collective_to_keep_roll_near_full_thrust() -> None:
+    dyn = QuadDynamics(AF)
+    f_max = 4 * AF.rotor_thrust_max_n
+    w = _achieved(dyn, 0.97 * f_max, [0.5, -0.2, 0.0])
+    np.testing.assert_allclose(w[1:], [0.5, -0.2, 0.0], atol=1e-12)
+    assert 0.8 * f_max < w[0] < 0.97 * f_max
+    # a roll demand beyond the airframe is scaled down, never sign-flipped or mixed into pitch
+    w = _achieved(dyn, 18.0, [50.0, 0.0, 0.0])
+    assert w[1] > 1.0 and w[2] == pytest.approx(0.0, abs=1e-12) and w[3] == pytest.approx(0.0, abs=1e-12)

@@ -272,7 +272,7 @@ def test_compiled_lockstep_equals_the_step_by_step_public_api() -> None:
     # The lockstep runs many physics steps per call in compiled code; the reference here steps
     # the public per-step API (GeometricController at 250 Hz, mix, QuadDynamics.step at 500 Hz)
     # through the same 3 s of two vehicles on a figure-eight (one offset, one velocity-controlled
-    # in z). The lockstep estimates the yaw acceleration from the yaw-rate stream: so does this.
+    # in z). The lockstep feeds no yaw acceleration forward: neither does this.
     sim = _sim(2, spawns_enu=((0.0, -2.0, 0.0), (3.0, -2.0, 0.0)))
     sim.set_armed(None, True)
     off = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.5]])
@@ -283,7 +283,6 @@ def test_compiled_lockstep_equals_the_step_by_step_public_api() -> None:
                    rotor_n=np.full((2, 4), sim.cfg.airframe.weight_n / 4))
     acc = np.zeros((2, 3))
     dt = 1.0 / sim.cfg.control_hz
-    yaw_rate_prev = None
     top_speed = 0.0
     for k in range(round(3.0 / dt)):
         r = _figure_eight(k * dt)
@@ -294,11 +293,9 @@ def test_compiled_lockstep_equals_the_step_by_step_public_api() -> None:
         rates = np.full(2, r["yaw_rate"])
         sim.set_setpoints(pos, vel, np.tile(r["acc"], (2, 1)), ys, rates,
                           jerk_enu=np.tile(r["jerk"], (2, 1)), snap_enu=np.tile(r["snap"], (2, 1)))
-        yaw_acc = np.zeros(2) if yaw_rate_prev is None else np.clip((rates - yaw_rate_prev) / dt, -50, 50)
-        yaw_rate_prev = rates
         ref = Reference(pos_enu=pos, vel_enu=vel, acc_enu=np.tile(r["acc"], (2, 1)),
                         jerk_enu=np.tile(r["jerk"], (2, 1)), snap_enu=np.tile(r["snap"], (2, 1)),
-                        yaw_enu=ys, yaw_rate=rates, yaw_acc=yaw_acc)
+                        yaw_enu=ys, yaw_rate=rates, yaw_acc=np.zeros(2))
         out = ctl(X[:, 0:3], X[:, 3:6], acc, X[:, 6:15].reshape(2, 3, 3), X[:, 15:18], ref)
         cmd = dyn.mix(out.thrust_n, out.moment_flu)
         for _ in range(round(sim.cfg.physics_hz / sim.cfg.control_hz)):
@@ -351,3 +348,45 @@ def test_one_seed_gives_bit_identical_runs() -> None:
     other = _eventful_run(6)
     np.testing.assert_array_equal(other[0], a[0])   # the seed draws counts, not physics
     assert [x.counts for x in other[1]] != [x.counts for x in a[1]]
+
+
+def test_full_thrust_climb_with_a_side_step_and_a_yaw_step_keeps_its_attitude() -> None:
+    # Climbing with 13 m/s² of upward acceleration asked (the rotors near their top), a 2 m/s²
+    # step sideways and a 90° heading step at once: the yaw demand saturates the rotors. With
+    # each rotor clipped on its own, roll/pitch moment was lost to it: the vehicle tipped to
+    # 30°, stayed above 10° for 1.1 s and drifted 0.64 m off its velocity-controlled track in y;
+    # yaw giving way first (and the collective lowered) keeps the tilt it asked for.
+    sim = _sim(1, spawns_enu=((0.0, -2.0, 0.0),))
+    sim.set_armed(0, True)
+    sim.reset_state(0, [0.0, -2.0, 3.0])
+    free = [[np.nan, np.nan, np.nan]]
+    tilt, drift = [], []
+    for k in range(200):
+        acc = [[2.0, 0.0, 13.0]] if k < 60 else [[0.0, 0.0, 0.0]]
+        sim.set_setpoints(free, [[0.0, 0.0, 1.0]], acc, [math.pi / 2])
+        sim.step(0.01)
+        tilt.append(math.degrees(math.acos(float(sim.R_enu_flu[0, 2, 2]))))
+        drift.append(abs(float(sim.pos_enu[0, 1]) + 2.0))
+    assert max(tilt) < 27.0, max(tilt)
+    assert 0.01 * sum(t > 10.0 for t in tilt) < 0.8
+    assert max(drift) < 0.1, max(drift)
+    assert float(sim.yaw_enu[0]) > 0.6            # the turn goes on, with what yaw is left
+    assert not sim.pop_contacts()
+
+
+def test_jerk_and_snap_not_given_are_zero_not_estimated() -> None:
+    # An acceleration step every 10 ms (a planner's output): without jerk/snap the runs equal
+    # ones given explicit zeros bit for bit, and differ from one given non-zero jerk (so the
+    # argument is still fed forward when given).
+    def fly(**kw: np.ndarray) -> np.ndarray:
+        sim = _sim(1, spawns_enu=((0.0, -2.0, 0.0),))
+        sim.set_armed(0, True)
+        sim.reset_state(0, [0.0, -2.0, 2.0])
+        for k in range(50):
+            sim.set_setpoints([[0.0, -2.0, 2.0]], 0, [[5.0 * (k % 2), 0.0, 0.0]], [0.0], [0.0], **kw)
+            sim.step(0.01)
+        return np.concatenate([sim.pos_enu[0], sim.omega_flu[0]])
+
+    zero = np.zeros((1, 3))
+    np.testing.assert_array_equal(fly(), fly(jerk_enu=zero, snap_enu=zero))
+    assert not np.array_equal(fly(), fly(jerk_enu=np.array([[2.0, 0.0, 0.0]]), snap_enu=zero))
