@@ -315,6 +315,7 @@ class NavigationFunction:
         self._amin_m = a.min(axis=1) * L
         self._sign = np.ones(len(kinds))
         self._sign[0] = -1.0
+        self._k_c = self._sign * self._amin_m            # clearance c_i = k_c,i (n_i − 1), m
         self._s = np.full(len(kinds), self.squircle_s)
         self._s[0] = _WORKSPACE_S
         self._check_star_world()
@@ -373,7 +374,8 @@ class NavigationFunction:
         g = np.asarray(g, dtype=float)
         if x.shape[-1:] != (3,) or g.shape[-1:] != (3,):
             raise ValueError(f"positions must have shape (..., 3); got {x.shape} and {g.shape}")
-        x, g = np.broadcast_arrays(x, g)
+        if x.shape != g.shape:
+            x, g = np.broadcast_arrays(x, g)
         shape = x.shape[:-1]
         xn = (x.reshape(-1, 3) - self._origin) / self._scale
         gn = (g.reshape(-1, 3) - self._origin) / self._scale
@@ -406,8 +408,9 @@ class NavigationFunction:
         xa = np.array(x, dtype=float)
         shape = xa.shape
         pts = np.ascontiguousarray(xa.reshape(-1, 3))
-        self._normalise(pts, pts)
-        _retract_kernel(pts, self._origin, self._q, self._a, self._kind, self._s, self._sign * self._amin_m,
+        if not np.isfinite(pts).all():
+            raise ValueError("positions must be finite")
+        _retract_kernel(pts, self._origin, self._q, self._a, self._kind, self._s, self._k_c,
                         self._scale, float(margin_m), int(iterations))
         return pts.reshape(shape)
 
@@ -437,7 +440,7 @@ class NavigationFunction:
         grad, descent = np.empty((P, 3)), np.empty((P, 3))
         c, gc = np.empty((P, M)), np.empty((P, M, 3))
         _evaluate_kernel(np.ascontiguousarray(x), np.ascontiguousarray(g), self._q, self._a, self._kind,
-                         self._s, self._sign, self._rho, self._sign * self._amin_m, self._scale, self.kappa,
+                         self._s, self._sign, self._rho, self._k_c, self._scale, self.kappa,
                          math.log(self.lam), math.log(self.lam_sq), phi, log_phi, grad, descent, free, c, gc,
                          np.empty((10, M)), np.empty((8, M, 3)))
         return phi, log_phi, grad, descent, free, c, gc
