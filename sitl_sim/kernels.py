@@ -59,7 +59,7 @@ BoolArray = NDArray[np.bool_]
 REF_DIM = 18
 CTRL_OUT_DIM = 26
 OBSTACLE_DIM = 7
-EV_DIM = 4
+EV_DIM = 6
 
 # airframe parameter vector
 _M, _G, _J, _D, _TAU, _TMIN, _TMAX = 0, 1, 2, 5, 8, 9, 10
@@ -435,16 +435,19 @@ def advance(X: FloatArray, acc: FloatArray, on_ground: BoolArray, cmd: FloatArra
             ref: FloatArray, p: FloatArray, k: int, n_steps: int, ctrl_every: int, batch_every: int,
             contact_every: int, h: float, pos_buf: FloatArray, obstacles: FloatArray, body_radius: float,
             ws: FloatArray, hysteresis: float, hard_landing: float, in_obstacle: BoolArray,
-            outside: BoolArray, ev: FloatArray) -> tuple[int, bool]:
+            deepest: FloatArray, outside: BoolArray, ev: FloatArray) -> tuple[int, bool]:
     """Run up to ``n_steps`` lockstep physics steps of N vehicles in place, from step count ``k``.
 
     Each step: every ``ctrl_every`` steps eq. (10) and the mixer recompute ``cmd`` for armed
     rows (0 for disarmed); one ``_step_row`` per vehicle; the position at the step end goes
     to ``pos_buf[(k - 1) % batch_every]``; every ``contact_every`` steps obstacle (with
     ``hysteresis`` m to leave) and geofence (``ws`` = min 0:3, max 3:6) contacts are checked.
-    Stops after the step that fills ``pos_buf`` (a count batch closes) or that has an event:
-    ``ev[n]`` = (impact speed if above ``hard_landing``, else 0; obstacle index of a new
-    obstacle contact or -1; its depth, m; 1 for a new geofence exit). Returns (steps run,
+    While a vehicle is in an obstacle contact, ``deepest[n]`` holds (deepest penetration so
+    far, m; index of the obstacle it was in). Stops after the step that fills ``pos_buf``
+    (a count batch closes) or that has an event: ``ev[n]`` = (impact speed if above
+    ``hard_landing``, else 0; obstacle index of a new obstacle contact or -1; its depth, m;
+    1 for a new geofence exit; obstacle index of the deepest point of a contact that ended
+    (the body ``hysteresis`` clear) or -1; that deepest penetration, m). Returns (steps run,
     any event).
     """
     n = X.shape[0]
@@ -478,6 +481,8 @@ def advance(X: FloatArray, acc: FloatArray, on_ground: BoolArray, cmd: FloatArra
             ev[i, 1] = -1.0
             ev[i, 2] = 0.0
             ev[i, 3] = 0.0
+            ev[i, 4] = -1.0
+            ev[i, 5] = 0.0
             if imp > hard_landing:
                 ev[i, 0] = imp
                 event = True
@@ -500,8 +505,18 @@ def advance(X: FloatArray, acc: FloatArray, on_ground: BoolArray, cmd: FloatArra
                     if dmin < 0.0 and not in_obstacle[i]:
                         ev[i, 1] = jmin
                         ev[i, 2] = -dmin
+                        deepest[i, 0] = -dmin
+                        deepest[i, 1] = jmin
                         event = True
-                    in_obstacle[i] = (dmin < 0.0) or (in_obstacle[i] and dmin < hysteresis)
+                    elif dmin < 0.0 and -dmin > deepest[i, 0]:
+                        deepest[i, 0] = -dmin
+                        deepest[i, 1] = jmin
+                    inside = (dmin < 0.0) or (in_obstacle[i] and dmin < hysteresis)
+                    if in_obstacle[i] and not inside:
+                        ev[i, 4] = deepest[i, 1]
+                        ev[i, 5] = deepest[i, 0]
+                        event = True
+                    in_obstacle[i] = inside
                 out = (px < ws[0] - 1e-6 or px > ws[3] + 1e-6 or py < ws[1] - 1e-6 or py > ws[4] + 1e-6
                        or ((pz < ws[2] - 1e-6 or pz > ws[5] + 1e-6) and pz > 0.0))
                 if out and not outside[i]:

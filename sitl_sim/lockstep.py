@@ -6,7 +6,8 @@ integrates all N vehicles at once; every ``physics_hz / control_hz`` steps the o
 geometric controller (eq. 10, ``sitl_sim.controller``) recomputes thrust and moments
 from the held setpoints. Detector counts (eq. 1) are integrated at physics rate and
 closed into batches at ``batch_hz``; vehicle–obstacle and geofence contacts are checked
-at ``contact_hz`` and hard touch-downs at physics rate.
+at ``contact_hz`` (an obstacle contact is reported when it starts and, with its deepest
+penetration sampled at that rate, when it ends) and hard touch-downs at physics rate.
 
 The physics and control steps, the contact checks and the setpoint bookkeeping run in
 compiled loops (``sitl_sim.kernels``, the same code behind ``QuadDynamics`` and
@@ -81,7 +82,15 @@ def _firefly() -> Airframe:
 class Contact:
     """A contact event: vehicle ``sysid`` touched an obstacle, left the geofence or hit the ground hard.
 
-    t: simulated s. kind: ``"obstacle"`` | ``"geofence"`` | ``"ground_hard"``. pos_enu: m.
+    t: simulated s. pos_enu: m, where the vehicle was at ``t``. kind:
+
+    - ``"obstacle"``: the body (``body_radius_m`` about the position) entered an obstacle;
+      ``depth_m`` is how far inside it was at first touch;
+    - ``"obstacle_left"``: that contact ended (the body 5 cm clear again); ``depth_m`` is the
+      deepest penetration over the whole contact, the number that says whether a real
+      vehicle would have crashed, and ``detail`` gives the obstacle and the contact's duration;
+    - ``"geofence"``: the vehicle left the workspace; ``"ground_hard"``: it touched down faster
+      than ``SimConfig.hard_landing_m_s``. ``depth_m`` is 0 for both.
     """
 
     t: float
@@ -89,6 +98,7 @@ class Contact:
     kind: str
     pos_enu: tuple[float, float, float]
     detail: str
+    depth_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -273,6 +283,8 @@ class LockstepSim:
         self._batches: list[CountBatch] = []
         self._contacts: list[Contact] = []
         self._in_obstacle = np.zeros(n, dtype=bool)
+        self._deepest = np.zeros((n, 2))
+        self._contact_t0 = np.zeros(n)
         self._outside = np.zeros(n, dtype=bool)
         self._events = np.zeros((n, kernels.EV_DIM))
         self._obstacles = ObstacleField(cfg.scenario.obstacles)
@@ -454,8 +466,8 @@ class LockstepSim:
                 self._X, self._acc, self._on_ground, self._rotor_cmd, self._armed, self._ref,
                 self._dyn.params, self._k, left, self._ctrl_every, self._batch_every, self._contact_every,
                 self._h, self._pos_buf, self._obstacles.rows, af.body_radius_m, self._ws,
-                _CONTACT_HYSTERESIS_M, self.cfg.hard_landing_m_s, self._in_obstacle, self._outside,
-                self._events)
+                _CONTACT_HYSTERESIS_M, self.cfg.hard_landing_m_s, self._in_obstacle, self._deepest,
+                self._outside, self._events)
             self._k += done
             left -= done
             if done and self._k % self._batch_every == 0:
@@ -496,19 +508,29 @@ class LockstepSim:
         for i in np.flatnonzero(ev[:, 0] > 0.0):
             self._contact(i, "ground_hard", f"touch-down at {ev[i, 0]:.2f} m/s "
                           f"(hard above {self.cfg.hard_landing_m_s} m/s)")
+        for i in np.flatnonzero(ev[:, 4] >= 0.0):
+            # before new contacts: a vehicle may leave one obstacle and touch another in one check
+            j = int(ev[i, 4])
+            self._contact(i, "obstacle_left", f"{self._obstacle_name(j)}: left after "
+                          f"{self.t - self._contact_t0[i]:.2f} s, deepest {ev[i, 5]:.3f} m inside",
+                          depth_m=float(ev[i, 5]))
         for i in np.flatnonzero(ev[:, 1] >= 0.0):
             j = int(ev[i, 1])
-            o = self._obstacles.obstacles[j]
-            self._contact(i, "obstacle", f"obstacles[{j}] ({type(o).__name__.lower()} at "
-                          f"{list(o.center)}): body {ev[i, 2]:.3f} m inside")
+            self._contact_t0[i] = self.t
+            self._contact(i, "obstacle", f"{self._obstacle_name(j)}: body {ev[i, 2]:.3f} m inside",
+                          depth_m=float(ev[i, 2]))
         for i in np.flatnonzero(ev[:, 3] > 0.0):
             lo, hi = tuple(self._ws_min.tolist()), tuple(self._ws_max.tolist())
             self._contact(i, "geofence", f"outside the workspace {lo}..{hi}")
 
-    def _contact(self, i: int, kind: str, detail: str) -> None:
+    def _obstacle_name(self, j: int) -> str:
+        o = self._obstacles.obstacles[j]
+        return f"obstacles[{j}] ({type(o).__name__.lower()} at {list(o.center)})"
+
+    def _contact(self, i: int, kind: str, detail: str, depth_m: float = 0.0) -> None:
         p = self._X[i, 0:3]
         c = Contact(t=self.t, sysid=int(self.sysids[i]), kind=kind,
-                    pos_enu=(float(p[0]), float(p[1]), float(p[2])), detail=detail)
+                    pos_enu=(float(p[0]), float(p[1]), float(p[2])), detail=detail, depth_m=depth_m)
         log.warning("contact: vehicle %d %s at t=%.3f s, pos_enu=(%.2f, %.2f, %.2f): %s",
                     c.sysid, kind, c.t, *c.pos_enu, detail)
         self._contacts.append(c)

@@ -181,15 +181,26 @@ def test_obstacle_and_geofence_contacts_are_reported_once_per_entry() -> None:
     assert sim.pop_contacts() == []   # still inside: no repeat
     sim.set_setpoints([[0.0, -2.0, 1.5]], 0, 0, 0)
     sim.step(3.0)
+    # leaving reports the deepest penetration of the whole contact, not the first touch's
+    left = sim.pop_contacts()
+    assert [x.kind for x in left] == ["obstacle_left"]
+    ep = sim.cfg.scenario.obstacles[2]
+    face_y = ep.center[1] + ep.size[1] / 2
+    # the setpoint sits 1.5 m inside the face: the body went far in, first touch was shallow
+    assert c[0].depth_m < 0.1 and left[0].depth_m > 0.5 + c[0].depth_m
+    assert left[0].depth_m <= face_y - (-4.0) + sim.cfg.airframe.body_radius_m + 0.1
+    assert "obstacles[2]" in left[0].detail and f"deepest {left[0].depth_m:.3f} m inside" in left[0].detail
+    assert "left after" in left[0].detail and left[0].t > c[0].t + 1.0
+    assert left[0].pos_enu[1] > face_y + sim.cfg.airframe.body_radius_m   # out, with the hysteresis
     sim.set_setpoints([[0.0, -4.0, 1.5]], 0, 0, 0)
     sim.step(3.0)
     assert [x.kind for x in sim.pop_contacts()] == ["obstacle"]
-    # above the ceiling of the geofence
+    # above the ceiling of the geofence (moving the vehicle there ends the obstacle contact)
     sim.reset_state(0, [8.0, 8.0 + 1.5, 9.5])
     sim.set_setpoints([[8.0, 9.5, 10.5]], 0, 0, 0)
     sim.step(2.0)
     kinds = [x.kind for x in sim.pop_contacts()]
-    assert kinds == ["geofence"]
+    assert kinds == ["obstacle_left", "geofence"]
 
 
 def test_enu_goal_sent_as_ned_mavlink_bytes_is_flown_to() -> None:

@@ -385,5 +385,9 @@ def test_enu_point_through_ned_messages_then_geofence_and_contact(sitl: SitlProc
     text = statustexts(c, "Contact: obstacle", timeout=15, each=graze)
     assert text is not None and "obstacles[4]" in text
     wait_for(lambda: "Contact: obstacle" in sitl.stderr(), 5, what="the contact in the log")
-    assert command(c, 3, MAV.MAV_CMD_NAV_LAND, (), each=graze) == 0
+    # back out: the end of the contact is reported with its deepest penetration
+    away = Streamer(c, lambda: ned_setpoint(3, 2.0, 6.0, -2.0, yaw=0.0))
+    text = statustexts(c, "Contact: obstacle_left", timeout=10, each=away)
+    assert text is not None and "obstacles[4]" in text and "deepest" in text
+    assert command(c, 3, MAV.MAV_CMD_NAV_LAND, (), each=away) == 0
     assert heartbeat_of(c, 3, lambda i: i.mode == "AUTO.LAND", timeout=3) is not None
