@@ -9,10 +9,14 @@ in Unix seconds) and the target track (``radswarm/<fleet>/target/track``,
 ``track_hz``) go out on Zenoh through ``protocol.topics``.
 
 Real time: simulated time follows ``time.monotonic()``. The loop steps the
-simulation in ``1/loop_hz`` increments; when it falls behind it catches up with
-at most ``max_catchup_steps`` steps per pass and, beyond that, drops the
-backlog (counted in ``NodeStats.overruns`` and ``dropped_sim_s``) so it never
-spirals. Vehicle time (``time_boot_ms``, failsafe timers) is simulated time.
+simulation in ``1/loop_hz`` increments. When it falls behind (a stall of the
+process: garbage collection, a busy machine) it steps the missed time, at most
+``max_catchup_steps`` steps per pass with the links served in between, so the
+detectors keep counting through the hiccup and the count batches stay contiguous
+in Unix time, as a real detector's would. Only a backlog beyond ``max_backlog_s``
+is dropped (the clock jumps; counted in ``NodeStats.overruns`` and
+``dropped_sim_s`` and logged), so a process that cannot keep up never spirals.
+Vehicle time (``time_boot_ms``, failsafe timers) is simulated time.
 
 The Zenoh session is a peer that connects to the given endpoints (the fleet's
 router): it opens without the router and joins it when it comes up. Samples
@@ -82,6 +86,7 @@ class NodeConfig:
     loop_hz: float = 100.0
     track_hz: float = 25.0
     max_catchup_steps: int = 10
+    max_backlog_s: float = 1.0
     recv_budget: int = 2000
 
     def __post_init__(self) -> None:
@@ -97,6 +102,10 @@ class NodeConfig:
             raise ValueError(f"gcs_port {self.gcs_port} outside 1..65535")
         if not (math.isfinite(self.loop_hz) and self.loop_hz > 0 and self.track_hz > 0):
             raise ValueError("loop_hz and track_hz must be positive")
+        if not (math.isfinite(self.max_backlog_s) and self.max_backlog_s >= 0):
+            raise ValueError(f"max_backlog_s = {self.max_backlog_s}: must be finite and >= 0")
+        if self.max_catchup_steps < 1:
+            raise ValueError(f"max_catchup_steps = {self.max_catchup_steps}: must be >= 1")
         FleetKeys(self.fleet)
 
     def offboard_port(self, k: int) -> int:
@@ -106,10 +115,16 @@ class NodeConfig:
 
 @dataclass
 class NodeStats:
-    """Counters of a running node."""
+    """Counters of a running node.
+
+    ``max_lag_s``: the largest backlog of simulated behind wall time seen, s (caught up when
+    at most ``NodeConfig.max_backlog_s``); ``overruns``/``dropped_sim_s``: backlogs beyond that,
+    dropped.
+    """
 
     loops: int = 0
     steps: int = 0
+    max_lag_s: float = 0.0
     overruns: int = 0
     dropped_sim_s: float = 0.0
     received: int = 0
@@ -228,14 +243,18 @@ class SitlNode:
             now = time.monotonic()
             self._receive_ready(0.0)
             behind = (now - t0) - self.sim.t
-            steps = int(behind / dt + 1e-9)
-            if steps > self.cfg.max_catchup_steps:
-                skip = (steps - self.cfg.max_catchup_steps) * dt
+            self.stats.max_lag_s = max(self.stats.max_lag_s, behind)
+            excess = int((behind - self.cfg.max_backlog_s) / dt)
+            if excess > 0:
+                skip = excess * dt
                 t0 += skip
                 self._unix_offset += skip
+                behind -= skip
                 self.stats.overruns += 1
                 self.stats.dropped_sim_s += skip
-                steps = self.cfg.max_catchup_steps
+                log.warning("%.3f s behind real time: %.3f s of simulated time dropped (count batches "
+                            "and the target track jump by it)", behind + skip, skip)
+            steps = min(int(behind / dt + 1e-9), self.cfg.max_catchup_steps)
             for _ in range(steps):
                 self._step(dt)
             self.stats.loops += 1

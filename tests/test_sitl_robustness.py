@@ -18,12 +18,14 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import wait_for
+from conftest import free_port, wait_for
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from sitl_helpers import MAV, SitlProcess, ack_of, heartbeat_of, recv_until, send_command
 
+from protocol.world import load_scenario
 from sitl_sim.endpoint import MavEndpoint
+from sitl_sim.node import NodeConfig, NodeStats, SitlNode
 
 AV = MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION
 Pair = tuple[MavEndpoint, socket.socket]
@@ -272,3 +274,40 @@ def test_autopilot_survives_any_command_sequence(msgs: list[Any], landed: bool, 
         pos = np.array(sp.pos_enu)
         ok = np.isnan(pos) | ((pos >= lo - 1e-9) & (pos <= hi + 1e-9))
         assert ok.all() or not out.armed, pos
+
+
+def _run_with_a_stall(stall_s: float, **kw: Any) -> tuple[NodeStats, float]:
+    """Run a one-vehicle node (no Zenoh) whose loop stalls once for ``stall_s``; (stats, sim t).
+
+    The stall is real: the loop's own stop check blocks for that long, as a GC pause or a busy
+    machine would block the loop.
+    """
+    cfg = NodeConfig(1, load_scenario("paper"), base_port=free_port(), gcs_port=free_port(),
+                     bind_host="127.0.0.1", zenoh_connect=(), **kw)
+    loops = 0
+
+    def should_stop() -> bool:
+        nonlocal loops
+        loops += 1
+        if loops == 20:
+            time.sleep(stall_s)   # the fault injected, not a synchronisation
+        return loops > 80
+
+    with SitlNode(cfg) as node:
+        stats = node.run(should_stop)
+        return stats, node.sim.t
+
+
+@pytest.mark.timeout(30)
+def test_a_stall_is_stepped_through_and_only_a_long_one_drops_time() -> None:
+    # 0.4 s is four times what the node used to drop: the detectors keep counting through it, so
+    # the count batches stay contiguous in Unix time (nothing dropped shifts their offset).
+    stats, t = _run_with_a_stall(0.4)
+    assert stats.max_lag_s >= 0.4
+    assert stats.overruns == 0 and stats.dropped_sim_s == 0.0
+    assert t >= 0.4 + 0.01 * 60                 # the stalled time was simulated
+    # beyond the bound the excess is dropped and counted, never spiralling
+    stats, _ = _run_with_a_stall(1.0, max_backlog_s=0.3)
+    assert stats.overruns >= 1 and stats.dropped_sim_s >= 1.0 - 0.3 - 0.02
+    with pytest.raises(ValueError, match="max_backlog_s"):
+        NodeConfig(1, load_scenario("paper"), max_backlog_s=-1.0)
