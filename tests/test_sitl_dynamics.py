@@ -239,3 +239,14 @@ def test_mixer_lowers_the_collective_to_keep_roll_near_full_thrust() -> None:
     # a roll demand beyond the airframe is scaled down, never sign-flipped or mixed into pitch
     w = _achieved(dyn, 18.0, [50.0, 0.0, 0.0])
     assert w[1] > 1.0 and w[2] == pytest.approx(0.0, abs=1e-12) and w[3] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_warm_up_compiles_every_public_kernel() -> None:
+    import sitl_sim
+    from sitl_sim import kernels
+
+    sitl_sim.warm_up()
+    public = [getattr(kernels, name) for name in kernels.__all__]
+    jitted = [k for k in public if hasattr(k, "signatures")]
+    assert len(jitted) == 7
+    assert all(k.signatures for k in jitted), [k.__name__ for k in jitted if not k.signatures]
