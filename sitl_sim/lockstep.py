@@ -509,7 +509,6 @@ class LockstepSim:
             self._contact(i, "ground_hard", f"touch-down at {ev[i, 0]:.2f} m/s "
                           f"(hard above {self.cfg.hard_landing_m_s} m/s)")
         for i in np.flatnonzero(ev[:, 4] >= 0.0):
-            # before new contacts: a vehicle may leave one obstacle and touch another in one check
             j = int(ev[i, 4])
             self._contact(i, "obstacle_left", f"{self._obstacle_name(j)}: left after "
                           f"{self.t - self._contact_t0[i]:.2f} s, deepest {ev[i, 5]:.3f} m inside",
