@@ -103,6 +103,24 @@ class _Track:
     def covers(self, t0: float, t1: float, slack: float) -> bool:
         return bool(self.t) and self.t[0] <= t0 + slack and self.t[-1] >= t1 - slack
 
+    def window(self, t0: float, t1: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Times and positions over ``[t0, t1]`` plus one sample beyond each end where there is one.
+
+        Walks back from the newest sample: a count batch is recent, so this reads the tens of
+        samples it needs, not the whole history.
+        """
+        ts: list[float] = []
+        ps: list[Vec3] = []
+        for t, p in zip(reversed(self.t), reversed(self.pos), strict=True):
+            if t > t1 and ts and ts[-1] > t1:
+                ts[-1], ps[-1] = t, p   # keep only the first sample after t1
+                continue
+            ts.append(t)
+            ps.append(p)
+            if t < t0:
+                break
+        return np.asarray(ts[::-1]), np.asarray(ps[::-1]).reshape(-1, 3)
+
     def latest(self) -> tuple[float, NDArray[np.float64], NDArray[np.float64]] | None:
         if not self.t:
             return None
@@ -325,8 +343,7 @@ class GroundStation:
                 else:
                     self._fusion.add_gap(b)
                 continue
-            self._fusion.add_batch_along(b, np.fromiter(tr.t, float), np.asarray(tr.pos),
-                                         np.fromiter(self._target.t, float), np.asarray(self._target.pos))
+            self._fusion.add_batch_along(b, *tr.window(b.t0, b.t1), *self._target.window(b.t0, b.t1))
         self._pending = keep
 
     def _detection(self, t: float) -> Detection:

@@ -117,3 +117,21 @@ def test_counts_are_placed_along_the_trajectory_and_unplaceable_ones_are_gaps(cf
     assert d.gaps == 1
     assert d.statistic > 0.0  # one count where mu > 1
     assert d.elapsed_s == pytest.approx(3.0, abs=1e-9)
+
+
+def test_a_batch_reads_only_its_window_of_the_history_and_interpolates_the_same() -> None:
+    from gcs.station import _Track
+
+    rng = np.random.default_rng(7)
+    tr = _Track()
+    times = np.cumsum(rng.uniform(0.005, 0.02, 3000))
+    pos = rng.normal(size=(3000, 3))
+    for t, p in zip(times, pos, strict=True):
+        tr.add(float(t), p, (0.0, 0.0, 0.0))
+    for t0 in (times[100] + 0.001, times[-50], times[-1] - 0.05, times[-1] + 0.5):
+        t1 = t0 + 0.1
+        wt, wp = tr.window(t0, t1)
+        assert len(wt) < 40 and np.all(np.diff(wt) > 0)
+        ts = np.linspace(t0, t1, 17)
+        for k in range(3):
+            np.testing.assert_array_equal(np.interp(ts, wt, wp[:, k]), np.interp(ts, times, pos[:, k]))
