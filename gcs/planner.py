@@ -64,6 +64,17 @@ __all__ = [
 ]
 
 
+_BARRIER_MARGIN_M = 0.02
+"""Static barriers hold the reference this far outside the inflated obstacles and geofence, m."""
+
+_STATIC_BRAKING_SHARE = 0.9
+"""Share of a_max the static barriers may ask for at v_max (the default alpha_static)."""
+
+
+def _finite_positive(x: object) -> bool:
+    return isinstance(x, numbers.Real) and not isinstance(x, bool) and math.isfinite(x) and x > 0
+
+
 @dataclass(frozen=True)
 class PlannerParams:
     """Planner parameters; defaults from the paper's range and the authors' code.
@@ -90,8 +101,11 @@ class PlannerParams:
         Inter-vehicle separation kept by the safety filter, m (eq. 3d).
     alpha_vehicle : float
         Barrier rate for other vehicles, 1/s.
-    alpha_static : float
-        Barrier rate for obstacles and geofence, 1/s.
+    alpha_static : float or None
+        Barrier rate for obstacles and geofence, 1/s. None: ``0.9 a_max / v_max`` (1.5 at the
+        defaults). Approaching at v_max, the barrier asks for up to ``alpha_static v_max`` of
+        braking; above ``a_max`` the clipped acceleration carries the reference into the
+        inflated obstacle (seen with 3.0: references 0.07-0.18 m inside, then contacts).
     keep_right : float
         Tangential tie-break gain of the safety filter (0 disables it).
     clearance_m : float
@@ -115,7 +129,7 @@ class PlannerParams:
     tau_s: float = 0.15
     d1_m: float = 1.5
     alpha_vehicle: float = 2.0
-    alpha_static: float = 3.0
+    alpha_static: float | None = None
     keep_right: float = 0.5
     clearance_m: float = DEFAULT_CLEARANCE_M
     floor_clearance_m: float = DEFAULT_FLOOR_CLEARANCE_M
@@ -124,11 +138,13 @@ class PlannerParams:
     yaw_enu: float = 0.0
 
     def __post_init__(self) -> None:
+        if self.alpha_static is None and _finite_positive(self.a_max) and _finite_positive(self.v_max):
+            object.__setattr__(self, "alpha_static", _STATIC_BRAKING_SHARE * self.a_max / self.v_max)
         rules = {
             "kappa": self.kappa >= 1.0, "lam": self.lam > 0.0, "lam_sq": self.lam_sq > 0.0,
             "k_phi": self.k_phi > 0.0, "v_max": self.v_max > 0.0, "a_max": self.a_max > 0.0,
             "tau_s": self.tau_s > 0.0, "d1_m": self.d1_m >= 0.0, "alpha_vehicle": self.alpha_vehicle > 0.0,
-            "alpha_static": self.alpha_static > 0.0,
+            "alpha_static": self.alpha_static is not None and self.alpha_static > 0.0,
             "keep_right": self.keep_right >= 0.0, "clearance_m": self.clearance_m >= 0.0,
             "floor_clearance_m": self.floor_clearance_m >= 0.0,
             "squircle_s": 0.0 < self.squircle_s < 1.0, "reanchor_m": self.reanchor_m > 0.0,
@@ -211,9 +227,9 @@ def reference_step(nav: NavigationFunction, params: PlannerParams, ref: Referenc
     ref : references at the start of the step.
     dt : step, s.
     goal_enu, goal_vel_enu : (P, 3) goals m and their velocities m/s.
-    vehicle_A, vehicle_b : (P, K, 3), (P, K) inter-vehicle barrier rows, in the goals' frame
-        (``gcs.safety.fleet_vehicle_rows`` with the goal velocities), or None when no other
-        vehicle is near.
+    vehicle_A, vehicle_b : (P, K, 3), (P, K) inter-vehicle barrier rows, each in its neighbour's
+        frame (``gcs.safety.fleet_vehicle_rows`` with the reference velocities), or None when
+        no other vehicle is near.
 
     Returns
     -------
@@ -231,7 +247,10 @@ def reference_step(nav: NavigationFunction, params: PlannerParams, ref: Referenc
     # Outside the inflated free space φ has no gradient; the static barriers (negative
     # there) alone push the reference back out.
     v_nom = np.where(ev.free[:, None], v_nom, 0.0)
-    A_s, b_s = barrier_rows(ev.clearance_m, ev.clearance_grad, p.alpha_static, _barrier_range(p))
+    # The barrier's rest point is _BARRIER_MARGIN_M outside the inflated boundary: from inside,
+    # c -> margin crosses c = 0 in finite time instead of creeping up to it for ever.
+    A_s, b_s = barrier_rows(ev.clearance_m - _BARRIER_MARGIN_M, ev.clearance_grad, p.alpha_static,
+                            _barrier_range(p))
     n_veh = 0
     if vehicle_A is not None and vehicle_b is not None:
         A_v = np.asarray(vehicle_A, float).reshape(len(x), -1, 3)
@@ -296,7 +315,8 @@ class Planner:
         self._ref = None
 
     def step(self, dt: float, pos_enu: ArrayLike, vel_enu: ArrayLike, goal_enu: ArrayLike,
-             goal_vel_enu: ArrayLike, others_pos_enu: ArrayLike) -> PlannerOutput:
+             goal_vel_enu: ArrayLike, others_pos_enu: ArrayLike,
+             others_vel_enu: ArrayLike | None = None) -> PlannerOutput:
         """Advance the reference by ``dt`` s and return the set-point for the vehicle.
 
         Parameters
@@ -305,6 +325,8 @@ class Planner:
         pos_enu, vel_enu : (3,) measured position m and velocity m/s of this vehicle.
         goal_enu, goal_vel_enu : (3,) its goal (eq. 5) m and the goal's velocity m/s.
         others_pos_enu : (M, 3) positions of the other vehicles, m (M may be 0).
+        others_vel_enu : (M, 3) their reference velocities, m/s (the frames of the reciprocal
+            rows, ``gcs.safety``); None: the goal's velocity for all of them.
 
         Raises
         ------
@@ -326,7 +348,11 @@ class Planner:
             raise ValueError("Planner.step: others_pos_enu must be finite with shape (M, 3); "
                              f"got shape {others.shape}")
         ref = _anchor(self._ref, pos[None], vel[None], p)
-        A_v, b_v = vehicle_rows(pos, others, p.d1_m, p.alpha_vehicle, _neighbour_range(p), goal_vel)
+        frames = goal_vel if others_vel_enu is None else np.asarray(others_vel_enu, float).reshape(-1, 3)
+        if frames.ndim == 2 and (frames.shape != others.shape or not np.all(np.isfinite(frames))):
+            raise ValueError(f"Planner.step: others_vel_enu must be finite with shape {others.shape}; "
+                             f"got shape {frames.shape}")
+        A_v, b_v = vehicle_rows(pos, others, p.d1_m, p.alpha_vehicle, _neighbour_range(p), frames)
         ref, acc, phi = reference_step(self.navigation, p, ref, dt, goal[None], goal_vel[None],
                                        A_v[None], b_v[None])
         self._ref = ref
@@ -437,7 +463,9 @@ class FleetPlanner:
                 if known[k] and np.linalg.norm(self._refs[i][0] - pos[k]) <= p.reanchor_m:
                     ref.pos_enu[k], ref.vel_enu[k] = self._refs[i]
         everyone = np.concatenate([pos, others])
-        frames = np.concatenate([arrays["goal_vel_enu"], np.zeros_like(others)])
+        # Each neighbour's row in the frame of its (anchored) reference velocity; vehicles
+        # outside the batch are taken as holding still.
+        frames = np.concatenate([ref.vel_enu, np.zeros_like(others)])
         A_v, b_v = fleet_vehicle_rows(everyone, p.d1_m, p.alpha_vehicle, _neighbour_range(p), frames)
         A_v, b_v = (A_v[:n], b_v[:n]) if len(everyone) > 1 else (None, None)
         ref, acc, phi = reference_step(self.navigation, p, ref, dt, arrays["goal_enu"],

@@ -8,13 +8,16 @@ half-spaces ``a_k · v ≥ b_k``:
 
 * **Other vehicles, reciprocal.** With ``h_j = ‖p − p_j‖ − d1`` the pair stays
   apart if ``ḣ_j = u_j · (v − v_j) ≥ −α h_j`` (``u_j`` the unit vector from j to
-  this vehicle). Neighbours' velocities are not known, so each vehicle takes
-  half, in the frame moving with its goal (the target, common to the formation):
-  ``u_j · (v − v_g) ≥ −(α/2) h_j``. As every vehicle runs the same filter, the two
-  halves add up to the pair's condition (up to the difference of the two goal
-  velocities, zero for a translating formation). ``v = v_g`` satisfies all of
-  them while ``h_j ≥ 0``, so the vehicle rows are feasible whenever the vehicles
-  are apart.
+  this vehicle). The neighbour's next velocity is not known, so each vehicle
+  takes half, in the frame moving with what the neighbour was last commanded
+  (its reference velocity ``r_j``): ``u_j · (v − r_j) ≥ −(α/2) h_j``. As every
+  vehicle runs the same filter, the two halves add up to the pair's condition
+  up to how far each vehicle's new velocity differs from its last reference,
+  one planner step's change. A neighbour that is stuck (boxed in by an
+  obstacle) thereby stops the one closing on it; taking the goal's velocity
+  instead (the target's, common to a formation) let a vehicle close on a
+  neighbour that could not give way. Where the neighbours' references are not
+  known (a lone ``Planner``), the goal's velocity stands in for them.
 * **Static boundaries.** A barrier ``c_i`` (a conservative distance to an
   inflated obstacle or to the shrunk geofence, ``NavigationFunction.clearance``)
   gives ``∇c_i · v ≥ −α_s c_i``. The navigation function alone keeps its flow
@@ -89,11 +92,12 @@ def vehicle_rows(pos_enu: ArrayLike, others_pos_enu: ArrayLike, d_min_m: float, 
     d_min_m : separation to keep (d1 of eq. 3d), m.
     alpha : barrier rate α, 1/s.
     range_m : neighbours farther than this are ignored, m.
-    frame_vel_enu : (3,) velocity ``v_f`` of the frame in which the neighbours are assumed
-        to hold still, m/s; the goal's velocity, i.e. the target's, which is common to
-        the whole formation (zero: the ground frame). Without it a formation moving at
-        the target's speed would be held back: the trailing vehicle may not close on the
-        leader, which "might be standing still", and would lag by ``2 ‖v_f‖/α`` metres.
+    frame_vel_enu : (3,) or (M, 3) velocity ``v_f`` of the frame in which each neighbour is
+        assumed to hold still, m/s: one for all (the goal's velocity, the target's, common
+        to a formation) or one per neighbour (its reference velocity); None: the ground
+        frame. Without it a formation moving at the target's speed would be held back: the
+        trailing vehicle may not close on the leader, which "might be standing still", and
+        would lag by ``2 ‖v_f‖/α`` metres.
 
     Returns
     -------
@@ -107,7 +111,8 @@ def vehicle_rows(pos_enu: ArrayLike, others_pos_enu: ArrayLike, d_min_m: float, 
     u = d[near] / dist[near, None]
     b = -0.5 * alpha * (dist[near] - d_min_m)
     if frame_vel_enu is not None:
-        b = b + u @ np.asarray(frame_vel_enu, float)
+        fv = np.asarray(frame_vel_enu, float)
+        b = b + (u @ fv if fv.ndim == 1 else np.einsum("kj,kj->k", u, fv.reshape(-1, 3)[near]))
     return u, b
 
 
@@ -119,7 +124,8 @@ def fleet_vehicle_rows(pos_enu: ArrayLike, d_min_m: float, alpha: float, range_m
     Parameters
     ----------
     pos_enu : (N, 3) positions of all vehicles, m.
-    frame_vel_enu : (N, 3) each vehicle's frame velocity (its goal's), m/s, or None.
+    frame_vel_enu : (N, 3) velocity of each vehicle's frame, m/s, or None (the ground frame):
+        the row of vehicle i about vehicle j is taken in *j's* frame (its reference velocity).
 
     Returns
     -------
@@ -151,7 +157,7 @@ def _fleet_rows_kernel(p: NDArray, d_min_m: float, alpha: float, range_m: float,
                 A[i, k, 0], A[i, k, 1], A[i, k, 2] = u0, u1, u2
                 bk = -0.5 * alpha * (dist - d_min_m)
                 if frames.shape[0] > 0:
-                    bk = bk + (u0 * frames[i, 0] + u1 * frames[i, 1] + u2 * frames[i, 2])
+                    bk = bk + (u0 * frames[j, 0] + u1 * frames[j, 1] + u2 * frames[j, 2])
                 b[i, k] = bk
 
 

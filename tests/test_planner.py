@@ -147,7 +147,7 @@ def test_reference_started_inside_the_inflated_margin_is_pushed_out(world: Scena
     assert not nav.evaluate(pos, pos).free
     goal = np.array([0.0, 1.0, 2.0])
     x, v = pos.copy(), np.zeros(3)
-    for _ in range(300):
+    for _ in range(600):  # 6 s: the barrier pushes out at alpha_static |c|
         out = planner.step(DT, x, v, goal, np.zeros(3), np.zeros((0, 3)))
         assert np.all(np.isfinite(out.pos_enu)) and np.all(np.isfinite(out.acc_enu))
         x, v = _fly(x, v, out.pos_enu, out.vel_enu, out.acc_enu)
@@ -208,14 +208,21 @@ def test_fleet_planner_matches_one_planner_per_vehicle(world: Scenario) -> None:
     v = np.zeros((3, 3))
     outsider = np.array([[-2.5, 3.5, 1.0]])
     goal_vel = np.array([1.0, -0.5, 0.0])
+    prev = None
     for k in range(150):
         goals = np.array([[2.0, -2.0, 0.8], [3.5, -2.0, 0.8], [2.7, -3.2, 0.8]]) + goal_vel * k * DT
         if k == 80:
             x[1] += [1.5, 0.0, 0.0]   # a gust: vehicle 7 leaves its reference behind
+        # The neighbours' frames are their references at the start of the step: the last
+        # set-point's velocity, or the measured one where the reference is (re-)anchored.
+        ref_vel = np.array([prev[j].vel_enu if prev is not None
+                            and np.linalg.norm(prev[j].pos_enu - x[j]) <= params.reanchor_m else v[j]
+                            for j in range(3)])
         outs = fleet.step(DT, ids, x, v, goals, np.tile(goal_vel, (3, 1)), outsider)
         for j, i in enumerate(ids):
             others = np.concatenate([np.delete(x, j, axis=0), outsider])
-            one = singles[i].step(DT, x[j], v[j], goals[j], goal_vel, others)
+            others_vel = np.concatenate([np.delete(ref_vel, j, axis=0), np.zeros((1, 3))])
+            one = singles[i].step(DT, x[j], v[j], goals[j], goal_vel, others, others_vel)
             np.testing.assert_allclose(outs[j].pos_enu, one.pos_enu, atol=1e-9)
             np.testing.assert_allclose(outs[j].vel_enu, one.vel_enu, atol=1e-9)
             np.testing.assert_allclose(outs[j].acc_enu, one.acc_enu, atol=1e-7)
@@ -223,6 +230,7 @@ def test_fleet_planner_matches_one_planner_per_vehicle(world: Scenario) -> None:
         for j in range(3):
             x[j], v[j] = _fly(x[j], v[j], outs[j].pos_enu, outs[j].vel_enu, outs[j].acc_enu)
         x += rng.normal(0.0, 1e-3, x.shape)
+        prev = outs
     with pytest.raises(ValueError, match="repeat"):
         fleet.step(DT, [1, 1], x[:2], v[:2], x[:2], v[:2])
     with pytest.raises(ValueError, match="shape"):

@@ -161,7 +161,9 @@ def test_formation_moving_at_target_speed_keeps_up_and_keeps_d1(world: Scenario)
     offsets = (params.d1_m / math.sqrt(3)) * np.stack([np.cos(ang), np.sin(ang), np.zeros(3)], axis=1)
     target_vel = np.array([1.8, 0.0, 0.0])
     planners = [Planner(world, params, navigation=nav) for _ in range(3)]
-    start = np.array([-8.0, 2.0, 6.0])
+    # At 7 m the goals pass 1.4 m over the box at (6, 0), out of its barrier's way: this test is
+    # about the vehicle rows (near an obstacle the static barrier slows the approach by design).
+    start = np.array([-8.0, 2.0, 7.0])
     x = start + 2.0 * offsets + np.array([[-1.0, 0.0, 0.3], [-0.5, 0.3, -0.2], [0.3, 0.0, 0.0]])
     assert min(np.linalg.norm(x[i] - x[j]) for i in range(3) for j in range(i)) > params.d1_m
     v = np.zeros((3, 3))
