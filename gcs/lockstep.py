@@ -41,6 +41,9 @@ class LockstepResult:
     wall_time_s: float
     cycle_ms: NDArray[np.float64]
     contacts: int
+    """Contact events (obstacle, geofence, hard touch-down); an obstacle contact's end is not one."""
+    deepest_contact_m: float
+    """Deepest penetration of any obstacle contact that ended, m (0 when none)."""
     t: NDArray[np.float64]
     pos_enu: NDArray[np.float64]
     target_enu: NDArray[np.float64]
@@ -111,11 +114,13 @@ def run_lockstep(cfg: DeploymentConfig, *, hot: bool = True, seed: int = 0, max_
             break
     assert last is not None
     d = last.detection
+    contacts = sim.pop_contacts()
     return LockstepResult(
         decision=None if d.decision == "pending" else d.decision, decided_at_s=d.decided_at_s,
         pfa_bound=d.pfa_bound, pmd_bound=d.pmd_bound,
         formation_pmd_bound=last.formation.pmd_bound if last.formation else None,
         min_inter_vehicle_m=min_ij, min_vehicle_target_m=min_it, sim_time_s=sim.t,
         wall_time_s=time.perf_counter() - wall0, cycle_ms=np.asarray(cycles),
-        contacts=len(sim.pop_contacts()),
+        contacts=sum(c.kind != "obstacle_left" for c in contacts),
+        deepest_contact_m=max((c.depth_m for c in contacts if c.kind == "obstacle_left"), default=0.0),
         t=np.asarray(ts), pos_enu=np.asarray(ps), target_enu=np.asarray(tg))

@@ -360,6 +360,22 @@ class Planner:
                              float(phi[0]))
 
 
+def _target_rows(pos: NDArray[np.float64], target: tuple[ArrayLike, ArrayLike, float],
+                 p: PlannerParams) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """One barrier row per vehicle keeping ``d2`` from the moving target (see ``FleetPlanner.step``)."""
+    tp, tv, d2 = np.asarray(target[0], float), np.asarray(target[1], float), float(target[2])
+    if tp.shape != (3,) or tv.shape != (3,) or not (np.all(np.isfinite(tp)) and np.all(np.isfinite(tv))
+                                                    and math.isfinite(d2) and d2 >= 0.0):
+        raise ValueError(f"FleetPlanner.step: target must be finite (pos (3,), vel (3,), d2 >= 0); "
+                         f"got {target!r}")
+    d = pos - tp
+    dist = np.linalg.norm(d, axis=1)
+    near = (dist > 0.0) & (dist < d2 + 5.0 * p.v_max / p.alpha_vehicle)
+    u = np.where(near[:, None], d / np.where(near, dist, 1.0)[:, None], 0.0)
+    b = np.where(near, -p.alpha_vehicle * (dist - d2) + u @ tv, -np.inf)
+    return u[:, None, :], b[:, None]
+
+
 def _compile(nav: NavigationFunction, p: PlannerParams) -> None:
     """One cycle of two dummy references, so that the compiled kernels of ``gcs.navigation`` and
     ``gcs.safety`` are built (or loaded from numba's cache) at construction, not in the first
@@ -413,7 +429,8 @@ class FleetPlanner:
 
     def step(self, dt: float, ids: Sequence[int], pos_enu: ArrayLike, vel_enu: ArrayLike,
              goal_enu: ArrayLike, goal_vel_enu: ArrayLike,
-             others_pos_enu: ArrayLike | None = None) -> list[PlannerOutput]:
+             others_pos_enu: ArrayLike | None = None,
+             target: tuple[ArrayLike, ArrayLike, float] | None = None) -> list[PlannerOutput]:
         """Advance the references of vehicles ``ids`` by ``dt`` s; one set-point per id, in order.
 
         Parameters
@@ -423,6 +440,10 @@ class FleetPlanner:
         pos_enu, vel_enu : (P, 3) measured positions m and velocities m/s.
         goal_enu, goal_vel_enu : (P, 3) goals m and their velocities m/s.
         others_pos_enu : (M, 3) vehicles outside the batch to keep d1 from (not stepped), m.
+        target : (pos_enu (3,) m, vel_enu (3,) m/s, d2 m), or None. Each vehicle keeps d2 from
+            the target (eq. 3e) by one more barrier row, ``u · (v − v_t) ≥ −α (‖p − p_t‖ − d2)``,
+            taken in full: the target does not give way. Goals (eq. 4c) are at least d2 from it,
+            so the row holds at the goal.
 
         Raises
         ------
@@ -468,6 +489,10 @@ class FleetPlanner:
         frames = np.concatenate([ref.vel_enu, np.zeros_like(others)])
         A_v, b_v = fleet_vehicle_rows(everyone, p.d1_m, p.alpha_vehicle, _neighbour_range(p), frames)
         A_v, b_v = (A_v[:n], b_v[:n]) if len(everyone) > 1 else (None, None)
+        if target is not None:
+            A_t, b_t = _target_rows(pos, target, p)
+            A_v = A_t if A_v is None else np.concatenate([A_v, A_t], axis=1)
+            b_v = b_t if b_v is None else np.concatenate([b_v, b_t], axis=1)
         ref, acc, phi = reference_step(self.navigation, p, ref, dt, arrays["goal_enu"],
                                        arrays["goal_vel_enu"], A_v, b_v)
         # Rows of fresh arrays: the stored references and the set-points share no memory, and

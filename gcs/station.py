@@ -227,8 +227,10 @@ class GroundStation:
                               for tp, p, v in states])  # type: ignore[misc]
             vel = np.asarray([v for _, _, v in states])  # type: ignore[misc]
             goal_arr = np.asarray([self._goals[s] for s in team])
+            # The planners keep the formation's d2 (d2 + tracking margin) from the target, as d1.
+            keep_off = None if target is None else (target[0], target[1], self.cfg.safety.formation_d2_m)
             outs = self._planner.step(dt, team, pos, vel, goal_arr, np.tile(tgt_vel, (len(team), 1)),
-                                      self._others(team))
+                                      self._others(team), keep_off)
             for k, s in enumerate(team):
                 out = self._guard(outs[k])
                 setpoints[s] = out

@@ -11,7 +11,7 @@ import pytest
 from gcs.demo import stop_process
 from gcs.planner import FleetPlanner, PlannerParams
 from protocol.world import load_scenario
-from sitl_sim.lockstep import LockstepSim, SimConfig
+from sitl_sim import warm_up
 
 __all__ = ["free_port", "stop_process", "wait_for"]
 
@@ -23,9 +23,8 @@ def compiled_kernels() -> None:
     On a clean clone the first user compiles them, several seconds; without this that would
     be whichever test first starts a sitl-sim or gcs serve, inside its own time limits.
     """
-    world = load_scenario("paper")
-    LockstepSim(SimConfig(n_vehicles=1, scenario=world))
-    FleetPlanner(world, PlannerParams())
+    warm_up()
+    FleetPlanner(load_scenario("paper"), PlannerParams())
 
 
 def free_port(kind: int = socket.SOCK_DGRAM) -> int:

@@ -236,3 +236,21 @@ def test_fleet_planner_matches_one_planner_per_vehicle(world: Scenario) -> None:
     with pytest.raises(ValueError, match="shape"):
         fleet.step(DT, [1, 2], x, v[:2], x[:2], v[:2])
 
+
+
+def test_fleet_planner_keeps_d2_from_a_moving_target_even_when_sent_onto_it(world: Scenario) -> None:
+    params = PlannerParams()
+    fleet = FleetPlanner(world, params)
+    d2 = 0.65
+    tgt, tgt_vel = np.array([-3.0, 6.0, 0.0]), np.array([1.2, 0.0, 0.0])
+    x, v = np.array([[1.0, 6.0, 1.0]]), np.zeros((1, 3))
+    closest = np.inf
+    for _ in range(400):
+        tgt = tgt + tgt_vel * DT
+        goal = (tgt + np.array([0.0, 0.0, 0.3]))[None]   # a goal inside d2: the row must win
+        out = fleet.step(DT, [1], x, v, goal, tgt_vel[None], None, (tgt, tgt_vel, d2))[0]
+        closest = min(closest, float(np.linalg.norm(out.pos_enu - tgt)))
+        x[0], v[0] = _fly(x[0], v[0], out.pos_enu, out.vel_enu, out.acc_enu)
+    assert d2 - 0.02 <= closest < d2 + 0.1   # it came as close as allowed, and no closer
+    with pytest.raises(ValueError, match="target"):
+        fleet.step(DT, [1], x, v, x, v, None, (np.array([np.nan, 0.0, 0.0]), tgt_vel, d2))

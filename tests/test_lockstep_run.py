@@ -1,0 +1,51 @@
+"""gcs/lockstep.py: the ground station flying the SITL on one simulated clock (no sockets).
+
+The same loop body as ``gcs serve`` (``GroundStation``), so these runs check the flying itself:
+the separations of eq. (3d)(3e) and obstacle contacts for teams larger than the default, and
+that a run is a pure function of its seed.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gcs.config import DeploymentConfig, load_config, parse_config
+from gcs.lockstep import run_lockstep
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _team(n: int) -> DeploymentConfig:
+    """configs/sim.toml with n vehicles (the links are never opened in lockstep)."""
+    text = (ROOT / "configs" / "sim.toml").read_text()
+    head, rest = text[:text.index("[[vehicles]]")], text[text.index("[detection]"):]
+    vehicles = "".join(f'[[vehicles]]\nsysid = {k + 1}\nendpoint = "udpin:127.0.0.1:{20000 + k}"\n\n'
+                       for k in range(n))
+    return parse_config(head + vehicles + rest, where=f"<sim.toml with {n} vehicles>")
+
+
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("n", [3, 6, 10])
+def test_a_team_in_formation_keeps_d1_d2_and_touches_nothing(n: int) -> None:
+    cfg = _team(n)
+    assert cfg.sysids == list(range(1, n + 1))
+    res = run_lockstep(cfg, hot=True, seed=0, max_time_s=600.0, stop_at_decision=False, max_ticks=1200)
+    assert res.contacts == 0 and res.deepest_contact_m == 0.0
+    assert res.min_inter_vehicle_m >= cfg.safety.d1_m
+    assert res.min_vehicle_target_m >= cfg.safety.d2_m
+
+
+@pytest.mark.timeout(240)
+def test_the_paper_scenario_decides_in_lockstep_and_is_repeatable() -> None:
+    cfg = load_config(ROOT / "configs" / "sim.toml")
+    res = run_lockstep(cfg, hot=True, seed=3, max_time_s=120.0)
+    assert res.decision in ("radioactive", "not_radioactive")
+    assert res.decided_at_s is not None and res.decided_at_s <= cfg.detection.deadline_s
+    assert res.contacts == 0
+    assert res.min_inter_vehicle_m >= cfg.safety.d1_m and res.min_vehicle_target_m >= cfg.safety.d2_m
+    again = run_lockstep(cfg, hot=True, seed=3, max_time_s=120.0, max_ticks=len(res.t))
+    np.testing.assert_array_equal(again.pos_enu, res.pos_enu)
+    assert (again.decision, again.decided_at_s) == (res.decision, res.decided_at_s)
