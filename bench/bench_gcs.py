@@ -195,19 +195,25 @@ class PerVehiclePlanners:
         self.world, self.params = world, params
         self._first = Planner(world, params)
         self._planners: dict[int, Planner] = {}
+        self._last: dict[int, PlannerOutput] = {}
 
     def reset(self, ids: Sequence[int] | None = None) -> None:
         for i in list(self._planners) if ids is None else ids:
             if i in self._planners:
                 self._planners[i].reset()
+            self._last.pop(i, None)
 
     def step(self, dt: float, ids: Sequence[int], pos_enu: ArrayLike, vel_enu: ArrayLike,
-             goal_enu: ArrayLike, goal_vel_enu: ArrayLike,
-             others_pos_enu: ArrayLike | None = None) -> list[PlannerOutput]:
+             goal_enu: ArrayLike, goal_vel_enu: ArrayLike, others_pos_enu: ArrayLike | None = None,
+             target: tuple[ArrayLike, ArrayLike, float] | None = None) -> list[PlannerOutput]:
         pos, vel = np.asarray(pos_enu, float), np.asarray(vel_enu, float)
         goal, goal_vel = np.asarray(goal_enu, float), np.asarray(goal_vel_enu, float)
         outside = np.zeros((0, 3)) if others_pos_enu is None else np.asarray(others_pos_enu, float)
         outside = outside.reshape(-1, 3)
+        # The neighbours' frames: their references at the start of the step (FleetPlanner's rule).
+        ref_vel = np.array([self._last[i].vel_enu if i in self._last
+                            and np.linalg.norm(self._last[i].pos_enu - pos[k]) <= self.params.reanchor_m
+                            else vel[k] for k, i in enumerate(ids)]).reshape(-1, 3)
         outs = []
         for k, i in enumerate(ids):
             planner = self._planners.get(i)
@@ -215,7 +221,9 @@ class PerVehiclePlanners:
                 planner = self._planners[i] = Planner(self.world, self.params,
                                                       navigation=self._first.navigation)
             others = np.concatenate([np.delete(pos, k, axis=0), outside])
-            outs.append(planner.step(dt, pos[k], vel[k], goal[k], goal_vel[k], others))
+            others_vel = np.concatenate([np.delete(ref_vel, k, axis=0), np.zeros_like(outside)])
+            outs.append(planner.step(dt, pos[k], vel[k], goal[k], goal_vel[k], others, others_vel, target))
+        self._last.update(zip(ids, outs, strict=True))
         return outs
 
 

@@ -316,7 +316,8 @@ class Planner:
 
     def step(self, dt: float, pos_enu: ArrayLike, vel_enu: ArrayLike, goal_enu: ArrayLike,
              goal_vel_enu: ArrayLike, others_pos_enu: ArrayLike,
-             others_vel_enu: ArrayLike | None = None) -> PlannerOutput:
+             others_vel_enu: ArrayLike | None = None,
+             target: tuple[ArrayLike, ArrayLike, float] | None = None) -> PlannerOutput:
         """Advance the reference by ``dt`` s and return the set-point for the vehicle.
 
         Parameters
@@ -327,6 +328,7 @@ class Planner:
         others_pos_enu : (M, 3) positions of the other vehicles, m (M may be 0).
         others_vel_enu : (M, 3) their reference velocities, m/s (the frames of the reciprocal
             rows, ``gcs.safety``); None: the goal's velocity for all of them.
+        target : (pos_enu, vel_enu, d2) to keep d2 from, or None (see ``FleetPlanner.step``).
 
         Raises
         ------
@@ -353,8 +355,11 @@ class Planner:
             raise ValueError(f"Planner.step: others_vel_enu must be finite with shape {others.shape}; "
                              f"got shape {frames.shape}")
         A_v, b_v = vehicle_rows(pos, others, p.d1_m, p.alpha_vehicle, _neighbour_range(p), frames)
-        ref, acc, phi = reference_step(self.navigation, p, ref, dt, goal[None], goal_vel[None],
-                                       A_v[None], b_v[None])
+        A_v, b_v = A_v[None], b_v[None]
+        if target is not None:
+            A_t, b_t = _target_rows(pos[None], target, p)
+            A_v, b_v = np.concatenate([A_v, A_t], axis=1), np.concatenate([b_v, b_t], axis=1)
+        ref, acc, phi = reference_step(self.navigation, p, ref, dt, goal[None], goal_vel[None], A_v, b_v)
         self._ref = ref
         return PlannerOutput(ref.pos_enu[0].copy(), ref.vel_enu[0].copy(), acc[0], float(p.yaw_enu),
                              float(phi[0]))
@@ -366,7 +371,7 @@ def _target_rows(pos: NDArray[np.float64], target: tuple[ArrayLike, ArrayLike, f
     tp, tv, d2 = np.asarray(target[0], float), np.asarray(target[1], float), float(target[2])
     if tp.shape != (3,) or tv.shape != (3,) or not (np.all(np.isfinite(tp)) and np.all(np.isfinite(tv))
                                                     and math.isfinite(d2) and d2 >= 0.0):
-        raise ValueError(f"FleetPlanner.step: target must be finite (pos (3,), vel (3,), d2 >= 0); "
+        raise ValueError(f"Planner.step: target must be finite (pos (3,), vel (3,), d2 >= 0); "
                          f"got {target!r}")
     d = pos - tp
     dist = np.linalg.norm(d, axis=1)

@@ -218,11 +218,12 @@ def test_fleet_planner_matches_one_planner_per_vehicle(world: Scenario) -> None:
         ref_vel = np.array([prev[j].vel_enu if prev is not None
                             and np.linalg.norm(prev[j].pos_enu - x[j]) <= params.reanchor_m else v[j]
                             for j in range(3)])
-        outs = fleet.step(DT, ids, x, v, goals, np.tile(goal_vel, (3, 1)), outsider)
+        target = (np.array([-2.4, 1.8, 0.0]) + goal_vel * k * DT, goal_vel, 0.65)
+        outs = fleet.step(DT, ids, x, v, goals, np.tile(goal_vel, (3, 1)), outsider, target)
         for j, i in enumerate(ids):
             others = np.concatenate([np.delete(x, j, axis=0), outsider])
             others_vel = np.concatenate([np.delete(ref_vel, j, axis=0), np.zeros((1, 3))])
-            one = singles[i].step(DT, x[j], v[j], goals[j], goal_vel, others, others_vel)
+            one = singles[i].step(DT, x[j], v[j], goals[j], goal_vel, others, others_vel, target)
             np.testing.assert_allclose(outs[j].pos_enu, one.pos_enu, atol=1e-9)
             np.testing.assert_allclose(outs[j].vel_enu, one.vel_enu, atol=1e-9)
             np.testing.assert_allclose(outs[j].acc_enu, one.acc_enu, atol=1e-7)
