@@ -246,9 +246,11 @@ def test_images_pin_the_zenoh_release_line_the_project_uses() -> None:
     assert copied and copied <= admitted, (copied, admitted)
 
 @pytest.mark.timeout(120)
-def test_image_cache_warm_up_step_starts_and_stops_sitl_sim(tmp_path: Path) -> None:
-    env = {**os.environ, "PATH": f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}"}
-    ports = ["--base-port", str(free_port()), "--gcs-port", str(free_port())]
-    out = subprocess.run([sys.executable, str(DOCKER / "radswarm" / "warm_cache.py"), *ports],
-                         capture_output=True, text=True, timeout=120, env=env, cwd=tmp_path)
+def test_image_cache_warm_up_step_compiles_the_sitl_and_the_planner(tmp_path: Path) -> None:
+    cache = tmp_path / "numba"
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
+    out = subprocess.run([sys.executable, str(DOCKER / "radswarm" / "warm_cache.py")],
+                         capture_output=True, text=True, timeout=300, env=env, cwd=tmp_path)
     assert out.returncode == 0, out.stderr[-3000:]
+    cached = {p.name.split(".")[0] for p in cache.rglob("*.nbi")}
+    assert {"kernels", "navigation", "safety"} <= cached, sorted(cached)

@@ -30,7 +30,7 @@ COPY docker/radswarm/warm_cache.py /usr/local/lib/radswarm/warm_cache.py
 USER radswarm
 WORKDIR /home/radswarm
 # numba's compile cache: site-packages is not writable by this user. Filled here, once,
-# so a container loads sitl-sim's kernels instead of compiling them at every start.
+# so a container loads sitl-sim's and gcs serve's kernels instead of compiling them at every start.
 ENV NUMBA_CACHE_DIR=/home/radswarm/.cache/numba \
     PYTHONUNBUFFERED=1
 RUN python /usr/local/lib/radswarm/warm_cache.py

@@ -1,33 +1,22 @@
-"""Image build step: fill NUMBA_CACHE_DIR with sitl-sim's compiled kernels.
+"""Image build step: compile every numba kernel of the image into NUMBA_CACHE_DIR.
 
-sitl-sim compiles (or loads from the cache) its numba kernels before it opens
-its links and prints its start line, so one start, read up to that line, and a
-clean stop leave a cache that every container of the image loads instead of
-compiling again at each start (about 10 s of CPU per vehicle). Exits non-zero,
-failing the build, if sitl-sim does not start and stop cleanly. Arguments are
-passed on to sitl-sim (the tests give it free ports).
+sitl-sim's physics and controller and gcs serve's planner are numba kernels that
+compile on first use (several seconds each on a clean install). Compiled here,
+once, every container of the image loads them from the cache instead. Exits
+non-zero, failing the build, if anything does not compile.
 """
 
 from __future__ import annotations
 
-import signal
-import subprocess
-import sys
+from gcs.planner import FleetPlanner
+from protocol.world import load_scenario
+from sitl_sim import warm_up
 
 
-def main() -> int:
-    proc = subprocess.Popen(["sitl-sim", "--vehicles", "1", "--zenoh", "none", *sys.argv[1:]],
-                            stdout=subprocess.PIPE, text=True)
-    try:
-        line = proc.stdout.readline() if proc.stdout else ""
-    finally:
-        proc.send_signal(signal.SIGINT)
-        code = proc.wait(60)
-    if not line.startswith("sitl-sim:") or code != 0:
-        print(f"sitl-sim did not start and stop cleanly (exit {code}): {line!r}", file=sys.stderr)
-        return 1
-    return 0
+def main() -> None:
+    warm_up()
+    FleetPlanner(load_scenario("paper"))   # compiles or loads the planner's kernels at construction
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()
