@@ -324,7 +324,7 @@ def networked(n: int, window_s: float, tmp: Path) -> dict[str, float]:
                             raise RuntimeError(f"{name} exited with {p.returncode}; log {log_path}")
                     return True
 
-                wait_for(lambda: alive() and any(ln[4] == n for ln in loop_lines()), 90.0,
+                wait_for(lambda: alive() and any(ln[4] == n for ln in loop_lines()), 60.0 + 3.0 * n,
                          f"the whole team of {n} in gcs serve's log")
                 start = len(loop_lines())
                 c_gcs0, c_sitl0, t0 = cpu_s(gcs_proc.pid), cpu_s(sitl.pid), time.monotonic()
@@ -491,7 +491,7 @@ def latency(n: int, window_s: float, tmp: Path) -> dict[str, Any]:
                         raise RuntimeError("sitl-sim, serve or the tap ended during bring-up")
                     return team_size[0] == n
 
-                wait_for(full_team, 90.0, f"all {n} vehicles in the team")
+                wait_for(full_team, 60.0 + 3.0 * n, f"all {n} vehicles in the team")
                 measuring.set()
                 t0 = time.monotonic()
                 wait_for(lambda: time.monotonic() - t0 >= window_s, window_s + 5, "the window", 0.5)
@@ -551,13 +551,16 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="short run: fewer ticks, short windows, N = 3 only")
     ap.add_argument("--window", type=float, default=None, help="networked measuring window, s")
     ap.add_argument("--skip", default="", help="tables to skip, comma separated (1, 2, 3)")
+    ap.add_argument("--net-sizes", default=None,
+                    help="team sizes of tables 2 and 3, comma separated (default 3,10; --quick 3)")
     args = ap.parse_args()
     # The lockstep take-off of 50 vehicles grazes obstacles; counted in table 1, not logged.
     logging.getLogger("sitl_sim").setLevel(logging.ERROR)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     window = args.window if args.window is not None else 8.0 if args.quick else 15.0
     skip = {s.strip() for s in args.skip.split(",") if s.strip()}
-    net_sizes = (3,) if args.quick else (3, 10)
+    net_sizes = tuple(int(x) for x in args.net_sizes.split(",")) if args.net_sizes else (3,) if args.quick \
+        else (3, 10)
     print(f"bench_gcs: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, "
           f"{'quick' if args.quick else 'full'} run")
     print()
