@@ -60,6 +60,9 @@ _HISTORY_S = 60.0
 _IN_FORMATION_M = 0.3
 _MAX_EXTRAPOLATION_S = 0.1
 _GRACE_S = 0.5  # batches still in flight at the deadline (10 Hz batches, one Zenoh hop)
+# A fleet's detectors close their batches together; folding at most this many per tick spreads
+# 50 vehicles' batches over 5 ticks instead of one 5 ms tick (capacity: 1000 batches/s).
+_FOLDS_PER_TICK = 10
 
 
 @dataclass(frozen=True)
@@ -331,7 +334,12 @@ class GroundStation:
         if self._fusion is None or self._window_start is None:
             return
         keep: list[CountBatch] = []
-        for b in self._pending:
+        folded = 0
+        for k, b in enumerate(self._pending):
+            if folded == _FOLDS_PER_TICK:
+                keep.extend(self._pending[k:])
+                break
+            folded += 1
             if b.t0 < self._window_start:
                 self._fusion.add_batch(b, 1.0)  # refused and counted as "before window"
                 continue

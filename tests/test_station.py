@@ -135,3 +135,24 @@ def test_a_batch_reads_only_its_window_of_the_history_and_interpolates_the_same(
         ts = np.linspace(t0, t1, 17)
         for k in range(3):
             np.testing.assert_array_equal(np.interp(ts, wt, wp[:, k]), np.interp(ts, times, pos[:, k]))
+
+
+def test_a_burst_of_batches_is_folded_over_a_few_ticks_and_none_is_lost(cfg: DeploymentConfig) -> None:
+    gs = GroundStation(cfg)
+    pos = _hover(cfg)
+    target = np.array([5.0, -3.0, 0.0])
+    t = 100.0
+    for k in range(60):
+        _feed(gs, t + k * 0.05, pos, target)
+        gs.step(t + k * 0.05, 0.05, [1, 2, 3], [1, 2, 3])
+    for s in range(25):   # what 25 detectors closing their batches together would send
+        gs.add_counts(CountBatch(sysid=1 + s % 3, seq=s // 3, t0=t + 1.0 + 0.1 * (s // 3),
+                                 t1=t + 1.1 + 0.1 * (s // 3), counts=1))
+    left, stats = [], []
+    for k in range(4):
+        d = gs.step(t + 3.0 + k * 0.01, 0.01, [1, 2, 3], [1, 2, 3]).detection
+        left.append(len(gs._pending))
+        stats.append(d.statistic)
+    assert left == [15, 5, 0, 0]
+    assert stats[0] < stats[1] < stats[2] == stats[3]
+    assert d.gaps == 0
