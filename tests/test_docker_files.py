@@ -104,7 +104,7 @@ def test_compose_commands_name_installed_scripts_and_listed_flags(name: str) -> 
 
 
 def test_compose_yaml_parses_as_yaml_and_agrees_with_the_plain_reader() -> None:
-    yaml = pytest.importorskip("yaml", reason="PyYAML is not a dependency; the plain reader covers commands")
+    import yaml
     for name in COMPOSE_FILES:
         text = (DOCKER / name).read_text()
         doc = yaml.safe_load(text)
