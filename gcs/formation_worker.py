@@ -65,19 +65,21 @@ class FormationWorker:
             raise ValueError(f"max_duty must be in (0, 1], got {max_duty!r}")
         self._rest = 1.0 / max_duty - 1.0
         self._cond = threading.Condition()
-        self._pending: tuple[Hashable, FormationSolver, NDArray[np.float64]] | None = None
+        self._pending: tuple[Hashable, FormationSolver, NDArray[np.float64], NDArray[np.float64] | None] \
+            | None = None
         self._done: SolvedFormation | None = None
         self._seq = 0
         self._closed = False
-        self.solver_lock = threading.Lock()
-        """Held while a solver is in use: take it to use a submitted solver from another thread."""
         self._thread = threading.Thread(target=self._run, name="formation", daemon=True)
         self._thread.start()
 
-    def submit(self, key: Hashable, solver: FormationSolver, target_pos_enu: NDArray[np.float64]) -> None:
-        """Ask for ``solver.solve(target_pos_enu)``; replaces a request not yet started. Never blocks."""
+    def submit(self, key: Hashable, solver: FormationSolver, target_pos_enu: NDArray[np.float64],
+               prev_positions: NDArray[np.float64] | None = None) -> None:
+        """Ask for ``solver.solve(target_pos_enu, prev_positions)``; replaces a request not yet
+        started. Never blocks."""
+        prev = None if prev_positions is None else np.array(prev_positions, dtype=float)
         with self._cond:
-            self._pending = (key, solver, np.array(target_pos_enu, dtype=float))
+            self._pending = (key, solver, np.array(target_pos_enu, dtype=float), prev)
             self._cond.notify()
 
     def cancel(self) -> None:
@@ -111,11 +113,10 @@ class FormationWorker:
                     self._cond.wait()
                 if self._closed:
                     return
-                key, solver, target = self._pending  # type: ignore[misc]
+                key, solver, target, prev = self._pending  # type: ignore[misc]
                 self._pending = None
             t0 = time.monotonic()
-            with self.solver_lock:
-                result = solver.solve(target)  # never raises (FormationSolver.solve)
+            result = solver.solve(target, prev)  # never raises (FormationSolver.solve)
             took = time.monotonic() - t0
             with self._cond:
                 self._seq += 1

@@ -19,7 +19,9 @@ every tick (lockstep runs: deterministic). With one (``gcs serve``), the tick
 submits the newest target position to the worker's thread and takes its newest
 finished formation, so a solve longer than the loop period (50 vehicles among
 obstacles) never stalls the loop; the goals are the current target plus those
-offsets (``gcs.formation_worker``). A team change is still solved in its own tick.
+offsets (``gcs.formation_worker``). A team change goes to the worker too (the
+first formation of 50 vehicles takes seconds); until its formation arrives the
+members that had a place keep it and the others hold where they are.
 
 Detection window: it opens at the first tick with a non-empty team (the
 interception starts) and the deadline counts from there. A count batch enters
@@ -138,6 +140,8 @@ class GroundStation:
         self._worker = formation_worker
         self._team_gen = 0
         self._seen_seq = -1
+        self._awaiting: tuple[int, tuple[int, ...]] | None = None
+        self._offsets: dict[int, NDArray[np.float64]] = {}
         det, safety = cfg.detection, cfg.safety
         self.model = DetectionModel(chi_m2=cfg.vehicles[0].cross_section_m2, beta_cps=det.beta_cps,
                                     a=det.a, alpha=det.alpha)
@@ -205,8 +209,10 @@ class GroundStation:
         at_home: set[int] = set()
         if self._returning:
             team = tuple(s for s in team if s in self._home)
+        planned: tuple[int, ...] = ()
         if team and (target is not None or self._returning):
             if self._returning:
+                planned = team
                 tgt_vel = np.zeros(3)
                 for s in team:
                     self._goals[s] = self._home[s]
@@ -216,25 +222,36 @@ class GroundStation:
             else:
                 tgt_pos, tgt_vel = target  # type: ignore[misc]
                 result = self._formation(team, tgt_pos)
-                positions = np.asarray([self._tracks[s].latest()[1] for s in team])  # type: ignore[index]
-                perm = self._assigner.assign(positions, result.positions_enu)
-                for k, s in enumerate(team):
-                    self._goals[s] = result.positions_enu[perm[k]]
-                formation_payload = Formation(
-                    t=t, sysids=list(team), goals_enu=[_v3(self._goals[s]) for s in team],
-                    weights=[float(result.weights[perm[k]]) for k in range(len(team))],
-                    status=result.status, solve_ms=result.solve_ms, pmd_bound=float(result.pmd_bound))
-            states = [self._tracks[s].latest() for s in team]
+                if result is not None:
+                    planned = team
+                    positions = np.asarray([self._tracks[s].latest()[1] for s in team])  # type: ignore[index]
+                    perm = self._assigner.assign(positions, result.positions_enu)
+                    self._offsets = {s: result.offsets[perm[k]] for k, s in enumerate(team)}
+                    formation_payload = Formation(
+                        t=t, sysids=list(team), goals_enu=[_v3(tgt_pos + self._offsets[s]) for s in team],
+                        weights=[float(result.weights[perm[k]]) for k in range(len(team))],
+                        status=result.status, solve_ms=result.solve_ms, pmd_bound=float(result.pmd_bound))
+                else:
+                    # The new team's formation is still being solved: the members that had a
+                    # place keep it (a subset of a feasible formation is feasible), the rest hold.
+                    planned = tuple(s for s in team if s in self._offsets)
+                    formation_payload = Formation(
+                        t=t, sysids=list(planned), status="re-planning",
+                        goals_enu=[_v3(tgt_pos + self._offsets[s]) for s in planned])
+                for s in planned:
+                    self._goals[s] = tgt_pos + self._offsets[s]
+        if planned:
+            states = [self._tracks[s].latest() for s in planned]
             # Telemetry is a few ms to a frame old: carry it to now.
             pos = np.asarray([p + v * min(max(t - tp, 0.0), _MAX_EXTRAPOLATION_S)
                               for tp, p, v in states])  # type: ignore[misc]
             vel = np.asarray([v for _, _, v in states])  # type: ignore[misc]
-            goal_arr = np.asarray([self._goals[s] for s in team])
+            goal_arr = np.asarray([self._goals[s] for s in planned])
             # The planners keep the formation's d2 (d2 + tracking margin) from the target, as d1.
             keep_off = None if target is None else (target[0], target[1], self.cfg.safety.formation_d2_m)
-            outs = self._planner.step(dt, team, pos, vel, goal_arr, np.tile(tgt_vel, (len(team), 1)),
-                                      self._others(team), keep_off)
-            for k, s in enumerate(team):
+            outs = self._planner.step(dt, planned, pos, vel, goal_arr, np.tile(tgt_vel, (len(planned), 1)),
+                                      self._others(planned), keep_off)
+            for k, s in enumerate(planned):
                 out = self._guard(outs[k])
                 setpoints[s] = out
                 goals[s] = _v3(self._goals[s])
@@ -257,7 +274,7 @@ class GroundStation:
             setpoints[s] = self._guard(PlannerOutput(pos_enu=hold, vel_enu=np.zeros(3), acc_enu=np.zeros(3),
                                                      yaw_enu=self.planner_params.yaw_enu, phi=float("nan")))
         for s in list(self._hold):
-            if s in team or s not in streaming:
+            if s in planned or s not in streaming:
                 del self._hold[s]
         return StationStep(t=t, setpoints=setpoints, goals=goals, phi=phi, in_formation=in_form,
                            formation=formation_payload, detection=self._detection(t), team=team,
@@ -273,7 +290,7 @@ class GroundStation:
         # The track is one Zenoh hop old; carry it forward to now (bounded, for a stale track).
         return pos + vel * min(max(t - t_track, 0.0), 0.5), vel
 
-    def _formation(self, team: tuple[int, ...], target_pos: NDArray[np.float64]) -> FormationResult:
+    def _formation(self, team: tuple[int, ...], target_pos: NDArray[np.float64]) -> FormationResult | None:
         n = len(team)
         solver = self._solvers.get(n)
         if solver is None:
@@ -290,21 +307,28 @@ class GroundStation:
             self._assigner.reset()
             self._team = team
             self._team_gen += 1
-            # A new team is planned in this very tick, whoever else uses the solver.
+            self._offsets = {s: o for s, o in self._offsets.items() if s in team}
             if self._worker is None:
                 result = solver.solve(target_pos, prev)
             else:
+                # Solved on the worker too (a first formation of 50 takes seconds): until it is
+                # there, step() keeps the members that had a place in it and holds the others.
                 self._worker.cancel()
-                with self._worker.solver_lock:
-                    result = solver.solve(target_pos, prev)
+                self._awaiting = (self._team_gen, team)
+                self._worker.submit(self._awaiting, solver, target_pos, prev)
+                return None
         elif self._worker is None:
             result = solver.solve(target_pos)
         else:
             key = (self._team_gen, team)
-            self._worker.submit(key, solver, target_pos)
             done = self._worker.latest(key)
+            if self._awaiting == key:
+                if done is None:
+                    return None
+                self._awaiting = None
+            self._worker.submit(key, solver, target_pos)
             if done is None or done.seq == self._seen_seq:
-                assert self._last is not None  # the team change above solved it
+                assert self._last is not None  # this team's first result was taken before
                 # Offsets of a feasible formation keep d1 and d2 wherever the target is.
                 return replace(self._last, positions_enu=target_pos + self._last.offsets)
             self._seen_seq = done.seq

@@ -49,14 +49,15 @@ def test_the_newest_request_replaces_one_not_started_and_its_result_arrives() ->
 
 def test_cancel_drops_the_request_not_yet_started() -> None:
     solver = _solver()
-    with FormationWorker(max_duty=1.0) as worker:
-        with worker.solver_lock:  # the worker cannot start while the lock is held elsewhere...
-            worker.submit("a", solver, np.zeros(3))
-            assert wait_for(lambda: worker._pending is None, 5.0)  # ...but it has taken the request
-            worker.submit("b", solver, np.ones(3))
-            worker.cancel()
-        assert wait_for(lambda: worker.latest("a") is not None, 5.0)
-        assert worker.latest("b") is None and worker._pending is None
+    # After a solve the worker rests 99 times as long: time to submit and cancel before it looks.
+    with FormationWorker(max_duty=0.01) as worker:
+        worker.submit("a", solver, np.zeros(3))
+        first = wait_for(lambda: worker.latest("a"), 5.0)
+        worker.submit("b", solver, np.ones(3))
+        worker.cancel()
+        worker.submit("c", solver, np.ones(3))
+        last = wait_for(lambda: worker.latest("c"), 10.0)
+        assert last.seq == first.seq + 1   # "b" was never solved
 
 
 def test_max_duty_is_validated() -> None:
@@ -82,6 +83,18 @@ def test_station_with_a_worker_keeps_separations_and_converges_to_the_inline_for
         inline = GroundStation(cfg)
         t = 0.0
         target = np.array([-2.0, -3.0, 0.0])
+        _feed(threaded, t, pos, target, vel)
+        step = threaded.step(t, DT, cfg.sysids, cfg.sysids)
+        # The team's first formation is solved on the worker; meanwhile everyone holds.
+        assert step.formation.status == "re-planning" and step.formation.goals_enu == []
+        for s in cfg.sysids:
+            np.testing.assert_allclose(step.setpoints[s].pos_enu, pos[s])
+
+        def arrived() -> bool:
+            _feed(threaded, t, pos, target, vel)
+            return len(threaded.step(t, DT, cfg.sysids, cfg.sysids).formation.goals_enu) == 3
+
+        wait_for(arrived, 10.0)
         for k in range(60):
             target = target + vel * DT
             for gs in (threaded, inline):
@@ -89,7 +102,6 @@ def test_station_with_a_worker_keeps_separations_and_converges_to_the_inline_for
             step = threaded.step(t, DT, cfg.sysids, cfg.sysids)
             inline.step(t, DT, cfg.sysids, cfg.sysids)
             goals = np.asarray(step.formation.goals_enu)
-            # the first tick of a team is solved in that tick, even with a worker
             assert len(goals) == 3, k
             assert np.linalg.norm(goals - target, axis=1).min() >= d2 - 1e-6
             pair = np.linalg.norm(goals[:, None] - goals[None], axis=-1)[np.triu_indices(3, 1)]
@@ -111,26 +123,29 @@ def test_station_with_a_worker_keeps_separations_and_converges_to_the_inline_for
         assert a.formation.pmd_bound == pytest.approx(b.formation.pmd_bound, rel=1e-2)
 
 
-def test_station_with_a_worker_replans_a_lost_vehicle_in_the_same_tick(cfg: DeploymentConfig) -> None:
+def test_station_with_a_worker_keeps_the_survivors_places_until_the_new_team_is_planned(
+        cfg: DeploymentConfig) -> None:
     pos = {s: np.array([*cfg.scenario.spawns[k][:2], 2.5]) for k, s in enumerate(cfg.sysids)}
     target = np.array([5.0, -3.0, 0.0])
+    d1 = cfg.safety.formation_d1_m
     with FormationWorker() as worker:
         gs = GroundStation(cfg, formation_worker=worker)
         t = 0.0
-        for _ in range(5):
+
+        def planned(team: list[int]) -> object:
             _feed(gs, t, pos, target, np.zeros(3))
-            gs.step(t, DT, [1, 2, 3], [1, 2, 3])
-            t += DT
+            step = gs.step(t, DT, [1, 2, 3], team)
+            return step if step.formation.status != "re-planning" else None
+
+        before = wait_for(lambda: planned([1, 2, 3]), 10.0)
+        old = dict(zip(before.formation.sysids, before.formation.goals_enu, strict=True))
         _feed(gs, t, pos, target, np.zeros(3))
-        step = gs.step(t, DT, [1, 2], [1, 2])
-        assert step.formation.sysids == [1, 2] and len(step.formation.goals_enu) == 2
-        goals = np.asarray(step.formation.goals_enu)
-        assert np.linalg.norm(goals[0] - goals[1]) >= cfg.safety.formation_d1_m - 1e-6
-        # later ticks take the worker's solves for the new team
-        key = (gs._team_gen, (1, 2))
-
-        def worker_solved() -> object:
-            assert gs.step(t, DT, [1, 2], [1, 2]).formation.sysids == [1, 2]
-            return worker.latest(key)
-
-        assert wait_for(worker_solved, 5.0)
+        step = gs.step(t, DT, [1, 2, 3], [1, 2])   # vehicle 3 lost
+        assert step.formation.sysids == [1, 2] and set(step.setpoints) == {1, 2, 3}
+        if step.formation.status == "re-planning":   # 1 and 2 keep their places meanwhile
+            assert dict(zip([1, 2], step.formation.goals_enu, strict=True)) == {s: old[s] for s in (1, 2)}
+        after = wait_for(lambda: planned([1, 2]), 10.0)
+        goals = np.asarray(after.formation.goals_enu)
+        assert after.formation.sysids == [1, 2] and np.linalg.norm(goals[0] - goals[1]) >= d1 - 1e-6
+        # vehicle 3, streaming but out of the team, holds where it was
+        np.testing.assert_allclose(after.setpoints[3].pos_enu, pos[3])
