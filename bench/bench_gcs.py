@@ -9,10 +9,10 @@ Run: ``.venv/bin/python bench/bench_gcs.py [--quick]`` (Linux: reads /proc/<pid>
    ``gcs.formation_worker.FormationWorker`` thread; the tick takes its newest result), with the
    formation solved inline every tick (what lockstep runs do), and the baseline: inline, with one
    ``gcs.planner.Planner`` per vehicle in a Python loop in place of the vectorised
-   ``FleetPlanner``. The step includes the formation (eq. 4; the team's first solve falls on the
-   first full-team tick, in that tick, in every mode), assignment (eq. 5), the planners (eqs. 6-8)
-   and the LRT fusion. Lockstep ticks follow each other without waiting, so the worker's
-   formation is more ticks old than in real time. ``contacts`` are the collisions
+   ``FleetPlanner``. The step includes the formation (eq. 4; inline, the team's first solve falls
+   on the first full-team tick; with the worker the team holds until it arrives), assignment
+   (eq. 5), the planners (eqs. 6-8) and the LRT fusion. Lockstep ticks follow each other without
+   waiting, so the worker's formation is more ticks old than in real time. ``contacts`` are the collisions
    ``LockstepSim`` counted in the worker run.
 2. **Networked.** ``sitl-sim --vehicles N`` and ``gcs serve --config`` as two processes on loopback,
    a Zenoh router in this process. Once the log shows the whole fleet in the team, a window of
@@ -242,7 +242,15 @@ def timed_station(per_vehicle: bool, record: list[tuple[int, float]],
         def step(self, t: float, dt: float, streaming: Sequence[int], active: Sequence[int]) -> StationStep:
             c0 = time.perf_counter()
             out = super().step(t, dt, streaming, active)
-            record.append((len(out.team), (time.perf_counter() - c0) * 1e3))
+            # Ticks where the team holds while its first formation is solved on the worker are
+            # not ticks of the flying loop; they count as team 0.
+            flying = out.formation is not None and out.formation.status != "re-planning"
+            record.append((len(out.team) if flying else 0, (time.perf_counter() - c0) * 1e3))
+            if worker is not None and not flying and self._awaiting is not None:
+                # Lockstep ticks are not paced: wait (untimed) for the worker's first formation of
+                # the team, for which the team would hold that long in real time.
+                key = self._awaiting
+                wait_for(lambda: worker.latest(key) is not None, 120.0, "the team's first formation", 0.01)
             return out
 
     return TimedStation

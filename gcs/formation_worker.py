@@ -93,12 +93,15 @@ class FormationWorker:
             done = self._done
         return done if done is not None and done.key == key else None
 
-    def close(self, timeout_s: float = 2.0) -> None:
-        """Stop the thread (after the solve in progress, if any)."""
+    def close(self, timeout_s: float = 30.0) -> None:
+        """Stop the thread after the solve in progress, if any (a first formation of 50 vehicles
+        takes seconds; a process that exits during a solve is aborted by the solver's runtime)."""
         with self._cond:
             self._closed = True
             self._cond.notify()
         self._thread.join(timeout_s)
+        if self._thread.is_alive():
+            log.warning("formation worker still solving after %.0f s; leaving it", timeout_s)
 
     def __enter__(self) -> FormationWorker:
         return self
