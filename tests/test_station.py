@@ -101,14 +101,20 @@ def test_setpoints_never_go_below_the_altitude_floor(cfg: DeploymentConfig) -> N
             assert out.pos_enu[2] > cfg.safety.min_altitude_m or out.vel_enu[2] >= 0.0
 
 
-def test_counts_are_placed_along_the_trajectory_and_unplaceable_ones_are_gaps(cfg: DeploymentConfig) -> None:
+def _flown_for_3_s(cfg: DeploymentConfig, t: float) -> GroundStation:
+    """A station whose team hovered from ``t`` for 3 s (trajectories to place batches along)."""
     gs = GroundStation(cfg)
     pos = _hover(cfg)
     target = np.array([5.0, -3.0, 0.0])
-    t = 100.0
     for k in range(60):
         _feed(gs, t + k * 0.05, pos, target)
         gs.step(t + k * 0.05, 0.05, [1, 2, 3], [1, 2, 3])
+    return gs
+
+
+def test_counts_are_placed_along_the_trajectory_and_unplaceable_ones_are_gaps(cfg: DeploymentConfig) -> None:
+    t = 100.0
+    gs = _flown_for_3_s(cfg, t)
     gs.add_counts(CountBatch(sysid=1, seq=0, t0=t + 1.0, t1=t + 1.1, counts=1))   # placed
     gs.add_counts(CountBatch(sysid=2, seq=0, t0=t + 5.0, t1=t + 5.1, counts=0))   # no trajectory: gap
     gs.add_counts(CountBatch(sysid=3, seq=0, t0=t - 50.0, t1=t - 49.9, counts=0))  # before the window
@@ -138,13 +144,8 @@ def test_a_batch_reads_only_its_window_of_the_history_and_interpolates_the_same(
 
 
 def test_a_burst_of_batches_is_folded_over_a_few_ticks_and_none_is_lost(cfg: DeploymentConfig) -> None:
-    gs = GroundStation(cfg)
-    pos = _hover(cfg)
-    target = np.array([5.0, -3.0, 0.0])
     t = 100.0
-    for k in range(60):
-        _feed(gs, t + k * 0.05, pos, target)
-        gs.step(t + k * 0.05, 0.05, [1, 2, 3], [1, 2, 3])
+    gs = _flown_for_3_s(cfg, t)
     for s in range(25):   # what 25 detectors closing their batches together would send
         gs.add_counts(CountBatch(sysid=1 + s % 3, seq=s // 3, t0=t + 1.0 + 0.1 * (s // 3),
                                  t1=t + 1.1 + 0.1 * (s // 3), counts=1))
