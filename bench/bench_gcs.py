@@ -66,6 +66,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from benchlib import cpu_s, free_base
 from numpy.typing import ArrayLike, NDArray
 
 import gcs.lockstep
@@ -83,7 +84,6 @@ __all__ = ["main"]
 
 SITL = str(Path(sys.executable).with_name("sitl-sim"))
 GCS = str(Path(sys.executable).with_name("gcs"))
-TICK_HZ = os.sysconf("SC_CLK_TCK")
 LOCKSTEP_SIZES = (3, 10, 50)
 SET_POSITION_TARGET_LOCAL_NED = 84
 TAP_RECORD = np.dtype([("k", "<u4"), ("ms", "<u4"), ("t", "<f8")])
@@ -93,29 +93,6 @@ _LOOP_RE = re.compile(r"loop: (\d+) ticks, (\d+) overruns, tick compute p50 ([\d
 
 
 # ---------------------------------------------------------------------------- helpers
-
-
-def free_base(n: int) -> int:
-    """A base port with ``n`` consecutive free UDP ports on 127.0.0.1."""
-    for _ in range(200):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        if base + n > 65535:
-            continue
-        socks: list[socket.socket] = []
-        try:
-            for k in range(n):
-                t = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(t)
-                t.bind(("127.0.0.1", base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for t in socks:
-                t.close()
-    raise RuntimeError("no free block of UDP ports")
 
 
 def free_tcp() -> int:
@@ -131,12 +108,6 @@ def udp_bound(ports: Iterable[int]) -> bool:
         local = line.split()[1]
         bound.add(int(local.rsplit(":", 1)[1], 16))
     return all(p in bound for p in ports)
-
-
-def cpu_s(pid: int) -> float:
-    """utime + stime of a process, s."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / TICK_HZ
 
 
 def pct(a: ArrayLike, q: float) -> float:

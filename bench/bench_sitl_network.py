@@ -20,48 +20,19 @@ import math
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+from benchlib import cpu_s, free_base
 
 from protocol.mavlink import Setpoint, connect, mavlink, setpoint_to_msg
 from protocol.world import load_scenario
 from sitl_sim.lockstep import LockstepSim, SimConfig
 
 SITL = str(Path(sys.executable).with_name("sitl-sim"))
-TICK = os.sysconf("SC_CLK_TCK")
-
-
-def free_base(n: int) -> int:
-    """A base port with n consecutive free UDP ports."""
-    for _ in range(100):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        if base + n > 65535:
-            continue
-        socks = []
-        try:
-            for k in range(n):
-                t = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(t)
-                t.bind(("127.0.0.1", base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for t in socks:
-                t.close()
-    raise RuntimeError("no free port block")
-
-
-def cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / TICK
 
 
 def physics_cpu_per_sim_s(n: int, sim_s: float) -> float:

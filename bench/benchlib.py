@@ -1,0 +1,43 @@
+"""What the benchmark scripts share: free loopback ports and a process's CPU time (Linux /proc).
+
+The scripts run as ``python bench/<script>.py``, which puts this folder on ``sys.path``.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+from pathlib import Path
+
+__all__ = ["cpu_s", "free_base"]
+
+_TICK_HZ = os.sysconf("SC_CLK_TCK")
+
+
+def free_base(n: int) -> int:
+    """A base port with ``n`` consecutive free UDP ports on 127.0.0.1."""
+    for _ in range(200):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            base = s.getsockname()[1]
+        if base + n > 65535:
+            continue
+        socks: list[socket.socket] = []
+        try:
+            for k in range(n):
+                t = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(t)
+                t.bind(("127.0.0.1", base + k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for t in socks:
+                t.close()
+    raise RuntimeError("no free block of UDP ports")
+
+
+def cpu_s(pid: int) -> float:
+    """utime + stime of a process, s."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / _TICK_HZ
