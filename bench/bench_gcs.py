@@ -19,7 +19,11 @@ Run: ``.venv/bin/python bench/bench_gcs.py [--quick]`` (Linux: reads /proc/<pid>
    ``--window`` s is measured: tick compute p50 / p99 as ``gcs serve`` logs them every 5 s (the
    table gives the median of the windows' p50 and the worst window's p99), overruns per 1000
    ticks (difference of the log's counters over the window) and the CPU of each process
-   (utime + stime from /proc over wall time; 100 % is one core).
+   (utime + stime from /proc over wall time; 100 % is one core). The window starts once the
+   team's first formation has arrived (the log says so). ``links lost`` counts heartbeat
+   timeouts in gcs serve's log and ``behind real time`` the times sitl-sim dropped simulated
+   time, both within the window. The ``--pinned-sizes`` rows (default N = 50) confine
+   gcs serve to CPU 0 and sitl-sim to CPU 1: the ground station on one core.
 3. **Setpoint latency.** ``gcs.serve.serve`` runs in this process against ``sitl-sim`` with two
    bench-only wrappers: the loop's stop event records ``time.monotonic()`` when the loop thread
    asks it, first thing in every iteration (the tick: the loop has just woken; it then sends
@@ -60,7 +64,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager, nullcontext, suppress
 from pathlib import Path
 from typing import Any
@@ -266,28 +270,39 @@ def table_lockstep(quick: bool) -> None:
 # ---------------------------------------------------------------------------- 2. networked
 
 
-def networked(n: int, window_s: float, tmp: Path) -> dict[str, float]:
-    """sitl-sim and gcs serve as processes; the loop's log and both processes' CPU over a window."""
+def _on_cpu(cpu: int | None) -> Callable[[], None] | None:
+    """A ``preexec_fn`` that confines the child process to one CPU (None: no confinement)."""
+    return None if cpu is None else lambda: os.sched_setaffinity(0, {cpu})
+
+
+def networked(n: int, window_s: float, tmp: Path, pinned: bool = False) -> dict[str, float]:
+    """sitl-sim and gcs serve as processes; the loop's log and both processes' CPU over a window.
+
+    ``pinned``: gcs serve on CPU 0 alone and sitl-sim on CPU 1 (the ground station on one core).
+    """
     # One block for every port (separately chosen blocks may overlap); sitl-sim sends vehicle k's
     # offboard link to veh_base + k, where gcs serve listens.
     veh_base = free_base(n + 1)
     sitl_gcs = veh_base + n
     cfg_path = tmp / f"serve-{n}.toml"
     log_path = tmp / f"serve-{n}.log"
+    sitl_log_path = tmp / f"sitl-{n}.log"
     with zenoh_router() as zport:
         cfg_path.write_text(config_text(n, veh_base, zport))
         sitl = gcs_proc = None
-        with open(log_path, "w") as log:
+        with open(log_path, "w") as log, open(sitl_log_path, "w") as sitl_log:
             try:
                 gcs_proc = subprocess.Popen([GCS, "serve", "--config", str(cfg_path)],
-                                            stdout=subprocess.DEVNULL, stderr=log)
+                                            stdout=subprocess.DEVNULL, stderr=log,
+                                            preexec_fn=_on_cpu(0 if pinned else None))
                 # The vehicles' ephemeral source ports must not take the ground station's ports first.
                 wait_for(lambda: gcs_proc.poll() is None and udp_bound(range(veh_base, veh_base + n)), 30.0,
                          "gcs serve's link ports")
                 sitl = subprocess.Popen([SITL, "--vehicles", str(n), "--base-port", str(veh_base),
                                          "--gcs-port", str(sitl_gcs), "--zenoh", f"tcp/127.0.0.1:{zport}",
                                          "--seed", "0"],
-                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                                        stdout=subprocess.DEVNULL, stderr=sitl_log,
+                                        preexec_fn=_on_cpu(1 if pinned else None))
 
                 def loop_lines() -> list[tuple[int, int, float, float, int]]:
                     out = []
@@ -305,11 +320,16 @@ def networked(n: int, window_s: float, tmp: Path) -> dict[str, float]:
 
                 wait_for(lambda: alive() and any(ln[4] == n for ln in loop_lines()), 60.0 + 3.0 * n,
                          f"the whole team of {n} in gcs serve's log")
+                ready = f"formation for {n} vehicle(s) ready"
+                wait_for(lambda: alive() and ready in log_path.read_text(), 60.0, "the team's formation")
                 start = len(loop_lines())
+                gcs_at, sitl_at = len(log_path.read_text()), len(sitl_log_path.read_text())
                 c_gcs0, c_sitl0, t0 = cpu_s(gcs_proc.pid), cpu_s(sitl.pid), time.monotonic()
                 wait_for(lambda: alive() and time.monotonic() - t0 >= window_s, window_s + 5, "the window",
                          0.5)
                 c_gcs1, c_sitl1, t1 = cpu_s(gcs_proc.pid), cpu_s(sitl.pid), time.monotonic()
+                links_lost = log_path.read_text()[gcs_at:].count("link lost")
+                sitl_behind = sitl_log_path.read_text()[sitl_at:].count("behind real time")
                 wait_for(lambda: alive() and len(loop_lines()) > start + 1, 12.0, "the next loop log line")
                 lines = loop_lines()
             finally:
@@ -327,20 +347,26 @@ def networked(n: int, window_s: float, tmp: Path) -> dict[str, float]:
         "windows": len(full),
         "gcs_cpu": (c_gcs1 - c_gcs0) / (t1 - t0),
         "sitl_cpu": (c_sitl1 - c_sitl0) / (t1 - t0),
+        "links_lost": links_lost,
+        "sitl_behind": sitl_behind,
     }
 
 
-def table_networked(sizes: Sequence[int], window_s: float, tmp: Path) -> None:
+def table_networked(sizes: Sequence[int], pinned_sizes: Sequence[int], window_s: float, tmp: Path) -> None:
     print(f"## 2. Networked: `gcs serve` against `sitl-sim` on loopback ({window_s:g} s window, 100 Hz loop)")
     print()
-    print("| N | ticks | tick compute p50 ms | p99 ms (worst 5 s window) | overruns / 1000 ticks | "
-          "gcs serve CPU % | sitl-sim CPU % |")
-    print("|---|---|---|---|---|---|---|")
-    for n in sizes:
-        r = networked(n, window_s, tmp)
-        print(f"| {n} | {r['ticks']:.0f} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | "
-              f"{r['overruns_per_1000']:.1f} | {100 * r['gcs_cpu']:.1f} | {100 * r['sitl_cpu']:.1f} |",
-              flush=True)
+    print("| N | CPUs | ticks | tick compute p50 ms | p99 ms (worst 5 s window) | overruns / 1000 ticks | "
+          "links lost | gcs serve CPU % | sitl-sim CPU % | sitl-sim behind real time |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    runs = [(n, False) for n in sizes]
+    if (os.cpu_count() or 1) >= 2:
+        runs += [(n, True) for n in pinned_sizes]
+    for n, pinned in runs:
+        r = networked(n, window_s, tmp, pinned)
+        cpus = "gcs serve on CPU 0, sitl-sim on CPU 1" if pinned else "shared"
+        print(f"| {n} | {cpus} | {r['ticks']:.0f} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | "
+              f"{r['overruns_per_1000']:.1f} | {r['links_lost']:.0f} | {100 * r['gcs_cpu']:.1f} | "
+              f"{100 * r['sitl_cpu']:.1f} | {r['sitl_behind']:.0f} times |", flush=True)
     print()
 
 
@@ -530,6 +556,9 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="short run: fewer ticks, short windows, N = 3 only")
     ap.add_argument("--window", type=float, default=None, help="networked measuring window, s")
     ap.add_argument("--skip", default="", help="tables to skip, comma separated (1, 2, 3)")
+    ap.add_argument("--pinned-sizes", default=None,
+                    help="team sizes of table 2 run with gcs serve on CPU 0 and sitl-sim on CPU 1, comma "
+                         "separated (default 50; --quick none)")
     ap.add_argument("--net-sizes", default=None,
                     help="team sizes of tables 2 and 3, comma separated (default 3,10; --quick 3)")
     args = ap.parse_args()
@@ -540,6 +569,8 @@ def main() -> None:
     skip = {s.strip() for s in args.skip.split(",") if s.strip()}
     net_sizes = tuple(int(x) for x in args.net_sizes.split(",")) if args.net_sizes else (3,) if args.quick \
         else (3, 10)
+    pinned_sizes = tuple(int(x) for x in args.pinned_sizes.split(",") if x.strip()) \
+        if args.pinned_sizes is not None else () if args.quick else (50,)
     print(f"bench_gcs: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, "
           f"{'quick' if args.quick else 'full'} run")
     print()
@@ -547,7 +578,7 @@ def main() -> None:
         table_lockstep(args.quick)
     with tempfile.TemporaryDirectory(prefix="bench_gcs-") as tmp:
         if "2" not in skip:
-            table_networked(net_sizes, window, Path(tmp))
+            table_networked(net_sizes, pinned_sizes, window, Path(tmp))
         if "3" not in skip:
             table_latency(net_sizes, window, Path(tmp))
 

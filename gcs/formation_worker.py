@@ -15,7 +15,9 @@ waiting, and takes the newest finished result. Requests are never queued (a new
 one replaces one not yet started), so a slow solve is skipped over, not
 accumulated. OSQP releases the GIL while it iterates, so the loop keeps its
 rhythm; to leave the loop its core, the worker rests after each solve in
-proportion to the solve's duration (at most ``max_duty`` of the wall time solving).
+proportion to the solve's duration (at most ``max_duty`` of the wall time solving),
+and starts solves at least ``min_period_s`` apart (a formation a tenth of a second
+old lags the target by a few centimetres; re-solving it every tick buys nothing).
 
 This is the I/O edge of the formation: a thread and a clock, around the pure
 solver. ``gcs serve`` uses it; lockstep runs solve inline, every tick, so that
@@ -57,19 +59,27 @@ class FormationWorker:
     ----------
     max_duty : float
         Largest fraction of wall time spent solving, in (0, 1]; after a solve of d s the
-        worker waits ``d (1/max_duty - 1)`` s before the next.
+        worker waits ``d (1/max_duty - 1)`` s before the next. The default leaves the loop
+        three quarters of a core at 50 vehicles (~50 ms a solve: one every 0.2 s).
+    min_period_s : float
+        Shortest time from the start of one solve to the start of the next, s (>= 0); the
+        default re-solves a small team's formation at 10 Hz.
     """
 
-    def __init__(self, max_duty: float = 0.5) -> None:
+    def __init__(self, max_duty: float = 0.25, min_period_s: float = 0.1) -> None:
         if not (0.0 < max_duty <= 1.0):
             raise ValueError(f"max_duty must be in (0, 1], got {max_duty!r}")
+        if not (min_period_s >= 0.0):
+            raise ValueError(f"min_period_s must be >= 0, got {min_period_s!r}")
         self._rest = 1.0 / max_duty - 1.0
+        self._min_period_s = float(min_period_s)
         self._cond = threading.Condition()
         self._pending: tuple[Hashable, FormationSolver, NDArray[np.float64], NDArray[np.float64] | None] \
             | None = None
         self._done: SolvedFormation | None = None
         self._seq = 0
         self._closed = False
+        self._idle = False  # waiting for a request (not solving, not resting)
         self._thread = threading.Thread(target=self._run, name="formation", daemon=True)
         self._thread.start()
 
@@ -80,7 +90,10 @@ class FormationWorker:
         prev = None if prev_positions is None else np.array(prev_positions, dtype=float)
         with self._cond:
             self._pending = (key, solver, np.array(target_pos_enu, dtype=float), prev)
-            self._cond.notify()
+            # Wake the thread only if it waits for work: a resting one would wake up, find
+            # its rest unfinished and sleep again, a GIL hand-over per tick for nothing.
+            if self._idle:
+                self._cond.notify()
 
     def cancel(self) -> None:
         """Drop the request not yet started, if any (a team change makes it moot)."""
@@ -112,8 +125,10 @@ class FormationWorker:
     def _run(self) -> None:
         while True:
             with self._cond:
+                self._idle = True
                 while self._pending is None and not self._closed:
                     self._cond.wait()
+                self._idle = False
                 if self._closed:
                     return
                 key, solver, target, prev = self._pending  # type: ignore[misc]
@@ -124,5 +139,6 @@ class FormationWorker:
             with self._cond:
                 self._seq += 1
                 self._done = SolvedFormation(key=key, result=result, target_pos_enu=target, seq=self._seq)
-                if self._rest > 0.0 and not self._closed:
-                    self._cond.wait_for(lambda: self._closed, timeout=took * self._rest)
+                rest = max(took * self._rest, self._min_period_s - took)
+                if rest > 0.0 and not self._closed:
+                    self._cond.wait_for(lambda: self._closed, timeout=rest)

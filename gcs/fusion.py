@@ -17,7 +17,10 @@ Deadline rule (Neyman-Pearson, the paper's test)
     over the exposure actually collected. Then :math:`P_{FA} \le \alpha` and
     :math:`P_{MD} \le \alpha e^{\gamma}`. If (3b) has no root the window held too little
     information: decide *not radioactive* (PFA 0, PMD bound 1) and say so in ``reason``.
-    ``status(t)`` reports the same threshold and bounds for the data so far at any time.
+    ``status(t)`` reports the same threshold and bounds for the data so far at any time
+    (solving (3b) again at most every ``bound_period_s``: with 50 detectors the window
+    holds ~25000 batches and one solve takes milliseconds; the decision itself always
+    uses the bound of all the data).
 
 Sequential mode (beyond the paper)
     Split the false-alarm budget, :math:`\alpha = \alpha_e + \alpha_T`, and pick an early
@@ -187,11 +190,14 @@ class LrtFusion:
         beta_e, the missed-detection budget of early "not radioactive" decisions.
     grace_s : float
         Wait this long after the deadline for batches still in flight before deciding.
+    bound_period_s : float
+        Between decisions, the reported threshold and bounds are those of the data at most
+        this many seconds (of ``report``'s ``t``) old; 0 solves (3b) at every report with new data.
     """
 
     def __init__(self, model: DetectionModel, deadline_s: float, *, start_s: float | None = None,
                  sequential: bool = False, early_pfa: float | None = None, early_pmd: float = 0.01,
-                 grace_s: float = 0.0) -> None:
+                 grace_s: float = 0.0, bound_period_s: float = 0.0) -> None:
         if not isinstance(model, DetectionModel):
             raise ValueError(f"model must be a DetectionModel, got {type(model).__name__}")
         if not (math.isfinite(deadline_s) and deadline_s > 0):
@@ -200,6 +206,8 @@ class LrtFusion:
             raise ValueError(f"start_s must be finite, got {start_s!r}")
         if not (math.isfinite(grace_s) and grace_s >= 0):
             raise ValueError(f"grace_s must be >= 0, got {grace_s!r}")
+        if not (math.isfinite(bound_period_s) and bound_period_s >= 0):
+            raise ValueError(f"bound_period_s must be >= 0, got {bound_period_s!r}")
         alpha_e = model.alpha / 2 if early_pfa is None else early_pfa
         if sequential:
             if not 0 < alpha_e < model.alpha:
@@ -220,7 +228,10 @@ class LrtFusion:
         self._stat = 0.0
         self._tracks: dict[int, _Track] = {}
         self._refused: dict[str, int] = {}
+        self._bound_period_s = float(bound_period_s)
         self._bound: ChernoffBound | None = None
+        self._bound_stale = True
+        self._bound_t = -math.inf
         self._decision: Decision = "pending"
         self._decided_at: float | None = None
         self._final: FusionStatus | None = None
@@ -269,7 +280,7 @@ class LrtFusion:
         self._mu.append(float(mean_mu))
         self._w.append(w)
         self._stat += batch.counts * log_mu - w * (mean_mu - 1.0)
-        self._bound = None
+        self._bound_stale = True
         if self.sequential and self._decision == "pending":
             if self._stat >= self._upper:
                 self._decide("radioactive", batch.t1, "sequential: statistic above log(1/alpha_e)")
@@ -317,10 +328,14 @@ class LrtFusion:
 
     # ------------------------------------------------------------------ output
 
-    def _current_bound(self) -> ChernoffBound:
-        if self._bound is None:
+    def _current_bound(self, t: float | None = None) -> ChernoffBound:
+        """The (3b) bound of all the data; with ``t``, one at most ``bound_period_s`` old."""
+        if self._bound is None or (self._bound_stale and (
+                t is None or t - self._bound_t >= self._bound_period_s or t < self._bound_t)):
             self._bound = chernoff_bound(np.asarray(self._mu), np.asarray(self._w), self._alpha_t) \
                 if self._w else chernoff_bound(np.ones(1), np.zeros(1), self._alpha_t)
+            self._bound_stale = False
+            self._bound_t = -math.inf if t is None else t
         return self._bound
 
     def _decide(self, decision: Decision, t: float, reason: str) -> None:
@@ -328,10 +343,10 @@ class LrtFusion:
         assert self.start_s is not None
         self._decided_at = max(0.0, min(t - self.start_s, self.deadline_s))
         self._reason = reason
-        self._final = self._snapshot(t)
+        self._final = self._snapshot(t, exact=True)
 
-    def _snapshot(self, t: float) -> FusionStatus:
-        b = self._current_bound()
+    def _snapshot(self, t: float, exact: bool = False) -> FusionStatus:
+        b = self._current_bound(None if exact else t)
         elapsed = 0.0 if self.start_s is None else max(0.0, t - self.start_s)
         pmd = min(1.0, self._beta_e + b.pmd_bound)
         return FusionStatus(

@@ -1,10 +1,22 @@
 """The fleet link manager: one MAVLink link per vehicle (DESIGN.md).
 
-Each ``VehicleLink`` owns a pymavlink connection and a reader thread that keeps
-a snapshot of what the vehicle says (HEARTBEAT, LOCAL_POSITION_NED,
-ATTITUDE_QUATERNION, EXTENDED_SYS_STATE), queues COMMAND_ACKs for the command
-protocol and notices link loss after ``link_loss_s`` of heartbeat silence.
-Telemetry is converted to ENU at this edge through ``protocol.frames``.
+Each ``VehicleLink`` owns a pymavlink connection and keeps a snapshot of what the
+vehicle says (HEARTBEAT, LOCAL_POSITION_NED, ATTITUDE_QUATERNION,
+EXTENDED_SYS_STATE), queues COMMAND_ACKs for the command protocol and notices
+link loss after ``link_loss_s`` of heartbeat silence. Telemetry is converted to
+ENU at this edge through ``protocol.frames``.
+
+Reading: the UDP links of a fleet are read by one ``LinkReader``. While a loop
+calls ``LinkReader.poll`` every tick, that call drains every link on the loop's
+own thread; when the loop stops polling (before it starts, after it ends, or if
+it stalls) the reader's thread takes over, waiting on all the sockets at once.
+A UDP read never blocks, so no link can hold up another. Reading on the loop's
+thread is what lets 50 vehicles (~4500 messages a second) keep their heartbeats:
+a reader thread needs the GIL for every datagram, and while the loop computes
+it gets it only once per switch interval, so it falls behind, messages queue
+in the sockets and links are declared lost (measured: all 50 at once, and a
+thread per link is no better). A link over a stream (TCP, serial) can block in
+pymavlink's reconnect, so it keeps a thread of its own.
 
 Commands (arm, take-off, offboard, land) block the calling thread for the
 exchange (ACK with retries), so the 100 Hz loop never calls them directly; it
@@ -15,14 +27,14 @@ from __future__ import annotations
 
 import logging
 import queue
+import selectors
+import socket
 import threading
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 from gcs.recorder import TlogWriter
 from protocol.frames import ned_to_enu, quat_ned_frd_to_enu_flu, quat_to_euler, yaw_ned_to_enu
@@ -41,7 +53,7 @@ from protocol.mavlink import (
     setup_signing,
 )
 
-__all__ = ["LinkConfig", "VehicleLink", "VehicleSnapshot"]
+__all__ = ["LinkConfig", "LinkReader", "VehicleLink", "VehicleSnapshot", "start_links"]
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +64,11 @@ _LANDED_STATES = {
     mavlink.MAV_LANDED_STATE_TAKEOFF: "takeoff",
     mavlink.MAV_LANDED_STATE_LANDING: "landing",
 }
+
+_DRAIN_MAX = 64
+"""Messages taken from one link per pass of its reader, so a flooded link cannot starve the others."""
+_POLLED_S = 0.05
+"""A ``LinkReader``'s thread leaves reading to ``poll`` while it was called this recently."""
 
 
 @dataclass(frozen=True)
@@ -66,7 +83,9 @@ class LinkConfig:
     tlog_path: Path | None = None
     """Where to record every message received from the vehicle (pymavlink tlog, MAVExplorer reads it)."""
     telemetry_hz: float = 50.0
-    """Rate asked for LOCAL_POSITION_NED and ATTITUDE_QUATERNION when the link comes up."""
+    """Rate asked for LOCAL_POSITION_NED when the link comes up: the planners' feedback."""
+    attitude_hz: float = 10.0
+    """Rate asked for ATTITUDE_QUATERNION and ATTITUDE: only the published state (10 Hz) uses them."""
 
 
 @dataclass(frozen=True)
@@ -92,22 +111,16 @@ class VehicleSnapshot:
     link_losses: int = 0
 
 
-def _triple(a: Any) -> tuple[float, float, float]:
-    v = np.asarray(a, dtype=float)
-    return float(v[0]), float(v[1]), float(v[2])
-
-
-@dataclass
-class _State:
-    snap: VehicleSnapshot
-    statustext: list[str] = field(default_factory=list)
+def _floats(a: Any) -> tuple[float, ...]:
+    return tuple(float(x) for x in a)
 
 
 class VehicleLink:
-    """A MAVLink link to one vehicle, with its reader thread.
+    """A MAVLink link to one vehicle.
 
-    ``clock`` is the monotonic time source (injectable so tests and lockstep runs
-    can drive it).
+    ``start`` begins reading it (a ``LinkReader`` of its own, or its own thread for
+    a stream link); ``start_links`` reads many UDP links on one thread. ``clock`` is
+    the monotonic time source (injectable so tests and lockstep runs can drive it).
     """
 
     def __init__(self, cfg: LinkConfig, clock: Callable[[], float] = time.monotonic) -> None:
@@ -122,21 +135,48 @@ class VehicleLink:
         self._send_lock = threading.Lock()
         self._cmd_lock = threading.Lock()
         self._acks: queue.Queue[Any] = queue.Queue()
-        self._state = _State(VehicleSnapshot(sysid=cfg.sysid))
         self._changed = threading.Condition(self._lock)
+        # What changes at the telemetry rate lives in plain attributes and is merged into the
+        # (immutable) snapshot only when someone asks: a dataclass replace per message is too dear.
+        self._base = VehicleSnapshot(sysid=cfg.sysid)
+        self._pos_enu: tuple[float, ...] | None = None
+        self._vel_enu: tuple[float, ...] | None = None
+        self._pos_time_s: float | None = None
+        self._q_enu_flu: tuple[float, ...] | None = None
+        self._yaw_enu: float | None = None
+        self._setpoints_sent = 0
+        self._statustext: list[str] = []
+        self._version = 0
+        self._cached: tuple[tuple[int, int, int], VehicleSnapshot] | None = None
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._read_loop, name=f"link-{cfg.sysid}", daemon=True)
+        self._thread: threading.Thread | None = None
+        self._reader: LinkReader | None = None
         self._t0 = clock()
 
     # ------------------------------------------------------------------ lifecycle
 
+    @property
+    def datagram(self) -> bool:
+        """True for a UDP link: reading it never blocks, so it can share a ``LinkReader``."""
+        sock = getattr(self._conn, "port", None)
+        return isinstance(sock, socket.socket) and sock.type == socket.SOCK_DGRAM
+
     def start(self) -> VehicleLink:
-        self._thread.start()
+        """Begin reading this link (for a fleet, ``start_links`` reads all UDP links on one thread)."""
+        if self._reader is None and self._thread is None:
+            if self.datagram:
+                LinkReader([self]).start()
+            else:
+                self._thread = threading.Thread(target=self._read_loop, name=f"link-{self.cfg.sysid}",
+                                                daemon=True)
+                self._thread.start()
         return self
 
     def close(self) -> None:
         self._stop.set()
-        if self._thread.is_alive():
+        if self._reader is not None:
+            self._reader.remove(self)
+        if self._thread is not None and self._thread.is_alive():
             self._thread.join(2.0)
         if self._tlog is not None:
             self._tlog.close()
@@ -154,9 +194,18 @@ class VehicleLink:
         """Current view of the vehicle, with link loss evaluated now."""
         with self._lock:
             self._check_loss_locked()
-            snap = self._state.snap
-            rejected = self._signing.rejected if self._signing else 0
-            return replace(snap, statustext=tuple(self._state.statustext[-20:]), rejected_packets=rejected)
+            return self._snapshot_locked()
+
+    def _snapshot_locked(self) -> VehicleSnapshot:
+        rejected = self._signing.rejected if self._signing else 0
+        key = (self._version, rejected, self._setpoints_sent)
+        if self._cached is None or self._cached[0] != key:
+            snap = replace(self._base, pos_enu=self._pos_enu, vel_enu=self._vel_enu,
+                           pos_time_s=self._pos_time_s, q_enu_flu=self._q_enu_flu, yaw_enu=self._yaw_enu,
+                           statustext=tuple(self._statustext[-20:]), rejected_packets=rejected,
+                           setpoints_sent=self._setpoints_sent)
+            self._cached = (key, snap)
+        return self._cached[1]
 
     def wait_until(self, cond: Callable[[VehicleSnapshot], bool], timeout_s: float) -> bool:
         """Block until ``cond(snapshot)`` holds or ``timeout_s`` passes; True if it held."""
@@ -164,46 +213,71 @@ class VehicleLink:
         with self._changed:
             while True:
                 self._check_loss_locked()
-                if cond(self._state.snap):
+                if cond(self._snapshot_locked()):
                     return True
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     return False
                 self._changed.wait(min(remaining, 0.1))
 
+    def check_loss(self) -> None:
+        """Declare the link lost if the heartbeat has been silent for ``link_loss_s``."""
+        with self._lock:
+            self._check_loss_locked()
+
     def _check_loss_locked(self) -> None:
-        s = self._state.snap
+        s = self._base
         if s.link_up and s.last_heartbeat_s is not None and \
                 self._clock() - s.last_heartbeat_s > self.cfg.link_loss_s:
             log.warning("vehicle %d: link lost (no heartbeat for %.1f s)", self.cfg.sysid,
                         self.cfg.link_loss_s)
-            self._state.snap = replace(s, link_up=False, link_losses=s.link_losses + 1)
+            self._base = replace(s, link_up=False, link_losses=s.link_losses + 1)
+            self._version += 1
+            self._changed.notify_all()
 
-    # ------------------------------------------------------------------ reader
+    # ------------------------------------------------------------------ reading
+
+    def _selectable(self) -> Any:
+        """The socket a ``LinkReader`` waits on."""
+        return self._conn.port
+
+    def _receive(self, msg: Any) -> None:
+        if self._tlog is not None:
+            self._tlog.write(msg)
+        self._handle(msg)
+
+    def drain(self) -> None:
+        """Take every message already received on this link (at most ``_DRAIN_MAX``); never blocks."""
+        for _ in range(_DRAIN_MAX):
+            try:
+                msg = self._conn.recv_msg()
+            except OSError as exc:
+                # A UDP socket reports ICMP port-unreachable from an earlier send
+                # as an error on recv; the link is still usable.
+                log.debug("vehicle %d: recv: %s", self.cfg.sysid, exc)
+                continue
+            if msg is None:
+                return
+            self._receive(msg)
 
     def _read_loop(self) -> None:
         while not self._stop.is_set():
             try:
                 msg = self._conn.recv_match(blocking=True, timeout=0.1)
             except OSError as exc:
-                # A UDP socket reports ICMP port-unreachable from an earlier send
-                # as an error on recv; the link is still usable.
                 log.debug("vehicle %d: recv: %s", self.cfg.sysid, exc)
                 continue
             if msg is not None:
-                if self._tlog is not None:
-                    self._tlog.write(msg)
-                self._handle(msg)
+                self._receive(msg)
             else:
-                with self._lock:
-                    self._check_loss_locked()
+                self.check_loss()
 
     def _handle(self, msg: Any) -> None:
         kind = msg.get_type()
         if kind == "BAD_DATA":
             with self._lock:
-                s = self._state.snap
-                self._state.snap = replace(s, bad_packets=s.bad_packets + 1)
+                self._base = replace(self._base, bad_packets=self._base.bad_packets + 1)
+                self._version += 1
             return
         if msg.get_srcSystem() != self.cfg.sysid:
             return
@@ -212,47 +286,54 @@ class VehicleLink:
             return
         now = self._clock()
         with self._changed:
-            s = self._state.snap
-            if kind == "HEARTBEAT" and msg.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1:
+            if kind == "LOCAL_POSITION_NED":
+                self._pos_enu = _floats(ned_to_enu((msg.x, msg.y, msg.z)))
+                self._vel_enu = _floats(ned_to_enu((msg.vx, msg.vy, msg.vz)))
+                self._pos_time_s = now
+            elif kind == "ATTITUDE_QUATERNION":
+                q = quat_ned_frd_to_enu_flu((msg.q1, msg.q2, msg.q3, msg.q4))
+                self._q_enu_flu = _floats(q)
+                self._yaw_enu = float(quat_to_euler(q)[2])
+            elif kind == "ATTITUDE":
+                if self._q_enu_flu is not None:
+                    return
+                self._yaw_enu = float(yaw_ned_to_enu(msg.yaw))
+            elif kind == "HEARTBEAT" and msg.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1:
                 hb = decode_heartbeat(msg)
+                s = self._base
                 if not s.link_up:
                     log.info("vehicle %d: link up (%s)", self.cfg.sysid, hb.mode)
                     self._request_telemetry()
-                s = replace(s, link_up=True, discovered=True, last_heartbeat_s=now, mode=hb.mode,
-                            armed=hb.armed)
-            elif kind == "LOCAL_POSITION_NED":
-                s = replace(s, pos_enu=_triple(ned_to_enu([msg.x, msg.y, msg.z])),
-                            vel_enu=_triple(ned_to_enu([msg.vx, msg.vy, msg.vz])), pos_time_s=now)
-            elif kind == "ATTITUDE_QUATERNION":
-                q = quat_ned_frd_to_enu_flu([msg.q1, msg.q2, msg.q3, msg.q4])
-                yaw = float(quat_to_euler(q)[2])
-                s = replace(s, q_enu_flu=(float(q[0]), float(q[1]), float(q[2]), float(q[3])), yaw_enu=yaw)
-            elif kind == "ATTITUDE" and s.q_enu_flu is None:
-                s = replace(s, yaw_enu=float(yaw_ned_to_enu(msg.yaw)))
+                self._base = replace(s, link_up=True, discovered=True, last_heartbeat_s=now, mode=hb.mode,
+                                     armed=hb.armed)
             elif kind == "EXTENDED_SYS_STATE":
-                s = replace(s, landed_state=_LANDED_STATES.get(msg.landed_state, "undefined"))
+                self._base = replace(self._base,
+                                     landed_state=_LANDED_STATES.get(msg.landed_state, "undefined"))
             elif kind == "STATUSTEXT":
                 text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
-                self._state.statustext.append(text)
+                self._statustext.append(text)
+                del self._statustext[:-20]
                 log.info("vehicle %d says: %s", self.cfg.sysid, text)
             else:
                 return
-            self._state.snap = s
+            self._version += 1
             self._changed.notify_all()
 
     def _request_telemetry(self) -> None:
-        """Ask for position and attitude at ``telemetry_hz`` (PX4 sends 30 Hz by default).
+        """Ask for position at ``telemetry_hz`` and attitude at ``attitude_hz``.
 
-        Fire and forget from the reader thread: the ACK goes to the command queue
-        and is drained by the next command; a vehicle that refuses keeps its rate.
+        PX4 sends 30 Hz of each by default; the planners want position as often as
+        they can get it, attitude only feeds the 10 Hz published state. Fire and
+        forget from the reader thread: the ACK goes to the command queue and is
+        drained by the next command; a vehicle that refuses keeps its rate.
         """
-        interval_us = 1e6 / self.cfg.telemetry_hz
         with self._send_lock:
-            for msg_id in (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
-                           mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION):
+            for msg_id, hz in ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, self.cfg.telemetry_hz),
+                               (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, self.cfg.attitude_hz),
+                               (mavlink.MAVLINK_MSG_ID_ATTITUDE, self.cfg.attitude_hz)):
                 self._conn.mav.command_long_send(self.cfg.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1,
                                                  mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                                 float(msg_id), interval_us, 0, 0, 0, 0, 0)
+                                                 float(msg_id), 1e6 / hz, 0, 0, 0, 0, 0)
 
     # ------------------------------------------------------------------ commands
 
@@ -303,8 +384,7 @@ class VehicleLink:
         with self._send_lock:
             self._conn.mav.send(msg)
         with self._lock:
-            s = self._state.snap
-            self._state.snap = replace(s, setpoints_sent=s.setpoints_sent + 1)
+            self._setpoints_sent += 1
 
 
 class _LockedSender:
@@ -322,3 +402,91 @@ class _LockedSender:
     def command_long_send(self, *args: Any) -> None:
         with self._lock:
             self._conn.mav.command_long_send(*args)
+
+
+class LinkReader:
+    """Reads many UDP links: by ``poll`` from a loop, else on a thread of its own.
+
+    The thread waits on all the links' sockets and drains the ready ones, unless
+    ``poll`` ran within the last 50 ms (see the module docstring). Either way each
+    link is checked for heartbeat loss every 0.1 s. The thread ends when the last
+    link is removed (``VehicleLink.close``) or on ``close``.
+    """
+
+    def __init__(self, links: Sequence[VehicleLink]) -> None:
+        bad = [link.cfg.sysid for link in links if not link.datagram]
+        if bad:
+            raise ValueError(f"LinkReader reads UDP links only; vehicle(s) {bad} are not")
+        self._links: list[VehicleLink] = list(links)
+        self._selector = selectors.DefaultSelector()
+        # Held while links are being read, so a link closes only between two reads.
+        self._busy = threading.Lock()
+        self._closed = False
+        self._wake = threading.Event()
+        self._polled_at = -float("inf")
+        self._checked_at = -float("inf")
+        self._thread = threading.Thread(target=self._run, name="links", daemon=True)
+        for link in self._links:
+            link._reader = self
+            self._selector.register(link._selectable(), selectors.EVENT_READ, link)
+
+    def start(self) -> LinkReader:
+        self._thread.start()
+        return self
+
+    def remove(self, link: VehicleLink) -> None:
+        """Stop reading ``link`` (before its socket closes); the last one ends the thread."""
+        with self._busy:
+            if link in self._links:
+                self._links.remove(link)
+                self._selector.unregister(link._selectable())
+                link._reader = None
+            if not self._links:
+                self._closed = True
+                self._wake.set()
+        if self._closed and self._thread.is_alive() and threading.current_thread() is not self._thread:
+            self._thread.join(2.0)
+
+    def close(self) -> None:
+        with self._busy:
+            self._closed = True
+            self._wake.set()
+        if self._thread.is_alive():
+            self._thread.join(2.0)
+
+    def poll(self) -> None:
+        """Drain every link now, on the calling thread (a loop calls this once per tick)."""
+        with self._busy:
+            self._polled_at = time.monotonic()
+            for link in self._links:
+                link.drain()
+            self._check_locked(self._polled_at)
+
+    def _check_locked(self, now: float) -> None:
+        if now - self._checked_at >= 0.1:
+            self._checked_at = now
+            for link in self._links:
+                link.check_loss()
+
+    def _run(self) -> None:
+        while not self._closed:
+            if time.monotonic() - self._polled_at < _POLLED_S:
+                self._wake.wait(_POLLED_S)
+                continue
+            events = self._selector.select(timeout=_POLLED_S)
+            with self._busy:
+                for key, _ in events:
+                    link = key.data
+                    if link._reader is self:
+                        link.drain()
+                self._check_locked(time.monotonic())
+        self._selector.close()
+
+
+def start_links(links: Sequence[VehicleLink]) -> LinkReader | None:
+    """Start reading a fleet's links: every UDP link on one ``LinkReader``, others on their own threads."""
+    shared = [link for link in links if link.datagram]
+    for link in links:
+        if not link.datagram:
+            link.start()
+    return LinkReader(shared).start() if shared else None

@@ -7,11 +7,15 @@ protocol), the 100 Hz loop, the decision and what follows it.
 
 Setpoints are sent only when the loop has just produced them: if this process
 hangs, the stream stops and each vehicle's own offboard-loss failsafe takes
-over. Each tick first sends what the previous tick computed and then computes
-the setpoints for the next tick's instant (telemetry and target carried forward
-one period): the send leaves at the tick, not after a compute time that varies
-with the team and the machine's load. The formation is solved on a thread of
-its own (``gcs.formation_worker``), so a long solve does not stall the loop.
+over. They go out at ``rates.setpoint_hz`` (every tick at the default, which
+equals the loop rate; fewer for a radio link). Each tick first sends what the
+previous tick computed and then computes the setpoints for the next tick's
+instant (telemetry and target carried forward one period): the send leaves at
+the tick, not after a compute time that varies with the team and the machine's
+load. The tick reads the vehicles' links itself (``LinkReader.poll``), so 50
+vehicles' telemetry does not queue behind the GIL. The formation is solved on a
+thread of its own (``gcs.formation_worker``), so a long solve does not stall the
+loop.
 
 On a decision with ``on_decision = "land"`` the planners fly the team
 back to where each vehicle hovered after take-off (keeping d1 and clear of
@@ -23,6 +27,7 @@ from __future__ import annotations
 
 import logging
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -34,7 +39,7 @@ import zenoh
 
 from gcs.config import DeploymentConfig
 from gcs.formation_worker import FormationWorker
-from gcs.links import LinkConfig, VehicleLink, VehicleSnapshot
+from gcs.links import LinkConfig, VehicleLink, VehicleSnapshot, start_links
 from gcs.station import GroundStation, StationStep
 from protocol.mavlink import Setpoint
 from protocol.topics import (
@@ -46,7 +51,7 @@ from protocol.topics import (
     safe_handler,
 )
 
-__all__ = ["ServeResult", "serve"]
+__all__ = ["SendCadence", "ServeResult", "serve"]
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +60,11 @@ _OFFBOARD_TIMEOUT_S = 5.0
 _LAND_TIMEOUT_S = 40.0
 _RETURN_TIMEOUT_S = 60.0
 _STREAM_BEFORE_OFFBOARD = 10  # setpoints streamed before asking for OFFBOARD, as PX4 requires a stream
+# The loop thread shares the GIL with the Zenoh callbacks, the bring-up threads and
+# the formation worker; at the default 5 ms a thread woken for the tick can wait that
+# long for the GIL. A short interval bounds that wait (a switch happens only when a
+# thread is waiting, so it costs little).
+_SWITCH_INTERVAL_S = 0.0005
 
 
 @dataclass(frozen=True)
@@ -71,13 +81,39 @@ class ServeResult:
 class _Vehicle:
     """Per-vehicle bring-up state shared by its sequencer thread and the loop."""
 
-    def __init__(self, link: VehicleLink) -> None:
+    def __init__(self, link: VehicleLink, setpoint_hz: float) -> None:
         self.link = link
+        # Time for the stream PX4 wants before OFFBOARD, with margin at low setpoint rates.
+        self.stream_wait_s = max(2.0, 2.0 * _STREAM_BEFORE_OFFBOARD / setpoint_hz)
         self.sysid = link.cfg.sysid
         self.ready = threading.Event()    # hovering; the loop may stream setpoints
         self.active = threading.Event()   # in OFFBOARD under our setpoints: part of the team
         self.done = threading.Event()     # mission over for this vehicle: landing, never brought up again
         self.thread: threading.Thread | None = None
+
+
+class SendCadence:
+    """Which loop ticks send setpoints, so that the stream averages ``setpoint_hz``.
+
+    A tick sends if it falls within half a loop period of the next due time; each send
+    moves that time on by 1/``setpoint_hz``. Behind by more (the first send, a stall) it
+    restarts from the tick instead of sending a burst. At ``setpoint_hz == loop_hz``
+    every tick sends.
+    """
+
+    def __init__(self, setpoint_hz: float, loop_period_s: float) -> None:
+        self._interval = 1.0 / setpoint_hz
+        self._half = 0.5 * loop_period_s
+        self._due = -float("inf")
+
+    def due(self, t: float) -> bool:
+        """True if the tick at ``t`` (monotonic s) sends; then the next due time moves on."""
+        if t < self._due - self._half:
+            return False
+        self._due += self._interval
+        if self._due <= t - self._half:
+            self._due = t + self._interval
+        return True
 
 
 def _wait(cond: Callable[[], bool], timeout_s: float, stop: threading.Event) -> bool:
@@ -123,7 +159,7 @@ def _bring_up(v: _Vehicle, stop: threading.Event) -> None:
             v.ready.set()
             sent = link.snapshot().setpoints_sent
             if not _wait(lambda sent=sent: link.snapshot().setpoints_sent >= sent + _STREAM_BEFORE_OFFBOARD,
-                         2.0, stop):
+                         v.stream_wait_s, stop):
                 continue
             out = link.offboard()
             if not out.ok or not _wait(lambda: link.snapshot().mode == "OFFBOARD", _OFFBOARD_TIMEOUT_S, stop):
@@ -203,7 +239,7 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
         signing_key=cfg.signing_key,
         tlog_path=out_dir / f"vehicle-{v.sysid}.tlog" if out_dir is not None else None,
     )) for v in cfg.vehicles]
-    vehicles = [_Vehicle(link) for link in links]
+    vehicles = [_Vehicle(link, cfg.rates.setpoint_hz) for link in links]
     lock = threading.Lock()
     inbox: dict[str, Any] = {"track": None, "batches": []}
 
@@ -216,10 +252,13 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
             inbox["batches"].append(batch)
 
     period = 1.0 / cfg.rates.loop_hz
+    cadence = SendCadence(cfg.rates.setpoint_hz, period)
     ticks = overruns = 0
     decided_step: StationStep | None = None
     returning_since: float | None = None
     landers: list[threading.Thread] = []
+    switch_interval = sys.getswitchinterval()
+    sys.setswitchinterval(_SWITCH_INTERVAL_S)
     try:
         with open_session(cfg.zenoh_session_config()) as session:
             token = session.liveliness().declare_token(keys.alive("gcs"))
@@ -229,8 +268,7 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
             pub_formation = session.declare_publisher(keys.formation)
             pub_detection = session.declare_publisher(keys.detection,
                                                       congestion_control=zenoh.CongestionControl.BLOCK)
-            for link in links:
-                link.start()
+            reader = start_links(links)
             for v in vehicles:
                 v.thread = threading.Thread(target=_bring_up, args=(v, stop), name=f"bringup-{v.sysid}",
                                             daemon=True)
@@ -242,10 +280,11 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
             while not stop.is_set():
                 now_wall = time.time()
                 tick_start = time.monotonic()
-                for v in vehicles:
-                    sp = pending.get(v.sysid)
-                    if sp is not None and not v.done.is_set():
-                        v.link.send_setpoint(sp)
+                if pending and cadence.due(tick_start):
+                    for v in vehicles:
+                        sp = pending.get(v.sysid)
+                        if sp is not None and not v.done.is_set():
+                            v.link.send_setpoint(sp)
                 pending = {}
                 # The planners integrate over the time that really passed, overruns included.
                 dt = min(max(tick_start - last_tick, 0.2 * period), 10 * period)
@@ -253,6 +292,8 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
                 with lock:
                     track, batches = inbox["track"], inbox["batches"]
                     inbox["batches"] = []
+                if reader is not None:
+                    reader.poll()
                 snaps = {v.sysid: v.link.snapshot() for v in vehicles}
                 if track is not None:
                     station.observe_target(track)
@@ -328,6 +369,7 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
             token.undeclare()
     finally:
         stop.set()
+        sys.setswitchinterval(switch_interval)
         worker.close()
         for v in vehicles:
             if v.thread is not None:

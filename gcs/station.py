@@ -65,6 +65,10 @@ _GRACE_S = 0.5  # batches still in flight at the deadline (10 Hz batches, one Ze
 # A fleet's detectors close their batches together; folding at most this many per tick spreads
 # 50 vehicles' batches over 5 ticks instead of one 5 ms tick (capacity: 1000 batches/s).
 _FOLDS_PER_TICK = 10
+# The detection is published at 10 Hz; solving (3b) for its bounds more often than that costs
+# milliseconds per tick late in a 50-vehicle window for numbers nobody reads (the decision
+# itself always takes the bound of all the data).
+_BOUND_PERIOD_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -199,7 +203,8 @@ class GroundStation:
         if team and self._window_start is None and target is not None:
             self._window_start = t
             self._fusion = LrtFusion(self.model, self.cfg.detection.deadline_s, start_s=t,
-                                     sequential=self.cfg.detection.sequential, grace_s=_GRACE_S)
+                                     sequential=self.cfg.detection.sequential, grace_s=_GRACE_S,
+                                     bound_period_s=_BOUND_PERIOD_S)
         self._fold_counts()
         formation_payload = None
         setpoints: dict[int, PlannerOutput] = {}
@@ -326,6 +331,8 @@ class GroundStation:
                 if done is None:
                     return None
                 self._awaiting = None
+                log.info("formation for %d vehicle(s) ready: %s in %.0f ms, PMD bound %.3g", n,
+                         done.result.status, done.result.solve_ms, done.result.pmd_bound)
             self._worker.submit(key, solver, target_pos)
             if done is None or done.seq == self._seen_seq:
                 assert self._last is not None  # this team's first result was taken before

@@ -50,6 +50,12 @@ FloatArray = NDArray[np.float64]
 _Q_NED_FROM_ENU = np.array([0.0, math.sqrt(0.5), math.sqrt(0.5), 0.0])
 # FLU <-> FRD is pi about the body x axis.
 _Q_FLU_FROM_FRD = np.array([0.0, 1.0, 0.0, 0.0])
+# Both maps are signed permutations of the components; indexing with a constant
+# permutation and multiplying by constant signs is what the 50 Hz per-vehicle
+# telemetry and 100 Hz setpoints on each side of the wire can afford.
+_ENU_NED_PERM = np.array([1, 0, 2])
+_ENU_NED_SIGN = np.array([1.0, 1.0, -1.0])
+_FLU_FRD_SIGN = np.array([1.0, -1.0, -1.0])
 
 
 def _vec(v: ArrayLike) -> FloatArray:
@@ -61,26 +67,22 @@ def _vec(v: ArrayLike) -> FloatArray:
 
 def enu_to_ned(v_enu: ArrayLike) -> FloatArray:
     """Position, velocity or acceleration from ENU world to NED world, shape (..., 3)."""
-    a = _vec(v_enu)
-    return np.stack([a[..., 1], a[..., 0], -a[..., 2]], axis=-1)
+    return _vec(v_enu)[..., _ENU_NED_PERM] * _ENU_NED_SIGN
 
 
 def ned_to_enu(v_ned: ArrayLike) -> FloatArray:
     """Position, velocity or acceleration from NED world to ENU world, shape (..., 3)."""
-    a = _vec(v_ned)
-    return np.stack([a[..., 1], a[..., 0], -a[..., 2]], axis=-1)
+    return _vec(v_ned)[..., _ENU_NED_PERM] * _ENU_NED_SIGN
 
 
 def flu_to_frd(v_flu: ArrayLike) -> FloatArray:
     """Body vector (e.g. angular velocity) from FLU to FRD, shape (..., 3)."""
-    a = _vec(v_flu)
-    return np.stack([a[..., 0], -a[..., 1], -a[..., 2]], axis=-1)
+    return _vec(v_flu) * _FLU_FRD_SIGN
 
 
 def frd_to_flu(v_frd: ArrayLike) -> FloatArray:
     """Body vector (e.g. angular velocity) from FRD to FLU, shape (..., 3)."""
-    a = _vec(v_frd)
-    return np.stack([a[..., 0], -a[..., 1], -a[..., 2]], axis=-1)
+    return _vec(v_frd) * _FLU_FRD_SIGN
 
 
 def _quat(q: ArrayLike) -> FloatArray:
@@ -115,11 +117,10 @@ def quat_conj(q: ArrayLike) -> FloatArray:
 def quat_normalize(q: ArrayLike) -> FloatArray:
     """Unit quaternion with a non-negative scalar part (a canonical sign)."""
     a = _quat(q)
-    n = np.linalg.norm(a, axis=-1, keepdims=True)
-    if np.any(n == 0.0):
+    n = np.sqrt((a * a).sum(axis=-1, keepdims=True))
+    if not n.all():
         raise ValueError("cannot normalise a zero quaternion")
-    a = a / n
-    return np.where(a[..., :1] < 0.0, -a, a)
+    return a * (np.where(a[..., :1] < 0.0, -1.0, 1.0) / n)
 
 
 def quat_rotate(q: ArrayLike, v: ArrayLike) -> FloatArray:
@@ -174,18 +175,23 @@ def rotmat_to_quat(R: ArrayLike) -> FloatArray:
     return quat_normalize(out).reshape((*m.shape[:-2], 4))
 
 
+def _sandwich_matrix(a: FloatArray, b: FloatArray) -> FloatArray:
+    """The 4x4 matrix of the linear map ``q -> a ⊗ q ⊗ b`` (its columns: the images of the basis)."""
+    return np.stack([quat_mul(quat_mul(a, e), b) for e in np.eye(4)], axis=-1)
+
+
+_M_ENU_FLU_TO_NED_FRD = _sandwich_matrix(_Q_NED_FROM_ENU, _Q_FLU_FROM_FRD)
+_M_NED_FRD_TO_ENU_FLU = _sandwich_matrix(quat_conj(_Q_NED_FROM_ENU), quat_conj(_Q_FLU_FROM_FRD))
+
+
 def quat_enu_flu_to_ned_frd(q_enu_flu: ArrayLike) -> FloatArray:
     """Attitude (FLU body -> ENU world) as the wire's (FRD body -> NED world), w >= 0."""
-    q = _quat(q_enu_flu)
-    return quat_normalize(quat_mul(quat_mul(_Q_NED_FROM_ENU, q), _Q_FLU_FROM_FRD))
+    return quat_normalize(_quat(q_enu_flu) @ _M_ENU_FLU_TO_NED_FRD.T)
 
 
 def quat_ned_frd_to_enu_flu(q_ned_frd: ArrayLike) -> FloatArray:
     """Attitude from the wire's (FRD body -> NED world) to (FLU body -> ENU world), w >= 0."""
-    q = _quat(q_ned_frd)
-    return quat_normalize(
-        quat_mul(quat_mul(quat_conj(_Q_NED_FROM_ENU), q), quat_conj(_Q_FLU_FROM_FRD))
-    )
+    return quat_normalize(_quat(q_ned_frd) @ _M_NED_FRD_TO_ENU_FLU.T)
 
 
 def quat_to_euler(q: ArrayLike) -> FloatArray:
@@ -194,7 +200,7 @@ def quat_to_euler(q: ArrayLike) -> FloatArray:
     Applied to an NED/FRD quaternion this gives the angles of MAVLink's ATTITUDE.
     """
     a = _quat(q)
-    w, x, y, z = np.moveaxis(a, -1, 0)
+    w, x, y, z = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
     pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
     yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))

@@ -335,9 +335,10 @@ def _triple(v: ArrayLike) -> tuple[float, float, float]:
 def setpoint_to_msg(sp: Setpoint, target_system: int, target_component: int = 1,
                     time_boot_ms: int = 0) -> Any:
     """Pack an ENU setpoint as SET_POSITION_TARGET_LOCAL_NED (frame MAV_FRAME_LOCAL_NED)."""
-    pos = enu_to_ned(sp.pos_enu) if sp.pos_enu is not None else (0.0, 0.0, 0.0)
-    vel = enu_to_ned(sp.vel_enu) if sp.vel_enu is not None else (0.0, 0.0, 0.0)
-    acc = enu_to_ned(sp.acc_enu) if sp.acc_enu is not None else (0.0, 0.0, 0.0)
+    zero = (0.0, 0.0, 0.0)
+    # One conversion for the three vectors: this runs per vehicle at 100 Hz.
+    vecs = [zero if v is None else v for v in (sp.pos_enu, sp.vel_enu, sp.acc_enu)]
+    ned = enu_to_ned(vecs).ravel().tolist()
     yaw = float(yaw_enu_to_ned(sp.yaw_enu)) if sp.yaw_enu is not None else 0.0
     rate = float(yawrate_enu_to_ned(sp.yaw_rate_enu)) if sp.yaw_rate_enu is not None else 0.0
     mask = type_mask(
@@ -350,7 +351,7 @@ def setpoint_to_msg(sp: Setpoint, target_system: int, target_component: int = 1,
     return mavlink.MAVLink_set_position_target_local_ned_message(
         time_boot_ms & 0xFFFFFFFF, target_system, target_component,
         mavlink.MAV_FRAME_LOCAL_NED, mask,
-        *map(float, pos), *map(float, vel), *map(float, acc), yaw, rate,
+        *ned, yaw, rate,
     )
 
 

@@ -5,6 +5,7 @@ Real solvers on a real thread; every wait is on a condition with a timeout.
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -64,6 +65,32 @@ def test_max_duty_is_validated() -> None:
     for bad in (0.0, -0.5, 1.5):
         with pytest.raises(ValueError, match="max_duty"):
             FormationWorker(max_duty=bad)
+
+
+def test_solves_start_at_least_min_period_apart() -> None:
+    starts: list[float] = []
+
+    class Recording(FormationSolver):
+        def solve(self, target, prev=None):  # type: ignore[override]
+            starts.append(time.monotonic())
+            return super().solve(target, prev)
+
+    solver = Recording(3, 1.5, 0.5, 0.5, DetectionModel(), 50.0)
+    with FormationWorker(max_duty=1.0, min_period_s=0.05) as worker:
+        k = 0
+
+        def six_solves() -> bool:
+            nonlocal k
+            k += 1
+            worker.submit("team", solver, np.array([0.01 * k, 0.0, 0.0]))  # a request every poll
+            return len(starts) >= 6
+
+        assert wait_for(six_solves, 10.0, interval=0.005)
+    # A warm 3-vehicle solve takes about a millisecond: without the period they would follow
+    # each other almost at once.
+    assert min(np.diff(starts)) >= 0.05 - 1e-3
+    with pytest.raises(ValueError, match="min_period_s"):
+        FormationWorker(min_period_s=-1.0)
 
 
 def _feed(gs: GroundStation, t: float, pos: dict[int, np.ndarray], target: np.ndarray,

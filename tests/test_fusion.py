@@ -190,9 +190,41 @@ def test_mean_mu_along_trajectories() -> None:
     assert fusion._mu[0] == pytest.approx(float(model.mu(1.5, chi_m2=4 * model.chi_m2)))
 
 
+def test_bound_period_lags_the_report_never_the_decision() -> None:
+    model = DetectionModel(alpha=0.05, beta_cps=1.0)
+    mu = 20.0  # informative enough for (3b) to have a root from the first batch on
+    exact = LrtFusion(model, 10.0, start_s=0.0)
+    lagged = LrtFusion(model, 10.0, start_s=0.0, bound_period_s=1.0)
+
+    def feed(k: int) -> None:
+        for f in (exact, lagged):
+            f.add_batch(CountBatch(seq=k, t0=0.1 * k, t1=0.1 * (k + 1), counts=k % 2), mu)
+
+    first = None
+    for k in range(5):
+        feed(k)
+        t = 0.1 * (k + 1)
+        e, g = exact.report(t), lagged.report(t)
+        assert g.statistic == pytest.approx(e.statistic, rel=1e-12)  # the statistic never lags
+        first = first or g.threshold
+        # Within the period the reported threshold is that of the first batch's data.
+        assert g.threshold == first
+        assert e.threshold == first if k == 0 else e.threshold != first
+    # Once the period has passed it is the exact one again.
+    assert lagged.report(1.2).threshold == pytest.approx(exact.report(1.2).threshold, rel=1e-12)
+    for k in range(5, 100):
+        feed(k)
+    # The deadline decision takes the bound of all the data, lag or not.
+    e, g = exact.report(10.0), lagged.report(10.0)
+    assert g.decision == e.decision != "pending"
+    assert (g.threshold, g.pmd_bound, g.pfa_bound) == (e.threshold, e.pmd_bound, e.pfa_bound)
+
+
 def test_bad_configuration() -> None:
     with pytest.raises(ValueError, match="deadline"):
         LrtFusion(DetectionModel(), 0.0)
+    with pytest.raises(ValueError, match="bound_period_s"):
+        LrtFusion(DetectionModel(), 10.0, bound_period_s=-1.0)
     with pytest.raises(ValueError, match="early_pfa"):
         LrtFusion(DetectionModel(), 10.0, sequential=True, early_pfa=0.5)
     with pytest.raises(ValueError, match="early_pmd"):

@@ -5,16 +5,19 @@ from __future__ import annotations
 import math
 import os
 import signal
+import socket
 import subprocess
 import sys
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 from conftest import free_port, stop_process, wait_for
+from sitl_helpers import free_port_block
 
-from gcs.links import LinkConfig, VehicleLink
+from gcs.links import LinkConfig, LinkReader, VehicleLink, start_links
 from protocol.mavlink import Setpoint, SigningKey, mavlink
 
 SITL = str(Path(sys.executable).with_name("sitl-sim"))
@@ -118,3 +121,74 @@ def test_non_finite_setpoint_is_refused(vehicle) -> None:
         with pytest.raises(ValueError, match="non-finite"):
             link.send_setpoint(Setpoint(pos_enu=(0.0, np.nan, 1.0)))
         assert link.snapshot().setpoints_sent == 0
+
+
+@pytest.mark.timeout(90)
+def test_one_reader_for_a_fleet_by_poll_or_by_its_thread(tmp_path: Path) -> None:
+    base = free_port_block(3)
+    proc = subprocess.Popen([SITL, "--vehicles", "3", "--base-port", str(base), "--gcs-port",
+                             str(free_port()), "--zenoh", "none"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    links = [VehicleLink(LinkConfig(k + 1, f"udpin:127.0.0.1:{base + k}",
+                                    tlog_path=tmp_path / f"vehicle-{k + 1}.tlog")) for k in range(3)]
+    try:
+        before = set(threading.enumerate())
+        reader = start_links(links)
+        assert isinstance(reader, LinkReader)
+        assert len(set(threading.enumerate()) - before) == 1  # one reader thread, not three
+        for link in links:
+            assert link.wait_until(lambda s: s.link_up and None not in (s.pos_enu, s.yaw_enu), 15)
+        spawns = [link.snapshot().pos_enu for link in links]
+        assert len({tuple(round(c, 1) for c in p) for p in spawns}) == 3  # each link hears its own vehicle
+
+        # Driven by poll (as the loop does), telemetry keeps arriving and commands get their ACKs.
+        def polled(cond, timeout_s: float) -> bool:
+            def step():
+                reader.poll()
+                return cond()
+            return bool(wait_for(step, timeout_s))
+
+        t_before = links[0].snapshot().pos_time_s
+        assert polled(lambda: links[0].snapshot().pos_time_s > t_before, 5)
+        outcome: list = []
+        arming = threading.Thread(target=lambda: outcome.append(links[1].arm()))
+        arming.start()
+        assert polled(lambda: outcome and outcome[0].ok and links[1].snapshot().armed, 10)
+        arming.join(5)
+        # Left alone, the reader's thread takes over again.
+        t_before = links[2].snapshot().pos_time_s
+        assert links[2].wait_until(lambda s: s.pos_time_s > t_before, 5)
+
+        # Closing one link leaves the others read; the last one ends the thread.
+        links[0].close()
+        t_before = links[1].snapshot().pos_time_s
+        assert links[1].wait_until(lambda s: s.pos_time_s > t_before, 5)
+        links[1].close()
+        links[2].close()
+        assert not reader._thread.is_alive()
+    finally:
+        for link in links:
+            if link._reader is not None:
+                link.close()
+        stop_process(proc)
+    # The station asks for position at 50 Hz and attitude at 10 Hz, and each vehicle obliges.
+    from pymavlink import mavutil
+
+    log = mavutil.mavlink_connection(str(tmp_path / "vehicle-3.tlog"))
+    counts: dict[str, int] = {}
+    while (m := log.recv_match(type=["LOCAL_POSITION_NED", "ATTITUDE_QUATERNION"])) is not None:
+        counts[m.get_type()] = counts.get(m.get_type(), 0) + 1
+    assert 3.5 <= counts["LOCAL_POSITION_NED"] / counts["ATTITUDE_QUATERNION"] <= 6.5
+
+
+def test_a_stream_link_cannot_share_a_reader() -> None:
+    port = free_port(socket.SOCK_STREAM)
+    with socket.create_server(("127.0.0.1", port)) as server:
+        link = VehicleLink(LinkConfig(1, f"tcp:127.0.0.1:{port}"))
+        try:
+            assert not link.datagram
+            with pytest.raises(ValueError, match="UDP links only"):
+                LinkReader([link])
+        finally:
+            link.close()
+        server.close()
