@@ -14,7 +14,9 @@ Each cycle (100 Hz in ``gcs serve``) the planner of one vehicle
    to keep up); near it the error decays at a rate of at least
    ``1.13 k_φ (v_max − ‖v_g‖)``. The speed is bounded by v_max.
 3. passes it through the safety filter (``gcs.safety``): the other vehicles
-   (separation d1, reciprocal barriers) and the inflated obstacles and geofence,
+   (separation d1, reciprocal barriers), the inflated obstacles and geofence,
+   and a floor at ``min_altitude_m`` (beyond the paper, whose navigation
+   function's floor is the geofence's, raised by ``floor_clearance_m``),
 4. smooths it into a velocity reference with a bounded acceleration,
    ``a = clip((v_safe − v_d)/τ, a_max)``, ``v_d ← v_d + a dt``,
    ``x_d ← x_d + v_d dt + a dt²/2``. The acceleration set-point is the exact
@@ -67,6 +69,9 @@ __all__ = [
 _BARRIER_MARGIN_M = 0.02
 """Static barriers hold the reference this far outside the inflated obstacles and geofence, m."""
 
+_UP = np.array([0.0, 0.0, 1.0])
+"""Gradient of the floor barrier ``z − min_altitude_m`` (ENU)."""
+
 _STATIC_BRAKING_SHARE = 0.9
 """Share of a_max the static barriers may ask for at v_max (the default alpha_static)."""
 
@@ -100,7 +105,15 @@ class PlannerParams:
     d1_m : float
         Inter-vehicle separation kept by the safety filter, m (eq. 3d).
     alpha_vehicle : float
-        Barrier rate for other vehicles, 1/s.
+        Barrier rate for other vehicles, 1/s: a pair may close at ``alpha_vehicle h`` at a gap
+        ``h`` beyond d1, each vehicle taking half. 1.0 (2.0 before): what the filter commands
+        reaches the vehicles only through the velocity smoothing (``tau_s``) and their tracking
+        lag, and the faster rate let a crowd of 25-50 converging vehicles close pairs 0.1-0.2 m
+        inside d1 with every row met (lockstep runs of 25, 30, 40 and 50 vehicles).
+    alpha_target : float
+        Barrier rate of the row keeping d2 from the target, 1/s (the vehicle takes all of it:
+        the target does not give way). One vehicle against a smooth target path is not the
+        crowd's chain of lags, so it keeps the rate the vehicle rows had.
     alpha_static : float or None
         Barrier rate for obstacles and geofence, 1/s. None: ``0.9 a_max / v_max`` (1.5 at the
         defaults). Approaching at v_max, the barrier asks for up to ``alpha_static v_max`` of
@@ -118,6 +131,15 @@ class PlannerParams:
         Reference re-anchored at the vehicle when it is farther than this, m.
     yaw_enu : float
         Heading set-point, rad, ENU (the paper holds a constant heading).
+    min_altitude_m : float
+        Floor of the reference, m (ENU z), ≥ 0: one more static barrier row per vehicle,
+        ``v_z ≥ −alpha_static (z − min_altitude_m − 0.02)``, at the reference like the other
+        static rows. 0 (the default): no row, the floor is φ's (``floor_clearance_m``). A ground
+        station passes its altitude floor plus the vehicles' tracking margin: in a crowd the
+        inter-vehicle rows press the lower vehicles down onto whatever floor there is, and the
+        vehicles sink up to ~0.1 m below their references while braking a descent. The planners
+        never land a vehicle (the autopilot's land command does, from where it hovered after
+        take-off), so the row never stands in the way of a landing.
     """
 
     kappa: float = 50.0
@@ -128,7 +150,8 @@ class PlannerParams:
     a_max: float = 5.0
     tau_s: float = 0.15
     d1_m: float = 1.5
-    alpha_vehicle: float = 2.0
+    alpha_vehicle: float = 1.0
+    alpha_target: float = 2.0
     alpha_static: float | None = None
     keep_right: float = 0.5
     clearance_m: float = DEFAULT_CLEARANCE_M
@@ -136,6 +159,7 @@ class PlannerParams:
     squircle_s: float = DEFAULT_SQUIRCLE_S
     reanchor_m: float = 1.0
     yaw_enu: float = 0.0
+    min_altitude_m: float = 0.0
 
     def __post_init__(self) -> None:
         if self.alpha_static is None and _finite_positive(self.a_max) and _finite_positive(self.v_max):
@@ -144,11 +168,12 @@ class PlannerParams:
             "kappa": self.kappa >= 1.0, "lam": self.lam > 0.0, "lam_sq": self.lam_sq > 0.0,
             "k_phi": self.k_phi > 0.0, "v_max": self.v_max > 0.0, "a_max": self.a_max > 0.0,
             "tau_s": self.tau_s > 0.0, "d1_m": self.d1_m >= 0.0, "alpha_vehicle": self.alpha_vehicle > 0.0,
+            "alpha_target": self.alpha_target > 0.0,
             "alpha_static": self.alpha_static is not None and self.alpha_static > 0.0,
             "keep_right": self.keep_right >= 0.0, "clearance_m": self.clearance_m >= 0.0,
             "floor_clearance_m": self.floor_clearance_m >= 0.0,
             "squircle_s": 0.0 < self.squircle_s < 1.0, "reanchor_m": self.reanchor_m > 0.0,
-            "yaw_enu": True,
+            "yaw_enu": True, "min_altitude_m": self.min_altitude_m >= 0.0,
         }
         for f in fields(self):
             val = getattr(self, f.name)
@@ -228,7 +253,7 @@ def reference_step(nav: NavigationFunction, params: PlannerParams, ref: Referenc
     dt : step, s.
     goal_enu, goal_vel_enu : (P, 3) goals m and their velocities m/s.
     vehicle_A, vehicle_b : (P, K, 3), (P, K) inter-vehicle barrier rows, each in its neighbour's
-        frame (``gcs.safety.fleet_vehicle_rows`` with the reference velocities), or None when
+        frame (``gcs.safety.fleet_vehicle_rows`` with where the references are heading), or None when
         no other vehicle is near.
 
     Returns
@@ -251,6 +276,10 @@ def reference_step(nav: NavigationFunction, params: PlannerParams, ref: Referenc
     # c -> margin crosses c = 0 in finite time instead of creeping up to it for ever.
     A_s, b_s = barrier_rows(ev.clearance_m - _BARRIER_MARGIN_M, ev.clearance_grad, p.alpha_static,
                             _barrier_range(p))
+    if p.min_altitude_m > 0.0:
+        A_f, b_f = barrier_rows(x[:, 2:3] - p.min_altitude_m - _BARRIER_MARGIN_M,
+                                np.broadcast_to(_UP, (len(x), 1, 3)), p.alpha_static, _barrier_range(p))
+        A_s, b_s = np.concatenate([A_s, A_f], axis=1), np.concatenate([b_s, b_f], axis=1)
     n_veh = 0
     if vehicle_A is not None and vehicle_b is not None:
         A_v = np.asarray(vehicle_A, float).reshape(len(x), -1, 3)
@@ -278,8 +307,9 @@ def _barrier_range(p: PlannerParams) -> float:
 
 def _neighbour_range(p: PlannerParams) -> float:
     """Neighbours farther than this (m) leave their barrier inactive: ``(α/2) h`` exceeds the largest
-    speed towards them, the frame's (≤ v_max) plus the nominal's after the tie-break (≤ 1.5 v_max)."""
-    return p.d1_m + 5.0 * p.v_max / p.alpha_vehicle
+    speed towards them, the nominal's after the tie-break (≤ 1.5 v_max); the frame's share of a row
+    only ever loosens it (``gcs.safety.vehicle_rows``)."""
+    return p.d1_m + 3.0 * p.v_max / p.alpha_vehicle
 
 
 def _vec3(name: str, value: ArrayLike) -> NDArray[np.float64]:
@@ -326,8 +356,10 @@ class Planner:
         pos_enu, vel_enu : (3,) measured position m and velocity m/s of this vehicle.
         goal_enu, goal_vel_enu : (3,) its goal (eq. 5) m and the goal's velocity m/s.
         others_pos_enu : (M, 3) positions of the other vehicles, m (M may be 0).
-        others_vel_enu : (M, 3) their reference velocities, m/s (the frames of the reciprocal
-            rows, ``gcs.safety``); None: the goal's velocity for all of them.
+        others_vel_enu : (M, 3) where their references are heading, m/s: each one's reference
+            velocity plus ``tau_s`` times its acceleration (``PlannerOutput.vel_enu + tau_s
+            acc_enu``; the frames of the reciprocal rows, ``gcs.safety``, as ``FleetPlanner``
+            takes them); None: the goal's velocity for all of them.
         target : (pos_enu, vel_enu, d2) to keep d2 from, or None (see ``FleetPlanner.step``).
 
         Raises
@@ -375,9 +407,9 @@ def _target_rows(pos: NDArray[np.float64], target: tuple[ArrayLike, ArrayLike, f
                          f"got {target!r}")
     d = pos - tp
     dist = np.linalg.norm(d, axis=1)
-    near = (dist > 0.0) & (dist < d2 + 5.0 * p.v_max / p.alpha_vehicle)
+    near = (dist > 0.0) & (dist < d2 + 5.0 * p.v_max / p.alpha_target)
     u = np.where(near[:, None], d / np.where(near, dist, 1.0)[:, None], 0.0)
-    b = np.where(near, -p.alpha_vehicle * (dist - d2) + u @ tv, -np.inf)
+    b = np.where(near, -p.alpha_target * (dist - d2) + u @ tv, -np.inf)
     return u[:, None, :], b[:, None]
 
 
@@ -425,7 +457,7 @@ class FleetPlanner:
         self.params = params if params is not None else PlannerParams()
         self.navigation = navigation if navigation is not None else _navigation(world, self.params)
         _compile(self.navigation, self.params)
-        self._refs: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
+        self._refs: dict[int, tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]] = {}
 
     def reset(self, ids: Sequence[int] | None = None) -> None:
         """Forget the references of ``ids`` (all when None); they restart from the measured state."""
@@ -446,7 +478,7 @@ class FleetPlanner:
         goal_enu, goal_vel_enu : (P, 3) goals m and their velocities m/s.
         others_pos_enu : (M, 3) vehicles outside the batch to keep d1 from (not stepped), m.
         target : (pos_enu (3,) m, vel_enu (3,) m/s, d2 m), or None. Each vehicle keeps d2 from
-            the target (eq. 3e) by one more barrier row, ``u · (v − v_t) ≥ −α (‖p − p_t‖ − d2)``,
+            the target (eq. 3e) by one more barrier row, ``u · (v − v_t) ≥ −α_t (‖p − p_t‖ − d2)``,
             taken in full: the target does not give way. Goals (eq. 4c) are at least d2 from it,
             so the row holds at the goal.
 
@@ -483,15 +515,19 @@ class FleetPlanner:
             prev = ReferenceState(np.stack([self._refs[i][0] for i in ids]),
                                   np.stack([self._refs[i][1] for i in ids]))
         ref = _anchor(prev, pos, vel, p)
-        if prev is None and any(known):
-            # Members that have a reference keep it; only new ones start from their state.
-            for k, i in enumerate(ids):
-                if known[k] and np.linalg.norm(self._refs[i][0] - pos[k]) <= p.reanchor_m:
-                    ref.pos_enu[k], ref.vel_enu[k] = self._refs[i]
+        # Where each reference is heading, r + tau a (the filter's last output, up to the a_max
+        # clip); a reference (re-)anchored at its vehicle heads for the vehicle's velocity.
+        heading = ref.vel_enu.copy()
+        for k, i in enumerate(ids):
+            if known[k] and np.linalg.norm(self._refs[i][0] - pos[k]) <= p.reanchor_m:
+                # Members that have a reference keep it; only new ones start from their state.
+                ref.pos_enu[k], ref.vel_enu[k], heading[k] = self._refs[i]
         everyone = np.concatenate([pos, others])
-        # Each neighbour's row in the frame of its (anchored) reference velocity; vehicles
-        # outside the batch are taken as holding still.
-        frames = np.concatenate([ref.vel_enu, np.zeros_like(others)])
+        # Each neighbour's row in the frame of where its reference is heading: the frame of its
+        # reference velocity itself lags its filter by tau, so a vehicle following a braking one
+        # closed on it at (its deceleration) x tau. Vehicles outside the batch are taken as
+        # holding still.
+        frames = np.concatenate([heading, np.zeros_like(others)])
         A_v, b_v = fleet_vehicle_rows(everyone, p.d1_m, p.alpha_vehicle, _neighbour_range(p), frames)
         A_v, b_v = (A_v[:n], b_v[:n]) if len(everyone) > 1 else (None, None)
         if target is not None:
@@ -502,7 +538,8 @@ class FleetPlanner:
                                        arrays["goal_vel_enu"], A_v, b_v)
         # Rows of fresh arrays: the stored references and the set-points share no memory, and
         # one copy per array replaces one per vehicle.
-        self._refs.update(zip(ids, zip(ref.pos_enu.copy(), ref.vel_enu.copy(), strict=True), strict=True))
+        self._refs.update(zip(ids, zip(ref.pos_enu.copy(), ref.vel_enu.copy(), ref.vel_enu + p.tau_s * acc,
+                                       strict=True), strict=True))
         yaw = float(p.yaw_enu)
         return [PlannerOutput(x_k, v_k, a_k, yaw, phi_k)
                 for x_k, v_k, a_k, phi_k in zip(ref.pos_enu, ref.vel_enu, acc, phi.tolist(), strict=True)]

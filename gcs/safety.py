@@ -10,14 +10,24 @@ half-spaces ``a_k · v ≥ b_k``:
   apart if ``ḣ_j = u_j · (v − v_j) ≥ −α h_j`` (``u_j`` the unit vector from j to
   this vehicle). The neighbour's next velocity is not known, so each vehicle
   takes half, in the frame moving with what the neighbour was last commanded
-  (its reference velocity ``r_j``): ``u_j · (v − r_j) ≥ −(α/2) h_j``. As every
-  vehicle runs the same filter, the two halves add up to the pair's condition
-  up to how far each vehicle's new velocity differs from its last reference,
-  one planner step's change. A neighbour that is stuck (boxed in by an
-  obstacle) thereby stops the one closing on it; taking the goal's velocity
-  instead (the target's, common to a formation) let a vehicle close on a
-  neighbour that could not give way. Where the neighbours' references are not
-  known (a lone ``Planner``), the goal's velocity stands in for them.
+  (where its reference velocity is heading, ``r_j = v_d,j + τ a_j``, the output of
+  its filter up to the acceleration bound: the reference velocity itself lags that
+  by the smoothing's τ, and a vehicle following a braking one closed on it at the
+  deceleration times τ), but only where that frame lets it follow:
+  ``u_j · v ≥ −(α/2) h_j + min(u_j · r_j, 0)``. A neighbour moving away
+  (``u_j · r_j < 0``) may be followed at its speed -- without that a formation
+  moving at the target's speed would be held back -- and a neighbour that is stuck
+  (boxed in by an obstacle) stops the one closing on it. A neighbour coming
+  closer (``u_j · r_j > 0``) is *not* fled from: keeping clear of a vehicle ahead
+  is the follower's duty, by its own row about this vehicle (which it takes in
+  this vehicle's frame). Fleeing too -- the full ``u_j · r_j`` -- made the rows
+  of a crowd jointly infeasible: with fifty vehicles converging on the target,
+  one whose way was blocked (by an obstacle, the floor, the vehicle ahead) was
+  asked both to stop and to run ahead of the ones behind at their speed, and
+  Hildreth's compromise let pairs close to 0.8 m (``d1`` = 1.5 m). Now every
+  vehicle row has ``b ≤ 0`` while ``h_j ≥ 0``, so holding still satisfies them
+  all. Where the neighbours' references are not known (a lone ``Planner``), the
+  goal's velocity stands in for them.
 * **Static boundaries.** A barrier ``c_i`` (a conservative distance to an
   inflated obstacle or to the shrunk geofence, ``NavigationFunction.clearance``)
   gives ``∇c_i · v ≥ −α_s c_i``. The navigation function alone keeps its flow
@@ -36,7 +46,9 @@ active, its correction is the smallest possible, it is a projection on a
 convex polyhedron (solved by Hildreth's dual coordinate ascent, compiled with
 numba: a formation of fifty vehicles packed d1 apart keeps dozens of conflicting
 rows per vehicle engaged, and their sweeps cost tens of milliseconds per cycle
-in Python), and its feasibility is known.
+in Python), and its feasibility is known: the polyhedron contains v = 0 whenever
+the vehicle is outside every barrier and the target's row does not push (every
+row then has ``b ≤ 0``), so holding still is always a way out.
 A tangential "keep right" term (a turn about +z) breaks the symmetric
 dead-locks of head-on encounters without loosening any constraint.
 
@@ -83,7 +95,7 @@ class SafetyResult:
 def vehicle_rows(pos_enu: ArrayLike, others_pos_enu: ArrayLike, d_min_m: float, alpha: float,
                  range_m: float, frame_vel_enu: ArrayLike | None = None,
                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Reciprocal barrier rows ``u_j · (v − v_f) ≥ −(α/2)(‖p − p_j‖ − d_min)`` for neighbours within range.
+    """Reciprocal barrier rows ``u_j · v ≥ −(α/2)(‖p − p_j‖ − d_min) + min(u_j · v_f, 0)`` within range.
 
     Parameters
     ----------
@@ -94,10 +106,11 @@ def vehicle_rows(pos_enu: ArrayLike, others_pos_enu: ArrayLike, d_min_m: float, 
     range_m : neighbours farther than this are ignored, m.
     frame_vel_enu : (3,) or (M, 3) velocity ``v_f`` of the frame in which each neighbour is
         assumed to hold still, m/s: one for all (the goal's velocity, the target's, common
-        to a formation) or one per neighbour (its reference velocity); None: the ground
-        frame. Without it a formation moving at the target's speed would be held back: the
-        trailing vehicle may not close on the leader, which "might be standing still", and
-        would lag by ``2 ‖v_f‖/α`` metres.
+        to a formation) or one per neighbour (where its reference is heading); None: the ground
+        frame. Only the part of it moving away from this vehicle enters (``min(u_j · v_f, 0)``,
+        see the module docstring): without it a formation moving at the target's speed would
+        be held back (the trailing vehicle may not close on the leader, which "might be standing
+        still", and would lag by ``2 ‖v_f‖/α`` metres); a neighbour coming closer is not fled from.
 
     Returns
     -------
@@ -112,7 +125,8 @@ def vehicle_rows(pos_enu: ArrayLike, others_pos_enu: ArrayLike, d_min_m: float, 
     b = -0.5 * alpha * (dist[near] - d_min_m)
     if frame_vel_enu is not None:
         fv = np.asarray(frame_vel_enu, float)
-        b = b + (u @ fv if fv.ndim == 1 else np.einsum("kj,kj->k", u, fv.reshape(-1, 3)[near]))
+        toward = u @ fv if fv.ndim == 1 else np.einsum("kj,kj->k", u, fv.reshape(-1, 3)[near])
+        b = b + np.minimum(toward, 0.0)
     return u, b
 
 
@@ -125,7 +139,8 @@ def fleet_vehicle_rows(pos_enu: ArrayLike, d_min_m: float, alpha: float, range_m
     ----------
     pos_enu : (N, 3) positions of all vehicles, m.
     frame_vel_enu : (N, 3) velocity of each vehicle's frame, m/s, or None (the ground frame):
-        the row of vehicle i about vehicle j is taken in *j's* frame (its reference velocity).
+        the row of vehicle i about vehicle j is taken in *j's* frame (where its reference is
+        heading), where j moves away from i (``vehicle_rows``).
 
     Returns
     -------
@@ -157,7 +172,7 @@ def _fleet_rows_kernel(p: NDArray, d_min_m: float, alpha: float, range_m: float,
                 A[i, k, 0], A[i, k, 1], A[i, k, 2] = u0, u1, u2
                 bk = -0.5 * alpha * (dist - d_min_m)
                 if frames.shape[0] > 0:
-                    bk = bk + (u0 * frames[j, 0] + u1 * frames[j, 1] + u2 * frames[j, 2])
+                    bk = bk + min(u0 * frames[j, 0] + u1 * frames[j, 1] + u2 * frames[j, 2], 0.0)
                 b[i, k] = bk
 
 
@@ -192,9 +207,13 @@ def project_velocity(vel_nom_enu: ArrayLike, A: ArrayLike, b: ArrayLike, v_max: 
         component (so it never opposes the way the navigation function slides round
         an obstacle, and only chooses at a saddle). The projection is then solved
         again from the shifted nominal, so no constraint is loosened.
-        If the rows conflict (they cannot all hold), Hildreth's sweeps end in a
-        compromise that violates each a little (``residual_m_s`` > 0): giving the
-        static rows precedence instead let a squeezed vehicle fly into its neighbour.
+        If the rows conflict (they cannot all hold: a vehicle already inside a barrier,
+        or fleeing the target), Hildreth's sweeps end in a compromise that violates each
+        a little (``residual_m_s`` > 0): giving the static rows precedence instead let a
+        squeezed vehicle fly into its neighbour, and scaling the velocity down until the
+        rows with ``b ≤ 0`` hold (braking) let the vehicles behind, which follow it in the
+        frame of its reference velocity, run into it (lockstep, 30 and 40 vehicles: pairs at
+        1.47 and 1.46 m instead of 1.53 and 1.52 m).
     max_sweeps, tol : Hildreth iteration limit and tolerance (m/s).
 
     Returns

@@ -155,6 +155,27 @@ def test_reference_started_inside_the_inflated_margin_is_pushed_out(world: Scena
     assert world.obstacle_distance(x) > 0.0
 
 
+@pytest.mark.parametrize("floor", [0.0, 0.45])
+def test_the_floor_row_keeps_the_reference_above_min_altitude(world: Scenario, floor: float) -> None:
+    # A goal below the floor (as in a crowd pressed down by its neighbours): with the row the
+    # reference stops at min_altitude_m and stays; without it (the default) at phi's floor.
+    params = PlannerParams(min_altitude_m=floor)
+    planner = Planner(world, params)
+    x, v = np.array([-3.0, 6.0, 2.5]), np.zeros(3)
+    goal = np.array([-1.0, 6.0, 0.05])
+    lowest = np.inf
+    for _ in range(500):
+        out = planner.step(DT, x, v, goal, np.zeros(3), np.zeros((0, 3)))
+        lowest = min(lowest, float(out.pos_enu[2]))
+        x, v = _fly(x, v, out.pos_enu, out.vel_enu, out.acc_enu)
+    phi_floor = world.workspace.min[2] + params.floor_clearance_m
+    if floor > 0.0:
+        assert floor <= lowest < floor + 0.05
+        assert out.pos_enu[2] == pytest.approx(floor + 0.02, abs=5e-3)      # resting at the row
+    else:
+        assert phi_floor <= lowest < phi_floor + 0.05
+
+
 def test_params_validate_and_load_from_a_mapping() -> None:
     p = PlannerParams.from_mapping({"kappa": 14, "lam": 1e6, "lam_sq": 2.0, "k_phi": 0.8, "v_max": 2.5})
     assert (p.kappa, p.lam, p.lam_sq, p.k_phi, p.v_max) == (14.0, 1e6, 2.0, 0.8, 2.5)
@@ -164,7 +185,7 @@ def test_params_validate_and_load_from_a_mapping() -> None:
         PlannerParams.from_mapping({"k_phi": "fast"})
     assert PlannerParams.from_mapping({"v_max": np.float32(2.0)}).v_max == 2.0
     for field, bad in (("v_max", -1.0), ("kappa", 0.5), ("a_max", math.inf), ("squircle_s", 1.0),
-                       ("tau_s", 0.0), ("lam", float("nan"))):
+                       ("tau_s", 0.0), ("lam", float("nan")), ("min_altitude_m", -0.1)):
         with pytest.raises(ValueError, match=field):
             PlannerParams(**{field: bad})
 
@@ -213,9 +234,10 @@ def test_fleet_planner_matches_one_planner_per_vehicle(world: Scenario) -> None:
         goals = np.array([[2.0, -2.0, 0.8], [3.5, -2.0, 0.8], [2.7, -3.2, 0.8]]) + goal_vel * k * DT
         if k == 80:
             x[1] += [1.5, 0.0, 0.0]   # a gust: vehicle 7 leaves its reference behind
-        # The neighbours' frames are their references at the start of the step: the last
-        # set-point's velocity, or the measured one where the reference is (re-)anchored.
-        ref_vel = np.array([prev[j].vel_enu if prev is not None
+        # The neighbours' frames are where their references are heading at the start of the step:
+        # the last set-point's velocity plus tau times its acceleration, or the measured velocity
+        # where the reference is (re-)anchored.
+        ref_vel = np.array([prev[j].vel_enu + params.tau_s * prev[j].acc_enu if prev is not None
                             and np.linalg.norm(prev[j].pos_enu - x[j]) <= params.reanchor_m else v[j]
                             for j in range(3)])
         target = (np.array([-2.4, 1.8, 0.0]) + goal_vel * k * DT, goal_vel, 0.65)

@@ -139,16 +139,67 @@ def test_static_rows_drop_far_barriers_and_bad_input_is_refused() -> None:
         project_velocity([math.nan, 0.0, 0.0], A, b, 3.0)
 
 
-def test_fleet_rows_equal_per_vehicle_rows() -> None:
-    p = np.random.default_rng(0).uniform(-5.0, 5.0, (6, 3))
-    A, b = fleet_vehicle_rows(p, 1.5, 2.0, 6.0)
+@pytest.mark.parametrize("with_frames", [False, True])
+def test_fleet_rows_equal_per_vehicle_rows(with_frames: bool) -> None:
+    rng = np.random.default_rng(0)
+    p = rng.uniform(-5.0, 5.0, (6, 3))
+    frames = rng.uniform(-3.0, 3.0, (6, 3)) if with_frames else None
+    A, b = fleet_vehicle_rows(p, 1.5, 2.0, 6.0, frames)
     assert A.shape == (6, 5, 3) and b.shape == (6, 5)
     for i in range(6):
-        A1, b1 = vehicle_rows(p[i], np.delete(p, i, axis=0), 1.5, 2.0, 6.0)
+        others_frames = None if frames is None else np.delete(frames, i, axis=0)
+        A1, b1 = vehicle_rows(p[i], np.delete(p, i, axis=0), 1.5, 2.0, 6.0, others_frames)
         active = np.isfinite(b[i])
         np.testing.assert_allclose(A[i][active], A1)
         np.testing.assert_allclose(b[i][active], b1)
         np.testing.assert_array_equal(A[i][~active], 0.0)
+
+
+def test_a_neighbour_moving_away_may_be_followed_one_coming_closer_is_not_fled() -> None:
+    p, ahead, behind = np.zeros(3), np.array([1.7, 0.0, 0.0]), np.array([-1.7, 0.0, 0.0])
+    half_barrier = 0.5 * 2.0 * (1.7 - 1.5)
+    # The one ahead moves on at 1 m/s: this vehicle may close on it at that speed plus half the barrier.
+    A, b = vehicle_rows(p, [ahead], 1.5, 2.0, 20.0, [[1.0, 0.0, 0.0]])
+    np.testing.assert_allclose(A, [[-1.0, 0.0, 0.0]])
+    assert math.isclose(b[0], -half_barrier - 1.0)
+    # The one behind comes at 2 m/s: this vehicle keeps only its half of the barrier, it need not run.
+    A, b = vehicle_rows(p, [behind], 1.5, 2.0, 20.0, [[2.0, 0.0, 0.0]])
+    np.testing.assert_allclose(A, [[1.0, 0.0, 0.0]])
+    assert math.isclose(b[0], -half_barrier)
+
+
+def test_a_vehicle_blocked_ahead_and_pressed_from_behind_can_stop() -> None:
+    # The crowd's conflict: the vehicle ahead has stopped, the two behind still come at 2.5 m/s.
+    # Asked to flee them at their speed and not to close on the one ahead, the rows had no common
+    # point; now holding still meets them all (the ones behind must brake, by their own rows).
+    p = np.array([0.0, 0.0, 1.0])
+    others = np.array([[1.6, 0.0, 1.0], [-1.55, 0.5, 1.0], [-1.55, -0.5, 0.6]])
+    frames = np.array([[0.0, 0.0, 0.0], [2.5, 0.0, 0.0], [2.5, 0.0, 0.0]])
+    A, b = vehicle_rows(p, others, 1.5, 2.0, 20.0, frames)
+    assert np.all(b <= 0.0)
+    res = project_velocity(np.array([2.5, 0.0, 0.0]), A, b, 3.0, keep_right=0.5, n_reciprocal=3)
+    assert res.residual_m_s < 1e-6
+    assert np.all(A @ res.vel_enu >= b - 1e-6)
+    assert res.vel_enu[0] <= -b[0] + 1e-6       # it does not close on the stopped vehicle faster than allowed
+
+
+def test_in_a_safe_crowd_holding_still_meets_every_vehicle_row() -> None:
+    # Any crowd at least d1 apart, any reference velocities: every row has b <= 0, so the rows are
+    # jointly feasible (v = 0) and the filter leaves no residual.
+    rng = np.random.default_rng(5)
+    pts: list[np.ndarray] = []
+    while len(pts) < 40:
+        q = rng.uniform([-6.0, -6.0, 0.5], [6.0, 6.0, 3.5])
+        if all(np.linalg.norm(q - o) >= 1.5 for o in pts):
+            pts.append(q)
+    x = np.array(pts)
+    frames = rng.uniform(-3.0, 3.0, x.shape)
+    A, b = fleet_vehicle_rows(x, 1.5, 2.0, 9.0, frames)
+    assert np.all(b[np.isfinite(b)] <= 0.0)
+    v0 = rng.uniform(-3.0, 3.0, x.shape)
+    res = project_velocity(v0, A, b, 3.0, keep_right=0.5, n_reciprocal=b.shape[1], max_sweeps=10000)
+    assert np.all(res.residual_m_s == 0.0)
+    assert np.all(np.einsum("pkj,pj->pk", A, res.vel_enu) >= b - 1e-9)
 
 
 @pytest.mark.timeout(120)
@@ -178,7 +229,9 @@ def test_formation_moving_at_target_speed_keeps_up_and_keeps_d1(world: Scenario)
         d_min = min(d_min, min(np.linalg.norm(x[i] - x[j]) for i in range(3) for j in range(i)))
         errors.append(np.linalg.norm(x - goals, axis=1).max())
     assert d_min >= params.d1_m - 0.05
-    assert max(errors[400:]) <= 0.1          # steady state after 4 s
+    # Steady state after 6 s: the goals sit exactly d1 apart, on the barrier, so the last
+    # decimetres of the approach close at the barrier's rate (alpha_vehicle = 1/s).
+    assert max(errors[600:]) <= 0.1
 
 
 @pytest.mark.timeout(120)
