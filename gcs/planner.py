@@ -137,7 +137,8 @@ class PlannerParams:
         static rows. 0 (the default): no row, the floor is φ's (``floor_clearance_m``). A ground
         station passes its altitude floor plus the vehicles' tracking margin: in a crowd the
         inter-vehicle rows press the lower vehicles down onto whatever floor there is, and the
-        vehicles sink up to ~0.1 m below their references while braking a descent. The planners
+        vehicles sink up to ~0.17 m below their references there (lockstep, 20-50 vehicles with
+        the floor at 0.3 + 0.15 m: lowest 0.30-0.35 m; without the row 0.11-0.22 m). The planners
         never land a vehicle (the autopilot's land command does, from where it hovered after
         take-off), so the row never stands in the way of a landing.
     """

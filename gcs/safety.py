@@ -212,8 +212,8 @@ def project_velocity(vel_nom_enu: ArrayLike, A: ArrayLike, b: ArrayLike, v_max: 
         a little (``residual_m_s`` > 0): giving the static rows precedence instead let a
         squeezed vehicle fly into its neighbour, and scaling the velocity down until the
         rows with ``b ≤ 0`` hold (braking) let the vehicles behind, which follow it in the
-        frame of its reference velocity, run into it (lockstep, 30 and 40 vehicles: pairs at
-        1.47 and 1.46 m instead of 1.53 and 1.52 m).
+        frame of where its reference is heading, run into it (lockstep, 30 and 40 vehicles:
+        pairs 0.06 m closer).
     max_sweeps, tol : Hildreth iteration limit and tolerance (m/s).
 
     Returns
