@@ -119,9 +119,15 @@ def pct(a: ArrayLike, q: float) -> float:
     return float(np.percentile(a, q)) if a.size else float("nan")
 
 
-def config_text(n: int, base_port: int, zenoh_port: int | None, on_decision: str = "hold") -> str:
-    """A deployment file for n sitl-sim vehicles on loopback; every other key the paper's default."""
+def config_text(n: int, base_port: int, zenoh_port: int | None, on_decision: str = "hold",
+                rates: str = "") -> str:
+    """A deployment file for n sitl-sim vehicles on loopback; every other key the paper's default.
+
+    ``rates``: the body of a ``[rates]`` table (e.g. ``"setpoint_hz = 50.0"``), empty for the defaults.
+    """
     lines = ['fleet = "default"', f'on_decision = "{on_decision}"', ""]
+    if rates:
+        lines += ["[rates]", rates, ""]
     for k in range(n):
         lines += ["[[vehicles]]", f"sysid = {k + 1}", f'endpoint = "udpin:127.0.0.1:{base_port + k}"', ""]
     lines += ["[world]", 'scenario = "paper"', ""]

@@ -5,6 +5,7 @@ The scripts run as ``python bench/<script>.py``, which puts this folder on ``sys
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 from pathlib import Path
@@ -38,6 +39,16 @@ def free_base(n: int) -> int:
 
 
 def cpu_s(pid: int) -> float:
-    """utime + stime of a process, s."""
+    """utime + stime of a process and of its running child processes (e.g. ``gcs serve``'s
+    formation worker), s."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / _TICK_HZ
+    total = (int(fields[11]) + int(fields[12])) / _TICK_HZ
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            children = (task / "children").read_text().split()
+        except OSError:
+            continue  # the thread ended meanwhile
+        for child in children:
+            with contextlib.suppress(OSError):  # the child ended meanwhile
+                total += cpu_s(int(child))
+    return total

@@ -46,6 +46,7 @@ A deployment file (SI units; ENU where a frame applies)::
     [rates]
     loop_hz = 100.0
     setpoint_hz = 100.0
+    telemetry_hz = 50.0
 
 Every key but ``vehicles`` has a default: the paper's parameters (Yadav & Tanner,
 §III and §V) and the authors' planner gains. ``load_config``
@@ -329,7 +330,7 @@ class SigningConfig(_Section, frozen=True):
 
 
 class RatesConfig(_Section, frozen=True):
-    """Loop and setpoint rates.
+    """Loop, setpoint and telemetry rates.
 
     Attributes
     ----------
@@ -338,10 +339,15 @@ class RatesConfig(_Section, frozen=True):
     setpoint_hz : float
         Setpoint stream rate per vehicle (Hz), in (2, 1000] and at most ``loop_hz``
         (only fresh setpoints are sent, one per loop tick at most).
+    telemetry_hz : float
+        LOCAL_POSITION_NED rate asked of each vehicle (Hz), in [1, 1000]: the planners'
+        feedback. Attitude is asked at 10 Hz (it only feeds the published state). Over a
+        radio, position at 50 Hz is ~2 kB/s per vehicle.
     """
 
     loop_hz: _fin(0.0, 1000.0) = 100.0
     setpoint_hz: _fin(PX4_MIN_SETPOINT_HZ, 1000.0) = 100.0
+    telemetry_hz: _fin(1.0, 1000.0, gt=False) = 50.0
 
 
 class _FileSchema(_Section, frozen=True):

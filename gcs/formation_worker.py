@@ -9,28 +9,45 @@ feasible formation keep their separations (eq. 3d, 3e) wherever the target is, s
 offsets a few ticks old still give goals d1 apart and d2 from the target. Only
 their optimality lags, by the target's motion during one solve.
 
-``FormationWorker`` runs ``FormationSolver.solve`` on a thread of its own: the
+``FormationWorker`` runs ``FormationSolver.solve`` in a process of its own: the
 loop submits the newest request (team, solver, target position) each tick without
 waiting, and takes the newest finished result. Requests are never queued (a new
 one replaces one not yet started), so a slow solve is skipped over, not
-accumulated. OSQP releases the GIL while it iterates, so the loop keeps its
-rhythm; to leave the loop its core, the worker rests after each solve in
-proportion to the solve's duration (at most ``max_duty`` of the wall time solving),
-and starts solves at least ``min_period_s`` apart (a formation a tenth of a second
-old lags the target by a few centimetres; re-solving it every tick buys nothing).
+accumulated. A process, not a thread: the solver's Python between OSQP calls
+holds the GIL, and every socket call of the loop (a hundred a tick at 50
+vehicles) gives the GIL up and has to win it back, so a solving thread made the
+50-vehicle tick up to twice as long (measured; the first 50-vehicle formation,
+seconds of solving, was worst). To leave the loop its core, the process runs at a
+lower priority (nice 10: on a core the loop saturates it still gets about a tenth;
+at nice 19 a 50-vehicle team waited for its first formation for ever), rests after
+each solve in proportion to the solve's duration (at most ``max_duty`` of the wall
+time solving), and starts solves at least ``min_period_s`` apart (a formation a
+tenth of a second old lags the target by a few centimetres; re-solving it every
+tick buys nothing).
 
-This is the I/O edge of the formation: a thread and a clock, around the pure
-solver. ``gcs serve`` uses it; lockstep runs solve inline, every tick, so that
-they stay deterministic.
+A solver goes to the worker process once, pickled as it was built (it must not
+have solved in this process); its warm starts then live in the worker. Should
+the process die, the request in flight is lost, a new process starts and the
+next request carries the solvers again.
+
+This is the I/O edge of the formation: a process, a thread and a clock, around
+the pure solver. ``gcs serve`` uses it; lockstep runs solve inline, every tick,
+so that they stay deterministic.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import multiprocessing as mp
+import os
+import pickle
 import threading
 import time
 from collections.abc import Hashable
 from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -41,19 +58,49 @@ __all__ = ["FormationWorker", "SolvedFormation"]
 
 log = logging.getLogger(__name__)
 
+# Spawn, not fork: the parent runs threads (links, Zenoh) that a forked child would
+# inherit mid-flight.
+_CONTEXT = mp.get_context("spawn")
+_NICE = 10
+
 
 @dataclass(frozen=True)
 class SolvedFormation:
-    """A finished request: the result and the target position (ENU, m) it was solved for."""
+    """A finished request: the result, the target position (ENU, m) it was solved for, and
+    when the solve started (``time.monotonic``, s) and how long it took (s)."""
 
     key: Hashable
     result: FormationResult
     target_pos_enu: NDArray[np.float64]
     seq: int
+    started_s: float
+    solve_s: float
+
+
+def _solve_requests(conn: Connection) -> None:
+    """The worker process: solve each request with its solver; answer (result, start, duration)."""
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    # Background work: on a core shared with the loop, the scheduler serves the loop first.
+    if hasattr(os, "nice"):
+        os.nice(_NICE)
+    solvers: dict[int, FormationSolver] = {}
+    while True:
+        try:
+            request = conn.recv()
+        except (EOFError, OSError):
+            return  # the parent is gone
+        if request is None:
+            return
+        token, blob, target, prev = request
+        if blob is not None:
+            solvers[token] = pickle.loads(blob)
+        t0 = time.monotonic()
+        result = solvers[token].solve(target, prev)  # never raises (FormationSolver.solve)
+        conn.send((result, t0, time.monotonic() - t0))
 
 
 class FormationWorker:
-    """A thread that solves the newest formation request (see the module docstring).
+    """A process that solves the newest formation request (see the module docstring).
 
     Parameters
     ----------
@@ -74,22 +121,48 @@ class FormationWorker:
         self._rest = 1.0 / max_duty - 1.0
         self._min_period_s = float(min_period_s)
         self._cond = threading.Condition()
-        self._pending: tuple[Hashable, FormationSolver, NDArray[np.float64], NDArray[np.float64] | None] \
-            | None = None
+        self._pending: tuple[Hashable, int, NDArray[np.float64], NDArray[np.float64] | None] | None = None
         self._done: SolvedFormation | None = None
         self._seq = 0
         self._closed = False
         self._idle = False  # waiting for a request (not solving, not resting)
+        # Each solver once pickled, kept alive with its blob so that its id stays its token.
+        self._solvers: dict[int, tuple[FormationSolver, bytes]] = {}
+        self._sent: set[int] = set()
+        self._proc, self._conn = self._spawn()
         self._thread = threading.Thread(target=self._run, name="formation", daemon=True)
         self._thread.start()
+
+    @staticmethod
+    def _spawn() -> tuple[Any, Connection]:
+        ours, theirs = _CONTEXT.Pipe()
+        proc = _CONTEXT.Process(target=_solve_requests, args=(theirs,), name="radswarm-formation",
+                                daemon=True)
+        proc.start()
+        theirs.close()
+        return proc, ours
 
     def submit(self, key: Hashable, solver: FormationSolver, target_pos_enu: NDArray[np.float64],
                prev_positions: NDArray[np.float64] | None = None) -> None:
         """Ask for ``solver.solve(target_pos_enu, prev_positions)``; replaces a request not yet
-        started. Never blocks."""
+        started. Never blocks (but the first request with a solver pickles it).
+
+        Raises
+        ------
+        TypeError
+            For a solver that has already solved in this process (it cannot be pickled).
+        """
         prev = None if prev_positions is None else np.array(prev_positions, dtype=float)
+        token = id(solver)
         with self._cond:
-            self._pending = (key, solver, np.array(target_pos_enu, dtype=float), prev)
+            if token not in self._solvers:
+                try:
+                    blob = pickle.dumps(solver)
+                except (TypeError, pickle.PicklingError) as exc:
+                    raise TypeError("a FormationSolver that has solved in this process cannot move to "
+                                    f"the worker: {exc}") from exc
+                self._solvers[token] = (solver, blob)
+            self._pending = (key, token, np.array(target_pos_enu, dtype=float), prev)
             # Wake the thread only if it waits for work: a resting one would wake up, find
             # its rest unfinished and sleep again, a GIL hand-over per tick for nothing.
             if self._idle:
@@ -106,15 +179,21 @@ class FormationWorker:
             done = self._done
         return done if done is not None and done.key == key else None
 
-    def close(self, timeout_s: float = 30.0) -> None:
-        """Stop the thread after the solve in progress, if any (a first formation of 50 vehicles
-        takes seconds; a process that exits during a solve is aborted by the solver's runtime)."""
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Stop the worker; a solve in progress is abandoned (the process is ended)."""
         with self._cond:
             self._closed = True
+            idle = self._idle  # then the thread is not using the pipe, and will not again
             self._cond.notify()
+        if idle:
+            with contextlib.suppress(OSError):
+                self._conn.send(None)
+            self._proc.join(timeout_s)
+        if self._proc.is_alive():
+            self._proc.terminate()
+            self._proc.join(timeout_s)
         self._thread.join(timeout_s)
-        if self._thread.is_alive():
-            log.warning("formation worker still solving after %.0f s; leaving it", timeout_s)
+        self._conn.close()
 
     def __enter__(self) -> FormationWorker:
         return self
@@ -131,14 +210,26 @@ class FormationWorker:
                 self._idle = False
                 if self._closed:
                     return
-                key, solver, target, prev = self._pending  # type: ignore[misc]
+                key, token, target, prev = self._pending  # type: ignore[misc]
                 self._pending = None
-            t0 = time.monotonic()
-            result = solver.solve(target, prev)  # never raises (FormationSolver.solve)
-            took = time.monotonic() - t0
+                blob = None if token in self._sent else self._solvers[token][1]
+            try:
+                self._conn.send((token, blob, target, prev))
+                result, started, took = self._conn.recv()
+            except (EOFError, OSError) as exc:
+                with self._cond:
+                    if self._closed:
+                        return
+                    log.error("formation worker process ended (%s); starting a new one", exc)
+                    self._conn.close()
+                    self._proc, self._conn = self._spawn()
+                    self._sent.clear()
+                continue
+            self._sent.add(token)
             with self._cond:
                 self._seq += 1
-                self._done = SolvedFormation(key=key, result=result, target_pos_enu=target, seq=self._seq)
+                self._done = SolvedFormation(key=key, result=result, target_pos_enu=target, seq=self._seq,
+                                             started_s=started, solve_s=took)
                 rest = max(took * self._rest, self._min_period_s - took)
                 if rest > 0.0 and not self._closed:
                     self._cond.wait_for(lambda: self._closed, timeout=rest)

@@ -89,6 +89,7 @@ class _Vehicle:
         self.ready = threading.Event()    # hovering; the loop may stream setpoints
         self.active = threading.Event()   # in OFFBOARD under our setpoints: part of the team
         self.done = threading.Event()     # mission over for this vehicle: landing, never brought up again
+        self.dropped = threading.Event()  # the loop saw it leave OFFBOARD or lose its link (or it is done)
         self.thread: threading.Thread | None = None
 
 
@@ -168,9 +169,17 @@ def _bring_up(v: _Vehicle, stop: threading.Event) -> None:
                 stop.wait(0.5)
                 continue
         log.info("vehicle %d: in offboard, joining the formation", v.sysid)
+        v.dropped.clear()
         v.active.set()
-        _wait(lambda: (s := link.snapshot()).mode != "OFFBOARD" or not s.link_up or v.done.is_set(), 1e9,
-              stop)
+        # The loop reads every snapshot each tick and sets ``dropped``; polling here instead
+        # would wake 50 threads 20 times a second, each taking the GIL from the loop. The
+        # check once a second covers a loop that is not running.
+        while not stop.is_set() and not v.done.is_set():
+            s = link.snapshot()
+            if s.mode != "OFFBOARD" or not s.link_up:
+                break
+            if v.dropped.wait(1.0):
+                v.dropped.clear()
         if v.done.is_set():
             break
         if not stop.is_set():
@@ -194,6 +203,7 @@ def _airborne(s: VehicleSnapshot) -> bool:
 def _land(v: _Vehicle) -> None:
     """LAND one vehicle (if reachable and armed) and wait for it to disarm; ends its mission."""
     v.done.set()
+    v.dropped.set()
     v.active.clear()
     v.ready.clear()
     snap = v.link.snapshot()
@@ -236,7 +246,7 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
         out_dir.mkdir(parents=True, exist_ok=True)
     links = [VehicleLink(LinkConfig(
         sysid=v.sysid, endpoint=v.endpoint, link_loss_s=cfg.safety.link_loss_s,
-        signing_key=cfg.signing_key,
+        signing_key=cfg.signing_key, telemetry_hz=cfg.rates.telemetry_hz,
         tlog_path=out_dir / f"vehicle-{v.sysid}.tlog" if out_dir is not None else None,
     )) for v in cfg.vehicles]
     vehicles = [_Vehicle(link, cfg.rates.setpoint_hz) for link in links]
@@ -308,6 +318,10 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
                              if v.ready.is_set() and not v.done.is_set() and snaps[v.sysid].link_up]
                 active = [v.sysid for v in vehicles
                           if v.active.is_set() and not v.done.is_set() and snaps[v.sysid].link_up]
+                for v in vehicles:
+                    s = snaps[v.sysid]
+                    if v.active.is_set() and (s.mode != "OFFBOARD" or not s.link_up):
+                        v.dropped.set()
                 step = station.step(now_wall + period, dt, streaming, active)
                 pending = {sysid: Setpoint(pos_enu=out.pos_enu, vel_enu=out.vel_enu, acc_enu=out.acc_enu,
                                            yaw_enu=out.yaw_enu)

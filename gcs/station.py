@@ -198,7 +198,8 @@ class GroundStation:
 
     def step(self, t: float, dt: float, streaming: Sequence[int], active: Sequence[int]) -> StationStep:
         """One tick at time ``t`` (s): new setpoints for ``streaming``, the formation of ``active``."""
-        team = tuple(s for s in self.cfg.sysids if s in set(active) and self._tracks[s].latest())
+        active_set = set(active)
+        team = tuple(s for s in self.cfg.sysids if s in active_set and self._tracks[s].t)
         target = self._target_now(t)
         if team and self._window_start is None and target is not None:
             self._window_start = t
@@ -256,12 +257,13 @@ class GroundStation:
             keep_off = None if target is None else (target[0], target[1], self.cfg.safety.formation_d2_m)
             outs = self._planner.step(dt, planned, pos, vel, goal_arr, np.tile(tgt_vel, (len(planned), 1)),
                                       self._others(planned), keep_off)
+            near_goal = np.linalg.norm(pos - goal_arr, axis=1) < _IN_FORMATION_M
             for k, s in enumerate(planned):
                 out = self._guard(outs[k])
                 setpoints[s] = out
-                goals[s] = _v3(self._goals[s])
+                goals[s] = _v3(goal_arr[k])
                 phi[s] = float(out.phi)
-                near = bool(np.linalg.norm(pos[k] - self._goals[s]) < _IN_FORMATION_M)
+                near = bool(near_goal[k])
                 in_form[s] = near and not self._returning
                 if near and self._returning:
                     at_home.add(s)
@@ -358,7 +360,8 @@ class GroundStation:
 
     def _others(self, team: tuple[int, ...]) -> NDArray[np.float64]:
         """Last known positions of the vehicles outside the team (kept d1 from, not planned)."""
-        pts = [lt[1] for s, tr in self._tracks.items() if s not in team and (lt := tr.latest()) is not None]
+        members = set(team)
+        pts = [tr.pos[-1] for s, tr in self._tracks.items() if s not in members and tr.t]
         return np.asarray(pts) if pts else np.zeros((0, 3))
 
     def _fold_counts(self) -> None:

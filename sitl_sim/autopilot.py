@@ -292,6 +292,9 @@ class Autopilot:
         self._home_lla = (float(lla[0]), float(lla[1]), float(lla[2]))
         self._fence_min = np.array(config.workspace.min, dtype=float)
         self._fence_max = np.array(config.workspace.max, dtype=float)
+        self._fence_lo = self._fence_min + np.array([_FENCE_MARGIN_M, _FENCE_MARGIN_M, 0.0])
+        self._fence_hi = self._fence_max - _FENCE_MARGIN_M
+        self._sp_cache: tuple[Setpoint, float, SimSetpoint] | None = None
         self._offboard = _Offboard()
         self._failsafe: _Failsafe | None = None
         self._goal: _Goal | None = None
@@ -559,9 +562,7 @@ class Autopilot:
 
     def _clamp_fence(self, p: FloatArray) -> FloatArray:
         """``p`` clamped into the geofence shrunk by ``_FENCE_MARGIN_M`` (not at the ground)."""
-        lo = self._fence_min + np.array([_FENCE_MARGIN_M, _FENCE_MARGIN_M, 0.0])
-        hi = self._fence_max - _FENCE_MARGIN_M
-        return np.clip(p, lo, hi)
+        return np.minimum(np.maximum(p, self._fence_lo), self._fence_hi)
 
     def _guidance(self, s: VehicleSnapshot, dt: float) -> SimSetpoint:
         nan3 = (math.nan, math.nan, math.nan)
@@ -590,6 +591,17 @@ class Autopilot:
         return SimSetpoint(_t3(self._hold_pos), (0.0, 0.0, 0.0), nan3, self._hold_yaw)
 
     def _offboard_setpoint(self, sp: Setpoint, s: VehicleSnapshot, dt: float) -> SimSetpoint:
+        if sp.pos_enu is None or (sp.vel_enu is None and sp.acc_enu is None):
+            return self._offboard_setpoint_now(sp, s, dt)
+        # A position with feed-forward (what the GCS streams) does not depend on the vehicle's
+        # state: worked out once per setpoint, not once per tick (50 vehicles: 5000 ticks/s).
+        self._ref = self._ref_vel = None
+        cache = self._sp_cache
+        if cache is None or cache[0] is not sp or cache[1] != self._hold_yaw:
+            cache = self._sp_cache = (sp, self._hold_yaw, self._offboard_setpoint_now(sp, s, dt))
+        return cache[2]
+
+    def _offboard_setpoint_now(self, sp: Setpoint, s: VehicleSnapshot, dt: float) -> SimSetpoint:
         nan = math.nan
         pos = np.array(sp.pos_enu if sp.pos_enu is not None else (nan, nan, nan), dtype=float)
         vel = np.array(sp.vel_enu if sp.vel_enu is not None else (nan, nan, nan), dtype=float)

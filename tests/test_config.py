@@ -178,6 +178,7 @@ BAD = [
         edit("signing", 'key_file = "keys/fleet.key"'), {"keys/fleet.key": b"zz" * 32}),
     Bad("key-file-type", "signing.key_file", "str", edit("signing", "key_file = 42")),
     Bad("setpoint-rate-low", "rates.setpoint_hz", "> 2.0", edit("rates", "setpoint_hz = 1.0")),
+    Bad("telemetry-rate-low", "rates.telemetry_hz", ">= 1.0", edit("rates", "telemetry_hz = 0.5")),
     Bad("setpoint-above-loop", "rates.setpoint_hz", "rates.loop_hz",
         edit("rates", "loop_hz = 50.0\nsetpoint_hz = 100.0")),
     Bad("loop-rate-zero", "rates.loop_hz", "> 0", edit("rates", "loop_hz = 0.0")),
@@ -266,7 +267,7 @@ def test_minimal_file_takes_documented_defaults(tmp_path: Path) -> None:
     assert cfg.fleet == "default" and cfg.on_decision == "land"
     assert cfg.vehicles[0].cross_section_m2 == 2.77e-6
     assert (cfg.safety.d1_m, cfg.safety.d2_m, cfg.safety.h_m) == (1.5, 0.5, 0.5)
-    assert (cfg.rates.loop_hz, cfg.rates.setpoint_hz) == (100.0, 100.0)
+    assert (cfg.rates.loop_hz, cfg.rates.setpoint_hz, cfg.rates.telemetry_hz) == (100.0, 100.0, 50.0)
     assert (cfg.planner.kappa, cfg.planner.lam, cfg.planner.lam_sq) == (50.0, 1e16, 4e5)
     assert cfg.detection.sequential is True
     assert {"fleet", "safety.d1_m", "vehicles[0].cross_section_m2", "rates.loop_hz"} <= cfg.defaulted
@@ -441,6 +442,7 @@ _LEAVES = [
     ("safety", "d2_m"), ("safety", "h_m"), ("safety", "min_altitude_m"), ("safety", "link_loss_s"),
     ("world", "scenario"), ("planner", "kappa"), ("planner", "lam"), ("zenoh", "mode"),
     ("zenoh", "endpoints"), ("signing", "key_file"), ("rates", "loop_hz"), ("rates", "setpoint_hz"),
+    ("rates", "telemetry_hz"),
 ]
 _TOML_VALUES = st.one_of(
     st.integers(min_value=-(2**63), max_value=2**63 - 1).map(str),

@@ -5,7 +5,6 @@ Real solvers on a real thread; every wait is on a condition with a timeout.
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import numpy as np
@@ -68,14 +67,8 @@ def test_max_duty_is_validated() -> None:
 
 
 def test_solves_start_at_least_min_period_apart() -> None:
-    starts: list[float] = []
-
-    class Recording(FormationSolver):
-        def solve(self, target, prev=None):  # type: ignore[override]
-            starts.append(time.monotonic())
-            return super().solve(target, prev)
-
-    solver = Recording(3, 1.5, 0.5, 0.5, DetectionModel(), 50.0)
+    solver = _solver()
+    seen: dict[int, float] = {}
     with FormationWorker(max_duty=1.0, min_period_s=0.05) as worker:
         k = 0
 
@@ -83,14 +76,39 @@ def test_solves_start_at_least_min_period_apart() -> None:
             nonlocal k
             k += 1
             worker.submit("team", solver, np.array([0.01 * k, 0.0, 0.0]))  # a request every poll
-            return len(starts) >= 6
+            if (d := worker.latest("team")) is not None:
+                seen[d.seq] = d.started_s
+            return len(seen) >= 6
 
-        assert wait_for(six_solves, 10.0, interval=0.005)
+        assert wait_for(six_solves, 20.0, interval=0.005)
     # A warm 3-vehicle solve takes about a millisecond: without the period they would follow
     # each other almost at once.
-    assert min(np.diff(starts)) >= 0.05 - 1e-3
+    gaps = [seen[q + 1] - seen[q] for q in seen if q + 1 in seen]
+    assert gaps and min(gaps) >= 0.05 - 1e-3
     with pytest.raises(ValueError, match="min_period_s"):
         FormationWorker(min_period_s=-1.0)
+
+
+def test_a_solver_used_here_is_refused_and_a_dead_process_is_replaced() -> None:
+    used = _solver()
+    used.solve(np.zeros(3))
+    solver = _solver()
+    with FormationWorker() as worker:
+        with pytest.raises(TypeError, match="has solved in this process"):
+            worker.submit("team", used, np.zeros(3))
+        worker.submit("team", solver, np.zeros(3))
+        first = wait_for(lambda: worker.latest("team"), 20.0)
+        # A fault that cannot be produced through the API: the worker process killed.
+        worker._proc.kill()
+        worker._proc.join(5.0)
+
+        def solved_again() -> object:
+            worker.submit("team", solver, np.array([0.5, 0.0, 0.0]))
+            d = worker.latest("team")
+            return d is not None and d.seq > first.seq and d.target_pos_enu[0] == 0.5
+
+        assert wait_for(solved_again, 30.0, interval=0.05)
+        assert worker._proc.is_alive()
 
 
 def _feed(gs: GroundStation, t: float, pos: dict[int, np.ndarray], target: np.ndarray,
