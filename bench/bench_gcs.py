@@ -191,8 +191,10 @@ class PerVehiclePlanners:
         goal, goal_vel = np.asarray(goal_enu, float), np.asarray(goal_vel_enu, float)
         outside = np.zeros((0, 3)) if others_pos_enu is None else np.asarray(others_pos_enu, float)
         outside = outside.reshape(-1, 3)
-        # The neighbours' frames: their references at the start of the step (FleetPlanner's rule).
-        ref_vel = np.array([self._last[i].vel_enu if i in self._last
+        # The neighbours' frames: where their references were heading at the start of the step
+        # (FleetPlanner's rule: reference velocity plus tau_s times its acceleration).
+        tau = self.params.tau_s
+        ref_vel = np.array([self._last[i].vel_enu + tau * self._last[i].acc_enu if i in self._last
                             and np.linalg.norm(self._last[i].pos_enu - pos[k]) <= self.params.reanchor_m
                             else vel[k] for k, i in enumerate(ids)]).reshape(-1, 3)
         outs = []

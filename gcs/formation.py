@@ -133,6 +133,10 @@ __all__ = ["FormationResult", "FormationSolver", "initial_formation"]
 log = logging.getLogger(__name__)
 
 _TOL_M = 1e-6
+# OSQP adapts its step size rho every this many iterations. Its default (0) times the setup
+# and adapts by the clock, so the same QP could give another formation on a busier machine
+# (measured: a 10-vehicle goal set 1.445 m or 1.515 m apart); a fixed count keeps it repeatable.
+_RHO_INTERVAL = 25
 _DEGENERATE_M = 1e-6
 _ON_SURFACE_M = 1e-9
 _OBSTACLE_ROWS = 2
@@ -608,7 +612,7 @@ class FormationSolver:
             self._solver.setup(P, np.zeros(3 * self.n), self._A.copy(), self._l, self._u,
                                verbose=False, eps_abs=self._eps, eps_rel=self._eps,
                                polishing=self._polish, polish_refine_iter=4, max_iter=self._max_iter,
-                               warm_starting=True)
+                               warm_starting=True, adaptive_rho_interval=_RHO_INTERVAL)
             self._Px = Px
             self._A_dense = self._A.toarray() if self._small else None
         elif (float(abs(Ax - self._A.data).max()) > self._refresh_tol

@@ -36,7 +36,10 @@ class LockstepResult:
     pmd_bound: float
     formation_pmd_bound: float | None
     min_inter_vehicle_m: float
+    """Closest pair of airborne vehicles, m (take-off included)."""
     min_vehicle_target_m: float
+    """Closest vehicle to the target once the team flies under the station, m (the take-off
+    climb, where the autopilots fly and the target may pass a spawn, is left out)."""
     sim_time_s: float
     wall_time_s: float
     cycle_ms: NDArray[np.float64]
@@ -105,7 +108,7 @@ def run_lockstep(cfg: DeploymentConfig, *, hot: bool = True, seed: int = 0, max_
             p = pos[airborne]
             dij = np.linalg.norm(p[:, None] - p[None], axis=-1)
             min_ij = min(min_ij, float(dij[np.triu_indices(len(p), 1)].min()))
-        if airborne.any():
+        if active and airborne.any():
             min_it = min(min_it, float(np.linalg.norm(pos[airborne] - target_pos, axis=-1).min()))
         ts.append(t)
         ps.append(pos.copy())

@@ -152,8 +152,11 @@ class GroundStation:
         self._chi = {v.sysid: v.cross_section_m2 for v in cfg.vehicles}
         self._floor = max(safety.h_m, safety.min_altitude_m)
         p = cfg.planner
+        # The planners' floor sits the tracking margin above safety.min_altitude_m, so that a
+        # vehicle tracking its reference stays above the minimum (crowds pressed vehicles down).
         self.planner_params = PlannerParams(kappa=p.kappa, lam=p.lam, lam_sq=p.lam_sq, k_phi=p.k_phi,
-                                            v_max=safety.v_max_m_s, d1_m=safety.formation_d1_m)
+                                            v_max=safety.v_max_m_s, d1_m=safety.formation_d1_m,
+                                            min_altitude_m=safety.min_altitude_m + safety.tracking_margin_m)
         self._planner = FleetPlanner(cfg.scenario, self.planner_params)
         self._solvers: dict[int, FormationSolver] = {}
         self._assigner = Assigner(margin=p.assignment_margin_m2)

@@ -7,17 +7,13 @@ that a run is a pure function of its seed.
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-import gcs.lockstep
 from gcs.config import DeploymentConfig, load_config, parse_config
 from gcs.lockstep import LockstepResult, run_lockstep
-from gcs.planner import FleetPlanner
-from gcs.station import GroundStation
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -42,22 +38,6 @@ def test_a_team_in_formation_keeps_d1_d2_and_touches_nothing(n: int) -> None:
     assert res.min_vehicle_target_m >= cfg.safety.d2_m
 
 
-class _FloorStation(GroundStation):
-    """The station with the planners' floor at ``safety.min_altitude_m`` plus the tracking margin.
-
-    gcs/station.py does not pass ``PlannerParams.min_altitude_m`` yet; this applies that one
-    argument (``min_altitude_m=safety.min_altitude_m + safety.tracking_margin_m``) and is a
-    plain GroundStation once it does.
-    """
-
-    def __init__(self, cfg: DeploymentConfig) -> None:
-        super().__init__(cfg)
-        floor = cfg.safety.min_altitude_m + cfg.safety.tracking_margin_m
-        if self.planner_params.min_altitude_m != floor:
-            self.planner_params = replace(self.planner_params, min_altitude_m=floor)
-            self._planner = FleetPlanner(cfg.scenario, self.planner_params)
-
-
 def _in_team(res: LockstepResult, takeoff_alt_m: float = 2.5) -> slice:
     """The ticks from the first one at which every vehicle has reached the take-off height (the
     lockstep bring-up's rule for joining the team) to the end."""
@@ -67,12 +47,11 @@ def _in_team(res: LockstepResult, takeoff_alt_m: float = 2.5) -> slice:
 
 
 @pytest.mark.timeout(300)
-def test_a_crowd_of_30_converging_keeps_d1_d2_and_the_altitude_floor(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_crowd_of_30_converging_keeps_d1_d2_and_the_altitude_floor() -> None:
     # Thirty vehicles from the 1.6 m spawn grid, converging on the target together: the crowd in
     # which the safety rows were jointly infeasible (a vehicle blocked ahead was asked to flee the
     # ones behind at their speed), pairs closed to 1.31 m and vehicles flew at 0.19 m, below
     # safety.min_altitude_m, pressed onto the navigation function's floor by their neighbours.
-    monkeypatch.setattr(gcs.lockstep, "GroundStation", _FloorStation)
     cfg = _team(30)
     res = run_lockstep(cfg, hot=True, seed=0, max_time_s=600.0, stop_at_decision=False, max_ticks=1100)
     team = _in_team(res)
