@@ -299,7 +299,7 @@ def fast_bound(log_mu: NDArray[np.float64], exposure: float, alpha: float,
     return p, min(0.0, math.log(alpha) + J)
 
 
-def chernoff_bound(mu: ArrayLike, exposure: ArrayLike, alpha: float) -> ChernoffBound:
+def chernoff_bound(mu: ArrayLike, exposure: ArrayLike, alpha: float, p_start: float = 1.0) -> ChernoffBound:
     """Solve (3b) for p and evaluate the PFA/PMD bounds of the NP test (eqs. 2-3).
 
     Parameters
@@ -310,6 +310,9 @@ def chernoff_bound(mu: ArrayLike, exposure: ArrayLike, alpha: float) -> Chernoff
         Matching exposures ``beta * dt`` (dimensionless), broadcastable to ``mu``.
     alpha : float
         Required PFA bound in (0, 1).
+    p_start : float
+        Where Newton starts on (3b), in (0, 1]: a previous p for data that grew a little
+        (the same root, in a few steps instead of eight).
 
     Returns
     -------
@@ -332,7 +335,7 @@ def chernoff_bound(mu: ArrayLike, exposure: ArrayLike, alpha: float) -> Chernoff
             ),
             threshold=math.inf, information=info,
         )
-    p = _solve_p(L, w, c)
+    p = _solve_p(L, w, c, p_start if 0.0 < p_start <= 1.0 else 1.0)
     J = float(np.dot(w, L * np.exp(p * L) - np.expm1(L)))
     return ChernoffBound(
         p=p, pmd_bound=min(1.0, alpha * math.exp(J)), pfa_bound=alpha, feasible=True, reason="",

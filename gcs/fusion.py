@@ -332,7 +332,9 @@ class LrtFusion:
         """The (3b) bound of all the data; with ``t``, one at most ``bound_period_s`` old."""
         if self._bound is None or (self._bound_stale and (
                 t is None or t - self._bound_t >= self._bound_period_s or t < self._bound_t)):
-            self._bound = chernoff_bound(np.asarray(self._mu), np.asarray(self._w), self._alpha_t) \
+            # Warm: the root moves little between two reports.
+            p0 = self._bound.p if self._bound is not None and self._bound.feasible else 1.0
+            self._bound = chernoff_bound(np.asarray(self._mu), np.asarray(self._w), self._alpha_t, p0) \
                 if self._w else chernoff_bound(np.ones(1), np.zeros(1), self._alpha_t)
             self._bound_stale = False
             self._bound_t = -math.inf if t is None else t

@@ -326,9 +326,14 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
                 pending = {sysid: Setpoint(pos_enu=out.pos_enu, vel_enu=out.vel_enu, acc_enu=out.acc_enu,
                                            yaw_enu=out.yaw_enu)
                            for sysid, out in step.setpoints.items()}
-                if ticks % max(1, int(cfg.rates.loop_hz / 10)) == 0:
-                    for sysid, s in snaps.items():
-                        pub_state[sysid].put(encode(_state_payload(now_wall, s, step, sysid in active)))
+                # Each vehicle's state at 10 Hz, a share of the fleet per tick (50 at once were a
+                # 1.5 ms bump every tenth tick); the formation and the detection at 10 Hz.
+                every = max(1, int(cfg.rates.loop_hz / 10))
+                for k, v in enumerate(vehicles):
+                    if k % every == ticks % every:
+                        s = snaps[v.sysid]
+                        pub_state[v.sysid].put(encode(_state_payload(now_wall, s, step, v.sysid in active)))
+                if ticks % every == 0:
                     if step.formation is not None:
                         pub_formation.put(encode(step.formation))
                     pub_detection.put(encode(step.detection))

@@ -65,10 +65,10 @@ _GRACE_S = 0.5  # batches still in flight at the deadline (10 Hz batches, one Ze
 # A fleet's detectors close their batches together; folding at most this many per tick spreads
 # 50 vehicles' batches over 5 ticks instead of one 5 ms tick (capacity: 1000 batches/s).
 _FOLDS_PER_TICK = 10
-# The detection is published at 10 Hz; solving (3b) for its bounds more often than that costs
-# milliseconds per tick late in a 50-vehicle window for numbers nobody reads (the decision
-# itself always takes the bound of all the data).
-_BOUND_PERIOD_S = 0.1
+# Solving (3b) for the reported bounds takes ~1 ms per 4000 batches: 6 ms late in a 50-vehicle
+# window, so at most twice a second (the statistic is live; the decision itself always takes
+# the bound of all the data).
+_BOUND_PERIOD_S = 0.5
 
 
 @dataclass(frozen=True)

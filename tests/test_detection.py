@@ -111,6 +111,11 @@ def test_trajectory_form_sums_over_detectors_and_slices() -> None:
     assert b.p == pytest.approx(flat.p, rel=1e-12) and b.pmd_bound == pytest.approx(flat.pmd_bound, rel=1e-12)
     f_value = float(np.sum(MODEL.beta_cps * dt * (b.p * mu**b.p * np.log(mu) - mu**b.p + 1)))
     assert f_value == pytest.approx(-math.log(MODEL.alpha), rel=1e-10)
+    # Newton started anywhere in (0, 1] (a previous cycle's p) finds the same root.
+    for start in (0.05, 0.9 * b.p, 1.1 * b.p, 1.0):
+        warm = chernoff_bound(mu, MODEL.beta_cps * dt, MODEL.alpha, p_start=start)
+        assert warm.p == pytest.approx(b.p, rel=1e-12)
+        assert warm.threshold == pytest.approx(b.threshold, rel=1e-12)
     # Holding constant distances along the trajectory is the static case.
     const = chernoff_bound(np.repeat(MODEL.mu([0.5, 1.5, 1.5])[:, None], 400, axis=1),
                            np.full(400, MODEL.beta_cps * 0.25), MODEL.alpha)
