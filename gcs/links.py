@@ -324,8 +324,8 @@ class VehicleLink:
 
         PX4 sends 30 Hz of each by default; the planners want position as often as
         they can get it, attitude only feeds the 10 Hz published state. Fire and
-        forget from the reader thread: the ACK goes to the command queue and is
-        drained by the next command; a vehicle that refuses keeps its rate.
+        forget from whichever thread reads the link: the ACK goes to the command
+        queue and is drained by the next command; a vehicle that refuses keeps its rate.
         """
         with self._send_lock:
             for msg_id, hz in ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, self.cfg.telemetry_hz),

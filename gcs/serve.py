@@ -13,8 +13,8 @@ previous tick computed and then computes the setpoints for the next tick's
 instant (telemetry and target carried forward one period): the send leaves at
 the tick, not after a compute time that varies with the team and the machine's
 load. The tick reads the vehicles' links itself (``LinkReader.poll``), so 50
-vehicles' telemetry does not queue behind the GIL. The formation is solved on a
-thread of its own (``gcs.formation_worker``), so a long solve does not stall the
+vehicles' telemetry does not queue behind the GIL. The formation is solved in a
+process of its own (``gcs.formation_worker``), so a long solve does not stall the
 loop.
 
 On a decision with ``on_decision = "land"`` the planners fly the team
@@ -61,7 +61,7 @@ _LAND_TIMEOUT_S = 40.0
 _RETURN_TIMEOUT_S = 60.0
 _STREAM_BEFORE_OFFBOARD = 10  # setpoints streamed before asking for OFFBOARD, as PX4 requires a stream
 # The loop thread shares the GIL with the Zenoh callbacks, the bring-up threads and
-# the formation worker; at the default 5 ms a thread woken for the tick can wait that
+# the formation worker's pipe thread; at the default 5 ms a thread woken for the tick can wait that
 # long for the GIL. A short interval bounds that wait (a switch happens only when a
 # thread is waiting, so it costs little).
 _SWITCH_INTERVAL_S = 0.0005
