@@ -1,6 +1,7 @@
 """What the benchmark scripts share: free loopback ports and a process's CPU time (Linux /proc).
 
-The scripts run as ``python bench/<script>.py``, which puts this folder on ``sys.path``.
+The scripts run as ``python bench/<script>.py``, which puts this folder on ``sys.path``; the
+tests take their port blocks from here too (pytest's ``pythonpath`` in pyproject.toml).
 """
 
 from __future__ import annotations

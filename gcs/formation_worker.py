@@ -67,14 +67,13 @@ _NICE = 10
 @dataclass(frozen=True)
 class SolvedFormation:
     """A finished request: the result, the target position (ENU, m) it was solved for, and
-    when the solve started (``time.monotonic``, s) and how long it took (s)."""
+    when the solve started (``time.monotonic``, s; ``result.solve_ms`` says how long it took)."""
 
     key: Hashable
     result: FormationResult
     target_pos_enu: NDArray[np.float64]
     seq: int
     started_s: float
-    solve_s: float
 
 
 def _solve_requests(conn: Connection) -> None:
@@ -229,7 +228,7 @@ class FormationWorker:
             with self._cond:
                 self._seq += 1
                 self._done = SolvedFormation(key=key, result=result, target_pos_enu=target, seq=self._seq,
-                                             started_s=started, solve_s=took)
+                                             started_s=started)
                 rest = max(took * self._rest, self._min_period_s - took)
                 if rest > 0.0 and not self._closed:
                     self._cond.wait_for(lambda: self._closed, timeout=rest)

@@ -12,7 +12,6 @@ import contextlib
 import json
 import math
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -21,32 +20,12 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+from benchlib import free_base
 from conftest import free_port
 
 from protocol.mavlink import connect, decode_heartbeat, mavlink
 
 SITL = str(Path(sys.executable).with_name("sitl-sim"))
-
-
-def free_port_block(n: int, tries: int = 50) -> int:
-    """A base port with ``n`` consecutive free UDP ports on 127.0.0.1."""
-    for _ in range(tries):
-        base = free_port()
-        if base + n >= 65535:
-            continue
-        socks = []
-        try:
-            for k in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError(f"no block of {n} free UDP ports found")
 
 
 class SitlProcess:
@@ -62,7 +41,7 @@ class SitlProcess:
                  signing: Callable[[Any], Any] | None = None) -> None:
         self.vehicles = vehicles
         self.first_sysid = first_sysid
-        self.base_port = free_port_block(first_sysid - 1 + vehicles) - (first_sysid - 1)
+        self.base_port = free_base(first_sysid - 1 + vehicles) - (first_sysid - 1)
         self.gcs_port = free_port()
         self.args = list(args)
         self.zenoh = list(zenoh)

@@ -17,8 +17,8 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from benchlib import free_base
 from conftest import free_port
-from sitl_helpers import free_port_block
 
 from gcs.config import load_config
 
@@ -73,7 +73,7 @@ def _port_free(port: int) -> bool:
 def _config_on_free_ports(tmp_path: Path) -> tuple[Path, int]:
     """configs/sim.toml with its Zenoh router and vehicle links moved to free ports."""
     text = (ROOT / "configs" / "sim.toml").read_text()
-    base = free_port_block(3)
+    base = free_base(3)
     for k in range(3):
         text = text.replace(f"udpin:127.0.0.1:{14540 + k}", f"udpin:127.0.0.1:{base + k}")
     zport = free_port(socket.SOCK_STREAM)

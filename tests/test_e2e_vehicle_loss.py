@@ -19,8 +19,8 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from benchlib import free_base
 from conftest import free_port, stop_process, wait_for
-from sitl_helpers import free_port_block
 
 from protocol.topics import DecodeError, Detection, Formation, decode, open_session, session_config
 
@@ -43,7 +43,7 @@ def _config(tmp_path: Path, base: int, zenoh_ep: str) -> Path:
 @pytest.mark.timeout(240)
 def test_killing_a_vehicle_replans_with_the_rest_and_still_decides(tmp_path: Path) -> None:
     zenoh_ep = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
-    base = free_port_block(3)
+    base = free_base(3)
     config = _config(tmp_path, base, zenoh_ep)
     formations: list[tuple[float, Formation]] = []
     detections: list[Detection] = []

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from benchlib import free_base
 from conftest import free_port, stop_process, wait_for
-from sitl_helpers import free_port_block
 
 from gcs.links import LinkConfig, LinkReader, VehicleLink, start_links
 from protocol.mavlink import Setpoint, SigningKey, mavlink
@@ -125,7 +125,7 @@ def test_non_finite_setpoint_is_refused(vehicle) -> None:
 
 @pytest.mark.timeout(90)
 def test_one_reader_for_a_fleet_by_poll_or_by_its_thread(tmp_path: Path) -> None:
-    base = free_port_block(3)
+    base = free_base(3)
     proc = subprocess.Popen([SITL, "--vehicles", "3", "--base-port", str(base), "--gcs-port",
                              str(free_port()), "--zenoh", "none"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
