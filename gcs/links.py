@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from gcs.recorder import TlogWriter
-from protocol.frames import ned_to_enu, quat_ned_frd_to_enu_flu, quat_to_euler, yaw_ned_to_enu
+from protocol.frames import ned_to_enu_xyz, quat_ned_frd_to_enu_flu, quat_to_euler, yaw_ned_to_enu
 from protocol.mavlink import (
     CommandOutcome,
     Px4AutoSubMode,
@@ -145,6 +145,7 @@ class VehicleLink:
         self._q_enu_flu: tuple[float, ...] | None = None
         self._yaw_enu: float | None = None
         self._setpoints_sent = 0
+        self._euler_wanted = False
         self._statustext: list[str] = []
         self._version = 0
         self._cached: tuple[tuple[int, int, int], VehicleSnapshot] | None = None
@@ -200,10 +201,16 @@ class VehicleLink:
         rejected = self._signing.rejected if self._signing else 0
         key = (self._version, rejected, self._setpoints_sent)
         if self._cached is None or self._cached[0] != key:
-            snap = replace(self._base, pos_enu=self._pos_enu, vel_enu=self._vel_enu,
-                           pos_time_s=self._pos_time_s, q_enu_flu=self._q_enu_flu, yaw_enu=self._yaw_enu,
-                           statustext=tuple(self._statustext[-20:]), rejected_packets=rejected,
-                           setpoints_sent=self._setpoints_sent)
+            b = self._base
+            # The constructor, not dataclasses.replace (twice as dear): this runs for every
+            # vehicle at the loop rate.
+            snap = VehicleSnapshot(
+                sysid=b.sysid, link_up=b.link_up, discovered=b.discovered,
+                last_heartbeat_s=b.last_heartbeat_s, mode=b.mode, armed=b.armed,
+                landed_state=b.landed_state, pos_enu=self._pos_enu, vel_enu=self._vel_enu,
+                pos_time_s=self._pos_time_s, q_enu_flu=self._q_enu_flu, yaw_enu=self._yaw_enu,
+                statustext=tuple(self._statustext[-20:]), rejected_packets=rejected,
+                bad_packets=b.bad_packets, setpoints_sent=self._setpoints_sent, link_losses=b.link_losses)
             self._cached = (key, snap)
         return self._cached[1]
 
@@ -247,18 +254,28 @@ class VehicleLink:
         self._handle(msg)
 
     def drain(self) -> None:
-        """Take every message already received on this link (at most ``_DRAIN_MAX``); never blocks."""
+        """Take every message already received on this link (at most ``_DRAIN_MAX`` datagrams); never blocks.
+
+        pymavlink frames, checks (CRC, signature) and decodes each datagram
+        (``parse_buffer``); its bookkeeping of every message for ``recv_match``
+        (``post_message``: a third of the cost of a message) is left out, since
+        these links are read only here.
+        """
+        conn = self._conn
         for _ in range(_DRAIN_MAX):
             try:
-                msg = self._conn.recv_msg()
+                data = conn.recv()
             except OSError as exc:
                 # A UDP socket reports ICMP port-unreachable from an earlier send
                 # as an error on recv; the link is still usable.
                 log.debug("vehicle %d: recv: %s", self.cfg.sysid, exc)
                 continue
-            if msg is None:
+            if not data:
                 return
-            self._receive(msg)
+            if conn.first_byte:
+                conn.auto_mavlink_version(data)
+            for msg in conn.mav.parse_buffer(data) or ():
+                self._receive(msg)
 
     def _read_loop(self) -> None:
         while not self._stop.is_set():
@@ -287,10 +304,14 @@ class VehicleLink:
         now = self._clock()
         with self._changed:
             if kind == "LOCAL_POSITION_NED":
-                self._pos_enu = _floats(ned_to_enu((msg.x, msg.y, msg.z)))
-                self._vel_enu = _floats(ned_to_enu((msg.vx, msg.vy, msg.vz)))
+                self._pos_enu = ned_to_enu_xyz(msg.x, msg.y, msg.z)
+                self._vel_enu = ned_to_enu_xyz(msg.vx, msg.vy, msg.vz)
                 self._pos_time_s = now
             elif kind == "ATTITUDE_QUATERNION":
+                if self._euler_wanted:
+                    # The quaternion flows: ATTITUDE (the fallback for yaw) is not needed any more.
+                    self._euler_wanted = False
+                    self._set_interval(mavlink.MAVLINK_MSG_ID_ATTITUDE, -1.0)
                 q = quat_ned_frd_to_enu_flu((msg.q1, msg.q2, msg.q3, msg.q4))
                 self._q_enu_flu = _floats(q)
                 self._yaw_enu = float(quat_to_euler(q)[2])
@@ -320,20 +341,30 @@ class VehicleLink:
             self._changed.notify_all()
 
     def _request_telemetry(self) -> None:
-        """Ask for position at ``telemetry_hz`` and attitude at ``attitude_hz``.
+        """Ask for position at ``telemetry_hz``, attitude at ``attitude_hz``, no GLOBAL_POSITION_INT.
 
         PX4 sends 30 Hz of each by default; the planners want position as often as
-        they can get it, attitude only feeds the 10 Hz published state. Fire and
-        forget from whichever thread reads the link: the ACK goes to the command
-        queue and is drained by the next command; a vehicle that refuses keeps its rate.
+        they can get it, attitude only feeds the 10 Hz published state, and the
+        station flies in the local frame (GLOBAL_POSITION_INT, 10 Hz, is a tenth of
+        a 50-vehicle fleet's messages, read and dropped). ATTITUDE is asked for too,
+        for a vehicle that does not send ATTITUDE_QUATERNION, and switched off at the
+        first quaternion. Fire and forget from whichever thread reads the link: the
+        ACK goes to the command queue and is drained by the next command; a vehicle
+        that refuses keeps its rate.
         """
+        self._euler_wanted = True
+        for msg_id, interval_us in ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1e6 / self.cfg.telemetry_hz),
+                                    (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 1e6 / self.cfg.attitude_hz),
+                                    (mavlink.MAVLINK_MSG_ID_ATTITUDE, 1e6 / self.cfg.attitude_hz),
+                                    (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, -1.0)):
+            self._set_interval(msg_id, interval_us)
+
+    def _set_interval(self, msg_id: int, interval_us: float) -> None:
+        """MAV_CMD_SET_MESSAGE_INTERVAL, fire and forget (-1: stop the message)."""
         with self._send_lock:
-            for msg_id, hz in ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, self.cfg.telemetry_hz),
-                               (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, self.cfg.attitude_hz),
-                               (mavlink.MAVLINK_MSG_ID_ATTITUDE, self.cfg.attitude_hz)):
-                self._conn.mav.command_long_send(self.cfg.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1,
-                                                 mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
-                                                 float(msg_id), 1e6 / hz, 0, 0, 0, 0, 0)
+            self._conn.mav.command_long_send(self.cfg.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1,
+                                             mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                             float(msg_id), interval_us, 0, 0, 0, 0, 0)
 
     # ------------------------------------------------------------------ commands
 
@@ -455,11 +486,11 @@ class LinkReader:
             self._thread.join(2.0)
 
     def poll(self) -> None:
-        """Drain every link now, on the calling thread (a loop calls this once per tick)."""
+        """Drain every link with data now, on the calling thread (a loop calls this once per tick)."""
         with self._busy:
             self._polled_at = time.monotonic()
-            for link in self._links:
-                link.drain()
+            for key, _ in self._selector.select(0):
+                key.data.drain()
             self._check_locked(self._polled_at)
 
     def _check_locked(self, now: float) -> None:

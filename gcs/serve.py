@@ -287,6 +287,7 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
             last_report = last_tick = next_tick
             busy: list[float] = []
             pending: dict[int, Setpoint] = {}
+            observed: dict[int, float] = {}
             while not stop.is_set():
                 now_wall = time.time()
                 tick_start = time.monotonic()
@@ -308,7 +309,10 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
                 if track is not None:
                     station.observe_target(track)
                 for sysid, s in snaps.items():
-                    if s.pos_enu is not None and s.vel_enu is not None and s.pos_time_s is not None:
+                    # Each position once: telemetry comes at half the loop rate or less.
+                    if s.pos_enu is not None and s.vel_enu is not None and s.pos_time_s is not None \
+                            and s.pos_time_s != observed.get(sysid):
+                        observed[sysid] = s.pos_time_s
                         station.observe_vehicle(sysid, now_wall - (time.monotonic() - s.pos_time_s),
                                                 s.pos_enu, s.vel_enu)
                 for b in batches:
@@ -323,8 +327,10 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
                     if v.active.is_set() and (s.mode != "OFFBOARD" or not s.link_up):
                         v.dropped.set()
                 step = station.step(now_wall + period, dt, streaming, active)
-                pending = {sysid: Setpoint(pos_enu=out.pos_enu, vel_enu=out.vel_enu, acc_enu=out.acc_enu,
-                                           yaw_enu=out.yaw_enu)
+                # Plain floats: packing numpy scalars into a message costs three times as much.
+                pending = {sysid: Setpoint(pos_enu=tuple(out.pos_enu.tolist()),
+                                           vel_enu=tuple(out.vel_enu.tolist()),
+                                           acc_enu=tuple(out.acc_enu.tolist()), yaw_enu=float(out.yaw_enu))
                            for sysid, out in step.setpoints.items()}
                 # Each vehicle's state at 10 Hz, a share of the fleet per tick (50 at once were a
                 # 1.5 ms bump every tenth tick); the formation and the detection at 10 Hz.

@@ -19,10 +19,12 @@ from numpy.typing import ArrayLike, NDArray
 __all__ = [
     "EARTH_RADIUS_M",
     "enu_to_ned",
+    "enu_to_ned_xyz",
     "flu_to_frd",
     "frd_to_flu",
     "geodetic_to_ned",
     "ned_to_enu",
+    "ned_to_enu_xyz",
     "ned_to_geodetic",
     "quat_conj",
     "quat_enu_flu_to_ned_frd",
@@ -73,6 +75,21 @@ def enu_to_ned(v_enu: ArrayLike) -> FloatArray:
 def ned_to_enu(v_ned: ArrayLike) -> FloatArray:
     """Position, velocity or acceleration from NED world to ENU world, shape (..., 3)."""
     return _vec(v_ned)[..., _ENU_NED_PERM] * _ENU_NED_SIGN
+
+
+def ned_to_enu_xyz(x: float, y: float, z: float) -> tuple[float, float, float]:
+    """One NED vector, given by its components, as an ENU tuple (m, m/s or m/s²).
+
+    The per-message form of :func:`ned_to_enu`: a link converts every telemetry
+    message of every vehicle, and building an array for three numbers costs more
+    than the swap itself.
+    """
+    return float(y), float(x), -float(z)
+
+
+def enu_to_ned_xyz(x: float, y: float, z: float) -> tuple[float, float, float]:
+    """One ENU vector, given by its components, as an NED tuple (per setpoint: :func:`enu_to_ned`)."""
+    return float(y), float(x), -float(z)
 
 
 def flu_to_frd(v_flu: ArrayLike) -> FloatArray:
@@ -209,6 +226,8 @@ def quat_to_euler(q: ArrayLike) -> FloatArray:
 
 def wrap_pi(angle: ArrayLike) -> FloatArray | float:
     """Wrap angles to [-pi, pi)."""
+    if isinstance(angle, float | int):
+        return (float(angle) + math.pi) % (2 * math.pi) - math.pi
     a = np.asarray(angle, dtype=np.float64)
     w = (a + math.pi) % (2 * math.pi) - math.pi
     return float(w) if w.ndim == 0 else w
@@ -216,22 +235,30 @@ def wrap_pi(angle: ArrayLike) -> FloatArray | float:
 
 def yaw_enu_to_ned(yaw_enu: ArrayLike) -> FloatArray | float:
     """Heading from ENU (from east, counter-clockwise) to NED (from north, clockwise), rad."""
+    if isinstance(yaw_enu, float | int):
+        return wrap_pi(math.pi / 2 - yaw_enu)
     return wrap_pi(math.pi / 2 - np.asarray(yaw_enu, dtype=np.float64))
 
 
 def yaw_ned_to_enu(yaw_ned: ArrayLike) -> FloatArray | float:
     """Heading from NED (from north, clockwise) to ENU (from east, counter-clockwise), rad."""
+    if isinstance(yaw_ned, float | int):
+        return wrap_pi(math.pi / 2 - yaw_ned)
     return wrap_pi(math.pi / 2 - np.asarray(yaw_ned, dtype=np.float64))
 
 
 def yawrate_enu_to_ned(rate_enu: ArrayLike) -> FloatArray | float:
     """Yaw rate about ENU up to yaw rate about NED down, rad/s."""
+    if isinstance(rate_enu, float | int):
+        return -float(rate_enu)
     r = -np.asarray(rate_enu, dtype=np.float64)
     return float(r) if r.ndim == 0 else r
 
 
 def yawrate_ned_to_enu(rate_ned: ArrayLike) -> FloatArray | float:
     """Yaw rate about NED down to yaw rate about ENU up, rad/s."""
+    if isinstance(rate_ned, float | int):
+        return -float(rate_ned)
     r = -np.asarray(rate_ned, dtype=np.float64)
     return float(r) if r.ndim == 0 else r
 

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from protocol.frames import enu_to_ned, ned_to_enu, yaw_enu_to_ned, yaw_ned_to_enu, yawrate_enu_to_ned
+from protocol.frames import enu_to_ned_xyz, ned_to_enu, yaw_enu_to_ned, yaw_ned_to_enu, yawrate_enu_to_ned
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil
@@ -317,14 +317,10 @@ class Setpoint:
 
     def is_finite(self) -> bool:
         """True when every field in use is finite (a vehicle refuses non-finite setpoints)."""
-        vals: list[float] = []
         for v in (self.pos_enu, self.vel_enu, self.acc_enu):
-            if v is not None:
-                vals.extend(v)
-        for s in (self.yaw_enu, self.yaw_rate_enu):
-            if s is not None:
-                vals.append(s)
-        return all(math.isfinite(x) for x in vals)
+            if v is not None and not all(map(math.isfinite, v)):
+                return False
+        return all(s is None or math.isfinite(s) for s in (self.yaw_enu, self.yaw_rate_enu))
 
 
 def _triple(v: ArrayLike) -> tuple[float, float, float]:
@@ -335,24 +331,26 @@ def _triple(v: ArrayLike) -> tuple[float, float, float]:
 def setpoint_to_msg(sp: Setpoint, target_system: int, target_component: int = 1,
                     time_boot_ms: int = 0) -> Any:
     """Pack an ENU setpoint as SET_POSITION_TARGET_LOCAL_NED (frame MAV_FRAME_LOCAL_NED)."""
-    zero = (0.0, 0.0, 0.0)
-    # One conversion for the three vectors: this runs per vehicle at 100 Hz.
-    vecs = [zero if v is None else v for v in (sp.pos_enu, sp.vel_enu, sp.acc_enu)]
-    ned = enu_to_ned(vecs).ravel().tolist()
-    yaw = float(yaw_enu_to_ned(sp.yaw_enu)) if sp.yaw_enu is not None else 0.0
-    rate = float(yawrate_enu_to_ned(sp.yaw_rate_enu)) if sp.yaw_rate_enu is not None else 0.0
-    mask = type_mask(
-        position=sp.pos_enu is not None,
-        velocity=sp.vel_enu is not None,
-        acceleration=sp.acc_enu is not None,
-        yaw=sp.yaw_enu is not None,
-        yaw_rate=sp.yaw_rate_enu is not None,
-    )
+    # Component by component, without arrays: this runs per vehicle at 100 Hz.
+    ned = [c for v in (sp.pos_enu, sp.vel_enu, sp.acc_enu)
+           for c in (_ZERO3 if v is None else enu_to_ned_xyz(*v))]
+    yaw = float(yaw_enu_to_ned(float(sp.yaw_enu))) if sp.yaw_enu is not None else 0.0
+    rate = float(yawrate_enu_to_ned(float(sp.yaw_rate_enu))) if sp.yaw_rate_enu is not None else 0.0
+    mask = _MASKS[(sp.pos_enu is not None, sp.vel_enu is not None, sp.acc_enu is not None,
+                   sp.yaw_enu is not None, sp.yaw_rate_enu is not None)]
     return mavlink.MAVLink_set_position_target_local_ned_message(
         time_boot_ms & 0xFFFFFFFF, target_system, target_component,
         mavlink.MAV_FRAME_LOCAL_NED, mask,
         *ned, yaw, rate,
     )
+
+
+_ZERO3 = (0.0, 0.0, 0.0)
+_MASKS = {(pos, vel, acc, yaw, rate): type_mask(position=pos, velocity=vel, acceleration=acc, yaw=yaw,
+                                                 yaw_rate=rate)
+          for pos in (False, True) for vel in (False, True) for acc in (False, True)
+          for yaw in (False, True) for rate in (False, True)}
+"""type_mask by which of (position, velocity, acceleration, yaw, yaw rate) a setpoint uses."""
 
 
 def setpoint_from_msg(msg: Any) -> Setpoint:

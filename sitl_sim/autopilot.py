@@ -118,6 +118,8 @@ STREAM_DEFAULT_HZ: dict[int, float] = {
 }
 """Default telemetry rates (Hz) per message id, close to PX4's onboard/normal link profiles."""
 
+_GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
+
 _ON_REQUEST_ONLY = {M.MAVLINK_MSG_ID_AUTOPILOT_VERSION}
 
 _SENSORS = (
@@ -310,7 +312,11 @@ class Autopilot:
         self._state: VehicleSnapshot | None = None
         self._on_ground = True
         self._interval: dict[int, float] = {k: 1.0 / hz for k, hz in STREAM_DEFAULT_HZ.items()}
-        self._due: dict[int, float] = dict.fromkeys(self._interval, 0.0)
+        # Each vehicle's streams start at a phase of their own (golden-ratio spread by sysid), as
+        # vehicles booted at different times do: in step, a fleet's telemetry arrives in bursts of
+        # every vehicle at once (50 vehicles: ~250 messages in one 10 ms tick, none in the next).
+        self._phase = (config.sysid * _GOLDEN) % 1.0
+        self._due: dict[int, float] = {k: self._phase * iv for k, iv in self._interval.items()}
         self._outbox: list[Any] = []
         self._log: list[LogLine] = []
         self._last_notice: dict[str, float] = {}
@@ -898,7 +904,7 @@ class Autopilot:
             self._interval[mid] = 1.0 / STREAM_DEFAULT_HZ[mid]
         else:
             self._interval[mid] = us / 1e6
-        self._due[mid] = self._now
+        self._due[mid] = self._now + self._phase * min(self._interval[mid], 1.0)
         return M.MAV_RESULT_ACCEPTED, None, []
 
     def _cmd_get_interval(self, p: list[float]) -> tuple[int, str | None, list[Any]]:

@@ -164,6 +164,8 @@ def test_one_reader_for_a_fleet_by_poll_or_by_its_thread(tmp_path: Path) -> None
         t_before = links[1].snapshot().pos_time_s
         assert links[1].wait_until(lambda s: s.pos_time_s > t_before, 5)
         links[1].close()
+        # Enough of vehicle 3's telemetry at the asked rates for the count below (~60 messages a second).
+        assert wait_for(lambda: links[2]._tlog is not None and links[2]._tlog.messages >= 250, 15)
         links[2].close()
         assert not reader._thread.is_alive()
     finally:
@@ -171,14 +173,23 @@ def test_one_reader_for_a_fleet_by_poll_or_by_its_thread(tmp_path: Path) -> None
             if link._reader is not None:
                 link.close()
         stop_process(proc)
-    # The station asks for position at 50 Hz and attitude at 10 Hz, and each vehicle obliges.
+    # At link-up the station asks for position at 50 Hz, attitude at 10 Hz, no GLOBAL_POSITION_INT
+    # (10 Hz by default) and, once ATTITUDE_QUATERNION comes, no ATTITUDE (20 Hz by default); from
+    # the answers on (the first COMMAND_ACK), each vehicle obliges.
     from pymavlink import mavutil
 
     log = mavutil.mavlink_connection(str(tmp_path / "vehicle-3.tlog"))
-    counts: dict[str, int] = {}
-    while (m := log.recv_match(type=["LOCAL_POSITION_NED", "ATTITUDE_QUATERNION"])) is not None:
-        counts[m.get_type()] = counts.get(m.get_type(), 0) + 1
+    counts = dict.fromkeys(("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "ATTITUDE"),
+                           0)
+    acked: float | None = None
+    while (m := log.recv_match(type=["COMMAND_ACK", *counts])) is not None:
+        if m.get_type() == "COMMAND_ACK":
+            acked = m._timestamp if acked is None else acked
+        elif acked is not None and m._timestamp > acked + 0.2:
+            counts[m.get_type()] += 1
+    assert counts["LOCAL_POSITION_NED"] >= 50
     assert 3.5 <= counts["LOCAL_POSITION_NED"] / counts["ATTITUDE_QUATERNION"] <= 6.5
+    assert counts["GLOBAL_POSITION_INT"] == counts["ATTITUDE"] == 0
 
 
 def test_a_stream_link_cannot_share_a_reader() -> None:
@@ -192,3 +203,33 @@ def test_a_stream_link_cannot_share_a_reader() -> None:
         finally:
             link.close()
         server.close()
+
+
+def test_a_snapshot_carries_every_field() -> None:
+    """The snapshot is built field by field (dataclasses.replace is too dear at the loop rate):
+    none may be left at its default."""
+    import dataclasses
+
+    from gcs.links import VehicleSnapshot
+
+    link = VehicleLink(LinkConfig(sysid=4, endpoint=f"udpin:127.0.0.1:{free_port()}"))
+    try:
+        values = {"sysid": 4, "link_up": True, "discovered": True, "last_heartbeat_s": 12.5,
+                  "mode": "OFFBOARD", "armed": True, "landed_state": "in_air", "pos_enu": (1.0, 2.0, 3.0),
+                  "vel_enu": (0.1, 0.2, 0.3), "pos_time_s": 12.0, "q_enu_flu": (1.0, 0.0, 0.0, 0.0),
+                  "yaw_enu": 0.5, "statustext": ("hello",), "rejected_packets": 0, "bad_packets": 2,
+                  "setpoints_sent": 7, "link_losses": 1}
+        defaults = VehicleSnapshot(sysid=4)
+        assert {f.name for f in dataclasses.fields(VehicleSnapshot)} == set(values)
+        assert all(getattr(defaults, k) != v for k, v in values.items()
+                   if k not in ("sysid", "rejected_packets"))
+        link._base = VehicleSnapshot(**values)
+        link._pos_enu, link._vel_enu = values["pos_enu"], values["vel_enu"]
+        link._pos_time_s = values["pos_time_s"]
+        link._q_enu_flu, link._yaw_enu = values["q_enu_flu"], values["yaw_enu"]
+        link._statustext, link._setpoints_sent = ["hello"], 7
+        link._version += 1
+        link._clock = lambda: 13.0  # within the loss timeout of the heartbeat at 12.5 s
+        assert link.snapshot() == VehicleSnapshot(**values)
+    finally:
+        link.close()
