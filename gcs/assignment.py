@@ -45,8 +45,12 @@ def optimal_assignment(vehicle_pos: ArrayLike, goals: ArrayLike) -> NDArray[np.i
     x, g = _check("vehicle_pos", vehicle_pos), _check("goals", goals)
     if x.shape != g.shape:
         raise ValueError(f"need as many goals as vehicles, got {g.shape[0]} goals for {x.shape[0]}")
-    rows, cols = linear_sum_assignment(_cost_matrix(x, g))
-    perm = np.empty(x.shape[0], dtype=np.int64)
+    return _optimal(_cost_matrix(x, g))
+
+
+def _optimal(cost: NDArray[np.float64]) -> NDArray[np.int64]:
+    rows, cols = linear_sum_assignment(cost)
+    perm = np.empty(cost.shape[0], dtype=np.int64)
     perm[rows] = cols
     return perm
 
@@ -85,11 +89,13 @@ class Assigner:
             On shapes other than (N, 3) with equal N, or non-finite values.
         """
         x, g = _check("vehicle_pos", vehicle_pos), _check("goals", goals)
-        best = optimal_assignment(x, g)
+        if x.shape != g.shape:
+            raise ValueError(f"need as many goals as vehicles, got {g.shape[0]} goals for {x.shape[0]}")
+        cost = _cost_matrix(x, g)
+        best = _optimal(cost)
         if self._perm is None or self._perm.size != best.size:
             self._perm = best
             return best.copy()
-        cost = _cost_matrix(x, g)
         idx = np.arange(best.size)
         gain = float(cost[idx, self._perm].sum() - cost[idx, best].sum())
         if gain > self.margin_m2 and not np.array_equal(best, self._perm):

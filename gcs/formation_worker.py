@@ -26,7 +26,9 @@ tenth of a second old lags the target by a few centimetres; re-solving it every
 tick buys nothing).
 
 A solver goes to the worker process once, pickled as it was built (it must not
-have solved in this process); its warm starts then live in the worker. Should
+have solved in this process), or as a function that builds it there (building a
+50-vehicle solver takes 0.2 s, which the loop should not wait for); its warm
+starts then live in the worker. Should
 the process die, the request in flight is lost, a new process starts and the
 next request carries the solvers again.
 
@@ -44,7 +46,7 @@ import os
 import pickle
 import threading
 import time
-from collections.abc import Hashable
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any
@@ -91,9 +93,14 @@ def _solve_requests(conn: Connection) -> None:
         if request is None:
             return
         token, blob, target, prev = request
-        if blob is not None:
-            solvers[token] = pickle.loads(blob)
         t0 = time.monotonic()
+        if blob is not None:
+            sent = pickle.loads(blob)
+            try:
+                solvers[token] = sent if isinstance(sent, FormationSolver) else sent()
+            except Exception as exc:  # reported to the parent, which logs it
+                conn.send((f"could not build the formation solver: {exc!r}", t0, 0.0))
+                continue
         result = solvers[token].solve(target, prev)  # never raises (FormationSolver.solve)
         conn.send((result, t0, time.monotonic() - t0))
 
@@ -126,8 +133,9 @@ class FormationWorker:
         self._closed = False
         self._idle = False  # waiting for a request (not solving, not resting)
         # Each solver once pickled, kept alive with its blob so that its id stays its token.
-        self._solvers: dict[int, tuple[FormationSolver, bytes]] = {}
+        self._solvers: dict[int, tuple[FormationSolver | Callable[[], FormationSolver], bytes]] = {}
         self._sent: set[int] = set()
+        self._broken: set[int] = set()
         self._proc, self._conn = self._spawn()
         self._thread = threading.Thread(target=self._run, name="formation", daemon=True)
         self._thread.start()
@@ -141,10 +149,15 @@ class FormationWorker:
         theirs.close()
         return proc, ours
 
-    def submit(self, key: Hashable, solver: FormationSolver, target_pos_enu: NDArray[np.float64],
+    def submit(self, key: Hashable, solver: FormationSolver | Callable[[], FormationSolver],
+               target_pos_enu: NDArray[np.float64],
                prev_positions: NDArray[np.float64] | None = None) -> None:
         """Ask for ``solver.solve(target_pos_enu, prev_positions)``; replaces a request not yet
         started. Never blocks (but the first request with a solver pickles it).
+
+        ``solver`` is a solver, or a picklable function without arguments that builds one
+        (e.g. a ``functools.partial`` of ``FormationSolver``): then it is built in the worker,
+        once. A function that fails there is logged and its requests are dropped.
 
         Raises
         ------
@@ -154,6 +167,8 @@ class FormationWorker:
         prev = None if prev_positions is None else np.array(prev_positions, dtype=float)
         token = id(solver)
         with self._cond:
+            if token in self._broken:
+                return
             if token not in self._solvers:
                 try:
                     blob = pickle.dumps(solver)
@@ -225,6 +240,11 @@ class FormationWorker:
                     self._sent.clear()
                 continue
             self._sent.add(token)
+            if isinstance(result, str):
+                log.error("formation worker: %s; its requests are dropped", result)
+                with self._cond:
+                    self._broken.add(token)
+                continue
             with self._cond:
                 self._seq += 1
                 self._done = SolvedFormation(key=key, result=result, target_pos_enu=target, seq=self._seq,

@@ -120,6 +120,33 @@ def mean_mu_over_interval(
     return float(np.trapezoid(mu, ts) / (t1 - t0))
 
 
+class _Samples:
+    """SNR and exposure of every folded batch, in arrays that grow by doubling.
+
+    The bound is solved on all of them: a list turned into an array for each solve cost
+    1.3 ms at 25 000 batches (a 50-vehicle team's half minute), more than the solve.
+    """
+
+    def __init__(self) -> None:
+        self._a = np.empty((2, 1024))
+        self.n = 0
+
+    def append(self, mu: float, w: float) -> None:
+        if self.n == self._a.shape[1]:
+            self._a = np.concatenate([self._a, np.empty_like(self._a)], axis=1)
+        self._a[0, self.n] = mu
+        self._a[1, self.n] = w
+        self.n += 1
+
+    @property
+    def mu(self) -> np.ndarray:
+        return self._a[0, :self.n]
+
+    @property
+    def w(self) -> np.ndarray:
+        return self._a[1, :self.n]
+
+
 @dataclass(frozen=True)
 class FusionStatus:
     """Test state at time ``t`` (sender clock, s); fields of the Detection payload plus details.
@@ -222,9 +249,7 @@ class LrtFusion:
         self._alpha_t = model.alpha - self._alpha_e
         self._upper = -math.log(alpha_e) if sequential else math.inf
         self._lower = math.log(early_pmd) if sequential else -math.inf
-        self._log_mu: list[float] = []
-        self._mu: list[float] = []
-        self._w: list[float] = []
+        self._data = _Samples()
         self._stat = 0.0
         self._tracks: dict[int, _Track] = {}
         self._refused: dict[str, int] = {}
@@ -276,9 +301,7 @@ class LrtFusion:
             return self._refuse("duplicate")
         w = self.model.beta_cps * (batch.t1 - batch.t0)
         log_mu = math.log(mean_mu)
-        self._log_mu.append(log_mu)
-        self._mu.append(float(mean_mu))
-        self._w.append(w)
+        self._data.append(float(mean_mu), w)
         self._stat += batch.counts * log_mu - w * (mean_mu - 1.0)
         self._bound_stale = True
         if self.sequential and self._decision == "pending":
@@ -334,8 +357,9 @@ class LrtFusion:
                 t is None or t - self._bound_t >= self._bound_period_s or t < self._bound_t)):
             # Warm: the root moves little between two reports.
             p0 = self._bound.p if self._bound is not None and self._bound.feasible else 1.0
-            self._bound = chernoff_bound(np.asarray(self._mu), np.asarray(self._w), self._alpha_t, p0) \
-                if self._w else chernoff_bound(np.ones(1), np.zeros(1), self._alpha_t)
+            d = self._data
+            self._bound = chernoff_bound(d.mu, d.w, self._alpha_t, p0) if d.n \
+                else chernoff_bound(np.ones(1), np.zeros(1), self._alpha_t)
             self._bound_stale = False
             self._bound_t = -math.inf if t is None else t
         return self._bound
@@ -356,7 +380,7 @@ class LrtFusion:
             threshold=b.threshold, pfa_bound=self._alpha_e + b.pfa_bound, pmd_bound=pmd,
             decision=self._decision, decided_at_s=self._decided_at, gaps=self.gaps,
             p=b.p, feasible=b.feasible, reason=self._reason or b.reason,
-            batches=len(self._w), refused=sum(self._refused.values()),
+            batches=self._data.n, refused=sum(self._refused.values()),
         )
 
     @property

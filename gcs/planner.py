@@ -510,19 +510,18 @@ class FleetPlanner:
             return []
         p = self.params
         pos, vel = arrays["pos_enu"], arrays["vel_enu"]
-        known = [i in self._refs for i in ids]
-        prev = None
-        if all(known):
-            prev = ReferenceState(np.stack([self._refs[i][0] for i in ids]),
-                                  np.stack([self._refs[i][1] for i in ids]))
-        ref = _anchor(prev, pos, vel, p)
+        ref = _anchor(None, pos, vel, p)
         # Where each reference is heading, r + tau a (the filter's last output, up to the a_max
         # clip); a reference (re-)anchored at its vehicle heads for the vehicle's velocity.
         heading = ref.vel_enu.copy()
-        for k, i in enumerate(ids):
-            if known[k] and np.linalg.norm(self._refs[i][0] - pos[k]) <= p.reanchor_m:
-                # Members that have a reference keep it; only new ones start from their state.
-                ref.pos_enu[k], ref.vel_enu[k], heading[k] = self._refs[i]
+        known = np.flatnonzero([i in self._refs for i in ids])
+        if known.size:
+            # Members that have a reference within reanchor_m of their vehicle keep it; the
+            # others (new, or left behind) start from their measured state.
+            stored = np.array([self._refs[ids[k]] for k in known])
+            keep = np.linalg.norm(stored[:, 0] - pos[known], axis=1) <= p.reanchor_m
+            known, stored = known[keep], stored[keep]
+            ref.pos_enu[known], ref.vel_enu[known], heading[known] = stored[:, 0], stored[:, 1], stored[:, 2]
         everyone = np.concatenate([pos, others])
         # Each neighbour's row in the frame of where its reference is heading: the frame of its
         # reference velocity itself lags its filter by tau, so a vehicle following a braking one

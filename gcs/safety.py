@@ -243,7 +243,7 @@ def project_velocity(vel_nom_enu: ArrayLike, A: ArrayLike, b: ArrayLike, v_max: 
     v, active, resid = np.empty((P, 3)), np.empty(P, np.int64), np.empty(P)
     _project_kernel(np.ascontiguousarray(v0), np.ascontiguousarray(A), np.ascontiguousarray(b), float(v_max),
                     float(keep_right), int(n_reciprocal), int(max_sweeps), float(tol), v, active, resid,
-                    np.empty(K), np.empty(K, np.int64), np.empty((2, K)))
+                    np.empty(K), np.empty(K, np.int64), np.empty((3, K)))
     return SafetyResult(v.reshape(*shape, 3), active.reshape(shape), resid.reshape(shape))
 
 
@@ -254,7 +254,7 @@ def _project_kernel(v0: NDArray, A: NDArray, b: NDArray, v_max: float, keep_righ
                     scratch: NDArray) -> None:  # pragma: no cover - compiled
     """``project_velocity`` on (P, 3), (P, K, 3), (P, K), written into velocities ``v`` (P, 3), active
     counts ``active`` (P,) and residuals ``resid`` (P,) (the kernel allocates nothing, which keeps its
-    compilation short); ``mu``, ``rows`` (K,) and ``scratch`` (2, K) are work space."""
+    compilation short); ``mu``, ``rows`` (K,) and ``scratch`` (3, K) are work space."""
     P, K = b.shape
     for p in range(P):
         Ap, bp = A[p], b[p]
@@ -296,7 +296,7 @@ def _hildreth_member(x: float, y: float, z: float, A: NDArray, b: NDArray, mu: N
     ``b = −inf`` or a zero normal skipped), until no multiplier moves by more than ``tol`` (as a
     velocity, ``|Δμ_k| ‖a_k‖``) in a sweep or ``max_sweeps`` sweeps are done. A nominal that
     already satisfies every row is returned as it is. Returns v and the number of rows with
-    μ_k > 0; writes μ into ``mu`` (K,); ``rows`` (K,) and ``scratch`` (2, K) are work space.
+    μ_k > 0; writes μ into ``mu`` (K,); ``rows`` (K,) and ``scratch`` (3, K) are work space.
     """
     K = b.shape[0]
     for k in range(K):
@@ -308,7 +308,7 @@ def _hildreth_member(x: float, y: float, z: float, A: NDArray, b: NDArray, mu: N
             break
     if not violated:
         return x, y, z, 0
-    norm2, norm = scratch[0], scratch[1]
+    norm2, norm, wake = scratch[0], scratch[1], scratch[2]
     n_rows = 0
     for k in range(K):
         n2 = A[k, 0] * A[k, 0] + A[k, 1] * A[k, 1] + A[k, 2] * A[k, 2]
@@ -316,14 +316,23 @@ def _hildreth_member(x: float, y: float, z: float, A: NDArray, b: NDArray, mu: N
             rows[n_rows] = k
             norm2[n_rows] = n2
             norm[n_rows] = math.sqrt(n2)
+            wake[n_rows] = 0.0
             n_rows += 1
+    # A row with μ = 0 and slack s (a · v − b ≥ 0) cannot be violated before v has travelled
+    # s / ‖a‖; until then its update is μ = 0 again, and it is skipped. ``moved`` is the length of
+    # v's path so far, ``wake`` where on it each resting row must be looked at again. A crowd's
+    # member has rows for fifty neighbours, most of them slack: same iterates, a fraction of the work.
+    moved = 0.0
     for _ in range(max_sweeps):
         change = 0.0
         for r in range(n_rows):
             k = rows[r]
+            if mu[k] == 0.0 and moved < wake[r]:
+                continue
             a0, a1, a2 = A[k, 0], A[k, 1], A[k, 2]
-            new = mu[k] + (b[k] - (a0 * x + a1 * y + a2 * z)) / norm2[r]
-            if new < 0.0:
+            slack = (a0 * x + a1 * y + a2 * z) - b[k]
+            new = mu[k] - slack / norm2[r]
+            if new <= 0.0:
                 new = 0.0
             dm = new - mu[k]
             if dm != 0.0:
@@ -331,7 +340,12 @@ def _hildreth_member(x: float, y: float, z: float, A: NDArray, b: NDArray, mu: N
                 y += dm * a1
                 z += dm * a2
                 mu[k] = new
-                change = max(change, abs(dm) * norm[r])
+                step = abs(dm) * norm[r]
+                moved += step
+                change = max(change, step)
+            if new == 0.0:
+                # Resting: its slack now is the old one plus what the step along a itself added.
+                wake[r] = moved + max(slack + dm * norm2[r], 0.0) / norm[r]
         if change < tol:
             break
     n_active = 0

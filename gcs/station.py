@@ -37,8 +37,9 @@ from __future__ import annotations
 import logging
 import math
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
+from functools import partial
 
 import numpy as np
 from numpy.typing import NDArray
@@ -158,10 +159,12 @@ class GroundStation:
                                             v_max=safety.v_max_m_s, d1_m=safety.formation_d1_m,
                                             min_altitude_m=safety.min_altitude_m + safety.tracking_margin_m)
         self._planner = FleetPlanner(cfg.scenario, self.planner_params)
-        self._solvers: dict[int, FormationSolver] = {}
+        self._solvers: dict[int, FormationSolver | Callable[[], FormationSolver]] = {}
         self._assigner = Assigner(margin=p.assignment_margin_m2)
         self._team: tuple[int, ...] = ()
         self._last: FormationResult | None = None
+        self._assigned: FormationResult | None = None
+        self._weights: list[float] = []
         self._goals: dict[int, NDArray[np.float64]] = {}
         self._hold: dict[int, NDArray[np.float64]] = {}
         self._home: dict[int, NDArray[np.float64]] = {}
@@ -233,13 +236,18 @@ class GroundStation:
                 result = self._formation(team, tgt_pos)
                 if result is not None:
                     planned = team
-                    positions = np.asarray([self._tracks[s].latest()[1] for s in team])  # type: ignore[index]
-                    perm = self._assigner.assign(positions, result.positions_enu)
-                    self._offsets = {s: result.offsets[perm[k]] for k, s in enumerate(team)}
+                    if result is not self._assigned:
+                        # Eq. (5) for each new formation (the worker's come at most 10 a second);
+                        # in between, the offsets of the last one move with the target.
+                        perm = self._assigner.assign(self._latest(team)[1], tgt_pos + result.offsets)
+                        self._assigned = result
+                        self._offsets = {s: result.offsets[perm[k]] for k, s in enumerate(team)}
+                        self._weights = result.weights[perm].tolist()
+                    goals_enu = tgt_pos + np.array([self._offsets[s] for s in team])
                     formation_payload = Formation(
-                        t=t, sysids=list(team), goals_enu=[_v3(tgt_pos + self._offsets[s]) for s in team],
-                        weights=[float(result.weights[perm[k]]) for k in range(len(team))],
-                        status=result.status, solve_ms=result.solve_ms, pmd_bound=float(result.pmd_bound))
+                        t=t, sysids=list(team), goals_enu=[tuple(g) for g in goals_enu.tolist()],
+                        weights=self._weights, status=result.status, solve_ms=result.solve_ms,
+                        pmd_bound=float(result.pmd_bound))
                 else:
                     # The new team's formation is still being solved: the members that had a
                     # place keep it (a subset of a feasible formation is feasible), the rest hold.
@@ -250,23 +258,21 @@ class GroundStation:
                 for s in planned:
                     self._goals[s] = tgt_pos + self._offsets[s]
         if planned:
-            states = [self._tracks[s].latest() for s in planned]
+            t_meas, pos, vel = self._latest(planned)
             # Telemetry is a few ms to a frame old: carry it to now.
-            pos = np.asarray([p + v * min(max(t - tp, 0.0), _MAX_EXTRAPOLATION_S)
-                              for tp, p, v in states])  # type: ignore[misc]
-            vel = np.asarray([v for _, _, v in states])  # type: ignore[misc]
+            pos = pos + vel * np.clip(t - t_meas, 0.0, _MAX_EXTRAPOLATION_S)[:, None]
             goal_arr = np.asarray([self._goals[s] for s in planned])
             # The planners keep the formation's d2 (d2 + tracking margin) from the target, as d1.
             keep_off = None if target is None else (target[0], target[1], self.cfg.safety.formation_d2_m)
             outs = self._planner.step(dt, planned, pos, vel, goal_arr, np.tile(tgt_vel, (len(planned), 1)),
                                       self._others(planned), keep_off)
-            near_goal = np.linalg.norm(pos - goal_arr, axis=1) < _IN_FORMATION_M
-            for k, s in enumerate(planned):
+            near_goal = (np.linalg.norm(pos - goal_arr, axis=1) < _IN_FORMATION_M).tolist()
+            for k, (s, goal) in enumerate(zip(planned, goal_arr.tolist(), strict=True)):
                 out = self._guard(outs[k])
                 setpoints[s] = out
-                goals[s] = _v3(goal_arr[k])
+                goals[s] = tuple(goal)
                 phi[s] = float(out.phi)
-                near = bool(near_goal[k])
+                near = near_goal[k]
                 in_form[s] = near and not self._returning
                 if near and self._returning:
                     at_home.add(s)
@@ -301,15 +307,20 @@ class GroundStation:
         return pos + vel * min(max(t - t_track, 0.0), 0.5), vel
 
     def _formation(self, team: tuple[int, ...], target_pos: NDArray[np.float64]) -> FormationResult | None:
+        """The team's formation: a new result when one was solved, else the last one again (the same
+        object); None while a new team's first one is solved. Place it with ``target + offsets``."""
         n = len(team)
         solver = self._solvers.get(n)
         if solver is None:
             # Goals stay outside the planner's inflated obstacles, by the tracking margin: a goal
             # the planner cannot reach sets its vehicle against its neighbours.
-            solver = self._solvers[n] = FormationSolver(
-                n, self.cfg.safety.formation_d1_m, self.cfg.safety.formation_d2_m, self._floor, self.model,
-                self.cfg.detection.deadline_s, obstacles=self.cfg.scenario.obstacles,
+            build = partial(
+                FormationSolver, n, self.cfg.safety.formation_d1_m, self.cfg.safety.formation_d2_m,
+                self._floor, self.model, self.cfg.detection.deadline_s, obstacles=self.cfg.scenario.obstacles,
                 obstacle_clearance_m=self.planner_params.clearance_m + self.cfg.safety.tracking_margin_m)
+            # With a worker, the solver is built there: building one takes 60-210 ms for 10-50
+            # vehicles, a stall of the loop at every change of the team.
+            solver = self._solvers[n] = build() if self._worker is None else build
         if team != self._team:
             log.info("team is now %s: re-planning the formation for %d vehicle(s)", list(team), n)
             known = [self._goals[s] for s in team if s in self._goals]
@@ -341,10 +352,11 @@ class GroundStation:
             self._worker.submit(key, solver, target_pos)
             if done is None or done.seq == self._seen_seq:
                 assert self._last is not None  # this team's first result was taken before
-                # Offsets of a feasible formation keep d1 and d2 wherever the target is.
-                return replace(self._last, positions_enu=target_pos + self._last.offsets)
+                # Offsets of a feasible formation keep d1 and d2 wherever the target is (the
+                # caller places them: positions_enu is where the target was when it was solved).
+                return self._last
             self._seen_seq = done.seq
-            result = replace(done.result, positions_enu=target_pos + done.result.offsets)
+            result = done.result
         if result.fallback:
             log.warning("formation: %s (holding the last feasible formation)", result.status)
         self._last = result
@@ -360,6 +372,14 @@ class GroundStation:
         vel[2] = max(vel[2], 0.0)
         acc[2] = max(acc[2], 0.0)
         return replace(out, pos_enu=pos, vel_enu=vel, acc_enu=acc)
+
+    def _latest(self, ids: Sequence[int]) -> tuple[NDArray[np.float64], NDArray[np.float64],
+                                                   NDArray[np.float64]]:
+        """Times (P,) s and positions, velocities (P, 3) m, m/s of the newest samples of vehicles
+        ``ids`` (each has one)."""
+        tracks = [self._tracks[s] for s in ids]
+        return (np.array([tr.t[-1] for tr in tracks]), np.array([tr.pos[-1] for tr in tracks]),
+                np.array([tr.vel[-1] for tr in tracks]))
 
     def _others(self, team: tuple[int, ...]) -> NDArray[np.float64]:
         """Last known positions of the vehicles outside the team (kept d1 from, not planned)."""

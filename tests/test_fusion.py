@@ -187,7 +187,7 @@ def test_mean_mu_along_trajectories() -> None:
     fusion = LrtFusion(model, 10.0, start_s=0.0)
     big = CountBatch(seq=0, t0=2.0, t1=3.0, counts=1, cross_section_m2=4 * model.chi_m2)
     assert fusion.add_batch_along(big, t, beside, t, target) == "accepted"
-    assert fusion._mu[0] == pytest.approx(float(model.mu(1.5, chi_m2=4 * model.chi_m2)))
+    assert fusion._data.mu[0] == pytest.approx(float(model.mu(1.5, chi_m2=4 * model.chi_m2)))
 
 
 def test_bound_period_lags_the_report_never_the_decision() -> None:
@@ -229,3 +229,15 @@ def test_bad_configuration() -> None:
         LrtFusion(DetectionModel(), 10.0, sequential=True, early_pfa=0.5)
     with pytest.raises(ValueError, match="early_pmd"):
         LrtFusion(DetectionModel(), 10.0, sequential=True, early_pmd=1.5)
+
+
+def test_samples_keep_every_batch_past_the_first_buffer() -> None:
+    from gcs.fusion import _Samples
+
+    rng = np.random.default_rng(7)
+    mu, w = 1.0 + rng.random(3000), rng.random(3000)
+    data = _Samples()
+    for m, x in zip(mu, w, strict=True):
+        data.append(float(m), float(x))
+    assert data.n == 3000
+    assert np.array_equal(data.mu, mu) and np.array_equal(data.w, w)
