@@ -60,10 +60,11 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike
 
-from gcs.detection import ChernoffBound, DetectionModel, chernoff_bound, mu_of_distance
+from gcs.detection import ChernoffBound, DetectionModel, chernoff_bound
 from protocol.topics import CountBatch, Detection
 
 __all__ = ["FusionStatus", "LrtFusion", "mean_mu_over_interval"]
@@ -110,14 +111,57 @@ def mean_mu_over_interval(
         raise ValueError("histories must be times (K,) with positions (K, 3)")
     if dt_.size == 0 or tt.size == 0:
         raise ValueError("empty position history")
-    ts = np.linspace(t0, t1, max(2, samples)) if t1 > t0 else np.array([t0])
-    det = np.column_stack([np.interp(ts, dt_, dp[:, k]) for k in range(3)])
-    tgt = np.column_stack([np.interp(ts, tt, tp[:, k]) for k in range(3)])
     chi = model.chi_m2 if chi_m2 is None else chi_m2
-    mu = mu_of_distance(np.linalg.norm(det - tgt, axis=1), chi, model.beta_cps, model.a)
-    if mu.size == 1:
-        return float(mu[0])
-    return float(np.trapezoid(mu, ts) / (t1 - t0))
+    n = max(2, samples) if t1 > t0 else 1
+    return _mean_mu_kernel(float(t0), float(t1), n, np.ascontiguousarray(dt_), np.ascontiguousarray(dp),
+                           np.ascontiguousarray(tt), np.ascontiguousarray(tp), float(chi),
+                           float(model.beta_cps), float(model.a))
+
+
+@numba.njit(cache=True, nogil=True)
+def _interp_at(t: float, ts: np.ndarray, ps: np.ndarray, k: int, out: np.ndarray) -> int:  # pragma: no cover
+    """Row of ``ps`` at time ``t`` linearly interpolated (held beyond the ends) into ``out``, searching
+    from sample ``k`` on (the nodes come in increasing time); returns the index to start from next."""
+    n = ts.shape[0]
+    if t <= ts[0]:
+        for c in range(3):
+            out[c] = ps[0, c]
+        return k
+    if t >= ts[n - 1]:
+        for c in range(3):
+            out[c] = ps[n - 1, c]
+        return k
+    while k < n - 2 and ts[k + 1] < t:
+        k += 1
+    span = ts[k + 1] - ts[k]
+    f = (t - ts[k]) / span if span > 0.0 else 0.0
+    for c in range(3):
+        out[c] = ps[k, c] + f * (ps[k + 1, c] - ps[k, c])
+    return k
+
+
+@numba.njit(cache=True, nogil=True)
+def _mean_mu_kernel(t0: float, t1: float, n: int, det_t: np.ndarray, det_p: np.ndarray, tgt_t: np.ndarray,
+                    tgt_p: np.ndarray, chi: float, beta: float, a: float) -> float:  # pragma: no cover
+    """``mean_mu_over_interval`` on n equally spaced nodes, trapezoid rule (one count batch: ten
+    a tick for a large team, where numpy's calls on 17 nodes cost tens of microseconds)."""
+    d, g = np.empty(3), np.empty(3)
+    kd, kg = 0, 0
+    total = 0.0
+    first = 0.0
+    mu = 0.0
+    for i in range(n):
+        t = t0 + (t1 - t0) * i / (n - 1) if n > 1 else t0
+        kd = _interp_at(t, det_t, det_p, kd, d)
+        kg = _interp_at(t, tgt_t, tgt_p, kg, g)
+        r2 = (d[0] - g[0]) ** 2 + (d[1] - g[1]) ** 2 + (d[2] - g[2]) ** 2
+        mu = 1.0 + chi * a / (beta * (2.0 * chi + r2))  # eq. (2c), as mu_of_distance
+        if i == 0:
+            first = mu
+        total += mu
+    if n == 1:
+        return mu
+    return (total - 0.5 * (first + mu)) / (n - 1)
 
 
 class _Samples:

@@ -37,7 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from gcs.recorder import TlogWriter
-from protocol.frames import ned_to_enu_xyz, quat_ned_frd_to_enu_flu, quat_to_euler, yaw_ned_to_enu
+from protocol.frames import attitude_ned_frd_to_enu_flu, ned_to_enu_xyz, yaw_ned_to_enu
 from protocol.mavlink import (
     CommandOutcome,
     Px4AutoSubMode,
@@ -109,10 +109,6 @@ class VehicleSnapshot:
     bad_packets: int = 0
     setpoints_sent: int = 0
     link_losses: int = 0
-
-
-def _floats(a: Any) -> tuple[float, ...]:
-    return tuple(float(x) for x in a)
 
 
 class VehicleLink:
@@ -312,9 +308,11 @@ class VehicleLink:
                     # The quaternion flows: ATTITUDE (the fallback for yaw) is not needed any more.
                     self._euler_wanted = False
                     self._set_interval(mavlink.MAVLINK_MSG_ID_ATTITUDE, -1.0)
-                q = quat_ned_frd_to_enu_flu((msg.q1, msg.q2, msg.q3, msg.q4))
-                self._q_enu_flu = _floats(q)
-                self._yaw_enu = float(quat_to_euler(q)[2])
+                try:
+                    self._q_enu_flu, self._yaw_enu = attitude_ned_frd_to_enu_flu(msg.q1, msg.q2, msg.q3,
+                                                                                 msg.q4)
+                except ValueError:
+                    self._base = replace(self._base, bad_packets=self._base.bad_packets + 1)
             elif kind == "ATTITUDE":
                 if self._q_enu_flu is not None:
                     return

@@ -49,7 +49,7 @@ from gcs.config import DeploymentConfig
 from gcs.detection import DetectionModel
 from gcs.formation import FormationResult, FormationSolver
 from gcs.formation_worker import FormationWorker
-from gcs.fusion import LrtFusion
+from gcs.fusion import LrtFusion, mean_mu_over_interval
 from gcs.planner import FleetPlanner, PlannerOutput, PlannerParams
 from protocol.topics import CountBatch, Detection, Formation, TargetTrack
 
@@ -159,6 +159,10 @@ class GroundStation:
                                             v_max=safety.v_max_m_s, d1_m=safety.formation_d1_m,
                                             min_altitude_m=safety.min_altitude_m + safety.tracking_margin_m)
         self._planner = FleetPlanner(cfg.scenario, self.planner_params)
+        # The SNR kernel of the count batches is compiled (or loaded from numba's cache) now, not
+        # at the first batch inside the loop.
+        mean_mu_over_interval(0.0, 1.0, np.zeros(1), np.zeros((1, 3)), np.zeros(1), np.ones((1, 3)),
+                              self.model)
         self._solvers: dict[int, FormationSolver | Callable[[], FormationSolver]] = {}
         self._assigner = Assigner(margin=p.assignment_margin_m2)
         self._team: tuple[int, ...] = ()

@@ -18,6 +18,7 @@ from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
     "EARTH_RADIUS_M",
+    "attitude_ned_frd_to_enu_flu",
     "enu_to_ned",
     "enu_to_ned_xyz",
     "flu_to_frd",
@@ -209,6 +210,32 @@ def quat_enu_flu_to_ned_frd(q_enu_flu: ArrayLike) -> FloatArray:
 def quat_ned_frd_to_enu_flu(q_ned_frd: ArrayLike) -> FloatArray:
     """Attitude from the wire's (FRD body -> NED world) to (FLU body -> ENU world), w >= 0."""
     return quat_normalize(_quat(q_ned_frd) @ _M_NED_FRD_TO_ENU_FLU.T)
+
+
+_ROWS_NED_FRD_TO_ENU_FLU = tuple(tuple(float(c) for c in row) for row in _M_NED_FRD_TO_ENU_FLU)
+
+
+def attitude_ned_frd_to_enu_flu(w: float, x: float, y: float, z: float,
+                                ) -> tuple[tuple[float, float, float, float], float]:
+    """One wire attitude quaternion, by components, as (FLU body -> ENU world), w >= 0, and its yaw.
+
+    The per-message form of :func:`quat_ned_frd_to_enu_flu` followed by the yaw of
+    :func:`quat_to_euler` (rad, ENU: from east, counter-clockwise): a link converts every
+    ATTITUDE_QUATERNION of every vehicle, and arrays for four numbers cost ten times the
+    arithmetic.
+
+    Raises
+    ------
+    ValueError
+        For a zero (or non-finite) quaternion.
+    """
+    q = [r0 * w + r1 * x + r2 * y + r3 * z for r0, r1, r2, r3 in _ROWS_NED_FRD_TO_ENU_FLU]
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if not (n > 0.0 and math.isfinite(n)):
+        raise ValueError(f"cannot use the attitude quaternion {(w, x, y, z)}")
+    f = (-1.0 if q[0] < 0.0 else 1.0) / n
+    qw, qx, qy, qz = q[0] * f, q[1] * f, q[2] * f, q[3] * f
+    return (qw, qx, qy, qz), math.atan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
 
 
 def quat_to_euler(q: ArrayLike) -> FloatArray:

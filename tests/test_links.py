@@ -233,3 +233,32 @@ def test_a_snapshot_carries_every_field() -> None:
         assert link.snapshot() == VehicleSnapshot(**values)
     finally:
         link.close()
+
+
+def test_a_zero_attitude_quaternion_is_counted_not_raised() -> None:
+    """A vehicle (or a corrupted frame with a valid CRC) that sends q = 0 must not stop the reader."""
+    from pymavlink.dialects.v20 import common
+
+    port = free_port()
+    link = VehicleLink(LinkConfig(sysid=1, endpoint=f"udpin:127.0.0.1:{port}"))
+    reader = LinkReader([link])
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        mav = common.MAVLink(None, srcSystem=1, srcComponent=1)
+        for msg in (common.MAVLink_attitude_quaternion_message(10, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+                    common.MAVLink_attitude_quaternion_message(20, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)):
+            tx.sendto(msg.pack(mav), ("127.0.0.1", port))
+
+        def read() -> bool:
+            reader.poll()
+            return link.snapshot().q_enu_flu is not None
+
+        assert wait_for(read, 5)
+        snap = link.snapshot()
+        assert snap.bad_packets == 1
+        # Level and facing north on the wire: a yaw of 90 degrees about ENU up.
+        np.testing.assert_allclose(snap.q_enu_flu, [math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)], atol=1e-12)
+        assert snap.yaw_enu == pytest.approx(math.pi / 2)
+    finally:
+        tx.close()
+        link.close()

@@ -11,11 +11,14 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from protocol.frames import (
+    attitude_ned_frd_to_enu_flu,
     enu_to_ned,
+    enu_to_ned_xyz,
     flu_to_frd,
     frd_to_flu,
     geodetic_to_ned,
     ned_to_enu,
+    ned_to_enu_xyz,
     ned_to_geodetic,
     quat_enu_flu_to_ned_frd,
     quat_mul,
@@ -147,3 +150,33 @@ def test_quat_mul_identity_and_inverse() -> None:
     ident = np.array([1.0, 0.0, 0.0, 0.0])
     np.testing.assert_allclose(quat_mul(q, ident), q)
     np.testing.assert_allclose(quat_mul(q, q * [1, -1, -1, -1]), ident, atol=1e-15)
+
+
+@given(vec3)
+def test_per_message_vector_forms_match_the_array_forms(v: np.ndarray) -> None:
+    assert ned_to_enu_xyz(*v) == tuple(ned_to_enu(v).tolist())
+    assert enu_to_ned_xyz(*v) == tuple(enu_to_ned(v).tolist())
+    assert all(type(c) is float for c in ned_to_enu_xyz(*v))
+
+
+@given(arrays(np.float64, 4, elements=unit).filter(lambda q: np.linalg.norm(q) > 0.1))
+def test_per_message_attitude_matches_the_array_forms(q_ned_frd: np.ndarray) -> None:
+    q, yaw = attitude_ned_frd_to_enu_flu(*q_ned_frd)
+    expected = quat_ned_frd_to_enu_flu(q_ned_frd)
+    np.testing.assert_allclose(q, expected, atol=1e-12)
+    assert wrap_pi(yaw - quat_to_euler(expected)[2]) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_per_message_attitude_refuses_a_zero_quaternion() -> None:
+    with pytest.raises(ValueError, match="attitude quaternion"):
+        attitude_ned_frd_to_enu_flu(0.0, 0.0, 0.0, 0.0)
+    with pytest.raises(ValueError, match="attitude quaternion"):
+        attitude_ned_frd_to_enu_flu(math.nan, 0.0, 0.0, 1.0)
+
+
+@pytest.mark.parametrize("angle", [0.0, 3.5, -3.5, 7.0, math.pi, -math.pi, 100.0])
+def test_scalar_angles_take_the_array_path_s_values(angle: float) -> None:
+    assert wrap_pi(angle) == pytest.approx(float(wrap_pi(np.array([angle]))[0]), abs=1e-12)
+    assert yaw_enu_to_ned(angle) == pytest.approx(float(yaw_enu_to_ned(np.array([angle]))[0]), abs=1e-12)
+    assert yaw_ned_to_enu(angle) == pytest.approx(float(yaw_ned_to_enu(np.array([angle]))[0]), abs=1e-12)
+    assert yawrate_enu_to_ned(angle) == -angle and yawrate_ned_to_enu(angle) == -angle
