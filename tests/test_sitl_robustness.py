@@ -311,3 +311,26 @@ def test_a_stall_is_stepped_through_and_only_a_long_one_drops_time() -> None:
     assert stats.overruns >= 1 and stats.dropped_sim_s >= 1.0 - 0.3 - 0.02
     with pytest.raises(ValueError, match="max_backlog_s"):
         NodeConfig(1, load_scenario("paper"), max_backlog_s=-1.0)
+
+
+def test_a_fleet_spreads_its_telemetry_over_the_ticks() -> None:
+    """Vehicles stream at phases of their own (as vehicles booted at different times), so a fleet's
+    positions do not all arrive in one tick; each vehicle keeps its rate."""
+    from protocol.world import load_scenario
+    from sitl_sim.autopilot import Autopilot, AutopilotConfig, VehicleSnapshot
+
+    scn = load_scenario("paper")
+    fleet = [Autopilot(AutopilotConfig.from_scenario(scn, k + 1, (-3.0 + k, -2.0, 0.0))) for k in range(10)]
+    per_tick: list[int] = []
+    per_vehicle = [0] * len(fleet)
+    for i in range(1, 301):  # 3 s at 100 Hz
+        n = 0
+        for k, ap in enumerate(fleet):
+            state = VehicleSnapshot(np.array([-3.0 + k, -2.0, 0.0]), np.zeros(3), np.eye(3), np.zeros(3),
+                                    True)
+            lpn = sum(m.get_type() == "LOCAL_POSITION_NED" for m in ap.tick(0.01 * i, state).messages)
+            per_vehicle[k] += lpn
+            n += lpn
+        per_tick.append(n)
+    assert max(per_tick) <= 7  # of 10: at 30 Hz a 100 Hz tick would otherwise carry all ten
+    assert all(88 <= c <= 91 for c in per_vehicle), per_vehicle
