@@ -42,10 +42,15 @@ def assignment_cost(vehicle_pos: ArrayLike, goals: ArrayLike, perm: ArrayLike) -
 
 def optimal_assignment(vehicle_pos: ArrayLike, goals: ArrayLike) -> NDArray[np.int64]:
     """Goal index per vehicle minimising eq. (5), for equal numbers of vehicles and goals (N, 3)."""
+    return _optimal(_square_costs(vehicle_pos, goals))
+
+
+def _square_costs(vehicle_pos: ArrayLike, goals: ArrayLike) -> NDArray[np.float64]:
+    """The (N, N) eq. (5) cost matrix of checked positions and as many goals."""
     x, g = _check("vehicle_pos", vehicle_pos), _check("goals", goals)
     if x.shape != g.shape:
         raise ValueError(f"need as many goals as vehicles, got {g.shape[0]} goals for {x.shape[0]}")
-    return _optimal(_cost_matrix(x, g))
+    return _cost_matrix(x, g)
 
 
 def _optimal(cost: NDArray[np.float64]) -> NDArray[np.int64]:
@@ -88,10 +93,7 @@ class Assigner:
         ValueError
             On shapes other than (N, 3) with equal N, or non-finite values.
         """
-        x, g = _check("vehicle_pos", vehicle_pos), _check("goals", goals)
-        if x.shape != g.shape:
-            raise ValueError(f"need as many goals as vehicles, got {g.shape[0]} goals for {x.shape[0]}")
-        cost = _cost_matrix(x, g)
+        cost = _square_costs(vehicle_pos, goals)
         best = _optimal(cost)
         if self._perm is None or self._perm.size != best.size:
             self._perm = best

@@ -101,6 +101,9 @@ def _solve_requests(conn: Connection) -> None:
             except Exception as exc:  # reported to the parent, which logs it
                 conn.send((f"could not build the formation solver: {exc!r}", t0, 0.0))
                 continue
+        if token not in solvers:  # its build failed: the parent drops its requests
+            conn.send(("the formation solver was never built", t0, 0.0))
+            continue
         result = solvers[token].solve(target, prev)  # never raises (FormationSolver.solve)
         conn.send((result, t0, time.monotonic() - t0))
 
@@ -241,9 +244,9 @@ class FormationWorker:
                 continue
             self._sent.add(token)
             if isinstance(result, str):
-                log.error("formation worker: %s; its requests are dropped", result)
                 with self._cond:
-                    self._broken.add(token)
+                    self._broken.add(token)  # before the log line: a submit after it is dropped
+                log.error("formation worker: %s; its requests are dropped", result)
                 continue
             with self._cond:
                 self._seq += 1

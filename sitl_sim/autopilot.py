@@ -904,6 +904,7 @@ class Autopilot:
             self._interval[mid] = 1.0 / STREAM_DEFAULT_HZ[mid]
         else:
             self._interval[mid] = us / 1e6
+        # The vehicle's phase, but the first message within a second (a slow or stopped stream).
         self._due[mid] = self._now + self._phase * min(self._interval[mid], 1.0)
         return M.MAV_RESULT_ACCEPTED, None, []
 
