@@ -70,7 +70,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from benchlib import cpu_s, free_base
+from benchlib import cpu_s, free_base, steal_s
 from numpy.typing import ArrayLike, NDArray
 
 import gcs.lockstep
@@ -332,10 +332,13 @@ def networked(n: int, window_s: float, tmp: Path, pinned: bool = False) -> dict[
                 wait_for(lambda: alive() and ready in log_path.read_text(), 60.0, "the team's formation")
                 start = len(loop_lines())
                 gcs_at, sitl_at = len(log_path.read_text()), len(sitl_log_path.read_text())
+                cpus = {0} if pinned else None
                 c_gcs0, c_sitl0, t0 = cpu_s(gcs_proc.pid), cpu_s(sitl.pid), time.monotonic()
+                steal0 = steal_s(cpus)
                 wait_for(lambda: alive() and time.monotonic() - t0 >= window_s, window_s + 5, "the window",
                          0.5)
                 c_gcs1, c_sitl1, t1 = cpu_s(gcs_proc.pid), cpu_s(sitl.pid), time.monotonic()
+                steal1 = steal_s(cpus)
                 links_lost = log_path.read_text()[gcs_at:].count("link lost")
                 sitl_behind = sitl_log_path.read_text()[sitl_at:].count("behind real time")
                 wait_for(lambda: alive() and len(loop_lines()) > start + 1, 12.0, "the next loop log line")
@@ -357,6 +360,7 @@ def networked(n: int, window_s: float, tmp: Path, pinned: bool = False) -> dict[
         "sitl_cpu": (c_sitl1 - c_sitl0) / (t1 - t0),
         "links_lost": links_lost,
         "sitl_behind": sitl_behind,
+        "steal_ms_per_s": 1e3 * (steal1 - steal0) / (t1 - t0),
     }
 
 
@@ -364,8 +368,9 @@ def table_networked(sizes: Sequence[int], pinned_sizes: Sequence[int], window_s:
     print(f"## 2. Networked: `gcs serve` against `sitl-sim` on loopback ({window_s:g} s window, 100 Hz loop)")
     print()
     print("| N | CPUs | ticks | tick compute p50 ms | p99 ms (worst 5 s window) | overruns / 1000 ticks | "
-          "links lost | gcs serve CPU % | sitl-sim CPU % | sitl-sim behind real time |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "links lost | gcs serve CPU % | sitl-sim CPU % | sitl-sim behind real time | "
+          "host steal ms/s (gcs serve's CPUs) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     runs = [(n, False) for n in sizes]
     if (os.cpu_count() or 1) >= 2:
         runs += [(n, True) for n in pinned_sizes]
@@ -374,7 +379,8 @@ def table_networked(sizes: Sequence[int], pinned_sizes: Sequence[int], window_s:
         cpus = "gcs serve on CPU 0, sitl-sim on CPU 1" if pinned else "shared"
         print(f"| {n} | {cpus} | {r['ticks']:.0f} | {r['p50_ms']:.2f} | {r['p99_ms']:.2f} | "
               f"{r['overruns_per_1000']:.1f} | {r['links_lost']:.0f} | {100 * r['gcs_cpu']:.1f} | "
-              f"{100 * r['sitl_cpu']:.1f} | {r['sitl_behind']:.0f} times |", flush=True)
+              f"{100 * r['sitl_cpu']:.1f} | {r['sitl_behind']:.0f} times | {r['steal_ms_per_s']:.1f} |",
+              flush=True)
     print()
 
 

@@ -9,9 +9,10 @@ from __future__ import annotations
 import contextlib
 import os
 import socket
+from collections.abc import Iterable
 from pathlib import Path
 
-__all__ = ["cpu_s", "free_base"]
+__all__ = ["cpu_s", "free_base", "steal_s"]
 
 _TICK_HZ = os.sysconf("SC_CLK_TCK")
 
@@ -37,6 +38,17 @@ def free_base(n: int) -> int:
             for t in socks:
                 t.close()
     raise RuntimeError("no free block of UDP ports")
+
+
+def steal_s(cpus: Iterable[int] | None = None) -> float:
+    """Time the hypervisor kept these CPUs (all when None) from running this machine, s
+    (``/proc/stat`` steal; 0 on bare metal). A tick can overrun for it whatever the loop does."""
+    total = 0
+    for line in Path("/proc/stat").read_text().splitlines():
+        name, *values = line.split()
+        if name.startswith("cpu") and name != "cpu" and (cpus is None or int(name[3:]) in cpus):
+            total += int(values[7])
+    return total / _TICK_HZ
 
 
 def cpu_s(pid: int) -> float:

@@ -107,7 +107,6 @@ class VehicleSnapshot:
     statustext: tuple[str, ...] = ()
     rejected_packets: int = 0
     bad_packets: int = 0
-    setpoints_sent: int = 0
     link_losses: int = 0
 
 
@@ -144,7 +143,7 @@ class VehicleLink:
         self._euler_wanted = False
         self._statustext: list[str] = []
         self._version = 0
-        self._cached: tuple[tuple[int, int, int], VehicleSnapshot] | None = None
+        self._cached: tuple[tuple[int, int], VehicleSnapshot] | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._reader: LinkReader | None = None
@@ -193,9 +192,16 @@ class VehicleLink:
             self._check_loss_locked()
             return self._snapshot_locked()
 
+    @property
+    def setpoints_sent(self) -> int:
+        """Set-points sent on this link so far. Not part of the snapshot: it changes every tick,
+        and the loop's snapshot of each vehicle is rebuilt only when the vehicle said something."""
+        with self._lock:
+            return self._setpoints_sent
+
     def _snapshot_locked(self) -> VehicleSnapshot:
         rejected = self._signing.rejected if self._signing else 0
-        key = (self._version, rejected, self._setpoints_sent)
+        key = (self._version, rejected)
         if self._cached is None or self._cached[0] != key:
             b = self._base
             # The constructor, not dataclasses.replace (twice as dear): this runs for every
@@ -206,7 +212,7 @@ class VehicleLink:
                 landed_state=b.landed_state, pos_enu=self._pos_enu, vel_enu=self._vel_enu,
                 pos_time_s=self._pos_time_s, q_enu_flu=self._q_enu_flu, yaw_enu=self._yaw_enu,
                 statustext=tuple(self._statustext[-20:]), rejected_packets=rejected,
-                bad_packets=b.bad_packets, setpoints_sent=self._setpoints_sent, link_losses=b.link_losses)
+                bad_packets=b.bad_packets, link_losses=b.link_losses)
             self._cached = (key, snap)
         return self._cached[1]
 

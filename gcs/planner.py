@@ -42,6 +42,7 @@ import numbers
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 
+import msgspec
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.special import erf
@@ -202,9 +203,12 @@ class PlannerParams:
         return cls(**converted)
 
 
-@dataclass(frozen=True)
-class PlannerOutput:
-    """One set-point (ENU): position m, velocity m/s, acceleration m/s², yaw rad, and φ there."""
+class PlannerOutput(msgspec.Struct, frozen=True):
+    """One set-point (ENU): position m, velocity m/s, acceleration m/s², yaw rad, and φ there.
+
+    A frozen struct, not a dataclass: a fleet's cycle makes one per vehicle, and a frozen
+    dataclass's constructor costs ten times as much (1.2 against 0.14 µs).
+    """
 
     pos_enu: NDArray[np.float64]
     vel_enu: NDArray[np.float64]
@@ -458,12 +462,30 @@ class FleetPlanner:
         self.params = params if params is not None else PlannerParams()
         self.navigation = navigation if navigation is not None else _navigation(world, self.params)
         _compile(self.navigation, self.params)
-        self._refs: dict[int, tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]] = {}
+        # Each vehicle's reference (3, 3): position, velocity, where it is heading (rows). Those of
+        # the last batch stay in its one array (``_batch``: its ids and (P, 3, 3)) until another
+        # batch comes, so that a team stepped tick after tick is not taken apart by id every tick.
+        self._refs: dict[int, NDArray[np.float64]] = {}
+        self._batch: tuple[tuple[int, ...], NDArray[np.float64]] | None = None
 
     def reset(self, ids: Sequence[int] | None = None) -> None:
         """Forget the references of ``ids`` (all when None); they restart from the measured state."""
+        self._unbatch()
         for i in list(self._refs) if ids is None else ids:
             self._refs.pop(i, None)
+
+    def _unbatch(self) -> None:
+        if self._batch is not None:
+            self._refs.update(zip(*self._batch, strict=True))
+            self._batch = None
+
+    def _stored(self, ids: tuple[int, ...]) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
+        """Indices into ``ids`` of the members with a reference, and their references (k, 3, 3)."""
+        if self._batch is not None and self._batch[0] == ids:
+            return np.arange(len(ids)), self._batch[1]
+        self._unbatch()
+        known = [k for k, i in enumerate(ids) if i in self._refs]
+        return np.array(known, dtype=np.intp), np.array([self._refs[ids[k]] for k in known]).reshape(-1, 3, 3)
 
     def step(self, dt: float, ids: Sequence[int], pos_enu: ArrayLike, vel_enu: ArrayLike,
              goal_enu: ArrayLike, goal_vel_enu: ArrayLike,
@@ -514,11 +536,10 @@ class FleetPlanner:
         # Where each reference is heading, r + tau a (the filter's last output, up to the a_max
         # clip); a reference (re-)anchored at its vehicle heads for the vehicle's velocity.
         heading = ref.vel_enu.copy()
-        known = np.flatnonzero([i in self._refs for i in ids])
+        known, stored = self._stored(tuple(ids))
         if known.size:
             # Members that have a reference within reanchor_m of their vehicle keep it; the
             # others (new, or left behind) start from their measured state.
-            stored = np.array([self._refs[ids[k]] for k in known])
             keep = np.linalg.norm(stored[:, 0] - pos[known], axis=1) <= p.reanchor_m
             known, stored = known[keep], stored[keep]
             ref.pos_enu[known], ref.vel_enu[known], heading[known] = stored[:, 0], stored[:, 1], stored[:, 2]
@@ -536,10 +557,8 @@ class FleetPlanner:
             b_v = b_t if b_v is None else np.concatenate([b_v, b_t], axis=1)
         ref, acc, phi = reference_step(self.navigation, p, ref, dt, arrays["goal_enu"],
                                        arrays["goal_vel_enu"], A_v, b_v)
-        # Rows of fresh arrays: the stored references and the set-points share no memory, and
-        # one copy per array replaces one per vehicle.
-        self._refs.update(zip(ids, zip(ref.pos_enu.copy(), ref.vel_enu.copy(), ref.vel_enu + p.tau_s * acc,
-                                       strict=True), strict=True))
+        # A fresh array: the stored references and the set-points share no memory.
+        self._batch = (tuple(ids), np.stack([ref.pos_enu, ref.vel_enu, ref.vel_enu + p.tau_s * acc], axis=1))
         yaw = float(p.yaw_enu)
         return [PlannerOutput(x_k, v_k, a_k, yaw, phi_k)
                 for x_k, v_k, a_k, phi_k in zip(ref.pos_enu, ref.vel_enu, acc, phi.tolist(), strict=True)]

@@ -158,13 +158,17 @@ def _bring_up(v: _Vehicle, stop: threading.Event) -> None:
                     log.warning("vehicle %d: did not reach the take-off altitude; retrying", v.sysid)
                     continue
             v.ready.set()
-            sent = link.snapshot().setpoints_sent
-            if not _wait(lambda sent=sent: link.snapshot().setpoints_sent >= sent + _STREAM_BEFORE_OFFBOARD,
+            sent = link.setpoints_sent
+            if not _wait(lambda sent=sent: link.setpoints_sent >= sent + _STREAM_BEFORE_OFFBOARD,
                          v.stream_wait_s, stop):
                 continue
             out = link.offboard()
             if not out.ok or not _wait(lambda: link.snapshot().mode == "OFFBOARD", _OFFBOARD_TIMEOUT_S, stop):
-                log.warning("vehicle %d: offboard %s; retrying", v.sysid, out.name)
+                if out.ok and not stop.is_set():
+                    log.warning("vehicle %d: offboard accepted, but still in %s after %.0f s; retrying",
+                                v.sysid, link.snapshot().mode, _OFFBOARD_TIMEOUT_S)
+                elif not out.ok:
+                    log.warning("vehicle %d: offboard %s; retrying", v.sysid, out.name)
                 v.ready.clear()
                 stop.wait(0.5)
                 continue

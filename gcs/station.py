@@ -38,9 +38,10 @@ import logging
 import math
 from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from functools import partial
 
+import msgspec
 import numpy as np
 from numpy.typing import NDArray
 
@@ -375,7 +376,7 @@ class GroundStation:
         pos[2] = floor
         vel[2] = max(vel[2], 0.0)
         acc[2] = max(acc[2], 0.0)
-        return replace(out, pos_enu=pos, vel_enu=vel, acc_enu=acc)
+        return msgspec.structs.replace(out, pos_enu=pos, vel_enu=vel, acc_enu=acc)
 
     def _latest(self, ids: Sequence[int]) -> tuple[NDArray[np.float64], NDArray[np.float64],
                                                    NDArray[np.float64]]:

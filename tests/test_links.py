@@ -120,7 +120,22 @@ def test_non_finite_setpoint_is_refused(vehicle) -> None:
     with VehicleLink(LinkConfig(1, f"udpin:127.0.0.1:{base}")) as link:
         with pytest.raises(ValueError, match="non-finite"):
             link.send_setpoint(Setpoint(pos_enu=(0.0, np.nan, 1.0)))
-        assert link.snapshot().setpoints_sent == 0
+        assert link.setpoints_sent == 0
+
+
+def test_a_sent_setpoint_is_counted_without_rebuilding_the_snapshot() -> None:
+    """The loop takes every vehicle's snapshot each tick and sends each a set-point: the count
+    lives beside the snapshot, so a snapshot is rebuilt only when the vehicle said something."""
+    link = VehicleLink(LinkConfig(sysid=4, endpoint=f"udpin:127.0.0.1:{free_port()}"))
+    try:
+        before = link.snapshot()
+        link.send_setpoint(Setpoint(pos_enu=(0.0, 1.0, 2.0)))
+        assert link.setpoints_sent == 1
+        assert link.snapshot() is before
+        link._version += 1  # what a received message does
+        assert link.snapshot() is not before and link.snapshot() == before
+    finally:
+        link.close()
 
 
 @pytest.mark.timeout(90)
@@ -218,7 +233,7 @@ def test_a_snapshot_carries_every_field() -> None:
                   "mode": "OFFBOARD", "armed": True, "landed_state": "in_air", "pos_enu": (1.0, 2.0, 3.0),
                   "vel_enu": (0.1, 0.2, 0.3), "pos_time_s": 12.0, "q_enu_flu": (1.0, 0.0, 0.0, 0.0),
                   "yaw_enu": 0.5, "statustext": ("hello",), "rejected_packets": 0, "bad_packets": 2,
-                  "setpoints_sent": 7, "link_losses": 1}
+                  "link_losses": 1}
         defaults = VehicleSnapshot(sysid=4)
         assert {f.name for f in dataclasses.fields(VehicleSnapshot)} == set(values)
         assert all(getattr(defaults, k) != v for k, v in values.items()
@@ -227,7 +242,7 @@ def test_a_snapshot_carries_every_field() -> None:
         link._pos_enu, link._vel_enu = values["pos_enu"], values["vel_enu"]
         link._pos_time_s = values["pos_time_s"]
         link._q_enu_flu, link._yaw_enu = values["q_enu_flu"], values["yaw_enu"]
-        link._statustext, link._setpoints_sent = ["hello"], 7
+        link._statustext = ["hello"]
         link._version += 1
         link._clock = lambda: 13.0  # within the loss timeout of the heartbeat at 12.5 s
         assert link.snapshot() == VehicleSnapshot(**values)

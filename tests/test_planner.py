@@ -277,3 +277,38 @@ def test_fleet_planner_keeps_d2_from_a_moving_target_even_when_sent_onto_it(worl
     assert d2 - 0.02 <= closest < d2 + 0.1   # it came as close as allowed, and no closer
     with pytest.raises(ValueError, match="target"):
         fleet.step(DT, [1], x, v, x, v, None, (np.array([np.nan, 0.0, 0.0]), tgt_vel, d2))
+
+
+def test_fleet_planner_keeps_each_members_reference_across_team_changes_and_resets(world: Scenario) -> None:
+    """A member that sits out a cycle resumes from its own reference, not from its measured state;
+    ``reset`` re-anchors only the members it names (or all)."""
+    params = PlannerParams()
+    fleet = FleetPlanner(world, params)
+    x = np.array([[-3.0, 2.0, 1.0], [-1.0, 2.0, 1.0], [1.0, 2.0, 1.0]])
+    goals = x + np.array([0.0, -2.0, 0.0])
+    zero = np.zeros((3, 3))
+    for _ in range(60):
+        last = fleet.step(DT, [1, 2, 3], x, zero, goals, zero)
+    ref = {i: out.pos_enu for i, out in zip([1, 2, 3], last, strict=True)}
+    # The measurements lag the references by less than reanchor_m: references are kept.
+    lagging = x + 0.5 * (np.array([ref[1], ref[2], ref[3]]) - x)
+    gap = np.linalg.norm(lagging - np.array(list(ref.values())), axis=1)
+    near = 2.0 * params.v_max * DT   # farther than one cycle can move a reference
+    assert np.all(gap < params.reanchor_m) and np.all(gap > 4.0 * near)
+
+    def moved_from(out, start) -> float:
+        return float(np.linalg.norm(out.pos_enu - start))
+
+    pair = fleet.step(DT, [2, 3], lagging[1:], zero[1:], goals[1:], zero[1:])
+    assert all(moved_from(out, ref[i]) < near for out, i in zip(pair, [2, 3], strict=True))
+    ref.update({2: pair[0].pos_enu, 3: pair[1].pos_enu})
+    back = fleet.step(DT, [1, 2, 3], lagging, zero, goals, zero)
+    assert all(moved_from(out, ref[i]) < near for out, i in zip(back, [1, 2, 3], strict=True))
+    ref = {i: out.pos_enu for i, out in zip([1, 2, 3], back, strict=True)}
+    fleet.reset([2])
+    again = fleet.step(DT, [1, 2, 3], lagging, zero, goals, zero)
+    assert moved_from(again[0], ref[1]) < near and moved_from(again[2], ref[3]) < near
+    assert moved_from(again[1], lagging[1]) < near and moved_from(again[1], ref[2]) > 2.0 * near
+    fleet.reset()
+    fresh = fleet.step(DT, [1, 2, 3], lagging, zero, goals, zero)
+    assert all(moved_from(out, lagging[j]) < near for j, out in enumerate(fresh))
