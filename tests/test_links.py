@@ -17,7 +17,7 @@ import pytest
 from benchlib import free_base
 from conftest import free_port, stop_process, wait_for
 
-from gcs.links import LinkConfig, LinkReader, VehicleLink, start_links
+from gcs.links import LinkConfig, LinkReader, VehicleLink, VehicleSnapshot, start_links
 from protocol.mavlink import Setpoint, SigningKey, mavlink
 
 SITL = str(Path(sys.executable).with_name("sitl-sim"))
@@ -225,8 +225,6 @@ def test_a_snapshot_carries_every_field() -> None:
     none may be left at its default."""
     import dataclasses
 
-    from gcs.links import VehicleSnapshot
-
     link = VehicleLink(LinkConfig(sysid=4, endpoint=f"udpin:127.0.0.1:{free_port()}"))
     try:
         values = {"sysid": 4, "link_up": True, "discovered": True, "last_heartbeat_s": 12.5,
@@ -247,6 +245,52 @@ def test_a_snapshot_carries_every_field() -> None:
         link._clock = lambda: 13.0  # within the loss timeout of the heartbeat at 12.5 s
         assert link.snapshot() == VehicleSnapshot(**values)
     finally:
+        link.close()
+
+
+def test_datagrams_of_several_frames_and_broken_frames_are_read_like_a_stream() -> None:
+    """A datagram that is one whole frame takes the short way to pymavlink's decode; several frames
+    in one datagram, a frame whose CRC is wrong and a frame cut in two still read as the stream
+    parser reads them."""
+    from pymavlink.dialects.v20 import common
+
+    port = free_port()
+    link = VehicleLink(LinkConfig(sysid=1, endpoint=f"udpin:127.0.0.1:{port}"))
+    reader = LinkReader([link])
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        mav = common.MAVLink(None, srcSystem=1, srcComponent=1)
+
+        def lpn(north: float) -> bytes:
+            msg = common.MAVLink_local_position_ned_message(10, north, 0.0, -1.0, 0.0, 0.0, 0.0)
+            return bytes(msg.pack(mav))
+
+        def sent(data: bytes, north_enu_y: float) -> VehicleSnapshot:
+            tx.sendto(data, ("127.0.0.1", port))
+
+            def read() -> bool:
+                reader.poll()
+                pos = link.snapshot().pos_enu
+                return pos is not None and pos[1] == north_enu_y
+
+            assert wait_for(read, 5)
+            return link.snapshot()
+
+        level = bytes(common.MAVLink_attitude_quaternion_message(10, 1.0, 0.0, 0.0, 0.0, 0, 0, 0).pack(mav))
+        snap = sent(level + lpn(1.0), 1.0)   # two frames in one datagram: both read
+        assert snap.q_enu_flu is not None and snap.bad_packets == 0
+        broken = bytearray(lpn(9.0))
+        broken[-1] ^= 0xFF
+        tx.sendto(bytes(broken), ("127.0.0.1", port))
+        snap = sent(lpn(2.0), 2.0)
+        assert snap.bad_packets == 1 and snap.pos_enu[1] == 2.0
+        whole = lpn(3.0)
+        tx.sendto(whole[:7], ("127.0.0.1", port))   # a frame in two datagrams
+        snap = sent(whole[7:], 3.0)
+        snap = sent(lpn(4.0), 4.0)
+        assert snap.bad_packets == 1
+    finally:
+        tx.close()
         link.close()
 
 
