@@ -9,8 +9,9 @@ import socket
 import subprocess
 import sys
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import numpy as np
 import pytest
@@ -248,76 +249,76 @@ def test_a_snapshot_carries_every_field() -> None:
         link.close()
 
 
-def test_datagrams_of_several_frames_and_broken_frames_are_read_like_a_stream() -> None:
+class RawVehicle(NamedTuple):
+    """A link read by ``poll`` and a bare UDP socket playing its vehicle (sysid 1)."""
+
+    link: VehicleLink
+    reader: LinkReader
+    mav: Any  # packs the vehicle's frames
+    send: Callable[[bytes], object]
+
+
+@pytest.fixture
+def raw_vehicle() -> Iterator[RawVehicle]:
+    port = free_port()
+    link = VehicleLink(LinkConfig(sysid=1, endpoint=f"udpin:127.0.0.1:{port}"))
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        yield RawVehicle(link, LinkReader([link]), mavlink.MAVLink(None, srcSystem=1, srcComponent=1),
+                         lambda data: tx.sendto(data, ("127.0.0.1", port)))
+    finally:
+        tx.close()
+        link.close()
+
+
+def test_several_frames_and_broken_frames_in_datagrams_read_as_a_stream(raw_vehicle: RawVehicle) -> None:
     """A datagram that is one whole frame takes the short way to pymavlink's decode; several frames
     in one datagram, a frame whose CRC is wrong and a frame cut in two still read as the stream
     parser reads them."""
-    from pymavlink.dialects.v20 import common
+    link, reader, mav, send = raw_vehicle
 
-    port = free_port()
-    link = VehicleLink(LinkConfig(sysid=1, endpoint=f"udpin:127.0.0.1:{port}"))
-    reader = LinkReader([link])
-    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        mav = common.MAVLink(None, srcSystem=1, srcComponent=1)
+    def lpn(north: float) -> bytes:
+        return bytes(mavlink.MAVLink_local_position_ned_message(10, north, 0, -1.0, 0, 0, 0).pack(mav))
 
-        def lpn(north: float) -> bytes:
-            msg = common.MAVLink_local_position_ned_message(10, north, 0.0, -1.0, 0.0, 0.0, 0.0)
-            return bytes(msg.pack(mav))
-
-        def sent(data: bytes, north_enu_y: float) -> VehicleSnapshot:
-            tx.sendto(data, ("127.0.0.1", port))
-
-            def read() -> bool:
-                reader.poll()
-                pos = link.snapshot().pos_enu
-                return pos is not None and pos[1] == north_enu_y
-
-            assert wait_for(read, 5)
-            return link.snapshot()
-
-        level = bytes(common.MAVLink_attitude_quaternion_message(10, 1.0, 0.0, 0.0, 0.0, 0, 0, 0).pack(mav))
-        snap = sent(level + lpn(1.0), 1.0)   # two frames in one datagram: both read
-        assert snap.q_enu_flu is not None and snap.bad_packets == 0
-        broken = bytearray(lpn(9.0))
-        broken[-1] ^= 0xFF
-        tx.sendto(bytes(broken), ("127.0.0.1", port))
-        snap = sent(lpn(2.0), 2.0)
-        assert snap.bad_packets == 1 and snap.pos_enu[1] == 2.0
-        whole = lpn(3.0)
-        tx.sendto(whole[:7], ("127.0.0.1", port))   # a frame in two datagrams
-        snap = sent(whole[7:], 3.0)
-        snap = sent(lpn(4.0), 4.0)
-        assert snap.bad_packets == 1
-    finally:
-        tx.close()
-        link.close()
-
-
-def test_a_zero_attitude_quaternion_is_counted_not_raised() -> None:
-    """A vehicle (or a corrupted frame with a valid CRC) that sends q = 0 must not stop the reader."""
-    from pymavlink.dialects.v20 import common
-
-    port = free_port()
-    link = VehicleLink(LinkConfig(sysid=1, endpoint=f"udpin:127.0.0.1:{port}"))
-    reader = LinkReader([link])
-    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        mav = common.MAVLink(None, srcSystem=1, srcComponent=1)
-        for msg in (common.MAVLink_attitude_quaternion_message(10, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
-                    common.MAVLink_attitude_quaternion_message(20, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)):
-            tx.sendto(msg.pack(mav), ("127.0.0.1", port))
+    def sent(data: bytes, north_enu_y: float) -> VehicleSnapshot:
+        send(data)
 
         def read() -> bool:
             reader.poll()
-            return link.snapshot().q_enu_flu is not None
+            pos = link.snapshot().pos_enu
+            return pos is not None and pos[1] == north_enu_y
 
         assert wait_for(read, 5)
-        snap = link.snapshot()
-        assert snap.bad_packets == 1
-        # Level and facing north on the wire: a yaw of 90 degrees about ENU up.
-        np.testing.assert_allclose(snap.q_enu_flu, [math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)], atol=1e-12)
-        assert snap.yaw_enu == pytest.approx(math.pi / 2)
-    finally:
-        tx.close()
-        link.close()
+        return link.snapshot()
+
+    level = bytes(mavlink.MAVLink_attitude_quaternion_message(10, 1.0, 0.0, 0.0, 0.0, 0, 0, 0).pack(mav))
+    snap = sent(level + lpn(1.0), 1.0)   # two frames in one datagram: both read
+    assert snap.q_enu_flu is not None and snap.bad_packets == 0
+    broken = bytearray(lpn(9.0))
+    broken[-1] ^= 0xFF
+    send(bytes(broken))
+    snap = sent(lpn(2.0), 2.0)
+    assert snap.bad_packets == 1 and snap.pos_enu[1] == 2.0
+    whole = lpn(3.0)
+    send(whole[:7])   # a frame in two datagrams
+    sent(whole[7:], 3.0)
+    assert sent(lpn(4.0), 4.0).bad_packets == 1
+
+
+def test_a_zero_attitude_quaternion_is_counted_not_raised(raw_vehicle: RawVehicle) -> None:
+    """A vehicle (or a corrupted frame with a valid CRC) that sends q = 0 must not stop the reader."""
+    link, reader, mav, send = raw_vehicle
+    for msg in (mavlink.MAVLink_attitude_quaternion_message(10, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+                mavlink.MAVLink_attitude_quaternion_message(20, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)):
+        send(msg.pack(mav))
+
+    def read() -> bool:
+        reader.poll()
+        return link.snapshot().q_enu_flu is not None
+
+    assert wait_for(read, 5)
+    snap = link.snapshot()
+    assert snap.bad_packets == 1
+    # Level and facing north on the wire: a yaw of 90 degrees about ENU up.
+    np.testing.assert_allclose(snap.q_enu_flu, [math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)], atol=1e-12)
+    assert snap.yaw_enu == pytest.approx(math.pi / 2)
