@@ -66,8 +66,9 @@ _LANDED_STATES = {
 }
 
 _DRAIN_MAX = 64
-_V2_OVERHEAD = mavlink.HEADER_LEN_V2 + 2  # header and CRC around a MAVLink 2 payload, bytes
 """Messages taken from one link per pass of its reader, so a flooded link cannot starve the others."""
+_V2_OVERHEAD = mavlink.HEADER_LEN_V2 + 2
+"""Bytes of header and CRC around a MAVLink 2 payload (an unsigned frame's length less its payload's)."""
 _POLLED_S = 0.05
 """A ``LinkReader``'s thread leaves reading to ``poll`` while it was called this recently."""
 
