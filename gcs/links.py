@@ -49,6 +49,7 @@ from protocol.mavlink import (
     connect,
     decode_heartbeat,
     mavlink,
+    read_datagram,
     setpoint_to_msg,
     setup_signing,
 )
@@ -67,8 +68,6 @@ _LANDED_STATES = {
 
 _DRAIN_MAX = 64
 """Messages taken from one link per pass of its reader, so a flooded link cannot starve the others."""
-_V2_OVERHEAD = mavlink.HEADER_LEN_V2 + 2
-"""Bytes of header and CRC around a MAVLink 2 payload (an unsigned frame's length less its payload's)."""
 _POLLED_S = 0.05
 """A ``LinkReader``'s thread leaves reading to ``poll`` while it was called this recently."""
 
@@ -260,13 +259,10 @@ class VehicleLink:
     def drain(self) -> None:
         """Take every message already received on this link (at most ``_DRAIN_MAX`` datagrams); never blocks.
 
-        pymavlink checks (CRC, signature) and decodes each datagram. A datagram
-        that is one whole MAVLink 2 frame, as a vehicle sends them, goes straight
-        to ``decode``; anything else (several frames, a part of one, MAVLink 1,
-        bytes that are not a frame) goes through pymavlink's stream parser
-        (``parse_buffer``), which costs 1.7 times as much. Its bookkeeping of
-        every message for ``recv_match`` (``post_message``: a third of the cost
-        of a message) is left out, since these links are read only here.
+        pymavlink checks (CRC, signature) and decodes each datagram
+        (``protocol.mavlink.read_datagram``); its bookkeeping of every message for
+        ``recv_match`` (``post_message``: a third of the cost of a message) is left
+        out, since these links are read only here.
         """
         conn = self._conn
         for _ in range(_DRAIN_MAX):
@@ -281,12 +277,8 @@ class VehicleLink:
                 return
             if conn.first_byte:
                 conn.auto_mavlink_version(data)
-            mav = conn.mav
-            if _one_v2_frame(data) and mav.buf_len() == 0:
-                self._receive(_decode_frame(mav, data))
-            else:
-                for msg in mav.parse_buffer(data) or ():
-                    self._receive(msg)
+            for msg in read_datagram(conn.mav, data):
+                self._receive(msg)
 
     def _read_loop(self) -> None:
         while not self._stop.is_set():
@@ -429,27 +421,6 @@ class VehicleLink:
             self._conn.mav.send(msg)
         with self._lock:
             self._setpoints_sent += 1
-
-
-def _one_v2_frame(data: bytes) -> bool:
-    """Whether ``data`` is exactly one MAVLink 2 frame by its header (marker, known flags, length)."""
-    if len(data) < _V2_OVERHEAD or data[0] != mavlink.PROTOCOL_MARKER_V2 \
-            or data[2] & ~mavlink.MAVLINK_IFLAG_SIGNED:
-        return False
-    signature = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN if data[2] & mavlink.MAVLINK_IFLAG_SIGNED else 0
-    return len(data) == _V2_OVERHEAD + data[1] + signature
-
-
-def _decode_frame(mav: Any, data: bytes) -> Any:
-    """One whole frame decoded as pymavlink's parser would: a failed check gives BAD_DATA, and the
-    parser's counters move the same way."""
-    mav.total_bytes_received += len(data)
-    mav.total_packets_received += 1
-    try:
-        return mav.decode(bytearray(data))
-    except mavlink.MAVError as exc:
-        mav.total_receive_errors += 1
-        return mavlink.MAVLink_bad_data(bytearray(data), exc.message)
 
 
 class _LockedSender:

@@ -70,6 +70,7 @@ __all__ = [
     "px4_decode_custom_mode",
     "px4_mode_from_name",
     "px4_mode_name",
+    "read_datagram",
     "setpoint_from_msg",
     "setpoint_to_msg",
     "setup_signing",
@@ -139,6 +140,39 @@ def connect(
     if isinstance(sock, socket.socket) and sock.type == socket.SOCK_DGRAM:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf_bytes)
     return conn
+
+
+_V2_OVERHEAD = mavlink.HEADER_LEN_V2 + 2
+"""Bytes of header and CRC around a MAVLink 2 payload (an unsigned frame's length less its payload's)."""
+
+
+def read_datagram(mav: Any, data: bytes) -> list[Any]:
+    """The messages of one received datagram, checked (CRC, signature) and decoded by ``mav``.
+
+    A datagram that is one whole MAVLink 2 frame, as vehicles send them, goes straight
+    to pymavlink's ``decode``; anything else (several frames, a part of one, MAVLink 1,
+    bytes that are not a frame) goes through its stream parser (``parse_buffer``), which
+    costs 1.7 times as much. Either way a frame that fails a check is a BAD_DATA message,
+    as pymavlink's robust parser gives it, and ``mav``'s counters move the same way.
+    """
+    if mav.buf_len() == 0 and _one_v2_frame(data):
+        mav.total_bytes_received += len(data)
+        mav.total_packets_received += 1
+        try:
+            return [mav.decode(bytearray(data))]
+        except mavlink.MAVError as exc:
+            mav.total_receive_errors += 1
+            return [mavlink.MAVLink_bad_data(bytearray(data), exc.message)]
+    return mav.parse_buffer(data) or []
+
+
+def _one_v2_frame(data: bytes) -> bool:
+    """Whether ``data`` is exactly one MAVLink 2 frame by its header (marker, known flags, length)."""
+    if len(data) < _V2_OVERHEAD or data[0] != mavlink.PROTOCOL_MARKER_V2 \
+            or data[2] & ~mavlink.MAVLINK_IFLAG_SIGNED:
+        return False
+    signature = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN if data[2] & mavlink.MAVLINK_IFLAG_SIGNED else 0
+    return len(data) == _V2_OVERHEAD + data[1] + signature
 
 
 # --------------------------------------------------------------------------- PX4 modes

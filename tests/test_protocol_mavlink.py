@@ -28,6 +28,7 @@ from protocol.mavlink import (
     px4_decode_custom_mode,
     px4_mode_from_name,
     px4_mode_name,
+    read_datagram,
     setpoint_from_msg,
     setpoint_to_msg,
     type_mask,
@@ -250,3 +251,25 @@ def test_command_long_rejects_too_many_params(link) -> None:
     conn, _ = link
     with pytest.raises(ValueError, match="7 parameters"):
         command_long(conn, 1, 1, 400, [0.0] * 8)
+
+
+def test_read_datagram_gives_what_the_stream_parser_gives() -> None:
+    """One whole frame (the short way), a broken one and two in a datagram: the same messages,
+    BAD_DATA and counters as pymavlink's own parser."""
+    tx = mavlink.MAVLink(None, srcSystem=3, srcComponent=1)
+    one = bytes(mavlink.MAVLink_local_position_ned_message(10, 1.0, 2.0, -3.0, 0.1, 0.2, 0.3).pack(tx))
+    broken = bytearray(one)
+    broken[-1] ^= 0xFF
+    two = one + bytes(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3).pack(tx))
+    fast, stream = mavlink.MAVLink(None), mavlink.MAVLink(None)
+    fast.robust_parsing = stream.robust_parsing = True
+    for data in (one, bytes(broken), two):
+        got = read_datagram(fast, data)
+        want = stream.parse_buffer(data) or []
+        assert [m.get_type() for m in got] == [m.get_type() for m in want]
+        assert [m.to_dict() for m in got if m.get_type() != "BAD_DATA"] == \
+            [m.to_dict() for m in want if m.get_type() != "BAD_DATA"]
+    assert read_datagram(fast, bytes(broken))[0].get_type() == "BAD_DATA"
+    stream.parse_buffer(bytes(broken))
+    for counter in ("total_packets_received", "total_bytes_received", "total_receive_errors"):
+        assert getattr(fast, counter) == getattr(stream, counter), counter
