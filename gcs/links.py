@@ -49,8 +49,8 @@ from protocol.mavlink import (
     connect,
     decode_heartbeat,
     mavlink,
+    pack_setpoint,
     read_datagram,
-    setpoint_to_msg,
     setup_signing,
 )
 
@@ -416,9 +416,9 @@ class VehicleLink:
         if not sp.is_finite():
             raise ValueError(f"refusing to send a non-finite setpoint to vehicle {self.cfg.sysid}: {sp}")
         ms = int((self._clock() - self._t0) * 1000)
-        msg = setpoint_to_msg(sp, self.cfg.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1, ms)
         with self._send_lock:
-            self._conn.mav.send(msg)
+            frame = pack_setpoint(self._conn.mav, sp, self.cfg.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1, ms)
+            self._conn.write(frame)
         with self._lock:
             self._setpoints_sent += 1
 
