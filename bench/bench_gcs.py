@@ -28,7 +28,7 @@ Run: ``.venv/bin/python bench/bench_gcs.py [--quick]`` (Linux: reads /proc/<pid>
    bench-only wrappers: the loop's stop event records ``time.monotonic()`` when the loop thread
    asks it, first thing in every iteration (the tick: the loop has just woken; it then sends
    the setpoints the previous tick computed for this instant), and each
-   link's pymavlink ``send`` records, for every SET_POSITION_TARGET_LOCAL_NED, its
+   link's ``write`` records, for every SET_POSITION_TARGET_LOCAL_NED, its
    ``time_boot_ms``, its tick and ``monotonic()`` just before ``sendto``. A tap *process* stands
    between ``sitl-sim`` and the ground station on every vehicle link, forwarding datagrams both
    ways; it timestamps each setpoint datagram with ``time.monotonic()`` right after ``recv``
@@ -471,16 +471,18 @@ def latency(n: int, window_s: float, tmp: Path) -> dict[str, Any]:
     class StampedLink(VehicleLink):
         def __init__(self, cfg: LinkConfig, *args: Any, **kwargs: Any) -> None:
             super().__init__(cfg, *args, **kwargs)
-            mav = self._conn.mav
-            send = mav.send
+            write = self._conn.write
 
-            def stamped_send(msg: Any, *a: Any, **kw: Any) -> None:
-                # The message as it goes out: its own time_boot_ms, stamped just before sendto.
-                if measuring.is_set() and msg.get_msgId() == SET_POSITION_TARGET_LOCAL_NED:
-                    sent.append((cfg.sysid, int(msg.time_boot_ms), ticks[-1], time.monotonic()))
-                send(msg, *a, **kw)
+            def stamped_write(frame: bytes) -> None:
+                # The frame as it goes out (MAVLink 2: message id in bytes 7-9, the payload's
+                # time_boot_ms in 10-13), stamped just before sendto.
+                msg_id = int.from_bytes(frame[7:10], "little")
+                if measuring.is_set() and msg_id == SET_POSITION_TARGET_LOCAL_NED:
+                    sent.append((cfg.sysid, int.from_bytes(frame[10:14], "little"), ticks[-1],
+                                 time.monotonic()))
+                write(frame)
 
-            mav.send = stamped_send
+            self._conn.write = stamped_write
 
     ctx = mp.get_context("spawn")
     tap_stop = ctx.Event()

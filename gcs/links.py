@@ -20,7 +20,8 @@ pymavlink's reconnect, so it keeps a thread of its own.
 
 Commands (arm, take-off, offboard, land) block the calling thread for the
 exchange (ACK with retries), so the 100 Hz loop never calls them directly; it
-only calls ``send_setpoint``, which never blocks.
+only sends set-points (``send_setpoints`` for the fleet, ``VehicleLink.send_setpoint``
+for one), which never blocks.
 """
 
 from __future__ import annotations
@@ -36,6 +37,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from numpy.typing import ArrayLike
+
 from gcs.recorder import TlogWriter
 from protocol.frames import attitude_ned_frd_to_enu_flu, ned_to_enu_xyz, yaw_ned_to_enu
 from protocol.mavlink import (
@@ -43,6 +46,7 @@ from protocol.mavlink import (
     Px4AutoSubMode,
     Px4MainMode,
     Setpoint,
+    SetpointBatch,
     SigningKey,
     SigningStats,
     command_long,
@@ -54,7 +58,7 @@ from protocol.mavlink import (
     setup_signing,
 )
 
-__all__ = ["LinkConfig", "LinkReader", "VehicleLink", "VehicleSnapshot", "start_links"]
+__all__ = ["LinkConfig", "LinkReader", "VehicleLink", "VehicleSnapshot", "send_setpoints", "start_links"]
 
 log = logging.getLogger(__name__)
 
@@ -415,12 +419,47 @@ class VehicleLink:
         """Send one SET_POSITION_TARGET_LOCAL_NED now (ENU in, NED on the wire); never blocks long."""
         if not sp.is_finite():
             raise ValueError(f"refusing to send a non-finite setpoint to vehicle {self.cfg.sysid}: {sp}")
-        ms = int((self._clock() - self._t0) * 1000)
         with self._send_lock:
-            frame = pack_setpoint(self._conn.mav, sp, self.cfg.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1, ms)
+            frame = pack_setpoint(self._conn.mav, sp, self.cfg.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1,
+                                  self.time_boot_ms())
             self._conn.write(frame)
         with self._lock:
             self._setpoints_sent += 1
+
+
+    def send_from(self, batch: SetpointBatch, k: int) -> None:
+        """Send row ``k`` of a fleet's ``batch`` (its target system is this vehicle's) now; never blocks long.
+
+        Raises ValueError for a row the batch refuses (not finite, or not a float32).
+        """
+        with self._send_lock:
+            self._conn.write(batch.frame(k, self._conn.mav))
+        with self._lock:
+            self._setpoints_sent += 1
+
+    def time_boot_ms(self) -> int:
+        """Milliseconds since this link started: the ``time_boot_ms`` of its set-points."""
+        return int((self._clock() - self._t0) * 1000)
+
+
+def send_setpoints(links: Sequence[VehicleLink], pos_enu: ArrayLike, vel_enu: ArrayLike, acc_enu: ArrayLike,
+                   yaw_enu: ArrayLike) -> list[int]:
+    """One set-point to each of ``links`` (row k to ``links[k]``, ENU: (N, 3) m, m/s, m/s², (N,) rad).
+
+    The same frames as ``send_setpoint`` for each, packed for the fleet at once
+    (``protocol.mavlink.SetpointBatch``: 50 set-points for half the CPU). Returns the
+    sysids of the rows refused (not finite): those vehicles get nothing, so that their
+    own failsafe acts if it lasts, and the others get theirs.
+    """
+    batch = SetpointBatch([link.time_boot_ms() for link in links], [link.cfg.sysid for link in links],
+                          mavlink.MAV_COMP_ID_AUTOPILOT1, pos_enu, vel_enu, acc_enu, yaw_enu)
+    refused = []
+    for k, link in enumerate(links):
+        if batch.ok[k]:
+            link.send_from(batch, k)
+        else:
+            refused.append(link.cfg.sysid)
+    return refused
 
 
 class _LockedSender:

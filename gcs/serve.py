@@ -35,13 +35,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import zenoh
+from numpy.typing import NDArray
 
 from gcs.config import DeploymentConfig
 from gcs.formation_worker import FormationWorker
-from gcs.links import LinkConfig, VehicleLink, VehicleSnapshot, start_links
+from gcs.links import LinkConfig, VehicleLink, VehicleSnapshot, send_setpoints, start_links
+from gcs.planner import PlannerOutput
 from gcs.station import GroundStation, StationStep
-from protocol.mavlink import Setpoint
 from protocol.topics import (
     CountBatch,
     TargetTrack,
@@ -91,6 +93,23 @@ class _Vehicle:
         self.done = threading.Event()     # mission over for this vehicle: landing, never brought up again
         self.dropped = threading.Event()  # the loop saw it leave OFFBOARD or lose its link (or it is done)
         self.thread: threading.Thread | None = None
+
+
+@dataclass(frozen=True)
+class _Pending:
+    """The set-points a tick computed, sent by the next (ENU, one row per vehicle)."""
+
+    sysids: list[int]
+    pos_enu: NDArray[np.float64]
+    vel_enu: NDArray[np.float64]
+    acc_enu: NDArray[np.float64]
+    yaw_enu: NDArray[np.float64]
+
+    @classmethod
+    def of(cls, setpoints: dict[int, PlannerOutput]) -> _Pending:
+        outs = list(setpoints.values())
+        return cls(list(setpoints), np.array([o.pos_enu for o in outs]), np.array([o.vel_enu for o in outs]),
+                   np.array([o.acc_enu for o in outs]), np.array([o.yaw_enu for o in outs]))
 
 
 class SendCadence:
@@ -290,17 +309,23 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
             next_tick = time.monotonic()
             last_report = last_tick = next_tick
             busy: list[float] = []
-            pending: dict[int, Setpoint] = {}
+            pending: _Pending | None = None
+            unsendable: set[int] = set()
+            by_sysid = {v.sysid: v for v in vehicles}
             observed: dict[int, float] = {}
             while not stop.is_set():
                 now_wall = time.time()
                 tick_start = time.monotonic()
-                if pending and cadence.due(tick_start):
-                    for v in vehicles:
-                        sp = pending.get(v.sysid)
-                        if sp is not None and not v.done.is_set():
-                            v.link.send_setpoint(sp)
-                pending = {}
+                if pending is not None and cadence.due(tick_start):
+                    rows = [k for k, sysid in enumerate(pending.sysids) if not by_sysid[sysid].done.is_set()]
+                    refused = send_setpoints([by_sysid[pending.sysids[k]].link for k in rows],
+                                             pending.pos_enu[rows], pending.vel_enu[rows],
+                                             pending.acc_enu[rows], pending.yaw_enu[rows])
+                    for sysid in set(refused) - unsendable:
+                        log.error("vehicle %d: the station's set-point is not finite; sending it none "
+                                  "(its offboard failsafe acts if this lasts)", sysid)
+                    unsendable = set(refused)
+                pending = None
                 # The planners integrate over the time that really passed, overruns included.
                 dt = min(max(tick_start - last_tick, 0.2 * period), 10 * period)
                 last_tick = tick_start
@@ -331,11 +356,8 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
                     if v.active.is_set() and (s.mode != "OFFBOARD" or not s.link_up):
                         v.dropped.set()
                 step = station.step(now_wall + period, dt, streaming, active)
-                # Plain floats: packing numpy scalars into a message costs three times as much.
-                pending = {sysid: Setpoint(pos_enu=tuple(out.pos_enu.tolist()),
-                                           vel_enu=tuple(out.vel_enu.tolist()),
-                                           acc_enu=tuple(out.acc_enu.tolist()), yaw_enu=float(out.yaw_enu))
-                           for sysid, out in step.setpoints.items()}
+                if step.setpoints:
+                    pending = _Pending.of(step.setpoints)
                 # Each vehicle's state at 10 Hz, a share of the fleet per tick (50 at once were a
                 # 1.5 ms bump every tenth tick); the formation and the detection at 10 Hz.
                 every = max(1, int(cfg.rates.loop_hz / 10))

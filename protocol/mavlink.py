@@ -31,9 +31,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
-from protocol.frames import enu_to_ned_xyz, ned_to_enu, yaw_enu_to_ned, yaw_ned_to_enu, yawrate_enu_to_ned
+from protocol.frames import (
+    enu_to_ned,
+    enu_to_ned_xyz,
+    ned_to_enu,
+    yaw_enu_to_ned,
+    yaw_ned_to_enu,
+    yawrate_enu_to_ned,
+)
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil
@@ -57,6 +64,7 @@ __all__ = [
     "Px4AutoSubMode",
     "Px4MainMode",
     "Setpoint",
+    "SetpointBatch",
     "SigningKey",
     "SigningKeyError",
     "SigningStats",
@@ -403,6 +411,86 @@ def pack_setpoint(mav: Any, sp: Setpoint, target_system: int, target_component: 
     return frame
 
 
+class SetpointBatch:
+    """One SET_POSITION_TARGET_LOCAL_NED per vehicle of a fleet, packed in one go: position,
+    velocity, acceleration feed-forward and yaw (what ``gcs serve`` streams), ENU in, NED out.
+
+    ``frame(k, mav)`` is what ``pack_setpoint(mav, Setpoint(pos_enu[k], vel_enu[k], acc_enu[k],
+    yaw_enu[k]), target_systems[k], target_component, time_boot_ms[k])`` returns, with ``mav``
+    moved the same way (sequence, counters, signing timestamp). The payloads of the whole
+    fleet are filled by numpy here; only the header (the link's sequence number), the CRC and
+    the signature are per frame, in ``frame``, which the caller runs under the link's send lock.
+    A 50-vehicle fleet's frames cost about half of 50 ``pack_setpoint`` calls.
+
+    Parameters
+    ----------
+    time_boot_ms : (N,) ms since each link's start (wrapped to 32 bits).
+    target_systems : (N,) sysids.  target_component : the autopilot's component id.
+    pos_enu, vel_enu, acc_enu : (N, 3) m, m/s, m/s².  yaw_enu : (N,) rad.
+
+    Attributes
+    ----------
+    ok : (N,) bool. False for a row with a value that is not finite or does not fit a
+        float32 on the wire; ``frame`` refuses those rows (a vehicle refuses such set-points).
+    """
+
+    def __init__(self, time_boot_ms: ArrayLike, target_systems: ArrayLike, target_component: int,
+                 pos_enu: ArrayLike, vel_enu: ArrayLike, acc_enu: ArrayLike, yaw_enu: ArrayLike) -> None:
+        ts = np.asarray(target_systems, dtype=np.int64).reshape(-1)
+        n = len(ts)
+        fields = np.concatenate([enu_to_ned(np.asarray(v, dtype=np.float64).reshape(n, 3))
+                                 for v in (pos_enu, vel_enu, acc_enu)], axis=1)
+        yaw = np.asarray(yaw_enu_to_ned(np.asarray(yaw_enu, dtype=np.float64).reshape(n)),
+                         dtype=np.float64).reshape(n)
+        values = np.concatenate([fields, yaw[:, None]], axis=1)
+        # NaN fails the comparison too.
+        self.ok: NDArray[np.bool_] = (np.abs(values) <= _FLOAT32_MAX).all(axis=1)
+        rec = np.zeros(n, dtype=_SPT_FRAME)
+        rec["magic"] = mavlink.PROTOCOL_MARKER_V2
+        rec["len"] = _SPT_PAYLOAD.size
+        rec["msgid_lo"], rec["msgid_hi"] = _SPT.id & 0xFFFF, _SPT.id >> 16
+        rec["time_boot_ms"] = np.asarray(time_boot_ms, dtype=np.int64).reshape(n) & 0xFFFFFFFF
+        safe = np.where(self.ok[:, None], values, 0.0)
+        for j, name in enumerate(_SPT_FLOATS):
+            rec[name] = safe[:, j]
+        rec["type_mask"] = _MASKS[(True, True, True, True, False)]
+        rec["target_system"], rec["target_component"] = ts, target_component
+        rec["coordinate_frame"] = mavlink.MAV_FRAME_LOCAL_NED
+        # The CRC covers the frame from byte 1 to the payload's end, then the message's CRC_EXTRA:
+        # that byte goes where the CRC will be, so one contiguous run of bytes is summed.
+        rec["crc"] = _SPT.crc_extra
+        data = rec.tobytes()
+        size = _SPT_FRAME.itemsize
+        self._rows = [bytearray(data[k * size:(k + 1) * size]) for k in range(n)]
+        self._target_systems = ts
+
+    def frame(self, k: int, mav: Any) -> bytes:
+        """Row ``k``'s frame as ``mav`` sends it, with ``mav`` moved as a send moves it.
+
+        Raises ValueError for a row that is not ``ok``.
+        """
+        if not self.ok[k]:
+            raise ValueError(f"refusing to send a non-finite or out-of-range setpoint to vehicle "
+                             f"{self._target_systems[k]}")
+        row = self._rows[k]
+        signing = mav.signing
+        sign = signing.sign_outgoing
+        row[2] = mavlink.MAVLINK_IFLAG_SIGNED if sign else 0
+        row[4], row[5], row[6] = mav.seq, mav.srcSystem, mav.srcComponent
+        row[-2], row[-1] = _SPT.crc_extra, 0
+        crc = mavlink.x25crc(bytes(row[1:-1])).crc
+        row[-2], row[-1] = crc & 0xFF, crc >> 8
+        frame = bytes(row)
+        if sign:
+            frame += _SIGNING_TAIL.pack(signing.link_id, signing.timestamp)[:7]
+            frame += hashlib.sha256(signing.secret_key + frame).digest()[:6]
+            signing.timestamp += 1
+        mav.seq = (mav.seq + 1) % 256
+        mav.total_packets_sent += 1
+        mav.total_bytes_sent += len(frame)
+        return frame
+
+
 def _setpoint_fields(sp: Setpoint) -> tuple[Any, ...]:
     """``(type_mask, x, y, z, vx, vy, vz, afx, afy, afz, yaw, yaw_rate)`` of ``sp``, NED."""
     # Component by component, without arrays: this runs per vehicle at 100 Hz.
@@ -424,6 +512,17 @@ _V2_HEADER = struct.Struct("<BBBBBBBHB")
 _CRC = struct.Struct("<H")
 _SIGNING_TAIL = struct.Struct("<BQ")
 """Link id and the 48-bit timestamp (the first 7 bytes), before the 6 bytes of signature."""
+
+_SPT_FLOATS = ("x", "y", "z", "vx", "vy", "vz", "afx", "afy", "afz", "yaw")
+_SPT_FRAME = np.dtype([
+    ("magic", "u1"), ("len", "u1"), ("incompat", "u1"), ("compat", "u1"), ("seq", "u1"), ("sysid", "u1"),
+    ("compid", "u1"), ("msgid_lo", "<u2"), ("msgid_hi", "u1"),
+    ("time_boot_ms", "<u4"), *((name, "<f4") for name in _SPT_FLOATS), ("yaw_rate", "<f4"),
+    ("type_mask", "<u2"), ("target_system", "u1"), ("target_component", "u1"), ("coordinate_frame", "u1"),
+    ("crc", "<u2"),
+])
+"""An unsigned SET_POSITION_TARGET_LOCAL_NED frame: MAVLink 2 header, the payload in wire order, CRC."""
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 _ZERO3 = (0.0, 0.0, 0.0)

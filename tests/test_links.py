@@ -18,8 +18,8 @@ import pytest
 from benchlib import free_base
 from conftest import free_port, stop_process, wait_for
 
-from gcs.links import LinkConfig, LinkReader, VehicleLink, VehicleSnapshot, start_links
-from protocol.mavlink import Setpoint, SigningKey, mavlink
+from gcs.links import LinkConfig, LinkReader, VehicleLink, VehicleSnapshot, send_setpoints, start_links
+from protocol.mavlink import Setpoint, SigningKey, mavlink, setpoint_from_msg
 
 SITL = str(Path(sys.executable).with_name("sitl-sim"))
 
@@ -322,3 +322,48 @@ def test_a_zero_attitude_quaternion_is_counted_not_raised(raw_vehicle: RawVehicl
     # Level and facing north on the wire: a yaw of 90 degrees about ENU up.
     np.testing.assert_allclose(snap.q_enu_flu, [math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5)], atol=1e-12)
     assert snap.yaw_enu == pytest.approx(math.pi / 2)
+
+
+def test_a_fleets_setpoints_go_to_each_vehicle_and_a_non_finite_one_to_none() -> None:
+    """``send_setpoints`` packs the fleet at once: each vehicle receives its own row, in NED, as
+    ``send_setpoint`` would send it; a row that is not finite is refused and that vehicle gets nothing."""
+    vehicles, links = [], []
+    try:
+        for sysid in (1, 2, 3):
+            port = free_port()
+            links.append(VehicleLink(LinkConfig(sysid=sysid, endpoint=f"udpin:127.0.0.1:{port}")))
+            rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            rx.bind(("127.0.0.1", 0))
+            rx.settimeout(5.0)
+            vehicles.append(rx)
+            # A udpin link answers whoever spoke to it last: the vehicle says hello first.
+            rx.sendto(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3).pack(
+                mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)), ("127.0.0.1", port))
+        reader = LinkReader(links)
+        assert wait_for(lambda: (reader.poll(), all(link.snapshot().link_up for link in links))[1], 5)
+        pos = np.array([[1.0, 2.0, 3.0], [np.nan, 0.0, 1.0], [-4.0, 5.0, 6.0]])
+        vel, acc = np.full((3, 3), 0.5), np.zeros((3, 3))
+        assert send_setpoints(links, pos, vel, acc, [0.0, 0.0, 1.0]) == [2]
+        def setpoint_at(rx: socket.socket) -> Any:
+            # What the link asked for at link-up (message intervals) comes first.
+            while True:
+                msg = mavlink.MAVLink(None).parse_char(bytearray(rx.recv(512)))
+                if msg.get_type() != "COMMAND_LONG":
+                    return msg
+
+        for k in (0, 2):
+            got = setpoint_at(vehicles[k])
+            assert got.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and got.target_system == k + 1
+            sp = setpoint_from_msg(got)
+            np.testing.assert_allclose(sp.pos_enu, pos[k], rtol=1e-6)
+            np.testing.assert_allclose(sp.vel_enu, vel[k], rtol=1e-6)
+            assert links[k].setpoints_sent == 1
+        vehicles[1].settimeout(0.2)
+        with pytest.raises(TimeoutError):
+            setpoint_at(vehicles[1])
+        assert links[1].setpoints_sent == 0
+    finally:
+        for rx in vehicles:
+            rx.close()
+        for link in links:
+            link.close()

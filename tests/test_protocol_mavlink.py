@@ -19,6 +19,7 @@ from protocol.mavlink import (
     Px4AutoSubMode,
     Px4MainMode,
     Setpoint,
+    SetpointBatch,
     command_long,
     connect,
     decode_heartbeat,
@@ -164,6 +165,49 @@ def test_pack_setpoint_writes_what_pymavlink_writes(setpoints, seq, target, sign
         receiver.signing.secret_key = bytes(range(32))
     back = receiver.parse_char(bytearray(senders[1].file.frames[-2]))
     assert back.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and back.target_system == target
+
+
+finite = st.floats(-1e4, 1e4)
+
+
+@given(
+    st.lists(st.tuples(st.tuples(finite, finite, finite), st.tuples(finite, finite, finite),
+                       st.tuples(finite, finite, finite), st.floats(-10.0, 10.0), st.integers(0, 2**40),
+                       st.integers(1, 255), st.integers(0, 255)),
+             min_size=1, max_size=8),
+    st.booleans(),
+)
+def test_a_fleets_setpoint_batch_writes_what_pymavlink_writes(rows, signed) -> None:
+    pos, vel, acc, yaw, ms, target, seq = (list(c) for c in zip(*rows, strict=True))
+    batch = SetpointBatch(ms, target, 1, pos, vel, acc, yaw)
+    assert batch.ok.all()
+    for k in range(len(rows)):
+        senders = [mavlink.MAVLink(_Capture(), srcSystem=255, srcComponent=190) for _ in range(2)]
+        for mav in senders:
+            mav.seq = seq[k]
+            if signed:
+                mav.signing.secret_key = bytes(range(32))
+                mav.signing.sign_outgoing = True
+                mav.signing.link_id = 2
+                mav.signing.timestamp = 987_654_321
+        sp = Setpoint(pos_enu=pos[k], vel_enu=vel[k], acc_enu=acc[k], yaw_enu=yaw[k])
+        senders[0].send(setpoint_to_msg(sp, target[k], 1, ms[k]))
+        senders[1].file.write(batch.frame(k, senders[1]))
+        assert senders[1].file.frames == senders[0].file.frames
+        state = [(m.seq, m.total_packets_sent, m.total_bytes_sent, m.signing.timestamp) for m in senders]
+        assert state[1] == state[0]
+
+
+def test_a_setpoint_batch_refuses_rows_a_vehicle_would_refuse() -> None:
+    zeros = np.zeros((4, 3))
+    pos = [(0.0, 0.0, 1.0), (0.0, np.nan, 1.0), (np.inf, 0.0, 1.0), (1e39, 0.0, 1.0)]
+    batch = SetpointBatch([0] * 4, [1, 2, 3, 4], 1, pos, zeros, zeros, [0.0, 0.0, 0.0, 0.0])
+    assert batch.ok.tolist() == [True, False, False, False]
+    mav = mavlink.MAVLink(_Capture(), srcSystem=255, srcComponent=190)
+    with pytest.raises(ValueError, match="vehicle 2"):
+        batch.frame(1, mav)
+    assert mav.seq == 0 and mav.total_packets_sent == 0
+    assert mavlink.MAVLink(None).parse_char(bytearray(batch.frame(0, mav))).target_system == 1
 
 
 def test_setpoint_enu_goes_out_as_ned() -> None:
