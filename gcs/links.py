@@ -33,10 +33,12 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import msgspec
+from msgspec.structs import replace
 from numpy.typing import ArrayLike
 
 from gcs.recorder import TlogWriter
@@ -93,9 +95,12 @@ class LinkConfig:
     """Rate asked for ATTITUDE_QUATERNION and ATTITUDE: only the published state (10 Hz) uses them."""
 
 
-@dataclass(frozen=True)
-class VehicleSnapshot:
-    """What the ground station last heard from one vehicle (ENU/FLU, SI, monotonic seconds)."""
+class VehicleSnapshot(msgspec.Struct, frozen=True):
+    """What the ground station last heard from one vehicle (ENU/FLU, SI, monotonic seconds).
+
+    A frozen struct, not a dataclass: the loop takes one per vehicle per tick, and one is
+    built whenever the vehicle said something (a frozen dataclass's constructor costs ten times as much).
+    """
 
     sysid: int
     link_up: bool = False
@@ -137,7 +142,7 @@ class VehicleLink:
         self._acks: queue.Queue[Any] = queue.Queue()
         self._changed = threading.Condition(self._lock)
         # What changes at the telemetry rate lives in plain attributes and is merged into the
-        # (immutable) snapshot only when someone asks: a dataclass replace per message is too dear.
+        # (immutable) snapshot only when someone asks, not copied into a new one per message.
         self._base = VehicleSnapshot(sysid=cfg.sysid)
         self._pos_enu: tuple[float, ...] | None = None
         self._vel_enu: tuple[float, ...] | None = None
@@ -208,16 +213,9 @@ class VehicleLink:
         rejected = self._signing.rejected if self._signing else 0
         key = (self._version, rejected)
         if self._cached is None or self._cached[0] != key:
-            b = self._base
-            # The constructor, not dataclasses.replace (twice as dear): this runs for every
-            # vehicle at the loop rate.
-            snap = VehicleSnapshot(
-                sysid=b.sysid, link_up=b.link_up, discovered=b.discovered,
-                last_heartbeat_s=b.last_heartbeat_s, mode=b.mode, armed=b.armed,
-                landed_state=b.landed_state, pos_enu=self._pos_enu, vel_enu=self._vel_enu,
-                pos_time_s=self._pos_time_s, q_enu_flu=self._q_enu_flu, yaw_enu=self._yaw_enu,
-                statustext=tuple(self._statustext[-20:]), rejected_packets=rejected,
-                bad_packets=b.bad_packets, link_losses=b.link_losses)
+            snap = replace(self._base, pos_enu=self._pos_enu, vel_enu=self._vel_enu,
+                           pos_time_s=self._pos_time_s, q_enu_flu=self._q_enu_flu, yaw_enu=self._yaw_enu,
+                           statustext=tuple(self._statustext[-20:]), rejected_packets=rejected)
             self._cached = (key, snap)
         return self._cached[1]
 

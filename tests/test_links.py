@@ -222,10 +222,8 @@ def test_a_stream_link_cannot_share_a_reader() -> None:
 
 
 def test_a_snapshot_carries_every_field() -> None:
-    """The snapshot is built field by field (dataclasses.replace is too dear at the loop rate):
-    none may be left at its default."""
-    import dataclasses
-
+    """The snapshot merges what arrives at the telemetry rate (kept in plain attributes) into the
+    rest: every field reaches it, none is left at its default."""
     link = VehicleLink(LinkConfig(sysid=4, endpoint=f"udpin:127.0.0.1:{free_port()}"))
     try:
         values = {"sysid": 4, "link_up": True, "discovered": True, "last_heartbeat_s": 12.5,
@@ -234,7 +232,7 @@ def test_a_snapshot_carries_every_field() -> None:
                   "yaw_enu": 0.5, "statustext": ("hello",), "rejected_packets": 0, "bad_packets": 2,
                   "link_losses": 1}
         defaults = VehicleSnapshot(sysid=4)
-        assert {f.name for f in dataclasses.fields(VehicleSnapshot)} == set(values)
+        assert set(VehicleSnapshot.__struct_fields__) == set(values)
         assert all(getattr(defaults, k) != v for k, v in values.items()
                    if k not in ("sysid", "rejected_packets"))
         link._base = VehicleSnapshot(**values)
