@@ -73,7 +73,7 @@ _LANDED_STATES = {
 }
 
 _DRAIN_MAX = 64
-"""Messages taken from one link per pass of its reader, so a flooded link cannot starve the others."""
+"""Datagrams taken from one link per pass of its reader, so a flooded link cannot starve the others."""
 _POLLED_S = 0.05
 """A ``LinkReader``'s thread leaves reading to ``poll`` while it was called this recently."""
 
@@ -258,29 +258,29 @@ class VehicleLink:
             self._tlog.write(msg)
         self._handle(msg)
 
-    def drain(self) -> None:
-        """Take every message already received on this link (at most ``_DRAIN_MAX`` datagrams); never blocks.
+    def read_one(self) -> bool:
+        """Take one datagram already received on this link, if there is one; never blocks.
 
-        pymavlink checks (CRC, signature) and decodes each datagram
-        (``protocol.mavlink.read_datagram``); its bookkeeping of every message for
-        ``recv_match`` (``post_message``: a third of the cost of a message) is left
-        out, since these links are read only here.
+        pymavlink checks (CRC, signature) and decodes it (``protocol.mavlink.read_datagram``);
+        its bookkeeping of every message for ``recv_match`` (``post_message``: a third of the
+        cost of a message) is left out, since these links are read only here. False when
+        there was nothing to read.
         """
         conn = self._conn
-        for _ in range(_DRAIN_MAX):
-            try:
-                data = conn.recv()
-            except OSError as exc:
-                # A UDP socket reports ICMP port-unreachable from an earlier send
-                # as an error on recv; the link is still usable.
-                log.debug("vehicle %d: recv: %s", self.cfg.sysid, exc)
-                continue
-            if not data:
-                return
-            if conn.first_byte:
-                conn.auto_mavlink_version(data)
-            for msg in read_datagram(conn.mav, data):
-                self._receive(msg)
+        try:
+            data = conn.recv()
+        except OSError as exc:
+            # A UDP socket reports ICMP port-unreachable from an earlier send
+            # as an error on recv; the link is still usable.
+            log.debug("vehicle %d: recv: %s", self.cfg.sysid, exc)
+            return True
+        if not data:
+            return False
+        if conn.first_byte:
+            conn.auto_mavlink_version(data)
+        for msg in read_datagram(conn.mav, data):
+            self._receive(msg)
+        return True
 
     def _read_loop(self) -> None:
         while not self._stop.is_set():
@@ -528,12 +528,24 @@ class LinkReader:
             self._thread.join(2.0)
 
     def poll(self) -> None:
-        """Drain every link with data now, on the calling thread (a loop calls this once per tick)."""
+        """Read every link with data now, on the calling thread (a loop calls this once per tick)."""
         with self._busy:
             self._polled_at = time.monotonic()
-            for key, _ in self._selector.select(0):
-                key.data.drain()
+            self._read_locked(self._selector.select(0))
             self._check_locked(self._polled_at)
+
+    def _read_locked(self, ready: list[tuple[selectors.SelectorKey, int]]) -> None:
+        """One datagram from each ready link, then again from those still ready, at most
+        ``_DRAIN_MAX`` rounds. Asking ``epoll`` again (one call for all the links) is cheaper than
+        reading each link until its socket says it is empty (an exception per link)."""
+        for _ in range(_DRAIN_MAX):
+            if not ready:
+                return
+            for key, _ in ready:
+                link = key.data
+                if link._reader is self:
+                    link.read_one()
+            ready = self._selector.select(0)
 
     def _check_locked(self, now: float) -> None:
         if now - self._checked_at >= 0.1:
@@ -548,10 +560,7 @@ class LinkReader:
                 continue
             events = self._selector.select(timeout=_POLLED_S)
             with self._busy:
-                for key, _ in events:
-                    link = key.data
-                    if link._reader is self:
-                        link.drain()
+                self._read_locked(events)
                 self._check_locked(time.monotonic())
         self._selector.close()
 

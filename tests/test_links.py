@@ -365,3 +365,36 @@ def test_a_fleets_setpoints_go_to_each_vehicle_and_a_non_finite_one_to_none() ->
             rx.close()
         for link in links:
             link.close()
+
+
+def test_a_flooded_link_does_not_starve_the_others() -> None:
+    """Each poll takes one datagram from every ready link per round, at most ``_DRAIN_MAX`` rounds:
+    a link with a backlog gives up that many, and the quiet link's one datagram is read too."""
+    from gcs import links as links_module
+
+    limit = links_module._DRAIN_MAX
+    ports = [free_port(), free_port()]
+    links = [VehicleLink(LinkConfig(sysid=k + 1, endpoint=f"udpin:127.0.0.1:{port}"))
+             for k, port in enumerate(ports)]
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        reader = LinkReader(links)
+        frames = [mavlink.MAVLink(None, srcSystem=k + 1, srcComponent=1) for k in range(2)]
+
+        def lpn(k: int) -> bytes:
+            return mavlink.MAVLink_local_position_ned_message(10, 1.0, 2.0, -3.0, 0, 0, 0).pack(frames[k])
+
+        backlog = limit + 20
+        for _ in range(backlog):
+            tx.sendto(lpn(0), ("127.0.0.1", ports[0]))
+        tx.sendto(lpn(1), ("127.0.0.1", ports[1]))
+        received = [lambda k=k: links[k]._conn.mav.total_packets_received for k in range(2)]
+        assert wait_for(lambda: len(reader._selector.select(0)) == 2, 5)   # both sockets readable
+        reader.poll()
+        assert (received[0](), received[1]()) == (limit, 1)
+        reader.poll()
+        assert (received[0](), received[1]()) == (backlog, 1)
+    finally:
+        tx.close()
+        for link in links:
+            link.close()
