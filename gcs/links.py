@@ -32,14 +32,13 @@ import selectors
 import socket
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import msgspec
 from msgspec.structs import replace
-from numpy.typing import ArrayLike
 
 from gcs.recorder import TlogWriter
 from protocol.frames import attitude_ned_frd_to_enu_flu, ned_to_enu_xyz, yaw_ned_to_enu
@@ -419,44 +418,44 @@ class VehicleLink:
             raise ValueError(f"refusing to send a non-finite setpoint to vehicle {self.cfg.sysid}: {sp}")
         with self._send_lock:
             frame = pack_setpoint(self._conn.mav, sp, self.cfg.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1,
-                                  self.time_boot_ms())
+                                  self._time_boot_ms())
             self._conn.write(frame)
         with self._lock:
             self._setpoints_sent += 1
 
 
     def send_from(self, batch: SetpointBatch, k: int) -> None:
-        """Send row ``k`` of a fleet's ``batch`` (its target system is this vehicle's) now; never blocks long.
+        """Send row ``k`` of a fleet's ``batch`` (``protocol.mavlink.SetpointBatch``, its target
+        system this vehicle) now: the same frame as ``send_setpoint``; never blocks long.
 
         Raises ValueError for a row the batch refuses (not finite, or not a float32).
         """
         with self._send_lock:
-            self._conn.write(batch.frame(k, self._conn.mav))
+            self._conn.write(batch.frame(k, self._conn.mav, self._time_boot_ms()))
         with self._lock:
             self._setpoints_sent += 1
 
-    def time_boot_ms(self) -> int:
+    def _time_boot_ms(self) -> int:
         """Milliseconds since this link started: the ``time_boot_ms`` of its set-points."""
         return int((self._clock() - self._t0) * 1000)
 
 
-def send_setpoints(links: Sequence[VehicleLink], pos_enu: ArrayLike, vel_enu: ArrayLike, acc_enu: ArrayLike,
-                   yaw_enu: ArrayLike) -> list[int]:
-    """One set-point to each of ``links`` (row k to ``links[k]``, ENU: (N, 3) m, m/s, m/s², (N,) rad).
+def send_setpoints(batch: SetpointBatch, links: Mapping[int, VehicleLink]) -> list[int]:
+    """Send each row of a fleet's ``batch`` to the link of its target system in ``links`` (sysid to
+    link; rows for vehicles not in it are skipped); never blocks long.
 
-    The same frames as ``send_setpoint`` for each, packed for the fleet at once
-    (``protocol.mavlink.SetpointBatch``: 50 set-points for half the CPU). Returns the
-    sysids of the rows refused (not finite): those vehicles get nothing, so that their
-    own failsafe acts if it lasts, and the others get theirs.
+    Returns the sysids of the rows refused (not finite): those vehicles get nothing, so that
+    their own failsafe acts if it lasts, and the others get theirs.
     """
-    batch = SetpointBatch([link.time_boot_ms() for link in links], [link.cfg.sysid for link in links],
-                          mavlink.MAV_COMP_ID_AUTOPILOT1, pos_enu, vel_enu, acc_enu, yaw_enu)
     refused = []
-    for k, link in enumerate(links):
+    for k, sysid in enumerate(batch.target_systems):
+        link = links.get(sysid)
+        if link is None:
+            continue
         if batch.ok[k]:
             link.send_from(batch, k)
         else:
-            refused.append(link.cfg.sysid)
+            refused.append(sysid)
     return refused
 
 

@@ -37,13 +37,13 @@ from typing import Any
 
 import numpy as np
 import zenoh
-from numpy.typing import NDArray
 
 from gcs.config import DeploymentConfig
 from gcs.formation_worker import FormationWorker
 from gcs.links import LinkConfig, VehicleLink, VehicleSnapshot, send_setpoints, start_links
 from gcs.planner import PlannerOutput
 from gcs.station import GroundStation, StationStep
+from protocol.mavlink import SetpointBatch, mavlink
 from protocol.topics import (
     CountBatch,
     TargetTrack,
@@ -95,21 +95,12 @@ class _Vehicle:
         self.thread: threading.Thread | None = None
 
 
-@dataclass(frozen=True)
-class _Pending:
-    """The set-points a tick computed, sent by the next (ENU, one row per vehicle)."""
-
-    sysids: list[int]
-    pos_enu: NDArray[np.float64]
-    vel_enu: NDArray[np.float64]
-    acc_enu: NDArray[np.float64]
-    yaw_enu: NDArray[np.float64]
-
-    @classmethod
-    def of(cls, setpoints: dict[int, PlannerOutput]) -> _Pending:
-        outs = list(setpoints.values())
-        return cls(list(setpoints), np.array([o.pos_enu for o in outs]), np.array([o.vel_enu for o in outs]),
-                   np.array([o.acc_enu for o in outs]), np.array([o.yaw_enu for o in outs]))
+def _setpoint_batch(setpoints: dict[int, PlannerOutput]) -> SetpointBatch:
+    """A tick's set-points, packed for the next tick to send."""
+    outs = list(setpoints.values())
+    return SetpointBatch(list(setpoints), np.array([o.pos_enu for o in outs]),
+                         np.array([o.vel_enu for o in outs]), np.array([o.acc_enu for o in outs]),
+                         np.array([o.yaw_enu for o in outs]), mavlink.MAV_COMP_ID_AUTOPILOT1)
 
 
 class SendCadence:
@@ -309,18 +300,15 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
             next_tick = time.monotonic()
             last_report = last_tick = next_tick
             busy: list[float] = []
-            pending: _Pending | None = None
+            pending: SetpointBatch | None = None
             unsendable: set[int] = set()
-            by_sysid = {v.sysid: v for v in vehicles}
             observed: dict[int, float] = {}
             while not stop.is_set():
                 now_wall = time.time()
                 tick_start = time.monotonic()
                 if pending is not None and cadence.due(tick_start):
-                    rows = [k for k, sysid in enumerate(pending.sysids) if not by_sysid[sysid].done.is_set()]
-                    refused = send_setpoints([by_sysid[pending.sysids[k]].link for k in rows],
-                                             pending.pos_enu[rows], pending.vel_enu[rows],
-                                             pending.acc_enu[rows], pending.yaw_enu[rows])
+                    sending = {v.sysid: v.link for v in vehicles if not v.done.is_set()}
+                    refused = send_setpoints(pending, sending)
                     for sysid in set(refused) - unsendable:
                         log.error("vehicle %d: the station's set-point is not finite; sending it none "
                                   "(its offboard failsafe acts if this lasts)", sysid)
@@ -357,7 +345,7 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
                         v.dropped.set()
                 step = station.step(now_wall + period, dt, streaming, active)
                 if step.setpoints:
-                    pending = _Pending.of(step.setpoints)
+                    pending = _setpoint_batch(step.setpoints)
                 # Each vehicle's state at 10 Hz, a share of the fleet per tick (50 at once were a
                 # 1.5 ms bump every tenth tick); the formation and the detection at 10 Hz.
                 every = max(1, int(cfg.rates.loop_hz / 10))

@@ -415,68 +415,61 @@ class SetpointBatch:
     """One SET_POSITION_TARGET_LOCAL_NED per vehicle of a fleet, packed in one go: position,
     velocity, acceleration feed-forward and yaw (what ``gcs serve`` streams), ENU in, NED out.
 
-    ``frame(k, mav)`` is what ``pack_setpoint(mav, Setpoint(pos_enu[k], vel_enu[k], acc_enu[k],
-    yaw_enu[k]), target_systems[k], target_component, time_boot_ms[k])`` returns, with ``mav``
-    moved the same way (sequence, counters, signing timestamp). The payloads of the whole
-    fleet are filled by numpy here; only the header (the link's sequence number), the CRC and
-    the signature are per frame, in ``frame``, which the caller runs under the link's send lock.
-    A 50-vehicle fleet's frames cost about half of 50 ``pack_setpoint`` calls.
+    ``frame(k, mav, time_boot_ms)`` is what ``pack_setpoint(mav, Setpoint(pos_enu[k], vel_enu[k],
+    acc_enu[k], yaw_enu[k]), target_systems[k], target_component, time_boot_ms)`` returns, with
+    ``mav`` moved the same way (sequence, counters, signing timestamp). The payloads of the
+    whole fleet are filled by numpy here, when the set-points are computed; what depends on
+    the moment of sending (the time stamp, the link's sequence number, so the CRC and the
+    signature) is written per frame by ``frame``, which the caller runs under the link's send
+    lock. 50 frames cost about half of 50 ``pack_setpoint`` calls, and the sends that follow a
+    tick's wake-up only the per-frame part.
 
     Parameters
     ----------
-    time_boot_ms : (N,) ms since each link's start (wrapped to 32 bits).
-    target_systems : (N,) sysids.  target_component : the autopilot's component id.
+    target_systems : (N,) sysids.
     pos_enu, vel_enu, acc_enu : (N, 3) m, m/s, m/s².  yaw_enu : (N,) rad.
+    target_component : the autopilot's component id.
 
     Attributes
     ----------
+    target_systems : list of int, as given.
     ok : (N,) bool. False for a row with a value that is not finite or does not fit a
         float32 on the wire; ``frame`` refuses those rows (a vehicle refuses such set-points).
     """
 
-    def __init__(self, time_boot_ms: ArrayLike, target_systems: ArrayLike, target_component: int,
-                 pos_enu: ArrayLike, vel_enu: ArrayLike, acc_enu: ArrayLike, yaw_enu: ArrayLike) -> None:
-        ts = np.asarray(target_systems, dtype=np.int64).reshape(-1)
-        n = len(ts)
-        fields = np.concatenate([enu_to_ned(np.asarray(v, dtype=np.float64).reshape(n, 3))
-                                 for v in (pos_enu, vel_enu, acc_enu)], axis=1)
-        yaw = np.asarray(yaw_enu_to_ned(np.asarray(yaw_enu, dtype=np.float64).reshape(n)),
-                         dtype=np.float64).reshape(n)
-        values = np.concatenate([fields, yaw[:, None]], axis=1)
+    def __init__(self, target_systems: Sequence[int], pos_enu: ArrayLike, vel_enu: ArrayLike,
+                 acc_enu: ArrayLike, yaw_enu: ArrayLike, target_component: int = 1) -> None:
+        self.target_systems = [int(s) for s in target_systems]
+        n = len(self.target_systems)
+        # One (n, 3, 3) block through the frame conversion, then yaw; yaw rate stays 0.
+        block = np.stack([np.asarray(v, dtype=np.float64).reshape(n, 3) for v in (pos_enu, vel_enu, acc_enu)],
+                         axis=1)
+        values = np.zeros((n, 11))
+        values[:, :9] = enu_to_ned(block).reshape(n, 9)
+        values[:, 9] = yaw_enu_to_ned(np.asarray(yaw_enu, dtype=np.float64).reshape(n))
         # NaN fails the comparison too.
         self.ok: NDArray[np.bool_] = (np.abs(values) <= _FLOAT32_MAX).all(axis=1)
-        rec = np.zeros(n, dtype=_SPT_FRAME)
-        rec["magic"] = mavlink.PROTOCOL_MARKER_V2
-        rec["len"] = _SPT_PAYLOAD.size
-        rec["msgid_lo"], rec["msgid_hi"] = _SPT.id & 0xFFFF, _SPT.id >> 16
-        rec["time_boot_ms"] = np.asarray(time_boot_ms, dtype=np.int64).reshape(n) & 0xFFFFFFFF
-        safe = np.where(self.ok[:, None], values, 0.0)
-        for j, name in enumerate(_SPT_FLOATS):
-            rec[name] = safe[:, j]
-        rec["type_mask"] = _MASKS[(True, True, True, True, False)]
-        rec["target_system"], rec["target_component"] = ts, target_component
-        rec["coordinate_frame"] = mavlink.MAV_FRAME_LOCAL_NED
-        # The CRC covers the frame from byte 1 to the payload's end, then the message's CRC_EXTRA:
-        # that byte goes where the CRC will be, so one contiguous run of bytes is summed.
-        rec["crc"] = _SPT.crc_extra
+        rec = np.repeat(_SPT_TEMPLATE, n)
+        rec["values"] = np.where(self.ok[:, None], values, 0.0)
+        rec["target_system"], rec["target_component"] = self.target_systems, target_component
         data = rec.tobytes()
         size = _SPT_FRAME.itemsize
         self._rows = [bytearray(data[k * size:(k + 1) * size]) for k in range(n)]
-        self._target_systems = ts
 
-    def frame(self, k: int, mav: Any) -> bytes:
-        """Row ``k``'s frame as ``mav`` sends it, with ``mav`` moved as a send moves it.
+    def frame(self, k: int, mav: Any, time_boot_ms: int = 0) -> bytes:
+        """Row ``k``'s frame as ``mav`` sends it at ``time_boot_ms``, with ``mav`` moved as a send moves it.
 
         Raises ValueError for a row that is not ``ok``.
         """
         if not self.ok[k]:
             raise ValueError(f"refusing to send a non-finite or out-of-range setpoint to vehicle "
-                             f"{self._target_systems[k]}")
+                             f"{self.target_systems[k]}")
         row = self._rows[k]
         signing = mav.signing
         sign = signing.sign_outgoing
         row[2] = mavlink.MAVLINK_IFLAG_SIGNED if sign else 0
         row[4], row[5], row[6] = mav.seq, mav.srcSystem, mav.srcComponent
+        row[10:14] = (time_boot_ms & 0xFFFFFFFF).to_bytes(4, "little")
         row[-2], row[-1] = _SPT.crc_extra, 0
         crc = mavlink.x25crc(bytes(row[1:-1])).crc
         row[-2], row[-1] = crc & 0xFF, crc >> 8
@@ -513,15 +506,23 @@ _CRC = struct.Struct("<H")
 _SIGNING_TAIL = struct.Struct("<BQ")
 """Link id and the 48-bit timestamp (the first 7 bytes), before the 6 bytes of signature."""
 
-_SPT_FLOATS = ("x", "y", "z", "vx", "vy", "vz", "afx", "afy", "afz", "yaw")
 _SPT_FRAME = np.dtype([
     ("magic", "u1"), ("len", "u1"), ("incompat", "u1"), ("compat", "u1"), ("seq", "u1"), ("sysid", "u1"),
     ("compid", "u1"), ("msgid_lo", "<u2"), ("msgid_hi", "u1"),
-    ("time_boot_ms", "<u4"), *((name, "<f4") for name in _SPT_FLOATS), ("yaw_rate", "<f4"),
+    ("time_boot_ms", "<u4"), ("values", "<f4", (11,)),  # x, y, z, vx, vy, vz, afx, afy, afz, yaw, yaw_rate
     ("type_mask", "<u2"), ("target_system", "u1"), ("target_component", "u1"), ("coordinate_frame", "u1"),
     ("crc", "<u2"),
 ])
 """An unsigned SET_POSITION_TARGET_LOCAL_NED frame: MAVLink 2 header, the payload in wire order, CRC."""
+_SPT_TEMPLATE = np.zeros(1, dtype=_SPT_FRAME)
+_SPT_TEMPLATE["magic"], _SPT_TEMPLATE["len"] = mavlink.PROTOCOL_MARKER_V2, _SPT_PAYLOAD.size
+_SPT_TEMPLATE["msgid_lo"], _SPT_TEMPLATE["msgid_hi"] = _SPT.id & 0xFFFF, _SPT.id >> 16
+_SPT_TEMPLATE["type_mask"] = type_mask(position=True, velocity=True, acceleration=True, yaw=True)
+_SPT_TEMPLATE["coordinate_frame"] = mavlink.MAV_FRAME_LOCAL_NED
+# The CRC covers the frame from byte 1 to the payload's end, then the message's CRC_EXTRA: that
+# byte goes where the CRC will be, so that one contiguous run of bytes is summed.
+_SPT_TEMPLATE["crc"] = _SPT.crc_extra
+"""What every such frame of ``SetpointBatch`` shares: marker, length, message id, mask, frame."""
 _FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 

@@ -19,7 +19,7 @@ from benchlib import free_base
 from conftest import free_port, stop_process, wait_for
 
 from gcs.links import LinkConfig, LinkReader, VehicleLink, VehicleSnapshot, send_setpoints, start_links
-from protocol.mavlink import Setpoint, SigningKey, mavlink, setpoint_from_msg
+from protocol.mavlink import Setpoint, SetpointBatch, SigningKey, mavlink, setpoint_from_msg
 
 SITL = str(Path(sys.executable).with_name("sitl-sim"))
 
@@ -323,7 +323,7 @@ def test_a_zero_attitude_quaternion_is_counted_not_raised(raw_vehicle: RawVehicl
 
 
 def test_a_fleets_setpoints_go_to_each_vehicle_and_a_non_finite_one_to_none() -> None:
-    """``send_setpoints`` packs the fleet at once: each vehicle receives its own row, in NED, as
+    """``send_setpoints`` sends a fleet's batch: each vehicle receives its own row, in NED, as
     ``send_setpoint`` would send it; a row that is not finite is refused and that vehicle gets nothing."""
     vehicles, links = [], []
     try:
@@ -340,8 +340,11 @@ def test_a_fleets_setpoints_go_to_each_vehicle_and_a_non_finite_one_to_none() ->
         reader = LinkReader(links)
         assert wait_for(lambda: (reader.poll(), all(link.snapshot().link_up for link in links))[1], 5)
         pos = np.array([[1.0, 2.0, 3.0], [np.nan, 0.0, 1.0], [-4.0, 5.0, 6.0]])
-        vel, acc = np.full((3, 3), 0.5), np.zeros((3, 3))
-        assert send_setpoints(links, pos, vel, acc, [0.0, 0.0, 1.0]) == [2]
+        vel = np.full((3, 3), 0.5)
+        batch = SetpointBatch([1, 2, 3, 4], np.vstack([pos, pos[:1]]), np.vstack([vel, vel[:1]]),
+                              np.zeros((4, 3)), [0.0, 0.0, 1.0, 0.0])
+        # Vehicle 4 is not among the links (landed, say): its row is skipped.
+        assert send_setpoints(batch, {link.cfg.sysid: link for link in links}) == [2]
         def setpoint_at(rx: socket.socket) -> Any:
             # What the link asked for at link-up (message intervals) comes first.
             while True:

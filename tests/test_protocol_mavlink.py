@@ -179,7 +179,7 @@ finite = st.floats(-1e4, 1e4)
 )
 def test_a_fleets_setpoint_batch_writes_what_pymavlink_writes(rows, signed) -> None:
     pos, vel, acc, yaw, ms, target, seq = (list(c) for c in zip(*rows, strict=True))
-    batch = SetpointBatch(ms, target, 1, pos, vel, acc, yaw)
+    batch = SetpointBatch(target, pos, vel, acc, yaw, target_component=1)
     assert batch.ok.all()
     for k in range(len(rows)):
         senders = [mavlink.MAVLink(_Capture(), srcSystem=255, srcComponent=190) for _ in range(2)]
@@ -192,7 +192,7 @@ def test_a_fleets_setpoint_batch_writes_what_pymavlink_writes(rows, signed) -> N
                 mav.signing.timestamp = 987_654_321
         sp = Setpoint(pos_enu=pos[k], vel_enu=vel[k], acc_enu=acc[k], yaw_enu=yaw[k])
         senders[0].send(setpoint_to_msg(sp, target[k], 1, ms[k]))
-        senders[1].file.write(batch.frame(k, senders[1]))
+        senders[1].file.write(batch.frame(k, senders[1], ms[k]))
         assert senders[1].file.frames == senders[0].file.frames
         state = [(m.seq, m.total_packets_sent, m.total_bytes_sent, m.signing.timestamp) for m in senders]
         assert state[1] == state[0]
@@ -201,7 +201,7 @@ def test_a_fleets_setpoint_batch_writes_what_pymavlink_writes(rows, signed) -> N
 def test_a_setpoint_batch_refuses_rows_a_vehicle_would_refuse() -> None:
     zeros = np.zeros((4, 3))
     pos = [(0.0, 0.0, 1.0), (0.0, np.nan, 1.0), (np.inf, 0.0, 1.0), (1e39, 0.0, 1.0)]
-    batch = SetpointBatch([0] * 4, [1, 2, 3, 4], 1, pos, zeros, zeros, [0.0, 0.0, 0.0, 0.0])
+    batch = SetpointBatch([1, 2, 3, 4], pos, zeros, zeros, [0.0, 0.0, 0.0, 0.0])
     assert batch.ok.tolist() == [True, False, False, False]
     mav = mavlink.MAVLink(_Capture(), srcSystem=255, srcComponent=190)
     with pytest.raises(ValueError, match="vehicle 2"):
