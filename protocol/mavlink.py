@@ -393,15 +393,18 @@ def pack_setpoint(mav: Any, sp: Setpoint, target_system: int, target_component: 
     # Its last byte is the frame (1), never zero: MAVLink 2's trailing-zero truncation never applies.
     payload = _SPT_PAYLOAD.pack(time_boot_ms & 0xFFFFFFFF, *ned, yaw, rate, mask, target_system,
                                 target_component, mavlink.MAV_FRAME_LOCAL_NED)
-    signing = mav.signing
-    sign = signing.sign_outgoing
-    flags = mavlink.MAVLINK_IFLAG_SIGNED if sign else 0
+    flags = mavlink.MAVLINK_IFLAG_SIGNED if mav.signing.sign_outgoing else 0
     frame = _V2_HEADER.pack(mavlink.PROTOCOL_MARKER_V2, len(payload), flags, 0, mav.seq, mav.srcSystem,
                             mav.srcComponent, _SPT.id & 0xFFFF, _SPT.id >> 16) + payload
     crc = mavlink.x25crc(frame[1:])
     crc.accumulate(_SPT_CRC_EXTRA)
-    frame += _CRC.pack(crc.crc)
-    if sign:
+    return _finish(mav, frame + _CRC.pack(crc.crc))
+
+
+def _finish(mav: Any, frame: bytes) -> bytes:
+    """``frame`` (header to CRC), signed if ``mav`` signs; ``mav`` moved as its ``send`` moves it."""
+    signing = mav.signing
+    if signing.sign_outgoing:
         frame += _SIGNING_TAIL.pack(signing.link_id, signing.timestamp)[:7]
         frame += hashlib.sha256(signing.secret_key + frame).digest()[:6]
         signing.timestamp += 1
@@ -465,23 +468,13 @@ class SetpointBatch:
             raise ValueError(f"refusing to send a non-finite or out-of-range setpoint to vehicle "
                              f"{self.target_systems[k]}")
         row = self._rows[k]
-        signing = mav.signing
-        sign = signing.sign_outgoing
-        row[2] = mavlink.MAVLINK_IFLAG_SIGNED if sign else 0
+        row[2] = mavlink.MAVLINK_IFLAG_SIGNED if mav.signing.sign_outgoing else 0
         row[4], row[5], row[6] = mav.seq, mav.srcSystem, mav.srcComponent
         row[10:14] = (time_boot_ms & 0xFFFFFFFF).to_bytes(4, "little")
         row[-2], row[-1] = _SPT.crc_extra, 0
         crc = mavlink.x25crc(bytes(row[1:-1])).crc
         row[-2], row[-1] = crc & 0xFF, crc >> 8
-        frame = bytes(row)
-        if sign:
-            frame += _SIGNING_TAIL.pack(signing.link_id, signing.timestamp)[:7]
-            frame += hashlib.sha256(signing.secret_key + frame).digest()[:6]
-            signing.timestamp += 1
-        mav.seq = (mav.seq + 1) % 256
-        mav.total_packets_sent += 1
-        mav.total_bytes_sent += len(frame)
-        return frame
+        return _finish(mav, bytes(row))
 
 
 def _setpoint_fields(sp: Setpoint) -> tuple[Any, ...]:
