@@ -423,7 +423,6 @@ class VehicleLink:
         with self._lock:
             self._setpoints_sent += 1
 
-
     def send_from(self, batch: SetpointBatch, k: int) -> None:
         """Send row ``k`` of a fleet's ``batch`` (``protocol.mavlink.SetpointBatch``, its target
         system this vehicle) now: the same frame as ``send_setpoint``; never blocks long.

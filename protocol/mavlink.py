@@ -471,6 +471,8 @@ class SetpointBatch:
         row[2] = mavlink.MAVLINK_IFLAG_SIGNED if mav.signing.sign_outgoing else 0
         row[4], row[5], row[6] = mav.seq, mav.srcSystem, mav.srcComponent
         row[10:14] = (time_boot_ms & 0xFFFFFFFF).to_bytes(4, "little")
+        # The CRC covers the frame from byte 1 to the payload's end, then the message's CRC_EXTRA:
+        # that byte goes where the CRC will be, so that one contiguous run of bytes is summed.
         row[-2], row[-1] = _SPT.crc_extra, 0
         crc = mavlink.x25crc(bytes(row[1:-1])).crc
         row[-2], row[-1] = crc & 0xFF, crc >> 8
@@ -508,14 +510,11 @@ _SPT_FRAME = np.dtype([
 ])
 """An unsigned SET_POSITION_TARGET_LOCAL_NED frame: MAVLink 2 header, the payload in wire order, CRC."""
 _SPT_TEMPLATE = np.zeros(1, dtype=_SPT_FRAME)
+"""What every such frame of ``SetpointBatch`` shares: marker, length, message id, mask, frame."""
 _SPT_TEMPLATE["magic"], _SPT_TEMPLATE["len"] = mavlink.PROTOCOL_MARKER_V2, _SPT_PAYLOAD.size
 _SPT_TEMPLATE["msgid_lo"], _SPT_TEMPLATE["msgid_hi"] = _SPT.id & 0xFFFF, _SPT.id >> 16
 _SPT_TEMPLATE["type_mask"] = type_mask(position=True, velocity=True, acceleration=True, yaw=True)
 _SPT_TEMPLATE["coordinate_frame"] = mavlink.MAV_FRAME_LOCAL_NED
-# The CRC covers the frame from byte 1 to the payload's end, then the message's CRC_EXTRA: that
-# byte goes where the CRC will be, so that one contiguous run of bytes is summed.
-_SPT_TEMPLATE["crc"] = _SPT.crc_extra
-"""What every such frame of ``SetpointBatch`` shares: marker, length, message id, mask, frame."""
 _FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 

@@ -345,6 +345,7 @@ def test_a_fleets_setpoints_go_to_each_vehicle_and_a_non_finite_one_to_none() ->
                               np.zeros((4, 3)), [0.0, 0.0, 1.0, 0.0])
         # Vehicle 4 is not among the links (landed, say): its row is skipped.
         assert send_setpoints(batch, {link.cfg.sysid: link for link in links}) == [2]
+
         def setpoint_at(rx: socket.socket) -> Any:
             # What the link asked for at link-up (message intervals) comes first.
             while True:
@@ -382,10 +383,10 @@ def test_a_flooded_link_does_not_starve_the_others() -> None:
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         reader = LinkReader(links)
-        frames = [mavlink.MAVLink(None, srcSystem=k + 1, srcComponent=1) for k in range(2)]
+        senders = [mavlink.MAVLink(None, srcSystem=k + 1, srcComponent=1) for k in range(2)]
 
         def lpn(k: int) -> bytes:
-            return mavlink.MAVLink_local_position_ned_message(10, 1.0, 2.0, -3.0, 0, 0, 0).pack(frames[k])
+            return mavlink.MAVLink_local_position_ned_message(10, 1.0, 2.0, -3.0, 0, 0, 0).pack(senders[k])
 
         backlog = limit + 20
         for _ in range(backlog):
