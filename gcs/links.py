@@ -54,8 +54,8 @@ from protocol.mavlink import (
     connect,
     decode_heartbeat,
     mavlink,
-    pack_setpoint,
     read_datagram,
+    setpoint_to_msg,
     setup_signing,
 )
 
@@ -416,10 +416,9 @@ class VehicleLink:
         """Send one SET_POSITION_TARGET_LOCAL_NED now (ENU in, NED on the wire); never blocks long."""
         if not sp.is_finite():
             raise ValueError(f"refusing to send a non-finite setpoint to vehicle {self.cfg.sysid}: {sp}")
+        msg = setpoint_to_msg(sp, self.cfg.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1, self._time_boot_ms())
         with self._send_lock:
-            frame = pack_setpoint(self._conn.mav, sp, self.cfg.sysid, mavlink.MAV_COMP_ID_AUTOPILOT1,
-                                  self._time_boot_ms())
-            self._conn.write(frame)
+            self._conn.mav.send(msg)
         with self._lock:
             self._setpoints_sent += 1
 

@@ -5,7 +5,7 @@ What lives here and nowhere else:
 - connection helpers and endpoint parsing (``connect``, ``parse_endpoint``);
 - PX4 custom-mode encoding (``px4_custom_mode``, ``decode_heartbeat``);
 - SET_POSITION_TARGET_LOCAL_NED type masks and the ENU <-> NED packing of
-  setpoints (``setpoint_to_msg``, ``pack_setpoint``, ``setpoint_from_msg``);
+  setpoints (``setpoint_to_msg``, ``SetpointBatch``, ``setpoint_from_msg``);
 - the command protocol with retries (``command_long``);
 - MAVLink 2 signing: key files (``load_signing_key``), a receive check that is
   not fooled by forged future timestamps, the PX4 unsigned policy and
@@ -73,7 +73,6 @@ __all__ = [
     "decode_heartbeat",
     "load_signing_key",
     "mavlink",
-    "pack_setpoint",
     "parse_endpoint",
     "px4_custom_mode",
     "px4_decode_custom_mode",
@@ -374,58 +373,31 @@ def _triple(v: ArrayLike) -> tuple[float, float, float]:
 def setpoint_to_msg(sp: Setpoint, target_system: int, target_component: int = 1,
                     time_boot_ms: int = 0) -> Any:
     """Pack an ENU setpoint as SET_POSITION_TARGET_LOCAL_NED (frame MAV_FRAME_LOCAL_NED)."""
+    # Component by component, without arrays: a single vehicle's link sends these at 100 Hz.
+    ned = [c for v in (sp.pos_enu, sp.vel_enu, sp.acc_enu)
+           for c in (_ZERO3 if v is None else enu_to_ned_xyz(*v))]
+    yaw = float(yaw_enu_to_ned(float(sp.yaw_enu))) if sp.yaw_enu is not None else 0.0
+    rate = float(yawrate_enu_to_ned(float(sp.yaw_rate_enu))) if sp.yaw_rate_enu is not None else 0.0
+    mask = _MASKS[(sp.pos_enu is not None, sp.vel_enu is not None, sp.acc_enu is not None,
+                   sp.yaw_enu is not None, sp.yaw_rate_enu is not None)]
     return _SPT(time_boot_ms & 0xFFFFFFFF, target_system, target_component, mavlink.MAV_FRAME_LOCAL_NED,
-                *_setpoint_fields(sp))
-
-
-def pack_setpoint(mav: Any, sp: Setpoint, target_system: int, target_component: int = 1,
-                  time_boot_ms: int = 0) -> bytes:
-    """The frame ``mav.send(setpoint_to_msg(sp, ...))`` would write, with ``mav`` moved as it would move it.
-
-    The same bytes (header, payload, CRC, signature when ``mav`` signs) and the same
-    changes to ``mav``: sequence number, packet and byte counters, signing timestamp.
-    The caller writes the frame (``conn.write``). The MAVLink 2 framing is done here
-    because pymavlink's generic path builds a message, a header object and several
-    buffers per frame: 5 against 8 µs from setpoint to frame, at 100 Hz for every
-    vehicle of a fleet.
-    """
-    mask, *ned, yaw, rate = _setpoint_fields(sp)
-    # Its last byte is the frame (1), never zero: MAVLink 2's trailing-zero truncation never applies.
-    payload = _SPT_PAYLOAD.pack(time_boot_ms & 0xFFFFFFFF, *ned, yaw, rate, mask, target_system,
-                                target_component, mavlink.MAV_FRAME_LOCAL_NED)
-    flags = mavlink.MAVLINK_IFLAG_SIGNED if mav.signing.sign_outgoing else 0
-    frame = _V2_HEADER.pack(mavlink.PROTOCOL_MARKER_V2, len(payload), flags, 0, mav.seq, mav.srcSystem,
-                            mav.srcComponent, _SPT.id & 0xFFFF, _SPT.id >> 16) + payload
-    crc = mavlink.x25crc(frame[1:])
-    crc.accumulate(_SPT_CRC_EXTRA)
-    return _finish(mav, frame + _CRC.pack(crc.crc))
-
-
-def _finish(mav: Any, frame: bytes) -> bytes:
-    """``frame`` (header to CRC), signed if ``mav`` signs; ``mav`` moved as its ``send`` moves it."""
-    signing = mav.signing
-    if signing.sign_outgoing:
-        frame += _SIGNING_TAIL.pack(signing.link_id, signing.timestamp)[:7]
-        frame += hashlib.sha256(signing.secret_key + frame).digest()[:6]
-        signing.timestamp += 1
-    mav.seq = (mav.seq + 1) % 256
-    mav.total_packets_sent += 1
-    mav.total_bytes_sent += len(frame)
-    return frame
+                mask, *ned, yaw, rate)
 
 
 class SetpointBatch:
     """One SET_POSITION_TARGET_LOCAL_NED per vehicle of a fleet, packed in one go: position,
     velocity, acceleration feed-forward and yaw (what ``gcs serve`` streams), ENU in, NED out.
 
-    ``frame(k, mav, time_boot_ms)`` is what ``pack_setpoint(mav, Setpoint(pos_enu[k], vel_enu[k],
-    acc_enu[k], yaw_enu[k]), target_systems[k], target_component, time_boot_ms)`` returns, with
-    ``mav`` moved the same way (sequence, counters, signing timestamp). The payloads of the
-    whole fleet are filled by numpy here, when the set-points are computed; what depends on
-    the moment of sending (the time stamp, the link's sequence number, so the CRC and the
-    signature) is written per frame by ``frame``, which the caller runs under the link's send
-    lock. 50 frames cost about half of 50 ``pack_setpoint`` calls, and the sends that follow a
-    tick's wake-up only the per-frame part.
+    ``frame(k, mav, time_boot_ms)`` is the frame ``mav.send(setpoint_to_msg(Setpoint(pos_enu[k],
+    vel_enu[k], acc_enu[k], yaw_enu[k]), target_systems[k], target_component, time_boot_ms))``
+    would write, with ``mav`` moved the same way (sequence, counters, signing timestamp); the
+    caller writes it (``conn.write``). The MAVLink 2 framing is done here, with pymavlink's CRC,
+    because its generic path builds a message, a header object and several buffers per frame,
+    at 100 Hz for every vehicle of a fleet. The payloads of the whole fleet are filled by numpy
+    here, when the set-points are computed; what depends on the moment of sending (the time
+    stamp, the link's sequence number, so the CRC and the signature) is written per frame by
+    ``frame``, which the caller runs under the link's send lock. 50 frames cost about a third
+    of 50 pymavlink sends, and the sends that follow a tick's wake-up only the per-frame part.
 
     Parameters
     ----------
@@ -476,28 +448,19 @@ class SetpointBatch:
         row[-2], row[-1] = _SPT.crc_extra, 0
         crc = mavlink.x25crc(bytes(row[1:-1])).crc
         row[-2], row[-1] = crc & 0xFF, crc >> 8
-        return _finish(mav, bytes(row))
-
-
-def _setpoint_fields(sp: Setpoint) -> tuple[Any, ...]:
-    """``(type_mask, x, y, z, vx, vy, vz, afx, afy, afz, yaw, yaw_rate)`` of ``sp``, NED."""
-    # Component by component, without arrays: this runs per vehicle at 100 Hz.
-    ned = [c for v in (sp.pos_enu, sp.vel_enu, sp.acc_enu)
-           for c in (_ZERO3 if v is None else enu_to_ned_xyz(*v))]
-    yaw = float(yaw_enu_to_ned(float(sp.yaw_enu))) if sp.yaw_enu is not None else 0.0
-    rate = float(yawrate_enu_to_ned(float(sp.yaw_rate_enu))) if sp.yaw_rate_enu is not None else 0.0
-    mask = _MASKS[(sp.pos_enu is not None, sp.vel_enu is not None, sp.acc_enu is not None,
-                   sp.yaw_enu is not None, sp.yaw_rate_enu is not None)]
-    return (mask, *ned, yaw, rate)
+        frame = bytes(row)
+        signing = mav.signing
+        if signing.sign_outgoing:
+            frame += _SIGNING_TAIL.pack(signing.link_id, signing.timestamp)[:7]
+            frame += hashlib.sha256(signing.secret_key + frame).digest()[:6]
+            signing.timestamp += 1
+        mav.seq = (mav.seq + 1) % 256
+        mav.total_packets_sent += 1
+        mav.total_bytes_sent += len(frame)
+        return frame
 
 
 _SPT = mavlink.MAVLink_set_position_target_local_ned_message
-_SPT_PAYLOAD: struct.Struct = _SPT.unpacker
-"""The message's payload in wire order (pymavlink's: largest fields first)."""
-_SPT_CRC_EXTRA = bytes([_SPT.crc_extra])
-_V2_HEADER = struct.Struct("<BBBBBBBHB")
-"""MAVLink 2 header: marker, payload length, incompat and compat flags, seq, sysid, compid, msgid (24 bit)."""
-_CRC = struct.Struct("<H")
 _SIGNING_TAIL = struct.Struct("<BQ")
 """Link id and the 48-bit timestamp (the first 7 bytes), before the 6 bytes of signature."""
 
@@ -511,7 +474,7 @@ _SPT_FRAME = np.dtype([
 """An unsigned SET_POSITION_TARGET_LOCAL_NED frame: MAVLink 2 header, the payload in wire order, CRC."""
 _SPT_TEMPLATE = np.zeros(1, dtype=_SPT_FRAME)
 """What every such frame of ``SetpointBatch`` shares: marker, length, message id, mask, frame."""
-_SPT_TEMPLATE["magic"], _SPT_TEMPLATE["len"] = mavlink.PROTOCOL_MARKER_V2, _SPT_PAYLOAD.size
+_SPT_TEMPLATE["magic"], _SPT_TEMPLATE["len"] = mavlink.PROTOCOL_MARKER_V2, _SPT.unpacker.size
 _SPT_TEMPLATE["msgid_lo"], _SPT_TEMPLATE["msgid_hi"] = _SPT.id & 0xFFFF, _SPT.id >> 16
 _SPT_TEMPLATE["type_mask"] = type_mask(position=True, velocity=True, acceleration=True, yaw=True)
 _SPT_TEMPLATE["coordinate_frame"] = mavlink.MAV_FRAME_LOCAL_NED

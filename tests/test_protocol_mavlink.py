@@ -24,7 +24,6 @@ from protocol.mavlink import (
     connect,
     decode_heartbeat,
     mavlink,
-    pack_setpoint,
     parse_endpoint,
     px4_custom_mode,
     px4_decode_custom_mode,
@@ -133,40 +132,6 @@ class _Capture:
         self.frames.append(bytes(buf))
 
 
-@given(
-    st.lists(st.tuples(st.one_of(st.none(), triple), st.one_of(st.none(), triple),
-                       st.one_of(st.none(), triple), st.one_of(st.none(), st.floats(-3.0, 3.0)),
-                       st.one_of(st.none(), st.floats(-2.0, 2.0)), st.integers(0, 2**40)),
-             min_size=1, max_size=6),
-    st.integers(0, 255), st.integers(1, 255), st.booleans(),
-)
-def test_pack_setpoint_writes_what_pymavlink_writes(setpoints, seq, target, signed) -> None:
-    # Two senders in the same state; one goes through pymavlink's message and send, the other
-    # through pack_setpoint. A command between the setpoints checks that they share one sequence.
-    senders = [mavlink.MAVLink(_Capture(), srcSystem=255, srcComponent=190) for _ in range(2)]
-    for mav in senders:
-        mav.seq = seq
-        if signed:
-            mav.signing.secret_key = bytes(range(32))
-            mav.signing.sign_outgoing = True
-            mav.signing.link_id = 7
-            mav.signing.timestamp = 123_456_789
-    for pos, vel, acc, yaw, rate, ms in setpoints:
-        sp = Setpoint(pos_enu=pos, vel_enu=vel, acc_enu=acc, yaw_enu=yaw, yaw_rate_enu=rate)
-        senders[0].send(setpoint_to_msg(sp, target, 1, ms))
-        senders[1].file.write(pack_setpoint(senders[1], sp, target, 1, ms))
-        for mav in senders:
-            mav.command_long_send(target, 1, mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0)
-    assert senders[1].file.frames == senders[0].file.frames
-    state = [(m.seq, m.total_packets_sent, m.total_bytes_sent, m.signing.timestamp) for m in senders]
-    assert state[1] == state[0]
-    receiver = mavlink.MAVLink(None)
-    if signed:
-        receiver.signing.secret_key = bytes(range(32))
-    back = receiver.parse_char(bytearray(senders[1].file.frames[-2]))
-    assert back.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and back.target_system == target
-
-
 finite = st.floats(-1e4, 1e4)
 
 
@@ -191,11 +156,20 @@ def test_a_fleets_setpoint_batch_writes_what_pymavlink_writes(rows, signed) -> N
                 mav.signing.link_id = 2
                 mav.signing.timestamp = 987_654_321
         sp = Setpoint(pos_enu=pos[k], vel_enu=vel[k], acc_enu=acc[k], yaw_enu=yaw[k])
-        senders[0].send(setpoint_to_msg(sp, target[k], 1, ms[k]))
-        senders[1].file.write(batch.frame(k, senders[1], ms[k]))
+        # A command between two set-points: the frames and pymavlink's own sends share one sequence.
+        for _ in range(2):
+            senders[0].send(setpoint_to_msg(sp, target[k], 1, ms[k]))
+            senders[1].file.write(batch.frame(k, senders[1], ms[k]))
+            for mav in senders:
+                mav.command_long_send(target[k], 1, mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0, 0, 0, 0)
         assert senders[1].file.frames == senders[0].file.frames
         state = [(m.seq, m.total_packets_sent, m.total_bytes_sent, m.signing.timestamp) for m in senders]
         assert state[1] == state[0]
+        receiver = mavlink.MAVLink(None)
+        if signed:
+            receiver.signing.secret_key = bytes(range(32))
+        back = receiver.parse_char(bytearray(senders[1].file.frames[-2]))
+        assert back.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and back.target_system == target[k]
 
 
 def test_a_setpoint_batch_refuses_rows_a_vehicle_would_refuse() -> None:
