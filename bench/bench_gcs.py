@@ -31,14 +31,22 @@ Run: ``.venv/bin/python bench/bench_gcs.py [--quick]`` (Linux: reads /proc/<pid>
    link's ``write`` records, for every SET_POSITION_TARGET_LOCAL_NED, its
    ``time_boot_ms``, its tick and ``monotonic()`` just before ``sendto``. A tap *process* stands
    between ``sitl-sim`` and the ground station on every vehicle link, forwarding datagrams both
-   ways; it timestamps each setpoint datagram with ``time.monotonic()`` right after ``recv``
-   returns (CLOCK_MONOTONIC, one clock for all processes on Linux): the point where a vehicle
-   would receive it. Setpoints are matched per vehicle by ``time_boot_ms`` (one per vehicle per
-   10 ms tick, so unambiguous). Columns: tick -> sendto (the sends to the vehicles before it in
-   the loop, and any wait for the GIL), sendto -> receipt (loopback and the receiver's wake-up),
-   and tick -> receipt, which the 2 ms p99 target is about. Setpoints sent and never seen by
-   the tap are counted as lost. The tap's hop delays what ``sitl-sim`` itself receives (and its
-   telemetry) a little; it is not in the measured path, but it takes CPU on the same cores.
+   ways. For each setpoint datagram it records two instants: when the kernel queued it on the
+   tap's socket (``SO_TIMESTAMPNS``, the receipt at the vehicle's socket) and when the tap's
+   ``recvmsg`` returned. The kernel stamps on CLOCK_REALTIME; the tap reads CLOCK_REALTIME and
+   CLOCK_MONOTONIC back to back after ``recvmsg`` and carries the stamp's age over to
+   CLOCK_MONOTONIC (one clock for all processes on Linux, the one the ground station stamps
+   with). A preemption between the two reads can only move the stamp later, so an error
+   overstates the latency. Setpoints are matched per vehicle by ``time_boot_ms`` (one per
+   vehicle per 10 ms tick, so unambiguous). Columns: tick -> sendto (the sends to the vehicles
+   before it in the loop, and any wait for the GIL), sendto -> socket (loopback delivery), and
+   tick -> socket, which the 2 ms p99 target is about. Setpoints sent and never seen by the tap
+   are counted as lost. The last columns are the tap's own read lag, socket -> ``recvmsg``
+   returned: one Python process serves every link and forwards each datagram before it reads
+   the next, so a tick's burst of N setpoints waits on itself there. In the field each vehicle
+   receives only its own setpoint, so this lag is the tap's and is not counted. The tap's hop
+   delays what ``sitl-sim`` itself receives (and its telemetry) a little; it is not in the
+   measured path, but it takes CPU on the same cores.
 
 ``--quick`` runs 600 lockstep ticks and N = 3 only with 8 s windows (about 2 minutes); the
 default runs 1200 ticks, N = 3 and 10 networked with 15 s windows (about 7 minutes on 2 cores).
@@ -52,6 +60,7 @@ from __future__ import annotations
 import argparse
 import faulthandler
 import logging
+import math
 import multiprocessing as mp
 import os
 import re
@@ -90,8 +99,12 @@ SITL = str(Path(sys.executable).with_name("sitl-sim"))
 GCS = str(Path(sys.executable).with_name("gcs"))
 LOCKSTEP_SIZES = (3, 10, 50)
 SET_POSITION_TARGET_LOCAL_NED = 84
-TAP_RECORD = np.dtype([("k", "<u4"), ("ms", "<u4"), ("t", "<f8")])
-"""One setpoint seen by the tap: vehicle index, time_boot_ms, monotonic s at receipt."""
+TAP_RECORD = np.dtype([("k", "<u4"), ("ms", "<u4"), ("t_sock", "<f8"), ("t_read", "<f8")])
+"""One setpoint seen by the tap: vehicle index, time_boot_ms, monotonic s when the kernel queued it
+on the tap's socket (NaN if the kernel gave no stamp) and when the tap's ``recvmsg`` returned."""
+SO_TIMESTAMPNS = 35
+"""Linux's socket option for a receive timestamp in ns (asm-generic value: x86_64, aarch64);
+Python's socket module does not export it. The cmsg carries a ``struct timespec``."""
 _LOOP_RE = re.compile(r"loop: (\d+) ticks, (\d+) overruns, tick compute p50 ([\d.]+) ms p99 ([\d.]+) ms, "
                       r"team \[([\d, ]*)\]")
 
@@ -404,11 +417,13 @@ def tap_main(links: list[tuple[int, int, int]], stop: Any, out_path: str) -> Non
         b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         b.bind(("127.0.0.1", upstream_port))
         b.connect(("127.0.0.1", gcs_port))
+        b.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
         # Non-blocking: poll also reports a socket whose ICMP error a send has consumed since.
         a.setblocking(False)
         b.setblocking(False)
         from_vehicle.append(a)
         to_gcs.append(b)
+    anc_size = socket.CMSG_SPACE(struct.calcsize("@ll"))
     index = {s.fileno(): (k, True) for k, s in enumerate(from_vehicle)}
     index.update({s.fileno(): (k, False) for k, s in enumerate(to_gcs)})
     poller = select.poll()
@@ -428,15 +443,22 @@ def tap_main(links: list[tuple[int, int, int]], stop: Any, out_path: str) -> Non
                     to_gcs[k].send(data)
                 continue
             try:
-                data = to_gcs[k].recv(65535)
+                data, anc, _, _ = to_gcs[k].recvmsg(65535, anc_size)
             except (BlockingIOError, ConnectionRefusedError):
                 continue
-            t = time.monotonic()
+            # The kernel stamps on CLOCK_REALTIME; read both clocks back to back and carry the
+            # socket's age over to CLOCK_MONOTONIC, the clock the ground station stamps with.
+            real_ns, t_read = time.time_ns(), time.monotonic()
+            t_sock = math.nan
+            for level, kind, payload in anc:
+                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS:
+                    sec, nsec = struct.unpack_from("@ll", payload)
+                    t_sock = t_read - 1e-9 * (real_ns - (sec * 1_000_000_000 + nsec))
             # MAVLink 2: magic, len, incompat, compat, seq, sysid, compid, msgid (3 bytes), payload;
             # SET_POSITION_TARGET_LOCAL_NED's payload starts with time_boot_ms (uint32).
             if len(data) >= 14 and data[0] == 0xFD and int.from_bytes(data[7:10], "little") == \
                     SET_POSITION_TARGET_LOCAL_NED:
-                out.write(struct.pack("<IId", k, struct.unpack_from("<I", data, 10)[0], t))
+                out.write(struct.pack("<IIdd", k, struct.unpack_from("<I", data, 10)[0], t_sock, t_read))
             if vehicle_addr[k] is not None:
                 with suppress(BlockingIOError, ConnectionRefusedError):
                     from_vehicle[k].sendto(data, vehicle_addr[k])
@@ -535,35 +557,45 @@ def latency(n: int, window_s: float, tmp: Path) -> dict[str, Any]:
     if not Path(out_path).exists():
         raise RuntimeError(f"the tap process failed (exit code {tap.exitcode})")
     rec = np.fromfile(out_path, dtype=TAP_RECORD)
-    got = {(int(k) + 1, int(ms)): float(t) for k, ms, t in zip(rec["k"], rec["ms"], rec["t"], strict=True)}
-    tick_send, send_recv, tick_recv = [], [], []
-    lost = 0
+    got = {(int(k) + 1, int(ms)): (float(ts), float(tr))
+           for k, ms, ts, tr in zip(rec["k"], rec["ms"], rec["t_sock"], rec["t_read"], strict=True)}
+    tick_send, send_sock, tick_sock, sock_read = [], [], [], []
+    lost = unstamped = 0
     for sysid, ms, t_tick, t_send in sent:
-        t_recv = got.get((sysid, ms))
-        if t_recv is None:
+        seen = got.get((sysid, ms))
+        if seen is None:
             lost += 1
             continue
+        t_sock, t_read = seen
+        if math.isnan(t_sock):
+            unstamped += 1
+            continue
         tick_send.append(1e3 * (t_send - t_tick))
-        send_recv.append(1e3 * (t_recv - t_send))
-        tick_recv.append(1e3 * (t_recv - t_tick))
-    return {"setpoints": len(sent), "lost": lost, "tick_send": np.asarray(tick_send),
-            "send_recv": np.asarray(send_recv), "tick_recv": np.asarray(tick_recv)}
+        send_sock.append(1e3 * (t_sock - t_send))
+        tick_sock.append(1e3 * (t_sock - t_tick))
+        sock_read.append(1e3 * (t_read - t_sock))
+    if unstamped:
+        print(f"bench_gcs: N={n}: {unstamped} setpoints came without the kernel's receive stamp; "
+              "left out of the latencies", file=sys.stderr)
+    return {"setpoints": len(sent), "lost": lost, "unstamped": unstamped,
+            "tick_send": np.asarray(tick_send), "send_sock": np.asarray(send_sock),
+            "tick_sock": np.asarray(tick_sock), "sock_read": np.asarray(sock_read)}
 
 
 def table_latency(sizes: Sequence[int], window_s: float, tmp: Path) -> None:
     print(f"## 3. Setpoint latency, loop tick -> receipt at the vehicle's socket "
           f"(loopback, {window_s:g} s window)")
     print()
-    print("| N | setpoints | lost | tick->sendto p50 ms | p99 ms | sendto->receipt p50 ms | p99 ms | "
-          "tick->receipt p50 ms | p99 ms | max ms | p99 <= 2 ms |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| N | setpoints | lost | tick->sendto p50 ms | p99 ms | sendto->socket p50 ms | p99 ms | "
+          "tick->socket p50 ms | p99 ms | max ms | p99 <= 2 ms | tap's read lag p50 ms | p99 ms |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for n in sizes:
         r = latency(n, window_s, tmp)
-        a, b, c = r["tick_send"], r["send_recv"], r["tick_recv"]
+        a, b, c, d = r["tick_send"], r["send_sock"], r["tick_sock"], r["sock_read"]
         print(f"| {n} | {r['setpoints']} | {r['lost']} | {pct(a, 50):.3f} | {pct(a, 99):.3f} | "
               f"{pct(b, 50):.3f} | {pct(b, 99):.3f} | {pct(c, 50):.3f} | {pct(c, 99):.3f} | "
-              f"{pct(c, 100):.3f} | "
-              f"{'yes' if pct(c, 99) <= 2.0 else 'NO'} |", flush=True)
+              f"{pct(c, 100):.3f} | {'yes' if pct(c, 99) <= 2.0 else 'NO'} | "
+              f"{pct(d, 50):.3f} | {pct(d, 99):.3f} |", flush=True)
     print()
 
 
