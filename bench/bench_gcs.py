@@ -46,7 +46,9 @@ Run: ``.venv/bin/python bench/bench_gcs.py [--quick]`` (Linux: reads /proc/<pid>
    the next, so a tick's burst of N setpoints waits on itself there. In the field each vehicle
    receives only its own setpoint, so this lag is the tap's and is not counted. The tap's hop
    delays what ``sitl-sim`` itself receives (and its telemetry) a little; it is not in the
-   measured path, but it takes CPU on the same cores.
+   measured path, but it takes CPU on the same cores. ``--rt-priority P`` repeats the table's
+   runs with ``rates.loop_realtime_priority = P`` (the loop's thread under SCHED_FIFO); the row
+   says whether the system granted it.
 
 ``--quick`` runs 600 lockstep ticks and N = 3 only with 8 s windows (about 2 minutes); the
 default runs 1200 ticks, N = 3 and 10 networked with 15 s windows (about 7 minutes on 2 cores).
@@ -465,8 +467,12 @@ def tap_main(links: list[tuple[int, int, int]], stop: Any, out_path: str) -> Non
     out.close()
 
 
-def latency(n: int, window_s: float, tmp: Path) -> dict[str, Any]:
-    """In-process serve, real sitl-sim, a tap process between them; per-setpoint latencies, ms."""
+def latency(n: int, window_s: float, tmp: Path, rt_priority: int = 0) -> dict[str, Any]:
+    """In-process serve, real sitl-sim, a tap process between them; per-setpoint latencies, ms.
+
+    ``rt_priority``: ``rates.loop_realtime_priority``; the loop thread's policy as it ran is in
+    the result's ``fifo``.
+    """
     # One block for every port: vehicles -> tap (n), ground station (n), tap -> ground station (n),
     # the vehicles' GCS link (1).
     veh_base = free_base(3 * n + 1)
@@ -475,12 +481,15 @@ def latency(n: int, window_s: float, tmp: Path) -> dict[str, Any]:
     sent: list[tuple[int, int, float, float]] = []  # (sysid, time_boot_ms, tick monotonic, sendto monotonic)
     team_size = [0]
     measuring = threading.Event()
+    loop_policy: list[int] = []
 
     class TickEvent(threading.Event):
         """The loop's stop event; the loop asks it once per tick, first thing after waking."""
 
         def is_set(self) -> bool:
             if threading.current_thread() is th:
+                if not loop_policy:
+                    loop_policy.append(os.sched_getscheduler(0))
                 ticks.append(time.monotonic())
             return super().is_set()
 
@@ -514,7 +523,8 @@ def latency(n: int, window_s: float, tmp: Path) -> dict[str, Any]:
     stop = TickEvent()
     sitl = th = None
     with zenoh_router() as zport:
-        cfg = parse_config(config_text(n, gcs_base, zport), where=f"<bench latency N={n}>")
+        rates = f"loop_realtime_priority = {rt_priority}" if rt_priority else ""
+        cfg = parse_config(config_text(n, gcs_base, zport, rates=rates), where=f"<bench latency N={n}>")
         try:
             tap.start()
             wait_for(lambda: tap.is_alive() and udp_bound(range(veh_base, veh_base + n)), 30.0, "the tap")
@@ -577,22 +587,26 @@ def latency(n: int, window_s: float, tmp: Path) -> dict[str, Any]:
     if unstamped:
         print(f"bench_gcs: N={n}: {unstamped} setpoints came without the kernel's receive stamp; "
               "left out of the latencies", file=sys.stderr)
-    return {"setpoints": len(sent), "lost": lost, "unstamped": unstamped,
+    fifo = bool(loop_policy) and loop_policy[0] & ~os.SCHED_RESET_ON_FORK == os.SCHED_FIFO
+    return {"setpoints": len(sent), "lost": lost, "unstamped": unstamped, "fifo": fifo,
             "tick_send": np.asarray(tick_send), "send_sock": np.asarray(send_sock),
             "tick_sock": np.asarray(tick_sock), "sock_read": np.asarray(sock_read)}
 
 
-def table_latency(sizes: Sequence[int], window_s: float, tmp: Path) -> None:
+def table_latency(sizes: Sequence[int], window_s: float, tmp: Path, rt_priority: int) -> None:
     print(f"## 3. Setpoint latency, loop tick -> receipt at the vehicle's socket "
           f"(loopback, {window_s:g} s window)")
     print()
     print("| N | setpoints | lost | tick->sendto p50 ms | p99 ms | sendto->socket p50 ms | p99 ms | "
           "tick->socket p50 ms | p99 ms | max ms | p99 <= 2 ms | tap's read lag p50 ms | p99 ms |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for n in sizes:
-        r = latency(n, window_s, tmp)
+    runs = [(n, 0) for n in sizes] + ([(n, rt_priority) for n in sizes] if rt_priority else [])
+    for n, prio in runs:
+        r = latency(n, window_s, tmp, prio)
         a, b, c, d = r["tick_send"], r["send_sock"], r["tick_sock"], r["sock_read"]
-        print(f"| {n} | {r['setpoints']} | {r['lost']} | {pct(a, 50):.3f} | {pct(a, 99):.3f} | "
+        label = str(n) if not prio else f"{n}, loop SCHED_FIFO {prio}" if r["fifo"] \
+            else f"{n}, SCHED_FIFO {prio} refused"
+        print(f"| {label} | {r['setpoints']} | {r['lost']} | {pct(a, 50):.3f} | {pct(a, 99):.3f} | "
               f"{pct(b, 50):.3f} | {pct(b, 99):.3f} | {pct(c, 50):.3f} | {pct(c, 99):.3f} | "
               f"{pct(c, 100):.3f} | {'yes' if pct(c, 99) <= 2.0 else 'NO'} | "
               f"{pct(d, 50):.3f} | {pct(d, 99):.3f} |", flush=True)
@@ -609,7 +623,12 @@ def main() -> None:
                          "separated (default 50; --quick none)")
     ap.add_argument("--net-sizes", default=None,
                     help="team sizes of tables 2 and 3, comma separated (default 3,10; --quick 3)")
+    ap.add_argument("--rt-priority", type=int, default=0,
+                    help="also run table 3 with rates.loop_realtime_priority = this (1-99; needs "
+                         "CAP_SYS_NICE or ulimit -r; the row says if it was refused)")
     args = ap.parse_args()
+    if not 0 <= args.rt_priority <= 99:
+        ap.error(f"--rt-priority {args.rt_priority}: must be 0-99")
     # The lockstep take-off of 50 vehicles grazes obstacles; counted in table 1, not logged.
     logging.getLogger("sitl_sim").setLevel(logging.ERROR)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
@@ -628,7 +647,7 @@ def main() -> None:
         if "2" not in skip:
             table_networked(net_sizes, pinned_sizes, window, Path(tmp))
         if "3" not in skip:
-            table_latency(net_sizes, window, Path(tmp))
+            table_latency(net_sizes, window, Path(tmp), args.rt_priority)
 
 
 if __name__ == "__main__":

@@ -47,6 +47,7 @@ A deployment file (SI units; ENU where a frame applies)::
     loop_hz = 100.0
     setpoint_hz = 100.0
     telemetry_hz = 50.0
+    loop_realtime_priority = 0    # 1-99: the loop's thread under SCHED_FIFO
 
 Every key but ``vehicles`` has a default: the paper's parameters (Yadav & Tanner,
 §III and §V) and the authors' planner gains. ``load_config``
@@ -343,11 +344,22 @@ class RatesConfig(_Section, frozen=True):
         LOCAL_POSITION_NED rate asked of each vehicle (Hz), in [1, 1000]: the planners'
         feedback. Attitude is asked at 10 Hz (it only feeds the published state). Over a
         radio, position at 50 Hz is ~2 kB/s per vehicle.
+    loop_realtime_priority : int
+        0 (the default) runs the loop's thread at normal priority; 1-99 runs it under Linux's
+        SCHED_FIFO at that priority, so the tick is not kept waiting for a CPU by other
+        processes on a busy machine (``bench/bench_gcs.py --rt-priority``, 10 vehicles, two
+        cores shared with ``sitl-sim``: tick -> setpoint on the vehicle's socket p99 0.9-1.1 ->
+        0.3 ms, worst 2.3 -> 0.8-1.7 ms). It needs CAP_SYS_NICE or an
+        RTPRIO limit of at least this value (``ulimit -r``, systemd's ``LimitRTPRIO=``); if
+        the system refuses, ``gcs serve`` warns and runs at normal priority. Threads and
+        processes the loop starts do not inherit it. A loop that overruns for good can then
+        hold its core up to the kernel's RT throttling limit (95 % by default).
     """
 
     loop_hz: _fin(0.0, 1000.0) = 100.0
     setpoint_hz: _fin(PX4_MIN_SETPOINT_HZ, 1000.0) = 100.0
     telemetry_hz: _fin(1.0, 1000.0, gt=False) = 50.0
+    loop_realtime_priority: Annotated[int, msgspec.Meta(ge=0, le=99)] = 0
 
 
 class _FileSchema(_Section, frozen=True):

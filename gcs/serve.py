@@ -26,6 +26,7 @@ SIGTERM every vehicle lands where it is before the process exits.
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import sys
 import threading
@@ -67,6 +68,38 @@ _STREAM_BEFORE_OFFBOARD = 10  # setpoints streamed before asking for OFFBOARD, a
 # long for the GIL. A short interval bounds that wait (a switch happens only when a
 # thread is waiting, so it costs little).
 _SWITCH_INTERVAL_S = 0.0005
+
+
+def _realtime_loop(priority: int) -> Callable[[], None]:
+    """Put the calling thread under SCHED_FIFO at ``priority`` (``rates.loop_realtime_priority``).
+
+    Returns what puts the thread back. 0 leaves the thread alone. A refusal (no CAP_SYS_NICE and
+    too low an RTPRIO limit, or no SCHED_FIFO on this platform) is logged and the thread keeps its
+    policy. SCHED_RESET_ON_FORK keeps the policy from the threads and processes the loop starts
+    (bring-up and landing threads, the formation worker): only the tick runs first.
+    """
+    if priority == 0:
+        return lambda: None
+    key = f"rates.loop_realtime_priority = {priority}"
+    if not hasattr(os, "sched_setscheduler") or not hasattr(os, "SCHED_RESET_ON_FORK"):
+        log.warning("%s: SCHED_FIFO is not available on this platform; the loop runs at normal "
+                    "priority", key)
+        return lambda: None
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
+    except PermissionError:
+        log.warning("%s: refused by the system (it needs CAP_SYS_NICE or an RTPRIO limit of at "
+                    "least %d: `ulimit -r`, systemd's LimitRTPRIO=); the loop runs at normal priority",
+                    key, priority)
+        return lambda: None
+    log.info("loop thread: SCHED_FIFO, priority %d", priority)
+
+    def restore() -> None:
+        # Dropping to the old policy needs no privilege; clearing reset-on-fork would.
+        os.sched_setscheduler(0, policy | os.SCHED_RESET_ON_FORK, param)
+
+    return restore
 
 
 @dataclass(frozen=True)
@@ -283,6 +316,7 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
     landers: list[threading.Thread] = []
     switch_interval = sys.getswitchinterval()
     sys.setswitchinterval(_SWITCH_INTERVAL_S)
+    restore_priority = _realtime_loop(cfg.rates.loop_realtime_priority)
     try:
         with open_session(cfg.zenoh_session_config()) as session:
             token = session.liveliness().declare_token(keys.alive("gcs"))
@@ -409,6 +443,7 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
     finally:
         stop.set()
         sys.setswitchinterval(switch_interval)
+        restore_priority()
         worker.close()
         for v in vehicles:
             if v.thread is not None:

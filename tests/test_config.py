@@ -182,6 +182,14 @@ BAD = [
     Bad("setpoint-above-loop", "rates.setpoint_hz", "rates.loop_hz",
         edit("rates", "loop_hz = 50.0\nsetpoint_hz = 100.0")),
     Bad("loop-rate-zero", "rates.loop_hz", "> 0", edit("rates", "loop_hz = 0.0")),
+    Bad("rt-priority-above-99", "rates.loop_realtime_priority", "<= 99",
+        edit("rates", "loop_realtime_priority = 100")),
+    Bad("rt-priority-negative", "rates.loop_realtime_priority", ">= 0",
+        edit("rates", "loop_realtime_priority = -1")),
+    Bad("rt-priority-float", "rates.loop_realtime_priority", "int",
+        edit("rates", "loop_realtime_priority = 10.0")),
+    Bad("rt-priority-bool", "rates.loop_realtime_priority", "int",
+        edit("rates", "loop_realtime_priority = true")),
 ]
 
 
@@ -268,6 +276,7 @@ def test_minimal_file_takes_documented_defaults(tmp_path: Path) -> None:
     assert cfg.vehicles[0].cross_section_m2 == 2.77e-6
     assert (cfg.safety.d1_m, cfg.safety.d2_m, cfg.safety.h_m) == (1.5, 0.5, 0.5)
     assert (cfg.rates.loop_hz, cfg.rates.setpoint_hz, cfg.rates.telemetry_hz) == (100.0, 100.0, 50.0)
+    assert cfg.rates.loop_realtime_priority == 0
     assert (cfg.planner.kappa, cfg.planner.lam, cfg.planner.lam_sq) == (50.0, 1e16, 4e5)
     assert cfg.detection.sequential is True
     assert {"fleet", "safety.d1_m", "vehicles[0].cross_section_m2", "rates.loop_hz"} <= cfg.defaulted
@@ -442,7 +451,7 @@ _LEAVES = [
     ("safety", "d2_m"), ("safety", "h_m"), ("safety", "min_altitude_m"), ("safety", "link_loss_s"),
     ("world", "scenario"), ("planner", "kappa"), ("planner", "lam"), ("zenoh", "mode"),
     ("zenoh", "endpoints"), ("signing", "key_file"), ("rates", "loop_hz"), ("rates", "setpoint_hz"),
-    ("rates", "telemetry_hz"),
+    ("rates", "telemetry_hz"), ("rates", "loop_realtime_priority"),
 ]
 _TOML_VALUES = st.one_of(
     st.integers(min_value=-(2**63), max_value=2**63 - 1).map(str),

@@ -1,0 +1,133 @@
+"""``rates.loop_realtime_priority``: the loop's thread under SCHED_FIFO, or a warning and normal priority.
+
+Real scheduling, no mocks. The grant runs ``gcs.serve.serve`` in this process and reads its
+threads' policies back from the kernel. The refusal runs ``gcs serve`` as a child process that
+the kernel refuses: its RTPRIO limit is 0 and, when the tests run as root, ``setpriv`` drops
+CAP_SYS_NICE.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+from conftest import free_port, stop_process, wait_for
+
+from gcs.config import parse_config
+from gcs.serve import serve
+from protocol.topics import open_session, session_config
+
+pytestmark = pytest.mark.skipif(not hasattr(os, "SCHED_RESET_ON_FORK"), reason="Linux scheduling")
+
+BIN = Path(sys.executable).parent
+
+
+def _config_text(zenoh_ep: str, priority: int) -> str:
+    # One vehicle nobody answers for: the loop ticks while its bring-up waits for a heartbeat.
+    return (f'[[vehicles]]\nsysid = 1\nendpoint = "udpin:127.0.0.1:{free_port()}"\n\n'
+            f'[zenoh]\nendpoints = ["{zenoh_ep}"]\n\n'
+            f"[rates]\nloop_realtime_priority = {priority}\n")
+
+
+def _policy(tid: int) -> int:
+    return os.sched_getscheduler(tid) & ~os.SCHED_RESET_ON_FORK
+
+
+def _fifo_granted() -> bool:
+    granted: list[bool] = []
+
+    def probe() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(1))
+        except PermissionError:
+            granted.append(False)
+        else:
+            granted.append(True)
+
+    t = threading.Thread(target=probe)  # its own thread: the policy ends with it
+    t.start()
+    t.join()
+    return granted[0]
+
+
+@pytest.mark.timeout(60)
+def test_the_loop_thread_runs_fifo_and_what_it_starts_does_not() -> None:
+    if not _fifo_granted():
+        pytest.skip("this machine grants no SCHED_FIFO (needs CAP_SYS_NICE or an RTPRIO limit)")
+    zenoh_ep = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+    cfg = parse_config(_config_text(zenoh_ep, 7), where="<realtime>")
+    stop = threading.Event()
+    after: list[int] = []
+    errors: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            serve(cfg, stop=stop)
+            after.append(os.sched_getscheduler(0))
+        except BaseException as exc:  # reported by the test's thread
+            errors.append(exc)
+
+    with open_session(session_config("router", connect=(), listen=(zenoh_ep,))):
+        loop = threading.Thread(target=run, name="serve")
+        loop.start()
+        try:
+            assert loop.native_id is not None
+            wait_for(lambda: errors or _policy(loop.native_id) == os.SCHED_FIFO, 30,
+                     what="the loop thread under SCHED_FIFO")
+            assert not errors, errors
+            assert os.sched_getparam(loop.native_id).sched_priority == 7
+            bring_up = wait_for(
+                lambda: next((t for t in threading.enumerate() if t.name == "bringup-1"), None),
+                30, what="vehicle 1's bring-up thread")
+            # Started by the loop's thread after it went FIFO: reset to the normal policy.
+            assert _policy(bring_up.native_id) == os.SCHED_OTHER
+        finally:
+            stop.set()
+            loop.join(30)
+    assert not errors, errors
+    assert not loop.is_alive()
+    assert [p & ~os.SCHED_RESET_ON_FORK for p in after] == [os.SCHED_OTHER], "priority not restored"
+
+
+@pytest.mark.timeout(60)
+def test_a_refused_priority_warns_and_the_loop_runs_at_normal_priority(tmp_path: Path) -> None:
+    wrapper: list[str] = []
+    if os.geteuid() == 0:
+        setpriv = shutil.which("setpriv")
+        if setpriv is None:
+            pytest.skip("running as root without setpriv (util-linux) to drop CAP_SYS_NICE")
+        wrapper = [setpriv, "--bounding-set", "-sys_nice"]
+    zenoh_ep = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+    config = tmp_path / "rt.toml"
+    config.write_text(_config_text(zenoh_ep, 10))
+    log_path = tmp_path / "serve.log"
+    soft, hard = resource.getrlimit(resource.RLIMIT_RTPRIO)
+    with open_session(session_config("router", connect=(), listen=(zenoh_ep,))), \
+            open(log_path, "wb") as log:
+        # The child inherits the soft limit; this process gets its own back at once.
+        resource.setrlimit(resource.RLIMIT_RTPRIO, (0, hard))
+        try:
+            proc = subprocess.Popen([*wrapper, str(BIN / "gcs"), "serve", "--config", str(config)],
+                                    stdout=log, stderr=subprocess.STDOUT)
+        finally:
+            resource.setrlimit(resource.RLIMIT_RTPRIO, (soft, hard))
+        try:
+            def logged(text: str) -> bool:
+                if proc.poll() is not None:
+                    pytest.fail("gcs serve exited:\n" + log_path.read_text()[-3000:])
+                return text in log_path.read_text()
+
+            wait_for(lambda: logged("rates.loop_realtime_priority = 10: refused by the system"), 30,
+                     interval=0.05, what="the refusal's warning")
+            # The loop goes on, at normal priority (the main thread is the loop's).
+            wait_for(lambda: logged("loop: "), 15, interval=0.1, what="the loop's report")
+            assert _policy(proc.pid) == os.SCHED_OTHER
+        finally:
+            stop_process(proc, 20.0)
