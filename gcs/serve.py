@@ -76,7 +76,8 @@ def _realtime_loop(priority: int) -> Callable[[], None]:
     Returns what puts the thread back. 0 leaves the thread alone. A refusal (no CAP_SYS_NICE and
     too low an RTPRIO limit, or no SCHED_FIFO on this platform) is logged and the thread keeps its
     policy. SCHED_RESET_ON_FORK keeps the policy from the threads and processes the loop starts
-    (bring-up and landing threads, the formation worker): only the tick runs first.
+    (bring-up and landing threads, the formation worker): only the loop's own thread jumps the
+    run queue.
     """
     if priority == 0:
         return lambda: None
@@ -88,10 +89,10 @@ def _realtime_loop(priority: int) -> Callable[[], None]:
     policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
-    except PermissionError:
-        log.warning("%s: refused by the system (it needs CAP_SYS_NICE or an RTPRIO limit of at "
+    except OSError as exc:
+        log.warning("%s: refused by the system (%s; it needs CAP_SYS_NICE or an RTPRIO limit of at "
                     "least %d: `ulimit -r`, systemd's LimitRTPRIO=); the loop runs at normal priority",
-                    key, priority)
+                    key, exc.strerror, priority)
         return lambda: None
     log.info("loop thread: SCHED_FIFO, priority %d", priority)
 
