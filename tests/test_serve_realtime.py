@@ -83,11 +83,13 @@ def test_the_loop_thread_runs_fifo_and_what_it_starts_does_not() -> None:
                      what="the loop thread under SCHED_FIFO")
             assert not errors, errors
             assert os.sched_getparam(loop.native_id).sched_priority == 7
+            # enumerate() lists a thread before it runs, without its native id yet.
             bring_up = wait_for(
-                lambda: next((t for t in threading.enumerate() if t.name == "bringup-1"), None),
-                30, what="vehicle 1's bring-up thread")
+                lambda: next((t.native_id for t in threading.enumerate()
+                              if t.name == "bringup-1" and t.native_id is not None), None),
+                30, what="vehicle 1's bring-up thread running")
             # Started by the loop's thread after it went FIFO: reset to the normal policy.
-            assert _policy(bring_up.native_id) == os.SCHED_OTHER
+            assert _policy(bring_up) == os.SCHED_OTHER
         finally:
             stop.set()
             loop.join(30)
