@@ -26,24 +26,26 @@ Run: ``.venv/bin/python bench/bench_gcs.py [--quick]`` (Linux: reads /proc/<pid>
    gcs serve to CPU 0 and sitl-sim to CPU 1: the ground station on one core.
 3. **Setpoint latency.** ``gcs.serve.serve`` runs in this process against ``sitl-sim`` with two
    bench-only wrappers: the loop's stop event records ``time.monotonic()`` when the loop thread
-   asks it, first thing in every iteration (the tick: the loop has just woken; it then sends
-   the setpoints the previous tick computed for this instant), and each
-   link's ``write`` records, for every SET_POSITION_TARGET_LOCAL_NED, its
-   ``time_boot_ms``, its tick and ``monotonic()`` just before ``sendto``. A tap *process* stands
-   between ``sitl-sim`` and the ground station on every vehicle link, forwarding datagrams both
-   ways. For each setpoint datagram it records two instants: when the kernel queued it on the
-   tap's socket (``SO_TIMESTAMPNS``, the receipt at the vehicle's socket) and when the tap's
-   ``recvmsg`` returned. The kernel stamps on CLOCK_REALTIME; the tap reads CLOCK_REALTIME and
-   CLOCK_MONOTONIC back to back after ``recvmsg`` and carries the stamp's age over to
-   CLOCK_MONOTONIC (one clock for all processes on Linux, the one the ground station stamps
-   with). A preemption between the two reads can only move the stamp later, so an error
-   overstates the latency. Setpoints are matched per vehicle by ``time_boot_ms`` (one per
-   vehicle per 10 ms tick, so unambiguous). Columns: tick -> sendto (the sends to the vehicles
-   before it in the loop, and any wait for the GIL), sendto -> socket (loopback delivery), and
-   tick -> socket, which the 2 ms p99 target is about. Setpoints sent and never seen by the tap
-   are counted as lost. The last columns are the tap's own read lag, socket -> ``recvmsg``
-   returned: one Python process serves every link and forwards each datagram before it reads
-   the next, so a tick's burst of N setpoints waits on itself there. In the field each vehicle
+   asks it, first thing in every iteration (the tick: the loop has just woken; it then sends the
+   setpoints the previous tick computed for this instant), and each link's ``write`` records, for
+   every SET_POSITION_TARGET_LOCAL_NED, its ``time_boot_ms``, its tick and ``monotonic()`` just
+   before ``sendto``. A tap *process* stands between ``sitl-sim`` and the ground station on every
+   vehicle link, forwarding datagrams both ways. For each setpoint datagram it records two
+   instants: the kernel's receive stamp (``SO_TIMESTAMPNS``: taken as the packet enters the
+   receiving host's stack, the receipt at the vehicle; on loopback that is still inside the
+   sender's ``sendto``, so the softirq's hand-over to the socket, normally run before that
+   ``sendto`` returns, is not in it) and when the tap's ``recvmsg`` returned. The kernel stamps
+   on CLOCK_REALTIME; the tap reads CLOCK_REALTIME and CLOCK_MONOTONIC back to back after
+   ``recvmsg`` and carries the stamp's age over to CLOCK_MONOTONIC (one clock for all processes
+   on Linux, the one the ground station stamps with). A preemption between the two reads can only
+   move the stamp later, so an error overstates the latency. Setpoints are matched per vehicle by
+   ``time_boot_ms`` (one per vehicle per 10 ms tick, so unambiguous). Columns: tick -> sendto
+   (the sends to the vehicles before it in the loop, and any wait for the GIL), sendto -> rx stamp
+   (the send path down to the receive stamp), and tick -> rx stamp, which the 2 ms p99 target is
+   about. Setpoints sent and never seen by the tap are counted as lost. The last columns are the
+   tap's own read lag, receive stamp -> ``recvmsg`` returned (an upper bound of the hand-over
+   above): one Python process serves every link and forwards each datagram before it reads the
+   next, so a tick's burst of N setpoints waits on itself there. In the field each vehicle
    receives only its own setpoint, so this lag is the tap's and is not counted. The tap's hop
    delays what ``sitl-sim`` itself receives (and its telemetry) a little; it is not in the
    measured path, but it takes CPU on the same cores. ``--rt-priority P`` repeats the table's
@@ -62,7 +64,6 @@ from __future__ import annotations
 import argparse
 import faulthandler
 import logging
-import math
 import multiprocessing as mp
 import os
 import re
@@ -102,8 +103,8 @@ GCS = str(Path(sys.executable).with_name("gcs"))
 LOCKSTEP_SIZES = (3, 10, 50)
 SET_POSITION_TARGET_LOCAL_NED = 84
 TAP_RECORD = np.dtype([("k", "<u4"), ("ms", "<u4"), ("t_sock", "<f8"), ("t_read", "<f8")])
-"""One setpoint seen by the tap: vehicle index, time_boot_ms, monotonic s when the kernel queued it
-on the tap's socket (NaN if the kernel gave no stamp) and when the tap's ``recvmsg`` returned."""
+"""One setpoint seen by the tap: vehicle index, time_boot_ms, the kernel's receive stamp and the
+instant the tap's ``recvmsg`` returned, both monotonic s."""
 SO_TIMESTAMPNS = 35
 """Linux's socket option for a receive timestamp in ns (asm-generic value: x86_64, aarch64);
 Python's socket module does not export it. The cmsg carries a ``struct timespec``."""
@@ -451,11 +452,10 @@ def tap_main(links: list[tuple[int, int, int]], stop: Any, out_path: str) -> Non
             # The kernel stamps on CLOCK_REALTIME; read both clocks back to back and carry the
             # socket's age over to CLOCK_MONOTONIC, the clock the ground station stamps with.
             real_ns, t_read = time.time_ns(), time.monotonic()
-            t_sock = math.nan
-            for level, kind, payload in anc:
-                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS:
-                    sec, nsec = struct.unpack_from("@ll", payload)
-                    t_sock = t_read - 1e-9 * (real_ns - (sec * 1_000_000_000 + nsec))
+            # With the option set the kernel stamps every datagram (an unstamped one at recvmsg).
+            stamp = next(p for level, kind, p in anc if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS)
+            sec, nsec = struct.unpack_from("@ll", stamp)
+            t_sock = t_read - 1e-9 * (real_ns - (sec * 1_000_000_000 + nsec))
             # MAVLink 2: magic, len, incompat, compat, seq, sysid, compid, msgid (3 bytes), payload;
             # SET_POSITION_TARGET_LOCAL_NED's payload starts with time_boot_ms (uint32).
             if len(data) >= 14 and data[0] == 0xFD and int.from_bytes(data[7:10], "little") == \
@@ -570,35 +570,29 @@ def latency(n: int, window_s: float, tmp: Path, rt_priority: int = 0) -> dict[st
     got = {(int(k) + 1, int(ms)): (float(ts), float(tr))
            for k, ms, ts, tr in zip(rec["k"], rec["ms"], rec["t_sock"], rec["t_read"], strict=True)}
     tick_send, send_sock, tick_sock, sock_read = [], [], [], []
-    lost = unstamped = 0
+    lost = 0
     for sysid, ms, t_tick, t_send in sent:
         seen = got.get((sysid, ms))
         if seen is None:
             lost += 1
             continue
         t_sock, t_read = seen
-        if math.isnan(t_sock):
-            unstamped += 1
-            continue
         tick_send.append(1e3 * (t_send - t_tick))
         send_sock.append(1e3 * (t_sock - t_send))
         tick_sock.append(1e3 * (t_sock - t_tick))
         sock_read.append(1e3 * (t_read - t_sock))
-    if unstamped:
-        print(f"bench_gcs: N={n}: {unstamped} setpoints came without the kernel's receive stamp; "
-              "left out of the latencies", file=sys.stderr)
     fifo = bool(loop_policy) and loop_policy[0] & ~os.SCHED_RESET_ON_FORK == os.SCHED_FIFO
-    return {"setpoints": len(sent), "lost": lost, "unstamped": unstamped, "fifo": fifo,
+    return {"setpoints": len(sent), "lost": lost, "fifo": fifo,
             "tick_send": np.asarray(tick_send), "send_sock": np.asarray(send_sock),
             "tick_sock": np.asarray(tick_sock), "sock_read": np.asarray(sock_read)}
 
 
 def table_latency(sizes: Sequence[int], window_s: float, tmp: Path, rt_priority: int) -> None:
-    print(f"## 3. Setpoint latency, loop tick -> receipt at the vehicle's socket "
+    print(f"## 3. Setpoint latency, loop tick -> the kernel's receive stamp at the vehicle "
           f"(loopback, {window_s:g} s window)")
     print()
-    print("| N | setpoints | lost | tick->sendto p50 ms | p99 ms | sendto->socket p50 ms | p99 ms | "
-          "tick->socket p50 ms | p99 ms | max ms | p99 <= 2 ms | tap's read lag p50 ms | p99 ms |")
+    print("| N | setpoints | lost | tick->sendto p50 ms | p99 ms | sendto->rx stamp p50 ms | p99 ms | "
+          "tick->rx stamp p50 ms | p99 ms | max ms | p99 <= 2 ms | tap's read lag p50 ms | p99 ms |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     runs = [(n, 0) for n in sizes] + ([(n, rt_priority) for n in sizes] if rt_priority else [])
     for n, prio in runs:

@@ -73,11 +73,13 @@ _SWITCH_INTERVAL_S = 0.0005
 def _realtime_loop(priority: int) -> Callable[[], None]:
     """Put the calling thread under SCHED_FIFO at ``priority`` (``rates.loop_realtime_priority``).
 
-    Returns what puts the thread back. 0 leaves the thread alone. A refusal (no CAP_SYS_NICE and
-    too low an RTPRIO limit, or no SCHED_FIFO on this platform) is logged and the thread keeps its
-    policy. SCHED_RESET_ON_FORK keeps the policy from the threads and processes the loop starts
-    (bring-up and landing threads, the formation worker): only the loop's own thread jumps the
-    run queue.
+    Returns what drops the thread back to its old policy (reset-on-fork stays set: clearing it
+    would need privilege). 0 leaves the thread alone, and so does a thread already real-time
+    (set from outside, e.g. ``chrt`` or systemd's CPUSchedulingPolicy=): it is not lowered. A
+    refusal (no CAP_SYS_NICE and too low an RTPRIO limit, or no SCHED_FIFO on this platform) is
+    logged and the thread keeps its policy. SCHED_RESET_ON_FORK keeps the policy from the
+    threads the loop starts (bring-up and landing threads): only the loop's own thread jumps
+    the run queue.
     """
     if priority == 0:
         return lambda: None
@@ -87,6 +89,11 @@ def _realtime_loop(priority: int) -> Callable[[], None]:
                     "priority", key)
         return lambda: None
     policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    if policy & ~os.SCHED_RESET_ON_FORK in (os.SCHED_FIFO, os.SCHED_RR):
+        log.warning("%s: the loop's thread already runs real-time (policy %d, priority %d, set "
+                    "outside gcs serve); left as it is", key, policy & ~os.SCHED_RESET_ON_FORK,
+                    param.sched_priority)
+        return lambda: None
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
     except OSError as exc:
@@ -97,8 +104,11 @@ def _realtime_loop(priority: int) -> Callable[[], None]:
     log.info("loop thread: SCHED_FIFO, priority %d", priority)
 
     def restore() -> None:
-        # Dropping to the old policy needs no privilege; clearing reset-on-fork would.
-        os.sched_setscheduler(0, policy | os.SCHED_RESET_ON_FORK, param)
+        try:
+            os.sched_setscheduler(0, policy | os.SCHED_RESET_ON_FORK, param)
+        except OSError as exc:
+            log.warning("the loop's thread stays under SCHED_FIFO: dropping back was refused (%s)",
+                        exc.strerror)
 
     return restore
 

@@ -2,14 +2,13 @@
 
 Real scheduling, no mocks. The grant runs ``gcs.serve.serve`` in this process and reads its
 threads' policies back from the kernel. The refusal runs ``gcs serve`` as a child process that
-the kernel refuses: its RTPRIO limit is 0 and, when the tests run as root, ``setpriv`` drops
-CAP_SYS_NICE.
+the kernel refuses: ``prlimit`` gives it an RTPRIO limit of 0 and, when the tests run as root,
+``setpriv`` drops CAP_SYS_NICE.
 """
 
 from __future__ import annotations
 
 import os
-import resource
 import shutil
 import socket
 import subprocess
@@ -99,27 +98,63 @@ def test_the_loop_thread_runs_fifo_and_what_it_starts_does_not() -> None:
 
 
 @pytest.mark.timeout(60)
+def test_a_thread_already_real_time_is_left_as_it_is(caplog: pytest.LogCaptureFixture) -> None:
+    if not _fifo_granted():
+        pytest.skip("this machine grants no SCHED_FIFO (needs CAP_SYS_NICE or an RTPRIO limit)")
+    zenoh_ep = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+    cfg = parse_config(_config_text(zenoh_ep, 10), where="<realtime>")
+    stop = threading.Event()
+    after: list[tuple[int, int]] = []
+    errors: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            # What chrt -f 20 or systemd's CPUSchedulingPolicy= would have set before serve.
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20))
+            serve(cfg, stop=stop)
+            after.append((os.sched_getscheduler(0), os.sched_getparam(0).sched_priority))
+        except BaseException as exc:  # reported by the test's thread
+            errors.append(exc)
+
+    with open_session(session_config("router", connect=(), listen=(zenoh_ep,))):
+        loop = threading.Thread(target=run, name="serve")
+        loop.start()
+        try:
+            def warned() -> bool:
+                return any("already runs real-time" in r.getMessage() for r in caplog.records)
+
+            wait_for(lambda: errors or warned(), 30, what="the warning that the thread is left as it is")
+            assert not errors, errors
+            assert loop.native_id is not None
+            assert _policy(loop.native_id) == os.SCHED_FIFO
+            assert os.sched_getparam(loop.native_id).sched_priority == 20
+        finally:
+            stop.set()
+            loop.join(30)
+    assert not errors, errors
+    assert after == [(os.SCHED_FIFO, 20)]
+
+
+@pytest.mark.timeout(60)
 def test_a_refused_priority_warns_and_the_loop_runs_at_normal_priority(tmp_path: Path) -> None:
-    wrapper: list[str] = []
+    # Both wrappers exec their command, so the child's pid is gcs serve's (its main thread the loop's).
+    prlimit = shutil.which("prlimit")
+    if prlimit is None:
+        pytest.skip("needs prlimit (util-linux) to give gcs serve an RTPRIO limit of 0")
+    wrapper = [prlimit, "--rtprio=0:0"]
     if os.geteuid() == 0:
         setpriv = shutil.which("setpriv")
         if setpriv is None:
             pytest.skip("running as root without setpriv (util-linux) to drop CAP_SYS_NICE")
-        wrapper = [setpriv, "--bounding-set", "-sys_nice"]
+        wrapper += [setpriv, "--inh-caps=-sys_nice", "--bounding-set=-sys_nice"]
     zenoh_ep = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
     config = tmp_path / "rt.toml"
     config.write_text(_config_text(zenoh_ep, 10))
     log_path = tmp_path / "serve.log"
-    soft, hard = resource.getrlimit(resource.RLIMIT_RTPRIO)
     with open_session(session_config("router", connect=(), listen=(zenoh_ep,))), \
             open(log_path, "wb") as log:
-        # The child inherits the soft limit; this process gets its own back at once.
-        resource.setrlimit(resource.RLIMIT_RTPRIO, (0, hard))
-        try:
-            proc = subprocess.Popen([*wrapper, str(BIN / "gcs"), "serve", "--config", str(config)],
-                                    stdout=log, stderr=subprocess.STDOUT)
-        finally:
-            resource.setrlimit(resource.RLIMIT_RTPRIO, (soft, hard))
+        proc = subprocess.Popen([*wrapper, str(BIN / "gcs"), "serve", "--config", str(config)],
+                                stdout=log, stderr=subprocess.STDOUT)
         try:
             def logged(text: str) -> bool:
                 if proc.poll() is not None:
@@ -128,7 +163,7 @@ def test_a_refused_priority_warns_and_the_loop_runs_at_normal_priority(tmp_path:
 
             wait_for(lambda: logged("rates.loop_realtime_priority = 10: refused by the system"), 30,
                      interval=0.05, what="the refusal's warning")
-            # The loop goes on, at normal priority (the main thread is the loop's).
+            # The loop goes on, at normal priority.
             wait_for(lambda: logged("loop: "), 15, interval=0.1, what="the loop's report")
             assert _policy(proc.pid) == os.SCHED_OTHER
         finally:
