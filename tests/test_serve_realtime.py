@@ -14,6 +14,8 @@ import socket
 import subprocess
 import sys
 import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -56,83 +58,82 @@ def _fifo_granted() -> bool:
     return granted[0]
 
 
+class _Serving:
+    """``serve`` on a thread of its own, as ``gcs serve`` runs it on its main thread.
+
+    ``before`` runs on that thread first; ``after`` holds its (policy, priority) once serve has
+    returned; ``errors`` what it raised.
+    """
+
+    def __init__(self, priority: int, before: Callable[[], None] = lambda: None) -> None:
+        self.zenoh_ep = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+        self.cfg = parse_config(_config_text(self.zenoh_ep, priority), where="<realtime>")
+        self.stop = threading.Event()
+        self.before = before
+        self.after: list[tuple[int, int]] = []
+        self.errors: list[BaseException] = []
+        self.thread = threading.Thread(target=self._run, name="serve")
+
+    def _run(self) -> None:
+        try:
+            self.before()
+            serve(self.cfg, stop=self.stop)
+            self.after.append((os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK,
+                               os.sched_getparam(0).sched_priority))
+        except BaseException as exc:  # reported by the test's thread
+            self.errors.append(exc)
+
+    @contextmanager
+    def running(self) -> Iterator[int]:
+        """Start it (with a Zenoh router to join) and yield the loop thread's native id."""
+        with open_session(session_config("router", connect=(), listen=(self.zenoh_ep,))):
+            self.thread.start()
+            try:
+                assert self.thread.native_id is not None
+                yield self.thread.native_id
+            finally:
+                self.stop.set()
+                self.thread.join(30)
+        assert not self.errors, self.errors
+        assert not self.thread.is_alive()
+
+
 @pytest.mark.timeout(60)
 def test_the_loop_thread_runs_fifo_and_what_it_starts_does_not() -> None:
     if not _fifo_granted():
         pytest.skip("this machine grants no SCHED_FIFO (needs CAP_SYS_NICE or an RTPRIO limit)")
-    zenoh_ep = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
-    cfg = parse_config(_config_text(zenoh_ep, 7), where="<realtime>")
-    stop = threading.Event()
-    after: list[int] = []
-    errors: list[BaseException] = []
-
-    def run() -> None:
-        try:
-            serve(cfg, stop=stop)
-            after.append(os.sched_getscheduler(0))
-        except BaseException as exc:  # reported by the test's thread
-            errors.append(exc)
-
-    with open_session(session_config("router", connect=(), listen=(zenoh_ep,))):
-        loop = threading.Thread(target=run, name="serve")
-        loop.start()
-        try:
-            assert loop.native_id is not None
-            wait_for(lambda: errors or _policy(loop.native_id) == os.SCHED_FIFO, 30,
-                     what="the loop thread under SCHED_FIFO")
-            assert not errors, errors
-            assert os.sched_getparam(loop.native_id).sched_priority == 7
-            # enumerate() lists a thread before it runs, without its native id yet.
-            bring_up = wait_for(
-                lambda: next((t.native_id for t in threading.enumerate()
-                              if t.name == "bringup-1" and t.native_id is not None), None),
-                30, what="vehicle 1's bring-up thread running")
-            # Started by the loop's thread after it went FIFO: reset to the normal policy.
-            assert _policy(bring_up) == os.SCHED_OTHER
-        finally:
-            stop.set()
-            loop.join(30)
-    assert not errors, errors
-    assert not loop.is_alive()
-    assert [p & ~os.SCHED_RESET_ON_FORK for p in after] == [os.SCHED_OTHER], "priority not restored"
+    s = _Serving(7)
+    with s.running() as loop:
+        wait_for(lambda: s.errors or _policy(loop) == os.SCHED_FIFO, 30,
+                 what="the loop thread under SCHED_FIFO")
+        assert not s.errors, s.errors
+        assert os.sched_getparam(loop).sched_priority == 7
+        # enumerate() lists a thread before it runs, without its native id yet.
+        bring_up = wait_for(
+            lambda: next((t.native_id for t in threading.enumerate()
+                          if t.name == "bringup-1" and t.native_id is not None), None),
+            30, what="vehicle 1's bring-up thread running")
+        # Started by the loop's thread after it went FIFO: reset to the normal policy.
+        assert _policy(bring_up) == os.SCHED_OTHER
+    assert s.after == [(os.SCHED_OTHER, 0)], "priority not restored"
 
 
 @pytest.mark.timeout(60)
 def test_a_thread_already_real_time_is_left_as_it_is(caplog: pytest.LogCaptureFixture) -> None:
     if not _fifo_granted():
         pytest.skip("this machine grants no SCHED_FIFO (needs CAP_SYS_NICE or an RTPRIO limit)")
-    zenoh_ep = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
-    cfg = parse_config(_config_text(zenoh_ep, 10), where="<realtime>")
-    stop = threading.Event()
-    after: list[tuple[int, int]] = []
-    errors: list[BaseException] = []
+    # What chrt -f 20 or systemd's CPUSchedulingPolicy= would have set before serve.
+    s = _Serving(10, before=lambda: os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20)))
 
-    def run() -> None:
-        try:
-            # What chrt -f 20 or systemd's CPUSchedulingPolicy= would have set before serve.
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20))
-            serve(cfg, stop=stop)
-            after.append((os.sched_getscheduler(0), os.sched_getparam(0).sched_priority))
-        except BaseException as exc:  # reported by the test's thread
-            errors.append(exc)
+    def warned() -> bool:
+        return any("already runs real-time" in r.getMessage() for r in caplog.records)
 
-    with open_session(session_config("router", connect=(), listen=(zenoh_ep,))):
-        loop = threading.Thread(target=run, name="serve")
-        loop.start()
-        try:
-            def warned() -> bool:
-                return any("already runs real-time" in r.getMessage() for r in caplog.records)
-
-            wait_for(lambda: errors or warned(), 30, what="the warning that the thread is left as it is")
-            assert not errors, errors
-            assert loop.native_id is not None
-            assert _policy(loop.native_id) == os.SCHED_FIFO
-            assert os.sched_getparam(loop.native_id).sched_priority == 20
-        finally:
-            stop.set()
-            loop.join(30)
-    assert not errors, errors
-    assert after == [(os.SCHED_FIFO, 20)]
+    with s.running() as loop:
+        wait_for(lambda: s.errors or warned(), 30, what="the warning that the thread is left as it is")
+        assert not s.errors, s.errors
+        assert _policy(loop) == os.SCHED_FIFO
+        assert os.sched_getparam(loop).sched_priority == 20
+    assert s.after == [(os.SCHED_FIFO, 20)]
 
 
 @pytest.mark.timeout(60)
