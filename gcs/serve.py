@@ -78,8 +78,8 @@ def _realtime_loop(priority: int) -> Callable[[], None]:
     (set from outside, e.g. ``chrt`` or systemd's CPUSchedulingPolicy=): it is not lowered. A
     refusal (no CAP_SYS_NICE and too low an RTPRIO limit, or no SCHED_FIFO on this platform) is
     logged and the thread keeps its policy. SCHED_RESET_ON_FORK keeps the policy from the
-    threads the loop starts (bring-up and landing threads): only the loop's own thread jumps
-    the run queue.
+    threads the loop's thread starts afterwards (Zenoh's runtime, the link reader, bring-up and
+    landing threads): only the loop's own thread jumps the run queue.
     """
     if priority == 0:
         return lambda: None
