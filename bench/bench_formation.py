@@ -22,9 +22,9 @@ import time
 
 import numpy as np
 
-from gcs.detection import DetectionModel
-from gcs.formation import FormationSolver
-from gcs.reference import optimal_formation
+from gcs.core.detection import DetectionModel
+from gcs.core.formation import FormationSolver
+from gcs.core.reference import optimal_formation
 from protocol.world import load_scenario
 
 SIZES = (3, 6, 12, 25, 50, 100)

@@ -6,9 +6,9 @@ Run: ``.venv/bin/python bench/bench_gcs.py [--quick]`` (Linux: reads /proc/<pid>
    ``sitl_sim.lockstep.LockstepSim`` (no sockets, one process) and times every
    ``GroundStation.step`` whose team is the whole fleet (take-off ticks left out), three ways on
    the same seed in the same process: as ``gcs serve`` runs it (formation QP on a
-   ``gcs.formation_worker.FormationWorker`` thread; the tick takes its newest result), with the
+   ``gcs.service.formation_worker.FormationWorker`` thread; the tick takes its newest result), with the
    formation solved inline every tick (what lockstep runs do), and the baseline: inline, with one
-   ``gcs.planner.Planner`` per vehicle in a Python loop in place of the vectorised
+   ``gcs.core.planner.Planner`` per vehicle in a Python loop in place of the vectorised
    ``FleetPlanner``. The step includes the formation (eq. 4; inline, the team's first solve falls
    on the first full-team tick; with the worker the team holds until it arrives), assignment
    (eq. 5), the planners (eqs. 6-8) and the LRT fusion. Lockstep ticks follow each other without
@@ -24,7 +24,7 @@ Run: ``.venv/bin/python bench/bench_gcs.py [--quick]`` (Linux: reads /proc/<pid>
    timeouts in gcs serve's log and ``behind real time`` the times sitl-sim dropped simulated
    time, both within the window. The ``--pinned-sizes`` rows (default N = 50) confine
    gcs serve to CPU 0 and sitl-sim to CPU 1: the ground station on one core.
-3. **Setpoint latency.** ``gcs.serve.serve`` runs in this process against ``sitl-sim`` with two
+3. **Setpoint latency.** ``gcs.service.serve.serve`` runs in this process against ``sitl-sim`` with two
    bench-only wrappers: the loop's stop event records ``time.monotonic()`` when the loop thread
    asks it, first thing in every iteration (the tick: the loop has just woken; it then sends the
    setpoints the previous tick computed for this instant), and each link's ``write`` records, for
@@ -86,14 +86,14 @@ from benchlib import cpu_s, free_base, steal_s
 from numpy.typing import ArrayLike, NDArray
 
 import gcs.lockstep
-import gcs.serve
+import gcs.service.serve
 from gcs.config import DeploymentConfig, parse_config
-from gcs.demo import stop_process
-from gcs.formation_worker import FormationWorker
-from gcs.links import LinkConfig, VehicleLink
-from gcs.planner import Planner, PlannerOutput, PlannerParams
-from gcs.station import GroundStation, StationStep
-from protocol.topics import open_session, session_config
+from gcs.core.planner import Planner, PlannerOutput, PlannerParams
+from gcs.core.station import GroundStation, StationStep
+from gcs.service.demo import stop_process
+from gcs.service.formation_worker import FormationWorker
+from gcs.service.links import LinkConfig, VehicleLink
+from protocol.session import open_session, session_config
 from protocol.world import Scenario
 
 __all__ = ["main"]
@@ -528,9 +528,9 @@ def latency(n: int, window_s: float, tmp: Path, rt_priority: int = 0) -> dict[st
         try:
             tap.start()
             wait_for(lambda: tap.is_alive() and udp_bound(range(veh_base, veh_base + n)), 30.0, "the tap")
-            with patched(gcs.serve, "GroundStation", TickStation), \
-                    patched(gcs.serve, "VehicleLink", StampedLink):
-                th = threading.Thread(target=gcs.serve.serve, args=(cfg,), kwargs={"stop": stop},
+            with patched(gcs.service.serve, "GroundStation", TickStation), \
+                    patched(gcs.service.serve, "VehicleLink", StampedLink):
+                th = threading.Thread(target=gcs.service.serve.serve, args=(cfg,), kwargs={"stop": stop},
                                       name="serve", daemon=True)
                 th.start()
                 wait_for(lambda: th.is_alive() and udp_bound(range(gcs_base, gcs_base + n)), 30.0,

@@ -9,8 +9,8 @@ and the ratio to a baseline measured in the same run: one evaluation of Ï† and â
 point (``NavigationFunction.evaluate``), so the table reads the same on a faster machine.
 The ``batched reference_step`` rows step all N references in one vectorised call instead (same
 equations). The ``FleetPlanner.step`` rows are the ground station's per-tick planner call
-(``gcs.station.GroundStation.step``), safety filter included, in the situation it is built for: N
-vehicles in formation (``gcs.formation.initial_formation``, d1 = 1.5 m, packed around and above
+(``gcs.core.station.GroundStation.step``), safety filter included, in the situation it is built for: N
+vehicles in formation (``gcs.core.formation.initial_formation``, d1 = 1.5 m, packed around and above
 the target) about a target crossing the middle of the world at 1 m/s, each vehicle a double
 integrator tracking its set-point; the first second (the vehicles closing on their goals from
 0.3 m of random error) is left out. The planners' kernels are compiled (numba) and built before
@@ -25,10 +25,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-from gcs.formation import initial_formation
-from gcs.navigation import NavigationFunction
-from gcs.planner import FleetPlanner, Planner, PlannerParams, ReferenceState, reference_step
-from gcs.safety import fleet_vehicle_rows
+from gcs.core.formation import initial_formation
+from gcs.core.navigation import NavigationFunction
+from gcs.core.planner import FleetPlanner, Planner, PlannerParams, ReferenceState, reference_step
+from gcs.core.safety import fleet_vehicle_rows
 from protocol.world import Scenario, load_scenario
 
 DT = 0.01

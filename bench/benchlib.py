@@ -1,43 +1,24 @@
 """What the benchmark scripts share: free loopback ports and a process's CPU time (Linux /proc).
 
-The scripts run as ``python bench/<script>.py``, which puts this folder on ``sys.path``; the
-tests take their port blocks from here too (pytest's ``pythonpath`` in pyproject.toml).
+The scripts run as ``python bench/<script>.py``, which puts this folder on ``sys.path``. The
+free-port finder is the tests' own (``tests/ports.py``), so a benchmark and a test take their
+port blocks the same way; the tests never import ``bench/``.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
-import socket
+import sys
 from collections.abc import Iterable
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+from ports import free_base
 
 __all__ = ["cpu_s", "free_base", "steal_s"]
 
 _TICK_HZ = os.sysconf("SC_CLK_TCK")
-
-
-def free_base(n: int) -> int:
-    """A base port with ``n`` consecutive free UDP ports on 127.0.0.1."""
-    for _ in range(200):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        if base + n > 65535:
-            continue
-        socks: list[socket.socket] = []
-        try:
-            for k in range(n):
-                t = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(t)
-                t.bind(("127.0.0.1", base + k))
-            return base
-        except OSError:
-            continue
-        finally:
-            for t in socks:
-                t.close()
-    raise RuntimeError("no free block of UDP ports")
 
 
 def steal_s(cpus: Iterable[int] | None = None) -> float:

@@ -88,6 +88,7 @@ from __future__ import annotations
 
 import ipaddress
 import itertools
+import json
 import math
 import re
 from pathlib import Path
@@ -97,9 +98,19 @@ import msgspec
 import numpy as np
 import zenoh
 
-from gcs.detection import earliest_feasible_deadline, mu_of_distance
+from gcs.core.detection import earliest_feasible_deadline, mu_of_distance
+from gcs.core.params import (
+    HEARTBEAT_PERIOD_S,
+    DetectionConfig,
+    PlannerConfig,
+    SafetyConfig,
+    Section,
+    StationConfig,
+    finite,
+)
 from protocol.mavlink import Endpoint, SigningKey, SigningKeyError, load_signing_key, parse_endpoint
-from protocol.topics import DEFAULT_ROUTER, FleetKeys, session_config
+from protocol.session import session_config
+from protocol.topics import DEFAULT_ROUTER, FleetKeys
 from protocol.world import Scenario, ScenarioError, load_scenario
 
 __all__ = [
@@ -119,13 +130,11 @@ __all__ = [
     "estimate_earliest_deadline",
     "load_config",
     "parse_config",
+    "render_toml",
 ]
 
 DEADLINE_WARN_MARGIN = 0.2
 """A deadline below (1 + this) x the optimistic earliest feasible deadline gives a warning."""
-
-HEARTBEAT_PERIOD_S = 1.0
-"""PX4 sends HEARTBEAT at 1 Hz; a link-loss timeout must be longer than one period."""
 
 PX4_MIN_SETPOINT_HZ = 2.0
 """PX4 leaves offboard mode when setpoints arrive at 2 Hz or less."""
@@ -134,17 +143,6 @@ _PATH_RE = re.compile(r"\.([^.\[\]]+)|\[(\d+)\]")
 _HOSTNAME_RE = re.compile(r"^(?=.{1,253}$)[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?"
                           r"(\.[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*$")
 _ZENOH_IP_RE = re.compile(r"^(tcp|udp|tls|quic)/(?P<host>\[[^\]]+\]|[^:/\[\]]+):(?P<port>\d+)$")
-
-
-def _fin(lo: float | None = None, hi: float | None = None, *, gt: bool = True,
-         lt: bool = False) -> Any:
-    """A float annotated with its range: ``gt`` / ``lt`` choose strict bounds. Bounds keep out inf/nan."""
-    kw: dict[str, float] = {}
-    if lo is not None:
-        kw["gt" if gt else "ge"] = lo
-    if hi is not None:
-        kw["lt" if lt else "le"] = hi
-    return Annotated[float, msgspec.Meta(**kw)]
 
 
 class ConfigError(ValueError):
@@ -167,11 +165,7 @@ def _show(value: object) -> str:
     return repr(value) if not isinstance(value, _Missing) else "<missing>"
 
 
-class _Section(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
-    pass
-
-
-class VehicleConfig(_Section, frozen=True):
+class VehicleConfig(Section, frozen=True):
     """One vehicle of the team.
 
     Attributes
@@ -187,80 +181,14 @@ class VehicleConfig(_Section, frozen=True):
 
     sysid: Annotated[int, msgspec.Meta(ge=1, le=255)]
     endpoint: str
-    cross_section_m2: _fin(0.0, 1e-2) = 2.77e-6
+    cross_section_m2: finite(0.0, 1e-2) = 2.77e-6
 
     def parsed_endpoint(self) -> Endpoint:
         """The endpoint parsed by ``protocol.mavlink.parse_endpoint`` (validated on load)."""
         return parse_endpoint(self.endpoint)
 
 
-class DetectionConfig(_Section, frozen=True):
-    """Detector and source model and the decision rule (eqs. 1-3).
-
-    Attributes
-    ----------
-    beta_cps : float
-        Background count rate β (counts/s), in (0, 1e6].
-    a : float
-        Source intensity a of the hot hypothesis (eq. 1; 1.7e4 ≈ 5 µCi Cf-252), in (0, 1e12].
-    alpha : float
-        Bound on the probability of false alarm, in (0, 1).
-    deadline_s : float
-        Decision deadline T (s) after the team reaches formation, in (0, 3600].
-    sequential : bool
-        Also decide before the deadline once the evidence guarantees the bounds.
-    """
-
-    beta_cps: _fin(0.0, 1e6) = 0.00583
-    a: _fin(0.0, 1e12) = 1.7e4
-    alpha: _fin(0.0, 1.0, lt=True) = 1e-3
-    deadline_s: _fin(0.0, 3600.0) = 50.0
-    sequential: bool = True
-
-
-class SafetyConfig(_Section, frozen=True):
-    """Separations, speeds and the link-loss timeout.
-
-    Attributes
-    ----------
-    d1_m : float
-        Minimum inter-vehicle distance d1 (m, eq. 3d), in (0, 100].
-    d2_m : float
-        Minimum vehicle-target distance d2 (m, eq. 3e), in (0, 100]; d2 < d1.
-    h_m : float
-        Formation height above the target h (m, eq. 4d), in [0, 100].
-    v_max_m_s : float
-        Planner speed limit v_max (m/s, eq. 8), in (0, 30].
-    min_altitude_m : float
-        Altitude floor (m above the fleet origin, ENU z), in [0, 100].
-    link_loss_s : float
-        A vehicle silent this long (s) is lost, in (1, 60] (longer than the 1 s heartbeat).
-    tracking_margin_m : float
-        Added to d1 and d2 when the formation is designed (m), in [0, 5]: the formation's goals
-        sit this much beyond the safety distances, so a vehicle that tracks its goal to within
-        the margin never breaks them (the QP's own constraints are active at the optimum).
-    """
-
-    d1_m: _fin(0.0, 100.0) = 1.5
-    d2_m: _fin(0.0, 100.0) = 0.5
-    h_m: _fin(0.0, 100.0, gt=False) = 0.5
-    v_max_m_s: _fin(0.0, 30.0) = 3.0
-    min_altitude_m: _fin(0.0, 100.0, gt=False) = 0.3
-    link_loss_s: _fin(HEARTBEAT_PERIOD_S, 60.0) = 3.5
-    tracking_margin_m: _fin(0.0, 5.0, gt=False) = 0.15
-
-    @property
-    def formation_d1_m(self) -> float:
-        """Inter-vehicle distance the formation is designed for (m): d1 plus the tracking margin."""
-        return self.d1_m + self.tracking_margin_m
-
-    @property
-    def formation_d2_m(self) -> float:
-        """Vehicle-target distance the formation is designed for (m): d2 plus the tracking margin."""
-        return self.d2_m + self.tracking_margin_m
-
-
-class WorldConfig(_Section, frozen=True):
+class WorldConfig(Section, frozen=True):
     """The obstacle world and geofence.
 
     Attributes
@@ -274,35 +202,7 @@ class WorldConfig(_Section, frozen=True):
     scenario: str = "paper"
 
 
-class PlannerConfig(_Section, frozen=True):
-    """Navigation-function planner parameters (eqs. 7-8); v_max comes from ``safety``.
-
-    Attributes
-    ----------
-    kappa : float
-        Exponent κ of eq. (7), in [1, 1000].
-    lam : float
-        Obstacle weight λ of eq. (7) (λ_sp = 1e16 in the authors' code for 8 obstacles), in (0, 1e300].
-    lam_sq : float
-        Squircle-to-sphere switch parameter λ_sq (4e5 in the authors' code), in (0, 1e300]. It
-        beat ``gcs.planner``'s own default of 1 on inter-vehicle distance in lockstep runs of the
-        paper's world (closest pair 1.42 m against 0.90 m).
-    k_phi : float
-        Gain k_φ (1/m) of the erf slow-down in eq. (8), in (0, 100].
-    assignment_margin_m2 : float
-        Hysteresis of the assignment (eq. 5), m²: goals are swapped between vehicles only when
-        that lowers the summed squared distances by more than this, in [0, 100]. Every swap
-        sends vehicles across each other's paths, so small gains are not worth one.
-    """
-
-    kappa: _fin(1.0, 1000.0, gt=False) = 50.0
-    lam: _fin(0.0, 1e300) = 1e16
-    lam_sq: _fin(0.0, 1e300) = 4e5
-    k_phi: _fin(0.0, 100.0) = 1.0
-    assignment_margin_m2: _fin(0.0, 100.0, gt=False) = 2.0
-
-
-class ZenohConfig(_Section, frozen=True):
+class ZenohConfig(Section, frozen=True):
     """How this node joins Zenoh (multicast scouting is always off).
 
     Attributes
@@ -317,7 +217,7 @@ class ZenohConfig(_Section, frozen=True):
     endpoints: list[str] = msgspec.field(default_factory=lambda: [DEFAULT_ROUTER])
 
 
-class SigningConfig(_Section, frozen=True):
+class SigningConfig(Section, frozen=True):
     """MAVLink 2 signing. Without ``key_file`` links are unsigned.
 
     Attributes
@@ -330,7 +230,7 @@ class SigningConfig(_Section, frozen=True):
     key_file: str | None = None
 
 
-class RatesConfig(_Section, frozen=True):
+class RatesConfig(Section, frozen=True):
     """Loop, setpoint and telemetry rates.
 
     Attributes
@@ -356,13 +256,13 @@ class RatesConfig(_Section, frozen=True):
         good can then hold its core up to the kernel's RT throttling limit (95 % by default).
     """
 
-    loop_hz: _fin(0.0, 1000.0) = 100.0
-    setpoint_hz: _fin(PX4_MIN_SETPOINT_HZ, 1000.0) = 100.0
-    telemetry_hz: _fin(1.0, 1000.0, gt=False) = 50.0
+    loop_hz: finite(0.0, 1000.0) = 100.0
+    setpoint_hz: finite(PX4_MIN_SETPOINT_HZ, 1000.0) = 100.0
+    telemetry_hz: finite(1.0, 1000.0, gt=False) = 50.0
     loop_realtime_priority: Annotated[int, msgspec.Meta(ge=0, le=99)] = 0
 
 
-class _FileSchema(_Section, frozen=True):
+class _FileSchema(Section, frozen=True):
     vehicles: list[VehicleConfig]
     fleet: str = "default"
     on_decision: Literal["hold", "land"] = "land"
@@ -414,6 +314,14 @@ class DeploymentConfig(_FileSchema, frozen=True, kw_only=True):
         """The vehicles' MAVLink system ids, in file order."""
         return [v.sysid for v in self.vehicles]
 
+    @property
+    def station(self) -> StationConfig:
+        """The part of this deployment the loop body takes (``gcs.core.station.GroundStation``)."""
+        return StationConfig(sysids=tuple(self.sysids),
+                             cross_sections_m2=tuple(v.cross_section_m2 for v in self.vehicles),
+                             detection=self.detection, safety=self.safety, planner=self.planner,
+                             scenario=self.scenario)
+
     def zenoh_session_config(self) -> zenoh.Config:
         """The Zenoh configuration of this node (``protocol.topics.session_config``)."""
         return session_config(self.zenoh.mode, connect=self.zenoh.endpoints)
@@ -453,7 +361,7 @@ def estimate_earliest_deadline(
     Returns
     -------
     float
-        The smallest ``gcs.detection.earliest_feasible_deadline`` over the
+        The smallest ``gcs.core.detection.earliest_feasible_deadline`` over the
         candidate placements of the module docstring; every formation obeying
         d1, d2 and the vertical offset needs at least this long.
     """
@@ -598,7 +506,7 @@ def _defaulted(raw: Any) -> frozenset[str]:
     present = _present(raw)
     out: set[str] = set()
     for f in msgspec.structs.fields(_FileSchema):
-        if isinstance(f.default, _Section):
+        if isinstance(f.default, Section):
             out |= {f"{f.name}.{sub}" for sub in f.default.__struct_fields__
                     if f"{f.name}.{sub}" not in present}
         elif f.name not in present:
@@ -782,3 +690,62 @@ def _validate(cfg: _FileSchema, raw: Any, where: str, base_dir: Path) -> Deploym
         warnings=tuple(warnings),
         defaulted=_defaulted(raw),
     )
+
+
+# --------------------------------------------------------------------------- rendering
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if math.isnan(value):
+            return "nan"
+        if math.isinf(value):
+            return "inf" if value > 0 else "-inf"
+        return repr(value)
+    if isinstance(value, str):
+        # JSON string escapes are valid TOML basic-string escapes.
+        return json.dumps(value, ensure_ascii=False)
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"no TOML form for {type(value).__name__}")
+
+
+def render_toml(cfg: DeploymentConfig) -> str:
+    """The resolved configuration as TOML that ``load_config`` reads back to the same values.
+
+    Defaults are marked ``# default``; the signing key appears as its file and
+    fingerprint only, never its bytes.
+    """
+    data = cfg.file_sections()
+    lines = [f"# resolved configuration of {cfg.source}"]
+    lines.append(f"# earliest feasible deadline (optimistic estimate): {cfg.earliest_deadline_s:.4g} s")
+    lines += [f"# warning: {w}" for w in cfg.warnings]
+
+    def entry(dotted: str, key: str, value: Any) -> str:
+        line = f"{key} = {_toml_value(value)}"
+        if dotted in cfg.defaulted:
+            line += "  # default"
+        return line
+
+    sections = [(k, v) for k, v in data.items() if isinstance(v, dict)]
+    for key, value in data.items():
+        if not isinstance(value, dict | list):
+            lines.append(entry(key, key, value))
+    for i, vehicle in enumerate(data["vehicles"]):
+        lines += ["", "[[vehicles]]"]
+        lines += [entry(f"vehicles[{i}].{k}", k, v) for k, v in vehicle.items()]
+    for name, section in sections:
+        lines += ["", f"[{name}]"]
+        if name == "signing":
+            if cfg.signing_key is None:
+                lines.append("# key_file not set: links are unsigned")
+                continue
+            lines.append(f"{entry('signing.key_file', 'key_file', section['key_file'])}"
+                         f"  # fingerprint {cfg.signing_key.fingerprint}")
+            continue
+        lines += [entry(f"{name}.{k}", k, v) for k, v in section.items()]
+    return "\n".join(lines) + "\n"

@@ -1,7 +1,7 @@
 """Lockstep runs: the ground station and the simulator in one process on one simulated clock.
 
 No sockets and no wall clock: ``sitl_sim.lockstep.LockstepSim`` stands in for
-the vehicles and the network, and ``gcs.station.GroundStation`` -- the very
+the vehicles and the network, and ``gcs.core.station.GroundStation`` -- the very
 loop body ``gcs serve`` runs -- flies them. Deterministic for a seed and many
 times faster than real time, for Monte-Carlo studies, the scale benchmarks and
 fast end-to-end tests. This is the one ``gcs`` module that imports ``sitl_sim``.
@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gcs.config import DeploymentConfig
-from gcs.station import GroundStation, StationStep
+from gcs.core.station import GroundStation, StationStep
 from sitl_sim.detectors import DetectorModel
 from sitl_sim.lockstep import LockstepSim, SimConfig
 
@@ -65,7 +65,7 @@ def run_lockstep(cfg: DeploymentConfig, *, hot: bool = True, seed: int = 0, max_
     sysids = [int(s) for s in sim.sysids]
     if sysids != cfg.sysids:
         raise ValueError(f"lockstep needs consecutive sysids from {sysids[0]}, config has {cfg.sysids}")
-    station = GroundStation(cfg)
+    station = GroundStation(cfg.station)
     dt = 1.0 / cfg.rates.loop_hz
     rng = np.random.default_rng(seed)
     sim.set_armed(None, True)

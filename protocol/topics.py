@@ -1,6 +1,6 @@
-"""The Zenoh side of the wire contract: key space, payloads, sessions.
+"""The Zenoh side of the wire contract: key space and payloads.
 
-Key space (one prefix per fleet, DESIGN.md)::
+Key space (one prefix per fleet, docs/architecture.md, "Zenoh key space")::
 
     radswarm/<fleet>/vehicle/<sysid>/counts   CountBatch
     radswarm/<fleet>/vehicle/<sysid>/state    VehicleState
@@ -15,22 +15,18 @@ sender's clock in seconds (Unix time when networked, simulated time in
 lockstep). Positions and velocities are ENU metres and m/s in the fleet frame.
 
 Decoding never raises: ``decode`` returns the payload or a ``DecodeError``
-value, and ``safe_handler`` wraps a subscriber callback so no exception escapes
-into Zenoh's thread.
+value. Sessions and subscriber callbacks are in ``protocol.session``; this module
+imports no Zenoh, so the pure ground-station core can use the payloads.
 """
 
 from __future__ import annotations
 
-import logging
 import math
 import re
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal, TypeVar
 
 import msgspec
-import zenoh
 
 __all__ = [
     "DEFAULT_ROUTER",
@@ -45,12 +41,8 @@ __all__ = [
     "VehicleState",
     "decode",
     "encode",
-    "open_session",
-    "safe_handler",
-    "session_config",
+    "payload_kind",
 ]
-
-log = logging.getLogger(__name__)
 
 PAYLOAD_VERSION = 1
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
@@ -259,85 +251,22 @@ def decode(data: bytes | bytearray | memoryview | str, kind: type[P]) -> P | Dec
         return DecodeError(kind.__name__, str(exc), excerpt)
 
 
-def safe_handler(
-    kind: type[P],
-    on_payload: Callable[[str, P], None],
-    on_error: Callable[[str, DecodeError | BaseException], None] | None = None,
-) -> Callable[[zenoh.Sample], None]:
-    """A Zenoh subscriber callback that decodes ``kind`` and never lets an exception escape.
-
-    Decode failures and exceptions raised by ``on_payload`` go to ``on_error``
-    (default: logged as warnings), with the sample's key.
-    """
-
-    def report(key: str, err: DecodeError | BaseException) -> None:
-        if on_error is not None:
-            try:
-                on_error(key, err)
-                return
-            except Exception:
-                log.exception("error handler for %s failed", key)
-        log.warning("%s: %s", key, err)
-
-    def callback(sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        try:
-            result = decode(sample.payload.to_bytes(), kind)
-            if isinstance(result, DecodeError):
-                report(key, result)
-            else:
-                on_payload(key, result)
-        except Exception as exc:
-            report(key, exc)
-
-    return callback
+_KINDS: list[tuple[re.Pattern[str], type]] = [
+    (re.compile(r"^vehicle/\d+/counts$"), CountBatch),
+    (re.compile(r"^vehicle/\d+/state$"), VehicleState),
+    (re.compile(r"^target/track$"), TargetTrack),
+    (re.compile(r"^formation$"), Formation),
+    (re.compile(r"^detection$"), Detection),
+]
 
 
-# --------------------------------------------------------------------------- sessions
-
-Mode = Literal["router", "peer", "client"]
-
-
-def session_config(
-    mode: Mode = "client",
-    *,
-    connect: Sequence[str] = (DEFAULT_ROUTER,),
-    listen: Sequence[str] = (),
-) -> zenoh.Config:
-    """An explicit Zenoh configuration: given endpoints, multicast scouting off.
-
-    ``router`` is the embedded router (``gcs demo``): give it ``listen``. Nodes
-    are ``client`` (or ``peer``) and ``connect`` to the router; clients retry
-    the connection for ever, so they come back when the router does.
-    """
-    if mode not in ("router", "peer", "client"):
-        raise ValueError(f"zenoh mode {mode!r}: expected router, peer or client")
-    for ep in (*connect, *listen):
-        if not re.match(r"^(tcp|udp|tls|quic|unixsock-stream)/.+", ep):
-            raise ValueError(f"zenoh endpoint {ep!r} does not parse; expected e.g. tcp/HOST:PORT")
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", msgspec.json.encode(mode).decode())
-    cfg.insert_json5("connect/endpoints", msgspec.json.encode(list(connect)).decode())
-    cfg.insert_json5("listen/endpoints", msgspec.json.encode(list(listen)).decode())
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    cfg.insert_json5("scouting/delay", "0")
-    if mode != "router":
-        # Wait for ever for the router at start-up and after it goes away,
-        # instead of failing to open.
-        cfg.insert_json5("connect/timeout_ms", "-1")
-        cfg.insert_json5("connect/exit_on_failure", "false")
-    return cfg
-
-
-@contextmanager
-def open_session(config: zenoh.Config) -> Iterator[zenoh.Session]:
-    """Open a Zenoh session and always close it.
-
-    A process that keeps a session with a callback subscriber open never exits,
-    so every session in radswarm goes through this.
-    """
-    session = zenoh.open(config)
-    try:
-        yield session
-    finally:
-        session.close()
+def payload_kind(key: str, fleet: str) -> type | None:
+    """The payload type of ``protocol.topics`` published on ``key`` of ``fleet``, or None."""
+    prefix = FleetKeys(fleet).prefix + "/"
+    if not key.startswith(prefix):
+        return None
+    rest = key[len(prefix):]
+    for pattern, kind in _KINDS:
+        if pattern.match(rest):
+            return kind
+    return None

@@ -40,7 +40,8 @@ import msgspec
 import numpy as np
 
 from protocol.mavlink import SigningKey, mavlink
-from protocol.topics import FleetKeys, encode, open_session, session_config
+from protocol.session import open_session, session_config
+from protocol.topics import FleetKeys, encode
 from protocol.world import Scenario
 from sitl_sim.autopilot import Autopilot, AutopilotConfig, VehicleSnapshot
 from sitl_sim.endpoint import LinkStats, MavEndpoint

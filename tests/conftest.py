@@ -8,8 +8,8 @@ from collections.abc import Callable
 
 import pytest
 
-from gcs.demo import stop_process
-from gcs.planner import FleetPlanner, PlannerParams
+from gcs.core.planner import FleetPlanner, PlannerParams
+from gcs.service.demo import stop_process
 from protocol.world import load_scenario
 from sitl_sim import warm_up
 

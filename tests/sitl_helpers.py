@@ -20,8 +20,8 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-from benchlib import free_base
 from conftest import free_port
+from ports import free_base
 
 from protocol.mavlink import connect, decode_heartbeat, mavlink
 

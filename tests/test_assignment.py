@@ -7,7 +7,7 @@ import itertools
 import numpy as np
 import pytest
 
-from gcs.assignment import Assigner, assignment_cost, optimal_assignment
+from gcs.core.assignment import Assigner, assignment_cost, optimal_assignment
 
 
 @pytest.mark.parametrize("n", range(1, 8))

@@ -25,7 +25,7 @@ from gcs.config import (
     load_config,
     parse_config,
 )
-from gcs.detection import earliest_feasible_deadline, mu_of_distance
+from gcs.core.detection import earliest_feasible_deadline, mu_of_distance
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"

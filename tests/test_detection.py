@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.stats import poisson
 
-from gcs.detection import (
+from gcs.core.detection import (
     ChernoffBound,
     DetectionModel,
     chernoff_bound,

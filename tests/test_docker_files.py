@@ -30,7 +30,7 @@ from conftest import free_port, wait_for
 
 from gcs.config import ConfigError, load_config
 from protocol.mavlink import parse_endpoint
-from protocol.topics import open_session, session_config
+from protocol.session import open_session, session_config
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCKER = ROOT / "docker"

@@ -17,8 +17,8 @@ import textwrap
 from pathlib import Path
 
 import pytest
-from benchlib import free_base
 from conftest import free_port
+from ports import free_base
 
 from gcs.config import load_config
 

@@ -19,10 +19,11 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from benchlib import free_base
 from conftest import free_port, stop_process, wait_for
+from ports import free_base
 
-from protocol.topics import DecodeError, Detection, Formation, decode, open_session, session_config
+from protocol.session import open_session, session_config
+from protocol.topics import DecodeError, Detection, Formation, decode
 
 ROOT = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent

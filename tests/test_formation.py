@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from gcs.detection import DetectionModel, static_bound
-from gcs.formation import FormationResult, FormationSolver, initial_formation
-from gcs.reference import constraint_violation, optimal_formation
+from gcs.core.detection import DetectionModel, static_bound
+from gcs.core.formation import FormationResult, FormationSolver, initial_formation
+from gcs.core.reference import constraint_violation, optimal_formation
 from protocol.world import Box, Cylinder, Sphere, load_scenario, signed_distance
 from sitl_sim.target import TargetPath
 

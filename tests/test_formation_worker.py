@@ -1,4 +1,4 @@
-"""gcs/formation_worker.py: the formation solved on its own thread, and the station using it.
+"""gcs/service/formation_worker.py: the formation solved on its own thread, and the station using it.
 
 Real solvers on a real thread; every wait is on a condition with a timeout.
 """
@@ -14,10 +14,10 @@ import pytest
 from conftest import wait_for
 
 from gcs.config import DeploymentConfig, load_config
-from gcs.detection import DetectionModel
-from gcs.formation import FormationSolver
-from gcs.formation_worker import FormationWorker
-from gcs.station import GroundStation
+from gcs.core.detection import DetectionModel
+from gcs.core.formation import FormationSolver
+from gcs.core.station import GroundStation
+from gcs.service.formation_worker import FormationWorker
 from protocol.topics import TargetTrack
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -123,7 +123,7 @@ def test_a_solver_built_in_the_worker_solves_as_one_built_here_and_a_failing_bui
         assert there.result.pmd_bound == pytest.approx(here.pmd_bound, rel=1e-9)
         # No vehicles is refused by FormationSolver: the worker says so and drops the requests.
         bad = functools.partial(FormationSolver, 0, 1.5, 0.5, 0.5, DetectionModel(), 50.0)
-        with caplog.at_level(logging.ERROR, logger="gcs.formation_worker"):
+        with caplog.at_level(logging.ERROR, logger="gcs.service.formation_worker"):
             worker.submit("bad", bad, np.zeros(3))
             assert wait_for(lambda: "could not build the formation solver" in caplog.text, 20.0)
         worker.submit("bad", bad, np.zeros(3))
@@ -147,8 +147,8 @@ def test_station_with_a_worker_keeps_separations_and_converges_to_the_inline_for
     d1, d2 = cfg.safety.formation_d1_m, cfg.safety.formation_d2_m
     vel = np.array([1.5, 0.0, 0.0])
     with FormationWorker() as worker:
-        threaded = GroundStation(cfg, formation_worker=worker)
-        inline = GroundStation(cfg)
+        threaded = GroundStation(cfg.station, formation_worker=worker)
+        inline = GroundStation(cfg.station)
         t = 0.0
         target = np.array([-2.0, -3.0, 0.0])
         _feed(threaded, t, pos, target, vel)
@@ -197,7 +197,7 @@ def test_station_with_a_worker_keeps_the_survivors_places_until_the_new_team_is_
     target = np.array([5.0, -3.0, 0.0])
     d1 = cfg.safety.formation_d1_m
     with FormationWorker() as worker:
-        gs = GroundStation(cfg, formation_worker=worker)
+        gs = GroundStation(cfg.station, formation_worker=worker)
         t = 0.0
 
         def planned(team: list[int]) -> object:

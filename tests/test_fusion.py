@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from gcs.detection import DetectionModel, chernoff_bound, static_bound
-from gcs.fusion import LrtFusion, mean_mu_over_interval
+from gcs.core.detection import DetectionModel, chernoff_bound, static_bound
+from gcs.core.fusion import LrtFusion, mean_mu_over_interval
 from protocol.topics import CountBatch, Detection, decode, encode
 
 DIST = np.array([0.5, 1.5, 1.5])
@@ -232,7 +232,7 @@ def test_bad_configuration() -> None:
 
 
 def test_samples_keep_every_batch_past_the_first_buffer() -> None:
-    from gcs.fusion import _Samples
+    from gcs.core.fusion import _Samples
 
     rng = np.random.default_rng(7)
     mu, w = 1.0 + rng.random(3000), rng.random(3000)

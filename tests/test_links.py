@@ -1,4 +1,4 @@
-"""gcs/links.py against a real ``sitl-sim`` process over UDP loopback."""
+"""gcs/service/links.py against a real ``sitl-sim`` process over UDP loopback."""
 
 from __future__ import annotations
 
@@ -15,10 +15,17 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import pytest
-from benchlib import free_base
 from conftest import free_port, stop_process, wait_for
+from ports import free_base
 
-from gcs.links import LinkConfig, LinkReader, VehicleLink, VehicleSnapshot, send_setpoints, start_links
+from gcs.service.links import (
+    LinkConfig,
+    LinkReader,
+    VehicleLink,
+    VehicleSnapshot,
+    send_setpoints,
+    start_links,
+)
 from protocol.mavlink import Setpoint, SetpointBatch, SigningKey, mavlink, setpoint_from_msg
 
 SITL = str(Path(sys.executable).with_name("sitl-sim"))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gcs.navigation import NavigationFunction
+from gcs.core.navigation import NavigationFunction
 from protocol.world import Box, Cylinder, Scenario, Sphere, Workspace, load_scenario
 
 PAPER = (50.0, 1e16, 1.0)      # κ and λ of the authors' code, this module's λ_sq

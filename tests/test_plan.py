@@ -12,8 +12,9 @@ import pytest
 from typer.testing import CliRunner
 
 from gcs.cli import app
-from gcs.detection import DetectionModel, static_bound
-from gcs.plan import PlanInputs, make_plan, plan_to_json, resolve_inputs
+from gcs.cli.plan import resolve_inputs
+from gcs.core.detection import DetectionModel, static_bound
+from gcs.core.plan import PlanInputs, make_plan, plan_to_json
 
 GCS = Path(sys.executable).parent / "gcs"
 

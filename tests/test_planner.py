@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from gcs.navigation import NavigationFunction
-from gcs.planner import (
+from gcs.core.navigation import NavigationFunction
+from gcs.core.planner import (
     FleetPlanner,
     Planner,
     PlannerOutput,

@@ -13,6 +13,7 @@ from conftest import free_port, wait_for
 from hypothesis import given
 from hypothesis import strategies as st
 
+from protocol.session import open_session, safe_handler, session_config
 from protocol.topics import (
     CountBatch,
     DecodeError,
@@ -23,9 +24,6 @@ from protocol.topics import (
     VehicleState,
     decode,
     encode,
-    open_session,
-    safe_handler,
-    session_config,
 )
 
 f = st.floats(-1e6, 1e6, allow_nan=False)

@@ -1,4 +1,4 @@
-"""gcs/recorder.py over real Zenoh: a router session, a publisher session and the recorder's session."""
+"""gcs/service/recorder.py over real Zenoh: a router session, a publisher and the recorder's session."""
 
 from __future__ import annotations
 
@@ -11,7 +11,9 @@ import pytest
 import zenoh
 from conftest import free_port, wait_for
 
-from gcs.recorder import ZENOH_LOG, Recorder, TlogWriter, payload_kind, tlog_name
+from gcs.rundir import ZENOH_LOG, tlog_name
+from gcs.service.recorder import Recorder, TlogWriter
+from protocol.session import open_session, session_config
 from protocol.topics import (
     CountBatch,
     Detection,
@@ -20,8 +22,7 @@ from protocol.topics import (
     TargetTrack,
     VehicleState,
     encode,
-    open_session,
-    session_config,
+    payload_kind,
 )
 
 FLEET = "rec"

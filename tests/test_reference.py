@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gcs.detection import DetectionModel, static_bound
-from gcs.reference import constraint_violation, optimal_formation
+from gcs.core.detection import DetectionModel, static_bound
+from gcs.core.reference import constraint_violation, optimal_formation
 
 MODEL = DetectionModel()
 

@@ -1,4 +1,4 @@
-"""gcs/report.py on a synthetic run: real tlogs packed with pymavlink, a recorder-format zenoh.jsonl.
+"""gcs/report/ on a synthetic run: real tlogs packed with pymavlink, a recorder-format zenoh.jsonl.
 
 The geometry (ENU m, t in s since T0, telemetry 20 Hz, target 10 Hz, 10 s):
 
@@ -26,7 +26,6 @@ import msgspec
 import numpy as np
 import pytest
 
-from gcs.recorder import ZENOH_LOG
 from gcs.report import (
     PLOT_FILES,
     SCENARIO_FILE,
@@ -40,6 +39,7 @@ from gcs.report import (
     summarize,
     summary_line,
 )
+from gcs.rundir import ZENOH_LOG
 from protocol.frames import enu_to_ned
 from protocol.mavlink import mavlink, px4_custom_mode
 from protocol.topics import CountBatch, Detection, Formation, TargetTrack, VehicleState, encode

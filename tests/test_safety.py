@@ -9,9 +9,9 @@ import pytest
 import qpsolvers
 from scipy import sparse
 
-from gcs.navigation import NavigationFunction
-from gcs.planner import Planner, PlannerParams, ReferenceState, reference_step
-from gcs.safety import barrier_rows, fleet_vehicle_rows, project_velocity, vehicle_rows
+from gcs.core.navigation import NavigationFunction
+from gcs.core.planner import Planner, PlannerParams, ReferenceState, reference_step
+from gcs.core.safety import barrier_rows, fleet_vehicle_rows, project_velocity, vehicle_rows
 from protocol.world import Scenario, load_scenario
 
 DT = 0.01

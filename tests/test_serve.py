@@ -1,11 +1,11 @@
-"""gcs/serve.py pieces that need no process: the setpoint cadence."""
+"""gcs/service/serve.py pieces that need no process: the setpoint cadence."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from gcs.serve import SendCadence
+from gcs.service.serve import SendCadence
 
 
 def _sends(setpoint_hz: float, ticks: np.ndarray) -> np.ndarray:

@@ -1,6 +1,6 @@
 """``rates.loop_realtime_priority``: the loop's thread under SCHED_FIFO, or a warning and normal priority.
 
-Real scheduling, no mocks. The grant runs ``gcs.serve.serve`` in this process and reads its
+Real scheduling, no mocks. The grant runs ``gcs.service.serve.serve`` in this process and reads its
 threads' policies back from the kernel. The refusal runs ``gcs serve`` as a child process that
 the kernel refuses: ``prlimit`` gives it an RTPRIO limit of 0 and, when the tests run as root,
 ``setpriv`` drops CAP_SYS_NICE.
@@ -22,8 +22,8 @@ import pytest
 from conftest import free_port, stop_process, wait_for
 
 from gcs.config import parse_config
-from gcs.serve import serve
-from protocol.topics import open_session, session_config
+from gcs.service.serve import serve
+from protocol.session import open_session, session_config
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "SCHED_RESET_ON_FORK"), reason="Linux scheduling")
 

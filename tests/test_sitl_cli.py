@@ -15,7 +15,8 @@ import pytest
 from conftest import free_port, wait_for
 from sitl_helpers import SITL, SitlProcess, heartbeat_of, recv_until
 
-from protocol.topics import CountBatch, FleetKeys, TargetTrack, decode, open_session, session_config
+from protocol.session import open_session, session_config
+from protocol.topics import CountBatch, FleetKeys, TargetTrack, decode
 from sitl_sim.params import decode_wire
 
 

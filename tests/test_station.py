@@ -1,4 +1,4 @@
-"""gcs/station.py, the loop body, driven directly (pure: no sockets, no clock)."""
+"""gcs/core/station.py, the loop body, driven directly (pure: no sockets, no clock)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from gcs.config import DeploymentConfig, load_config
-from gcs.station import GroundStation
+from gcs.core.station import GroundStation
 from protocol.topics import CountBatch, TargetTrack
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -31,7 +31,7 @@ def _hover(cfg: DeploymentConfig) -> dict[int, np.ndarray]:
 
 
 def test_streaming_vehicles_hold_then_the_team_gets_a_formation(cfg: DeploymentConfig) -> None:
-    gs = GroundStation(cfg)
+    gs = GroundStation(cfg.station)
     pos = _hover(cfg)
     target = np.array([5.0, -3.0, 0.0])
     _feed(gs, 0.0, pos, target)
@@ -53,7 +53,7 @@ def test_streaming_vehicles_hold_then_the_team_gets_a_formation(cfg: DeploymentC
 
 
 def test_a_lost_vehicle_leaves_the_formation_in_the_same_tick(cfg: DeploymentConfig) -> None:
-    gs = GroundStation(cfg)
+    gs = GroundStation(cfg.station)
     pos = _hover(cfg)
     target = np.array([5.0, -3.0, 0.0])
     t = 0.0
@@ -70,7 +70,7 @@ def test_a_lost_vehicle_leaves_the_formation_in_the_same_tick(cfg: DeploymentCon
 
 
 def test_return_home_flies_back_to_the_hover_points(cfg: DeploymentConfig) -> None:
-    gs = GroundStation(cfg)
+    gs = GroundStation(cfg.station)
     hover = _hover(cfg)
     target = np.array([5.0, -3.0, 0.0])
     _feed(gs, 0.0, hover, target)
@@ -90,7 +90,7 @@ def test_return_home_flies_back_to_the_hover_points(cfg: DeploymentConfig) -> No
 
 
 def test_setpoints_never_go_below_the_altitude_floor(cfg: DeploymentConfig) -> None:
-    gs = GroundStation(cfg)
+    gs = GroundStation(cfg.station)
     low = {s: np.array([*cfg.scenario.spawns[k][:2], 0.05]) for k, s in enumerate(cfg.sysids)}
     target = np.array([5.0, -3.0, 0.0])
     for k in range(50):
@@ -103,7 +103,7 @@ def test_setpoints_never_go_below_the_altitude_floor(cfg: DeploymentConfig) -> N
 
 def _flown_for_3_s(cfg: DeploymentConfig, t: float) -> GroundStation:
     """A station whose team hovered from ``t`` for 3 s (trajectories to place batches along)."""
-    gs = GroundStation(cfg)
+    gs = GroundStation(cfg.station)
     pos = _hover(cfg)
     target = np.array([5.0, -3.0, 0.0])
     for k in range(60):
@@ -126,7 +126,7 @@ def test_counts_are_placed_along_the_trajectory_and_unplaceable_ones_are_gaps(cf
 
 
 def test_a_batch_reads_only_its_window_of_the_history_and_interpolates_the_same() -> None:
-    from gcs.station import _Track
+    from gcs.core.station import _Track
 
     rng = np.random.default_rng(7)
     tr = _Track()

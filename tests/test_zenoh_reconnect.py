@@ -22,7 +22,8 @@ import pytest
 import zenoh
 from conftest import free_port, stop_process, wait_for
 
-from protocol.topics import FleetKeys, open_session, session_config
+from protocol.session import open_session, session_config
+from protocol.topics import FleetKeys
 
 SITL = str(Path(sys.executable).with_name("sitl-sim"))
 
@@ -30,7 +31,7 @@ SITL = str(Path(sys.executable).with_name("sitl-sim"))
 # embeds), held open until SIGTERM/SIGINT. It prints one line once it listens.
 _ROUTER = textwrap.dedent("""
     import signal, sys, threading
-    from protocol.topics import open_session, session_config
+    from protocol.session import open_session, session_config
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())

@@ -8,7 +8,7 @@ non-zero, failing the build, if anything does not compile.
 
 from __future__ import annotations
 
-from gcs.planner import FleetPlanner
+from gcs.core.planner import FleetPlanner
 from protocol.world import load_scenario
 from sitl_sim import warm_up
 

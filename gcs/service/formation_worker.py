@@ -47,14 +47,13 @@ import pickle
 import threading
 import time
 from collections.abc import Callable, Hashable
-from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from gcs.formation import FormationResult, FormationSolver
+from gcs.core.formation import FormationSolver, SolvedFormation
 
 __all__ = ["FormationWorker", "SolvedFormation"]
 
@@ -64,18 +63,6 @@ log = logging.getLogger(__name__)
 # inherit mid-flight.
 _CONTEXT = mp.get_context("spawn")
 _NICE = 10
-
-
-@dataclass(frozen=True)
-class SolvedFormation:
-    """A finished request: the result, the target position (ENU, m) it was solved for, and
-    when the solve started (``time.monotonic``, s; ``result.solve_ms`` says how long it took)."""
-
-    key: Hashable
-    result: FormationResult
-    target_pos_enu: NDArray[np.float64]
-    seq: int
-    started_s: float
 
 
 def _solve_requests(conn: Connection) -> None:

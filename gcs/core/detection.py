@@ -12,7 +12,7 @@ count of that slice) at SNR :math:`\mu_{ik}`. Every function here takes the
 pair ``(mu, exposure)`` as flat or broadcastable arrays, so one code path
 serves a static formation held for a deadline ``T`` (``exposure = beta*T`` per
 detector), a discretised trajectory (eq. 3, ``exposure = beta*dk``) and the
-count batches of :mod:`gcs.fusion`.
+count batches of :mod:`gcs.core.fusion`.
 
 The test and its bounds
 -----------------------
@@ -56,7 +56,7 @@ the LRT threshold itself. Two further exact facts used elsewhere:
 * Envelope theorem on :math:`\log \mathrm{PMD_{bound}}` with p(mu) defined
   by (3b): :math:`\partial \log \mathrm{PMD_{bound}} / \partial \mu_{ik} =
   w_{ik}(\mu_{ik}^{p-1} - 1) < 0` (Lemma 2 of the paper, quantified). The
-  formation weights (:mod:`gcs.formation`) are built from it.
+  formation weights (:mod:`gcs.core.formation`) are built from it.
 
 When all SNRs are equal (one static detector, or a symmetric formation), (3b)
 has the closed form :math:`p = (1 + W_0((c/W - 1)/e)) / \log\mu` with

@@ -9,7 +9,7 @@ deadline T (s), so each has exposure :math:`\beta T` at :math:`\mu_i = \mu(\|o_i
     \quad o_{iz} \ge h\ \text{(optional altitude floor, as 4d)},
 
 with p(o) from (3b). Minimising :math:`\log\mathrm{PMD_{bound}}` is minimising (3a) with (3b)
-eliminated (see :mod:`gcs.detection`); its gradient is exact (envelope theorem) so SLSQP
+eliminated (see :mod:`gcs.core.detection`); its gradient is exact (envelope theorem) so SLSQP
 (``LD_SLSQP``) gets analytic derivatives. Where a start is so far out that (3b) has no root, the
 objective is continued by the information deficit (zero on the feasibility boundary, like
 log 1), so such starts still descend towards feasible formations.
@@ -17,7 +17,7 @@ log 1), so such starts still descend towards feasible formations.
 Separation constraints are used squared (smooth); the result is accepted only if it violates
 no constraint by more than ``1e-7`` m. Starts: a deterministic one (one detector at the closest
 allowed point, the rest on a ring), the two greedy packings of
-:func:`gcs.formation.initial_formation`, and seeded random ones up to ``starts``; the best
+:func:`gcs.core.formation.initial_formation`, and seeded random ones up to ``starts``; the best
 result is returned. This is an offline tool (tests, benchmarks, ``gcs plan``), not the loop's
 solver.
 """
@@ -32,8 +32,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from gcs.detection import ChernoffBound, DetectionModel, fast_bound, static_bound
-from gcs.formation import initial_formation
+from gcs.core.detection import ChernoffBound, DetectionModel, fast_bound, static_bound
+from gcs.core.formation import initial_formation
 
 __all__ = ["ReferenceResult", "constraint_violation", "optimal_formation"]
 
@@ -165,7 +165,7 @@ def optimal_formation(
     p_warm = [1.0]
 
     def objective(x: NDArray[np.float64], grad: NDArray[np.float64]) -> float:
-        # log PMD bound and its gradient as in gcs.detection.log_pmd_gradient_sq_distance, on the
+        # log PMD bound and its gradient as in gcs.core.detection.log_pmd_gradient_sq_distance, on the
         # lean path (fast_bound, warm-started p) because SLSQP evaluates it thousands of times.
         o = x.reshape(n, 3)
         s = np.einsum("ij,ij->i", o, o)

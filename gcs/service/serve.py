@@ -1,7 +1,7 @@
 """``gcs serve``: the networked ground station (DESIGN.md, "The loop").
 
-The I/O shell around :class:`gcs.station.GroundStation`: MAVLink links to the
-vehicles (:mod:`gcs.links`), Zenoh in and out (:mod:`protocol.topics`), a
+The I/O shell around :class:`gcs.core.station.GroundStation`: MAVLink links to the
+vehicles (:mod:`gcs.service.links`), Zenoh in and out (:mod:`protocol.topics`), a
 bring-up sequencer per vehicle (arm, take-off, offboard through the command
 protocol), the 100 Hz loop, the decision and what follows it.
 
@@ -14,7 +14,7 @@ instant (telemetry and target carried forward one period): the send leaves at
 the tick, not after a compute time that varies with the team and the machine's
 load. The tick reads the vehicles' links itself (``LinkReader.poll``), so 50
 vehicles' telemetry does not queue behind the GIL. The formation is solved in a
-process of its own (``gcs.formation_worker``), so a long solve does not stall the
+process of its own (``gcs.service.formation_worker``), so a long solve does not stall the
 loop.
 
 On a decision with ``on_decision = "land"`` the planners fly the team
@@ -40,19 +40,14 @@ import numpy as np
 import zenoh
 
 from gcs.config import DeploymentConfig
-from gcs.formation_worker import FormationWorker
-from gcs.links import LinkConfig, VehicleLink, VehicleSnapshot, send_setpoints, start_links
-from gcs.planner import PlannerOutput
-from gcs.station import GroundStation, StationStep
+from gcs.core.planner import PlannerOutput
+from gcs.core.station import GroundStation, StationStep
+from gcs.rundir import tlog_name
+from gcs.service.formation_worker import FormationWorker
+from gcs.service.links import LinkConfig, VehicleLink, VehicleSnapshot, send_setpoints, start_links
 from protocol.mavlink import SetpointBatch, mavlink
-from protocol.topics import (
-    CountBatch,
-    TargetTrack,
-    VehicleState,
-    encode,
-    open_session,
-    safe_handler,
-)
+from protocol.session import open_session, safe_handler
+from protocol.topics import CountBatch, TargetTrack, VehicleState, encode
 
 __all__ = ["SendCadence", "ServeResult", "serve"]
 
@@ -298,14 +293,14 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None,
     """Run the ground station until it has decided (and landed, if so configured) or is stopped."""
     stop = stop or threading.Event()
     worker = FormationWorker()
-    station = GroundStation(cfg, formation_worker=worker)
+    station = GroundStation(cfg.station, formation_worker=worker)
     keys = cfg.keys
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
     links = [VehicleLink(LinkConfig(
         sysid=v.sysid, endpoint=v.endpoint, link_loss_s=cfg.safety.link_loss_s,
         signing_key=cfg.signing_key, telemetry_hz=cfg.rates.telemetry_hz,
-        tlog_path=out_dir / f"vehicle-{v.sysid}.tlog" if out_dir is not None else None,
+        tlog_path=out_dir / tlog_name(v.sysid) if out_dir is not None else None,
     )) for v in cfg.vehicles]
     vehicles = [_Vehicle(link, cfg.rates.setpoint_hz) for link in links]
     lock = threading.Lock()

@@ -26,18 +26,10 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from gcs.config import DeploymentConfig, VehicleConfig
-from gcs.config_cli import render_toml
+from gcs.config import DeploymentConfig, VehicleConfig, render_toml
 from protocol.mavlink import parse_endpoint
-from protocol.topics import (
-    DecodeError,
-    Detection,
-    TargetTrack,
-    VehicleState,
-    decode,
-    open_session,
-    session_config,
-)
+from protocol.session import open_session, session_config
+from protocol.topics import DecodeError, Detection, TargetTrack, VehicleState, decode
 
 __all__ = ["DEFAULT_CONFIG", "DemoResult", "run_demo", "stop_process"]
 
@@ -162,8 +154,8 @@ def stop_process(proc: subprocess.Popen[Any], grace_s: float = 5.0) -> None:
 def run_demo(cfg: DeploymentConfig, *, out_dir: Path, cold: bool = False, n_vehicles: int | None = None,
              seed: int = 0, console: Console | None = None, live: bool = True) -> DemoResult:
     """Fly the scenario end to end; return how it ended. Never leaves a process behind."""
-    from gcs.recorder import Recorder
     from gcs.report import render
+    from gcs.service.recorder import Recorder
 
     console = console or Console()
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -23,7 +23,7 @@ binds. Here the weights are the gradient of the true objective, refreshed every 
 .. math:: w_i = \frac{\partial \log \mathrm{PMD_{bound}}}{\partial \|o_i\|^2}\Big|_{\hat o}
           = \beta T\,(1 - \hat\mu_i^{\,p-1})\,\frac{\chi a}{\beta(2\chi + \|\hat o_i\|^2)^2} > 0,
 
-from :func:`gcs.detection.log_pmd_gradient_sq_distance` (envelope theorem on (3b)), normalised
+from :func:`gcs.core.detection.log_pmd_gradient_sq_distance` (envelope theorem on (3b)), normalised
 to max 1 (the minimiser does not depend on scale). Then (4a) is the first-order model of
 :math:`\log\mathrm{PMD_{bound}}` in the squared distances, and its gradient
 :math:`2 w_i o_i` equals the true gradient at :math:`\hat o`. At a fixed point of the cycle
@@ -117,18 +117,19 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import osqp
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from gcs.detection import DetectionModel, fast_bound
+from gcs.core.detection import DetectionModel, fast_bound
 from protocol.world import Box, Cylinder, Obstacle, Sphere
 
-__all__ = ["FormationResult", "FormationSolver", "initial_formation"]
+__all__ = ["FormationResult", "FormationService", "FormationSolver", "SolvedFormation", "initial_formation"]
 
 log = logging.getLogger(__name__)
 
@@ -785,3 +786,50 @@ class FormationSolver:
             positions_enu=target + o, offsets=o.copy(), weights=weights, status=status,
             solve_ms=1e3 * (time.perf_counter() - t0), pmd_bound=math.exp(log_pmd), fallback=False,
         )
+
+
+@dataclass(frozen=True)
+class SolvedFormation:
+    """A finished request of a ``FormationService``.
+
+    Attributes
+    ----------
+    key : Hashable
+        The key the request was submitted with.
+    result : FormationResult
+        The solve's result (``result.solve_ms`` says how long it took).
+    target_pos_enu : ndarray, shape (3,)
+        The target position (ENU, m) it was solved for.
+    seq : int
+        The service's count of finished solves (a new one has a new ``seq``).
+    started_s : float
+        When the solve started, on the service's own clock (s).
+    """
+
+    key: Hashable
+    result: FormationResult
+    target_pos_enu: NDArray[np.float64]
+    seq: int
+    started_s: float
+
+
+class FormationService(Protocol):
+    """Solves formations (eq. 4) beside the loop: submit without waiting, take the newest result.
+
+    The loop body (``gcs.core.station``) takes one of these instead of solving inline;
+    ``gcs.service.formation_worker.FormationWorker`` is the one ``gcs serve`` uses.
+    """
+
+    def submit(self, key: Hashable, solver: FormationSolver | Callable[[], FormationSolver],
+               target_pos_enu: NDArray[np.float64],
+               prev_positions: NDArray[np.float64] | None = None) -> None:
+        """Ask for ``solver.solve(target_pos_enu, prev_positions)``; replaces a request not yet started."""
+        ...
+
+    def cancel(self) -> None:
+        """Drop the request not yet started, if any."""
+        ...
+
+    def latest(self, key: Hashable) -> SolvedFormation | None:
+        """The newest finished solve for ``key``, or None."""
+        ...

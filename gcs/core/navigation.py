@@ -390,7 +390,7 @@ class NavigationFunction:
         with ``a_min`` the smallest half-size: exact along the shortest axis, smaller than the
         Euclidean distance along the others (so a barrier on it is conservative), positive in
         free space. Returns ``(c (..., M), ∇c (..., M, 3))`` with index 0 the workspace.
-        Used by ``gcs.safety`` as control-barrier functions.
+        Used by ``gcs.core.safety`` as control-barrier functions.
         """
         xn, _, shape = self._normalise(x, x)
         c, gc = self._evaluate(xn, xn)[5:]

@@ -1,11 +1,11 @@
 """Run reports: load a recorded run directory, summarise it, render the paper's Fig. 5 and 6.
 
-A run directory (written by ``gcs demo`` / ``gcs serve`` with ``gcs.recorder``
+A run directory (written by ``gcs demo`` / ``gcs serve`` with ``gcs.service.recorder``
 and the link manager) holds::
 
     vehicle-<sysid>.tlog   every MAVLink message received from that vehicle (pymavlink tlog:
                            8-byte big-endian Unix µs + the raw packet)
-    zenoh.jsonl            every Zenoh sample of the fleet (gcs.recorder)
+    zenoh.jsonl            every Zenoh sample of the fleet (gcs.service.recorder)
 
 and ``render`` adds ``summary.json``, ``top_view.png`` (Fig. 5),
 ``inter_vehicle.png`` (Fig. 6a), ``vehicle_target.png`` (Fig. 6b),
@@ -63,7 +63,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Rectangle
 from numpy.typing import NDArray
 
-from gcs.recorder import ZENOH_LOG, payload_kind
+from gcs.rundir import ZENOH_LOG
 from protocol.frames import ned_to_enu
 from protocol.mavlink import decode_heartbeat, mavlink
 from protocol.topics import (
@@ -74,6 +74,7 @@ from protocol.topics import (
     TargetTrack,
     VehicleState,
     decode,
+    payload_kind,
 )
 from protocol.world import Box, Cylinder, Scenario, Sphere, load_scenario
 

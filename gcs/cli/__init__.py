@@ -7,8 +7,8 @@ from typing import Annotated
 
 import typer
 
-from gcs.config_cli import config_app
-from gcs.run_cli import register
+from gcs.cli.config_cmd import config_app
+from gcs.cli.run_cmd import register
 
 __all__ = ["app", "main"]
 
@@ -39,7 +39,7 @@ def plan(
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Pre-flight plan: optimal formation (QP eq. 4 and nonlinear eq. 3), PMD bound, deadlines."""
-    from gcs.plan import run_plan
+    from gcs.cli.plan import run_plan
 
     raise typer.Exit(run_plan(config, vehicles, deadline, altitude_floor, json_out))
 

@@ -1,6 +1,6 @@
 """The ground station's loop body, pure: one call per 10 ms tick, no sockets and no clocks.
 
-``GroundStation`` joins the algorithms in the order of DESIGN.md ("The loop"):
+``GroundStation`` joins the algorithms in the order of docs/architecture.md ("The tick"):
 formation (eq. 4) for the current team around the target, assignment (eq. 5),
 one navigation-function planner (eqs. 7, 8) per vehicle, and LRT fusion of the
 count batches (eqs. 1-3) with the decision. ``gcs serve`` feeds it from MAVLink
@@ -19,7 +19,8 @@ every tick (lockstep runs: deterministic). With one (``gcs serve``), the tick
 submits the newest target position to the worker's thread and takes its newest
 finished formation, so a solve longer than the loop period (50 vehicles among
 obstacles) never stalls the loop; the goals are the current target plus those
-offsets (``gcs.formation_worker``). A team change goes to the worker too (the
+offsets (a ``gcs.core.formation.FormationService``, such as
+``gcs.service.formation_worker``). A team change goes to the worker too (the
 first formation of 50 vehicles takes seconds); until its formation arrives the
 members that had a place keep it and the others hold where they are.
 
@@ -45,13 +46,12 @@ import msgspec
 import numpy as np
 from numpy.typing import NDArray
 
-from gcs.assignment import Assigner
-from gcs.config import DeploymentConfig
-from gcs.detection import DetectionModel
-from gcs.formation import FormationResult, FormationSolver
-from gcs.formation_worker import FormationWorker
-from gcs.fusion import LrtFusion, mean_mu_over_interval
-from gcs.planner import FleetPlanner, PlannerOutput, PlannerParams
+from gcs.core.assignment import Assigner
+from gcs.core.detection import DetectionModel
+from gcs.core.formation import FormationResult, FormationService, FormationSolver
+from gcs.core.fusion import LrtFusion, mean_mu_over_interval
+from gcs.core.params import StationConfig
+from gcs.core.planner import FleetPlanner, PlannerOutput, PlannerParams
 from protocol.topics import CountBatch, Detection, Formation, TargetTrack
 
 __all__ = ["GroundStation", "StationStep"]
@@ -141,7 +141,7 @@ class _Track:
 class GroundStation:
     """The 100 Hz loop body of ``gcs serve`` for one deployment (see the module docstring)."""
 
-    def __init__(self, cfg: DeploymentConfig, *, formation_worker: FormationWorker | None = None) -> None:
+    def __init__(self, cfg: StationConfig, *, formation_worker: FormationService | None = None) -> None:
         self.cfg = cfg
         self._worker = formation_worker
         self._team_gen = 0
@@ -149,9 +149,9 @@ class GroundStation:
         self._awaiting: tuple[int, tuple[int, ...]] | None = None
         self._offsets: dict[int, NDArray[np.float64]] = {}
         det, safety = cfg.detection, cfg.safety
-        self.model = DetectionModel(chi_m2=cfg.vehicles[0].cross_section_m2, beta_cps=det.beta_cps,
+        self.model = DetectionModel(chi_m2=cfg.cross_sections_m2[0], beta_cps=det.beta_cps,
                                     a=det.a, alpha=det.alpha)
-        self._chi = {v.sysid: v.cross_section_m2 for v in cfg.vehicles}
+        self._chi = dict(zip(cfg.sysids, cfg.cross_sections_m2, strict=True))
         self._floor = max(safety.h_m, safety.min_altitude_m)
         p = cfg.planner
         # The planners' floor sits the tracking margin above safety.min_altitude_m, so that a

@@ -10,7 +10,7 @@ from typing import Annotated
 
 import typer
 
-from gcs.config_cli import load_or_exit
+from gcs.cli.config_cmd import load_or_exit
 
 __all__ = ["demo", "register", "report", "serve"]
 
@@ -28,8 +28,8 @@ def serve(
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log every event.")] = False,
 ) -> None:
     """Run the ground station: bring the team up, fly the formation, decide, act on the decision."""
-    from gcs.serve import install_signal_handlers
-    from gcs.serve import serve as run
+    from gcs.service.serve import install_signal_handlers
+    from gcs.service.serve import serve as run
 
     cfg = load_or_exit(config)
     _logging(verbose)
@@ -52,7 +52,7 @@ def demo(
     seed: Annotated[int, typer.Option("--seed", min=0, help="Seed of the simulator.")] = 0,
 ) -> None:
     """Fly the bundled scenario end to end on this machine and say what was decided."""
-    from gcs.demo import DEFAULT_CONFIG, run_demo
+    from gcs.service.demo import DEFAULT_CONFIG, run_demo
 
     cfg = load_or_exit(config or DEFAULT_CONFIG)
     out_dir = out or Path("runs") / datetime.now(UTC).strftime("%Y%m%d-%H%M%S")

@@ -10,7 +10,7 @@ log-likelihood ratio of the batched data is then
 
 accumulated as a sum of logs (the authors' code multiplied likelihoods, which overflows after
 a few hundred counts; this stays finite for any count). The Chernoff machinery of
-:mod:`gcs.detection` applies unchanged with ``(mu, exposure) = (mu_bar_k, w_k)``.
+:mod:`gcs.core.detection` applies unchanged with ``(mu, exposure) = (mu_bar_k, w_k)``.
 
 Deadline rule (Neyman-Pearson, the paper's test)
     At the deadline T: decide *radioactive* iff :math:`\Lambda \ge \gamma = J(p)`, p from (3b)
@@ -64,7 +64,7 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike
 
-from gcs.detection import ChernoffBound, DetectionModel, chernoff_bound
+from gcs.core.detection import ChernoffBound, DetectionModel, chernoff_bound
 from protocol.topics import CountBatch, Detection
 
 __all__ = ["FusionStatus", "LrtFusion", "mean_mu_over_interval"]

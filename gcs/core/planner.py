@@ -2,7 +2,7 @@
 
 Each cycle (100 Hz in ``gcs serve``) the planner of one vehicle
 
-1. evaluates the navigation function φ (eq. 7, ``gcs.navigation``) at its
+1. evaluates the navigation function φ (eq. 7, ``gcs.core.navigation``) at its
    reference position ``x_d`` for the assigned goal ``g`` (eq. 5) -- retracted
    into the free space if it lies inside an obstacle's margin,
 2. forms the desired velocity of eq. (8),
@@ -13,7 +13,7 @@ Each cycle (100 Hz in ``gcs serve``) the planner of one vehicle
    is zero at the goal and needs a standing error ‖x − g‖ ≈ v_g / (1.13 k_φ v_max)
    to keep up); near it the error decays at a rate of at least
    ``1.13 k_φ (v_max − ‖v_g‖)``. The speed is bounded by v_max.
-3. passes it through the safety filter (``gcs.safety``): the other vehicles
+3. passes it through the safety filter (``gcs.core.safety``): the other vehicles
    (separation d1, reciprocal barriers), the inflated obstacles and geofence,
    and a floor at ``min_altitude_m`` (beyond the paper, whose navigation
    function's floor is the geofence's, raised by ``floor_clearance_m``),
@@ -29,7 +29,7 @@ motor), so it never runs away from a vehicle that cannot follow.
 
 ``Planner`` wraps one vehicle (validated inputs, its own reference state).
 ``reference_step`` is the same cycle vectorised over a batch of references; with
-``gcs.safety.fleet_vehicle_rows`` it steps a whole fleet in one call, which is
+``gcs.core.safety.fleet_vehicle_rows`` it steps a whole fleet in one call, which is
 the fast way for large teams (see ``bench/bench_navigation.py``).
 
 Positions m, velocities m/s, accelerations m/s², yaw rad, all ENU.
@@ -47,13 +47,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.special import erf
 
-from gcs.navigation import (
+from gcs.core.navigation import (
     DEFAULT_CLEARANCE_M,
     DEFAULT_FLOOR_CLEARANCE_M,
     DEFAULT_SQUIRCLE_S,
     NavigationFunction,
 )
-from gcs.safety import barrier_rows, fleet_vehicle_rows, project_velocity, vehicle_rows
+from gcs.core.safety import barrier_rows, fleet_vehicle_rows, project_velocity, vehicle_rows
 from protocol.world import Scenario
 
 __all__ = [
@@ -93,7 +93,7 @@ class PlannerParams:
         λ of eq. (7), > 0 (1e16 there).
     lam_sq : float
         λ_sq of the star-to-sphere switches, > 0. The authors' 4e5 belongs to their
-        unnormalised switch products; with the capped products of ``gcs.navigation``
+        unnormalised switch products; with the capped products of ``gcs.core.navigation``
         1.0 gives switches some decimetres wide (see its docstring).
     k_phi : float
         Gain of the erf slow-down of eq. (8), 1/m.
@@ -258,7 +258,7 @@ def reference_step(nav: NavigationFunction, params: PlannerParams, ref: Referenc
     dt : step, s.
     goal_enu, goal_vel_enu : (P, 3) goals m and their velocities m/s.
     vehicle_A, vehicle_b : (P, K, 3), (P, K) inter-vehicle barrier rows, each in its neighbour's
-        frame (``gcs.safety.fleet_vehicle_rows`` with where the references are heading), or None when
+        frame (``gcs.core.safety.fleet_vehicle_rows`` with where the references are heading), or None when
         no other vehicle is near.
 
     Returns
@@ -313,7 +313,7 @@ def _barrier_range(p: PlannerParams) -> float:
 def _neighbour_range(p: PlannerParams) -> float:
     """Neighbours farther than this (m) leave their barrier inactive: ``(α/2) h`` exceeds the largest
     speed towards them, the nominal's after the tie-break (≤ 1.5 v_max); the frame's share of a row
-    only ever loosens it (``gcs.safety.vehicle_rows``)."""
+    only ever loosens it (``gcs.core.safety.vehicle_rows``)."""
     return p.d1_m + 3.0 * p.v_max / p.alpha_vehicle
 
 
@@ -363,7 +363,7 @@ class Planner:
         others_pos_enu : (M, 3) positions of the other vehicles, m (M may be 0).
         others_vel_enu : (M, 3) where their references are heading, m/s: each one's reference
             velocity plus ``tau_s`` times its acceleration (``PlannerOutput.vel_enu + tau_s
-            acc_enu``; the frames of the reciprocal rows, ``gcs.safety``, as ``FleetPlanner``
+            acc_enu``; the frames of the reciprocal rows, ``gcs.core.safety``, as ``FleetPlanner``
             takes them); None: the goal's velocity for all of them.
         target : (pos_enu, vel_enu, d2) to keep d2 from, or None (see ``FleetPlanner.step``).
 
@@ -419,8 +419,8 @@ def _target_rows(pos: NDArray[np.float64], target: tuple[ArrayLike, ArrayLike, f
 
 
 def _compile(nav: NavigationFunction, p: PlannerParams) -> None:
-    """One cycle of two dummy references, so that the compiled kernels of ``gcs.navigation`` and
-    ``gcs.safety`` are built (or loaded from numba's cache) at construction, not in the first
+    """One cycle of two dummy references, so that the compiled kernels of ``gcs.core.navigation`` and
+    ``gcs.core.safety`` are built (or loaded from numba's cache) at construction, not in the first
     control cycle (a cold build takes seconds)."""
     centre = (np.asarray(nav.world.workspace.min, float) + np.asarray(nav.world.workspace.max, float)) / 2
     x = centre + np.array([[0.0, 0.0, 0.0], [p.d1_m, 0.0, 0.0]])
@@ -452,7 +452,7 @@ class FleetPlanner:
 
     The same references, re-anchoring and set-points as one :class:`Planner` per vehicle, but
     the navigation function, the safety filter and the smoothing run once over the (P, 3)
-    batch (:func:`reference_step` with :func:`gcs.safety.fleet_vehicle_rows`): for three
+    batch (:func:`reference_step` with :func:`gcs.core.safety.fleet_vehicle_rows`): for three
     vehicles about a third of the per-vehicle cost, and what lets fifty fit in a 10 ms cycle.
     References are kept per vehicle id, so a team that changes keeps its members' references.
     """

@@ -40,7 +40,7 @@ from typing import Any
 import msgspec
 from msgspec.structs import replace
 
-from gcs.recorder import TlogWriter
+from gcs.service.recorder import TlogWriter
 from protocol.frames import attitude_ned_frd_to_enu_flu, ned_to_enu_xyz, yaw_ned_to_enu
 from protocol.mavlink import (
     CommandOutcome,

@@ -28,7 +28,6 @@ from __future__ import annotations
 import logging
 import math
 import os
-import re
 import struct
 import threading
 import time
@@ -41,43 +40,12 @@ from typing import Any
 import msgspec
 import zenoh
 
-from protocol.topics import (
-    CountBatch,
-    DecodeError,
-    Detection,
-    FleetKeys,
-    Formation,
-    TargetTrack,
-    VehicleState,
-    decode,
-)
+from gcs.rundir import ZENOH_LOG
+from protocol.topics import DecodeError, FleetKeys, decode, payload_kind
 
-__all__ = ["ZENOH_LOG", "Recorder", "RecorderStats", "TlogWriter", "payload_kind", "tlog_name"]
+__all__ = ["Recorder", "RecorderStats", "TlogWriter"]
 
 log = logging.getLogger(__name__)
-
-ZENOH_LOG = "zenoh.jsonl"
-"""File name of the Zenoh recording inside a run directory."""
-
-_KINDS: list[tuple[re.Pattern[str], type]] = [
-    (re.compile(r"^vehicle/\d+/counts$"), CountBatch),
-    (re.compile(r"^vehicle/\d+/state$"), VehicleState),
-    (re.compile(r"^target/track$"), TargetTrack),
-    (re.compile(r"^formation$"), Formation),
-    (re.compile(r"^detection$"), Detection),
-]
-
-
-def payload_kind(key: str, fleet: str) -> type | None:
-    """The payload type of ``protocol.topics`` published on ``key`` of ``fleet``, or None."""
-    prefix = FleetKeys(fleet).prefix + "/"
-    if not key.startswith(prefix):
-        return None
-    rest = key[len(prefix):]
-    for pattern, kind in _KINDS:
-        if pattern.match(rest):
-            return kind
-    return None
 
 
 @dataclass(frozen=True)
@@ -220,11 +188,6 @@ class Recorder:
 
 
 # --------------------------------------------------------------------------- tlogs
-
-
-def tlog_name(sysid: int) -> str:
-    """File name of a vehicle's tlog inside a run directory: ``vehicle-<sysid>.tlog``."""
-    return f"vehicle-{int(sysid)}.tlog"
 
 
 class TlogWriter:

@@ -1,0 +1,171 @@
+"""The ground station's parameters as typed values, with no I/O: what ``gcs.core`` is configured by.
+
+The deployment file (``gcs.config``) is made of these sections and adds what only the
+edges use (links, Zenoh, signing, rates). ``StationConfig`` is the part the loop body
+(``gcs.core.station.GroundStation``) takes: the team, the detection model, the safety
+distances, the planner gains and the obstacle world. Every range is checked when a
+section is decoded (``msgspec``), so a value out of range never reaches an algorithm.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+import msgspec
+
+from protocol.world import Scenario
+
+__all__ = [
+    "HEARTBEAT_PERIOD_S",
+    "DetectionConfig",
+    "PlannerConfig",
+    "SafetyConfig",
+    "Section",
+    "StationConfig",
+    "finite",
+]
+
+HEARTBEAT_PERIOD_S = 1.0
+"""PX4 sends HEARTBEAT at 1 Hz; a link-loss timeout must be longer than one period."""
+
+
+def finite(lo: float | None = None, hi: float | None = None, *, gt: bool = True,
+         lt: bool = False) -> Any:
+    """A float annotated with its range: ``gt`` / ``lt`` choose strict bounds. Bounds keep out inf/nan."""
+    kw: dict[str, float] = {}
+    if lo is not None:
+        kw["gt" if gt else "ge"] = lo
+    if hi is not None:
+        kw["lt" if lt else "le"] = hi
+    return Annotated[float, msgspec.Meta(**kw)]
+
+
+class Section(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """A configuration section: frozen, and an unknown key is an error."""
+
+
+class DetectionConfig(Section, frozen=True):
+    """Detector and source model and the decision rule (eqs. 1-3).
+
+    Attributes
+    ----------
+    beta_cps : float
+        Background count rate β (counts/s), in (0, 1e6].
+    a : float
+        Source intensity a of the hot hypothesis (eq. 1; 1.7e4 ≈ 5 µCi Cf-252), in (0, 1e12].
+    alpha : float
+        Bound on the probability of false alarm, in (0, 1).
+    deadline_s : float
+        Decision deadline T (s) after the team reaches formation, in (0, 3600].
+    sequential : bool
+        Also decide before the deadline once the evidence guarantees the bounds.
+    """
+
+    beta_cps: finite(0.0, 1e6) = 0.00583
+    a: finite(0.0, 1e12) = 1.7e4
+    alpha: finite(0.0, 1.0, lt=True) = 1e-3
+    deadline_s: finite(0.0, 3600.0) = 50.0
+    sequential: bool = True
+
+
+
+class SafetyConfig(Section, frozen=True):
+    """Separations, speeds and the link-loss timeout.
+
+    Attributes
+    ----------
+    d1_m : float
+        Minimum inter-vehicle distance d1 (m, eq. 3d), in (0, 100].
+    d2_m : float
+        Minimum vehicle-target distance d2 (m, eq. 3e), in (0, 100]; d2 < d1.
+    h_m : float
+        Formation height above the target h (m, eq. 4d), in [0, 100].
+    v_max_m_s : float
+        Planner speed limit v_max (m/s, eq. 8), in (0, 30].
+    min_altitude_m : float
+        Altitude floor (m above the fleet origin, ENU z), in [0, 100].
+    link_loss_s : float
+        A vehicle silent this long (s) is lost, in (1, 60] (longer than the 1 s heartbeat).
+    tracking_margin_m : float
+        Added to d1 and d2 when the formation is designed (m), in [0, 5]: the formation's goals
+        sit this much beyond the safety distances, so a vehicle that tracks its goal to within
+        the margin never breaks them (the QP's own constraints are active at the optimum).
+    """
+
+    d1_m: finite(0.0, 100.0) = 1.5
+    d2_m: finite(0.0, 100.0) = 0.5
+    h_m: finite(0.0, 100.0, gt=False) = 0.5
+    v_max_m_s: finite(0.0, 30.0) = 3.0
+    min_altitude_m: finite(0.0, 100.0, gt=False) = 0.3
+    link_loss_s: finite(HEARTBEAT_PERIOD_S, 60.0) = 3.5
+    tracking_margin_m: finite(0.0, 5.0, gt=False) = 0.15
+
+    @property
+    def formation_d1_m(self) -> float:
+        """Inter-vehicle distance the formation is designed for (m): d1 plus the tracking margin."""
+        return self.d1_m + self.tracking_margin_m
+
+    @property
+    def formation_d2_m(self) -> float:
+        """Vehicle-target distance the formation is designed for (m): d2 plus the tracking margin."""
+        return self.d2_m + self.tracking_margin_m
+
+
+
+class PlannerConfig(Section, frozen=True):
+    """Navigation-function planner parameters (eqs. 7-8); v_max comes from ``safety``.
+
+    Attributes
+    ----------
+    kappa : float
+        Exponent κ of eq. (7), in [1, 1000].
+    lam : float
+        Obstacle weight λ of eq. (7) (λ_sp = 1e16 in the authors' code for 8 obstacles), in (0, 1e300].
+    lam_sq : float
+        Squircle-to-sphere switch parameter λ_sq (4e5 in the authors' code), in (0, 1e300]. It
+        beat ``gcs.core.planner``'s own default of 1 on inter-vehicle distance in lockstep runs of the
+        paper's world (closest pair 1.42 m against 0.90 m).
+    k_phi : float
+        Gain k_φ (1/m) of the erf slow-down in eq. (8), in (0, 100].
+    assignment_margin_m2 : float
+        Hysteresis of the assignment (eq. 5), m²: goals are swapped between vehicles only when
+        that lowers the summed squared distances by more than this, in [0, 100]. Every swap
+        sends vehicles across each other's paths, so small gains are not worth one.
+    """
+
+    kappa: finite(1.0, 1000.0, gt=False) = 50.0
+    lam: finite(0.0, 1e300) = 1e16
+    lam_sq: finite(0.0, 1e300) = 4e5
+    k_phi: finite(0.0, 100.0) = 1.0
+    assignment_margin_m2: finite(0.0, 100.0, gt=False) = 2.0
+
+
+class StationConfig(msgspec.Struct, frozen=True, kw_only=True):
+    """What the loop body needs of a deployment.
+
+    Attributes
+    ----------
+    sysids : tuple of int
+        The team's MAVLink system ids, in file order.
+    cross_sections_m2 : tuple of float
+        Each vehicle's detector cross-section χ (m², eq. 1), in the order of ``sysids``.
+    detection : DetectionConfig
+        Source and detector model and the decision rule (eqs. 1-3).
+    safety : SafetyConfig
+        Separations (eq. 3d, 3e), height (4d), speed limit (8), altitude floor.
+    planner : PlannerConfig
+        Navigation-function gains (eqs. 7, 8) and the assignment's hysteresis (eq. 5).
+    scenario : Scenario
+        The obstacle world and geofence (``protocol.world``).
+    """
+
+    sysids: tuple[int, ...]
+    cross_sections_m2: tuple[float, ...]
+    detection: DetectionConfig
+    safety: SafetyConfig
+    planner: PlannerConfig
+    scenario: Scenario
+
+    def __post_init__(self) -> None:
+        if not self.sysids or len(self.sysids) != len(self.cross_sections_m2):
+            raise ValueError("StationConfig needs one cross-section per sysid, and at least one vehicle")

@@ -1,0 +1,18 @@
+"""The layout of a run directory: what ``gcs serve`` and ``gcs demo`` write and ``gcs report`` reads.
+
+A run directory holds ``zenoh.jsonl`` (every Zenoh sample of the fleet, one JSON object a
+line, ``gcs.service.recorder``), one tlog per vehicle (``vehicle-<sysid>.tlog``), the
+resolved configuration, and what the report adds (``summary.json``, PNGs, ``report.html``).
+"""
+
+from __future__ import annotations
+
+__all__ = ["ZENOH_LOG", "tlog_name"]
+
+ZENOH_LOG = "zenoh.jsonl"
+"""File name of the Zenoh recording inside a run directory."""
+
+
+def tlog_name(sysid: int) -> str:
+    """File name of a vehicle's tlog inside a run directory: ``vehicle-<sysid>.tlog``."""
+    return f"vehicle-{int(sysid)}.tlog"
