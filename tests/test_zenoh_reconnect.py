@@ -1,4 +1,4 @@
-"""Nodes reconnect when the Zenoh router comes back (DESIGN.md, "Zenoh key space").
+"""Nodes reconnect when the Zenoh router comes back (docs/architecture.md, "Zenoh key space").
 
 The router runs as its own process (as zenohd does in the field), ``sitl-sim``
 (started before the router: start order does not matter) publishes the target

@@ -1,4 +1,4 @@
-"""The fleet link manager: one MAVLink link per vehicle (DESIGN.md).
+"""The fleet link manager: one MAVLink link per vehicle (docs/architecture.md, "Links").
 
 Each ``VehicleLink`` owns a pymavlink connection and keeps a snapshot of what the
 vehicle says (HEARTBEAT, LOCAL_POSITION_NED, ATTITUDE_QUATERNION,

@@ -1,4 +1,4 @@
-"""``gcs serve``: the networked ground station (DESIGN.md, "The loop").
+"""``gcs serve``: the networked ground station (docs/architecture.md, "The tick").
 
 The I/O shell around :class:`gcs.core.station.GroundStation`: MAVLink links to the
 vehicles (:mod:`gcs.service.links`), Zenoh in and out (:mod:`protocol.topics`), a
