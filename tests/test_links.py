@@ -381,7 +381,7 @@ def test_a_fleets_setpoints_go_to_each_vehicle_and_a_non_finite_one_to_none() ->
 def test_a_flooded_link_does_not_starve_the_others() -> None:
     """Each poll takes one datagram from every ready link per round, at most ``_DRAIN_MAX`` rounds:
     a link with a backlog gives up that many, and the quiet link's one datagram is read too."""
-    from gcs import links as links_module
+    from gcs.service import links as links_module
 
     limit = links_module._DRAIN_MAX
     ports = [free_port(), free_port()]

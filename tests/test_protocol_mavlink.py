@@ -1,4 +1,4 @@
-"""protocol/mavlink.py: PX4 modes, type masks, setpoint packing, endpoints, command protocol."""
+"""protocol/mavlink/: PX4 modes, type masks, setpoint packing, endpoints, command protocol."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""MAVLink 2 signing in protocol/mavlink.py, over real UDP loopback links.
+"""MAVLink 2 signing in protocol/mavlink/, over real UDP loopback links.
 
 Keys are generated here; none is committed.
 """

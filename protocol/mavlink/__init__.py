@@ -1,0 +1,102 @@
+"""The MAVLink side of the wire contract, on pymavlink (MAVLink 2, common dialect).
+
+What lives here and nowhere else, one module per part of the contract:
+
+- ``endpoint``: connection helpers and endpoint parsing (``connect``,
+  ``parse_endpoint``, ``read_datagram``) and the ground station's ids;
+- ``modes``: PX4 custom-mode encoding (``px4_custom_mode``, ``decode_heartbeat``);
+- ``setpoints``: SET_POSITION_TARGET_LOCAL_NED type masks and the ENU <-> NED
+  packing of setpoints (``setpoint_to_msg``, ``SetpointBatch``, ``setpoint_from_msg``);
+- ``commands``: the command protocol with retries (``command_long``);
+- ``signing``: MAVLink 2 signing: key files (``load_signing_key``), a receive check
+  that is not fooled by forged future timestamps, the PX4 unsigned policy and
+  rejection counters (``setup_signing``).
+
+Every public name is importable from here (``from protocol.mavlink import X``).
+
+Notes
+-----
+Importing this package selects MAVLink 2 and the common dialect in pymavlink
+(``endpoint`` does it, and owns ``mavlink``, the generated dialect module).
+Frames: NED/FRD on the wire, ENU/FLU inside, converted only in ``protocol/``.
+"""
+
+from __future__ import annotations
+
+from protocol.mavlink.commands import MAV_RESULT_NAMES, CommandOutcome, command_long
+from protocol.mavlink.endpoint import (
+    GCS_COMPONENT_ID,
+    GCS_SYSTEM_ID,
+    Endpoint,
+    connect,
+    mavlink,
+    parse_endpoint,
+    read_datagram,
+)
+from protocol.mavlink.modes import (
+    HeartbeatInfo,
+    Px4AutoSubMode,
+    Px4MainMode,
+    decode_heartbeat,
+    px4_custom_mode,
+    px4_decode_custom_mode,
+    px4_mode_from_name,
+    px4_mode_name,
+)
+from protocol.mavlink.setpoints import (
+    TYPEMASK_ACCELERATION,
+    TYPEMASK_POS_VEL_ACC,
+    TYPEMASK_POSITION,
+    TYPEMASK_VELOCITY,
+    Setpoint,
+    SetpointBatch,
+    setpoint_from_msg,
+    setpoint_to_msg,
+    type_mask,
+)
+from protocol.mavlink.signing import (
+    ALLOWED_UNSIGNED_IDS,
+    SigningKey,
+    SigningKeyError,
+    SigningStats,
+    load_signing_key,
+    setup_signing,
+    signing_timestamp_now,
+)
+
+__all__ = [
+    "ALLOWED_UNSIGNED_IDS",
+    "GCS_COMPONENT_ID",
+    "GCS_SYSTEM_ID",
+    "MAV_RESULT_NAMES",
+    "TYPEMASK_ACCELERATION",
+    "TYPEMASK_POSITION",
+    "TYPEMASK_POS_VEL_ACC",
+    "TYPEMASK_VELOCITY",
+    "CommandOutcome",
+    "Endpoint",
+    "HeartbeatInfo",
+    "Px4AutoSubMode",
+    "Px4MainMode",
+    "Setpoint",
+    "SetpointBatch",
+    "SigningKey",
+    "SigningKeyError",
+    "SigningStats",
+    "command_long",
+    "connect",
+    "decode_heartbeat",
+    "load_signing_key",
+    "mavlink",
+    "parse_endpoint",
+    "px4_custom_mode",
+    "px4_decode_custom_mode",
+    "px4_mode_from_name",
+    "px4_mode_name",
+    "read_datagram",
+    "setpoint_from_msg",
+    "setpoint_to_msg",
+    "setup_signing",
+    "signing_timestamp_now",
+    "type_mask",
+]
