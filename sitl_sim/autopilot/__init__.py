@@ -1,0 +1,77 @@
+"""A PX4-like autopilot for one simulated vehicle: modes, commands, parameters, offboard, telemetry.
+
+Pure: ``Autopilot.handle(msg, now_s)`` turns one received MAVLink message into
+the replies for the link it came on; ``Autopilot.tick(now_s, state)`` advances
+the state machine and returns the telemetry due for every link, the commanded
+arm state and the setpoint for ``LockstepSim``. No sockets, no clocks: ``now_s``
+is the vehicle's time since boot (s), which is also what ``time_boot_ms`` on the
+wire reports.
+
+``Autopilot`` is the composition of three parts, one module each, over the
+state they share (``base``):
+
+- ``modes``: the mode state machine (PX4 modes, arming, takeoff / land / hold /
+  RTL / offboard transitions, failsafes, auto-disarm) and the setpoint each
+  mode flies;
+- ``commands``: the inbound side (COMMAND_LONG / COMMAND_INT dispatch and each
+  command, offboard setpoints, the parameter protocol, message-interval
+  requests);
+- ``telemetry``: which messages are streamed at which rates (HEARTBEAT,
+  SYS_STATUS, EXTENDED_SYS_STATE, LOCAL_POSITION_NED, ATTITUDE_QUATERNION, ...)
+  and the messages sent on request.
+
+Every public name is importable from here (``from sitl_sim.autopilot import X``).
+
+Notes
+-----
+The MAVLink contract is PX4's, as MAVSDK, MAVProxy and pymavlink scripts rely on
+it; each module's docstring lists the part it implements. Frames: inside ENU
+world / FLU body (``pos_enu``, ``R_enu_flu``); every NED/FRD quantity on the
+wire goes through ``protocol.frames`` / ``protocol.mavlink``.
+"""
+
+from __future__ import annotations
+
+from sitl_sim.autopilot.base import AutopilotConfig, LogLine, SimSetpoint, TickOutput, VehicleSnapshot
+from sitl_sim.autopilot.commands import FORCE_MAGIC, CommandHandlers
+from sitl_sim.autopilot.modes import ModeMachine
+from sitl_sim.autopilot.telemetry import STREAM_DEFAULT_HZ, TelemetryBuilder
+from sitl_sim.params import ParamSet
+
+__all__ = [
+    "FORCE_MAGIC",
+    "STREAM_DEFAULT_HZ",
+    "Autopilot",
+    "AutopilotConfig",
+    "LogLine",
+    "SimSetpoint",
+    "TickOutput",
+    "VehicleSnapshot",
+]
+
+
+class Autopilot(ModeMachine, CommandHandlers, TelemetryBuilder):
+    """PX4-like autopilot of one vehicle (see the module docstring).
+
+    One object: the mode machine, the command handlers and the telemetry
+    builder are mixins over one shared state, so the per-tick path calls each
+    part's methods directly.
+    """
+
+    def __init__(self, config: AutopilotConfig, params: ParamSet | None = None) -> None:
+        super().__init__(config, params)
+        self._last_tick: float | None = None
+
+    def tick(self, now_s: float, state: VehicleSnapshot) -> TickOutput:
+        """Advance modes, timers and failsafes to ``now_s``; telemetry, arm state and setpoint."""
+        dt = 0.0 if self._last_tick is None else max(0.0, now_s - self._last_tick)
+        self._last_tick = now_s
+        self._now = now_s
+        self._state = state
+        self._update_ground(state, now_s)
+        self._check_failsafe(now_s, state)
+        self._auto_disarm(now_s)
+        sp = self._guidance(state, dt)
+        msgs, self._outbox = self._outbox, []
+        msgs.extend(self._telemetry(now_s, state))
+        return TickOutput(msgs, self.armed, sp)
