@@ -1,19 +1,20 @@
-"""Ground-station benchmarks (issue 6): cycle time, networked loop and CPU, setpoint latency.
+"""Ground-station benchmarks: cycle time, networked loop and CPU, setpoint latency.
 
 Run: ``.venv/bin/python bench/bench_gcs.py [--quick]`` (Linux: reads /proc/<pid>/stat). Three tables:
 
-1. **Lockstep cycle time.** ``gcs.lockstep.run_lockstep`` flies N = 3, 10, 50 vehicles of
-   ``sitl_sim.lockstep.LockstepSim`` (no sockets, one process) and times every
-   ``GroundStation.step`` whose team is the whole fleet (take-off ticks left out), three ways on
-   the same seed in the same process: as ``gcs serve`` runs it (formation QP on a
-   ``gcs.service.formation_worker.FormationWorker`` thread; the tick takes its newest result), with the
-   formation solved inline every tick (what lockstep runs do), and the baseline: inline, with one
-   ``gcs.core.planner.Planner`` per vehicle in a Python loop in place of the vectorised
+1. **Lockstep cycle time.** N = 3, 10, 50 vehicles of ``sitl_sim.lockstep.LockstepSim`` (no
+   sockets, one process) fly in ``gcs.lockstep.run_lockstep`` under a station the bench builds
+   and passes in, and every ``GroundStation.step`` whose team is
+   the whole fleet is timed (take-off ticks left out), three ways on the same seed in the same
+   process: as ``gcs serve`` runs it (formation QP on a
+   ``gcs.service.formation_worker.FormationWorker`` process; the tick takes its newest result), with
+   the formation solved inline every tick (what lockstep runs do), and the baseline: inline, with
+   one ``gcs.core.planner.Planner`` per vehicle in a Python loop in place of the vectorised
    ``FleetPlanner``. The step includes the formation (eq. 4; inline, the team's first solve falls
    on the first full-team tick; with the worker the team holds until it arrives), assignment
    (eq. 5), the planners (eqs. 6-8) and the LRT fusion. Lockstep ticks follow each other without
-   waiting, so the worker's formation is more ticks old than in real time. ``contacts`` are the collisions
-   ``LockstepSim`` counted in the worker run.
+   waiting, so the worker's formation is more ticks old than in real time. ``contacts`` are the
+   collisions ``LockstepSim`` counted in the worker run.
 2. **Networked.** ``sitl-sim --vehicles N`` and ``gcs serve --config`` as two processes on loopback,
    a Zenoh router in this process. Once the log shows the whole fleet in the team, a window of
    ``--window`` s is measured: tick compute p50 / p99 as ``gcs serve`` logs them every 5 s (the
@@ -25,11 +26,13 @@ Run: ``.venv/bin/python bench/bench_gcs.py [--quick]`` (Linux: reads /proc/<pid>
    time, both within the window. The ``--pinned-sizes`` rows (default N = 50) confine
    gcs serve to CPU 0 and sitl-sim to CPU 1: the ground station on one core.
 3. **Setpoint latency.** ``gcs.service.serve.serve`` runs in this process against ``sitl-sim`` with two
-   bench-only wrappers: the loop's stop event records ``time.monotonic()`` when the loop thread
-   asks it, first thing in every iteration (the tick: the loop has just woken; it then sends the
-   setpoints the previous tick computed for this instant), and each link's ``write`` records, for
-   every SET_POSITION_TARGET_LOCAL_NED, its ``time_boot_ms``, its tick and ``monotonic()`` just
-   before ``sendto``. A tap *process* stands between ``sitl-sim`` and the ground station on every
+   bench-only collaborators passed in: the loop's clock remembers its last reading, which at a send
+   is the tick's instant (``ServeLoop.tick`` reads its clock once, first, when the loop has just
+   woken; it then sends the setpoints the previous tick computed for this instant), and the link
+   factory makes links (``StampedLink``) that record, for every setpoint they send, its
+   ``time_boot_ms``, its tick and the link's clock reading for that ``time_boot_ms``, just before
+   ``sendto``; the window starts once the published formation holds the whole fleet. A tap
+   *process* stands between ``sitl-sim`` and the ground station on every
    vehicle link, forwarding datagrams both ways. For each setpoint datagram it records two
    instants: the kernel's receive stamp (``SO_TIMESTAMPNS``: taken as the packet enters the
    receiving host's stack, the receipt at the vehicle; on loopback that is still inside the
@@ -52,8 +55,8 @@ Run: ``.venv/bin/python bench/bench_gcs.py [--quick]`` (Linux: reads /proc/<pid>
    runs with ``rates.loop_realtime_priority = P`` (the loop's thread under SCHED_FIFO); the row
    says whether the system granted it.
 
-``--quick`` runs 600 lockstep ticks and N = 3 only with 8 s windows (about 2 minutes); the
-default runs 1200 ticks, N = 3 and 10 networked with 15 s windows (about 7 minutes on 2 cores).
+``--quick`` runs 600 lockstep ticks and N = 3 only with 8 s windows; the default runs 1200 ticks,
+N = 3 and 10 networked with 15 s windows.
 
 The machine is shared (see the load average printed first): networked numbers include
 scheduling delay from whatever else runs.
@@ -82,18 +85,23 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zenoh
 from benchlib import cpu_s, free_base, steal_s
 from numpy.typing import ArrayLike, NDArray
 
-import gcs.lockstep
-import gcs.service.serve
-from gcs.config import DeploymentConfig, parse_config
+from gcs.config import parse_config
+from gcs.core.params import StationConfig
 from gcs.core.planner import Planner, PlannerOutput, PlannerParams
 from gcs.core.station import GroundStation, StationStep
+from gcs.lockstep import run_lockstep
 from gcs.service.demo import stop_process
 from gcs.service.formation_worker import FormationWorker
 from gcs.service.links import LinkConfig, VehicleLink
+from gcs.service.loop import Clock
+from gcs.service.serve import serve
+from protocol.mavlink import SetpointBatch
 from protocol.session import open_session, session_config
+from protocol.topics import DecodeError, Formation, decode
 from protocol.world import Scenario
 
 __all__ = ["main"]
@@ -161,21 +169,11 @@ def wait_for(cond: Any, timeout_s: float, what: str, period_s: float = 0.1) -> N
 
 
 @contextmanager
-def zenoh_router() -> Iterator[int]:
+def zenoh_router() -> Iterator[tuple[int, zenoh.Session]]:
+    """A Zenoh router in this process: its TCP port on loopback and its session."""
     port = free_tcp()
-    with open_session(session_config("router", connect=(), listen=(f"tcp/127.0.0.1:{port}",))):
-        yield port
-
-
-@contextmanager
-def patched(module: Any, name: str, value: Any) -> Iterator[None]:
-    """Swap a module attribute for a bench-only wrapper, always restoring it."""
-    old = getattr(module, name)
-    setattr(module, name, value)
-    try:
-        yield
-    finally:
-        setattr(module, name, old)
+    with open_session(session_config("router", connect=(), listen=(f"tcp/127.0.0.1:{port}",))) as session:
+        yield port, session
 
 
 # ---------------------------------------------------------------------------- 1. lockstep
@@ -226,50 +224,47 @@ class PerVehiclePlanners:
         return outs
 
 
-def timed_station(per_vehicle: bool, record: list[tuple[int, float]],
-                  worker: FormationWorker | None = None) -> type[GroundStation]:
+class TimedStation(GroundStation):
     """A GroundStation that records (team size, step ms) per tick; optionally the baseline planner,
-    optionally with the formation on ``worker``'s thread (as ``gcs serve`` runs it)."""
+    optionally with the formation on ``worker``'s process (as ``gcs serve`` runs it)."""
 
-    class TimedStation(GroundStation):
-        def __init__(self, cfg: DeploymentConfig) -> None:
-            super().__init__(cfg, formation_worker=worker)
-            if per_vehicle:
-                # Bench-only: the station's planner slot takes the per-vehicle baseline.
-                self._planner = PerVehiclePlanners(cfg.scenario, self.planner_params)  # type: ignore[assignment]
+    def __init__(self, cfg: StationConfig, per_vehicle: bool, worker: FormationWorker | None) -> None:
+        super().__init__(cfg, formation_worker=worker)
+        self.record: list[tuple[int, float]] = []
+        self._bench_worker = worker
+        if per_vehicle:
+            # Bench-only: the station's planner slot takes the per-vehicle baseline.
+            self._planner = PerVehiclePlanners(cfg.scenario, self.planner_params)  # type: ignore[assignment]
 
-        def step(self, t: float, dt: float, streaming: Sequence[int], active: Sequence[int]) -> StationStep:
-            c0 = time.perf_counter()
-            out = super().step(t, dt, streaming, active)
-            # Ticks where the team holds while its first formation is solved on the worker are
-            # not ticks of the flying loop; they count as team 0.
-            flying = out.formation is not None and out.formation.status != "re-planning"
-            record.append((len(out.team) if flying else 0, (time.perf_counter() - c0) * 1e3))
-            if worker is not None and not flying and self._awaiting is not None:
-                # Lockstep ticks are not paced: wait (untimed) for the worker's first formation of
-                # the team, for which the team would hold that long in real time.
-                key = self._awaiting
-                wait_for(lambda: worker.latest(key) is not None, 120.0, "the team's first formation", 0.01)
-            return out
-
-    return TimedStation
+    def step(self, t: float, dt: float, streaming: Sequence[int], active: Sequence[int]) -> StationStep:
+        c0 = time.perf_counter()
+        out = super().step(t, dt, streaming, active)
+        # Ticks where the team holds while its first formation is solved on the worker are
+        # not ticks of the flying loop; they count as team 0.
+        flying = out.formation is not None and out.formation.status != "re-planning"
+        self.record.append((len(out.team) if flying else 0, (time.perf_counter() - c0) * 1e3))
+        worker = self._bench_worker
+        if worker is not None and not flying and self._awaiting is not None:
+            # Lockstep ticks are not paced: wait (untimed) for the worker's first formation of
+            # the team, for which the team would hold that long in real time.
+            key = self._awaiting
+            wait_for(lambda: worker.latest(key) is not None, 120.0, "the team's first formation", 0.01)
+        return out
 
 
 def lockstep_cycles(n: int, per_vehicle: bool, ticks: int,
-                    threaded: bool = False) -> tuple[NDArray[np.float64], Any]:
-    """Step times (ms) of the full-team ticks of a lockstep run of n vehicles, and the result."""
+                    threaded: bool = False) -> tuple[NDArray[np.float64], int]:
+    """Step times (ms) of the full-team ticks of a lockstep run of n vehicles, and its contacts."""
     cfg = parse_config(config_text(n, 20000, None), where=f"<bench N={n}>")
-    record: list[tuple[int, float]] = []
-    with FormationWorker() if threaded else nullcontext() as worker, \
-            patched(gcs.lockstep, "GroundStation", timed_station(per_vehicle, record, worker)):
-        res = gcs.lockstep.run_lockstep(cfg, hot=True, seed=0, max_time_s=600.0, stop_at_decision=False,
-                                        max_ticks=ticks)
-    full = np.asarray([ms for team, ms in record if team == n])
-    return full, res
+    with FormationWorker() if threaded else nullcontext() as worker:
+        station = TimedStation(cfg.station, per_vehicle, worker)
+        run = run_lockstep(cfg, seed=0, max_ticks=ticks, stop_at_decision=False, station=station)
+    full = np.asarray([ms for team, ms in station.record if team == n])
+    return full, run.contacts
 
 
 def table_lockstep(quick: bool) -> None:
-    # Take-off to 2.5 m is the first ~300 ticks; the rest fly the full team.
+    # The take-off to 2.5 m takes the first part of a run; the rest flies the full team.
     ticks = 600 if quick else 1200
     print(f"## 1. Lockstep cycle time (GroundStation.step, full-team ticks of {ticks} at 100 Hz, seed 0)")
     print()
@@ -282,12 +277,12 @@ def table_lockstep(quick: bool) -> None:
         return f"{pct(a, 50):.2f} / {pct(a, 95):.2f} / {pct(a, 99):.2f}"
 
     for n in LOCKSTEP_SIZES:
-        threaded, res = lockstep_cycles(n, False, ticks, threaded=True)
+        threaded, contacts = lockstep_cycles(n, False, ticks, threaded=True)
         fleet, _ = lockstep_cycles(n, False, ticks)
         base, _ = lockstep_cycles(n, True, ticks)
         print(f"| {n} | {threaded.size} | {trio(threaded)} | {trio(fleet)} | {trio(base)} | "
               f"{pct(fleet, 50) / pct(threaded, 50):.1f}x | {pct(base, 50) / pct(fleet, 50):.1f}x | "
-              f"{'yes' if pct(threaded, 99) < 10.0 else 'NO'} | {res.contacts} |", flush=True)
+              f"{'yes' if pct(threaded, 99) < 10.0 else 'NO'} | {contacts} |", flush=True)
     print()
 
 
@@ -311,7 +306,7 @@ def networked(n: int, window_s: float, tmp: Path, pinned: bool = False) -> dict[
     cfg_path = tmp / f"serve-{n}.toml"
     log_path = tmp / f"serve-{n}.log"
     sitl_log_path = tmp / f"sitl-{n}.log"
-    with zenoh_router() as zport:
+    with zenoh_router() as (zport, _):
         cfg_path.write_text(config_text(n, veh_base, zport))
         sitl = gcs_proc = None
         with open(log_path, "w") as log, open(sitl_log_path, "w") as sitl_log:
@@ -467,6 +462,25 @@ def tap_main(links: list[tuple[int, int, int]], stop: Any, out_path: str) -> Non
     out.close()
 
 
+class LastReading:
+    """``time.monotonic``, remembering its first reading and each thread's last one (s)."""
+
+    def __init__(self) -> None:
+        self.first: float | None = None
+        self._last = threading.local()
+
+    def __call__(self) -> float:
+        t = self._last.t = time.monotonic()
+        if self.first is None:
+            self.first = t
+        return t
+
+    @property
+    def last(self) -> float:
+        """The calling thread's last reading."""
+        return float(self._last.t)
+
+
 def latency(n: int, window_s: float, tmp: Path, rt_priority: int = 0) -> dict[str, Any]:
     """In-process serve, real sitl-sim, a tap process between them; per-setpoint latencies, ms.
 
@@ -477,78 +491,72 @@ def latency(n: int, window_s: float, tmp: Path, rt_priority: int = 0) -> dict[st
     # the vehicles' GCS link (1).
     veh_base = free_base(3 * n + 1)
     gcs_base, up_base, sitl_gcs = veh_base + n, veh_base + 2 * n, veh_base + 3 * n
-    ticks: list[float] = []           # monotonic at the top of each loop iteration (the wake-up)
     sent: list[tuple[int, int, float, float]] = []  # (sysid, time_boot_ms, tick monotonic, sendto monotonic)
     team_size = [0]
     measuring = threading.Event()
-    loop_policy: list[int] = []
-
-    class TickEvent(threading.Event):
-        """The loop's stop event; the loop asks it once per tick, first thing after waking."""
-
-        def is_set(self) -> bool:
-            if threading.current_thread() is th:
-                if not loop_policy:
-                    loop_policy.append(os.sched_getscheduler(0))
-                ticks.append(time.monotonic())
-            return super().is_set()
-
-    class TickStation(GroundStation):
-        def step(self, t: float, dt: float, streaming: Sequence[int], active: Sequence[int]) -> StationStep:
-            out = super().step(t, dt, streaming, active)
-            team_size[0] = len(out.team)
-            return out
+    # The loop reads its clock once per tick, first (ServeLoop.tick): at a send, its last reading
+    # is the tick's instant.
+    loop_clock = LastReading()
 
     class StampedLink(VehicleLink):
-        def __init__(self, cfg: LinkConfig, *args: Any, **kwargs: Any) -> None:
-            super().__init__(cfg, *args, **kwargs)
-            write = self._conn.write
+        """A link that records every setpoint it sends while measuring.
 
-            def stamped_write(frame: bytes) -> None:
-                # The frame as it goes out (MAVLink 2: message id in bytes 7-9, the payload's
-                # time_boot_ms in 10-13), stamped just before sendto.
-                msg_id = int.from_bytes(frame[7:10], "little")
-                if measuring.is_set() and msg_id == SET_POSITION_TARGET_LOCAL_NED:
-                    sent.append((cfg.sysid, int.from_bytes(frame[10:14], "little"), ticks[-1],
-                                 time.monotonic()))
-                write(frame)
+        ``VehicleLink.send_from`` reads the link's clock for the frame's ``time_boot_ms`` (ms since
+        the clock's first reading, in the constructor) just before its ``sendto``: the send's
+        instant is that reading, the last one on the loop's thread.
+        """
 
-            self._conn.write = stamped_write
+        def __init__(self, cfg: LinkConfig) -> None:
+            self.stamps = LastReading()
+            super().__init__(cfg, clock=self.stamps)
+
+        def send_from(self, batch: SetpointBatch, k: int) -> None:
+            super().send_from(batch, k)
+            if measuring.is_set():
+                t = self.stamps.last
+                sent.append((self.cfg.sysid, int((t - self.stamps.first) * 1000), loop_clock.last, t))
+
+    def on_formation(sample: zenoh.Sample) -> None:
+        f = decode(sample.payload.to_bytes(), Formation)
+        if not isinstance(f, DecodeError):
+            team_size[0] = len(f.sysids)
 
     ctx = mp.get_context("spawn")
     tap_stop = ctx.Event()
     out_path = str(tmp / f"tap-{n}.bin")
     tap = ctx.Process(target=tap_main, daemon=True, args=(
         [(veh_base + k, up_base + k, gcs_base + k) for k in range(n)], tap_stop, out_path))
-    stop = TickEvent()
+    stop = threading.Event()
     sitl = th = None
-    with zenoh_router() as zport:
+    with zenoh_router() as (zport, router):
         rates = f"loop_realtime_priority = {rt_priority}" if rt_priority else ""
         cfg = parse_config(config_text(n, gcs_base, zport, rates=rates), where=f"<bench latency N={n}>")
+        router.declare_subscriber(cfg.keys.formation, on_formation)
         try:
             tap.start()
             wait_for(lambda: tap.is_alive() and udp_bound(range(veh_base, veh_base + n)), 30.0, "the tap")
-            with patched(gcs.service.serve, "GroundStation", TickStation), \
-                    patched(gcs.service.serve, "VehicleLink", StampedLink):
-                th = threading.Thread(target=gcs.service.serve.serve, args=(cfg,), kwargs={"stop": stop},
-                                      name="serve", daemon=True)
-                th.start()
-                wait_for(lambda: th.is_alive() and udp_bound(range(gcs_base, gcs_base + n)), 30.0,
-                         "the ground station's link ports")
-                sitl = subprocess.Popen([SITL, "--vehicles", str(n), "--base-port", str(veh_base),
-                                         "--gcs-port", str(sitl_gcs), "--zenoh", f"tcp/127.0.0.1:{zport}",
-                                         "--seed", "0"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            th = threading.Thread(target=serve, args=(cfg,), name="serve", daemon=True,
+                                  kwargs={"stop": stop, "link_factory": StampedLink,
+                                          "clock": Clock(monotonic=loop_clock)})
+            th.start()
+            wait_for(lambda: th.is_alive() and udp_bound(range(gcs_base, gcs_base + n)), 30.0,
+                     "the ground station's link ports")
+            sitl = subprocess.Popen([SITL, "--vehicles", str(n), "--base-port", str(veh_base),
+                                     "--gcs-port", str(sitl_gcs), "--zenoh", f"tcp/127.0.0.1:{zport}",
+                                     "--seed", "0"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
-                def full_team() -> bool:
-                    if sitl.poll() is not None or not th.is_alive() or not tap.is_alive():
-                        raise RuntimeError("sitl-sim, serve or the tap ended during bring-up")
-                    return team_size[0] == n
+            def full_team() -> bool:
+                if sitl.poll() is not None or not th.is_alive() or not tap.is_alive():
+                    raise RuntimeError("sitl-sim, serve or the tap ended during bring-up")
+                return team_size[0] == n
 
-                wait_for(full_team, 60.0 + 3.0 * n, f"all {n} vehicles in the team")
-                measuring.set()
-                t0 = time.monotonic()
-                wait_for(lambda: time.monotonic() - t0 >= window_s, window_s + 5, "the window", 0.5)
-                measuring.clear()
+            wait_for(full_team, 60.0 + 3.0 * n, f"all {n} vehicles in the formation")
+            assert th.native_id is not None
+            loop_policy = os.sched_getscheduler(th.native_id)
+            measuring.set()
+            t0 = time.monotonic()
+            wait_for(lambda: time.monotonic() - t0 >= window_s, window_s + 5, "the window", 0.5)
+            measuring.clear()
         finally:
             stop.set()
             if th is not None:
@@ -581,7 +589,7 @@ def latency(n: int, window_s: float, tmp: Path, rt_priority: int = 0) -> dict[st
         send_sock.append(1e3 * (t_sock - t_send))
         tick_sock.append(1e3 * (t_sock - t_tick))
         sock_read.append(1e3 * (t_read - t_sock))
-    fifo = bool(loop_policy) and loop_policy[0] & ~os.SCHED_RESET_ON_FORK == os.SCHED_FIFO
+    fifo = loop_policy & ~os.SCHED_RESET_ON_FORK == os.SCHED_FIFO
     return {"setpoints": len(sent), "lost": lost, "fifo": fifo,
             "tick_send": np.asarray(tick_send), "send_sock": np.asarray(send_sock),
             "tick_sock": np.asarray(tick_sock), "sock_read": np.asarray(sock_read)}

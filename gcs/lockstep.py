@@ -54,8 +54,12 @@ class LockstepResult:
 
 def run_lockstep(cfg: DeploymentConfig, *, hot: bool = True, seed: int = 0, max_time_s: float = 120.0,
                  takeoff_alt_m: float = 2.5, stop_at_decision: bool = True,
-                 max_ticks: int | None = None) -> LockstepResult:
-    """Fly ``cfg``'s team in lockstep at ``cfg.rates.loop_hz`` until the decision (or ``max_time_s``)."""
+                 max_ticks: int | None = None, station: GroundStation | None = None) -> LockstepResult:
+    """Fly ``cfg``'s team in lockstep at ``cfg.rates.loop_hz`` until the decision (or ``max_time_s``).
+
+    ``station`` replaces the ground station built from ``cfg.station`` (a benchmark passes one
+    that times its steps, or that solves its formation on a worker).
+    """
     n = len(cfg.vehicles)
     det = cfg.detection
     sim = LockstepSim(SimConfig(
@@ -65,7 +69,7 @@ def run_lockstep(cfg: DeploymentConfig, *, hot: bool = True, seed: int = 0, max_
     sysids = [int(s) for s in sim.sysids]
     if sysids != cfg.sysids:
         raise ValueError(f"lockstep needs consecutive sysids from {sysids[0]}, config has {cfg.sysids}")
-    station = GroundStation(cfg.station)
+    station = GroundStation(cfg.station) if station is None else station
     dt = 1.0 / cfg.rates.loop_hz
     rng = np.random.default_rng(seed)
     sim.set_armed(None, True)

@@ -1,11 +1,11 @@
-"""gcs/service/serve.py pieces that need no process: the setpoint cadence."""
+"""gcs/service/loop.py pieces that need no process: the setpoint cadence."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from gcs.service.serve import SendCadence
+from gcs.service.loop import SendCadence
 
 
 def _sends(setpoint_hz: float, ticks: np.ndarray) -> np.ndarray:

@@ -1,0 +1,444 @@
+"""The ``gcs serve`` loop: one tick is send, read, observe, step, publish, decide.
+
+docs/architecture.md, "The tick". ``ServeLoop.tick`` runs the six phases in this
+order, each a method:
+
+``_send``
+    the setpoints the previous tick computed for this instant, at
+    ``rates.setpoint_hz`` (``SendCadence``). Sending first makes a setpoint leave
+    at the tick, not after a compute time that varies with the team and the
+    machine's load; sending only what a tick has just produced means that if this
+    process hangs the stream stops and each vehicle's own offboard-loss failsafe
+    takes over.
+``_read``
+    what Zenoh delivered (``Inbox``: the newest target track, the count
+    batches) and the vehicles' links, drained on the loop's own thread
+    (``LinkReader.poll``) so that a fleet's telemetry does not queue behind the
+    GIL; a snapshot of each vehicle.
+``_observe``
+    the new positions, the track and the batches into the station; which
+    vehicles stream and which fly in the team (``Fleet``), and team members seen
+    out of offboard to their bring-up sequencers.
+``_step``
+    ``GroundStation.step`` for the next tick's instant (telemetry and target
+    carried forward one period).
+``_publish``
+    each vehicle's state, the formation and the detection on Zenoh, at 10 Hz.
+``_decide``
+    the decision: logged and published at once; with ``on_decision = "land"`` the
+    planners fly the team back to where each vehicle hovered after take-off (keeping
+    d1, clear of obstacles and of the target's path) and each lands there
+    (``Fleet.land``); ``"hold"`` keeps the formation until the loop is stopped.
+
+The collaborators are passed in: the ``Fleet`` over its links and their
+``LinkReader``, the ``GroundStation``, the ``ZenohPublisher``, the ``Inbox`` the
+Zenoh subscribers fill, and the ``Clock``. ``gcs.service.serve.serve`` builds
+the real ones; a test can build a loop of its own and call ``tick`` itself.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Collection, Iterable, Mapping
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import zenoh
+
+from gcs.config import RatesConfig
+from gcs.core.planner import PlannerOutput
+from gcs.core.station import GroundStation, StationStep
+from gcs.service.bringup import Fleet
+from gcs.service.links import LinkReader, VehicleSnapshot, send_setpoints
+from protocol.mavlink import SetpointBatch, mavlink
+from protocol.topics import CountBatch, Detection, FleetKeys, Formation, TargetTrack, VehicleState, encode
+
+__all__ = [
+    "SYSTEM_CLOCK", "Clock", "Inbox", "SendCadence", "ServeLoop", "ServeResult", "Tick", "ZenohPublisher",
+]
+
+log = logging.getLogger(__name__)
+
+_RETURN_TIMEOUT_S = 60.0
+_PUBLISH_HZ = 10.0
+_REPORT_PERIOD_S = 5.0
+
+
+@dataclass(frozen=True)
+class Clock:
+    """The loop's two time sources.
+
+    Attributes
+    ----------
+    monotonic : callable
+        Seconds on a monotonic clock: the tick's pacing, and the links' clock (their
+        ``VehicleSnapshot.pos_time_s`` must be on it).
+    wall : callable
+        Seconds since the Unix epoch: the station's time, on the clock of the Zenoh
+        payloads (target tracks, count batches) it joins with the telemetry.
+    """
+
+    monotonic: Callable[[], float] = time.monotonic
+    wall: Callable[[], float] = time.time
+
+
+SYSTEM_CLOCK = Clock()
+"""``time.monotonic`` and ``time.time``: the clocks ``gcs serve`` runs on."""
+
+
+@dataclass(frozen=True)
+class ServeResult:
+    """How ``gcs serve`` ended.
+
+    Attributes
+    ----------
+    decision : str or None
+        The detection's decision (``protocol.topics.Detection.decision``), None if the
+        loop was stopped before deciding.
+    decided_at_s : float or None
+        When it was decided, s since the detection window opened.
+    overruns : int
+        Ticks that ended after the next one was due.
+    ticks : int
+        Ticks run.
+    exit_code : int
+        The process's exit status.
+    """
+
+    decision: str | None
+    decided_at_s: float | None
+    overruns: int
+    ticks: int
+    exit_code: int
+
+
+@dataclass(frozen=True)
+class Tick:
+    """What one tick did.
+
+    Attributes
+    ----------
+    t_s : float
+        Its instant on ``Clock.monotonic``, s: read once, first, and used by every phase.
+    step : StationStep
+        What the station computed; its setpoints go out at the start of the next tick.
+    active : tuple of int
+        The team as the tick saw it: vehicles in OFFBOARD under our setpoints, link up.
+    ended : bool
+        The decision's sequence is over (every vehicle landing after the return home,
+        or the return timed out): the loop stops.
+    """
+
+    t_s: float
+    step: StationStep
+    active: tuple[int, ...]
+    ended: bool
+
+
+@dataclass(frozen=True)
+class _Reading:
+    """What a tick read: each vehicle's snapshot by sysid, and what Zenoh delivered since the last."""
+
+    snaps: dict[int, VehicleSnapshot]
+    track: TargetTrack | None
+    batches: list[CountBatch]
+
+
+class SendCadence:
+    """Which loop ticks send setpoints, so that the stream averages ``setpoint_hz``.
+
+    A tick sends if it falls within half a loop period of the next due time; each send
+    moves that time on by 1/``setpoint_hz``. Behind by more (the first send, a stall) it
+    restarts from the tick instead of sending a burst. At ``setpoint_hz == loop_hz``
+    every tick sends.
+
+    Parameters
+    ----------
+    setpoint_hz : float
+        The stream's rate, Hz.
+    loop_period_s : float
+        The loop's period, s.
+    """
+
+    def __init__(self, setpoint_hz: float, loop_period_s: float) -> None:
+        self._interval = 1.0 / setpoint_hz
+        self._half = 0.5 * loop_period_s
+        self._due = -float("inf")
+
+    def due(self, t: float) -> bool:
+        """True if the tick at ``t`` (monotonic s) sends; then the next due time moves on."""
+        if t < self._due - self._half:
+            return False
+        self._due += self._interval
+        if self._due <= t - self._half:
+            self._due = t + self._interval
+        return True
+
+
+class Inbox:
+    """What Zenoh delivered for the next tick: the newest target track and the count batches.
+
+    ``on_track`` and ``on_counts`` are subscriber callbacks (``protocol.session.safe_handler``'s
+    ``on_payload``), called on Zenoh's threads; ``take`` is the tick's.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._track: TargetTrack | None = None
+        self._batches: list[CountBatch] = []
+
+    def on_track(self, _key: str, track: TargetTrack) -> None:
+        """A target track sample; only the newest one is kept."""
+        with self._lock:
+            self._track = track
+
+    def on_counts(self, _key: str, batch: CountBatch) -> None:
+        """A detector's count batch; every one is kept."""
+        with self._lock:
+            self._batches.append(batch)
+
+    def take(self) -> tuple[TargetTrack | None, list[CountBatch]]:
+        """The newest track and the batches since the last ``take`` (None, [] when nothing came)."""
+        with self._lock:
+            track, batches = self._track, self._batches
+            self._track, self._batches = None, []
+        return track, batches
+
+
+class ZenohPublisher:
+    """The loop's outputs on a Zenoh session, under the fleet's keys (``protocol.topics.FleetKeys``).
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        An open session; the publishers live as long as it does.
+    keys : FleetKeys
+        The fleet's key expressions.
+    sysids : iterable of int
+        The vehicles whose state is published.
+    """
+
+    def __init__(self, session: zenoh.Session, keys: FleetKeys, sysids: Iterable[int]) -> None:
+        self._state = {s: session.declare_publisher(keys.state(s)) for s in sysids}
+        self._formation = session.declare_publisher(keys.formation)
+        # The decision is in a detection: it waits out congestion instead of being dropped.
+        self._detection = session.declare_publisher(keys.detection,
+                                                    congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def state(self, state: VehicleState) -> None:
+        self._state[state.sysid].put(encode(state))
+
+    def formation(self, formation: Formation) -> None:
+        self._formation.put(encode(formation))
+
+    def detection(self, detection: Detection) -> None:
+        self._detection.put(encode(detection))
+
+
+class ServeLoop:
+    """The ground station's loop over its collaborators (see the module docstring).
+
+    Parameters
+    ----------
+    fleet : Fleet
+        The vehicles, their links and sequencers; ``run`` starts the sequencers.
+    station : GroundStation
+        The loop body.
+    publisher : ZenohPublisher
+        Where the state, formation and detection go.
+    inbox : Inbox
+        Where the target track and the count batches come from.
+    rates : RatesConfig
+        ``loop_hz`` and ``setpoint_hz``, Hz.
+    on_decision : {"hold", "land"}
+        What the team does once decided: hold the formation until stopped, or fly home and land.
+    reader : LinkReader or None
+        The reader of the fleet's UDP links, polled every tick (None when no link is UDP: each
+        reads on a thread of its own).
+    clock : Clock
+        Time sources; the links must stamp their telemetry on ``clock.monotonic``.
+    """
+
+    def __init__(self, fleet: Fleet, station: GroundStation, publisher: ZenohPublisher, inbox: Inbox, *,
+                 rates: RatesConfig, on_decision: Literal["hold", "land"], reader: LinkReader | None = None,
+                 clock: Clock = SYSTEM_CLOCK) -> None:
+        self._fleet = fleet
+        self._station = station
+        self._publisher = publisher
+        self._inbox = inbox
+        self._reader = reader
+        self._clock = clock
+        self._on_decision = on_decision
+        self._period = 1.0 / rates.loop_hz
+        self._cadence = SendCadence(rates.setpoint_hz, self._period)
+        self._publish_every = max(1, int(rates.loop_hz / _PUBLISH_HZ))
+        self._pending: SetpointBatch | None = None
+        self._unsendable: set[int] = set()
+        self._observed: dict[int, float] = {}
+        self._last_tick = clock.monotonic()
+        self._decided: StationStep | None = None
+        self._returning_since: float | None = None
+        self._ticks = 0
+        self._overruns = 0
+
+    def run(self, stop: threading.Event) -> ServeResult:
+        """Bring the fleet up and tick at ``loop_hz`` until the decision's sequence ends or ``stop``.
+
+        Then ``stop`` is set, every vehicle lands where it is, and each vehicle's last state
+        is published.
+        """
+        self._fleet.start(stop)
+        next_tick = last_report = self._clock.monotonic()
+        busy: list[float] = []
+        while not stop.is_set():
+            tick = self.tick()
+            if tick.ended:
+                break
+            now = self._clock.monotonic()
+            busy.append(now - tick.t_s)
+            if now - last_report > _REPORT_PERIOD_S:
+                b = sorted(busy)
+                log.info("loop: %d ticks, %d overruns, tick compute p50 %.1f ms p99 %.1f ms, team %s",
+                         self._ticks, self._overruns, 1e3 * b[len(b) // 2], 1e3 * b[int(len(b) * 0.99)],
+                         list(tick.active))
+                busy.clear()
+                last_report = now
+            next_tick += self._period
+            delay = next_tick - self._clock.monotonic()
+            if delay < 0:
+                # Late: count it and start the next tick now, without a backlog of
+                # catch-up ticks (the planners integrate the real elapsed time).
+                self._overruns += 1
+                next_tick = self._clock.monotonic()
+            else:
+                stop.wait(delay)
+        stop.set()
+        self._fleet.land_all()
+        wall = self._clock.wall()
+        for link in self._fleet.links.values():
+            self._publisher.state(_state_payload(wall, link.snapshot(), self._decided, False))
+        det = self._decided.detection if self._decided else None
+        return ServeResult(det.decision if det else None, det.decided_at_s if det else None,
+                           self._overruns, self._ticks, 0)
+
+    def tick(self) -> Tick:
+        """One tick: send, read, observe, step, publish, decide.
+
+        The clock is read once, first: every phase works with that instant (``Tick.t_s``).
+        """
+        now, wall = self._clock.monotonic(), self._clock.wall()
+        self._send(now)
+        reading = self._read()
+        streaming, active = self._observe(now, wall, reading)
+        step = self._step(now, wall, streaming, active)
+        self._publish(wall, reading.snaps, step, active)
+        ended = self._decide(now, step)
+        self._ticks += 1
+        return Tick(now, step, tuple(active), ended)
+
+    # ------------------------------------------------------------------ the phases
+
+    def _send(self, now_s: float) -> None:
+        """Send the setpoints the previous tick computed for this instant, if the cadence is due."""
+        pending, self._pending = self._pending, None
+        if pending is None or not self._cadence.due(now_s):
+            return
+        refused = send_setpoints(pending, self._fleet.in_mission())
+        for sysid in set(refused) - self._unsendable:
+            log.error("vehicle %d: the station's set-point is not finite; sending it none "
+                      "(its offboard failsafe acts if this lasts)", sysid)
+        self._unsendable = set(refused)
+
+    def _read(self) -> _Reading:
+        """Take what Zenoh delivered, drain the links, snapshot every vehicle."""
+        track, batches = self._inbox.take()
+        if self._reader is not None:
+            self._reader.poll()
+        return _Reading({sysid: link.snapshot() for sysid, link in self._fleet.links.items()}, track, batches)
+
+    def _observe(self, now_s: float, wall_s: float, reading: _Reading) -> tuple[list[int], list[int]]:
+        """Feed the station what was read; the vehicles streaming and those active (the team)."""
+        snaps = reading.snaps
+        if reading.track is not None:
+            self._station.observe_target(reading.track)
+        for sysid, s in snaps.items():
+            # Each position once: telemetry comes at half the loop rate or less.
+            if s.pos_enu is not None and s.vel_enu is not None and s.pos_time_s is not None \
+                    and s.pos_time_s != self._observed.get(sysid):
+                self._observed[sysid] = s.pos_time_s
+                # On the station's (wall) clock: as old as it is on the links' clock.
+                self._station.observe_vehicle(sysid, wall_s - (now_s - s.pos_time_s), s.pos_enu, s.vel_enu)
+        for b in reading.batches:
+            if b.sysid in snaps:
+                self._station.add_counts(b)
+        self._fleet.notice(snaps)
+        return self._fleet.streaming(snaps), self._fleet.active(snaps)
+
+    def _step(self, now_s: float, wall_s: float, streaming: list[int], active: list[int]) -> StationStep:
+        """The station's tick for the next tick's instant; its setpoints wait for the next ``_send``."""
+        # The planners integrate over the time that really passed, overruns included.
+        dt = min(max(now_s - self._last_tick, 0.2 * self._period), 10 * self._period)
+        self._last_tick = now_s
+        step = self._station.step(wall_s + self._period, dt, streaming, active)
+        if step.setpoints:
+            self._pending = _setpoint_batch(step.setpoints)
+        return step
+
+    def _publish(self, wall_s: float, snaps: Mapping[int, VehicleSnapshot], step: StationStep,
+                 active: Collection[int]) -> None:
+        """Each vehicle's state, the formation and the detection, each at ``_PUBLISH_HZ``."""
+        # The states go a share of the fleet per tick, so that no tick carries them all.
+        phase = self._ticks % self._publish_every
+        for k, (sysid, s) in enumerate(snaps.items()):
+            if k % self._publish_every == phase:
+                self._publisher.state(_state_payload(wall_s, s, step, sysid in active))
+        if phase == 0:
+            if step.formation is not None:
+                self._publisher.formation(step.formation)
+            self._publisher.detection(step.detection)
+
+    def _decide(self, now_s: float, step: StationStep) -> bool:
+        """Act on the decision; True once its sequence is over and the loop should end."""
+        if step.detection.decision != "pending" and self._decided is None:
+            self._decided = step
+            d = step.detection
+            log.warning("DECISION: %s at %.1f s (statistic %.3f vs threshold %.3f; "
+                        "PFA <= %.2e, PMD <= %.2e)", d.decision, d.decided_at_s or d.elapsed_s,
+                        d.statistic, d.threshold, d.pfa_bound, d.pmd_bound)
+            self._publisher.detection(d)
+            if self._on_decision == "land":
+                log.info("returning home to land")
+                self._station.return_home()
+                self._returning_since = now_s
+                self._fleet.land([s for s in self._fleet.links if s not in step.team])
+        if self._returning_since is None:
+            return False
+        self._fleet.land(step.at_home)
+        if self._fleet.all_landing():
+            return True
+        if now_s - self._returning_since > _RETURN_TIMEOUT_S:
+            log.warning("not every vehicle got home in %.0f s: landing where they are", _RETURN_TIMEOUT_S)
+            return True
+        return False
+
+
+def _setpoint_batch(setpoints: dict[int, PlannerOutput]) -> SetpointBatch:
+    """A tick's set-points, packed for the next tick to send."""
+    outs = list(setpoints.values())
+    return SetpointBatch(list(setpoints), np.array([o.pos_enu for o in outs]),
+                         np.array([o.vel_enu for o in outs]), np.array([o.acc_enu for o in outs]),
+                         np.array([o.yaw_enu for o in outs]), mavlink.MAV_COMP_ID_AUTOPILOT1)
+
+
+def _state_payload(t: float, snap: VehicleSnapshot, step: StationStep | None, active: bool) -> VehicleState:
+    goal = step.goals.get(snap.sysid) if step else None
+    return VehicleState(
+        t=t, sysid=snap.sysid,
+        pos_enu=snap.pos_enu or (0.0, 0.0, 0.0), vel_enu=snap.vel_enu or (0.0, 0.0, 0.0),
+        yaw_enu=snap.yaw_enu or 0.0, armed=snap.armed, mode=snap.mode, link_up=snap.link_up,
+        in_formation=bool(step and step.in_formation.get(snap.sysid, False)) and active,
+        goal_enu=goal, phi=step.phi.get(snap.sysid) if step else None,
+    )
