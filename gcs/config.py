@@ -247,13 +247,13 @@ class RatesConfig(Section, frozen=True):
     loop_realtime_priority : int
         0 (the default) runs the loop's thread at normal priority; 1-99 runs it under Linux's
         SCHED_FIFO at that priority, so the tick is not kept waiting for a CPU by other
-        processes on a busy machine (``bench/bench_gcs.py --rt-priority``, 10 vehicles, two
-        cores shared with ``sitl-sim``: tick -> setpoint received at the vehicle, p99 0.6-1.1
-        -> 0.3-0.4 ms, worst 1.4-2.3 -> 0.7-1.7 ms). It needs CAP_SYS_NICE or an RTPRIO limit of at
-        least this value (``ulimit -r``, systemd's ``LimitRTPRIO=``); if the system refuses,
-        ``gcs serve`` warns and runs at normal priority. A thread already real-time is left
-        as it is. The threads the loop starts do not inherit it. A loop that overruns for
-        good can then hold its core up to the kernel's RT throttling limit (95 % by default).
+        processes on a busy machine; that wait is the tail of the setpoint latency
+        (``bench/bench_gcs.py --rt-priority``; figures in docs/benchmarks.md). It needs
+        CAP_SYS_NICE or an RTPRIO limit of at least this value (``ulimit -r``, systemd's
+        ``LimitRTPRIO=``); if the system refuses, ``gcs serve`` warns and runs at normal
+        priority. A thread already real-time is left as it is. The threads the loop starts do
+        not inherit it. A loop that overruns for good can then hold its core up to the
+        kernel's RT throttling limit (95 % by default).
     """
 
     loop_hz: finite(0.0, 1000.0) = 100.0

@@ -12,6 +12,7 @@ import logging
 import re
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
+from dataclasses import dataclass
 from typing import Literal
 
 import msgspec
@@ -19,9 +20,23 @@ import zenoh
 
 from protocol.topics import DEFAULT_ROUTER, DecodeError, P, decode
 
-__all__ = ["Mode", "open_session", "safe_handler", "session_config"]
+__all__ = ["Mode", "TlsFiles", "open_session", "safe_handler", "session_config"]
 
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TlsFiles:
+    """A node's mutual-TLS files (PEM paths): the fleet CA, its certificate and its private key.
+
+    A client or peer presents ``cert`` to the router and trusts only routers whose certificate
+    ``ca`` signed (``protocol.credentials`` makes them, ``gcs certs``). The router's own files go
+    in its configuration (``protocol.access.router_config``).
+    """
+
+    ca: str
+    cert: str
+    key: str
 
 
 def safe_handler(
@@ -68,12 +83,14 @@ def session_config(
     *,
     connect: Sequence[str] = (DEFAULT_ROUTER,),
     listen: Sequence[str] = (),
+    tls: TlsFiles | None = None,
 ) -> zenoh.Config:
     """An explicit Zenoh configuration: given endpoints, multicast scouting off.
 
     ``router`` is the embedded router (``gcs demo``): give it ``listen``. Nodes
     are ``client`` (or ``peer``) and ``connect`` to the router; clients retry
-    the connection for ever, so they come back when the router does.
+    the connection for ever, so they come back when the router does. With ``tls`` the node
+    authenticates itself by certificate on ``tls/`` endpoints, and verifies the router's.
     """
     if mode not in ("router", "peer", "client"):
         raise ValueError(f"zenoh mode {mode!r}: expected router, peer or client")
@@ -86,6 +103,11 @@ def session_config(
     cfg.insert_json5("listen/endpoints", msgspec.json.encode(list(listen)).decode())
     cfg.insert_json5("scouting/multicast/enabled", "false")
     cfg.insert_json5("scouting/delay", "0")
+    if tls is not None:
+        cfg.insert_json5("transport/link/tls", msgspec.json.encode({
+            "root_ca_certificate": tls.ca, "connect_certificate": tls.cert, "connect_private_key": tls.key,
+            "enable_mtls": True, "verify_name_on_connect": True,
+        }).decode())
     if mode != "router":
         # Wait for ever for the router at start-up and after it goes away,
         # instead of failing to open.

@@ -69,6 +69,9 @@ def run(
     zenoh: Annotated[list[str] | None, typer.Option(
         "--zenoh", help=_ROUTER_HELP)
     ] = None,
+    zenoh_certs: Annotated[Path | None, typer.Option(
+        "--zenoh-certs", help="directory of fleet credentials (gcs certs): ca.pem and vehicle-<sysid> / "
+        "tracker certificates and keys; connects over mutual TLS (tls/ endpoints)")] = None,
     target_epoch: Annotated[float | None, typer.Option(
         "--target-epoch", min=0, help="Unix time (s) the target started its path; give every process of "
         "one fleet the same value so they share the target (default: now)")] = None,
@@ -104,6 +107,14 @@ def run(
     endpoints = tuple(zenoh) if zenoh else (DEFAULT_ROUTER,)
     if any(e.lower() in _NO_ZENOH for e in endpoints):
         endpoints = ()
+    if zenoh_certs is not None:
+        from protocol.credentials import CertError, check_node_credentials, node_files
+
+        for node in ("tracker", *(f"vehicle-{s}" for s in range(first, first + vehicles))):
+            try:
+                check_node_credentials(node_files(zenoh_certs, node))
+            except CertError as exc:
+                raise _fail("--zenoh-certs", str(exc)) from None
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     from sitl_sim.detectors import DetectorModel
@@ -115,7 +126,8 @@ def run(
     try:
         cfg = NodeConfig(n_vehicles=vehicles, scenario=scn, first_sysid=first, host=host, base_port=base_port,
                          gcs_port=gcs_port, signing_key=key, fleet=fleet, hot=not cold, seed=seed,
-                         zenoh_connect=endpoints, target_epoch=target_epoch, detector=detector)
+                         zenoh_connect=endpoints, zenoh_credentials=zenoh_certs, target_epoch=target_epoch,
+                         detector=detector)
     except ValueError as exc:
         raise _fail("options", str(exc)) from None
 
@@ -134,7 +146,7 @@ def run(
                 f"sitl-sim: {vehicles} vehicle(s), sysid {first}..{last}, offboard -> {host}:"
                 f"{cfg.offboard_port(0)}..{cfg.offboard_port(vehicles - 1)}, gcs -> {host}:{gcs_port}, "
                 f"scenario {scn.name!r}, fleet {fleet!r}, signing {'on' if key else 'off'}, "
-                f"zenoh {', '.join(endpoints) or 'off'}", err=False)
+                f"zenoh {', '.join(endpoints) or 'off'}{' (mutual TLS)' if zenoh_certs else ''}", err=False)
             sys.stdout.flush()
             stats = node.run(stop.is_set)
     except (OSError, ValueError) as exc:

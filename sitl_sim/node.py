@@ -21,7 +21,12 @@ Vehicle time (``time_boot_ms``, failsafe timers) is simulated time.
 The Zenoh session is a peer that connects to the given endpoints (the fleet's
 router): it opens without the router and joins it when it comes up. Samples
 published while no router is reachable are lost on the wire; their sequence
-numbers let subscribers see the gap.
+numbers let subscribers see the gap. Each vehicle speaks as node ``vehicle-<sysid>``
+and the target's tracker as ``tracker`` (liveliness ``alive/<node>``). With
+``zenoh_credentials`` (a directory of ``gcs certs`` files) each of them opens its own
+session over mutual TLS with its own certificate, so the router's access control
+lets a vehicle publish only its own counts, as on a field network where every
+vehicle is its own host; without, one plain session speaks for all of them.
 """
 
 from __future__ import annotations
@@ -34,13 +39,14 @@ import time
 from collections.abc import Callable, Sequence
 from contextlib import ExitStack
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import msgspec
 import numpy as np
 
 from protocol.mavlink import SigningKey, mavlink
-from protocol.session import open_session, session_config
+from protocol.session import TlsFiles, open_session, session_config
 from protocol.topics import FleetKeys, encode
 from protocol.world import Scenario
 from sitl_sim.autopilot import Autopilot, AutopilotConfig, VehicleSnapshot
@@ -64,6 +70,8 @@ class NodeConfig:
     """Everything ``sitl-sim`` needs to run a fleet (ports as PX4 SITL by default).
 
     ``zenoh_connect``: Zenoh endpoints to connect to; empty: no Zenoh at all.
+    ``zenoh_credentials``: a directory with ``ca.pem`` and ``<node>.pem``/``<node>.key`` for the
+    nodes ``vehicle-<sysid>`` and ``tracker`` (``gcs certs``): mutual TLS, a session per node.
     ``bind_host``: local address the links bind (their ports are ephemeral).
     ``detector``: the detectors and source of eq. (1) (``hot`` overrides its ``hot``).
     ``target_epoch``: Unix time (s) at which the target started its path; processes given the
@@ -83,6 +91,7 @@ class NodeConfig:
     detector: DetectorModel = field(default_factory=DetectorModel)
     seed: int = 0
     zenoh_connect: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    zenoh_credentials: Path | None = None
     target_epoch: float | None = None
     loop_hz: float = 100.0
     track_hz: float = 25.0
@@ -173,7 +182,7 @@ class SitlNode:
         self._zenoh: Any = None
         self._pub_counts: dict[int, Any] = {}
         self._pub_track: Any = None
-        self._token: Any = None
+        self._tokens: list[Any] = []
         self._armed = np.zeros(cfg.n_vehicles, dtype=bool)
         self._unix_offset = 0.0
         self._next_track = 0.0
@@ -206,21 +215,30 @@ class SitlNode:
                 self._sel.register(gcs, selectors.EVENT_READ, k)
             self._stack.callback(self._sel.close)
             if cfg.zenoh_connect:
-                self._zenoh = self._stack.enter_context(
-                    open_session(session_config("peer", connect=cfg.zenoh_connect)))
+                self._zenoh = self._session("tracker")
                 self._stack.callback(self._undeclare)
                 for sid in self.sim.sysids:
-                    self._pub_counts[int(sid)] = self._zenoh.declare_publisher(self._keys.counts(int(sid)))
+                    node = f"vehicle-{int(sid)}"
+                    session = self._zenoh if cfg.zenoh_credentials is None else self._session(node)
+                    self._pub_counts[int(sid)] = session.declare_publisher(self._keys.counts(int(sid)))
+                    self._tokens.append(session.liveliness().declare_token(self._keys.alive(node)))
                 self._pub_track = self._zenoh.declare_publisher(self._keys.target_track)
-                self._token = self._zenoh.liveliness().declare_token(
-                    self._keys.alive(f"sitl-sim-{self.sim.sysids[0]}"))
+                self._tokens.append(self._zenoh.liveliness().declare_token(self._keys.alive("tracker")))
         except BaseException:
             self._stack.close()
             raise
         self._opened = True
 
+    def _session(self, node: str) -> Any:
+        """A Zenoh session of this process speaking as ``node`` (its own certificate, if any)."""
+        creds = self.cfg.zenoh_credentials
+        tls = None if creds is None else TlsFiles(ca=str(creds / "ca.pem"), cert=str(creds / f"{node}.pem"),
+                                                   key=str(creds / f"{node}.key"))
+        return self._stack.enter_context(open_session(session_config("peer", connect=self.cfg.zenoh_connect,
+                                                                     tls=tls)))
+
     def _undeclare(self) -> None:
-        for p in (*self._pub_counts.values(), self._pub_track, self._token):
+        for p in (*self._pub_counts.values(), self._pub_track, *self._tokens):
             if p is not None:
                 try:
                     p.undeclare()

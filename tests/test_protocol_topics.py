@@ -163,6 +163,7 @@ def test_safe_handler_never_raises_into_zenoh(router) -> None:
 ECHO_NODE = textwrap.dedent(
     """
     import sys, threading
+    from protocol.session import open_session, session_config
     from protocol.topics import *
     endpoint, fleet = sys.argv[1], sys.argv[2]
     keys = FleetKeys(fleet)

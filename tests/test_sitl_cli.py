@@ -146,7 +146,7 @@ def test_counts_and_target_track_on_zenoh(router: tuple[str, Any]) -> None:
         for s in subs:
             s.undeclare()
     assert not errors
-    assert tokens == [keys.alive("sitl-sim-1")]
+    assert sorted(tokens) == sorted([keys.alive("tracker"), keys.alive("vehicle-1"), keys.alive("vehicle-2")])
     now = time.time()
     for sysid in (1, 2):
         mine = [b for b in counts if b.sysid == sysid]

@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from gcs.cli.certs_cmd import certs_app
 from gcs.cli.config_cmd import config_app
 from gcs.cli.run_cmd import register
 
@@ -20,6 +21,7 @@ app = typer.Typer(
 )
 
 app.add_typer(config_app, name="config")
+app.add_typer(certs_app, name="certs")
 register(app)
 
 

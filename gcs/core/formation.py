@@ -34,8 +34,8 @@ sequential convex programme that costs one warm QP per cycle. The detector close
 target gets the largest weight (the (mu - 1)^2 factor), which is the paper's structure made
 quantitative. While the deadline is infeasible for the current formation the PMD bound is flat
 at 1; the weights are then the gradient of the information deficit ``-log(alpha) - F(1)``.
-Measured: for N = 3..6, T = 50/100/150 s, with and without h = 0.5 m, the converged QP's PMD
-bound equals the nlopt optimum's to better than 1e-4 (relative) in every case.
+The converged QP's PMD bound matches the nlopt optimum's (``gcs.core.reference``); the
+comparison over team sizes, deadlines and floors is in docs/benchmarks.md.
 
 First solution
 --------------
@@ -97,11 +97,10 @@ scaling moves them), and the final check is against the untightened bound. When 
 restriction is infeasible (for example a target inside an obstacle's clearance with a vehicle
 linearised between it and the obstacle) the result is the last feasible formation moved with
 the target, ``fallback=True`` and OSQP's status (which also says when that held formation
-reaches into an obstacle's clearance). Measured (bench/bench_formation.py, target circling the
-box at (-6, 0) of the paper's world at 1.5 m/s, c = 0.65 m): warm cycles cost 2.5-3x those
-without obstacles up to N = 12 (0.3-0.8 ms); at N = 50 about 12x (~30 ms), because the
-formation then spans several boxes and its restricted optimum moves with the target, so each
-cycle is a new QP for OSQP (~500 iterations) rather than a repeat of the last one.
+reaches into an obstacle's clearance). Obstacle rows make warm cycles dearer, and most so
+for large teams (bench/bench_formation.py, second table; figures in docs/benchmarks.md): a
+formation that spans several boxes has a restricted optimum that moves with the target, so
+each cycle is a new QP for OSQP rather than a repeat of the last one.
 
 The OSQP workspace is set up once (fixed sparsity) and updated in place each cycle:
 ``Px`` (weights), ``Ax`` (directions) -- only when they moved by more than ``refresh_tol``,

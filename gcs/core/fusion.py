@@ -167,8 +167,9 @@ def _mean_mu_kernel(t0: float, t1: float, n: int, det_t: np.ndarray, det_p: np.n
 class _Samples:
     """SNR and exposure of every folded batch, in arrays that grow by doubling.
 
-    The bound is solved on all of them: a list turned into an array for each solve cost
-    1.3 ms at 25 000 batches (a 50-vehicle team's half minute), more than the solve.
+    The bound is solved on all of them: turning a list into an array for each solve would add
+    milliseconds at tens of thousands of batches (a 50-vehicle team's half minute;
+    docs/benchmarks.md).
     """
 
     def __init__(self) -> None:

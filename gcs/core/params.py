@@ -122,9 +122,9 @@ class PlannerConfig(Section, frozen=True):
     lam : float
         Obstacle weight λ of eq. (7) (λ_sp = 1e16 in the authors' code for 8 obstacles), in (0, 1e300].
     lam_sq : float
-        Squircle-to-sphere switch parameter λ_sq (4e5 in the authors' code), in (0, 1e300]. It
-        beat ``gcs.core.planner``'s own default of 1 on inter-vehicle distance in lockstep runs of the
-        paper's world (closest pair 1.42 m against 0.90 m).
+        Squircle-to-sphere switch parameter λ_sq, in (0, 1e300]. The default is the authors'
+        value for the paper's world, 4e5 (``gcs.core.planner``'s own default is 1); lockstep runs
+        with either value are compared in docs/benchmarks.md.
     k_phi : float
         Gain k_φ (1/m) of the erf slow-down in eq. (8), in (0, 100].
     assignment_margin_m2 : float

@@ -107,10 +107,10 @@ class PlannerParams:
         Inter-vehicle separation kept by the safety filter, m (eq. 3d).
     alpha_vehicle : float
         Barrier rate for other vehicles, 1/s: a pair may close at ``alpha_vehicle h`` at a gap
-        ``h`` beyond d1, each vehicle taking half. 1.0 (2.0 before): what the filter commands
-        reaches the vehicles only through the velocity smoothing (``tau_s``) and their tracking
-        lag, and the faster rate let a crowd of 25-50 converging vehicles close pairs 0.1-0.2 m
-        inside d1 with every row met (lockstep runs of 25, 30, 40 and 50 vehicles).
+        ``h`` beyond d1, each vehicle taking half. 1.0: what the filter commands reaches the
+        vehicles only through the velocity smoothing (``tau_s``) and their tracking lag, and a
+        faster rate (2.0) lets a crowd of 25-50 converging vehicles close pairs 0.1-0.2 m inside
+        d1 with every row met (lockstep runs of 25, 30, 40 and 50 vehicles).
     alpha_target : float
         Barrier rate of the row keeping d2 from the target, 1/s (the vehicle takes all of it:
         the target does not give way). One vehicle against a smooth target path is not the
@@ -207,7 +207,7 @@ class PlannerOutput(msgspec.Struct, frozen=True):
     """One set-point (ENU): position m, velocity m/s, acceleration m/s², yaw rad, and φ there.
 
     A frozen struct, not a dataclass: a fleet's cycle makes one per vehicle, and a frozen
-    dataclass's constructor costs ten times as much (1.2 against 0.14 µs).
+    dataclass's constructor costs several times as much (docs/benchmarks.md).
     """
 
     pos_enu: NDArray[np.float64]
@@ -452,8 +452,9 @@ class FleetPlanner:
 
     The same references, re-anchoring and set-points as one :class:`Planner` per vehicle, but
     the navigation function, the safety filter and the smoothing run once over the (P, 3)
-    batch (:func:`reference_step` with :func:`gcs.core.safety.fleet_vehicle_rows`): for three
-    vehicles about a third of the per-vehicle cost, and what lets fifty fit in a 10 ms cycle.
+    batch (:func:`reference_step` with :func:`gcs.core.safety.fleet_vehicle_rows`): cheaper than
+    the per-vehicle loop from three vehicles on, and what lets fifty fit in a 10 ms cycle
+    (bench/bench_navigation.py; docs/benchmarks.md).
     References are kept per vehicle id, so a team that changes keeps its members' references.
     """
 

@@ -65,11 +65,11 @@ _IN_FORMATION_M = 0.3
 _MAX_EXTRAPOLATION_S = 0.1
 _GRACE_S = 0.5  # batches still in flight at the deadline (10 Hz batches, one Zenoh hop)
 # A fleet's detectors close their batches together; folding at most this many per tick spreads
-# 50 vehicles' batches over 5 ticks instead of one 5 ms tick (capacity: 1000 batches/s).
+# 50 vehicles' batches over 5 ticks instead of one long tick (capacity: 1000 batches/s).
 _FOLDS_PER_TICK = 10
-# Solving (3b) for the reported bounds takes ~1 ms per 4000 batches: 6 ms late in a 50-vehicle
-# window, so at most twice a second (the statistic is live; the decision itself always takes
-# the bound of all the data).
+# Solving (3b) for the reported bounds costs more the more batches are folded, a large
+# share of a tick late in a 50-vehicle window, so at most twice a second (the statistic is live;
+# the decision itself always takes the bound of all the data).
 _BOUND_PERIOD_S = 0.5
 
 
@@ -323,8 +323,9 @@ class GroundStation:
                 FormationSolver, n, self.cfg.safety.formation_d1_m, self.cfg.safety.formation_d2_m,
                 self._floor, self.model, self.cfg.detection.deadline_s, obstacles=self.cfg.scenario.obstacles,
                 obstacle_clearance_m=self.planner_params.clearance_m + self.cfg.safety.tracking_margin_m)
-            # With a worker, the solver is built there: building one takes 60-210 ms for 10-50
-            # vehicles, a stall of the loop at every change of the team.
+            # With a worker, the solver is built there: building one takes longer than many
+            # ticks for a large team (docs/benchmarks.md), a stall of the loop at every change
+            # of the team.
             solver = self._solvers[n] = build() if self._worker is None else build
         if team != self._team:
             log.info("team is now %s: re-planning the formation for %d vehicle(s)", list(team), n)

@@ -33,7 +33,7 @@ from protocol.topics import DecodeError, Detection, TargetTrack, VehicleState, d
 
 __all__ = ["DEFAULT_CONFIG", "DemoResult", "run_demo", "stop_process"]
 
-DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "sim.toml"
+DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "sim.toml"
 """``configs/sim.toml`` of the source tree: 3 SITL vehicles, the paper's parameters and world."""
 
 WALL_LIMIT_S = 120.0

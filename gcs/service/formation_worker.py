@@ -1,9 +1,9 @@
 """The formation QP (eq. 4) solved beside the 100 Hz loop instead of inside it.
 
 At a handful of vehicles a warm formation update costs a fraction of a millisecond;
-at 50 vehicles in an obstacle world it costs tens of milliseconds (OSQP iterating a
-QP that moves with the target; bench/bench_formation.py), more than the loop's
-10 ms period. The formation does not have to be new every tick: the goals are the
+at 50 vehicles in an obstacle world it can cost more than the loop's 10 ms period
+(OSQP iterating a QP that moves with the target; bench/bench_formation.py, figures
+in docs/benchmarks.md). The formation does not have to be new every tick: the goals are the
 target's *current* position plus the formation's offsets, and the offsets of any
 feasible formation keep their separations (eq. 3d, 3e) wherever the target is, so
 offsets a few ticks old still give goals d1 apart and d2 from the target. Only
@@ -15,11 +15,11 @@ waiting, and takes the newest finished result. Requests are never queued (a new
 one replaces one not yet started), so a slow solve is skipped over, not
 accumulated. A process, not a thread: the solver's Python between OSQP calls
 holds the GIL, and every socket call of the loop (a hundred a tick at 50
-vehicles) gives the GIL up and has to win it back, so a solving thread made the
-50-vehicle tick up to twice as long (measured; the first 50-vehicle formation,
-seconds of solving, was worst). To leave the loop its core, the process runs at a
+vehicles) gives the GIL up and has to win it back, so a solving thread stretches
+the 50-vehicle tick, most of all while the first 50-vehicle formation takes
+seconds of solving. To leave the loop its core, the process runs at a
 lower priority (nice 10: on a core the loop saturates it still gets about a tenth;
-at nice 19 a 50-vehicle team waited for its first formation for ever), rests after
+at nice 19 a 50-vehicle team can wait for its first formation for ever), rests after
 each solve in proportion to the solve's duration (at most ``max_duty`` of the wall
 time solving), and starts solves at least ``min_period_s`` apart (a formation a
 tenth of a second old lags the target by a few centimetres; re-solving it every
@@ -27,7 +27,7 @@ tick buys nothing).
 
 A solver goes to the worker process once, pickled as it was built (it must not
 have solved in this process), or as a function that builds it there (building a
-50-vehicle solver takes 0.2 s, which the loop should not wait for); its warm
+50-vehicle solver takes a fraction of a second, which the loop should not wait for); its warm
 starts then live in the worker. Should
 the process die, the request in flight is lost, a new process starts and the
 next request carries the solvers again.
@@ -103,7 +103,7 @@ class FormationWorker:
     max_duty : float
         Largest fraction of wall time spent solving, in (0, 1]; after a solve of d s the
         worker waits ``d (1/max_duty - 1)`` s before the next. The default leaves the loop
-        three quarters of a core at 50 vehicles (~50 ms a solve: one every 0.2 s).
+        three quarters of a core however long a solve takes (a solve of d s, then 3d s of rest).
     min_period_s : float
         Shortest time from the start of one solve to the start of the next, s (>= 0); the
         default re-solves a small team's formation at 10 Hz.

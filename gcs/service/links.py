@@ -98,7 +98,8 @@ class VehicleSnapshot(msgspec.Struct, frozen=True):
     """What the ground station last heard from one vehicle (ENU/FLU, SI, monotonic seconds).
 
     A frozen struct, not a dataclass: the loop takes one per vehicle per tick, and one is
-    built whenever the vehicle said something (a frozen dataclass's constructor costs ten times as much).
+    built whenever the vehicle said something (a frozen dataclass's constructor costs several times
+    as much; docs/benchmarks.md).
     """
 
     sysid: int
