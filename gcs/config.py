@@ -108,8 +108,9 @@ from gcs.core.params import (
     StationConfig,
     finite,
 )
+from protocol.credentials import CertError, CertInfo, Credentials, check_node_credentials
 from protocol.mavlink import Endpoint, SigningKey, SigningKeyError, load_signing_key, parse_endpoint
-from protocol.session import session_config
+from protocol.session import TlsFiles, session_config
 from protocol.topics import DEFAULT_ROUTER, FleetKeys
 from protocol.world import Scenario, ScenarioError, load_scenario
 
@@ -205,16 +206,38 @@ class WorldConfig(Section, frozen=True):
 class ZenohConfig(Section, frozen=True):
     """How this node joins Zenoh (multicast scouting is always off).
 
+    With ``ca``, ``cert`` and ``key`` the ground station speaks mutual TLS: it shows its
+    certificate (common name ``gcs``, ``gcs certs issue DIR gcs``) on ``tls/`` endpoints and
+    trusts only a router the fleet CA signed; the router's access control then decides what
+    it may publish (docs/architecture.md, "Zenoh key space"). Plain ``tcp/`` endpoints carry
+    no authentication at all, so they are refused off loopback unless ``insecure = true``.
+
     Attributes
     ----------
     mode : {"client", "peer"}
-        Session mode (``protocol.topics.session_config``).
+        Session mode (``protocol.session.session_config``).
     endpoints : list of str
-        Endpoints to connect to, ``tcp/HOST:PORT`` and the like; at least one.
+        Endpoints to connect to, ``tls/HOST:PORT``, ``tcp/HOST:PORT`` and the like; at least one.
+    ca, cert, key : str or None
+        The fleet CA, this node's certificate and its private key (PEM, relative to the config
+        file's directory; ``load_config`` returns them absolute). All three or none.
+    insecure : bool
+        Allow unauthenticated ``tcp/`` or ``udp/`` endpoints to non-loopback addresses (a warning).
     """
 
     mode: Literal["client", "peer"] = "client"
     endpoints: list[str] = msgspec.field(default_factory=lambda: [DEFAULT_ROUTER])
+    ca: str | None = None
+    cert: str | None = None
+    key: str | None = None
+    insecure: bool = False
+
+    @property
+    def tls(self) -> TlsFiles | None:
+        """The node's TLS files, or None when the session is plain."""
+        if self.ca is None or self.cert is None or self.key is None:
+            return None
+        return TlsFiles(ca=self.ca, cert=self.cert, key=self.key)
 
 
 class SigningConfig(Section, frozen=True):
@@ -289,6 +312,8 @@ class DeploymentConfig(_FileSchema, frozen=True, kw_only=True):
         The loaded world (``protocol.world``).
     signing_key : SigningKey or None
         The loaded key (its ``repr`` shows the fingerprint only).
+    zenoh_certificate : CertInfo or None
+        What ``zenoh.cert`` says of itself (name, issuer, expiry), checked against ``zenoh.ca``.
     earliest_deadline_s : float
         Optimistic estimate of the earliest feasible deadline (s) for this team (module docstring).
     warnings : tuple of str
@@ -301,6 +326,7 @@ class DeploymentConfig(_FileSchema, frozen=True, kw_only=True):
     scenario: Scenario
     signing_key: SigningKey | None
     earliest_deadline_s: float
+    zenoh_certificate: CertInfo | None = None
     warnings: tuple[str, ...] = ()
     defaulted: frozenset[str] = frozenset()
 
@@ -323,8 +349,8 @@ class DeploymentConfig(_FileSchema, frozen=True, kw_only=True):
                              scenario=self.scenario)
 
     def zenoh_session_config(self) -> zenoh.Config:
-        """The Zenoh configuration of this node (``protocol.topics.session_config``)."""
-        return session_config(self.zenoh.mode, connect=self.zenoh.endpoints)
+        """The Zenoh configuration of this node (``protocol.session.session_config``)."""
+        return session_config(self.zenoh.mode, connect=self.zenoh.endpoints, tls=self.zenoh.tls)
 
     def file_sections(self) -> dict[str, Any]:
         """The resolved file content as plain TOML-able data (no derived fields, no key material)."""
@@ -550,6 +576,48 @@ def _check_zenoh_endpoint(where: str, key: str, ep: str, mode: str) -> None:
         raise ConfigError(where, key, ep, "port must be in 1..65535")
 
 
+def _check_zenoh_security(z: ZenohConfig, where: str, base_dir: Path,
+                          warnings: list[str]) -> tuple[ZenohConfig, CertInfo | None]:
+    """The ``[zenoh]`` section with its TLS paths made absolute, and the checked certificate.
+
+    Refuses half a set of TLS files, credentials that are expired, of another CA or readable by
+    others, ``tls/`` endpoints without credentials, and plain endpoints off loopback unless
+    ``insecure`` is set (then a warning).
+    """
+    given = {k: getattr(z, k) for k in ("ca", "cert", "key")}
+    if any(v is not None for v in given.values()) and any(v is None for v in given.values()):
+        missing = next(k for k, v in given.items() if v is None)
+        raise ConfigError(where, f"zenoh.{missing}", None,
+                          "zenoh.ca, zenoh.cert and zenoh.key go together (mutual TLS needs all three)")
+    info: CertInfo | None = None
+    if z.ca is not None:
+        paths = {k: _resolve(base_dir, v) for k, v in given.items()}
+        z = msgspec.structs.replace(z, **{k: str(v) for k, v in paths.items()})
+        try:
+            info = check_node_credentials(Credentials(ca=paths["ca"], cert=paths["cert"], key=paths["key"]))
+        except CertError as exc:
+            key = next((f"zenoh.{k}" for k, v in paths.items() if str(v) in str(exc)), "zenoh.cert")
+            raise ConfigError(where, key, getattr(z, key.split(".")[1]), str(exc)) from None
+        if info.common_name != "gcs":
+            warnings.append(f"zenoh.cert: its common name is {info.common_name!r}, not 'gcs'; the router's "
+                            "access control grants the ground station's keys to 'gcs' only")
+    for i, ep in enumerate(z.endpoints):
+        proto = ep.split("/", 1)[0]
+        if proto == "tls" and z.ca is None:
+            raise ConfigError(where, f"zenoh.endpoints[{i}]", ep,
+                              "a tls/ endpoint needs zenoh.ca, zenoh.cert and zenoh.key (gcs certs)")
+        m = _ZENOH_IP_RE.match(ep)
+        if proto in ("tcp", "udp") and m is not None and not _is_loopback(m.group("host").strip("[]")):
+            if not z.insecure:
+                raise ConfigError(where, f"zenoh.endpoints[{i}]", ep,
+                                  "a plain endpoint off loopback is unauthenticated: anyone on the network "
+                                  "can publish counts and tracks; use tls/ with zenoh.ca/cert/key "
+                                  "(gcs certs), or set zenoh.insecure = true")
+            warnings.append(f"zenoh.insecure: {ep!r} is plain {proto}/ off loopback; anyone who reaches it "
+                            "can publish counts and target tracks")
+    return z, info
+
+
 def _resolve(base_dir: Path, value: str) -> Path:
     p = Path(value).expanduser()
     return p if p.is_absolute() else (base_dir / p).resolve()
@@ -618,6 +686,7 @@ def _validate(cfg: _FileSchema, raw: Any, where: str, base_dir: Path) -> Deploym
         fail("zenoh.endpoints", [], "at least one endpoint is required (multicast scouting is off)")
     for i, ep_text in enumerate(cfg.zenoh.endpoints):
         _check_zenoh_endpoint(where, f"zenoh.endpoints[{i}]", ep_text, cfg.zenoh.mode)
+    zenoh_cfg, tls_info = _check_zenoh_security(cfg.zenoh, where, base_dir, warnings)
 
     scn_value = cfg.world.scenario
     scn_ref = str(_resolve(base_dir, scn_value)) if _looks_like_path(scn_value) else scn_value
@@ -680,12 +749,13 @@ def _validate(cfg: _FileSchema, raw: Any, where: str, base_dir: Path) -> Deploym
     resolved_world = WorldConfig(scenario=scn_ref)
     resolved_signing = SigningConfig(key_file=key_file)
     fields = {name: getattr(cfg, name) for name in _FileSchema.__struct_fields__}
-    fields.update(world=resolved_world, signing=resolved_signing)
+    fields.update(world=resolved_world, signing=resolved_signing, zenoh=zenoh_cfg)
     return DeploymentConfig(
         **fields,
         source=where,
         scenario=scenario,
         signing_key=signing_key,
+        zenoh_certificate=tls_info,
         earliest_deadline_s=t_min,
         warnings=tuple(warnings),
         defaulted=_defaulted(raw),
@@ -740,6 +810,15 @@ def render_toml(cfg: DeploymentConfig) -> str:
         lines += [entry(f"vehicles[{i}].{k}", k, v) for k, v in vehicle.items()]
     for name, section in sections:
         lines += ["", f"[{name}]"]
+        if name == "zenoh":
+            lines += [entry(f"{name}.{k}", k, v) for k, v in section.items() if v is not None]
+            c = cfg.zenoh_certificate
+            if cfg.zenoh.tls is None:
+                lines.append("# plain session: no TLS credentials")
+            elif c is not None:
+                lines.append(f"# certificate {c.common_name!r} issued by {c.issuer!r}, valid until "
+                             f"{c.not_after:%Y-%m-%d %H:%M} UTC, fingerprint {c.fingerprint}")
+            continue
         if name == "signing":
             if cfg.signing_key is None:
                 lines.append("# key_file not set: links are unsigned")

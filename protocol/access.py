@@ -29,10 +29,11 @@ from protocol.topics import FleetKeys
 
 __all__ = ["access_control", "router_config"]
 
-# What a subscriber of the fleet needs: declare its (liveliness) subscribers and queries, and be
-# sent what the others publish (egress).
+# What every node of the fleet needs: declare its (liveliness) subscribers and queries, be sent
+# what the others publish, and learn who subscribes: a publisher that hears of no subscriber
+# never sends (Zenoh filters puts at the writer), so without that egress nothing flows.
 _READ_INGRESS = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"]
-_READ_EGRESS = ["put", "delete", "liveliness_token", "reply"]
+_READ_EGRESS = ["put", "delete", "liveliness_token", "reply", "declare_subscriber"]
 
 
 def _rule(rule_id: str, messages: list[str], flows: list[str], keys: list[str]) -> dict[str, Any]:

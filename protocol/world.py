@@ -76,6 +76,8 @@ class ScenarioError(ValueError):
 
 
 class Sphere(msgspec.Struct, frozen=True, tag="sphere", tag_field="kind", forbid_unknown_fields=True):
+    """Sphere obstacle; ``center`` (ENU, m) and ``radius`` (m)."""
+
     center: Vec3
     radius: Pos
 
@@ -100,18 +102,24 @@ Obstacle = Sphere | Cylinder | Box
 
 
 class Workspace(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The geofence: an axis-aligned box from corner ``min`` to corner ``max`` (ENU, m)."""
+
     min: Vec3
     max: Vec3
 
     def contains(self, p: ArrayLike, margin: float = 0.0) -> bool:
+        """True if point ``p`` (ENU, m) is inside the box shrunk by ``margin`` (m) on every side."""
         a = np.asarray(p, dtype=float)
         return bool(np.all(a >= np.add(self.min, margin)) and np.all(a <= np.subtract(self.max, margin)))
 
     def clamp(self, p: ArrayLike) -> NDArray[np.float64]:
+        """Point ``p`` (ENU, m) with each coordinate clipped into the box."""
         return np.clip(np.asarray(p, dtype=float), self.min, self.max)
 
 
 class Origin(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """Geodetic origin of the fleet frame (LOCAL_POSITION_NED zero): lat, lon (deg), altitude (m)."""
+
     lat_deg: Annotated[float, msgspec.Meta(ge=-90, le=90)] = 47.397742
     lon_deg: Annotated[float, msgspec.Meta(ge=-180, le=180)] = 8.545594
     alt_m: float = 488.0

@@ -1,5 +1,8 @@
-"""radswarm SITL: quadrotor dynamics (eq. 9), geometric controller (eq. 10), a PX4-compatible
-autopilot behind a MAVLink endpoint per vehicle, the moving target and the detectors (eq. 1)."""
+"""radswarm SITL: simulated vehicles behind PX4-compatible MAVLink endpoints, target and detectors.
+
+It holds the quadrotor dynamics (eq. 9), the geometric controller (eq. 10), a PX4-compatible
+autopilot behind a MAVLink endpoint per vehicle, the moving target and the detectors (eq. 1).
+"""
 
 from __future__ import annotations
 

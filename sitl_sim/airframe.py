@@ -123,7 +123,7 @@ class Airframe:
 
     @property
     def weight_n(self) -> float:
-        """m g, N."""
+        """M g, N."""
         return self.mass_kg * self.gravity_m_s2
 
     @property

@@ -161,4 +161,5 @@ def run(
 
 
 def main() -> None:
+    """Run the ``sitl-sim`` command line."""
     app()

@@ -117,6 +117,11 @@ class MavEndpoint:
     def setup_signing(self, secret_key: bytes, sign_outgoing: bool = True,
                       allow_unsigned_callback: Any = None, initial_timestamp: int | None = None,
                       link_id: int | None = None) -> None:
+        """Set this endpoint's MAVLink 2 signing state, as mavutil's ``setup_signing`` does.
+
+        ``initial_timestamp`` is in 10 µs units since 2015-01-01 UTC (0 when not given);
+        ``link_id`` defaults to 0.
+        """
         s = self.mav.signing
         s.secret_key = secret_key
         s.sign_outgoing = sign_outgoing
@@ -125,7 +130,7 @@ class MavEndpoint:
         s.timestamp = 0 if initial_timestamp is None else initial_timestamp
 
     def write(self, buf: bytes) -> None:
-        """pymavlink's send path: one packed frame to the current peer (errors counted, not raised)."""
+        """Pymavlink's send path: one packed frame to the current peer (errors counted, not raised)."""
         try:
             self._sock.sendto(buf, self.peer)
             self.stats.sent += 1
@@ -139,10 +144,12 @@ class MavEndpoint:
 
     @property
     def local_address(self) -> tuple[str, int]:
+        """The (host, port) this endpoint's UDP socket is bound to."""
         host, port = self._sock.getsockname()[:2]
         return host, port
 
     def fileno(self) -> int:
+        """File descriptor of the UDP socket, for ``select``/``selectors``."""
         return self._sock.fileno()
 
     def send(self, msg: Any) -> None:
@@ -158,6 +165,7 @@ class MavEndpoint:
             log.error("%s: cannot pack %s: %s", self.name, msg.get_type(), exc)
 
     def send_all(self, msgs: list[Any]) -> None:
+        """Send each message of ``msgs`` in order, as ``send`` does."""
         for m in msgs:
             self.send(m)
 
@@ -185,6 +193,7 @@ class MavEndpoint:
         return out
 
     def close(self) -> None:
+        """Close the UDP socket."""
         self._sock.close()
 
     # ------------------------------------------------------------------ parsing

@@ -246,6 +246,7 @@ class SitlNode:
                     log.debug("undeclare: %s", exc)
 
     def close(self) -> None:
+        """Undeclare the Zenoh publishers and tokens, close the sessions and unbind every link."""
         self._stack.close()
         self._opened = False
 

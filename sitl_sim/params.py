@@ -147,6 +147,7 @@ class ParamSet:
 
     @property
     def names(self) -> tuple[str, ...]:
+        """The parameter names in list order (sorted by name, as their indices are)."""
         return tuple(s.name for s in self._specs)
 
     def index(self, name: str) -> int:
@@ -165,6 +166,7 @@ class ParamSet:
         return self._values[self._index[name]]
 
     def get_int(self, name: str) -> int:
+        """The value of parameter ``name`` as an int (``KeyError`` if unknown)."""
         return int(self[name])
 
     def set(self, name: str, value: float) -> float:

@@ -7,6 +7,7 @@ import secrets
 import subprocess
 import sys
 from dataclasses import dataclass, field
+from datetime import UTC, datetime, timedelta
 from importlib import resources
 from pathlib import Path
 
@@ -26,6 +27,7 @@ from gcs.config import (
     parse_config,
 )
 from gcs.core.detection import earliest_feasible_deadline, mu_of_distance
+from protocol.credentials import init_ca, issue
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
@@ -289,6 +291,8 @@ def test_field_example_loads_with_a_generated_key(tmp_path: Path, monkeypatch: p
     (site / "field.toml").write_bytes((CONFIGS / "field-example.toml").read_bytes())
     secret = secrets.token_bytes(32)
     (site / "keys" / "fleet.key").write_text(secret.hex() + "\n")
+    init_ca(site / "certs", fleet="field-team-a")
+    issue(site / "certs", "gcs")
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     monkeypatch.chdir(elsewhere)
@@ -297,6 +301,8 @@ def test_field_example_loads_with_a_generated_key(tmp_path: Path, monkeypatch: p
     assert Path(cfg.signing.key_file) == (site / "keys" / "fleet.key").resolve()
     assert len(cfg.vehicles) == 4 and cfg.on_decision == "hold"
     assert not any(w.startswith("signing") for w in cfg.warnings)
+    assert cfg.zenoh.tls is not None and Path(cfg.zenoh.key) == (site / "certs" / "gcs.key").resolve()
+    assert cfg.zenoh_certificate is not None and cfg.zenoh_certificate.common_name == "gcs"
 
 
 def test_relative_scenario_resolves_against_the_config_dir(tmp_path: Path,
@@ -484,3 +490,55 @@ def test_any_value_loads_or_gives_a_config_error(leaf: tuple[str, str], value: s
 def test_arbitrary_bytes_give_a_config_error(data: bytes) -> None:
     with pytest.raises(ConfigError):
         parse_config(data)
+
+
+# --------------------------------------------------------------------------- zenoh security
+
+
+def _zenoh(endpoints: str, extra: str = "") -> str:
+    return config_text(zenoh=f'[zenoh]\nmode = "client"\nendpoints = {endpoints}\n{extra}')
+
+
+def test_a_plain_endpoint_off_loopback_is_refused_unless_insecure(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"zenoh.endpoints\[0\] = 'tcp/10.0.0.1:7447': a plain endpoint"):
+        parse_config(_zenoh('["tcp/10.0.0.1:7447"]'), where="f.toml", base_dir=tmp_path)
+    cfg = parse_config(_zenoh('["tcp/10.0.0.1:7447"]', "insecure = true\n"), where="f.toml",
+                       base_dir=tmp_path)
+    assert any(w.startswith("zenoh.insecure:") for w in cfg.warnings)
+    assert cfg.zenoh_certificate is None and cfg.zenoh.tls is None
+
+
+def test_tls_needs_all_three_files_and_a_trusted_certificate(tmp_path: Path) -> None:
+    files = 'ca = "c/ca.pem"\ncert = "c/gcs.pem"\nkey = "c/gcs.key"\n'
+    with pytest.raises(ConfigError, match=r"zenoh.endpoints\[0\].*needs zenoh.ca"):
+        parse_config(_zenoh('["tls/localhost:7447"]'), where="f.toml", base_dir=tmp_path)
+    with pytest.raises(ConfigError, match=r"zenoh.key = None: zenoh.ca, zenoh.cert and zenoh.key go"):
+        parse_config(_zenoh('["tls/localhost:7447"]', 'ca = "c/ca.pem"\ncert = "c/gcs.pem"\n'),
+                     where="f.toml", base_dir=tmp_path)
+    with pytest.raises(ConfigError, match=r"zenoh.ca .*missing"):
+        parse_config(_zenoh('["tls/localhost:7447"]', files), where="f.toml", base_dir=tmp_path)
+    init_ca(tmp_path / "c")
+    issue(tmp_path / "c", "gcs", days=1, now=datetime.now(UTC) - timedelta(days=2))
+    with pytest.raises(ConfigError, match=r"zenoh.cert .*not now"):
+        parse_config(_zenoh('["tls/localhost:7447"]', files), where="f.toml", base_dir=tmp_path)
+    issue(tmp_path / "c", "gcs", force=True)
+    cfg = parse_config(_zenoh('["tls/localhost:7447"]', files), where="f.toml", base_dir=tmp_path)
+    assert cfg.zenoh_certificate is not None and cfg.zenoh_certificate.common_name == "gcs"
+    assert cfg.zenoh.tls is not None and Path(cfg.zenoh.tls.key) == tmp_path / "c" / "gcs.key"
+
+
+def test_show_names_the_certificate_its_ca_and_expiry_and_loads_back(tmp_path: Path) -> None:
+    init_ca(tmp_path / "c", fleet="alpha")
+    issue(tmp_path / "c", "gcs")
+    path = tmp_path / "f.toml"
+    files = 'ca = "c/ca.pem"\ncert = "c/gcs.pem"\nkey = "c/gcs.key"\n'
+    path.write_text(_zenoh('["tls/localhost:7447"]', files))
+    shown = runner.invoke(app, ["config", "show", str(path)])
+    assert shown.exit_code == 0, shown.output
+    assert "# certificate 'gcs' issued by 'alpha fleet CA', valid until" in shown.output
+    assert "PRIVATE KEY" not in shown.output
+    again = tmp_path / "again.toml"
+    again.write_text(shown.output)
+    assert load_config(again).zenoh == load_config(path).zenoh
+    checked = runner.invoke(app, ["config", "check", str(path)])
+    assert "zenoh mutual TLS (certificate 'gcs' of 'alpha fleet CA', expires" in checked.output

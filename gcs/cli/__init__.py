@@ -9,6 +9,7 @@ import typer
 
 from gcs.cli.certs_cmd import certs_app
 from gcs.cli.config_cmd import config_app
+from gcs.cli.router_cmd import register as register_router
 from gcs.cli.run_cmd import register
 
 __all__ = ["app", "main"]
@@ -23,11 +24,12 @@ app = typer.Typer(
 app.add_typer(config_app, name="config")
 app.add_typer(certs_app, name="certs")
 register(app)
+register_router(app)
 
 
 @app.callback()
 def _root() -> None:
-    """radswarm ground station."""
+    """Radswarm ground station."""
 
 
 @app.command()
@@ -47,4 +49,5 @@ def plan(
 
 
 def main() -> None:
+    """Run the ``gcs`` command line."""
     app()

@@ -40,11 +40,14 @@ def check(file: _FileArg) -> None:
     for w in cfg.warnings:
         typer.echo(f"warning: {w}", err=True)
     signing = f"signed (key {cfg.signing_key.fingerprint})" if cfg.signing_key else "unsigned"
+    c = cfg.zenoh_certificate
+    zenoh = ("zenoh plain" if c is None else f"zenoh mutual TLS (certificate {c.common_name!r} "
+             f"of {c.issuer!r}, expires {c.not_after:%Y-%m-%d})")
     typer.echo(
         f"OK {file}: fleet {cfg.fleet!r}, {len(cfg.vehicles)} vehicle(s) (sysids "
         f"{', '.join(map(str, cfg.sysids))}), world {cfg.scenario.name!r}, deadline "
         f"{cfg.detection.deadline_s:g} s (earliest feasible >= {cfg.earliest_deadline_s:.3g} s), "
-        f"links {signing}, {len(cfg.warnings)} warning(s)"
+        f"links {signing}, {zenoh}, {len(cfg.warnings)} warning(s)"
     )
 
 

@@ -351,7 +351,7 @@ def static_bound(mu: ArrayLike, beta_cps: float, deadline_s: float, alpha: float
 
 
 def log_pmd_gradient_mu(mu: ArrayLike, exposure: ArrayLike, p: float) -> NDArray[np.float64]:
-    """d log(PMD bound) / d mu_i = w_i (mu_i^(p-1) - 1) (<= 0), with p tracking (3b) (envelope theorem).
+    """D log(PMD bound) / d mu_i = w_i (mu_i^(p-1) - 1) (<= 0), with p tracking (3b) (envelope theorem).
 
     Returns an array shaped like the broadcast of ``mu`` and ``exposure``.
     """

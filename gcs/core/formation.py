@@ -178,7 +178,7 @@ class FormationResult:
 
 
 def _fibonacci_directions(k: int) -> NDArray[np.float64]:
-    """k unit vectors spread over the sphere, starting at +z (straight up), deterministic."""
+    """K unit vectors spread over the sphere, starting at +z (straight up), deterministic."""
     i = np.arange(k)
     z = 1.0 - 2.0 * i / (k - 1)
     r = np.sqrt(np.clip(1.0 - z * z, 0.0, None))
@@ -188,9 +188,11 @@ def _fibonacci_directions(k: int) -> NDArray[np.float64]:
 
 def initial_formation(n: int, d1_m: float, d2_m: float, h_m: float | None,
                       compact: bool = True) -> NDArray[np.float64]:
-    """Deterministic greedy packing (N, 3) of offsets: one vehicle as close as allowed, then each
-    next one at the closest candidate point keeping ``d1_m`` from the others (m, ENU); with
-    ``compact``, ties go to the candidate nearest the vehicles placed after the first.
+    """Deterministic greedy packing of the N vehicles' offsets, shape (N, 3), ENU, m.
+
+    One vehicle goes as close as allowed, then each next one at the closest candidate point
+    keeping ``d1_m`` from the others (m, ENU); with ``compact``, ties go to the candidate nearest
+    the vehicles placed after the first.
 
     Feasible for (3d), (3e) and the floor by construction (candidates are on a grid, so spacing
     is slightly above the minimum); used as the first linearisation point of the QP.
@@ -253,8 +255,10 @@ class _ObstacleGeometry:
         self._kinds = [k for k, items in (("box", boxes), ("cylinder", cyls), ("sphere", spheres)) if items]
 
     def nearest(self, q: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Signed distance (N, M) and outward unit normal (N, M, 3) of every obstacle to every
-        point of ``q`` (N, 3) ENU m; the nearest surface point is ``q - dist * normal``.
+        """Signed distance and outward unit normal of every obstacle to every point of ``q``.
+
+        ``q`` is (N, 3), ENU, m; the distance is (N, M) in m and the normal (N, M, 3); the
+        nearest surface point is ``q - dist * normal``.
 
         Outside an obstacle the normal points from its projection onto the solid to ``q`` (the
         gradient of the distance); on or inside the solid it is the nearest face's outward
@@ -491,8 +495,10 @@ class FormationSolver:
         return np.concatenate(parts)[self._coo_to_csc]
 
     def _obstacle_rows(self, lin: NDArray[np.float64], target: NDArray[np.float64]) -> None:
-        """Supporting half-spaces of the nearest obstacles of each goal ``target + lin``: sets the
-        normals (for Ax) and the lower bounds of the obstacle rows."""
+        """Supporting half-spaces of the nearest obstacles of each goal ``target + lin``.
+
+        Sets the normals (for Ax) and the lower bounds of the obstacle rows.
+        """
         assert self._geom is not None
         dist, normal = self._geom.nearest(target + lin)
         order = np.argsort(dist, axis=1, kind="stable")
@@ -544,8 +550,11 @@ class FormationSolver:
         return g / top, p, log_pmd
 
     def _repair(self, lin: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Nudge a degenerate linearisation point (coincident vehicles, a vehicle on the target)
-        along the greedy packing until every direction a_ij, b_i is defined; with its Ax values."""
+        """Nudge a degenerate linearisation point until every direction a_ij, b_i is defined.
+
+        A point is degenerate when vehicles coincide or a vehicle is on the target; it is moved
+        along the greedy packing, and returned with its Ax values.
+        """
         out = lin.copy()
         scale = max(self.d1_m, self.d2_m)
         unit = self._template / np.linalg.norm(self._template, axis=1, keepdims=True)

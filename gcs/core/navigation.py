@@ -157,8 +157,10 @@ def _squircle_sq(U: NDArray, V: NDArray, s: NDArray) -> tuple[NDArray, NDArray, 
 @numba.njit(cache=True, nogil=True)
 def _retract_kernel(pts: NDArray, origin: NDArray, q: NDArray, a: NDArray, kind: NDArray, s: NDArray,
                     k_c: NDArray, scale: float, margin_m: float, iterations: int) -> None:  # pragma: no cover
-    """``NavigationFunction.retract`` in place on ``pts`` (P, 3), ENU m: Newton steps on the most
-    violated clearance until every clearance is at least ``margin_m``."""
+    """``NavigationFunction.retract`` in place on ``pts`` (P, 3), ENU, m.
+
+    Newton steps on the most violated clearance until every clearance is at least ``margin_m``.
+    """
     M = q.shape[0]
     for p in range(pts.shape[0]):
         for _ in range(iterations):
@@ -427,7 +429,7 @@ class NavigationFunction:
         return self.evaluate(x, g).phi
 
     def log_value(self, x: ArrayLike, g: ArrayLike) -> NDArray[np.float64]:
-        """log φ(x, g) (≤ 0), accurate where φ is within 1e-16 of 1."""
+        """Log φ(x, g) (≤ 0), accurate where φ is within 1e-16 of 1."""
         return self.evaluate(x, g).log_phi
 
     def gradient(self, x: ArrayLike, g: ArrayLike) -> NDArray[np.float64]:
@@ -452,9 +454,11 @@ def _evaluate_kernel(x: NDArray, g: NDArray, q: NDArray, a: NDArray, kind: NDArr
                      log_lam_sq: float, phi: NDArray, log_phi: NDArray, grad: NDArray, descent: NDArray,
                      free: NDArray, c_all: NDArray, gc_all: NDArray, work: NDArray,
                      work3: NDArray) -> None:  # pragma: no cover - compiled
-    """φ, log φ, ∇φ (1/m), descent, free, clearance, ∇clearance at normalised points ``x`` for goals ``g``,
-    written into the arrays passed (the kernel allocates nothing, which keeps its compilation short);
-    ``work`` (10, M) and ``work3`` (8, M, 3) are scratch space.
+    """φ, log φ, ∇φ (1/m), descent, free, clearance and ∇clearance at points ``x`` for goals ``g``.
+
+    ``x`` are normalised points. The results are written into the arrays passed (the kernel
+    allocates nothing, which keeps its compilation short); ``work`` (10, M) and ``work3``
+    (8, M, 3) are scratch space.
 
     The equations of the module docstring, point by point (index 0 the workspace, 1.. the
     obstacles mapped onto spheres by h); see ``NavigationFunction.evaluate``.

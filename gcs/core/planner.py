@@ -305,15 +305,21 @@ _GOAL_MARGIN_M = 0.05
 
 
 def _barrier_range(p: PlannerParams) -> float:
-    """Static barriers farther than this (m) cannot become active: ``α c > 2 v_max`` (the
-    speed after the tie-break shift stays below 2 v_max, and ‖∇c‖ ≤ 1)."""
+    """Distance (m) beyond which a static barrier cannot become active.
+
+    There ``α c > 2 v_max``: the speed after the tie-break shift stays below 2 v_max, and
+    ‖∇c‖ ≤ 1.
+    """
     return 2.0 * p.v_max / p.alpha_static
 
 
 def _neighbour_range(p: PlannerParams) -> float:
-    """Neighbours farther than this (m) leave their barrier inactive: ``(α/2) h`` exceeds the largest
-    speed towards them, the nominal's after the tie-break (≤ 1.5 v_max); the frame's share of a row
-    only ever loosens it (``gcs.core.safety.vehicle_rows``)."""
+    """Distance (m) beyond which a neighbour leaves its barrier inactive.
+
+    There ``(α/2) h`` exceeds the largest speed towards the neighbour, the nominal's after the
+    tie-break (≤ 1.5 v_max); the frame's share of a row only ever loosens it
+    (``gcs.core.safety.vehicle_rows``).
+    """
     return p.d1_m + 3.0 * p.v_max / p.alpha_vehicle
 
 
@@ -419,9 +425,11 @@ def _target_rows(pos: NDArray[np.float64], target: tuple[ArrayLike, ArrayLike, f
 
 
 def _compile(nav: NavigationFunction, p: PlannerParams) -> None:
-    """One cycle of two dummy references, so that the compiled kernels of ``gcs.core.navigation`` and
-    ``gcs.core.safety`` are built (or loaded from numba's cache) at construction, not in the first
-    control cycle (a cold build takes seconds)."""
+    """One cycle of two dummy references, to build the compiled kernels at construction.
+
+    The kernels of ``gcs.core.navigation`` and ``gcs.core.safety`` are built (or loaded from
+    numba's cache) then, not in the first control cycle (a cold build takes seconds).
+    """
     centre = (np.asarray(nav.world.workspace.min, float) + np.asarray(nav.world.workspace.max, float)) / 2
     x = centre + np.array([[0.0, 0.0, 0.0], [p.d1_m, 0.0, 0.0]])
     zero = np.zeros((2, 3))
@@ -437,8 +445,11 @@ def _navigation(world: Scenario, p: PlannerParams) -> NavigationFunction:
 
 def _anchor(ref: ReferenceState | None, pos: NDArray[np.float64], vel: NDArray[np.float64],
             p: PlannerParams) -> ReferenceState:
-    """References (P, 3), each restarted at its vehicle's measured state when missing or more
-    than ``reanchor_m`` away (velocity capped at v_max)."""
+    """References (P, 3), each restarted at its vehicle's measured state when missing or too far.
+
+    A reference is too far when more than ``reanchor_m`` away; the restart velocity is capped
+    at v_max.
+    """
     speed = np.linalg.norm(vel, axis=-1, keepdims=True)
     start_vel = np.where(speed > p.v_max, vel * (p.v_max / np.maximum(speed, 1e-300)), vel)
     if ref is None:

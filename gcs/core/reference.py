@@ -72,6 +72,7 @@ class ReferenceResult:
 
     @property
     def pmd_bound(self) -> float:
+        """Bound on the probability of missed detection of the result, ``bound.pmd_bound``."""
         return self.bound.pmd_bound
 
 

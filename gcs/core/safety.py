@@ -159,8 +159,10 @@ def fleet_vehicle_rows(pos_enu: ArrayLike, d_min_m: float, alpha: float, range_m
 @numba.njit(cache=True, nogil=True)
 def _fleet_rows_kernel(p: NDArray, d_min_m: float, alpha: float, range_m: float, frames: NDArray,
                        A: NDArray, b: NDArray) -> None:  # pragma: no cover - compiled
-    """``fleet_vehicle_rows`` into ``A`` (zeros) and ``b`` (−inf) (no frame velocities when ``frames``
-    has no rows)."""
+    """``fleet_vehicle_rows`` written into ``A`` (zeros) and ``b`` (−inf).
+
+    No frame velocities are used when ``frames`` has no rows.
+    """
     n, m = A.shape[0], A.shape[1]
     for i in range(n):
         for k in range(m):
@@ -252,9 +254,12 @@ def _project_kernel(v0: NDArray, A: NDArray, b: NDArray, v_max: float, keep_righ
                     n_reciprocal: int, max_sweeps: int, tol: float, v: NDArray, active: NDArray,
                     resid: NDArray, mu: NDArray, rows: NDArray,
                     scratch: NDArray) -> None:  # pragma: no cover - compiled
-    """``project_velocity`` on (P, 3), (P, K, 3), (P, K), written into velocities ``v`` (P, 3), active
-    counts ``active`` (P,) and residuals ``resid`` (P,) (the kernel allocates nothing, which keeps its
-    compilation short); ``mu``, ``rows`` (K,) and ``scratch`` (3, K) are work space."""
+    """``project_velocity`` on (P, 3), (P, K, 3), (P, K), written into the arrays passed.
+
+    The results go into velocities ``v`` (P, 3), active counts ``active`` (P,) and residuals
+    ``resid`` (P,) (the kernel allocates nothing, which keeps its compilation short); ``mu``,
+    ``rows`` (K,) and ``scratch`` (3, K) are work space.
+    """
     P, K = b.shape
     for p in range(P):
         Ap, bp = A[p], b[p]

@@ -1,10 +1,15 @@
 """``gcs demo``: the embedded default. Router, simulator and ground station on one machine.
 
-It opens the Zenoh router (a session in router mode on the config's endpoint),
-starts ``sitl-sim`` and ``gcs serve`` as separate processes on loopback, records
-every Zenoh sample of the fleet, shows live progress, and when the ground
-station has decided and landed, renders the run report. Everything a run
-produces lands in one directory (default ``runs/<timestamp>``).
+It makes the run's fleet credentials (a CA and a certificate per node, in ``<run>/certs``),
+opens the Zenoh router with the fleet's access control (``gcs.service.router``), starts
+``sitl-sim`` and ``gcs serve`` as separate processes on loopback, records every Zenoh sample
+of the fleet, shows live progress, and when the ground station has decided and landed,
+renders the run report. Everything a run produces lands in one directory (default
+``runs/<timestamp>``).
+
+The nodes speak mutual TLS on a ``tls/localhost`` port of their own; the config's plain
+endpoint (``tcp/127.0.0.1:7447``) stays open for dashboards without credentials, which read
+everything there and can publish nothing that reaches another node.
 """
 
 from __future__ import annotations
@@ -12,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -22,13 +28,17 @@ from typing import Any
 
 import msgspec
 import numpy as np
+import zenoh
 from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
 from gcs.config import DeploymentConfig, VehicleConfig, render_toml
+from gcs.service.router import open_router
+from protocol.access import router_config
+from protocol.credentials import init_ca, issue, node_files
 from protocol.mavlink import parse_endpoint
-from protocol.session import open_session, session_config
+from protocol.session import TlsFiles, session_config
 from protocol.topics import DecodeError, Detection, TargetTrack, VehicleState, decode
 
 __all__ = ["DEFAULT_CONFIG", "DemoResult", "run_demo", "stop_process"]
@@ -37,6 +47,9 @@ DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "sim.toml"
 """``configs/sim.toml`` of the source tree: 3 SITL vehicles, the paper's parameters and world."""
 
 WALL_LIMIT_S = 120.0
+# The demo's own recorder and progress display read through the router as a viewer like any
+# dashboard: the router's access control denies its own in-process session too.
+_VIEWER = "viewer-demo"
 
 
 @dataclass(frozen=True)
@@ -127,17 +140,36 @@ def _script(name: str) -> str:
     return str(exe)
 
 
-def _demo_config(cfg: DeploymentConfig, n_vehicles: int | None, out_dir: Path) -> Path:
-    """The config the ground station flies: the given one, with N SITL vehicles if asked."""
+def _demo_config(cfg: DeploymentConfig, n_vehicles: int | None, out_dir: Path, tls_endpoint: str) -> Path:
+    """The config the ground station flies: the given one, with N SITL vehicles if asked, over TLS."""
     if n_vehicles is not None and n_vehicles != len(cfg.vehicles):
         first = cfg.vehicles[0]
         base = parse_endpoint(first.endpoint)
         vehicles = [VehicleConfig(sysid=k + 1, endpoint=f"udpin:{base.host}:{base.port + k}",
                                   cross_section_m2=first.cross_section_m2) for k in range(n_vehicles)]
         cfg = msgspec.structs.replace(cfg, vehicles=vehicles)
+    creds = node_files(out_dir / "certs", "gcs")
+    zenoh = msgspec.structs.replace(cfg.zenoh, endpoints=[tls_endpoint], ca=str(creds.ca),
+                                    cert=str(creds.cert), key=str(creds.key))
     path = out_dir / "config.toml"
-    path.write_text(render_toml(cfg))
+    defaulted = cfg.defaulted - {"zenoh.endpoints", "zenoh.ca", "zenoh.cert", "zenoh.key"}
+    path.write_text(render_toml(msgspec.structs.replace(cfg, zenoh=zenoh, defaulted=defaulted)))
     return path
+
+
+def _credentials(out_dir: Path, fleet: str, sysids: list[int]) -> Path:
+    """Make the run's fleet CA and certificates: router, ground station, tracker, each vehicle."""
+    certs = out_dir / "certs"
+    init_ca(certs, fleet=fleet, days=7)
+    for node in ("router", "gcs", "tracker", _VIEWER, *(f"vehicle-{s}" for s in sysids)):
+        issue(certs, node, days=7)
+    return certs
+
+
+def _free_tcp_port(host: str) -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
 
 
 def stop_process(proc: subprocess.Popen[Any], grace_s: float = 5.0) -> None:
@@ -159,18 +191,26 @@ def run_demo(cfg: DeploymentConfig, *, out_dir: Path, cold: bool = False, n_vehi
 
     console = console or Console()
     out_dir.mkdir(parents=True, exist_ok=True)
-    config_path = _demo_config(cfg, n_vehicles, out_dir)
     n = n_vehicles or len(cfg.vehicles)
+    sysids = list(range(1, n + 1)) if n_vehicles is not None else cfg.sysids
     router_ep = cfg.zenoh.endpoints[0]
+    tls_ep = f"tls/localhost:{_free_tcp_port('127.0.0.1')}"
+    certs = _credentials(out_dir, cfg.fleet, sysids)
+    config_path = _demo_config(cfg, n_vehicles, out_dir, tls_ep)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     progress = _Progress()
     t_start = time.monotonic()
+    router_files, viewer = node_files(certs, "router"), node_files(certs, _VIEWER)
     try:
-        router = open_session(session_config("router", connect=(), listen=(router_ep,)))
-        session = router.__enter__()
+        router = open_router(router_config(
+            cfg.fleet, sysids, listen=[tls_ep.replace("localhost", "127.0.0.1"), router_ep],
+            ca=str(router_files.ca), cert=str(router_files.cert), key=str(router_files.key),
+            viewers=[_VIEWER], plain_interfaces=["lo"]))
     except Exception as exc:
         return DemoResult(out_dir, None, None, 1,
                           f"cannot open the Zenoh router on {router_ep}: {exc} (is another demo running?)")
+    session = zenoh.open(session_config("client", connect=[tls_ep], tls=TlsFiles(
+        ca=str(viewer.ca), cert=str(viewer.cert), key=str(viewer.key))))
     procs: list[subprocess.Popen[bytes]] = []
     try:
         with Recorder(session, cfg.fleet, out_dir):
@@ -181,7 +221,8 @@ def run_demo(cfg: DeploymentConfig, *, out_dir: Path, cold: bool = False, n_vehi
                         "--source-intensity", repr(cfg.detection.a),
                         "--background", repr(cfg.detection.beta_cps),
                         "--cross-section", repr(cfg.vehicles[0].cross_section_m2),
-                        "--scenario", str(cfg.world.scenario), "--zenoh", router_ep, "--seed", str(seed)]
+                        "--scenario", str(cfg.world.scenario), "--zenoh", tls_ep, "--zenoh-certs", str(certs),
+                        "--seed", str(seed)]
             if cold:
                 sitl_cmd.append("--cold")
             with open(out_dir / "sitl-sim.log", "wb") as sitl_log, \
@@ -195,7 +236,8 @@ def run_demo(cfg: DeploymentConfig, *, out_dir: Path, cold: bool = False, n_vehi
     finally:
         for p in reversed(procs):
             stop_process(p)
-        router.__exit__(None, None, None)
+        session.close()
+        router.close()
 
     det = progress.detection
     decision = det.decision if det is not None and det.decision != "pending" else None

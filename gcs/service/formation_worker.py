@@ -142,8 +142,10 @@ class FormationWorker:
     def submit(self, key: Hashable, solver: FormationSolver | Callable[[], FormationSolver],
                target_pos_enu: NDArray[np.float64],
                prev_positions: NDArray[np.float64] | None = None) -> None:
-        """Ask for ``solver.solve(target_pos_enu, prev_positions)``; replaces a request not yet
-        started. Never blocks (but the first request with a solver pickles it).
+        """Ask for ``solver.solve(target_pos_enu, prev_positions)`` in the worker.
+
+        Replaces a request not yet started. Never blocks (but the first request with a solver
+        pickles it).
 
         ``solver`` is a solver, or a picklable function without arguments that builds one
         (e.g. a ``functools.partial`` of ``FormationSolver``): then it is built in the worker,

@@ -179,6 +179,7 @@ class VehicleLink:
         return self
 
     def close(self) -> None:
+        """Stop reading this link, then close its tlog and its connection."""
         self._stop.set()
         if self._reader is not None:
             self._reader.remove(self)
@@ -204,8 +205,11 @@ class VehicleLink:
 
     @property
     def setpoints_sent(self) -> int:
-        """Set-points sent on this link so far. Not part of the snapshot: it changes every tick,
-        and the loop's snapshot of each vehicle is rebuilt only when the vehicle said something."""
+        """Set-points sent on this link so far.
+
+        Not part of the snapshot: it changes every tick, and the loop's snapshot of each vehicle
+        is rebuilt only when the vehicle said something.
+        """
         with self._lock:
             return self._setpoints_sent
 
@@ -392,6 +396,7 @@ class VehicleLink:
                                 retries=retries, timeout_s=timeout_s, recv_ack=self._recv_ack)
 
     def arm(self, arm: bool = True) -> CommandOutcome:
+        """Arm the vehicle (disarm with ``arm=False``): MAV_CMD_COMPONENT_ARM_DISARM."""
         return self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0 if arm else 0.0,))
 
     def takeoff(self) -> CommandOutcome:
@@ -399,16 +404,20 @@ class VehicleLink:
         return self.command(mavlink.MAV_CMD_NAV_TAKEOFF)
 
     def land(self) -> CommandOutcome:
+        """Land where the vehicle is: MAV_CMD_NAV_LAND (PX4 semantics: NaN parameters)."""
         return self.command(mavlink.MAV_CMD_NAV_LAND)
 
     def set_mode(self, main: int, sub: int = 0) -> CommandOutcome:
+        """Switch to PX4 custom main mode ``main``, sub-mode ``sub``: MAV_CMD_DO_SET_MODE."""
         flags = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         return self.command(mavlink.MAV_CMD_DO_SET_MODE, (float(flags), float(main), float(sub)))
 
     def offboard(self) -> CommandOutcome:
+        """Switch to PX4's OFFBOARD mode, where the vehicle follows the set-points sent."""
         return self.set_mode(Px4MainMode.OFFBOARD)
 
     def hold(self) -> CommandOutcome:
+        """Switch to PX4's AUTO.LOITER mode: the vehicle holds its position."""
         return self.set_mode(Px4MainMode.AUTO, Px4AutoSubMode.LOITER)
 
     # ------------------------------------------------------------------ setpoints
@@ -424,8 +433,10 @@ class VehicleLink:
             self._setpoints_sent += 1
 
     def send_from(self, batch: SetpointBatch, k: int) -> None:
-        """Send row ``k`` of a fleet's ``batch`` (``protocol.mavlink.SetpointBatch``, its target
-        system this vehicle) now: the same frame as ``send_setpoint``; never blocks long.
+        """Send row ``k`` of a fleet's ``batch`` now; never blocks long.
+
+        ``batch`` is a ``protocol.mavlink.SetpointBatch`` whose row ``k`` has this vehicle as its
+        target system; the frame sent is the same as ``send_setpoint``'s.
 
         Raises ValueError for a row the batch refuses (not finite, or not a float32).
         """
@@ -440,8 +451,9 @@ class VehicleLink:
 
 
 def send_setpoints(batch: SetpointBatch, links: Mapping[int, VehicleLink]) -> list[int]:
-    """Send each row of a fleet's ``batch`` to the link of its target system in ``links`` (sysid to
-    link; rows for vehicles not in it are skipped); never blocks long.
+    """Send each row of a fleet's ``batch`` to the link of its target system; never blocks long.
+
+    ``links`` maps sysid to link; rows for vehicles not in it are skipped.
 
     Returns the sysids of the rows refused (not finite): those vehicles get nothing, so that
     their own failsafe acts if it lasts, and the others get theirs.
@@ -502,6 +514,7 @@ class LinkReader:
             self._selector.register(link._selectable(), selectors.EVENT_READ, link)
 
     def start(self) -> LinkReader:
+        """Start the reading thread; returns this reader."""
         self._thread.start()
         return self
 
@@ -519,6 +532,7 @@ class LinkReader:
             self._thread.join(2.0)
 
     def close(self) -> None:
+        """End the reading thread (waiting up to 2 s for it); the links stay open."""
         with self._busy:
             self._closed = True
             self._wake.set()
@@ -533,9 +547,11 @@ class LinkReader:
             self._check_locked(self._polled_at)
 
     def _read_locked(self, ready: list[tuple[selectors.SelectorKey, int]]) -> None:
-        """One datagram from each ready link, then again from those still ready, at most
-        ``_DRAIN_MAX`` rounds. Asking ``epoll`` again (one call for all the links) is cheaper than
-        reading each link until its socket says it is empty (an exception per link)."""
+        """One datagram from each ready link, then again from those still ready.
+
+        At most ``_DRAIN_MAX`` rounds. Asking ``epoll`` again (one call for all the links) is cheaper than
+        reading each link until its socket says it is empty (an exception per link).
+        """
         for _ in range(_DRAIN_MAX):
             if not ready:
                 return

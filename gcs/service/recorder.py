@@ -120,10 +120,12 @@ class Recorder:
 
     @property
     def closed(self) -> bool:
+        """True once the file is closed (``close``)."""
         return self._file is None
 
     @property
     def stats(self) -> RecorderStats:
+        """A copy of the counters so far: lines written per sort, and write failures."""
         with self._lock:
             return RecorderStats(**self._counts)
 

@@ -50,10 +50,12 @@ class CommandOutcome:
 
     @property
     def ok(self) -> bool:
+        """True when the final ACK was MAV_RESULT_ACCEPTED."""
         return self.result == mavlink.MAV_RESULT_ACCEPTED
 
     @property
     def name(self) -> str:
+        """Name of the result (``"ACCEPTED"``, ``"DENIED"``, ...); ``"TIMEOUT"`` when no final ACK came."""
         if self.result is None:
             return "TIMEOUT"
         return MAV_RESULT_NAMES.get(self.result, f"MAV_RESULT({self.result})")

@@ -54,6 +54,7 @@ class Endpoint:
     port: int
 
     def url(self) -> str:
+        """The endpoint as pymavlink's connection string, ``kind:host:port``."""
         return f"{self.kind}:{self.host}:{self.port}"
 
 

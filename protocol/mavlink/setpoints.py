@@ -132,8 +132,10 @@ def setpoint_to_msg(sp: Setpoint, target_system: int, target_component: int = 1,
 
 
 class SetpointBatch:
-    """One SET_POSITION_TARGET_LOCAL_NED per vehicle of a fleet, packed in one go: position,
-    velocity, acceleration feed-forward and yaw (what ``gcs serve`` streams), ENU in, NED out.
+    """One SET_POSITION_TARGET_LOCAL_NED per vehicle of a fleet, packed in one go; ENU in, NED out.
+
+    Each carries position, velocity, acceleration feed-forward and yaw (what ``gcs serve``
+    streams).
 
     ``frame(k, mav, time_boot_ms)`` is the frame ``mav.send(setpoint_to_msg(Setpoint(pos_enu[k],
     vel_enu[k], acc_enu[k], yaw_enu[k]), target_systems[k], target_component, time_boot_ms))``

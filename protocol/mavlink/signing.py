@@ -63,6 +63,7 @@ class SigningKey:
 
     @property
     def secret(self) -> bytes:
+        """The 32 secret bytes, for handing to pymavlink's signing setup; never log them."""
         return self._secret
 
     @property
@@ -123,6 +124,7 @@ class SigningStats:
 
     @property
     def rejected(self) -> int:
+        """Packets rejected so far: unsigned, bad signature or replayed."""
         return self.rejected_unsigned + self.rejected_bad_signature + self.rejected_replay
 
 

@@ -121,6 +121,7 @@ class AutopilotConfig:
 
     @classmethod
     def from_scenario(cls, scenario: Scenario, sysid: int, home_enu: Sequence[float]) -> AutopilotConfig:
+        """The configuration of vehicle ``sysid`` at ``home_enu`` (ENU, m) in ``scenario``'s world."""
         h = tuple(float(c) for c in home_enu)
         return cls(sysid=sysid, workspace=scenario.workspace, origin=scenario.origin,
                    home_enu=(h[0], h[1], h[2]))
@@ -174,6 +175,7 @@ class AutopilotBase:
 
     @property
     def sysid(self) -> int:
+        """The vehicle's MAVLink system id, ``cfg.sysid``."""
         return self.cfg.sysid
 
     def notify(self, text: str, severity: int = M.MAV_SEVERITY_INFO, now_s: float | None = None) -> None:

@@ -143,10 +143,12 @@ class ModeMachine(AutopilotBase):
 
     @property
     def mode_name(self) -> str:
+        """Name of the current PX4 mode (``"OFFBOARD"``, ``"AUTO.LOITER"``...)."""
         return px4_mode_name(*self.mode)
 
     @property
     def failsafe_active(self) -> bool:
+        """True while a failsafe is active (triggered and not yet cleared)."""
         return self._failsafe is not None
 
     # ------------------------------------------------------------------ transitions
