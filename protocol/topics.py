@@ -14,9 +14,15 @@ dashboard in any language can read it. Times ``t``/``t0``/``t1`` are the
 sender's clock in seconds (Unix time when networked, simulated time in
 lockstep). Positions and velocities are ENU metres and m/s in the fleet frame.
 
-Decoding never raises: ``decode`` returns the payload or a ``DecodeError``
-value. Sessions and subscriber callbacks are in ``protocol.session``; this module
-imports no Zenoh, so the pure ground-station core can use the payloads.
+Decoding never raises, whatever arrives: ``decode`` returns the payload or a
+``DecodeError`` value. It refuses a payload longer than ``MAX_PAYLOAD_BYTES``
+before parsing it, nesting deeper than the interpreter's recursion limit, bytes
+that are not UTF-8, NaN or Infinity literals (not JSON), numbers out of a
+field's range (a float beyond the double range, an integer beyond the field's
+bound) and wrong types. Unknown fields are accepted and ignored: a v1 reader
+reads what a newer v1 writer adds (forward compatibility), and nothing of them
+is kept. Sessions and subscriber callbacks are in ``protocol.session``; this
+module imports no Zenoh, so the pure ground-station core can use the payloads.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ import msgspec
 
 __all__ = [
     "DEFAULT_ROUTER",
+    "MAX_PAYLOAD_BYTES",
     "PAYLOAD_VERSION",
     "CountBatch",
     "DecodeError",
@@ -46,12 +53,18 @@ __all__ = [
 
 PAYLOAD_VERSION = 1
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+MAX_PAYLOAD_BYTES = 64 * 1024
+"""Longest payload ``decode`` parses (bytes), well above the largest genuine one (a large team's
+``Formation``); anything longer is refused before the parser sees it."""
 
 _FLEET_RE = re.compile(r"^[A-Za-z0-9_\-]+$")
 
 Vec3 = tuple[float, float, float]
 SysId = Annotated[int, msgspec.Meta(ge=1, le=255)]
-NonNeg = Annotated[int, msgspec.Meta(ge=0)]
+# Integers are bounded: JSON has no limit, and an integer beyond a double's range would
+# overflow where the LRT turns counts into floats.
+NonNeg = Annotated[int, msgspec.Meta(ge=0, le=2**63 - 1)]
+Count = Annotated[int, msgspec.Meta(ge=0, le=2**32 - 1)]
 
 
 # --------------------------------------------------------------------------- keys
@@ -71,33 +84,41 @@ class FleetKeys:
 
     @property
     def prefix(self) -> str:
+        """``radswarm/<fleet>``, the start of every key of the fleet."""
         return f"radswarm/{self.fleet}"
 
     def counts(self, sysid: int | str = "*") -> str:
+        """Key of vehicle ``sysid``'s ``CountBatch`` es (``*``: every vehicle's)."""
         return f"{self.prefix}/vehicle/{sysid}/counts"
 
     def state(self, sysid: int | str = "*") -> str:
+        """Key of vehicle ``sysid``'s ``VehicleState`` (``*``: every vehicle's)."""
         return f"{self.prefix}/vehicle/{sysid}/state"
 
     @property
     def target_track(self) -> str:
+        """Key of the ``TargetTrack``."""
         return f"{self.prefix}/target/track"
 
     @property
     def formation(self) -> str:
+        """Key of the ``Formation``."""
         return f"{self.prefix}/formation"
 
     @property
     def detection(self) -> str:
+        """Key of the ``Detection``."""
         return f"{self.prefix}/detection"
 
     def alive(self, node: str = "*") -> str:
+        """Key of node ``node``'s liveliness token (``*``: every node's); a bad name raises ``ValueError``."""
         if node != "*" and not _FLEET_RE.match(node):
             raise ValueError(f"node name {node!r} is not a valid key chunk")
         return f"{self.prefix}/alive/{node}"
 
     @property
     def everything(self) -> str:
+        """Key expression of every key of the fleet."""
         return f"{self.prefix}/**"
 
     @staticmethod
@@ -121,14 +142,30 @@ def _finite(name: str, *vals: float) -> None:
 
 
 class CountBatch(_Base, frozen=True):
-    """Counts of one detector over ``[t0, t1]`` s (eq. 1 process). ``seq`` increases by 1 per batch."""
+    """Counts of one detector over ``[t0, t1]`` s (the Poisson process of eq. 1).
+
+    Attributes
+    ----------
+    sysid : int
+        The vehicle carrying the detector, 1..255.
+    seq : int
+        Batch number; increases by 1 per batch.
+    t0, t1 : float
+        The interval (s, sender's clock), ``t0 <= t1``, finite.
+    counts : int
+        Counts over the interval, 0..2**32 - 1.
+    cross_section_m2 : float or None
+        The detector's cross-section χ (m², eq. 1) as the sender states it; None: not stated.
+        The ground station refuses a batch stating another χ than its configuration's for that
+        vehicle, and its LRT always uses the configured one.
+    """
 
     sysid: SysId = 1
     seq: NonNeg = 0
     t0: float = 0.0
     t1: float = 0.0
-    counts: NonNeg = 0
-    cross_section_m2: Annotated[float, msgspec.Meta(gt=0)] = 2.77e-6
+    counts: Count = 0
+    cross_section_m2: Annotated[float, msgspec.Meta(gt=0)] | None = None
 
     def __post_init__(self) -> None:
         _finite("t0/t1", self.t0, self.t1)
@@ -186,7 +223,35 @@ class Formation(_Base, frozen=True):
 
 
 class Detection(_Base, frozen=True):
-    """LRT statistic against threshold, Chernoff bounds and the decision."""
+    """LRT statistic against threshold, Chernoff bounds and the decision (eqs. 2-3).
+
+    Attributes
+    ----------
+    t : float
+        Time of the sample (s, the ground station's clock).
+    elapsed_s, deadline_s : float
+        Seconds since the detection window opened; the window's length T (s).
+    statistic, threshold : float
+        The log-likelihood ratio of the counts so far and the threshold J(p) (eq. 2a).
+    pfa_bound, pmd_bound : float
+        Bounds on the probabilities of false alarm and missed detection (eq. 3).
+    decision : str
+        ``"pending"``, ``"radioactive"``, ``"not_radioactive"``, or ``"inconclusive"``: at the
+        deadline, count data of a team member was missing for longer than the station's
+        ``max_data_gap_s`` (``reason`` says whose and how long).
+    decided_at_s : float or None
+        Seconds since the window opened at which the decision was taken.
+    gaps : int
+        Count batches missing from the detectors' sequence numbers.
+    reason : str or None
+        Why the decision was taken; None while pending.
+    refused : dict of str to int
+        Count batches refused so far, by reason: the ground station's checks
+        (``unknown_sysid``, ``cross_section``, ``future``, ``overlap``, ``rate``) and the LRT's
+        own (``before_window``, ``after_deadline``, ``after_decision``, ``duplicate``, ...).
+    data_link_up : bool
+        Whether the station has its data link (the Zenoh router) at ``t``.
+    """
 
     t: float = 0.0
     elapsed_s: float = 0.0
@@ -195,9 +260,12 @@ class Detection(_Base, frozen=True):
     threshold: float = 0.0
     pfa_bound: float = 1.0
     pmd_bound: float = 1.0
-    decision: Literal["pending", "radioactive", "not_radioactive"] = "pending"
+    decision: Literal["pending", "radioactive", "not_radioactive", "inconclusive"] = "pending"
     decided_at_s: float | None = None
     gaps: NonNeg = 0
+    reason: str | None = None
+    refused: dict[str, NonNeg] = msgspec.field(default_factory=dict)
+    data_link_up: bool = True
 
 
 Payload = CountBatch | TargetTrack | VehicleState | Formation | Detection
@@ -217,7 +285,7 @@ class DecodeError:
 
 
 class _Version(msgspec.Struct):
-    v: int
+    v: Annotated[int, msgspec.Meta(ge=0, le=2**31 - 1)]
 
 
 _encoder = msgspec.json.Encoder()
@@ -233,22 +301,74 @@ def encode(payload: Payload) -> bytes:
 
 
 def decode(data: bytes | bytearray | memoryview | str, kind: type[P]) -> P | DecodeError:
-    """Decode JSON into ``kind``; malformed JSON, wrong types or versions give a ``DecodeError``."""
-    raw = data.encode() if isinstance(data, str) else bytes(data)
+    """Decode JSON into ``kind``; never raises.
+
+    Parameters
+    ----------
+    data : bytes-like or str
+        The payload as received (any object with the buffer protocol).
+    kind : type
+        One of the payload structs.
+
+    Returns
+    -------
+    payload or DecodeError
+        The payload, or why it could not be read (see the module docstring for what is refused).
+    """
+    name = getattr(kind, "__name__", repr(kind))
+    decoder = _decoders.get(kind)
+    if decoder is None:
+        return DecodeError(name, "not a payload type of protocol.topics", "")
+    if isinstance(data, str):
+        # Sized in characters first (each is at least one byte): a huge string is never encoded.
+        if len(data) > MAX_PAYLOAD_BYTES:
+            return DecodeError(name, _too_long(len(data)), data[:80])
+        try:
+            raw = data.encode()
+        except UnicodeEncodeError as exc:  # lone surrogates
+            excerpt = data[:80].encode("utf-8", "replace").decode()
+            return DecodeError(name, f"not UTF-8: {exc.reason}", excerpt)
+        if len(raw) > MAX_PAYLOAD_BYTES:
+            return DecodeError(name, _too_long(len(raw)), data[:80])
+    else:
+        # Anything with the buffer protocol: bytes, bytearray, memoryview, msgspec.Raw (the recorder's).
+        try:
+            view = memoryview(data)
+        except TypeError:
+            return DecodeError(name, f"payload is {type(data).__name__}, not bytes or str", "")
+        if view.nbytes > MAX_PAYLOAD_BYTES:
+            head = bytes(data[:80]) if isinstance(data, bytes | bytearray) else b""
+            return DecodeError(name, _too_long(view.nbytes), head.decode("utf-8", "replace"))
+        raw = data if isinstance(data, bytes) else view.tobytes()
     excerpt = raw[:80].decode("utf-8", "replace")
     try:
         version = _version_decoder.decode(raw).v
-    except msgspec.DecodeError as exc:
-        return DecodeError(kind.__name__, f"no version field v: {exc}", excerpt)
+    except (msgspec.DecodeError, RecursionError) as exc:
+        return DecodeError(name, f"no version field v: {_why(exc)}", excerpt)
     if version != PAYLOAD_VERSION:
         return DecodeError(
-            kind.__name__, f"unknown version v={version} (this build reads v={PAYLOAD_VERSION})",
+            name, f"unknown version v={version} (this build reads v={PAYLOAD_VERSION})",
             excerpt,
         )
     try:
-        return _decoders[kind].decode(raw)
-    except (msgspec.DecodeError, ValueError, TypeError) as exc:
-        return DecodeError(kind.__name__, str(exc), excerpt)
+        # The parser checks UTF-8 only in the strings it keeps; an unknown field's must be text too.
+        raw.decode()
+    except UnicodeDecodeError as exc:
+        return DecodeError(name, f"not UTF-8 at byte {exc.start}", excerpt)
+    try:
+        return decoder.decode(raw)
+    except (msgspec.DecodeError, ValueError, TypeError, RecursionError) as exc:
+        return DecodeError(name, _why(exc), excerpt)
+
+
+def _too_long(size: int) -> str:
+    return f"payload of {size} bytes or more is longer than {MAX_PAYLOAD_BYTES} bytes: not parsed"
+
+
+def _why(exc: Exception) -> str:
+    if isinstance(exc, RecursionError):
+        return "nested too deeply"
+    return str(exc)
 
 
 _KINDS: list[tuple[re.Pattern[str], type]] = [

@@ -147,13 +147,13 @@ def test_gap_left_out_of_both_sums_and_reported() -> None:
 def test_refusals_are_reasoned_and_counted() -> None:
     model = DetectionModel()
     fusion = LrtFusion(model, 10.0, start_s=5.0)
-    assert fusion.add_batch(CountBatch(seq=0, t0=4.0, t1=5.0), 2.0) == "before window"
-    assert fusion.add_batch(CountBatch(seq=1, t0=14.5, t1=15.5), 2.0) == "after deadline"
-    assert fusion.add_batch(CountBatch(seq=2, t0=6.0, t1=7.0), 0.5) == "bad mu"
-    assert fusion.add_batch(CountBatch(seq=2, t0=6.0, t1=7.0), math.nan) == "bad mu"
-    assert fusion.add_batch(CountBatch(seq=2, t0=6.0, t1=6.0), 2.0) == "empty interval"
+    assert fusion.add_batch(CountBatch(seq=0, t0=4.0, t1=5.0), 2.0) == "before_window"
+    assert fusion.add_batch(CountBatch(seq=1, t0=14.5, t1=15.5), 2.0) == "after_deadline"
+    assert fusion.add_batch(CountBatch(seq=2, t0=6.0, t1=7.0), 0.5) == "bad_mu"
+    assert fusion.add_batch(CountBatch(seq=2, t0=6.0, t1=7.0), math.nan) == "bad_mu"
+    assert fusion.add_batch(CountBatch(seq=2, t0=6.0, t1=6.0), 2.0) == "empty_interval"
     assert fusion.add_batch_along(CountBatch(seq=2, t0=6.0, t1=7.0), [], np.zeros((0, 3)),
-                                  [0.0], np.zeros((1, 3))) == "bad history"
+                                  [0.0], np.zeros((1, 3))) == "bad_history"
     assert fusion.report(7.0).refused == 6
 
 
@@ -166,7 +166,7 @@ def test_infeasible_deadline_decides_not_radioactive_with_reason() -> None:
     assert s.decision == "not_radioactive" and not s.feasible and s.pmd_bound == 1.0
     assert "not enough information before the deadline" in s.reason
     assert s.decided_at_s == 10.0
-    assert fusion.add_batch(CountBatch(seq=1, t0=9.0, t1=10.0), 2.0) == "after decision"
+    assert fusion.add_batch(CountBatch(seq=1, t0=9.0, t1=10.0), 2.0) == "after_decision"
     assert math.isinf(s.threshold) and decode(encode(s.to_detection()), Detection).threshold == 1e300
 
 
@@ -183,10 +183,10 @@ def test_mean_mu_along_trajectories() -> None:
     ts = np.linspace(4.0, 6.0, 20001)
     ref = np.mean(model.mu(np.hypot(ts - 5.0, 1.0)))
     assert got == pytest.approx(float(ref), rel=1e-4)
-    # The batch's own cross-section is used.
+    # The configured cross-section is used, never the one the batch states.
     fusion = LrtFusion(model, 10.0, start_s=0.0)
-    big = CountBatch(seq=0, t0=2.0, t1=3.0, counts=1, cross_section_m2=4 * model.chi_m2)
-    assert fusion.add_batch_along(big, t, beside, t, target) == "accepted"
+    big = CountBatch(seq=0, t0=2.0, t1=3.0, counts=1, cross_section_m2=model.chi_m2 / 3)
+    assert fusion.add_batch_along(big, t, beside, t, target, chi_m2=4 * model.chi_m2) == "accepted"
     assert fusion._data.mu[0] == pytest.approx(float(model.mu(1.5, chi_m2=4 * model.chi_m2)))
 
 

@@ -115,14 +115,20 @@ def _flown_for_3_s(cfg: DeploymentConfig, t: float) -> GroundStation:
 def test_counts_are_placed_along_the_trajectory_and_unplaceable_ones_are_gaps(cfg: DeploymentConfig) -> None:
     t = 100.0
     gs = _flown_for_3_s(cfg, t)
-    gs.add_counts(CountBatch(sysid=1, seq=0, t0=t + 1.0, t1=t + 1.1, counts=1))   # placed
+    # Vehicle 2's telemetry stops for 2.5 s; its detector's batches still come.
+    pos, target = _hover(cfg), np.array([5.0, -3.0, 0.0])
+    for k in range(1, 51):
+        _feed(gs, t + 2.95 + 0.05 * k, {1: pos[1], 3: pos[3]}, target)
+        gs.step(t + 2.95 + 0.05 * k, 0.05, [1, 2, 3], [1, 2, 3])
+    assert gs.add_counts(CountBatch(sysid=1, seq=0, t0=t + 1.0, t1=t + 1.1, counts=1)) == "accepted"  # placed
     gs.add_counts(CountBatch(sysid=2, seq=0, t0=t + 5.0, t1=t + 5.1, counts=0))   # no trajectory: gap
     gs.add_counts(CountBatch(sysid=3, seq=0, t0=t - 50.0, t1=t - 49.9, counts=0))  # before the window
-    step = gs.step(t + 3.0, 0.05, [1, 2, 3], [1, 2, 3])
+    step = gs.step(t + 5.5, 0.05, [1, 2, 3], [1, 2, 3])
     d = step.detection
     assert d.gaps == 1
+    assert d.refused == {"before_window": 1}
     assert d.statistic > 0.0  # one count where mu > 1
-    assert d.elapsed_s == pytest.approx(3.0, abs=1e-9)
+    assert d.elapsed_s == pytest.approx(5.5, abs=1e-9)
 
 
 def test_a_batch_reads_only_its_window_of_the_history_and_interpolates_the_same() -> None:

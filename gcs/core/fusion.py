@@ -44,6 +44,20 @@ Sequence gaps
     ``gaps``; if it arrives late it is accepted and the gap closes. Duplicates, batches outside
     the window and batches with an unusable SNR are refused with a reason and counted.
 
+Missing data (beyond the paper)
+    The bounds above hold for the data the test got. When a detector's data stops -- lost
+    batches, a killed router, batches an attacker suppressed -- they no longer say what the
+    formation was designed for, and a suppression that picks which batches go missing can bias
+    the statistic either way. So with ``max_gap_s`` the fusion keeps, per member of the team
+    (``expect``), where the time its accepted batches cover ends and its longest uncovered
+    stretch of the window; time while the data link is down (``data_link``) counts as
+    uncovered for every member, whatever arrives for it later. A vehicle outside the team owes
+    no data. If any member's stretch exceeds ``max_gap_s``, the deadline decision is
+    *inconclusive* with the members and seconds in ``reason``, and the sequential rule no longer
+    decides *not radioactive*; an early *radioactive* already decided stays. Only the newest
+    link outage is remembered, so a batch for the time of an older one, arriving after a later
+    one, is credited (batches are folded within seconds of their interval).
+
 Feeding it from the 100 Hz loop
     Keep, per vehicle, a short history of ``(t, pos_enu)`` and one of the target track; on each
     :class:`protocol.topics.CountBatch` call ``add_batch_along(batch, det_t, det_pos_enu,
@@ -57,6 +71,7 @@ Feeding it from the 100 Hz loop
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -69,9 +84,10 @@ from protocol.topics import CountBatch, Detection
 
 __all__ = ["FusionStatus", "LrtFusion", "mean_mu_over_interval"]
 
-Decision = Literal["pending", "radioactive", "not_radioactive"]
+Decision = Literal["pending", "radioactive", "not_radioactive", "inconclusive"]
 
 _EDGE_TOL_S = 1e-9
+_MISSING_LISTED = 5  # members named in an inconclusive decision's reason (a large team's would be long)
 
 
 def mean_mu_over_interval(
@@ -80,7 +96,7 @@ def mean_mu_over_interval(
     tgt_t: ArrayLike, tgt_pos_enu: ArrayLike,
     model: DetectionModel, chi_m2: float | None = None, samples: int = 17,
 ) -> float:
-    """Mean SNR (eq. 2c) over ``[t0, t1]`` s along a detector trajectory relative to the target.
+    r"""Mean SNR (eq. 2c) over ``[t0, t1]`` s along a detector trajectory relative to the target.
 
     Parameters
     ----------
@@ -93,7 +109,7 @@ def mean_mu_over_interval(
     model : DetectionModel
         Background, intensity and default cross-section.
     chi_m2 : float, optional
-        The detector's cross-section (m^2), e.g. ``CountBatch.cross_section_m2``.
+        The detector's cross-section χ (m², eq. 1); default the model's.
     samples : int
         Trapezoid nodes over the interval; positions are linearly interpolated (held constant
         beyond the ends of a history).
@@ -101,7 +117,7 @@ def mean_mu_over_interval(
     Returns
     -------
     float
-        :math:`\\frac{1}{t_1 - t_0}\\int \\mu\\,dt` (mu at ``t0`` for an empty interval).
+        :math:`\frac{1}{t_1 - t_0}\int \mu\,dt` (mu at ``t0`` for an empty interval).
     """
     dt_ = np.asarray(det_t, dtype=float)
     dp = np.asarray(det_pos_enu, dtype=float)
@@ -120,8 +136,11 @@ def mean_mu_over_interval(
 
 @numba.njit(cache=True, nogil=True)
 def _interp_at(t: float, ts: np.ndarray, ps: np.ndarray, k: int, out: np.ndarray) -> int:  # pragma: no cover
-    """Row of ``ps`` at time ``t`` linearly interpolated (held beyond the ends) into ``out``, searching
-    from sample ``k`` on (the nodes come in increasing time); returns the index to start from next."""
+    """Row of ``ps`` at time ``t`` linearly interpolated (held beyond the ends) into ``out``.
+
+    Searches from sample ``k`` on (the nodes come in increasing time); returns the index to start
+    from next.
+    """
     n = ts.shape[0]
     if t <= ts[0]:
         for c in range(3):
@@ -143,8 +162,11 @@ def _interp_at(t: float, ts: np.ndarray, ps: np.ndarray, k: int, out: np.ndarray
 @numba.njit(cache=True, nogil=True)
 def _mean_mu_kernel(t0: float, t1: float, n: int, det_t: np.ndarray, det_p: np.ndarray, tgt_t: np.ndarray,
                     tgt_p: np.ndarray, chi: float, beta: float, a: float) -> float:  # pragma: no cover
-    """``mean_mu_over_interval`` on n equally spaced nodes, trapezoid rule (one count batch: ten
-    a tick for a large team, where numpy's calls on 17 nodes cost tens of microseconds)."""
+    """``mean_mu_over_interval`` on n equally spaced nodes, trapezoid rule.
+
+    Compiled: one count batch costs this ten times a tick for a large team, where numpy's calls on
+    17 nodes cost tens of microseconds.
+    """
     d, g = np.empty(3), np.empty(3)
     kd, kg = 0, 0
     total = 0.0
@@ -219,15 +241,20 @@ class FusionStatus:
     reason: str
     batches: int
     refused: int
+    refused_by: dict[str, int]
 
     def to_detection(self) -> Detection:
-        """The ``radswarm/<fleet>/detection`` payload (non-finite threshold sent as 1e300)."""
+        """The ``radswarm/<fleet>/detection`` payload (non-finite threshold sent as 1e300).
+
+        ``reason`` is sent once decided; ``refused`` holds the refusals by reason.
+        """
         threshold = self.threshold if math.isfinite(self.threshold) else math.copysign(1e300, self.threshold)
         return Detection(
             t=self.t, elapsed_s=self.elapsed_s, deadline_s=self.deadline_s,
             statistic=self.statistic, threshold=threshold,
             pfa_bound=self.pfa_bound, pmd_bound=self.pmd_bound, decision=self.decision,
             decided_at_s=self.decided_at_s, gaps=self.gaps,
+            reason=None if self.decision == "pending" else self.reason, refused=dict(self.refused_by),
         )
 
 
@@ -241,6 +268,39 @@ class _Track:
 
     def gaps(self) -> int:
         return self.last - self.first + 1 - len(self.seen) + self.unusable
+
+
+class _Coverage:
+    """The time one detector's accepted batches cover, and its longest uncovered stretch (s).
+
+    ``end`` is where the covered time ends (sender clock); ``worst`` the longest stretch so far
+    not covered while the vehicle was in the team (``member``).
+    """
+
+    __slots__ = ("end", "member", "worst")
+
+    def __init__(self, t: float) -> None:
+        self.end = t
+        self.worst = 0.0
+        self.member = True
+
+    def cover(self, t0: float, t1: float) -> None:
+        if self.member:
+            self.worst = max(self.worst, t0 - self.end)
+        self.end = max(self.end, t1)
+
+    def join(self, t: float) -> None:
+        # Time outside the team is owed by no one: the uncovered stretch starts now at the earliest.
+        self.member = True
+        self.end = max(self.end, t)
+
+    def leave(self, t: float) -> None:
+        self.worst = max(self.worst, t - self.end)
+        self.member = False
+
+    def longest(self, t: float) -> float:
+        """Longest uncovered stretch up to time ``t`` (s), the one still open included."""
+        return max(self.worst, t - self.end) if self.member else self.worst
 
 
 class LrtFusion:
@@ -265,11 +325,14 @@ class LrtFusion:
     bound_period_s : float
         Between decisions, the reported threshold and bounds are those of the data at most
         this many seconds (of ``report``'s ``t``) old; 0 solves (3b) at every report with new data.
+    max_gap_s : float
+        Longest stretch (s) a member of the team (``expect``) may go without data before the
+        decision is inconclusive (module docstring, "Missing data"); infinite: never.
     """
 
     def __init__(self, model: DetectionModel, deadline_s: float, *, start_s: float | None = None,
                  sequential: bool = False, early_pfa: float | None = None, early_pmd: float = 0.01,
-                 grace_s: float = 0.0, bound_period_s: float = 0.0) -> None:
+                 grace_s: float = 0.0, bound_period_s: float = 0.0, max_gap_s: float = math.inf) -> None:
         if not isinstance(model, DetectionModel):
             raise ValueError(f"model must be a DetectionModel, got {type(model).__name__}")
         if not (math.isfinite(deadline_s) and deadline_s > 0):
@@ -280,6 +343,8 @@ class LrtFusion:
             raise ValueError(f"grace_s must be >= 0, got {grace_s!r}")
         if not (math.isfinite(bound_period_s) and bound_period_s >= 0):
             raise ValueError(f"bound_period_s must be >= 0, got {bound_period_s!r}")
+        if not max_gap_s > 0:
+            raise ValueError(f"max_gap_s must be > 0, got {max_gap_s!r}")
         alpha_e = model.alpha / 2 if early_pfa is None else early_pfa
         if sequential:
             if not 0 < alpha_e < model.alpha:
@@ -306,6 +371,11 @@ class LrtFusion:
         self._decided_at: float | None = None
         self._final: FusionStatus | None = None
         self._reason = ""
+        self._max_gap_s = float(max_gap_s)
+        self._cover: dict[int, _Coverage] = {}
+        self._down: tuple[float, float] | None = None  # the newest outage (from, to); to = inf while down
+        self._link_worst = 0.0
+        self._gap_over = False  # a closed stretch beyond max_gap_s was seen (it stays seen)
 
     # ------------------------------------------------------------------ input
 
@@ -326,22 +396,23 @@ class LrtFusion:
     def add_batch(self, batch: CountBatch, mean_mu: float) -> str:
         """Fold one batch in, with its interval-mean SNR ``mean_mu`` (>= 1, eq. 2c).
 
-        Returns ``"accepted"`` or the reason it was refused (``"duplicate"``, ``"before window"``,
-        ``"after deadline"``, ``"after decision"``, ``"bad mu"``, ``"empty interval"``); refusals
-        are counted in ``status().refused``.
+        Returns ``"accepted"`` or the reason it was refused (``"duplicate"``, ``"before_window"``,
+        ``"after_deadline"``, ``"after_decision"``, ``"bad_mu"``, ``"empty_interval"``); refusals
+        are counted in ``status().refused``. An accepted batch covers its interval of its
+        detector's time (``expect``).
         """
         if not (isinstance(mean_mu, int | float) and math.isfinite(mean_mu) and mean_mu >= 1.0):
-            return self._refuse("bad mu")
+            return self._refuse("bad_mu")
         if batch.t1 - batch.t0 <= 0:
-            return self._refuse("empty interval")
+            return self._refuse("empty_interval")
         if self._final is not None:
-            return self._refuse("after decision")
+            return self._refuse("after_decision")
         if self.start_s is None:
             self.start_s = batch.t0
         if batch.t0 < self.start_s - _EDGE_TOL_S:
-            return self._refuse("before window")
+            return self._refuse("before_window")
         if batch.t1 > self.start_s + self.deadline_s + _EDGE_TOL_S:
-            return self._refuse("after deadline")
+            return self._refuse("after_deadline")
         if self._take_seq(batch) is None:
             return self._refuse("duplicate")
         w = self.model.beta_cps * (batch.t1 - batch.t0)
@@ -349,12 +420,95 @@ class LrtFusion:
         self._data.append(float(mean_mu), w)
         self._stat += batch.counts * log_mu - w * (mean_mu - 1.0)
         self._bound_stale = True
+        self._covered(batch.sysid, batch.t0, batch.t1)
         if self.sequential and self._decision == "pending":
             if self._stat >= self._upper:
                 self._decide("radioactive", batch.t1, "sequential: statistic above log(1/alpha_e)")
-            elif self._stat <= self._lower:
+            elif self._stat <= self._lower and not self._data_missing(batch.t1):
                 self._decide("not_radioactive", batch.t1, "sequential: statistic below log(beta_e)")
         return "accepted"
+
+    def expect(self, sysids: Iterable[int], t: float) -> None:
+        """From time ``t`` (s, sender clock) on, the team is ``sysids``: their data is expected.
+
+        Call it when the window opens and whenever the team changes; a vehicle that leaves owes
+        no data until it is back.
+        """
+        t = self._in_window(t)
+        team = set(sysids)
+        for s, c in self._cover.items():
+            if c.member and s not in team:
+                c.leave(t)
+        for s in team:
+            c = self._cover.get(s)
+            if c is None:
+                self._cover[s] = _Coverage(t)
+            elif not c.member:
+                c.join(t)
+
+    def data_link(self, up: bool, t: float) -> None:
+        """The data link (the batches' way in) is ``up`` or down from time ``t`` (s, sender clock).
+
+        While it is down, the time counts as uncovered for every member of the team.
+        """
+        down_now = self._down is not None and self._down[1] == math.inf
+        if not up and not down_now:
+            self._down = (t, math.inf)
+        elif up and down_now:
+            assert self._down is not None
+            self._down = (self._down[0], t)
+            self._link_worst = max(self._link_worst, self._in_window(t) - self._in_window(self._down[0]))
+
+    def _in_window(self, t: float) -> float:
+        """``t`` clamped into the window (unchanged before its start is known)."""
+        if self.start_s is None:
+            return t
+        return min(max(t, self.start_s), self.start_s + self.deadline_s)
+
+    def _covered(self, sysid: int, t0: float, t1: float) -> None:
+        c = self._cover.get(sysid)
+        if c is None:
+            return  # never in the team: its data is no one's gap
+        d = self._down
+        if d is None or t1 <= d[0] or t0 >= d[1]:
+            c.cover(t0, t1)
+            return
+        # Time while the link was down stays missing, whatever arrives for it later: credit
+        # only what lies outside the outage.
+        if t0 < d[0]:
+            c.cover(t0, d[0])
+        if t1 > d[1]:
+            c.cover(d[1], t1)
+
+    def missing(self, t: float) -> list[tuple[int, float]]:
+        """Members whose data was missing longer than ``max_gap_s`` up to time ``t`` (s), worst first.
+
+        Each as ``(sysid, seconds)``, the longest uncovered stretch within the window (one still
+        open at ``t`` included).
+        """
+        t = self._in_window(t)
+        over = [(s, c.longest(t)) for s, c in self._cover.items()]
+        return sorted(((s, g) for s, g in over if g > self._max_gap_s), key=lambda x: (-x[1], x[0]))
+
+    def _data_missing(self, t: float) -> bool:
+        if not math.isfinite(self._max_gap_s):
+            return False
+        # A closed stretch too long stays so (the worst only grows): remembered, so that the
+        # batches after it do not scan the team again. An open one is not: it may be batches
+        # still waiting in the station's queue for their trajectory, which close it when folded.
+        if not self._gap_over:
+            self._gap_over = any(c.worst > self._max_gap_s for c in self._cover.values())
+        return self._gap_over or bool(self.missing(t))
+
+    def _missing_reason(self, t: float) -> str:
+        over = self.missing(t)
+        names = ", ".join(f"vehicle {s} for {g:.1f} s" for s, g in over[:_MISSING_LISTED])
+        more = f" and {len(over) - _MISSING_LISTED} more" if len(over) > _MISSING_LISTED else ""
+        link = self._link_worst
+        if self._down is not None and self._down[1] == math.inf:
+            link = max(link, self._in_window(t) - self._in_window(self._down[0]))
+        why = f" (data link down for {link:.1f} s)" if link > self._max_gap_s else ""
+        return f"detector data missing: {names}{more}{why}"
 
     def add_gap(self, batch: CountBatch) -> str:
         """Record a batch that arrived but cannot be used (e.g. no trajectory for its interval).
@@ -381,17 +535,18 @@ class LrtFusion:
         return track
 
     def add_batch_along(self, batch: CountBatch, det_t: ArrayLike, det_pos_enu: ArrayLike,
-                        tgt_t: ArrayLike, tgt_pos_enu: ArrayLike) -> str:
+                        tgt_t: ArrayLike, tgt_pos_enu: ArrayLike, chi_m2: float | None = None) -> str:
         """``add_batch`` with the SNR averaged along measured histories (see :func:`mean_mu_over_interval`).
 
-        The batch's own ``cross_section_m2`` is used. A history that cannot be used is refused
-        (``"bad history"``) rather than raised.
+        ``chi_m2`` is the detector's configured cross-section χ (m², eq. 1; default the model's);
+        whatever the batch states is not used (the sender is not trusted with the model). A
+        history that cannot be used is refused (``"bad_history"``) rather than raised.
         """
         try:
             mu = mean_mu_over_interval(batch.t0, batch.t1, det_t, det_pos_enu, tgt_t, tgt_pos_enu,
-                                       self.model, batch.cross_section_m2)
+                                       self.model, chi_m2)
         except ValueError:
-            return self._refuse("bad history")
+            return self._refuse("bad_history")
         return self.add_batch(batch, mu)
 
     # ------------------------------------------------------------------ output
@@ -425,7 +580,7 @@ class LrtFusion:
             threshold=b.threshold, pfa_bound=self._alpha_e + b.pfa_bound, pmd_bound=pmd,
             decision=self._decision, decided_at_s=self._decided_at, gaps=self.gaps,
             p=b.p, feasible=b.feasible, reason=self._reason or b.reason,
-            batches=self._data.n, refused=sum(self._refused.values()),
+            batches=self._data.n, refused=sum(self._refused.values()), refused_by=dict(self._refused),
         )
 
     @property
@@ -438,13 +593,17 @@ class LrtFusion:
         return self.report(t).to_detection()
 
     def report(self, t: float) -> FusionStatus:
-        """State at time ``t`` (sender clock, s); decides by the deadline rule once
-        ``t >= start + deadline + grace``. After a decision the result is frozen (gaps and
-        refusals keep counting)."""
+        """State at time ``t`` (sender clock, s), deciding by the deadline rule when it is time.
+
+        The deadline rule decides once ``t >= start + deadline + grace`` (inconclusive if data was
+        missing too long). After a decision the result is frozen (gaps and refusals keep counting).
+        """
         if self._final is None and self.start_s is not None and \
                 t >= self.start_s + self.deadline_s + self.grace_s:
             b = self._current_bound()
-            if not b.feasible:
+            if self._data_missing(t):
+                self._decide("inconclusive", t, self._missing_reason(t))
+            elif not b.feasible:
                 self._decide("not_radioactive", t, b.reason)
             elif self._stat >= b.threshold:
                 self._decide("radioactive", t, "deadline: statistic >= threshold")
@@ -453,5 +612,6 @@ class LrtFusion:
         if self._final is not None:
             f = self._final
             return FusionStatus(**{**f.__dict__, "t": t, "elapsed_s": max(0.0, t - (self.start_s or t)),
-                                   "gaps": self.gaps, "refused": sum(self._refused.values())})
+                                   "gaps": self.gaps, "refused": sum(self._refused.values()),
+                                   "refused_by": dict(self._refused)})
         return self._snapshot(t)

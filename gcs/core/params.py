@@ -59,6 +59,10 @@ class DetectionConfig(Section, frozen=True):
         Decision deadline T (s) after the team reaches formation, in (0, 3600].
     sequential : bool
         Also decide before the deadline once the evidence guarantees the bounds.
+    max_data_gap_s : float
+        Longest stretch (s) of the detection window a team member's count batches may be missing
+        for, in (0, 3600]; beyond it the deadline decision is "inconclusive", never a verdict
+        (the bounds of eq. 3 hold for the data the LRT got, not for the formation's full exposure).
     """
 
     beta_cps: finite(0.0, 1e6) = 0.00583
@@ -66,6 +70,7 @@ class DetectionConfig(Section, frozen=True):
     alpha: finite(0.0, 1.0, lt=True) = 1e-3
     deadline_s: finite(0.0, 3600.0) = 50.0
     sequential: bool = True
+    max_data_gap_s: finite(0.0, 3600.0) = 2.0
 
 
 

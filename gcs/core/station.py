@@ -28,9 +28,42 @@ Detection window: it opens at the first tick with a non-empty team (the
 interception starts) and the deadline counts from there. A count batch enters
 the LRT with the mean SNR over its interval, computed from the vehicle's
 recorded trajectory and the target track (for batch counts that is the exact
-likelihood ratio of eq. (2c)'s Poisson rates). A batch the station cannot place
-(no trajectory or track over its interval) is left out and counted as a gap;
-one from before the window is refused and counted by the fusion.
+likelihood ratio of eq. (2c)'s Poisson rates), and the cross-section χ (eq. 1)
+configured for its vehicle, never one the batch states. A batch the station
+cannot place (no trajectory or track over its interval) is left out and counted
+as a gap; one from before the window is refused and counted by the fusion.
+
+Count batch checks (beyond the paper): anyone on the Zenoh network can publish
+on ``vehicle/<sysid>/counts`` unless the router's access control stops them
+(docs/architecture.md, "Zenoh key space"), and in peer mode there is no router.
+So ``add_counts`` refuses, before a batch is queued, one
+
+- ``unknown_sysid``: of a vehicle not in the configuration;
+- ``cross_section``: stating a cross-section other than the one configured for that vehicle
+  (None, not stated, passes);
+- ``future``: ending later than the station's time plus ``CLOCK_TOLERANCE_S`` (the station's
+  time is the latest ``t`` it was given: ``step``, ``observe_vehicle``, ``data_link``; the
+  target track's is the sender's and does not count). Before any, every batch is in the future;
+- ``overlap``: starting before the end of the last accepted interval of that detector (a copy
+  of a genuine batch under another ``seq``; exactly adjacent intervals are fine). Out of order
+  batches are refused the same way: on a Zenoh session one publisher's samples keep their
+  order, and a lost one is a gap;
+- ``rate``: beyond a token bucket on batch time, ``RATE_HEADROOM`` times the detectors'
+  nominal ``BATCH_HZ`` with a burst of ``RATE_BURST``. Batch time, not arrival time: a backlog
+  delivered at once after a network hiccup covers the time it covers and passes.
+
+Each check is O(1) and keeps nothing of a refused batch; per vehicle the station keeps the end
+of its last accepted interval and its tokens, so a flood costs its decoding and these
+comparisons and never reaches the queue or the LRT. Refusals are counted by reason in the
+``Detection`` payload (``refused``, with the LRT's own) and logged as warnings, at most one
+line per reason per ``LOG_PERIOD_S`` of station time. What the checks cannot stop is a
+forger who publishes the next interval of a vehicle before the vehicle does: first come,
+first served; only authentication (the router's TLS and access control) tells them apart.
+
+Missing data: the fusion tracks per team member the time its accepted batches cover
+(``gcs.core.fusion``, "Missing data"); ``data_link(False, t)`` -- the service lost the Zenoh
+router -- makes the time until ``data_link(True, t)`` missing for every member. Missing for
+longer than ``detection.max_data_gap_s``, the deadline decision is "inconclusive".
 """
 
 from __future__ import annotations
@@ -54,7 +87,8 @@ from gcs.core.params import StationConfig
 from gcs.core.planner import FleetPlanner, PlannerOutput, PlannerParams
 from protocol.topics import CountBatch, Detection, Formation, TargetTrack
 
-__all__ = ["GroundStation", "StationStep"]
+__all__ = ["BATCH_HZ", "CLOCK_TOLERANCE_S", "LOG_PERIOD_S", "RATE_BURST", "RATE_HEADROOM", "GroundStation",
+           "StationStep"]
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +105,20 @@ _FOLDS_PER_TICK = 10
 # share of a tick late in a 50-vehicle window, so at most twice a second (the statistic is live;
 # the decision itself always takes the bound of all the data).
 _BOUND_PERIOD_S = 0.5
+
+CLOCK_TOLERANCE_S = 0.5
+"""How far (s) a count batch may end beyond the station's time: hosts' clocks (which must agree,
+docs/architecture.md, "Frames and units") and the batch's hop."""
+BATCH_HZ = 10.0
+"""The detectors' nominal batch rate (Hz; docs/architecture.md, "Zenoh key space")."""
+RATE_HEADROOM = 2.0
+"""A detector may send this many times ``BATCH_HZ`` (per second of batch time) before ``rate`` refusals."""
+RATE_BURST = 5.0
+"""Tokens (batches) of a detector's bucket: the burst it may send over the rate."""
+LOG_PERIOD_S = 5.0
+"""At most one warning line per refusal reason per this many seconds of station time."""
+# Two clocks' rounding of one instant: intervals closer than this are adjacent, not overlapping.
+_ADJACENT_S = 1e-6
 
 
 @dataclass(frozen=True)
@@ -138,6 +186,19 @@ class _Track:
         return self.t[-1], np.asarray(self.pos[-1]), np.asarray(self.vel[-1])
 
 
+@dataclass(slots=True)
+class _Source:
+    """What the batch checks keep of one detector.
+
+    Its configured χ (m², eq. 1), the end (s) of its last accepted interval and the tokens of its
+    rate bucket.
+    """
+
+    chi_m2: float
+    end: float = -math.inf
+    tokens: float = RATE_BURST
+
+
 class GroundStation:
     """The 100 Hz loop body of ``gcs serve`` for one deployment (see the module docstring)."""
 
@@ -179,6 +240,12 @@ class GroundStation:
         self._fusion: LrtFusion | None = None
         self._window_start: float | None = None
         self._pending: list[CountBatch] = []
+        self._sources = {s: _Source(chi) for s, chi in self._chi.items()}
+        self._now = -math.inf
+        self._refused: dict[str, int] = {}
+        self._logged_at: dict[str, float] = {}
+        self._link_up = True
+        self._expected: tuple[int, ...] = ()
 
     # ------------------------------------------------------------------ inputs
 
@@ -188,14 +255,51 @@ class GroundStation:
 
     def observe_vehicle(self, sysid: int, t: float, pos_enu: Sequence[float],
                         vel_enu: Sequence[float]) -> None:
-        """A vehicle's measured position (m) and velocity (m/s), ENU, at time ``t``."""
+        """A vehicle's measured position (m) and velocity (m/s), ENU, at time ``t`` (s, station clock)."""
         if sysid in self._tracks:
             self._tracks[sysid].add(t, pos_enu, vel_enu)
+            self._now = max(self._now, t)
 
-    def add_counts(self, batch: CountBatch) -> None:
-        """A detector count batch; folded into the LRT once its interval can be placed."""
-        if batch.sysid in self._tracks:
+    def add_counts(self, batch: CountBatch) -> str:
+        """A detector count batch (eq. 1): checked, then folded into the LRT once it can be placed.
+
+        Parameters
+        ----------
+        batch : CountBatch
+            As received; its interval on the station's clock (s).
+
+        Returns
+        -------
+        str
+            ``"accepted"`` (queued for the LRT), or the reason it was refused: ``"unknown_sysid"``,
+            ``"cross_section"``, ``"future"``, ``"overlap"`` or ``"rate"`` (module docstring).
+        """
+        why = self._check(batch)
+        if why is None:
             self._pending.append(batch)
+            return "accepted"
+        n = self._refused[why] = self._refused.get(why, 0) + 1
+        last = self._logged_at.get(why)
+        # Station time, not a clock: pure, and a flood of one reason costs one line per period.
+        # (Before the station has a time, -inf - -inf is nan: one line, then none until it has.)
+        if last is None or self._now - last >= LOG_PERIOD_S:
+            self._logged_at[why] = self._now
+            log.warning("count batch of sysid %d refused (%s): seq %d over [%.3f, %.3f] s; %d refused "
+                        "for this reason so far", batch.sysid, why, batch.seq, batch.t0, batch.t1, n)
+        return why
+
+    def data_link(self, up: bool, t: float) -> None:
+        """The data link (the Zenoh router) is back (``up``) or lost at time ``t`` (s, station clock).
+
+        While it is down the time counts as missing count data for every team member (see the
+        module docstring), and the ``Detection`` payload says so (``data_link_up``).
+        """
+        self._now = max(self._now, t)
+        if up == self._link_up:
+            return
+        self._link_up = up
+        if self._fusion is not None:
+            self._fusion.data_link(up, t)
 
     def return_home(self) -> None:
         """From now on fly the team back to where each vehicle hovered after take-off.
@@ -209,14 +313,21 @@ class GroundStation:
 
     def step(self, t: float, dt: float, streaming: Sequence[int], active: Sequence[int]) -> StationStep:
         """One tick at time ``t`` (s): new setpoints for ``streaming``, the formation of ``active``."""
+        self._now = max(self._now, t)
         active_set = set(active)
         team = tuple(s for s in self.cfg.sysids if s in active_set and self._tracks[s].t)
         target = self._target_now(t)
         if team and self._window_start is None and target is not None:
             self._window_start = t
-            self._fusion = LrtFusion(self.model, self.cfg.detection.deadline_s, start_s=t,
-                                     sequential=self.cfg.detection.sequential, grace_s=_GRACE_S,
-                                     bound_period_s=_BOUND_PERIOD_S)
+            det = self.cfg.detection
+            self._fusion = LrtFusion(self.model, det.deadline_s, start_s=t, sequential=det.sequential,
+                                     grace_s=_GRACE_S, bound_period_s=_BOUND_PERIOD_S,
+                                     max_gap_s=det.max_data_gap_s)
+            if not self._link_up:
+                self._fusion.data_link(False, t)
+        if self._fusion is not None and team != self._expected:
+            self._fusion.expect(team, t)
+            self._expected = team
         self._fold_counts()
         formation_payload = None
         setpoints: dict[int, PlannerOutput] = {}
@@ -312,8 +423,11 @@ class GroundStation:
         return pos + vel * min(max(t - t_track, 0.0), 0.5), vel
 
     def _formation(self, team: tuple[int, ...], target_pos: NDArray[np.float64]) -> FormationResult | None:
-        """The team's formation: a new result when one was solved, else the last one again (the same
-        object); None while a new team's first one is solved. Place it with ``target + offsets``."""
+        """The team's formation (eq. 4), placed with ``target + offsets``.
+
+        A new result when one was solved, else the last one again (the same object); None while a
+        new team's first one is solved.
+        """
         n = len(team)
         solver = self._solvers.get(n)
         if solver is None:
@@ -381,8 +495,10 @@ class GroundStation:
 
     def _latest(self, ids: Sequence[int]) -> tuple[NDArray[np.float64], NDArray[np.float64],
                                                    NDArray[np.float64]]:
-        """Times (P,) s and positions, velocities (P, 3) m, m/s of the newest samples of vehicles
-        ``ids`` (each has one)."""
+        """The newest samples of vehicles ``ids`` (each has one).
+
+        Times (P,) s, positions (P, 3) m and velocities (P, 3) m/s.
+        """
         tracks = [self._tracks[s] for s in ids]
         return (np.array([tr.t[-1] for tr in tracks]), np.array([tr.pos[-1] for tr in tracks]),
                 np.array([tr.vel[-1] for tr in tracks]))
@@ -404,7 +520,7 @@ class GroundStation:
                 break
             folded += 1
             if b.t0 < self._window_start:
-                self._fusion.add_batch(b, 1.0)  # refused and counted as "before window"
+                self._fusion.add_batch(b, 1.0)  # refused and counted as "before_window"
                 continue
             tr = self._tracks[b.sysid]
             slack = 0.2
@@ -416,13 +532,43 @@ class GroundStation:
                 else:
                     self._fusion.add_gap(b)
                 continue
-            self._fusion.add_batch_along(b, *tr.window(b.t0, b.t1), *self._target.window(b.t0, b.t1))
+            self._fusion.add_batch_along(b, *tr.window(b.t0, b.t1), *self._target.window(b.t0, b.t1),
+                                         chi_m2=self._chi[b.sysid])
         self._pending = keep
+
+    def _check(self, batch: CountBatch) -> str | None:
+        """The reason to refuse ``batch`` (module docstring), or None after taking it in.
+
+        O(1); a refused batch changes nothing, so a forger cannot spend a genuine detector's tokens.
+        """
+        src = self._sources.get(batch.sysid)
+        if src is None:
+            return "unknown_sysid"
+        chi = batch.cross_section_m2
+        if chi is not None and not math.isclose(chi, src.chi_m2, rel_tol=1e-9):
+            return "cross_section"
+        if not batch.t1 <= self._now + CLOCK_TOLERANCE_S:
+            return "future"
+        if batch.t0 < src.end - _ADJACENT_S:
+            return "overlap"
+        # The bucket fills with the batch time the detector's intervals advance, so a backlog
+        # of genuine batches passes and a flood of short intervals does not.
+        earned = RATE_HEADROOM * BATCH_HZ * max(0.0, batch.t1 - src.end)
+        tokens = min(RATE_BURST, src.tokens + earned)
+        if tokens < 1.0:
+            return "rate"
+        src.tokens = tokens - 1.0
+        src.end = batch.t1
+        return None
 
     def _detection(self, t: float) -> Detection:
         if self._fusion is None or self._window_start is None:
-            return Detection(t=t, deadline_s=self.cfg.detection.deadline_s)
-        return self._fusion.status(t)
+            det = Detection(t=t, deadline_s=self.cfg.detection.deadline_s)
+        else:
+            det = self._fusion.status(t)
+        # The station's reasons and the LRT's have different names, so one dict holds both.
+        return msgspec.structs.replace(det, refused={**det.refused, **self._refused},
+                                       data_link_up=self._link_up)
 
 
 def _v3(a: NDArray[np.float64]) -> Vec3:

@@ -36,7 +36,8 @@ def _cell(v: Any) -> str:
 def render_html(summary: Mapping[str, Any], images: Sequence[tuple[str, bytes]]) -> str:
     """One self-contained page: the summary tables and the PNGs as base64 data URIs (no external assets)."""
     decision = summary.get("decision", "none")
-    headline = {"radioactive": "decided: RADIOACTIVE", "not_radioactive": "decided: not radioactive"}.get(
+    headline = {"radioactive": "decided: RADIOACTIVE", "not_radioactive": "decided: not radioactive",
+                "inconclusive": f"inconclusive: {summary.get('decision_reason') or 'no guarantee'}"}.get(
         decision, "no decision")
     scalars = [(k, v) for k, v in summary.items() if k not in ("vehicles", "warnings")]
     rows = "\n".join(f"<tr><th>{html.escape(k)}</th><td>{_cell(v)}</td></tr>" for k, v in scalars)

@@ -113,7 +113,10 @@ class TargetSeries:
 
 @dataclass(frozen=True, eq=False)
 class DetectionSeries:
-    """LRT statistic, threshold and Chernoff bounds over receive time, and the last sample."""
+    """LRT statistic, threshold and Chernoff bounds over receive time, and the last sample.
+
+    ``data_link_up`` is whether each sample said the ground station had its data link.
+    """
 
     t_s: FloatArray
     statistic: FloatArray
@@ -122,6 +125,7 @@ class DetectionSeries:
     pmd_bound: FloatArray
     decision: tuple[str, ...]
     last: Detection | None
+    data_link_up: BoolArray
 
 
 @dataclass(frozen=True)
@@ -153,6 +157,7 @@ class RunData:
 
     @property
     def sysids(self) -> list[int]:
+        """The vehicles of the run (those with a tlog), in increasing order."""
         return sorted(self.vehicles)
 
     @property
@@ -363,6 +368,7 @@ def _read_zenoh(path: Path, directory: Path, fleet: str | None, vehicles: dict[i
         pmd_bound=np.array([p.pmd_bound for _, p in dets], float),
         decision=tuple(p.decision for _, p in dets),
         last=dets[-1][1] if dets else None,
+        data_link_up=np.array([p.data_link_up for _, p in dets], bool),
     )
     state_series = {}
     for sysid, rows in sorted(states.items()):

@@ -23,7 +23,12 @@ position, so no distance is made up across a gap. On that grid:
   time (d2, eq. 3e, always binds); ``min_vehicle_target_airborne_m`` counts
   airborne vehicles only.
 
-The decision fields of the summary come from the last ``detection`` sample.
+The decision fields of the summary come from the last ``detection`` sample:
+``decision`` (``"inconclusive"`` when detector data was missing too long, then
+``decision_reason`` says whose), ``refused_batches`` (count batches the ground
+station refused, by reason) and ``data_link_up``. ``data_link_losses`` and
+``data_link_down_s`` come from every sample: how often the samples went from
+data link up to down, and the receive time from a sample saying down to the next.
 """
 
 from __future__ import annotations
@@ -243,6 +248,8 @@ def summarize(run: RunData, d1_m: float, d2_m: float, *, scenario: str | None = 
     last = run.detection.last
     decision = last.decision if last is not None else "none"
     radioactive = {"radioactive": True, "not_radioactive": False}.get(decision)
+    link = run.detection.data_link_up
+    down_spans = np.diff(run.detection.t_s)[~link[:-1]] if link.size else np.zeros(0)
 
     def at(col: int) -> float:
         return round(float(g.grid_s[col] - t0), 6)
@@ -265,6 +272,11 @@ def summarize(run: RunData, d1_m: float, d2_m: float, *, scenario: str | None = 
         "deadline_s": _num(last.deadline_s) if last is not None else None,
         "elapsed_s": _num(last.elapsed_s) if last is not None else None,
         "gaps": last.gaps if last is not None else None,
+        "decision_reason": last.reason if last is not None else None,
+        "refused_batches": dict(sorted(last.refused.items())) if last is not None else {},
+        "data_link_up": last.data_link_up if last is not None else None,
+        "data_link_losses": int(np.sum(link[:-1] & ~link[1:])) + int(link.size > 0 and not link[0]),
+        "data_link_down_s": round(float(down_spans.sum()), 6),
         "formation_pmd_bound": float(fin[-1]) if (fin := run.formation_pmd_bound[
             np.isfinite(run.formation_pmd_bound)]).size else None,
     }
@@ -343,6 +355,10 @@ def summary_line(summary: Mapping[str, Any]) -> str:
             f" at {at:.1f} s" if at is not None else "")
         pfa, pmd = (math.nan if summary.get(k) is None else summary[k] for k in ("pfa_bound", "pmd_bound"))
         bounds = f"PFA <= {pfa:.2g}, PMD <= {pmd:.2g}"
+    elif decision == "inconclusive":
+        at = summary.get("decided_at_s")
+        head = "INCONCLUSIVE" + (f" at {at:.1f} s" if at is not None else "")
+        bounds = summary.get("decision_reason") or "detector data missing"
     else:
         head, bounds = "no decision", f"detection {decision}"
     return (f"{head} ({bounds}); min inter-vehicle {m('min_inter_vehicle_m')} airborne "

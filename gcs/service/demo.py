@@ -250,6 +250,10 @@ def run_demo(cfg: DeploymentConfig, *, out_dir: Path, cold: bool = False, n_vehi
     assert det is not None
     # The bound that qualifies a decision is the one on its own error: a false alarm for
     # "radioactive", a missed detection for "not radioactive".
+    if decision == "inconclusive":
+        return DemoResult(out_dir, decision, det.decided_at_s, 0,
+                          f"inconclusive at t = {det.decided_at_s:.1f} s: {det.reason or 'no guarantee'}; "
+                          f"run written to {out_dir}")
     if decision == "radioactive":
         word, bound = "RADIOACTIVE", f"probability of false alarm <= {det.pfa_bound:.1e}"
     else:
