@@ -12,11 +12,13 @@ order, each a method:
     takes over.
 ``_read``
     what Zenoh delivered (``Inbox``: the newest target track, the count
-    batches) and the vehicles' links, drained on the loop's own thread
+    batches from a bounded queue per vehicle, whether the session has its
+    router) and the vehicles' links, drained on the loop's own thread
     (``LinkReader.poll``) so that a fleet's telemetry does not queue behind the
     GIL; a snapshot of each vehicle.
 ``_observe``
-    the new positions, the track and the batches into the station; which
+    the data link's state when it changed (router lost or back), the new
+    positions, the track and the batches into the station; which
     vehicles stream and which fly in the team (``Fleet``), and team members seen
     out of offboard to their bring-up sequencers.
 ``_step``
@@ -32,15 +34,17 @@ order, each a method:
 
 The collaborators are passed in: the ``Fleet`` over its links and their
 ``LinkReader``, the ``GroundStation``, the ``ZenohPublisher``, the ``Inbox`` the
-Zenoh subscribers fill, and the ``Clock``. ``gcs.service.serve.serve`` builds
+Zenoh subscribers and transport events fill, and the ``Clock``. ``gcs.service.serve.serve`` builds
 the real ones; a test can build a loop of its own and call ``tick`` itself.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Collection, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Literal
@@ -57,7 +61,8 @@ from protocol.mavlink import SetpointBatch, mavlink
 from protocol.topics import CountBatch, Detection, FleetKeys, Formation, TargetTrack, VehicleState, encode
 
 __all__ = [
-    "SYSTEM_CLOCK", "Clock", "Inbox", "SendCadence", "ServeLoop", "ServeResult", "Tick", "ZenohPublisher",
+    "COUNTS_QUEUE_PER_KEY", "SYSTEM_CLOCK", "Clock", "Inbox", "SendCadence", "ServeLoop", "ServeResult",
+    "Tick", "ZenohPublisher",
 ]
 
 log = logging.getLogger(__name__)
@@ -65,6 +70,22 @@ log = logging.getLogger(__name__)
 _RETURN_TIMEOUT_S = 60.0
 _PUBLISH_HZ = 10.0
 _REPORT_PERIOD_S = 5.0
+_DROP_LOG_PERIOD_S = 5.0
+
+COUNTS_QUEUE_PER_KEY = 64
+"""The most count batches the ``Inbox`` holds for one key (one vehicle) until the ticks take them.
+
+A vehicle's batches come at 10 Hz and a tick takes them every 10 ms, so a queue holds one
+at a time; a tick stalled for a second leaves ten in each (the bound is per key, so a
+hundred vehicles need no more). The bound is six times that, room for the burst a sender's
+link releases at once after a hiccup on top of a stall, yet a flood on one key holds no more
+than this many batches of memory.
+"""
+# The most batches of one key the tick hands the station per second: ten times a vehicle's
+# rate, so the backlog of a stall drains within a tenth of the stall, while a flood on one key
+# takes a tenth of what the station folds (``gcs.core.station``, 10 a tick at 100 Hz) and the
+# other keys' batches are not queued behind it there.
+_COUNTS_TAKE_HZ = 100.0
 
 
 @dataclass(frozen=True)
@@ -140,11 +161,12 @@ class Tick:
 
 @dataclass(frozen=True)
 class _Reading:
-    """What a tick read: each vehicle's snapshot by sysid, and what Zenoh delivered since the last."""
+    """What a tick read: each vehicle's snapshot by sysid, what Zenoh delivered, the router's state."""
 
     snaps: dict[int, VehicleSnapshot]
     track: TargetTrack | None
     batches: list[CountBatch]
+    router_up: bool | None
 
 
 class SendCadence:
@@ -179,33 +201,163 @@ class SendCadence:
 
 
 class Inbox:
-    """What Zenoh delivered for the next tick: the newest target track and the count batches.
+    """What Zenoh delivered for the next tick: the target track, the count batches, the router's state.
 
     ``on_track`` and ``on_counts`` are subscriber callbacks (``protocol.session.safe_handler``'s
-    ``on_payload``), called on Zenoh's threads; ``take`` is the tick's.
+    ``on_payload``) and ``on_transport`` a transport-events listener's, all called on Zenoh's
+    threads; ``router_grace_over`` is called on a timer's, ``take`` on the tick's.
+
+    Only the newest track is kept. Count batches wait in a queue per key (one per vehicle's
+    ``vehicle/<sysid>/counts``) of at most ``queue_per_key``; a batch that finds its key's
+    queue full is dropped and counted for that key (``dropped``), with a rate-limited
+    WARNING. ``take`` hands out at most ``per_key`` batches of each key, so a
+    sender flooding one key fills that key's queue only, and neither loses nor holds up the
+    other keys' batches, here or in the station's queue behind.
+
+    The data link is up while the session has a router. Losing the last one is logged as a
+    WARNING at once, one coming back as INFO, and ``take`` tells the tick which state the
+    station should know.
+
+    Parameters
+    ----------
+    queue_per_key : int
+        The most count batches one key holds until the ticks take them.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, queue_per_key: int = COUNTS_QUEUE_PER_KEY) -> None:
         self._lock = threading.Lock()
+        self._queue_per_key = queue_per_key
         self._track: TargetTrack | None = None
-        self._batches: list[CountBatch] = []
+        # Each batch with its arrival number: ``take`` hands out several keys' in arrival order.
+        self._batches: dict[str, deque[tuple[int, CountBatch]]] = {}
+        self._arrivals = 0
+        self._dropped: dict[str, int] = {}
+        self._next_drop_log = -math.inf
+        self._routers: set[str] = set()
+        self._router_up: bool | None = None
+        self._down_since: float | None = None
+        self._closed = False
+
+    def close(self) -> None:
+        """Take no more batches: the mission is over (the landing that follows takes seconds)."""
+        with self._lock:
+            self._closed = True
+            self._batches.clear()
+
+    @property
+    def dropped(self) -> dict[str, int]:
+        """Count batches dropped so far, by key (a key that dropped none is absent)."""
+        with self._lock:
+            return dict(self._dropped)
+
+    @property
+    def router_up(self) -> bool | None:
+        """Whether the session has a router: None until one connects or ``router_grace_over``."""
+        with self._lock:
+            return self._router_up
 
     def on_track(self, _key: str, track: TargetTrack) -> None:
         """A target track sample; only the newest one is kept."""
         with self._lock:
             self._track = track
 
-    def on_counts(self, _key: str, batch: CountBatch) -> None:
-        """A detector's count batch; every one is kept."""
+    def on_counts(self, key: str, batch: CountBatch) -> None:
+        """A detector's count batch on ``key``: queued, or dropped and counted if that key's queue is full."""
         with self._lock:
-            self._batches.append(batch)
+            if self._closed:
+                return
+            queue = self._batches.setdefault(key, deque())
+            if len(queue) < self._queue_per_key:
+                self._arrivals += 1
+                queue.append((self._arrivals, batch))
+                return
+            self._dropped[key] = on_key = self._dropped.get(key, 0) + 1
+            now = time.monotonic()
+            if now < self._next_drop_log:
+                return
+            self._next_drop_log = now + _DROP_LOG_PERIOD_S
+            total = sum(self._dropped.values())
+        log.warning("Zenoh inbox: %s floods count batches faster than the loop takes them: its queue of %d "
+                    "is full and the newest are dropped (%d on it so far, %d on every key; logged at most "
+                    "every %.0f s)", key, self._queue_per_key, on_key, total, _DROP_LOG_PERIOD_S)
 
-    def take(self) -> tuple[TargetTrack | None, list[CountBatch]]:
-        """The newest track and the batches since the last ``take`` (None, [] when nothing came)."""
+    def on_transport(self, event: zenoh.TransportEvent) -> None:
+        """A transport of the session opened or closed (``SessionInfo.declare_transport_events_listener``).
+
+        Only routers count; the state changes when the first one opens or the last one closes.
+        """
+        try:
+            transport = event.transport
+            if transport.whatami != zenoh.WhatAmI.ROUTER:
+                return
+            zid, opened = str(transport.zid), event.kind == zenoh.SampleKind.PUT
+            now = time.monotonic()
+            with self._lock:
+                if not opened and zid not in self._routers:
+                    return
+                was = self._router_up
+                if opened:
+                    self._routers.add(zid)
+                else:
+                    self._routers.discard(zid)
+                up = self._router_up = bool(self._routers)
+                down_s = None if self._down_since is None else now - self._down_since
+                if up:
+                    self._down_since = None
+                elif was:
+                    self._down_since = now
+        except Exception:
+            # Never into Zenoh's thread; the next event sets the state again.
+            log.exception("Zenoh transport event %r", event)
+            return
+        if up and not was:
+            if down_s is None:
+                log.info("Zenoh router connected (router %s)", zid)
+            else:
+                log.info("Zenoh router back after %.1f s without one: count batches and target track "
+                         "come again (router %s)", down_s, zid)
+        elif was and not up:
+            log.warning("Zenoh router lost: no count batches or target track until it is back; the team "
+                        "keeps flying its last formation around the target's last known position, keeping "
+                        "d1 and d2, and the station is told that its data link is down (router %s)", zid)
+
+    def router_grace_over(self, grace_s: float, where: str) -> None:
+        """``grace_s`` after the session was asked for a router at ``where``: warn if none came."""
         with self._lock:
-            track, batches = self._track, self._batches
-            self._track, self._batches = None, []
-        return track, batches
+            if self._router_up is not None:
+                return
+            self._router_up = False
+            self._down_since = time.monotonic() - grace_s
+        log.warning("no Zenoh router at %s after %.0f s: no count batches or target track until one "
+                    "answers; gcs serve keeps waiting for it", where, grace_s)
+
+    def take(self, per_key: int) -> tuple[TargetTrack | None, list[CountBatch], bool | None]:
+        """What the tick takes: the newest track, batches in arrival order, the router's state.
+
+        Parameters
+        ----------
+        per_key : int
+            The most batches taken of one key; the rest wait for the next take.
+
+        Returns
+        -------
+        track : TargetTrack or None
+            The newest track since the last take, None if none came.
+        batches : list of CountBatch
+            Up to ``per_key`` of each key's oldest batches.
+        router_up : bool or None
+            As the ``router_up`` property.
+        """
+        taken: list[tuple[int, CountBatch]] = []
+        with self._lock:
+            track, self._track = self._track, None
+            for key, queue in list(self._batches.items()):
+                taken.extend(queue.popleft() for _ in range(min(per_key, len(queue))))
+                if not queue:
+                    del self._batches[key]
+            router_up = self._router_up
+        taken.sort(key=lambda arrival: arrival[0])
+        return track, [b for _, b in taken], router_up
 
 
 class ZenohPublisher:
@@ -229,12 +381,15 @@ class ZenohPublisher:
                                                     congestion_control=zenoh.CongestionControl.BLOCK)
 
     def state(self, state: VehicleState) -> None:
+        """Publish a vehicle's state under its ``vehicle/<sysid>/state``."""
         self._state[state.sysid].put(encode(state))
 
     def formation(self, formation: Formation) -> None:
+        """Publish the team's formation."""
         self._formation.put(encode(formation))
 
     def detection(self, detection: Detection) -> None:
+        """Publish the detection (waiting out congestion)."""
         self._detection.put(encode(detection))
 
 
@@ -275,6 +430,9 @@ class ServeLoop:
         self._period = 1.0 / rates.loop_hz
         self._cadence = SendCadence(rates.setpoint_hz, self._period)
         self._publish_every = max(1, int(rates.loop_hz / _PUBLISH_HZ))
+        self._take_per_key = max(1, math.ceil(_COUNTS_TAKE_HZ / rates.loop_hz))
+        # What the station was last told of its data link; it starts up.
+        self._data_link_up = True
         self._pending: SetpointBatch | None = None
         self._unsendable: set[int] = set()
         self._observed: dict[int, float] = {}
@@ -301,9 +459,11 @@ class ServeLoop:
             busy.append(now - tick.t_s)
             if now - last_report > _REPORT_PERIOD_S:
                 b = sorted(busy)
-                log.info("loop: %d ticks, %d overruns, tick compute p50 %.1f ms p99 %.1f ms, team %s",
+                router = {True: "up", False: "DOWN", None: "awaited"}[self._inbox.router_up]
+                log.info("loop: %d ticks, %d overruns, tick compute p50 %.1f ms p99 %.1f ms, team %s, "
+                         "Zenoh router %s, count batches dropped %d",
                          self._ticks, self._overruns, 1e3 * b[len(b) // 2], 1e3 * b[int(len(b) * 0.99)],
-                         list(tick.active))
+                         list(tick.active), router, sum(self._inbox.dropped.values()))
                 busy.clear()
                 last_report = now
             next_tick += self._period
@@ -316,6 +476,7 @@ class ServeLoop:
             else:
                 stop.wait(delay)
         stop.set()
+        self._inbox.close()
         self._fleet.land_all()
         wall = self._clock.wall()
         for link in self._fleet.links.values():
@@ -354,14 +515,19 @@ class ServeLoop:
 
     def _read(self) -> _Reading:
         """Take what Zenoh delivered, drain the links, snapshot every vehicle."""
-        track, batches = self._inbox.take()
+        track, batches, router_up = self._inbox.take(self._take_per_key)
         if self._reader is not None:
             self._reader.poll()
-        return _Reading({sysid: link.snapshot() for sysid, link in self._fleet.links.items()}, track, batches)
+        return _Reading({sysid: link.snapshot() for sysid, link in self._fleet.links.items()}, track, batches,
+                        router_up)
 
     def _observe(self, now_s: float, wall_s: float, reading: _Reading) -> tuple[list[int], list[int]]:
         """Feed the station what was read; the vehicles streaming and those active (the team)."""
         snaps = reading.snaps
+        # The data link first: batches of the tick the router came back in are its first data.
+        if reading.router_up is not None and reading.router_up != self._data_link_up:
+            self._data_link_up = reading.router_up
+            self._station.data_link(reading.router_up, wall_s)
         if reading.track is not None:
             self._station.observe_target(reading.track)
         for sysid, s in snaps.items():
@@ -372,8 +538,8 @@ class ServeLoop:
                 # On the station's (wall) clock: as old as it is on the links' clock.
                 self._station.observe_vehicle(sysid, wall_s - (now_s - s.pos_time_s), s.pos_enu, s.vel_enu)
         for b in reading.batches:
-            if b.sysid in snaps:
-                self._station.add_counts(b)
+            # Every batch goes in: the station refuses and counts those of strangers.
+            self._station.add_counts(b)
         self._fleet.notice(snaps)
         return self._fleet.streaming(snaps), self._fleet.active(snaps)
 

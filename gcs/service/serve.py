@@ -9,6 +9,10 @@ and :class:`gcs.core.station.GroundStation` -- puts the loop's thread under the
 configured scheduling, and runs the loop until it has decided (and landed, if so
 configured) or is stopped. On Ctrl-C or SIGTERM (``install_signal_handlers``)
 every vehicle lands where it is before the process exits.
+
+The session's transport events go to the ``Inbox`` too: losing the router is
+logged as a WARNING at once and told to the station by the next tick, as is its
+return; no router within ``_ROUTER_GRACE_S`` of the start is warned of as well.
 """
 
 from __future__ import annotations
@@ -40,6 +44,9 @@ log = logging.getLogger(__name__)
 # long for the GIL. A short interval bounds that wait (a switch happens only when a
 # thread is waiting, so it costs little).
 _SWITCH_INTERVAL_S = 0.0005
+# How long gcs serve waits for a router before warning that it has none: longer than a router
+# on loopback or a LAN takes to answer, short against the minutes of a mission.
+_ROUTER_GRACE_S = 2.0
 
 
 def _realtime_loop(priority: int) -> Callable[[], None]:
@@ -122,18 +129,30 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None, stop: threading
     switch_interval = sys.getswitchinterval()
     sys.setswitchinterval(_SWITCH_INTERVAL_S)
     restore_priority = _realtime_loop(cfg.rates.loop_realtime_priority)
+    inbox = Inbox()
+    # A client's session opens only once it has a router: the warning cannot wait for it.
+    grace = threading.Timer(_ROUTER_GRACE_S, inbox.router_grace_over,
+                            (_ROUTER_GRACE_S, ", ".join(cfg.zenoh.endpoints)))
+    grace.daemon = True
+    grace.start()
     try:
         with open_session(cfg.zenoh_session_config()) as session:
-            token = session.liveliness().declare_token(keys.alive("gcs"))
-            inbox = Inbox()
-            session.declare_subscriber(keys.target_track, safe_handler(TargetTrack, inbox.on_track))
-            session.declare_subscriber(keys.counts("*"), safe_handler(CountBatch, inbox.on_counts))
-            publisher = ZenohPublisher(session, keys, cfg.sysids)
-            loop = ServeLoop(fleet, station, publisher, inbox, rates=cfg.rates, on_decision=cfg.on_decision,
-                             reader=start_links(links), clock=clock)
-            result = loop.run(stop)
-            token.undeclare()
+            # With history, the router already connected counts as connecting now.
+            events = session.info.declare_transport_events_listener(inbox.on_transport, history=True)
+            try:
+                token = session.liveliness().declare_token(keys.alive("gcs"))
+                session.declare_subscriber(keys.target_track, safe_handler(TargetTrack, inbox.on_track))
+                session.declare_subscriber(keys.counts("*"), safe_handler(CountBatch, inbox.on_counts))
+                publisher = ZenohPublisher(session, keys, cfg.sysids)
+                loop = ServeLoop(fleet, station, publisher, inbox, rates=cfg.rates,
+                                 on_decision=cfg.on_decision, reader=start_links(links), clock=clock)
+                result = loop.run(stop)
+                token.undeclare()
+            finally:
+                # Closing the session closes the router's transport: no loss to warn of.
+                events.undeclare()
     finally:
+        grace.cancel()
         stop.set()
         sys.setswitchinterval(switch_interval)
         restore_priority()
