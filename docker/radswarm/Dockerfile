@@ -3,8 +3,8 @@
 # Build from the repository root (the context is the source tree):
 #   docker build -f docker/radswarm/Dockerfile -t radswarm .
 #
-# No key or site config is baked in: mount the deployment TOML and the MAVLink
-# signing key at run time (see docker/README.md).
+# No key or site config is baked in: mount the deployment TOML, the MAVLink
+# signing key and the Zenoh credentials at run time (see docker/README.md).
 
 FROM python:3.11-slim AS build
 # A compiler for any dependency without a wheel for this platform (e.g. arm64 boards).
@@ -23,9 +23,13 @@ COPY --from=build /wheels /wheels
 RUN pip install --no-cache-dir --no-index --find-links /wheels radswarm \
     && rm -rf /wheels
 
+# The mount points of the data volume and of the Zenoh credentials volumes of
+# docker/compose.yaml, owned by the user: an empty named volume takes this owner and mode
+# when first mounted, so docker/credentials.sh can write into it without root.
 RUN useradd --create-home --uid 10001 radswarm \
-    && mkdir -p /var/lib/radswarm \
-    && chown radswarm:radswarm /var/lib/radswarm
+    && mkdir -p /var/lib/radswarm /etc/radswarm/ca /etc/radswarm/certs \
+    && chown radswarm:radswarm /var/lib/radswarm /etc/radswarm/ca /etc/radswarm/certs \
+    && chmod 700 /etc/radswarm/ca /etc/radswarm/certs
 COPY docker/radswarm/warm_cache.py /usr/local/lib/radswarm/warm_cache.py
 USER radswarm
 WORKDIR /home/radswarm
