@@ -470,7 +470,8 @@ def _dotted(parts: list[str | int]) -> str:
     return out
 
 
-_CHOICES = {"on_decision": ("hold", "land"), "zenoh.mode": ("client", "peer")}
+_CHOICES = {"on_decision": ("hold", "land"), "zenoh.mode": ("client", "peer"),
+            "safety.on_data_loss": ("continue", "hold")}
 
 
 def _from_validation(where: str, raw: Any, msg: str) -> ConfigError:

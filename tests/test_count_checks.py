@@ -368,3 +368,21 @@ def test_the_summary_reports_refusals_the_data_link_and_an_inconclusive_decision
     assert s["data_link_up"] is True and s["data_link_losses"] == 1
     assert s["data_link_down_s"] == pytest.approx(3.0)
     assert summary_line(s).startswith("INCONCLUSIVE at 10.0 s (detector data missing: vehicle 1 for 3.0 s)")
+
+
+@pytest.mark.parametrize("policy", ["continue", "hold"])
+def test_without_data_the_team_keeps_its_formation_or_holds_as_configured(cfg: DeploymentConfig,
+                                                                          policy: str) -> None:
+    """safety.on_data_loss: "continue" keeps flying the last formation, "hold" stops where it was."""
+    c = msgspec.structs.replace(cfg, safety=msgspec.structs.replace(cfg.safety, on_data_loss=policy))
+    down = (8.0, 12.0)
+    gs = Wrapped(c, link=lambda t: not down[0] <= t < down[1])
+    res = run_lockstep(c, hot=False, seed=COLD_SEED, max_time_s=14.0, stop_at_decision=False, station=gs)
+    # Stopping from the formation's speed takes the first seconds; then it stays put.
+    k0, k1 = np.searchsorted(res.t, down[0] + 2.5), np.searchsorted(res.t, down[1])
+    spread = np.linalg.norm(res.pos_enu[k1] - res.pos_enu[k0], axis=1)
+    if policy == "hold":
+        assert spread.max() < 0.05, spread   # every vehicle stopped where it was
+    else:
+        assert spread.max() > 0.05, spread   # still flying its place around the carried-on target
+    assert res.min_inter_vehicle_m >= c.safety.d1_m and res.min_vehicle_target_m >= c.safety.d2_m

@@ -9,7 +9,7 @@ section is decoded (``msgspec``), so a value out of range never reaches an algor
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import msgspec
 
@@ -95,6 +95,10 @@ class SafetyConfig(Section, frozen=True):
         Added to d1 and d2 when the formation is designed (m), in [0, 5]: the formation's goals
         sit this much beyond the safety distances, so a vehicle that tracks its goal to within
         the margin never breaks them (the QP's own constraints are active at the optimum).
+    on_data_loss : {"continue", "hold"}
+        While the Zenoh router is lost (no count batches, no target track): ``"continue"`` keeps
+        the last formation around the target's last known position; ``"hold"`` holds every
+        vehicle where it was when the link went. Both keep d1 and d2.
     """
 
     d1_m: finite(0.0, 100.0) = 1.5
@@ -104,6 +108,7 @@ class SafetyConfig(Section, frozen=True):
     min_altitude_m: finite(0.0, 100.0, gt=False) = 0.3
     link_loss_s: finite(HEARTBEAT_PERIOD_S, 60.0) = 3.5
     tracking_margin_m: finite(0.0, 5.0, gt=False) = 0.15
+    on_data_loss: Literal["continue", "hold"] = "continue"
 
     @property
     def formation_d1_m(self) -> float:

@@ -245,6 +245,7 @@ class GroundStation:
         self._refused: dict[str, int] = {}
         self._logged_at: dict[str, float] = {}
         self._link_up = True
+        self._data_hold: dict[int, NDArray[np.float64]] = {}
         self._expected: tuple[int, ...] = ()
 
     # ------------------------------------------------------------------ inputs
@@ -338,7 +339,21 @@ class GroundStation:
         if self._returning:
             team = tuple(s for s in team if s in self._home)
         planned: tuple[int, ...] = ()
-        if team and (target is not None or self._returning):
+        # Without data the formation is as stale as the track: "continue" keeps the last one,
+        # "hold" makes each member's goal the point where it was when the link went, so the
+        # planners and their safety filter bring the team to a stop keeping d1 and d2.
+        holding = not self._link_up and self.cfg.safety.on_data_loss == "hold" and not self._returning
+        if not holding:
+            self._data_hold.clear()
+        if team and holding:
+            planned = team
+            tgt_vel = np.zeros(3)
+            _, here, _ = self._latest(team)
+            for k, s in enumerate(team):
+                self._goals[s] = self._data_hold.setdefault(s, here[k].copy())
+            formation_payload = Formation(t=t, sysids=list(team), status="holding: data link down",
+                                          goals_enu=[_v3(self._goals[s]) for s in team])
+        elif team and (target is not None or self._returning):
             if self._returning:
                 planned = team
                 tgt_vel = np.zeros(3)

@@ -318,8 +318,9 @@ class Inbox:
                          "come again (router %s)", down_s, zid)
         elif was and not up:
             log.warning("Zenoh router lost: no count batches or target track until it is back; the team "
-                        "keeps flying its last formation around the target's last known position, keeping "
-                        "d1 and d2, and the station is told that its data link is down (router %s)", zid)
+                        "keeps its last formation around the target's last known position or holds "
+                        "(safety.on_data_loss), keeping d1 and d2, and the station is told that its data "
+                        "link is down (router %s)", zid)
 
     def router_grace_over(self, grace_s: float, where: str) -> None:
         """``grace_s`` after the session was asked for a router at ``where``: warn if none came."""
