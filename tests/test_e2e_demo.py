@@ -166,6 +166,11 @@ def test_hot_demo_decides_radioactive_and_a_plain_client_decodes_every_key(tmp_p
 @pytest.mark.timeout(300)
 def test_cold_demo_decides_not_radioactive(tmp_path: Path) -> None:
     config, _ = _config_on_free_ports(tmp_path)
+    # A cold run decides at the deadline: a shorter window keeps the suite short, and the
+    # decision rule is the same at any T.
+    text = config.read_text()
+    assert "deadline_s = 50.0" in text
+    config.write_text(text.replace("deadline_s = 50.0", "deadline_s = 30.0"))
     out_dir = tmp_path / "run"
     demo = subprocess.run([GCS, "demo", "--cold", "--config", str(config), "--out", str(out_dir)],
                           capture_output=True, text=True, timeout=240)
