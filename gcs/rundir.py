@@ -2,12 +2,16 @@
 
 A run directory holds ``zenoh.jsonl`` (every Zenoh sample of the fleet, one JSON object a
 line, ``gcs.service.recorder``), one tlog per vehicle (``vehicle-<sysid>.tlog``), the
+detection window's state (``lrt-state.json``, what a restarted ``gcs serve`` resumes), the
 resolved configuration, and what the report adds (``summary.json``, PNGs, ``report.html``).
 """
 
 from __future__ import annotations
 
-__all__ = ["ZENOH_LOG", "tlog_name"]
+__all__ = ["LRT_STATE", "ZENOH_LOG", "tlog_name"]
+
+LRT_STATE = "lrt-state.json"
+"""File name of the detection window's state inside a run directory (``gcs.service.loop.StateFile``)."""
 
 ZENOH_LOG = "zenoh.jsonl"
 """File name of the Zenoh recording inside a run directory."""

@@ -154,8 +154,8 @@ def run(
         raise typer.Exit(1) from None
     out = logging.getLogger("sitl_sim")
     out.info("stopped: %d steps, max lag %.3f s, %d overruns (%.3f s dropped), %d messages received, "
-             "%d contacts", stats.steps, stats.max_lag_s, stats.overruns, stats.dropped_sim_s, stats.received,
-             stats.contacts)
+             "%d contacts, %d throttled link reads", stats.steps, stats.max_lag_s, stats.overruns,
+             stats.dropped_sim_s, stats.received, stats.contacts, stats.throttled)
     for link in stats.link_report():
         out.info("link-stats %s", json.dumps(link))
 

@@ -3,7 +3,8 @@
 One process runs N vehicles: the lockstep simulation, one ``Autopilot`` per
 vehicle and two UDP links per vehicle, as PX4 SITL (vehicle *i*, sysid
 ``first_sysid + i``, sends its offboard-API link to ``host:base_port + i`` and
-its GCS link to ``host:gcs_port``; each link answers whoever speaks to it).
+its GCS link to ``host:gcs_port``; each link pins the ground station that speaks
+to it and answers no one else, ``sitl_sim.endpoint``).
 Detector counts (``radswarm/<fleet>/vehicle/<sysid>/counts``, 10 Hz, ``t0``/``t1``
 in Unix seconds) and the target track (``radswarm/<fleet>/target/track``,
 ``track_hz``) go out on Zenoh through ``protocol.topics``.
@@ -17,6 +18,14 @@ in Unix time, as a real detector's would. Only a backlog beyond ``max_backlog_s`
 is dropped (the clock jumps; counted in ``NodeStats.overruns`` and
 ``dropped_sim_s`` and logged), so a process that cannot keep up never spirals.
 Vehicle time (``time_boot_ms``, failsafe timers) is simulated time.
+
+Real time comes before the links: each tick the node reads at most
+``recv_budget`` datagrams in all and ``link_budget`` from any one link (shared
+fairly among the links that have data), so a flood costs a bounded share of the
+tick and the physics step always runs. A link that used its whole budget is not
+polled again until the next tick (counted in ``NodeStats.throttled``); what it
+leaves waits in its socket, and once the socket's buffer is full the kernel
+drops the rest (``LinkStats.kernel_drops``), at no cost to this process.
 
 The Zenoh session is a peer that connects to the given endpoints (the fleet's
 router): it opens without the router and joins it when it comes up. Samples
@@ -50,7 +59,7 @@ from protocol.session import TlsFiles, open_session, session_config
 from protocol.topics import FleetKeys, encode
 from protocol.world import Scenario
 from sitl_sim.autopilot import Autopilot, AutopilotConfig, VehicleSnapshot
-from sitl_sim.endpoint import LinkStats, MavEndpoint
+from sitl_sim.endpoint import PEER_LOSS_S, LinkStats, MavEndpoint
 from sitl_sim.lockstep import Contact, DetectorModel, LockstepSim, SimConfig
 
 __all__ = ["NodeConfig", "NodeStats", "SitlNode"]
@@ -76,6 +85,9 @@ class NodeConfig:
     ``detector``: the detectors and source of eq. (1) (``hot`` overrides its ``hot``).
     ``target_epoch``: Unix time (s) at which the target started its path; processes given the
     same epoch simulate the same target. None: when this process starts.
+    ``recv_budget``/``link_budget``: datagrams read per tick by the whole node / from one link
+    (see the module docstring). ``peer_loss_s``: silence of a link's pinned ground station after
+    which another may pin it (``MavEndpoint``).
     """
 
     n_vehicles: int
@@ -97,7 +109,9 @@ class NodeConfig:
     track_hz: float = 25.0
     max_catchup_steps: int = 10
     max_backlog_s: float = 1.0
-    recv_budget: int = 2000
+    recv_budget: int = 256
+    link_budget: int = 128
+    peer_loss_s: float = PEER_LOSS_S
 
     def __post_init__(self) -> None:
         if self.n_vehicles < 1:
@@ -116,6 +130,11 @@ class NodeConfig:
             raise ValueError(f"max_backlog_s = {self.max_backlog_s}: must be finite and >= 0")
         if self.max_catchup_steps < 1:
             raise ValueError(f"max_catchup_steps = {self.max_catchup_steps}: must be >= 1")
+        if self.recv_budget < 1 or self.link_budget < 1:
+            raise ValueError(f"recv_budget = {self.recv_budget}, link_budget = {self.link_budget}: "
+                             "must be >= 1")
+        if not (math.isfinite(self.peer_loss_s) and self.peer_loss_s > 0):
+            raise ValueError(f"peer_loss_s = {self.peer_loss_s}: must be finite and > 0")
         FleetKeys(self.fleet)
 
     def offboard_port(self, k: int) -> int:
@@ -129,7 +148,7 @@ class NodeStats:
 
     ``max_lag_s``: the largest backlog of simulated behind wall time seen, s (caught up when
     at most ``NodeConfig.max_backlog_s``); ``overruns``/``dropped_sim_s``: backlogs beyond that,
-    dropped.
+    dropped. ``throttled``: times a link used its whole read budget of a tick.
     """
 
     loops: int = 0
@@ -137,6 +156,7 @@ class NodeStats:
     max_lag_s: float = 0.0
     overruns: int = 0
     dropped_sim_s: float = 0.0
+    throttled: int = 0
     received: int = 0
     count_batches: int = 0
     tracks: int = 0
@@ -179,6 +199,9 @@ class SitlNode:
         self._stack = ExitStack()
         self._links: list[tuple[MavEndpoint, MavEndpoint]] = []
         self._sel = selectors.DefaultSelector()
+        self._budget: list[int] = []       # reads left this tick, per link (selector key data[1])
+        self._tick_left = cfg.recv_budget  # reads left this tick, the whole node
+        self._parked: list[selectors.SelectorKey] = []
         self._zenoh: Any = None
         self._pub_counts: dict[int, Any] = {}
         self._pub_track: Any = None
@@ -203,16 +226,17 @@ class SitlNode:
         try:
             for k, sid in enumerate(self.sim.sysids):
                 off = MavEndpoint(f"sysid {sid} offboard", (cfg.bind_host, 0),
-                                  (cfg.host, cfg.offboard_port(k)), int(sid), key=cfg.signing_key, link_id=0)
+                                  (cfg.host, cfg.offboard_port(k)), int(sid), key=cfg.signing_key, link_id=0,
+                                  peer_loss_s=cfg.peer_loss_s)
                 self._stack.callback(off.close)
                 gcs = MavEndpoint(f"sysid {sid} gcs", (cfg.bind_host, 0), (cfg.host, cfg.gcs_port), int(sid),
-                                  key=cfg.signing_key, link_id=1)
+                                  key=cfg.signing_key, link_id=1, peer_loss_s=cfg.peer_loss_s)
                 self._stack.callback(gcs.close)
                 self._links.append((off, gcs))
-                self.stats.links[off.name] = off.stats
-                self.stats.links[gcs.name] = gcs.stats
-                self._sel.register(off, selectors.EVENT_READ, k)
-                self._sel.register(gcs, selectors.EVENT_READ, k)
+                for ep in (off, gcs):
+                    self.stats.links[ep.name] = ep.stats
+                    self._sel.register(ep, selectors.EVENT_READ, (k, len(self._budget)))
+                    self._budget.append(cfg.link_budget)
             self._stack.callback(self._sel.close)
             if cfg.zenoh_connect:
                 self._zenoh = self._session("tracker")
@@ -277,26 +301,61 @@ class SitlNode:
             steps = min(int(behind / dt + 1e-9), self.cfg.max_catchup_steps)
             for _ in range(steps):
                 self._step(dt)
+            if steps:
+                # One budget per pass that stepped, not per step: catching up reads no more.
+                self._new_tick()
             self.stats.loops += 1
             wait = t0 + self.sim.t + dt - time.monotonic()
             self._receive_ready(max(0.0, min(wait, dt)))
         return self.stats
 
+    def _new_tick(self) -> None:
+        """Give every link and the node their read budgets again; poll the links parked meanwhile."""
+        self._tick_left = self.cfg.recv_budget
+        for i in range(len(self._budget)):
+            self._budget[i] = self.cfg.link_budget
+        for key in self._parked:
+            self._sel.register(key.fileobj, selectors.EVENT_READ, key.data)
+        self._parked.clear()
+
     def _receive_ready(self, timeout: float) -> None:
-        for key, _ in self._sel.select(timeout):
+        """Serve the links that have data, within this tick's budgets; wait at most ``timeout`` s."""
+        if self._tick_left <= 0:
+            # The tick's reads are spent; what arrives meanwhile waits in the sockets.
+            if timeout > 0:
+                time.sleep(timeout)
+            return
+        ready = self._sel.select(timeout)
+        for key, _ in ready:
             ep: MavEndpoint = key.fileobj  # type: ignore[assignment]
-            ap = self.autopilots[key.data]
-            msgs = ep.receive(self.cfg.recv_budget)
-            self.stats.received += len(msgs)
-            now = self.sim.t
-            for m in msgs:
-                try:
-                    replies = ap.handle(m, now)
-                except Exception:
-                    # One bad message must not stop the fleet; it is logged with its content.
-                    log.exception("%s: handling %s failed", ep.name, m)
-                    continue
-                ep.send_all(replies)
+            k, i = key.data
+            # An even share of what the node has left, so one flooded link cannot take it all.
+            n = min(self._budget[i], -(-self._tick_left // len(ready)))
+            if n <= 0:
+                continue
+            before = ep.stats.datagrams
+            msgs = ep.receive(n)
+            used = ep.stats.datagrams - before
+            self._tick_left -= used
+            self._budget[i] -= used
+            if self._budget[i] <= 0:
+                # Likely more waiting: an unregistered socket cannot wake the selector until the next tick.
+                self._sel.unregister(ep)
+                self._parked.append(key)
+                self.stats.throttled += 1
+            self._handle(ep, self.autopilots[k], msgs)
+
+    def _handle(self, ep: MavEndpoint, ap: Autopilot, msgs: list[Any]) -> None:
+        self.stats.received += len(msgs)
+        now = self.sim.t
+        for m in msgs:
+            try:
+                replies = ap.handle(m, now)
+            except Exception:
+                # One bad message must not stop the fleet; it is logged with its content.
+                log.exception("%s: handling %s failed", ep.name, m)
+                continue
+            ep.send_all(replies)
 
     def _step(self, dt: float) -> None:
         sim = self.sim

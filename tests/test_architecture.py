@@ -28,7 +28,7 @@ def test_contracts_are_kept() -> None:
     out = _lint(ROOT)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "0 broken" in out.stdout
-    assert out.stdout.count(" KEPT") == 5
+    assert out.stdout.count(" KEPT") == 6
 
 
 @pytest.mark.parametrize(("module", "line", "contract"), [
@@ -39,7 +39,7 @@ def test_contracts_are_kept() -> None:
     ("gcs/config.py", "import gcs.cli", "gcs layers"),
 ])
 def test_a_planted_violation_is_caught(tmp_path: Path, module: str, line: str, contract: str) -> None:
-    for pkg in ("protocol", "gcs", "sitl_sim"):
+    for pkg in ("protocol", "gcs", "sitl_sim", "radswarm_tools"):
         shutil.copytree(ROOT / pkg, tmp_path / pkg, ignore=shutil.ignore_patterns("__pycache__"))
     shutil.copy(ROOT / "pyproject.toml", tmp_path)
     with (tmp_path / module).open("a") as f:

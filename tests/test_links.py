@@ -114,11 +114,14 @@ def test_signed_links(tmp_path: Path) -> None:
             assert good.arm(False).ok
         with VehicleLink(LinkConfig(1, f"udpin:127.0.0.1:{base}",
                                     signing_key=SigningKey(os.urandom(32)))) as wrong:
-            # Heartbeats pass unsigned (as on PX4); commands with the wrong key are dropped.
-            assert wrong.wait_until(lambda s: s.link_up, 10)
+            # Heartbeats pass unsigned (as on PX4), but only a signed one pins a signed link: with the
+            # wrong key the vehicle's datagrams are a stranger's, the link stays down and nothing is
+            # sent to the vehicle.
+            assert wait_for(lambda: wrong._signing.accepted_unsigned >= 2, 10)   # two heartbeats seen
+            assert wrong.peer is None and not wrong.snapshot().link_up
+            assert wrong.stats().stranger > 2 and wrong.stats().messages == 0
             out = wrong.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), retries=1, timeout_s=0.3)
             assert out.result is None and out.name == "TIMEOUT"
-            assert not wrong.snapshot().armed
     finally:
         stop_process(proc)
 
@@ -243,6 +246,7 @@ def test_a_snapshot_carries_every_field() -> None:
         assert all(getattr(defaults, k) != v for k, v in values.items()
                    if k not in ("sysid", "rejected_packets"))
         link._base = VehicleSnapshot(**values)
+        link._stats.bad_crc = 2   # the framer's counters reach the snapshot as bad_packets
         link._pos_enu, link._vel_enu = values["pos_enu"], values["vel_enu"]
         link._pos_time_s = values["pos_time_s"]
         link._q_enu_flu, link._yaw_enu = values["q_enu_flu"], values["yaw_enu"]
@@ -265,21 +269,25 @@ class RawVehicle(NamedTuple):
 
 @pytest.fixture
 def raw_vehicle() -> Iterator[RawVehicle]:
+    """The vehicle's first datagram is a heartbeat: a udpin link reads only the address it came from."""
     port = free_port()
     link = VehicleLink(LinkConfig(sysid=1, endpoint=f"udpin:127.0.0.1:{port}"))
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
-        yield RawVehicle(link, LinkReader([link]), mavlink.MAVLink(None, srcSystem=1, srcComponent=1),
-                         lambda data: tx.sendto(data, ("127.0.0.1", port)))
+        mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        reader = LinkReader([link])
+        tx.sendto(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3).pack(mav), ("127.0.0.1", port))
+        assert wait_for(lambda: (reader.poll(), link.snapshot().link_up)[1], 5)
+        yield RawVehicle(link, reader, mav, lambda data: tx.sendto(data, ("127.0.0.1", port)))
     finally:
         tx.close()
         link.close()
 
 
-def test_several_frames_and_broken_frames_in_datagrams_read_as_a_stream(raw_vehicle: RawVehicle) -> None:
+def test_several_frames_and_broken_frames_in_datagrams(raw_vehicle: RawVehicle) -> None:
     """A datagram that is one whole frame takes the short way to pymavlink's decode; several frames
-    in one datagram, a frame whose CRC is wrong and a frame cut in two still read as the stream
-    parser reads them."""
+    in one datagram read as the stream parser reads them; a frame whose CRC is wrong is counted,
+    and so are the halves of a frame cut in two, which no longer join across datagrams."""
     link, reader, mav, send = raw_vehicle
 
     def lpn(north: float) -> bytes:
@@ -305,9 +313,12 @@ def test_several_frames_and_broken_frames_in_datagrams_read_as_a_stream(raw_vehi
     snap = sent(lpn(2.0), 2.0)
     assert snap.bad_packets == 1 and snap.pos_enu[1] == 2.0
     whole = lpn(3.0)
-    send(whole[:7])   # a frame in two datagrams
-    sent(whole[7:], 3.0)
-    assert sent(lpn(4.0), 4.0).bad_packets == 1
+    send(whole[:7])   # a frame in two datagrams: neither half is a frame
+    send(whole[7:])
+    snap = sent(lpn(4.0), 4.0)
+    stats = link.stats()
+    assert stats.bad_crc == 1 and stats.truncated >= 1 and stats.dropped >= 3   # the CRC, then both halves
+    assert snap.bad_packets == stats.dropped and stats.messages == 5
 
 
 def test_a_zero_attitude_quaternion_is_counted_not_raised(raw_vehicle: RawVehicle) -> None:
@@ -341,7 +352,7 @@ def test_a_fleets_setpoints_go_to_each_vehicle_and_a_non_finite_one_to_none() ->
             rx.bind(("127.0.0.1", 0))
             rx.settimeout(5.0)
             vehicles.append(rx)
-            # A udpin link answers whoever spoke to it last: the vehicle says hello first.
+            # A udpin link answers the address its vehicle's first heartbeat came from.
             rx.sendto(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3).pack(
                 mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)), ("127.0.0.1", port))
         reader = LinkReader(links)
@@ -399,7 +410,7 @@ def test_a_flooded_link_does_not_starve_the_others() -> None:
         for _ in range(backlog):
             tx.sendto(lpn(0), ("127.0.0.1", ports[0]))
         tx.sendto(lpn(1), ("127.0.0.1", ports[1]))
-        received = [lambda k=k: links[k]._conn.mav.total_packets_received for k in range(2)]
+        received = [lambda k=k: links[k].stats().datagrams for k in range(2)]
         assert wait_for(lambda: len(reader._selector.select(0)) == 2, 5)   # both sockets readable
         reader.poll()
         assert (received[0](), received[1]()) == (limit, 1)

@@ -16,6 +16,7 @@ from protocol.mavlink import (
     TYPEMASK_POS_VEL_ACC,
     TYPEMASK_POSITION,
     TYPEMASK_VELOCITY,
+    FrameStats,
     Px4AutoSubMode,
     Px4MainMode,
     Setpoint,
@@ -24,12 +25,12 @@ from protocol.mavlink import (
     connect,
     decode_heartbeat,
     mavlink,
+    parse_datagram,
     parse_endpoint,
     px4_custom_mode,
     px4_decode_custom_mode,
     px4_mode_from_name,
     px4_mode_name,
-    read_datagram,
     setpoint_from_msg,
     setpoint_to_msg,
     type_mask,
@@ -316,9 +317,10 @@ def test_command_long_rejects_too_many_params(link) -> None:
         command_long(conn, 1, 1, 400, [0.0] * 8)
 
 
-def test_read_datagram_gives_what_the_stream_parser_gives() -> None:
-    """One whole frame (the short way), a broken one and two in a datagram: the same messages,
-    BAD_DATA and counters as pymavlink's own parser."""
+def test_parse_datagram_gives_what_the_stream_parser_gives_and_counts_the_rest() -> None:
+    """One whole frame (the short way to pymavlink's decode), a broken one and two in a datagram:
+    the messages and counters of pymavlink's own parser; what it refuses is counted by reason, and
+    a cut frame leaves nothing behind for the next datagram."""
     tx = mavlink.MAVLink(None, srcSystem=3, srcComponent=1)
     one = bytes(mavlink.MAVLink_local_position_ned_message(10, 1.0, 2.0, -3.0, 0.1, 0.2, 0.3).pack(tx))
     broken = bytearray(one)
@@ -326,13 +328,15 @@ def test_read_datagram_gives_what_the_stream_parser_gives() -> None:
     two = one + bytes(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3).pack(tx))
     fast, stream = mavlink.MAVLink(None), mavlink.MAVLink(None)
     fast.robust_parsing = stream.robust_parsing = True
+    counts = FrameStats()
     for data in (one, bytes(broken), two):
-        got = read_datagram(fast, data)
-        want = stream.parse_buffer(data) or []
-        assert [m.get_type() for m in got] == [m.get_type() for m in want]
-        assert [m.to_dict() for m in got if m.get_type() != "BAD_DATA"] == \
-            [m.to_dict() for m in want if m.get_type() != "BAD_DATA"]
-    assert read_datagram(fast, bytes(broken))[0].get_type() == "BAD_DATA"
-    stream.parse_buffer(bytes(broken))
+        got = parse_datagram(fast, data, counts)
+        want = [m for m in stream.parse_buffer(data) or [] if m.get_type() != "BAD_DATA"]
+        assert [m.to_dict() for m in got] == [m.to_dict() for m in want]
     for counter in ("total_packets_received", "total_bytes_received", "total_receive_errors"):
         assert getattr(fast, counter) == getattr(stream, counter), counter
+    assert counts == FrameStats(messages=3, bad_crc=1)
+    assert parse_datagram(fast, one[:-3], counts) == []
+    (lpn,) = parse_datagram(fast, one, counts)
+    assert lpn.get_type() == "LOCAL_POSITION_NED" and (lpn.x, lpn.y, lpn.z) == (1.0, 2.0, -3.0)
+    assert counts == FrameStats(messages=4, bad_crc=1, truncated=1)

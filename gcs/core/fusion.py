@@ -66,6 +66,15 @@ Feeding it from the 100 Hz loop
     (``report(t)`` adds p, feasibility, the reason and refusal counts). A batch that arrived but
     cannot be placed (no trajectory for its interval) goes to ``add_gap``. Times are the
     senders' clock (s); the window is ``[start_s, start_s + deadline_s]``.
+
+Persisting the window
+    ``export_state()`` gives the test as plain data (:class:`FusionState`: the window, every
+    accepted batch's interval, counts and mean SNR, the gap and coverage bookkeeping, the
+    refusals and the decision), and ``resume(state)`` continues it in a fresh fusion of the same
+    configuration: the statistic is summed again in the same order and the bounds solved from
+    the same warm start, so the resumed fusion reports and decides as the exported one would
+    have. ``resume`` checks the state first and refuses one that does not fit with a
+    ``ValueError`` saying why.
 """
 
 from __future__ import annotations
@@ -73,18 +82,23 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Annotated, Literal
 
+import msgspec
 import numba
 import numpy as np
 from numpy.typing import ArrayLike
 
 from gcs.core.detection import ChernoffBound, DetectionModel, chernoff_bound
-from protocol.topics import CountBatch, Detection
+from protocol.topics import Count, CountBatch, Detection, NonNeg, SysId
 
-__all__ = ["FusionStatus", "LrtFusion", "mean_mu_over_interval"]
+__all__ = ["CoverageState", "FusionBatches", "FusionState", "FusionStatus", "LrtFusion",
+           "mean_mu_over_interval"]
 
 Decision = Literal["pending", "radioactive", "not_radioactive", "inconclusive"]
+Refusal = Literal["duplicate", "before_window", "after_deadline", "after_decision", "bad_mu",
+                  "empty_interval", "bad_history"]
+"""The reasons ``LrtFusion`` refuses a batch for."""
 
 _EDGE_TOL_S = 1e-9
 _MISSING_LISTED = 5  # members named in an inconclusive decision's reason (a large team's would be long)
@@ -214,6 +228,125 @@ class _Samples:
         return self._a[1, :self.n]
 
 
+_Time = Annotated[float, msgspec.Meta(ge=-1e12, le=1e12)]
+_Span = Annotated[float, msgspec.Meta(ge=0.0, le=1e12)]
+_Positive = Annotated[float, msgspec.Meta(gt=0.0, le=1e12)]
+
+
+class FusionBatches(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The accepted batches of a window, in the order they were folded: one list per field.
+
+    Attributes
+    ----------
+    sysid, seq : list of int
+        Detector (vehicle) and sequence number of each batch.
+    t0, t1 : list of float
+        Each batch's interval, s on the senders' clock.
+    counts : list of int
+        Counts over each interval.
+    mean_mu : list of float
+        The SNR (eq. 2c) each was folded with, averaged over its interval, >= 1.
+    """
+
+    sysid: list[SysId] = msgspec.field(default_factory=list)
+    seq: list[NonNeg] = msgspec.field(default_factory=list)
+    t0: list[_Time] = msgspec.field(default_factory=list)
+    t1: list[_Time] = msgspec.field(default_factory=list)
+    counts: list[Count] = msgspec.field(default_factory=list)
+    mean_mu: list[Annotated[float, msgspec.Meta(ge=1.0, le=1e300)]] = msgspec.field(default_factory=list)
+
+
+class CoverageState(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """What the missing-data rule keeps of one detector (module docstring, "Missing data").
+
+    Attributes
+    ----------
+    sysid : int
+        The detector's vehicle.
+    end_s : float
+        Where the time its accepted batches cover ends, s (senders' clock).
+    worst_s : float
+        Its longest uncovered stretch so far while in the team, s.
+    member : bool
+        Whether it is in the team (``expect``).
+    """
+
+    sysid: SysId
+    end_s: _Time
+    worst_s: _Span
+    member: bool
+
+
+class FusionState(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """An ``LrtFusion``'s test as plain data: ``LrtFusion.export_state`` makes it, ``resume`` takes it.
+
+    Attributes
+    ----------
+    start_s : float
+        Window start, s on the senders' clock (Unix time in ``gcs serve``).
+    deadline_s : float
+        Window length T, s.
+    beta_cps, a, alpha : float
+        The detection model it was run with (counts/s, source intensity, PFA bound).
+    sequential : bool
+        Whether the early rule is on; ``early_pfa`` and ``early_pmd`` are its alpha_e and
+        beta_e (both 0 without it).
+    early_pfa, early_pmd : float
+        See ``sequential``.
+    max_gap_s : float or None
+        The missing-data tolerance, s; None for none.
+    batches : FusionBatches
+        Every accepted batch: the statistic and the bounds are recomputed from them.
+    gap_batches : list of (int, int)
+        ``(sysid, seq)`` of the batches that arrived but could not be used (``add_gap``).
+    coverage : list of CoverageState
+        Per detector ever in the team.
+    link_down : (float, float or None) or None
+        The newest data-link outage, from and to (s; None while it lasts); None: never down.
+    link_worst_s : float
+        The longest closed outage within the window, s.
+    gap_over : bool
+        A closed stretch beyond ``max_gap_s`` was seen.
+    refused : dict
+        Refused batches by reason.
+    decision : str
+        ``"pending"`` or the decision taken.
+    decided_at_s : float or None
+        When it was taken, s since the window opened.
+    reason : str
+        Why it was taken (empty while pending).
+    bound_n : int
+        How many of ``batches`` the last reported bound was solved on; -1: none solved yet.
+    bound_p0 : float
+        The warm start p of that solve, in (0, 1].
+    bound_t : float or None
+        The report time of that solve, s; None: solved for a decision (not by time).
+    """
+
+    start_s: _Time
+    deadline_s: _Positive
+    beta_cps: _Positive
+    a: _Positive
+    alpha: Annotated[float, msgspec.Meta(gt=0.0, lt=1.0)]
+    sequential: bool
+    early_pfa: Annotated[float, msgspec.Meta(ge=0.0, lt=1.0)]
+    early_pmd: Annotated[float, msgspec.Meta(ge=0.0, lt=1.0)]
+    max_gap_s: _Positive | None
+    batches: FusionBatches
+    gap_batches: list[tuple[SysId, NonNeg]]
+    coverage: list[CoverageState]
+    link_down: tuple[_Time, _Time | None] | None
+    link_worst_s: _Span
+    gap_over: bool
+    refused: dict[Refusal, NonNeg]
+    decision: Decision
+    decided_at_s: _Span | None
+    reason: Annotated[str, msgspec.Meta(max_length=2000)]
+    bound_n: Annotated[int, msgspec.Meta(ge=-1, le=2**40)]
+    bound_p0: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)]
+    bound_t: _Time | None
+
+
 @dataclass(frozen=True)
 class FusionStatus:
     """Test state at time ``t`` (sender clock, s); fields of the Detection payload plus details.
@@ -259,12 +392,13 @@ class FusionStatus:
 
 
 class _Track:
-    __slots__ = ("first", "last", "seen", "unusable")
+    __slots__ = ("first", "last", "seen", "unusable", "unusable_seqs")
 
     def __init__(self, seq: int) -> None:
         self.first = self.last = seq
         self.seen: set[int] = set()
         self.unusable = 0
+        self.unusable_seqs: set[int] = set()  # which they were: export_state
 
     def gaps(self) -> int:
         return self.last - self.first + 1 - len(self.seen) + self.unusable
@@ -360,6 +494,10 @@ class LrtFusion:
         self._upper = -math.log(alpha_e) if sequential else math.inf
         self._lower = math.log(early_pmd) if sequential else -math.inf
         self._data = _Samples()
+        # What export_state needs of each folded batch: sysid, seq, t0, t1, counts, mu. Python
+        # lists, so that exporting copies them instead of converting an array's every element.
+        self._rows: tuple[list[int], list[int], list[float], list[float], list[int], list[float]] = \
+            ([], [], [], [], [], [])
         self._stat = 0.0
         self._tracks: dict[int, _Track] = {}
         self._refused: dict[str, int] = {}
@@ -367,6 +505,8 @@ class LrtFusion:
         self._bound: ChernoffBound | None = None
         self._bound_stale = True
         self._bound_t = -math.inf
+        self._bound_n = -1   # batches the bound was solved on, and its warm start: for export_state
+        self._bound_p0 = 1.0
         self._decision: Decision = "pending"
         self._decided_at: float | None = None
         self._final: FusionStatus | None = None
@@ -417,7 +557,7 @@ class LrtFusion:
             return self._refuse("duplicate")
         w = self.model.beta_cps * (batch.t1 - batch.t0)
         log_mu = math.log(mean_mu)
-        self._data.append(float(mean_mu), w)
+        self._fold(batch, float(mean_mu), w)
         self._stat += batch.counts * log_mu - w * (mean_mu - 1.0)
         self._bound_stale = True
         self._covered(batch.sysid, batch.t0, batch.t1)
@@ -427,6 +567,13 @@ class LrtFusion:
             elif self._stat <= self._lower and not self._data_missing(batch.t1):
                 self._decide("not_radioactive", batch.t1, "sequential: statistic below log(beta_e)")
         return "accepted"
+
+    def _fold(self, batch: CountBatch, mu: float, w: float) -> None:
+        """Keep an accepted batch with its SNR ``mu`` and exposure ``w``: for the bound and the export."""
+        self._data.append(mu, w)
+        for column, value in zip(self._rows, (batch.sysid, batch.seq, batch.t0, batch.t1, batch.counts, mu),
+                                 strict=True):
+            column.append(value)
 
     def expect(self, sysids: Iterable[int], t: float) -> None:
         """From time ``t`` (s, sender clock) on, the team is ``sysids``: their data is expected.
@@ -520,6 +667,7 @@ class LrtFusion:
         if track is None:
             return self._refuse("duplicate")
         track.unusable += 1
+        track.unusable_seqs.add(batch.seq)
         return "gap"
 
     def _take_seq(self, batch: CountBatch) -> _Track | None:
@@ -557,12 +705,17 @@ class LrtFusion:
                 t is None or t - self._bound_t >= self._bound_period_s or t < self._bound_t)):
             # Warm: the root moves little between two reports.
             p0 = self._bound.p if self._bound is not None and self._bound.feasible else 1.0
-            d = self._data
-            self._bound = chernoff_bound(d.mu, d.w, self._alpha_t, p0) if d.n \
-                else chernoff_bound(np.ones(1), np.zeros(1), self._alpha_t)
+            self._bound = self._solve(self._data.n, p0)
+            self._bound_n, self._bound_p0 = self._data.n, p0
             self._bound_stale = False
             self._bound_t = -math.inf if t is None else t
         return self._bound
+
+    def _solve(self, n: int, p0: float) -> ChernoffBound:
+        """The (3b) bound of the first ``n`` folded batches, Newton from ``p0``."""
+        d = self._data
+        return chernoff_bound(d.mu[:n], d.w[:n], self._alpha_t, p0) if n \
+            else chernoff_bound(np.ones(1), np.zeros(1), self._alpha_t)
 
     def _decide(self, decision: Decision, t: float, reason: str) -> None:
         self._decision = decision
@@ -615,3 +768,136 @@ class LrtFusion:
                                    "gaps": self.gaps, "refused": sum(self._refused.values()),
                                    "refused_by": dict(self._refused)})
         return self._snapshot(t)
+
+    # ------------------------------------------------------------------ persisting
+
+    def export_state(self) -> FusionState:
+        """The test so far as plain data, for ``resume`` in another fusion (another process).
+
+        Returns
+        -------
+        FusionState
+            Everything ``resume`` needs to continue identically.
+
+        Raises
+        ------
+        ValueError
+            Before the window's start is known (nothing to continue).
+        """
+        if self.start_s is None:
+            raise ValueError("the detection window has not started: nothing to export")
+        sysid, seq, t0, t1, counts, mu = (list(c) for c in self._rows)
+        gap_batches = [(s, q) for s, tr in self._tracks.items() for q in sorted(tr.unusable_seqs)]
+        down = None if self._down is None else \
+            (self._down[0], None if self._down[1] == math.inf else self._down[1])
+        return FusionState(
+            start_s=self.start_s, deadline_s=self.deadline_s, beta_cps=self.model.beta_cps, a=self.model.a,
+            alpha=self.model.alpha, sequential=self.sequential, early_pfa=self._alpha_e,
+            early_pmd=self._beta_e, max_gap_s=None if self._max_gap_s == math.inf else self._max_gap_s,
+            batches=FusionBatches(sysid=sysid, seq=seq, t0=t0, t1=t1, counts=counts, mean_mu=mu),
+            gap_batches=gap_batches,
+            coverage=[CoverageState(sysid=s, end_s=c.end, worst_s=c.worst, member=c.member)
+                      for s, c in self._cover.items()],
+            link_down=down, link_worst_s=self._link_worst, gap_over=self._gap_over,
+            refused=dict(self._refused), decision=self._decision, decided_at_s=self._decided_at,
+            reason=self._reason, bound_n=self._bound_n if self._bound is not None else -1,
+            bound_p0=self._bound_p0, bound_t=None if self._bound_t == -math.inf else self._bound_t,
+        )
+
+    def resume(self, state: FusionState) -> None:
+        """Continue the test ``state`` holds (``export_state`` of a fusion of this configuration).
+
+        Only a fresh fusion (nothing added yet) resumes. The state is checked whole before
+        anything is taken from it, so a refused one leaves this fusion as it was.
+
+        Parameters
+        ----------
+        state : FusionState
+            As exported; a decoded file's ranges are checked by its type, the rest here.
+
+        Raises
+        ------
+        ValueError
+            This fusion is not fresh, or ``state`` is for another test (model, deadline, rule,
+            tolerance) or does not hold together (lists of unequal length, a batch outside the
+            window or above the model's largest SNR, a sequence number taken twice, a decision
+            without its time); the message says which.
+        """
+        if self._data.n or self._tracks or self._cover or self._refused or self._down is not None:
+            raise ValueError("only a fresh fusion resumes a state")
+        self._check(state)
+        b = state.batches
+        for k in range(len(b.seq)):
+            batch = CountBatch(sysid=b.sysid[k], seq=b.seq[k], t0=b.t0[k], t1=b.t1[k], counts=b.counts[k])
+            w = self.model.beta_cps * (batch.t1 - batch.t0)
+            mu = b.mean_mu[k]
+            self._fold(batch, mu, w)
+            # The same sum in the same order as add_batch: the same float, bit for bit.
+            self._stat += batch.counts * math.log(mu) - w * (mu - 1.0)
+            self._take_seq(batch)
+        for sysid, seq in state.gap_batches:
+            track = self._take_seq(CountBatch(sysid=sysid, seq=seq))
+            assert track is not None  # _check refused repeated sequence numbers
+            track.unusable += 1
+            track.unusable_seqs.add(seq)
+        for c in state.coverage:
+            cover = self._cover[c.sysid] = _Coverage(c.end_s)
+            cover.worst, cover.member = c.worst_s, c.member
+        self.start_s = state.start_s
+        if state.link_down is not None:
+            frm, to = state.link_down
+            self._down = (frm, math.inf if to is None else to)
+        self._link_worst, self._gap_over = state.link_worst_s, state.gap_over
+        self._refused = dict(state.refused)
+        if state.bound_n >= 0:
+            self._bound = self._solve(state.bound_n, state.bound_p0)
+            self._bound_n, self._bound_p0 = state.bound_n, state.bound_p0
+            self._bound_stale = state.bound_n != self._data.n
+            self._bound_t = -math.inf if state.bound_t is None else state.bound_t
+        if state.decision != "pending":
+            assert state.decided_at_s is not None  # _check
+            self._decision, self._decided_at, self._reason = state.decision, state.decided_at_s, state.reason
+            # Its elapsed time and counts are those of each report; the rest is the data's, unchanged.
+            self._final = self._snapshot(self.start_s + state.decided_at_s, exact=True)
+
+    def _check(self, state: FusionState) -> None:
+        """Raise ``ValueError`` if ``state`` is not for this test or does not hold together."""
+        m = self.model
+        mine = (m.beta_cps, m.a, m.alpha, self.deadline_s, self.sequential, self._alpha_e, self._beta_e,
+                None if self._max_gap_s == math.inf else self._max_gap_s)
+        theirs = (state.beta_cps, state.a, state.alpha, state.deadline_s, state.sequential, state.early_pfa,
+                  state.early_pmd, state.max_gap_s)
+        if mine != theirs:
+            raise ValueError("the state is for another test (model, deadline, rule or data-gap tolerance): "
+                             f"{theirs} is not {mine}")
+        b = state.batches
+        n = len(b.seq)
+        if not len(b.sysid) == len(b.t0) == len(b.t1) == len(b.counts) == len(b.mean_mu) == n:
+            raise ValueError("the batches' fields are lists of different lengths")
+        lo, hi = state.start_s - _EDGE_TOL_S, state.start_s + state.deadline_s + _EDGE_TOL_S
+        # The largest SNR of eq. (2c), at zero distance, for any cross-section.
+        mu_max = 1.0 + m.a / (2.0 * m.beta_cps)
+        for k in range(n):
+            if not lo <= b.t0[k] < b.t1[k] <= hi:
+                raise ValueError(f"batch {k} ({b.t0[k]!r}, {b.t1[k]!r}) is not an interval inside the window")
+            if b.mean_mu[k] > mu_max * (1.0 + 1e-9):
+                raise ValueError(f"batch {k}'s SNR {b.mean_mu[k]!r} is above the model's largest, "
+                                 f"{mu_max:.6g}")
+        taken = set(zip(b.sysid, b.seq, strict=True))
+        if len(taken) != n or len(taken | set(state.gap_batches)) != n + len(state.gap_batches):
+            raise ValueError("a detector's sequence number is taken twice")
+        if len({c.sysid for c in state.coverage}) != len(state.coverage):
+            raise ValueError("a detector's coverage is given twice")
+        for c in state.coverage:
+            if c.end_s > hi:
+                raise ValueError(f"vehicle {c.sysid}'s coverage ends at {c.end_s!r}, after the window")
+        down = state.link_down
+        if down is not None and down[1] is not None and down[1] < down[0]:
+            raise ValueError("the data-link outage ends before it starts")
+        if state.decision == "pending":
+            if state.decided_at_s is not None or state.reason:
+                raise ValueError("a pending test with a decision time or reason")
+        elif state.decided_at_s is None or state.decided_at_s > state.deadline_s:
+            raise ValueError(f"decided ({state.decision}) without a decision time inside the window")
+        if state.bound_n > n:
+            raise ValueError(f"the bound was solved on {state.bound_n} batches of {n}")

@@ -64,6 +64,14 @@ Missing data: the fusion tracks per team member the time its accepted batches co
 (``gcs.core.fusion``, "Missing data"); ``data_link(False, t)`` -- the service lost the Zenoh
 router -- makes the time until ``data_link(True, t)`` missing for every member. Missing for
 longer than ``detection.max_data_gap_s``, the deadline decision is "inconclusive".
+
+Persisting the window: ``export_state`` gives the open window as plain data (``StationState``:
+the fusion's ``gcs.core.fusion.FusionState``, the batch checks' per-detector state, the
+refusal counts, where each vehicle hovered after take-off) and ``resume`` continues it in a
+new station of the same team, so that a restarted ``gcs serve`` goes on with the same test.
+The time the station was not running counts as time outside the team: no one flew the
+formation, so no one owed data (as for a vehicle out of the team); the batches of that time
+are gaps.
 """
 
 from __future__ import annotations
@@ -74,6 +82,7 @@ from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import partial
+from typing import Annotated, Literal
 
 import msgspec
 import numpy as np
@@ -82,13 +91,13 @@ from numpy.typing import NDArray
 from gcs.core.assignment import Assigner
 from gcs.core.detection import DetectionModel
 from gcs.core.formation import FormationResult, FormationService, FormationSolver
-from gcs.core.fusion import LrtFusion, mean_mu_over_interval
+from gcs.core.fusion import FusionState, FusionStatus, LrtFusion, mean_mu_over_interval
 from gcs.core.params import StationConfig
 from gcs.core.planner import FleetPlanner, PlannerOutput, PlannerParams
-from protocol.topics import CountBatch, Detection, Formation, TargetTrack
+from protocol.topics import CountBatch, Detection, Formation, NonNeg, SysId, TargetTrack
 
 __all__ = ["BATCH_HZ", "CLOCK_TOLERANCE_S", "LOG_PERIOD_S", "RATE_BURST", "RATE_HEADROOM", "GroundStation",
-           "StationStep"]
+           "SourceState", "StationState", "StationStep"]
 
 log = logging.getLogger(__name__)
 
@@ -184,6 +193,54 @@ class _Track:
         if not self.t:
             return None
         return self.t[-1], np.asarray(self.pos[-1]), np.asarray(self.vel[-1])
+
+
+_Coordinate = Annotated[float, msgspec.Meta(ge=-1e12, le=1e12)]
+
+
+class SourceState(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """What the batch checks keep of one detector, as plain data (``StationState``).
+
+    Attributes
+    ----------
+    end_s : float or None
+        End of its last accepted interval, s (station clock); None: none yet.
+    tokens : float
+        Tokens of its rate bucket, in [0, ``RATE_BURST``].
+    """
+
+    end_s: _Coordinate | None
+    tokens: Annotated[float, msgspec.Meta(ge=0.0, le=RATE_BURST)]
+
+
+class StationState(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """An open detection window of a ``GroundStation`` as plain data (``export_state``, ``resume``).
+
+    Attributes
+    ----------
+    sysids : tuple of int
+        The configured team it is for.
+    cross_sections_m2 : tuple of float
+        Their detectors' cross-sections χ (m², eq. 1), in the order of ``sysids``.
+    saved_at_s : float
+        The station's time at the export, s.
+    fusion : FusionState
+        The LRT (``gcs.core.fusion``).
+    sources : dict
+        The batch checks' state of each detector, by sysid.
+    refused : dict
+        The station's own refusals by reason (the LRT's are in ``fusion``).
+    home_enu : dict
+        Where each vehicle hovered after take-off (ENU, m), by sysid: where it returns to land.
+    """
+
+    sysids: tuple[SysId, ...]
+    cross_sections_m2: tuple[Annotated[float, msgspec.Meta(gt=0.0, le=1e12)], ...]
+    saved_at_s: _Coordinate
+    fusion: FusionState
+    sources: dict[SysId, SourceState]
+    refused: dict[Literal["unknown_sysid", "cross_section", "future", "overlap", "rate"], NonNeg]
+    home_enu: dict[SysId, tuple[_Coordinate, _Coordinate, _Coordinate]]
 
 
 @dataclass(slots=True)
@@ -310,6 +367,79 @@ class GroundStation:
         """
         self._returning = True
 
+    # ------------------------------------------------------------------ persisting
+
+    def export_state(self) -> StationState | None:
+        """The open detection window as plain data (module docstring); None before it opens."""
+        if self._fusion is None:
+            return None
+        return StationState(
+            sysids=self.cfg.sysids, cross_sections_m2=self.cfg.cross_sections_m2, saved_at_s=self._now,
+            fusion=self._fusion.export_state(),
+            sources={s: SourceState(end_s=None if src.end == -math.inf else src.end, tokens=src.tokens)
+                     for s, src in self._sources.items()},
+            refused=dict(self._refused),  # type: ignore[arg-type]
+            home_enu={s: _v3(h) for s, h in self._home.items()})
+
+    def resume(self, state: StationState, t: float) -> FusionStatus:
+        """Continue the detection window ``state`` holds, at time ``t`` (s, station clock).
+
+        Only before this station opened a window of its own. The time from ``state.saved_at_s``
+        on counts as time outside the team (module docstring). ``state`` is checked whole
+        before anything is taken from it.
+
+        Parameters
+        ----------
+        state : StationState
+            An earlier station's ``export_state``.
+        t : float
+            Now, s on the clock of ``step`` and the count batches.
+
+        Returns
+        -------
+        FusionStatus
+            The resumed test at ``t``: statistic, batches, time left.
+
+        Raises
+        ------
+        ValueError
+            The window is already open here, or ``state`` is for another team or other
+            detectors, its window has passed its deadline (with the grace for batches in
+            flight), it was saved outside its window or after ``t``, or its LRT does not fit
+            (``LrtFusion.resume``); the message says which.
+        """
+        if self._fusion is not None:
+            raise ValueError("this station's detection window is open already")
+        if tuple(state.sysids) != self.cfg.sysids:
+            raise ValueError(f"for another team (vehicles {list(state.sysids)}, not {list(self.cfg.sysids)})")
+        if tuple(state.cross_sections_m2) != self.cfg.cross_sections_m2:
+            raise ValueError(f"for other detectors (cross-sections {list(state.cross_sections_m2)} m^2)")
+        start, deadline = state.fusion.start_s, state.fusion.deadline_s
+        if t >= start + deadline + _GRACE_S:
+            raise ValueError(f"expired: its window ended {t - start - deadline:.1f} s ago")
+        if not start <= state.saved_at_s <= t + CLOCK_TOLERANCE_S:
+            raise ValueError(f"saved at {state.saved_at_s!r} s, outside its window [{start!r}, now]")
+        if set(state.sources) - set(self._sources) or set(state.home_enu) - set(self._sources):
+            raise ValueError("it names vehicles outside the team")
+        fusion = self._new_fusion(start)
+        fusion.resume(state.fusion)
+        # A new process: its data link is learnt afresh, and the team is no one's until it forms.
+        fusion.data_link(True, state.saved_at_s)
+        fusion.expect((), state.saved_at_s)
+        self._fusion, self._window_start = fusion, start
+        self._now = max(self._now, t)
+        for s, src in state.sources.items():
+            self._sources[s].end = -math.inf if src.end_s is None else src.end_s
+            self._sources[s].tokens = src.tokens
+        self._refused = dict(state.refused)
+        self._home = {s: np.asarray(h, dtype=float) for s, h in state.home_enu.items()}
+        return fusion.report(t)
+
+    def _new_fusion(self, start_s: float) -> LrtFusion:
+        det = self.cfg.detection
+        return LrtFusion(self.model, det.deadline_s, start_s=start_s, sequential=det.sequential,
+                         grace_s=_GRACE_S, bound_period_s=_BOUND_PERIOD_S, max_gap_s=det.max_data_gap_s)
+
     # ------------------------------------------------------------------ the tick
 
     def step(self, t: float, dt: float, streaming: Sequence[int], active: Sequence[int]) -> StationStep:
@@ -320,10 +450,7 @@ class GroundStation:
         target = self._target_now(t)
         if team and self._window_start is None and target is not None:
             self._window_start = t
-            det = self.cfg.detection
-            self._fusion = LrtFusion(self.model, det.deadline_s, start_s=t, sequential=det.sequential,
-                                     grace_s=_GRACE_S, bound_period_s=_BOUND_PERIOD_S,
-                                     max_gap_s=det.max_data_gap_s)
+            self._fusion = self._new_fusion(t)
             if not self._link_up:
                 self._fusion.data_link(False, t)
         if self._fusion is not None and team != self._expected:

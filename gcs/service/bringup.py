@@ -7,6 +7,18 @@ or loses its link. Commands block for their exchange, so they never run on the
 loop's thread; the loop learns what a sequencer reached from ``Fleet``
 (``streaming``, ``active``) and tells it what the tick saw (``notice``).
 
+Take-over: a ground station may start against a team already flying (a restarted
+``gcs serve``), and a vehicle's first message may be any of its streams. So before
+it commands anything, a sequencer learns the vehicle's state -- heartbeat (mode,
+armed), landed state (EXTENDED_SYS_STATE) and position -- waiting up to
+``_LEARN_TIMEOUT_S`` after link up for all three. Without a landed state by then it
+decides from armed and altitude (airborne when armed and more than
+``_AIRBORNE_ALT_M`` up), and says so. An airborne vehicle in Hold, Land or Offboard
+is taken over where it is: no arming, no take-off, the loop streams hold setpoints
+at its position and it is switched to OFFBOARD. Only a vehicle on the ground is
+armed and taken off. The decision depends on that state alone, not on the order
+its messages came in.
+
 Landing ends a vehicle's mission: it is never brought up again. ``Fleet.land``
 starts landings while the loop runs (a vehicle home after the decision, or
 outside the team at the decision); ``Fleet.land_all`` lands every other one where
@@ -30,6 +42,16 @@ _TAKEOFF_TIMEOUT_S = 30.0
 _OFFBOARD_TIMEOUT_S = 5.0
 _LAND_TIMEOUT_S = 40.0
 _STREAM_BEFORE_OFFBOARD = 10  # setpoints streamed before asking for OFFBOARD, as PX4 requires a stream
+# Long enough for every stream of a PX4 vehicle to have spoken once after link up (EXTENDED_SYS_STATE
+# comes at 2 Hz, a heartbeat at 1 Hz), short against a vehicle's offboard-loss failsafe.
+_LEARN_TIMEOUT_S = 3.0
+# A vehicle without a landed state is airborne when armed and higher than this above the ground
+# (ENU z = 0): above a vehicle standing on its feet, and no higher than the default altitude floor
+# (safety.min_altitude_m) the team flies above.
+_AIRBORNE_ALT_M = 0.3
+_FLYING_STATES = ("in_air", "takeoff", "landing")
+# Modes an airborne vehicle is taken over from; any other (RTL, an operator's) is left alone.
+_TAKEOVER_MODES = ("AUTO.LOITER", "AUTO.LAND", "OFFBOARD")
 
 
 class _Vehicle:
@@ -135,39 +157,130 @@ def _wait(cond: Callable[[], bool], timeout_s: float, stop: threading.Event) -> 
     return False
 
 
-def _airborne(s: VehicleSnapshot) -> bool:
-    return s.armed and s.landed_state in ("in_air", "takeoff") and s.mode in ("AUTO.LOITER", "OFFBOARD")
+def _known(s: VehicleSnapshot) -> bool:
+    """Whether the snapshot holds all a take-over decides on: heartbeat, landed state, position."""
+    return s.link_up and s.landed_state != "undefined" and s.pos_enu is not None
+
+
+def _airborne(s: VehicleSnapshot) -> bool | None:
+    """Whether the vehicle flies: by its landed state, else by armed and altitude; None if unknown.
+
+    A disarmed vehicle is on the ground whatever else it says. ``"undefined"`` is no landed
+    state (none received, or the vehicle does not know); then an armed vehicle flies when it is
+    more than ``_AIRBORNE_ALT_M`` (m) up, and without a position that cannot be told.
+    """
+    if not s.armed:
+        return False
+    if s.landed_state != "undefined":
+        return s.landed_state in _FLYING_STATES
+    if s.pos_enu is None:
+        return None
+    return s.pos_enu[2] > _AIRBORNE_ALT_M
+
+
+def _learn(v: _Vehicle, stop: threading.Event) -> VehicleSnapshot:
+    """The vehicle's snapshot once it holds a heartbeat, a landed state and a position.
+
+    Waits up to ``_LEARN_TIMEOUT_S`` (s) for them; after that the snapshot as it is, with
+    what is missing logged.
+    """
+    link = v.link
+    if _wait(lambda: _known(link.snapshot()) or not link.snapshot().link_up, _LEARN_TIMEOUT_S, stop):
+        return link.snapshot()
+    snap = link.snapshot()
+    if snap.link_up and snap.landed_state == "undefined":
+        alt = "no position" if snap.pos_enu is None else f"{snap.pos_enu[2]:.2f} m up"
+        log.warning("vehicle %d: no landed state (EXTENDED_SYS_STATE) %.0f s after link up: deciding "
+                    "from armed and altitude (%s, %s)", v.sysid, _LEARN_TIMEOUT_S,
+                    "armed" if snap.armed else "disarmed", alt)
+    return snap
+
+
+def _take_over(v: _Vehicle, stop: threading.Event) -> bool:
+    """Get the vehicle hovering for the loop's setpoints; True once it is (False: try again).
+
+    An airborne vehicle is taken where it is (in Hold or Land; from a take-off once it holds);
+    one on the ground is armed if needed and taken off.
+    """
+    link = v.link
+    snap = _learn(v, stop)
+    if not snap.link_up or stop.is_set():
+        return False
+    flying = _airborne(snap)
+    if flying is None:
+        log.warning("vehicle %d: armed in %s, with neither landed state nor position: not commanding "
+                    "it until they are known", v.sysid, snap.mode)
+        stop.wait(1.0)
+        return False
+    if not flying:
+        return _take_off(v, snap, stop)
+    how = f"landed state {snap.landed_state}" if snap.landed_state != "undefined" else "armed and altitude"
+    alt = f"{snap.pos_enu[2]:.2f} m" if snap.pos_enu is not None else "unknown altitude"
+    if snap.mode == "AUTO.TAKEOFF":
+        # Someone's take-off (an earlier ground station's): let it end in Hold, then take it.
+        log.info("vehicle %d: airborne in AUTO.TAKEOFF (%s, %s): waiting for it to hold", v.sysid, how, alt)
+        if not _wait(lambda: link.snapshot().mode != "AUTO.TAKEOFF", _TAKEOFF_TIMEOUT_S, stop):
+            return False
+        return _take_over(v, stop)
+    if snap.mode not in _TAKEOVER_MODES:
+        log.warning("vehicle %d: airborne in %s (%s, %s): not taking it from that mode; waiting for "
+                    "Hold, Land or Offboard", v.sysid, snap.mode, how, alt)
+        _wait(lambda: link.snapshot().mode != snap.mode or not link.snapshot().link_up, 5.0, stop)
+        return False
+    if snap.mode == "AUTO.LAND":
+        log.warning("vehicle %d: landing (AUTO.LAND) but still airborne at %s (%s): taking it over in "
+                    "place, without arming or take-off", v.sysid, alt, how)
+    else:
+        log.info("vehicle %d: airborne in %s at %s (%s): taking it over in place, without arming or "
+                 "take-off", v.sysid, snap.mode, alt, how)
+    return True
+
+
+def _take_off(v: _Vehicle, snap: VehicleSnapshot, stop: threading.Event) -> bool:
+    """Arm (unless armed) and take off a vehicle on the ground; True once it holds at altitude."""
+    link = v.link
+    # Disarmed decides alone: the landed state may still be the one heard before a link loss.
+    if not snap.armed:
+        why = "disarmed"
+    elif snap.landed_state != "undefined":
+        why = f"armed, landed state {snap.landed_state}"
+    else:
+        why = "armed, by altitude"
+    log.info("vehicle %d: on the ground (%s): arming and taking off", v.sysid, why)
+    if not snap.armed:
+        out = link.arm()
+        if not out.ok:
+            log.warning("vehicle %d: arm %s; retrying", v.sysid, out.name)
+            stop.wait(1.0)
+            return False
+    out = link.takeoff()
+    if not out.ok:
+        log.warning("vehicle %d: take-off %s; retrying", v.sysid, out.name)
+        stop.wait(1.0)
+        return False
+    # The ACK comes before the mode changes: first see the take-off start, then end.
+    if not _wait(lambda: link.snapshot().mode == "AUTO.TAKEOFF", 5.0, stop) or \
+            not _wait(lambda: link.snapshot().mode == "AUTO.LOITER", _TAKEOFF_TIMEOUT_S, stop):
+        log.warning("vehicle %d: did not reach the take-off altitude; retrying", v.sysid)
+        return False
+    return True
 
 
 def _bring_up(v: _Vehicle, stop: threading.Event) -> None:
-    """Arm, take off and hand over to offboard; again whenever the vehicle drops out."""
+    """Take over or take off, then hand over to offboard; again whenever the vehicle drops out."""
     link = v.link
     while not stop.is_set() and not v.done.is_set():
         if not link.wait_until(lambda s: s.link_up, 0.5):
             continue
         snap = link.snapshot()
         if snap.mode == "OFFBOARD" and snap.armed:
+            # Already under a setpoint stream: nothing to command, whatever else it says.
             v.ready.set()
         else:
             v.active.clear()
             v.ready.clear()
-            if not _airborne(snap):
-                if not snap.armed:
-                    out = link.arm()
-                    if not out.ok:
-                        log.warning("vehicle %d: arm %s; retrying", v.sysid, out.name)
-                        stop.wait(1.0)
-                        continue
-                out = link.takeoff()
-                if not out.ok:
-                    log.warning("vehicle %d: take-off %s; retrying", v.sysid, out.name)
-                    stop.wait(1.0)
-                    continue
-                # The ACK comes before the mode changes: first see the take-off start, then end.
-                if not _wait(lambda: link.snapshot().mode == "AUTO.TAKEOFF", 5.0, stop) or \
-                        not _wait(lambda: link.snapshot().mode == "AUTO.LOITER", _TAKEOFF_TIMEOUT_S, stop):
-                    log.warning("vehicle %d: did not reach the take-off altitude; retrying", v.sysid)
-                    continue
+            if not _take_over(v, stop):
+                continue
             v.ready.set()
             sent = link.setpoints_sent
             if not _wait(lambda sent=sent: link.setpoints_sent >= sent + _STREAM_BEFORE_OFFBOARD,

@@ -18,6 +18,19 @@ in the sockets and links are declared lost (measured: all 50 at once, and a
 thread per link is no better). A link over a stream (TCP, serial) can block in
 pymavlink's reconnect, so it keeps a thread of its own.
 
+Framing: every datagram is parsed on its own by ``protocol.mavlink.parse_datagram`` (the
+framer ``sitl-sim`` uses too), so a bad or partial frame never swallows the frames of the
+next datagram; a stream link keeps pymavlink's stream parser, which resynchronises on the
+next marker. What is dropped is counted by reason in the link's ``LinkStats``
+(``VehicleLink.stats``), reported at most every 10 s while it grows, and never raised.
+
+Pinning: a ``udpin`` link answers one address only, the source of the first valid
+HEARTBEAT of its vehicle's autopilot (signed, with a signing key); datagrams from any other
+address are counted (``stranger``) and dropped unanswered. It moves to another address on
+such a heartbeat from there once the link is lost, or, with a signing key, on a signed one
+at any time. pymavlink's own udpin would add every sender to the addresses it sends to, so
+these links read with ``recvfrom`` and write with ``sendto`` themselves.
+
 Commands (arm, take-off, offboard, land) block the calling thread for the
 exchange (ACK with retries), so the 100 Hz loop never calls them directly; it
 only sends set-points (``send_setpoints`` for the fleet, ``VehicleLink.send_setpoint``
@@ -33,7 +46,8 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from dataclasses import replace as replace_dataclass
 from pathlib import Path
 from typing import Any
 
@@ -44,22 +58,34 @@ from gcs.service.recorder import TlogWriter
 from protocol.frames import attitude_ned_frd_to_enu_flu, ned_to_enu_xyz, yaw_ned_to_enu
 from protocol.mavlink import (
     CommandOutcome,
+    FrameStats,
     Px4AutoSubMode,
     Px4MainMode,
     Setpoint,
     SetpointBatch,
     SigningKey,
     SigningStats,
+    accept_frame,
     command_long,
     connect,
+    could_hold_heartbeat,
     decode_heartbeat,
     mavlink,
-    read_datagram,
+    parse_datagram,
+    parse_endpoint,
     setpoint_to_msg,
     setup_signing,
 )
 
-__all__ = ["LinkConfig", "LinkReader", "VehicleLink", "VehicleSnapshot", "send_setpoints", "start_links"]
+__all__ = [
+    "LinkConfig",
+    "LinkReader",
+    "LinkStats",
+    "VehicleLink",
+    "VehicleSnapshot",
+    "send_setpoints",
+    "start_links",
+]
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +101,13 @@ _DRAIN_MAX = 64
 """Datagrams taken from one link per pass of its reader, so a flooded link cannot starve the others."""
 _POLLED_S = 0.05
 """A ``LinkReader``'s thread leaves reading to ``poll`` while it was called this recently."""
+_REPORT_S = 10.0
+"""A link logs what it dropped at most this often (s), and only when something was."""
+_CHECK_S = 0.1
+"""A link is checked for heartbeat loss (and its drops reported) this often (s)."""
+_UDP_MAX = 65535
+"""Largest UDP datagram read (bytes)."""
+_AUTOPILOT = mavlink.MAV_COMP_ID_AUTOPILOT1
 
 
 @dataclass(frozen=True)
@@ -92,6 +125,52 @@ class LinkConfig:
     """Rate asked for LOCAL_POSITION_NED when the link comes up: the planners' feedback."""
     attitude_hz: float = 10.0
     """Rate asked for ATTITUDE_QUATERNION and ATTITUDE: only the published state (10 Hz) uses them."""
+
+
+@dataclass
+class LinkStats(FrameStats):
+    """Receive counters of one vehicle link, by reason (what ``VehicleLink.stats`` returns).
+
+    The framer's counters (``protocol.mavlink.FrameStats``: ``messages``, ``garbage``,
+    ``truncated``, ``bad_crc``, ``unknown_id``, ``malformed``, ``rejected_signature``) count
+    what came from the address the link answers; a datagram is counted there or as a
+    stranger's, never both.
+
+    Attributes
+    ----------
+    datagrams : int
+        UDP datagrams read, strangers' included (0 on a stream link).
+    stranger : int
+        Datagrams from an address a ``udpin`` link does not answer, dropped; until the first
+        heartbeat pins the link, every datagram is a stranger's (those are not reported in
+        the log once it pins: the vehicle's telemetry before its heartbeat is among them).
+    wrong_sysid : int
+        Valid messages from another system than the link's sysid, ignored.
+    unsigned : int
+        Of ``rejected_signature``, the frames refused for carrying no signature (signing on).
+    bad_value : int
+        Valid messages whose content cannot be used (a zero attitude quaternion), ignored.
+    pins : int
+        Times the link chose the address it answers: its first heartbeat and each move.
+    """
+
+    datagrams: int = 0
+    stranger: int = 0
+    wrong_sysid: int = 0
+    unsigned: int = 0
+    bad_value: int = 0
+    pins: int = 0
+
+    def add_frames(self, other: LinkStats) -> None:
+        """Add ``other``'s framer counters and ``unsigned`` to this one's."""
+        for f in fields(FrameStats):
+            setattr(self, f.name, getattr(self, f.name) + getattr(other, f.name))
+        self.unsigned += other.unsigned
+
+
+_REPORTED = ("garbage", "truncated", "bad_crc", "unknown_id", "malformed", "rejected_signature", "unsigned",
+             "stranger", "wrong_sysid", "bad_value")
+"""The ``LinkStats`` counters a link reports in its log when they grow."""
 
 
 class VehicleSnapshot(msgspec.Struct, frozen=True):
@@ -116,8 +195,35 @@ class VehicleSnapshot(msgspec.Struct, frozen=True):
     yaw_enu: float | None = None
     statustext: tuple[str, ...] = ()
     rejected_packets: int = 0
+    """Frames refused by signing (``LinkStats.rejected_signature``)."""
     bad_packets: int = 0
+    """Frames from the vehicle's address dropped as broken or unusable (``LinkStats``: garbage, truncated,
+    bad_crc, unknown_id, malformed and bad_value)."""
     link_losses: int = 0
+
+
+class _PinnedPeer:
+    """Where a ``udpin`` link sends: the one address its vehicle speaks from (see the module docstring).
+
+    Stands in for the connection as pymavlink's ``file``, so that its own sends (commands)
+    go here too, instead of to every address that ever sent the socket a datagram.
+    """
+
+    def __init__(self, sock: socket.socket) -> None:
+        self.sock = sock
+        self.addr: tuple[str, int] | None = None
+
+    def write(self, buf: bytes) -> None:
+        """Send one packed frame to the pinned address; before a heartbeat pinned one, nowhere."""
+        addr = self.addr
+        if addr is None:
+            return
+        try:
+            self.sock.sendto(buf, addr)
+        except OSError as exc:
+            # ICMP port-unreachable from an earlier send, or a full buffer: as pymavlink's own
+            # udpin, the link stays usable and the frame is lost.
+            log.debug("send to %s: %s", addr, exc)
 
 
 class VehicleLink:
@@ -126,12 +232,20 @@ class VehicleLink:
     ``start`` begins reading it (a ``LinkReader`` of its own, or its own thread for
     a stream link); ``start_links`` reads many UDP links on one thread. ``clock`` is
     the monotonic time source (injectable so tests and lockstep runs can drive it).
+    A ``udpin`` link answers only the address it pinned (see the module docstring).
     """
 
     def __init__(self, cfg: LinkConfig, clock: Callable[[], float] = time.monotonic) -> None:
         self.cfg = cfg
         self._clock = clock
-        self._conn = connect(cfg.endpoint)
+        endpoint = parse_endpoint(cfg.endpoint)
+        self._conn = connect(endpoint)
+        self._pinned = _PinnedPeer(self._conn.port) if endpoint.kind == "udpin" else None
+        if self._pinned is not None:
+            self._conn.mav.file = self._pinned
+        self._out: Any = self._pinned or self._conn
+        self._stats = LinkStats()
+        self._reported = LinkStats()
         self._tlog = TlogWriter(cfg.tlog_path) if cfg.tlog_path is not None else None
         self._signing: SigningStats | None = None
         if cfg.signing_key is not None:
@@ -158,6 +272,7 @@ class VehicleLink:
         self._thread: threading.Thread | None = None
         self._reader: LinkReader | None = None
         self._t0 = clock()
+        self._reported_at = self._t0
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -213,13 +328,25 @@ class VehicleLink:
         with self._lock:
             return self._setpoints_sent
 
+    def stats(self) -> LinkStats:
+        """A copy of this link's receive counters (see ``LinkStats``)."""
+        return replace_dataclass(self._stats)
+
+    @property
+    def peer(self) -> tuple[str, int] | None:
+        """The (host, port) a ``udpin`` link answers; None before its first heartbeat or on other links."""
+        return self._pinned.addr if self._pinned is not None else None
+
     def _snapshot_locked(self) -> VehicleSnapshot:
-        rejected = self._signing.rejected if self._signing else 0
-        key = (self._version, rejected)
+        st = self._stats
+        rejected = st.rejected_signature
+        bad = st.garbage + st.truncated + st.bad_crc + st.unknown_id + st.malformed + st.bad_value
+        key = (self._version, rejected, bad)
         if self._cached is None or self._cached[0] != key:
             snap = replace(self._base, pos_enu=self._pos_enu, vel_enu=self._vel_enu,
                            pos_time_s=self._pos_time_s, q_enu_flu=self._q_enu_flu, yaw_enu=self._yaw_enu,
-                           statustext=tuple(self._statustext[-20:]), rejected_packets=rejected)
+                           statustext=tuple(self._statustext[-20:]), rejected_packets=rejected,
+                           bad_packets=bad)
             self._cached = (key, snap)
         return self._cached[1]
 
@@ -237,9 +364,29 @@ class VehicleLink:
                 self._changed.wait(min(remaining, 0.1))
 
     def check_loss(self) -> None:
-        """Declare the link lost if the heartbeat has been silent for ``link_loss_s``."""
+        """Declare the link lost if the heartbeat has been silent for ``link_loss_s``; log new drops.
+
+        Called by the link's reader every 0.1 s. What the link dropped since its last report
+        (``LinkStats``, by reason) is logged at most every 10 s, the first time 10 s after the
+        link was made, and only if anything was.
+        """
         with self._lock:
             self._check_loss_locked()
+        self._report_drops()
+
+    def _report_drops(self) -> None:
+        now = self._clock()
+        if now - self._reported_at < _REPORT_S:
+            return
+        st, last = self._stats, self._reported
+        grown = [(name, getattr(st, name) - getattr(last, name)) for name in _REPORTED
+                 if getattr(st, name) != getattr(last, name)]
+        if not grown:
+            return
+        log.warning("vehicle %d: dropped in the last %.0f s: %s (answering %s)", self.cfg.sysid,
+                    now - self._reported_at, ", ".join(f"{name} {n}" for name, n in grown),
+                    _address(self.peer) if self._pinned is not None else self.cfg.endpoint)
+        self._reported, self._reported_at = replace_dataclass(st), now
 
     def _check_loss_locked(self) -> None:
         s = self._base
@@ -258,54 +405,120 @@ class VehicleLink:
         return self._conn.port
 
     def _receive(self, msg: Any) -> None:
+        """Record and handle one valid message; one whose content breaks the handler is counted."""
         if self._tlog is not None:
             self._tlog.write(msg)
-        self._handle(msg)
+        try:
+            self._handle(msg)
+        except Exception as exc:  # hostile values must not stop the reader, which serves every link
+            self._stats.bad_value += 1
+            log.debug("vehicle %d: %s not handled: %r", self.cfg.sysid, msg.get_type(), exc)
 
     def read_one(self) -> bool:
-        """Take one datagram already received on this link, if there is one; never blocks.
+        """Take one datagram already received on this link, if there is one; never blocks, never raises.
 
-        pymavlink checks (CRC, signature) and decodes it (``protocol.mavlink.read_datagram``);
-        its bookkeeping of every message for ``recv_match`` (``post_message``: a third of the
-        cost of a message) is left out, since these links are read only here. False when
-        there was nothing to read.
+        The datagram is parsed on its own (``protocol.mavlink.parse_datagram``: CRC, signature,
+        counted by reason); on a ``udpin`` link, one from another address than the pinned one
+        is a stranger's (see the module docstring). pymavlink's bookkeeping of every message
+        for ``recv_match`` (``post_message``: a third of the cost of a message) is left out,
+        since these links are read only here. False when there was nothing to read.
         """
-        conn = self._conn
         try:
-            data = conn.recv()
+            data, addr = self._conn.port.recvfrom(_UDP_MAX)
+        except (BlockingIOError, InterruptedError):
+            return False
         except OSError as exc:
             # A UDP socket reports ICMP port-unreachable from an earlier send
             # as an error on recv; the link is still usable.
             log.debug("vehicle %d: recv: %s", self.cfg.sysid, exc)
             return True
-        if not data:
-            return False
-        if conn.first_byte:
-            conn.auto_mavlink_version(data)
-        for msg in read_datagram(conn.mav, data):
+        self._stats.datagrams += 1
+        pinned = self._pinned
+        if pinned is None or addr == pinned.addr:
+            msgs = self._parse(data, self._stats)
+        else:
+            msgs = self._from_stranger(pinned, data, addr)
+        for msg in msgs:
             self._receive(msg)
         return True
 
+    def _parse(self, data: bytes, stats: LinkStats) -> list[Any]:
+        """``parse_datagram`` into ``stats``, with the unsigned frames signing refused counted too."""
+        signing = self._signing
+        if signing is None:
+            return parse_datagram(self._conn.mav, data, stats)
+        before = signing.rejected_unsigned
+        msgs = parse_datagram(self._conn.mav, data, stats)
+        stats.unsigned += signing.rejected_unsigned - before
+        return msgs
+
+    def _from_stranger(self, pinned: _PinnedPeer, data: bytes, addr: tuple[str, int]) -> list[Any]:
+        """The messages of a datagram from an address this link does not answer: none, unless it re-pins.
+
+        It may re-pin only while the link is down (never up yet, or lost) or, with a
+        signing key, at any time; then only by a heartbeat of the vehicle's autopilot (signed
+        when signing is on). Anything else is a stranger's, counted and dropped; a datagram
+        whose headers hold no such heartbeat is dropped unparsed, so a flood costs little and
+        moves no signing state.
+        """
+        signed = self._signing is not None
+        with self._lock:
+            self._check_loss_locked()
+            may_pin = signed or not self._base.link_up
+        if not may_pin or not could_hold_heartbeat(data, self.cfg.sysid, _AUTOPILOT, signed=signed):
+            self._stats.stranger += 1
+            return []
+        scratch = LinkStats()
+        msgs = self._parse(data, scratch)
+        if not any(self._pins(m) for m in msgs):
+            self._stats.stranger += 1
+            return []
+        self._stats.add_frames(scratch)
+        self._pin(pinned, addr)
+        return msgs
+
+    def _pins(self, msg: Any) -> bool:
+        """Whether ``msg`` may pin this link: a HEARTBEAT of its vehicle's autopilot (signed, with a key)."""
+        return (msg.get_type() == "HEARTBEAT" and msg.get_srcSystem() == self.cfg.sysid
+                and msg.get_srcComponent() == _AUTOPILOT and (self._signing is None or msg.get_signed()))
+
+    def _pin(self, pinned: _PinnedPeer, addr: tuple[str, int]) -> None:
+        before, pinned.addr = pinned.addr, (addr[0], addr[1])
+        self._stats.pins += 1
+        sysid, where = self.cfg.sysid, _address(addr)
+        if before is None:
+            # The vehicle's own telemetry sent before this heartbeat was a stranger's too: counted, but
+            # not reported as an intrusion.
+            self._reported.stranger = self._stats.stranger
+            log.info("vehicle %d: answering %s, where its heartbeat comes from", sysid, where)
+        else:
+            why = "signed heartbeat" if self._signing else "heartbeat after link loss"
+            log.warning("vehicle %d: answering %s instead of %s (%s)", sysid, where, _address(before), why)
+
     def _read_loop(self) -> None:
+        """Read a stream link (TCP) with pymavlink's stream parser until ``close``."""
+        checked = -float("inf")
         while not self._stop.is_set():
             try:
-                msg = self._conn.recv_match(blocking=True, timeout=0.1)
+                msg = self._conn.recv_match(blocking=True, timeout=_CHECK_S)
             except OSError as exc:
                 log.debug("vehicle %d: recv: %s", self.cfg.sysid, exc)
-                continue
-            if msg is not None:
+                msg = None
+            except Exception as exc:  # a pymavlink bug on hostile bytes must not end the link's reading
+                self._stats.malformed += 1
+                log.debug("vehicle %d: parser raised %r", self.cfg.sysid, exc)
+                msg = None
+            if msg is not None and accept_frame(msg, self._stats):
                 self._receive(msg)
-            else:
+            now = time.monotonic()
+            if now - checked >= _CHECK_S:
+                checked = now
                 self.check_loss()
 
     def _handle(self, msg: Any) -> None:
         kind = msg.get_type()
-        if kind == "BAD_DATA":
-            with self._lock:
-                self._base = replace(self._base, bad_packets=self._base.bad_packets + 1)
-                self._version += 1
-            return
         if msg.get_srcSystem() != self.cfg.sysid:
+            self._stats.wrong_sysid += 1
             return
         if kind == "COMMAND_ACK":
             self._acks.put(msg)
@@ -325,7 +538,7 @@ class VehicleLink:
                     self._q_enu_flu, self._yaw_enu = attitude_ned_frd_to_enu_flu(msg.q1, msg.q2, msg.q3,
                                                                                  msg.q4)
                 except ValueError:
-                    self._base = replace(self._base, bad_packets=self._base.bad_packets + 1)
+                    self._stats.bad_value += 1
             elif kind == "ATTITUDE":
                 if self._q_enu_flu is not None:
                     return
@@ -441,13 +654,18 @@ class VehicleLink:
         Raises ValueError for a row the batch refuses (not finite, or not a float32).
         """
         with self._send_lock:
-            self._conn.write(batch.frame(k, self._conn.mav, self._time_boot_ms()))
+            self._out.write(batch.frame(k, self._conn.mav, self._time_boot_ms()))
         with self._lock:
             self._setpoints_sent += 1
 
     def _time_boot_ms(self) -> int:
         """Milliseconds since this link started: the ``time_boot_ms`` of its set-points."""
         return int((self._clock() - self._t0) * 1000)
+
+
+def _address(addr: tuple[str, int] | None) -> str:
+    """``host:port`` for a log line; "nobody" before a link pinned one."""
+    return "nobody" if addr is None else f"{addr[0]}:{addr[1]}"
 
 
 def send_setpoints(batch: SetpointBatch, links: Mapping[int, VehicleLink]) -> list[int]:

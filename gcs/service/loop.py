@@ -32,6 +32,10 @@ order, each a method:
     d1, clear of obstacles and of the target's path) and each lands there
     (``Fleet.land``); ``"hold"`` keeps the formation until the loop is stopped.
 
+After the six phases, with a ``StateFile`` (``gcs serve --out``), the open detection
+window's state goes to the run directory about once a second and at once at the decision,
+so that a restarted ``gcs serve`` resumes the same test (``StateFile.resume``).
+
 The collaborators are passed in: the ``Fleet`` over its links and their
 ``LinkReader``, the ``GroundStation``, the ``ZenohPublisher``, the ``Inbox`` the
 Zenoh subscribers and transport events fill, and the ``Clock``. ``gcs.service.serve.serve`` builds
@@ -42,19 +46,22 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import threading
 import time
 from collections import deque
 from collections.abc import Callable, Collection, Iterable, Mapping
 from dataclasses import dataclass
-from typing import Literal
+from pathlib import Path
+from typing import Annotated, Literal
 
+import msgspec
 import numpy as np
 import zenoh
 
 from gcs.config import RatesConfig
 from gcs.core.planner import PlannerOutput
-from gcs.core.station import GroundStation, StationStep
+from gcs.core.station import BATCH_HZ, RATE_BURST, RATE_HEADROOM, GroundStation, StationState, StationStep
 from gcs.service.bringup import Fleet
 from gcs.service.links import LinkReader, VehicleSnapshot, send_setpoints
 from protocol.mavlink import SetpointBatch, mavlink
@@ -62,7 +69,7 @@ from protocol.topics import CountBatch, Detection, FleetKeys, Formation, TargetT
 
 __all__ = [
     "COUNTS_QUEUE_PER_KEY", "SYSTEM_CLOCK", "Clock", "Inbox", "SendCadence", "ServeLoop", "ServeResult",
-    "Tick", "ZenohPublisher",
+    "StateFile", "Tick", "ZenohPublisher",
 ]
 
 log = logging.getLogger(__name__)
@@ -71,6 +78,7 @@ _RETURN_TIMEOUT_S = 60.0
 _PUBLISH_HZ = 10.0
 _REPORT_PERIOD_S = 5.0
 _DROP_LOG_PERIOD_S = 5.0
+_SAVE_PERIOD_S = 1.0  # the detection window's state: what a kill -9 may lose of it
 
 COUNTS_QUEUE_PER_KEY = 64
 """The most count batches the ``Inbox`` holds for one key (one vehicle) until the ticks take them.
@@ -394,6 +402,137 @@ class ZenohPublisher:
         self._detection.put(encode(detection))
 
 
+class _SavedWindow(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """The state file's content: format version, the fleet it is for and the station's window."""
+
+    v: Literal[1]
+    fleet: Annotated[str, msgspec.Meta(max_length=256)]  # a Zenoh key chunk; bounded for the log
+    station: StationState
+
+
+class StateFile:
+    """The detection window's state in a run directory: written while the loop runs, resumed at start.
+
+    ``save`` hands a state to a thread of this file's own, which encodes it, writes it to a
+    temporary file beside ``path``, syncs it and renames it over ``path`` (``os.replace``): the
+    loop never waits for the disk, and a reader (a restarted ``gcs serve``) finds either the
+    last complete state or the one before, never half of one.
+
+    Parameters
+    ----------
+    path : Path
+        The state file (``gcs.rundir.LRT_STATE`` in the run directory).
+    fleet : str
+        The deployment's fleet: a state file of another fleet is not resumed.
+    """
+
+    def __init__(self, path: Path, fleet: str) -> None:
+        self.path = path
+        self._fleet = fleet
+        self._cond = threading.Condition()
+        self._pending: StationState | None = None
+        self._closed = False
+        self._failed = False
+        self._thread = threading.Thread(target=self._run, name="lrt-state", daemon=True)
+        self._thread.start()
+
+    def resume(self, station: GroundStation, t: float) -> bool:
+        """Resume ``station``'s detection window from the file at time ``t`` (s, Unix), if it fits.
+
+        Logs which it did: resumed (statistic, batches, time left), or the LRT starts from zero
+        and why (no file, unreadable, another fleet or team, expired). Whatever the file holds,
+        this never raises: it is decoded into its type, checked, and refused with a warning.
+
+        Parameters
+        ----------
+        station : GroundStation
+            A station that has not opened a window yet.
+        t : float
+            Now, s on the station's (Unix) clock.
+
+        Returns
+        -------
+        bool
+            True if the window was resumed.
+        """
+        cfg = station.cfg
+        # The most batches a window of this team can hold (the station's rate check), at a
+        # generous size each: a file beyond it is not read into memory.
+        limit = 65536 + 512 * len(cfg.sysids) * (RATE_HEADROOM * BATCH_HZ * (cfg.detection.deadline_s + 1.0)
+                                                 + RATE_BURST)
+        try:
+            size = self.path.stat().st_size
+        except FileNotFoundError:
+            log.info("no %s: the LRT starts from zero", self.path)
+            return False
+        except OSError as exc:
+            log.warning("%s refused (unreadable: %s): the LRT starts from zero", self.path, exc)
+            return False
+        try:
+            if size > limit:
+                raise ValueError(f"{size} bytes, more than a window of this team can hold")
+            saved = msgspec.json.decode(self.path.read_bytes(), type=_SavedWindow)
+            if saved.fleet != self._fleet:
+                raise ValueError(f"for another fleet ({saved.fleet!r}, not {self._fleet!r})")
+            status = station.resume(saved.station, t)
+        except (OSError, msgspec.DecodeError, UnicodeDecodeError) as exc:
+            log.warning("%s refused (unreadable: %s): the LRT starts from zero", self.path, exc)
+            return False
+        except Exception as exc:
+            # Anything a file can make the checks raise (ValueError with the reason, or worse)
+            # means the same: this window cannot be continued, and the mission must not crash.
+            log.warning("%s refused (%s): the LRT starts from zero", self.path, exc)
+            return False
+        decided = "" if status.decision == "pending" else f"; decided {status.decision} already"
+        log.info("resuming the detection window from %s: statistic %.3f after %d batches, %.1f s left%s",
+                 self.path, status.statistic, status.batches, max(0.0, status.deadline_s - status.elapsed_s),
+                 decided)
+        return True
+
+    def save(self, state: StationState) -> None:
+        """Write ``state`` soon (on this file's thread); a newer one replaces one not written yet."""
+        with self._cond:
+            self._pending = state
+            self._cond.notify()
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Write the last state handed in, then end the thread (waiting up to ``timeout_s``, s)."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify()
+        self._thread.join(timeout_s)
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while self._pending is None and not self._closed:
+                    self._cond.wait()
+                state, self._pending = self._pending, None
+            if state is None:
+                return
+            try:
+                self._write(state)
+            except OSError as exc:
+                if not self._failed:
+                    log.warning("cannot write %s (%s): a restart would start the LRT from zero", self.path,
+                                exc)
+                self._failed = True
+            else:
+                if self._failed:
+                    log.info("%s written again", self.path)
+                self._failed = False
+
+    def _write(self, state: StationState) -> None:
+        data = msgspec.json.encode(_SavedWindow(v=1, fleet=self._fleet, station=state))
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            # On disk before the rename, so that a power cut leaves the old state, not an empty file.
+            os.fsync(f.fileno())
+        os.replace(tmp, self.path)
+
+
 class ServeLoop:
     """The ground station's loop over its collaborators (see the module docstring).
 
@@ -416,11 +555,13 @@ class ServeLoop:
         reads on a thread of its own).
     clock : Clock
         Time sources; the links must stamp their telemetry on ``clock.monotonic``.
+    state_file : StateFile or None
+        Where the detection window's state is persisted; None: nowhere.
     """
 
     def __init__(self, fleet: Fleet, station: GroundStation, publisher: ZenohPublisher, inbox: Inbox, *,
                  rates: RatesConfig, on_decision: Literal["hold", "land"], reader: LinkReader | None = None,
-                 clock: Clock = SYSTEM_CLOCK) -> None:
+                 clock: Clock = SYSTEM_CLOCK, state_file: StateFile | None = None) -> None:
         self._fleet = fleet
         self._station = station
         self._publisher = publisher
@@ -442,6 +583,9 @@ class ServeLoop:
         self._returning_since: float | None = None
         self._ticks = 0
         self._overruns = 0
+        self._state_file = state_file
+        self._next_save = -math.inf
+        self._saved_decision = False
 
     def run(self, stop: threading.Event) -> ServeResult:
         """Bring the fleet up and tick at ``loop_hz`` until the decision's sequence ends or ``stop``.
@@ -498,6 +642,7 @@ class ServeLoop:
         step = self._step(now, wall, streaming, active)
         self._publish(wall, reading.snaps, step, active)
         ended = self._decide(now, step)
+        self._persist(now)
         self._ticks += 1
         return Tick(now, step, tuple(active), ended)
 
@@ -590,6 +735,21 @@ class ServeLoop:
             log.warning("not every vehicle got home in %.0f s: landing where they are", _RETURN_TIMEOUT_S)
             return True
         return False
+
+
+    def _persist(self, now_s: float) -> None:
+        """Hand the window's state to the state file every ``_SAVE_PERIOD_S`` and at once at the decision."""
+        if self._state_file is None:
+            return
+        decided = self._decided is not None and not self._saved_decision
+        if now_s < self._next_save and not decided:
+            return
+        state = self._station.export_state()
+        if state is None:
+            return
+        self._state_file.save(state)
+        self._next_save = now_s + _SAVE_PERIOD_S
+        self._saved_decision = self._decided is not None
 
 
 def _setpoint_batch(setpoints: dict[int, PlannerOutput]) -> SetpointBatch:

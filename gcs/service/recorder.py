@@ -198,7 +198,8 @@ class TlogWriter:
     Parameters
     ----------
     path : str or Path
-        The tlog file (truncated when opened, as ``setup_logfile(mode="wb")``).
+        The tlog file, appended to: a restarted ``gcs serve`` on the same run directory keeps
+        the first run's records before its own (a tlog is a plain sequence of stamped frames).
     clock : callable, optional
         Receive-time source, Unix seconds (default ``time.time``, as pymavlink and the recorder).
 
@@ -217,7 +218,7 @@ class TlogWriter:
         self._flush_interval_s = flush_interval_s
         self._last_flush = -math.inf
         self._lock = threading.Lock()
-        self._file: Any = open(self.path, "wb")  # noqa: SIM115 - closed in close(), used across threads
+        self._file: Any = open(self.path, "ab")  # noqa: SIM115 - closed in close(), used across threads
         self.messages = 0
         self.write_failures = 0
 

@@ -13,6 +13,12 @@ every vehicle lands where it is before the process exits.
 The session's transport events go to the ``Inbox`` too: losing the router is
 logged as a WARNING at once and told to the station by the next tick, as is its
 return; no router within ``_ROUTER_GRACE_S`` of the start is warned of as well.
+
+With a run directory the detection window's state is kept in it
+(``gcs.rundir.LRT_STATE``, ``gcs.service.loop.StateFile``): a ``gcs serve`` started
+again on the same directory resumes the window it finds there, if it is for the
+same fleet and team and has not passed its deadline, and otherwise starts the LRT
+from zero, saying why. The bring-up sequencers take over the vehicles still flying.
 """
 
 from __future__ import annotations
@@ -27,11 +33,11 @@ from pathlib import Path
 
 from gcs.config import DeploymentConfig, VehicleConfig
 from gcs.core.station import GroundStation
-from gcs.rundir import tlog_name
+from gcs.rundir import LRT_STATE, tlog_name
 from gcs.service.bringup import Fleet
 from gcs.service.formation_worker import FormationWorker
 from gcs.service.links import LinkConfig, VehicleLink, start_links
-from gcs.service.loop import SYSTEM_CLOCK, Clock, Inbox, ServeLoop, ServeResult, ZenohPublisher
+from gcs.service.loop import SYSTEM_CLOCK, Clock, Inbox, ServeLoop, ServeResult, StateFile, ZenohPublisher
 from protocol.session import open_session, safe_handler
 from protocol.topics import CountBatch, TargetTrack
 
@@ -109,7 +115,8 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None, stop: threading
     cfg : DeploymentConfig
         The deployment.
     out_dir : Path or None
-        Where each vehicle's tlog is written (created if missing); None records none.
+        Where each vehicle's tlog and the detection window's state are written (created if
+        missing); a window found there is resumed. None records and persists nothing.
     stop : threading.Event or None
         Set to end the loop (the vehicles then land); set when ``serve`` returns.
     link_factory : callable
@@ -122,8 +129,14 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None, stop: threading
     worker = FormationWorker()
     station = GroundStation(cfg.station, formation_worker=worker)
     keys = cfg.keys
+    state_file = None
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
+        state_file = StateFile(out_dir / LRT_STATE, cfg.fleet)
+        state_file.resume(station, clock.wall())
+    else:
+        log.info("no run directory (--out): the detection window is not persisted, and a restarted gcs "
+                 "serve would start the LRT from zero")
     links = [link_factory(_link_config(cfg, v, out_dir)) for v in cfg.vehicles]
     fleet = Fleet(links, cfg.rates.setpoint_hz)
     switch_interval = sys.getswitchinterval()
@@ -145,7 +158,8 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None, stop: threading
                 session.declare_subscriber(keys.counts("*"), safe_handler(CountBatch, inbox.on_counts))
                 publisher = ZenohPublisher(session, keys, cfg.sysids)
                 loop = ServeLoop(fleet, station, publisher, inbox, rates=cfg.rates,
-                                 on_decision=cfg.on_decision, reader=start_links(links), clock=clock)
+                                 on_decision=cfg.on_decision, reader=start_links(links), clock=clock,
+                                 state_file=state_file)
                 result = loop.run(stop)
                 token.undeclare()
             finally:
@@ -157,6 +171,8 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None, stop: threading
         sys.setswitchinterval(switch_interval)
         restore_priority()
         worker.close()
+        if state_file is not None:
+            state_file.close()
         fleet.join(2.0)
         for link in links:
             link.close()

@@ -3,7 +3,9 @@
 What lives here and nowhere else, one module per part of the contract:
 
 - ``endpoint``: connection helpers and endpoint parsing (``connect``,
-  ``parse_endpoint``, ``read_datagram``) and the ground station's ids;
+  ``parse_endpoint``), the one datagram framer of every UDP link (``parse_datagram``,
+  ``accept_frame``, ``could_hold_heartbeat``, counters by reason in ``FrameStats``)
+  and the ground station's ids;
 - ``modes``: PX4 custom-mode encoding (``px4_custom_mode``, ``decode_heartbeat``);
 - ``setpoints``: SET_POSITION_TARGET_LOCAL_NED type masks and the ENU <-> NED
   packing of setpoints (``setpoint_to_msg``, ``SetpointBatch``, ``setpoint_from_msg``);
@@ -28,10 +30,14 @@ from protocol.mavlink.endpoint import (
     GCS_COMPONENT_ID,
     GCS_SYSTEM_ID,
     Endpoint,
+    FrameCounters,
+    FrameStats,
+    accept_frame,
     connect,
+    could_hold_heartbeat,
     mavlink,
+    parse_datagram,
     parse_endpoint,
-    read_datagram,
 )
 from protocol.mavlink.modes import (
     HeartbeatInfo,
@@ -75,6 +81,8 @@ __all__ = [
     "TYPEMASK_VELOCITY",
     "CommandOutcome",
     "Endpoint",
+    "FrameCounters",
+    "FrameStats",
     "HeartbeatInfo",
     "Px4AutoSubMode",
     "Px4MainMode",
@@ -83,17 +91,19 @@ __all__ = [
     "SigningKey",
     "SigningKeyError",
     "SigningStats",
+    "accept_frame",
     "command_long",
     "connect",
+    "could_hold_heartbeat",
     "decode_heartbeat",
     "load_signing_key",
     "mavlink",
+    "parse_datagram",
     "parse_endpoint",
     "px4_custom_mode",
     "px4_decode_custom_mode",
     "px4_mode_from_name",
     "px4_mode_name",
-    "read_datagram",
     "setpoint_from_msg",
     "setpoint_to_msg",
     "setup_signing",

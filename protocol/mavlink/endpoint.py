@@ -2,8 +2,11 @@
 
 The transport end of the wire contract: which MAVLink version and dialect
 (MAVLink 2, common), the endpoint strings (``parse_endpoint``), opening a link
-(``connect``), decoding one received datagram (``read_datagram``) and the ids the
-ground station sends from (``GCS_SYSTEM_ID``, ``GCS_COMPONENT_ID``).
+(``connect``), the framer every UDP link reads with (``parse_datagram``: each datagram
+parsed on its own, what is dropped counted by reason in ``FrameStats``; ``accept_frame``
+counts what a stream parser gives; ``could_hold_heartbeat`` screens a datagram by its
+headers) and the ids the ground station sends from (``GCS_SYSTEM_ID``,
+``GCS_COMPONENT_ID``).
 
 Notes
 -----
@@ -20,7 +23,7 @@ import os
 import re
 import socket
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil
@@ -33,10 +36,14 @@ __all__ = [
     "GCS_COMPONENT_ID",
     "GCS_SYSTEM_ID",
     "Endpoint",
+    "FrameCounters",
+    "FrameStats",
+    "accept_frame",
     "connect",
+    "could_hold_heartbeat",
     "mavlink",
+    "parse_datagram",
     "parse_endpoint",
-    "read_datagram",
 ]
 
 GCS_SYSTEM_ID = 255
@@ -102,34 +109,271 @@ def connect(
     return conn
 
 
-_V2_OVERHEAD = mavlink.HEADER_LEN_V2 + 2
-"""Bytes of header and CRC around a MAVLink 2 payload (an unsigned frame's length less its payload's)."""
+_V2 = mavlink.PROTOCOL_MARKER_V2
+_V1 = mavlink.PROTOCOL_MARKER_V1
+_V2_MIN = mavlink.HEADER_LEN_V2 + 2
+"""Bytes of the shortest MAVLink 2 frame: header and CRC around an empty payload."""
+_V1_MIN = mavlink.HEADER_LEN_V1 + 2
+"""Bytes of the shortest MAVLink 1 frame."""
+_SIGNED = mavlink.MAVLINK_IFLAG_SIGNED
+_SIGNATURE_LEN = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
+_IDLE_EXPECTED = mavlink.HEADER_LEN_V1 + 2
+"""``expected_length`` of a pymavlink parser that holds no partial frame (what its constructor sets)."""
+_HEARTBEAT = mavlink.MAVLINK_MSG_ID_HEARTBEAT
 
 
-def read_datagram(mav: Any, data: bytes) -> list[Any]:
-    """The messages of one received datagram, checked (CRC, signature) and decoded by ``mav``.
+class FrameCounters(Protocol):
+    """What ``parse_datagram`` and ``accept_frame`` count into: one attribute per outcome.
 
-    A datagram that is one whole MAVLink 2 frame, as vehicles send them, goes straight
-    to pymavlink's ``decode``; anything else (several frames, a part of one, MAVLink 1,
-    bytes that are not a frame) goes through its stream parser (``parse_buffer``), which
-    costs more. Either way a frame that fails a check is a BAD_DATA message,
-    as pymavlink's robust parser gives it, and ``mav``'s counters move the same way.
+    ``FrameStats`` is one; any object with these integer attributes will do (``sitl_sim``'s
+    ``LinkStats`` is another).
     """
-    if mav.buf_len() == 0 and _one_v2_frame(data):
-        mav.total_bytes_received += len(data)
-        mav.total_packets_received += 1
-        try:
-            return [mav.decode(bytearray(data))]
-        except mavlink.MAVError as exc:
-            mav.total_receive_errors += 1
-            return [mavlink.MAVLink_bad_data(bytearray(data), exc.message)]
-    return mav.parse_buffer(data) or []
+
+    messages: int
+    garbage: int
+    truncated: int
+    bad_crc: int
+    unknown_id: int
+    malformed: int
+    rejected_signature: int
 
 
-def _one_v2_frame(data: bytes) -> bool:
-    """Whether ``data`` is exactly one MAVLink 2 frame by its header (marker, known flags, length)."""
-    if len(data) < _V2_OVERHEAD or data[0] != mavlink.PROTOCOL_MARKER_V2 \
-            or data[2] & ~mavlink.MAVLINK_IFLAG_SIGNED:
+@dataclass
+class FrameStats:
+    """Outcome counters of a link's framer, by reason (see ``parse_datagram``).
+
+    Attributes
+    ----------
+    messages : int
+        Frames that passed every check and were decoded.
+    garbage : int
+        Datagrams with no frame marker at all (empty ones included), and runs of bytes
+        before or between frames that do not start one.
+    truncated : int
+        Datagrams that end inside a frame: shorter than the frame their header announces.
+    bad_crc : int
+        Frames whose checksum does not match their bytes and message id.
+    unknown_id : int
+        Frames of a message id the dialect does not define.
+    malformed : int
+        Frames that pass the checksum but do not decode (unknown incompatibility flags,
+        a length that disagrees with the header, a payload that does not unpack).
+    rejected_signature : int
+        Frames refused by MAVLink 2 signing: unsigned, wrongly signed or replayed (only on
+        a link with a signing key; which of the three is in its ``SigningStats``).
+    """
+
+    messages: int = 0
+    garbage: int = 0
+    truncated: int = 0
+    bad_crc: int = 0
+    unknown_id: int = 0
+    malformed: int = 0
+    rejected_signature: int = 0
+
+    @property
+    def dropped(self) -> int:
+        """Everything counted that did not become a message."""
+        return (self.garbage + self.truncated + self.bad_crc + self.unknown_id + self.malformed
+                + self.rejected_signature)
+
+
+def parse_datagram(mav: Any, data: bytes, counters: FrameCounters) -> list[Any]:
+    """The valid messages of one received UDP datagram, parsed on its own; the rest counted.
+
+    Parameters
+    ----------
+    mav : pymavlink ``MAVLink``
+        The link's parser: it checks CRCs and, with a signing key, signatures
+        (``setup_signing``), and its signing state persists across datagrams.
+    data : bytes
+        One datagram, as ``recvfrom`` gave it.
+    counters : FrameCounters
+        Incremented once per decoded message and once per rejected frame or run of
+        garbage, by reason (``FrameStats`` says what each counts); a datagram with several
+        frames can move several counters.
+
+    Returns
+    -------
+    list
+        The decoded pymavlink messages in their order in ``data``; never BAD_DATA or
+        UNKNOWN messages.
+
+    Notes
+    -----
+    No parser state carries over between datagrams: ``mav``'s stream buffer is emptied
+    before and after, so a datagram that ends inside a frame cannot swallow the frames of
+    the next one. A datagram that is exactly one frame by its header (what vehicles send)
+    goes straight to pymavlink's ``decode``; several frames, or bytes around them, go
+    through pymavlink's robust stream parser, which skips a garbage prefix to the next
+    marker. Nothing raises: an exception from pymavlink itself is counted as
+    ``malformed``. pymavlink's own totals (``total_packets_received`` ...) move only for
+    what reaches its decoder.
+    """
+    n = len(data)
+    if n == 0:
+        counters.garbage += 1
+        return []
+    marker = data[0]
+    if marker in (_V2, _V1):
+        length = _frame_length(data, 0)
+        if length is None or n < length:
+            counters.truncated += 1
+            return []
+        if n == length:
+            return _one_frame(mav, data, counters)
+    elif data.find(_V2) < 0 and data.find(_V1) < 0:
+        counters.garbage += 1
+        return []
+    return _frames(mav, data, counters)
+
+
+def accept_frame(msg: Any, counters: FrameCounters) -> bool:
+    """Whether a message from pymavlink's parser is a decoded message; counts it either way.
+
+    Parameters
+    ----------
+    msg : pymavlink ``MAVLink_message``
+        What a pymavlink parser returned, on a datagram (``parse_datagram`` calls this) or on
+        a stream connection (TCP, serial: its parser resynchronises on the next marker).
+    counters : FrameCounters
+        ``messages`` for a decoded message; for pymavlink's BAD_DATA the reason it gives
+        (``bad_crc``, ``rejected_signature``, ``garbage`` for a bad prefix, else
+        ``malformed``); ``unknown_id`` for its UNKNOWN messages.
+
+    Returns
+    -------
+    bool
+        True for a decoded message of the dialect.
+    """
+    kind = msg.get_type()
+    if kind == "BAD_DATA":
+        _count_failure(str(getattr(msg, "reason", "")), counters)
         return False
-    signature = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN if data[2] & mavlink.MAVLINK_IFLAG_SIGNED else 0
-    return len(data) == _V2_OVERHEAD + data[1] + signature
+    if kind.startswith("UNKNOWN_"):
+        counters.unknown_id += 1
+        return False
+    counters.messages += 1
+    return True
+
+
+def could_hold_heartbeat(data: bytes, sysid: int, compid: int, *, signed: bool) -> bool:
+    """Whether a datagram may hold a whole HEARTBEAT from ``sysid``/``compid``, by frame headers only.
+
+    Parameters
+    ----------
+    data : bytes
+        One datagram.
+    sysid, compid : int
+        The sender the HEARTBEAT must come from.
+    signed : bool
+        Only a MAVLink 2 frame with the signed flag qualifies.
+
+    Returns
+    -------
+    bool
+        False when ``parse_datagram`` cannot find such a HEARTBEAT in ``data``; True does
+        not mean it will (the CRC and signature are not checked here).
+
+    Notes
+    -----
+    Walks the frames as pymavlink's robust parser does (a frame spans the length its
+    header announces, bytes that start none are skipped to the next marker), without
+    checksums or HMACs, so a link can turn a stranger's datagram away for the price of
+    reading a few headers.
+    """
+    i, n = _next_marker(data, 0), len(data)
+    while i >= 0:
+        marker = data[i]
+        length = _frame_length(data, i)
+        if length is None or i + length > n:
+            return False
+        if marker == _V2:
+            src, comp = data[i + 5], data[i + 6]
+            msgid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
+            ok = not signed or data[i + 2] & _SIGNED
+        else:
+            src, comp, msgid = data[i + 3], data[i + 4], data[i + 5]
+            ok = not signed
+        if ok and msgid == _HEARTBEAT and src == sysid and comp == compid:
+            return True
+        i = _next_marker(data, i + length)
+    return False
+
+
+def _next_marker(data: bytes, start: int) -> int:
+    """Index of the first frame marker at or after ``start``, -1 when there is none."""
+    v2, v1 = data.find(_V2, start), data.find(_V1, start)
+    return v1 if v2 < 0 else v2 if v1 < 0 else min(v1, v2)
+
+
+def _frame_length(data: bytes, i: int) -> int | None:
+    """Bytes of the frame whose marker is at ``data[i]``, as its header says; None before a whole header.
+
+    A MAVLink 2 header with incompatibility flags other than "signed" still gives a length
+    (as pymavlink reads it); pymavlink then rejects the frame.
+    """
+    rest = len(data) - i
+    if data[i] == _V2:
+        if rest < _V2_MIN:
+            return None
+        return _V2_MIN + data[i + 1] + (_SIGNATURE_LEN if data[i + 2] & _SIGNED else 0)
+    if rest < _V1_MIN:
+        return None
+    return _V1_MIN + data[i + 1]
+
+
+def _one_frame(mav: Any, data: bytes, counters: FrameCounters) -> list[Any]:
+    """Decode a datagram that is exactly one frame, as pymavlink's stream parser would."""
+    mav.total_bytes_received += len(data)
+    mav.total_packets_received += 1
+    if data[0] == _V2 and data[2] & ~_SIGNED:
+        # The stream parser refuses unknown incompatibility flags before decoding; so do we.
+        mav.total_receive_errors += 1
+        counters.malformed += 1
+        return []
+    try:
+        msg = mav.decode(bytearray(data))
+    except mavlink.MAVError as exc:
+        mav.total_receive_errors += 1
+        _count_failure(exc.message, counters)
+        return []
+    except Exception:  # a pymavlink bug on hostile bytes: the link must keep reading
+        counters.malformed += 1
+        return []
+    return [msg] if accept_frame(msg, counters) else []
+
+
+def _frames(mav: Any, data: bytes, counters: FrameCounters) -> list[Any]:
+    """Parse a datagram that is not exactly one frame with pymavlink's robust stream parser."""
+    _reset(mav)
+    try:
+        msgs = mav.parse_buffer(data) or []
+        if mav.buf_len() > 0:
+            counters.truncated += 1
+    except Exception:  # a pymavlink bug on hostile bytes: the link must keep reading
+        counters.malformed += 1
+        msgs = []
+    finally:
+        _reset(mav)
+    return [m for m in msgs if accept_frame(m, counters)]
+
+
+def _reset(mav: Any) -> None:
+    """Empty pymavlink's stream buffer, as a freshly made parser has it."""
+    mav.buf = bytearray()
+    mav.buf_index = 0
+    mav.expected_length = _IDLE_EXPECTED
+    mav.have_prefix_error = False
+
+
+def _count_failure(reason: str, counters: FrameCounters) -> None:
+    """Count a frame pymavlink refused, by the reason it gives (its MAVError messages)."""
+    if "signature" in reason:
+        counters.rejected_signature += 1
+    elif "CRC" in reason:
+        counters.bad_crc += 1
+    elif "prefix" in reason:
+        counters.garbage += 1
+    else:
+        counters.malformed += 1
