@@ -36,7 +36,8 @@ from protocol.mavlink import (
     type_mask,
 )
 
-# custom_mode values as read off PX4 (../shared/reference/mavlink-clients.md)
+# custom_mode values as PX4 reports them in HEARTBEAT (main mode << 16 | sub mode << 24),
+# written out by hand so the encoder is checked against numbers, not against itself
 PX4_TABLE = {
     "MANUAL": 65536,
     "ALTCTL": 131072,
