@@ -36,6 +36,10 @@ def _config(tmp_path: Path, base: int, zenoh_ep: str) -> Path:
         text = text.replace(f"udpin:127.0.0.1:{14540 + k}", f"udpin:127.0.0.1:{base + k}")
     text = text.replace("tcp/127.0.0.1:7447", zenoh_ep)
     text = text.replace("link_loss_s = 3.5", f"link_loss_s = {LINK_LOSS_S}")
+    # Long enough for the loss, the re-plan and the rejoin (about 25 s of the window), short
+    # enough to keep the suite's time.
+    assert "deadline_s = 50.0" in text
+    text = text.replace("deadline_s = 50.0", "deadline_s = 40.0")
     path = tmp_path / "loss.toml"
     path.write_text(text)
     return path

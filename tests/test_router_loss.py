@@ -34,7 +34,7 @@ ROOT = Path(__file__).resolve().parent.parent
 BIN = Path(sys.executable).parent
 KEYS = FleetKeys("default")
 SYSIDS = (1, 2, 3)
-DEADLINE_S = 30.0
+DEADLINE_S = 25.0
 """Above the earliest feasible deadline of configs/sim.toml's team, and past the router's loss."""
 GAP_TOLERANCE_S = 2.0
 """``detection.max_data_gap_s``'s default: how long count data may be missing."""
