@@ -43,7 +43,7 @@ PUBLISHER = textwrap.dedent(
     tls = TlsFiles(**creds) if creds else None
     cfg = session_config("client", connect=[endpoint], tls=tls)
     # Fail fast instead of waiting for ever: a refused certificate must be seen as refused.
-    cfg.insert_json5("connect/timeout_ms", "5000")
+    cfg.insert_json5("connect/timeout_ms", "2000")
     cfg.insert_json5("connect/exit_on_failure", "true")
     try:
         s = zenoh.open(cfg)
