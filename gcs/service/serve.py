@@ -10,7 +10,7 @@ configured scheduling, and runs the loop until it has decided (and landed, if so
 configured) or is stopped. On Ctrl-C or SIGTERM (``install_signal_handlers``)
 every vehicle lands where it is before the process exits.
 
-The session's transport events go to the ``Inbox`` too: losing the router is
+Zenoh's transport events go to the ``Inbox`` too: losing the router is
 logged as a WARNING at once and told to the station by the next tick, as is its
 return; no router within ``_ROUTER_GRACE_S`` of the start is warned of as well.
 
