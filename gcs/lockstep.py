@@ -8,22 +8,34 @@ fast end-to-end tests. This is the one ``gcs`` module that imports ``sitl_sim``.
 
 Bring-up is the autopilot's take-off done directly: arm, climb to
 ``takeoff_alt_m`` above the spawn point, then join the team.
+
+Randomised scenarios (``gcs campaign``, ``gcs.campaign.draws``): ``spawn_offsets_enu`` moves
+each vehicle's spawn point (``base_spawns`` gives the unmoved ones), ``target_t0_s`` starts the
+target that far along its path (a later start pose, earlier phase changes) and
+``target_shift_enu`` moves its whole path; ``track_noise_m`` replaces the scenario's Gaussian
+noise on the track's position with its own sigma, drawn from ``track_noise_seed``.
+``stop_at_deadline`` flies on after an early decision until the window's deadline, so the
+recorded trajectory covers the whole window.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
+import msgspec
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from gcs.config import DeploymentConfig
 from gcs.core.station import GroundStation, StationStep
+from protocol.topics import TargetTrack
+from protocol.world import Scenario
 from sitl_sim.detectors import DetectorModel
-from sitl_sim.lockstep import LockstepSim, SimConfig
+from sitl_sim.lockstep import LockstepSim, SimConfig, resolve_spawns
 
-__all__ = ["LockstepResult", "run_lockstep"]
+__all__ = ["LockstepResult", "base_spawns", "run_lockstep"]
 
 
 @dataclass(frozen=True)
@@ -50,20 +62,68 @@ class LockstepResult:
     t: NDArray[np.float64]
     pos_enu: NDArray[np.float64]
     target_enu: NDArray[np.float64]
+    window_start_s: float | None = None
+    """Simulated time the detection window opened (the team's first tick), s; None if it never did."""
+    statistic: float = 0.0
+    """The LRT statistic at the end (frozen at the decision)."""
+    threshold: float = 0.0
+    """Its threshold J(p) at the end (frozen at the decision)."""
+    spawns_enu: NDArray[np.float64] | None = None
+    """(N, 3) where the vehicles stood at the start, m ENU."""
+
+
+def base_spawns(cfg: DeploymentConfig) -> NDArray[np.float64]:
+    """(N, 3) spawn points, m ENU, of ``cfg``'s team in lockstep before any ``spawn_offsets_enu``."""
+    skip = cfg.vehicles[0].sysid - 1
+    return resolve_spawns(cfg.scenario, skip + len(cfg.vehicles))[skip:]
+
+
+def _sim_scenario(cfg: DeploymentConfig, target_shift_enu: tuple[float, float]) -> Scenario:
+    dx, dy = (float(v) for v in target_shift_enu)
+    if not (math.isfinite(dx) and math.isfinite(dy)):
+        raise ValueError(f"target_shift_enu = {target_shift_enu!r}: must be finite")
+    if dx == 0.0 and dy == 0.0:
+        return cfg.scenario
+    spec = cfg.scenario.target
+    moved = msgspec.structs.replace(
+        spec, start=(spec.start[0] + dx, spec.start[1] + dy),
+        waypoints=[(w[0], w[1] + dx, w[2] + dy) for w in spec.waypoints])
+    return msgspec.structs.replace(cfg.scenario, target=moved)
 
 
 def run_lockstep(cfg: DeploymentConfig, *, hot: bool = True, seed: int = 0, max_time_s: float = 120.0,
                  takeoff_alt_m: float = 2.5, stop_at_decision: bool = True,
-                 max_ticks: int | None = None, station: GroundStation | None = None) -> LockstepResult:
+                 max_ticks: int | None = None, station: GroundStation | None = None,
+                 spawn_offsets_enu: ArrayLike | None = None, target_t0_s: float = 0.0,
+                 target_shift_enu: tuple[float, float] = (0.0, 0.0), track_noise_m: float | None = None,
+                 track_noise_seed: int | None = None, stop_at_deadline: bool = False) -> LockstepResult:
     """Fly ``cfg``'s team in lockstep at ``cfg.rates.loop_hz`` until the decision (or ``max_time_s``).
 
     ``station`` replaces the ground station built from ``cfg.station`` (a benchmark passes one
     that times its steps, or that solves its formation on a worker).
+
+    The scenario's draws (module docstring): ``spawn_offsets_enu`` (N, 3) m added to
+    ``base_spawns(cfg)`` (the moved points must stay in the workspace, out of obstacles and
+    1.5 m apart: ``ValueError`` otherwise); ``target_t0_s`` s the target has travelled at the
+    start; ``target_shift_enu`` (dx, dy) m moving its path (the simulated target only: the
+    station learns the target from its track); ``track_noise_m`` the sigma (m) of the Gaussian
+    noise on the track's x and y the station receives, None: the scenario's, from
+    ``track_noise_seed`` (default ``seed``). With ``stop_at_deadline`` the run ends only once
+    the window's deadline has passed and the test has decided (or at ``max_time_s``).
     """
     n = len(cfg.vehicles)
     det = cfg.detection
+    spawns = None
+    if spawn_offsets_enu is not None:
+        off = np.asarray(spawn_offsets_enu, dtype=float)
+        if off.shape != (n, 3) or not np.all(np.isfinite(off)):
+            raise ValueError(f"spawn_offsets_enu: need {n} finite (dx, dy, dz) rows, got shape {off.shape}")
+        spawns = tuple(tuple(map(float, p)) for p in base_spawns(cfg) + off)
+    if track_noise_m is not None and not (math.isfinite(track_noise_m) and track_noise_m >= 0):
+        raise ValueError(f"track_noise_m = {track_noise_m!r}: must be finite and >= 0")
     sim = LockstepSim(SimConfig(
-        n_vehicles=n, scenario=cfg.scenario, seed=seed, first_sysid=cfg.vehicles[0].sysid,
+        n_vehicles=n, scenario=_sim_scenario(cfg, target_shift_enu), seed=seed,
+        first_sysid=cfg.vehicles[0].sysid, spawns_enu=spawns, target_t0_s=target_t0_s,
         detector=DetectorModel(chi_m2=cfg.vehicles[0].cross_section_m2, beta_cps=det.beta_cps, a=det.a,
                                hot=hot)))
     sysids = [int(s) for s in sim.sysids]
@@ -72,6 +132,11 @@ def run_lockstep(cfg: DeploymentConfig, *, hot: bool = True, seed: int = 0, max_
     station = GroundStation(cfg.station) if station is None else station
     dt = 1.0 / cfg.rates.loop_hz
     rng = np.random.default_rng(seed)
+    noise_rng = None if track_noise_m is None else np.random.default_rng(
+        seed if track_noise_seed is None else track_noise_seed)
+    vel_noise = cfg.scenario.target.noise_vel_m_s
+    spawned = sim.pos_enu.copy()
+    window_start: float | None = None
     sim.set_armed(None, True)
     climb = sim.pos_enu.copy()
     climb[:, 2] = takeoff_alt_m
@@ -87,13 +152,17 @@ def run_lockstep(cfg: DeploymentConfig, *, hot: bool = True, seed: int = 0, max_
         ticks += 1
         t = sim.t
         pos, vel = sim.pos_enu, sim.vel_enu
-        station.observe_target(sim.target_track(rng))
+        if noise_rng is None:
+            station.observe_target(sim.target_track(rng))
+        else:
+            station.observe_target(_noisy_track(sim, noise_rng, track_noise_m or 0.0, vel_noise))
         for k, s in enumerate(sysids):
             station.observe_vehicle(s, t, pos[k], vel[k])
         for b in sim.pop_count_batches():
             station.add_counts(b)
         if not active and np.all(np.abs(pos[:, 2] - takeoff_alt_m) < 0.1):
             active = list(sysids)
+            window_start = t  # the station opens its window at the team's first tick
         c0 = time.perf_counter()
         last = station.step(t, dt, active, active)
         cycles.append((time.perf_counter() - c0) * 1e3)
@@ -117,7 +186,9 @@ def run_lockstep(cfg: DeploymentConfig, *, hot: bool = True, seed: int = 0, max_
         ts.append(t)
         ps.append(pos.copy())
         tg.append(target_pos.copy())
-        if stop_at_decision and last.detection.decision != "pending":
+        if last.detection.decision != "pending" and (
+                (stop_at_deadline and window_start is not None and t >= window_start + det.deadline_s)
+                or (stop_at_decision and not stop_at_deadline)):
             break
     assert last is not None
     d = last.detection
@@ -130,4 +201,16 @@ def run_lockstep(cfg: DeploymentConfig, *, hot: bool = True, seed: int = 0, max_
         wall_time_s=time.perf_counter() - wall0, cycle_ms=np.asarray(cycles),
         contacts=sum(c.kind != "obstacle_left" for c in contacts),
         deepest_contact_m=max((c.depth_m for c in contacts if c.kind == "obstacle_left"), default=0.0),
-        t=np.asarray(ts), pos_enu=np.asarray(ps), target_enu=np.asarray(tg))
+        t=np.asarray(ts), pos_enu=np.asarray(ps), target_enu=np.asarray(tg), window_start_s=window_start,
+        statistic=d.statistic, threshold=d.threshold, spawns_enu=spawned)
+
+
+def _noisy_track(sim: LockstepSim, rng: np.random.Generator, sigma_m: float, vel_sigma_m_s: float
+                 ) -> TargetTrack:
+    """The target track at ``sim.t``: Gaussian noise of ``sigma_m`` on x, y, the scenario's on velocity."""
+    pos, vel = sim.target_state()
+    if sigma_m > 0:
+        pos[:2] += rng.normal(0.0, sigma_m, 2)
+    if vel_sigma_m_s > 0:
+        vel[:2] += rng.normal(0.0, vel_sigma_m_s, 2)
+    return TargetTrack(t=sim.t, pos_enu=tuple(map(float, pos)), vel_enu=tuple(map(float, vel)))

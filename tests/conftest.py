@@ -1,12 +1,26 @@
-"""Shared test helpers. Tests never hard-code ports: they ask the OS for free ones."""
+"""Shared test helpers, and how ``make test`` shares the machine between tests.
+
+Tests never hard-code ports: they ask the OS for free ones.
+
+``make test`` runs the suite on two pytest-xdist workers (``-n 2 --dist loadgroup``), one per
+core, split in two groups. ``realtime``: every test that runs processes, sockets or anything
+paced by the wall clock; they run one after another on one worker, as they would alone.
+``offline``: the modules in ``OFFLINE_MODULES``, pure computation, on the other worker, which
+lowers its own priority (``OFFLINE_NICE``) so that the realtime tests' simulators and
+ground stations get the CPU whenever they want it. A new module is realtime until it is
+listed, so a mistake costs time, never a flaky timing test.
+"""
 
 from __future__ import annotations
 
+import os
 import socket
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import pytest
+from hypothesis import settings
 
 from gcs.core.planner import FleetPlanner, PlannerParams
 from gcs.service.demo import stop_process
@@ -14,6 +28,46 @@ from protocol.world import load_scenario
 from sitl_sim import warm_up
 
 __all__ = ["free_port", "stop_process", "wait_for"]
+
+OFFLINE_MODULES = frozenset({
+    "test_architecture", "test_assignment", "test_campaign", "test_certs", "test_cli_help", "test_config",
+    "test_count_checks", "test_detection", "test_docker_files", "test_formation", "test_fusion",
+    "test_lockstep_run", "test_navigation", "test_payload_decode", "test_plan", "test_planner",
+    "test_protocol_frames", "test_protocol_world", "test_reference", "test_report", "test_safety",
+    "test_serve", "test_sitl_controller", "test_sitl_detectors", "test_sitl_dynamics", "test_sitl_lockstep",
+    "test_sitl_target", "test_station",
+})
+OFFLINE_NICE = 10
+
+# The offline worker runs at lower priority: a per-example deadline would measure the scheduler.
+settings.register_profile("suite", deadline=None)
+settings.load_profile("suite")
+
+
+def _group(item: pytest.Item) -> str:
+    return "offline" if Path(str(item.fspath)).stem in OFFLINE_MODULES else "realtime"
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    if getattr(config.option, "numprocesses", None) and not hasattr(config, "workerinput"):
+        # The controller compiles the numba kernels into their cache before the workers start,
+        # so that the two never compile (and write the cache) at the same time.
+        _compile_kernels()
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(_group(item)))
+
+
+_niced = False
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    global _niced
+    if not _niced and os.environ.get("PYTEST_XDIST_WORKER") and _group(item) == "offline":
+        os.nice(OFFLINE_NICE)
+        _niced = True
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -23,6 +77,10 @@ def compiled_kernels() -> None:
     On a clean clone the first user compiles them, several seconds; without this that would
     be whichever test first starts a sitl-sim or gcs serve, inside its own time limits.
     """
+    _compile_kernels()
+
+
+def _compile_kernels() -> None:
     warm_up()
     FleetPlanner(load_scenario("paper"), PlannerParams())
 

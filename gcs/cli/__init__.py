@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from gcs.cli.campaign_cmd import register as register_campaign
 from gcs.cli.certs_cmd import certs_app
 from gcs.cli.config_cmd import config_app
 from gcs.cli.router_cmd import register as register_router
@@ -25,6 +26,7 @@ app.add_typer(config_app, name="config")
 app.add_typer(certs_app, name="certs")
 register(app)
 register_router(app)
+register_campaign(app)
 
 
 @app.callback()
