@@ -43,6 +43,9 @@ A deployment file (SI units; ENU where a frame applies)::
     [signing]
     key_file = "keys/fleet.key"   # optional; relative to this file
 
+    [links]
+    clock_sync = "mavlink"        # vehicles' clocks by TIMESYNC/SYSTEM_TIME, or "none"
+
     [rates]
     loop_hz = 100.0
     setpoint_hz = 100.0
@@ -121,6 +124,7 @@ __all__ = [
     "ConfigError",
     "DeploymentConfig",
     "DetectionConfig",
+    "LinksConfig",
     "PlannerConfig",
     "RatesConfig",
     "SafetyConfig",
@@ -253,6 +257,22 @@ class SigningConfig(Section, frozen=True):
     key_file: str | None = None
 
 
+class LinksConfig(Section, frozen=True):
+    """How the ground station treats its MAVLink links beyond what ``safety`` and ``rates`` set.
+
+    Attributes
+    ----------
+    clock_sync : {"mavlink", "none"}
+        ``"mavlink"``: each vehicle's clock offset is estimated from TIMESYNC round trips (1 Hz)
+        and SYSTEM_TIME (``gcs.core.timesync``), and its count batches are mapped to the
+        station's clock, held until the offset is known. ``"none"``: the vehicles' clocks are
+        the station's already (GPS or NTP), their batch times are used as they are and no
+        TIMESYNC is sent (for vehicles that answer none).
+    """
+
+    clock_sync: Literal["mavlink", "none"] = "mavlink"
+
+
 class RatesConfig(Section, frozen=True):
     """Loop, setpoint and telemetry rates.
 
@@ -296,6 +316,7 @@ class _FileSchema(Section, frozen=True):
     zenoh: ZenohConfig = ZenohConfig()
     signing: SigningConfig = SigningConfig()
     rates: RatesConfig = RatesConfig()
+    links: LinksConfig = LinksConfig()
 
 
 class DeploymentConfig(_FileSchema, frozen=True, kw_only=True):
@@ -471,7 +492,7 @@ def _dotted(parts: list[str | int]) -> str:
 
 
 _CHOICES = {"on_decision": ("hold", "land"), "zenoh.mode": ("client", "peer"),
-            "safety.on_data_loss": ("continue", "hold")}
+            "safety.on_data_loss": ("continue", "hold"), "links.clock_sync": ("mavlink", "none")}
 
 
 def _from_validation(where: str, raw: Any, msg: str) -> ConfigError:

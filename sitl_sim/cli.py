@@ -2,6 +2,7 @@
 
     sitl-sim --vehicles 3                    # sysids 1..3, offboard links to 14540..14542, GCS to 14550
     sitl-sim --vehicles 1 --sysid 4          # one vehicle alone (one per host or container)
+    sitl-sim --clock-offset 5                # vehicles whose clocks run 5 s ahead of the host's
 
 Bad arguments print a message naming the option and exit with status 2;
 SIGINT and SIGTERM stop the fleet cleanly (links and the Zenoh session closed)
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import signal
 import sys
 import threading
@@ -33,6 +35,8 @@ _NO_ZENOH = ("none", "off")
 # Heavy imports (pymavlink, zenoh, numpy) wait until the options parse, so a mistyped
 # command line fails fast; the default router itself comes from protocol.topics.
 _ROUTER_HELP = "Zenoh endpoint to connect to (repeatable; 'none': off); default tcp/127.0.0.1:7447"
+# sitl_sim.node.MAX_CLOCK_OFFSET_S, without importing the node before the options parse.
+_MAX_CLOCK_OFFSET_S = 1e6
 
 
 def _fail(option: str, message: str) -> typer.BadParameter:
@@ -75,9 +79,15 @@ def run(
     target_epoch: Annotated[float | None, typer.Option(
         "--target-epoch", min=0, help="Unix time (s) the target started its path; give every process of "
         "one fleet the same value so they share the target (default: now)")] = None,
+    clock_offset: Annotated[float, typer.Option(
+        "--clock-offset", help="s: every vehicle's clock runs this far ahead of the host's (negative: "
+        "behind), in its count batches and SYSTEM_TIME; the target track stays on the host's clock")] = 0.0,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="log every event")] = False,
 ) -> None:
     """Run the simulated fleet in real time until SIGINT or SIGTERM."""
+    if not (math.isfinite(clock_offset) and abs(clock_offset) <= _MAX_CLOCK_OFFSET_S):
+        raise _fail("--clock-offset", f"{clock_offset:g} s: must be finite and at most "
+                    f"{_MAX_CLOCK_OFFSET_S:g} s either way")
     from protocol.mavlink import SigningKey, SigningKeyError, load_signing_key
     from protocol.topics import DEFAULT_ROUTER, FleetKeys
     from protocol.world import ScenarioError, load_scenario
@@ -127,7 +137,7 @@ def run(
         cfg = NodeConfig(n_vehicles=vehicles, scenario=scn, first_sysid=first, host=host, base_port=base_port,
                          gcs_port=gcs_port, signing_key=key, fleet=fleet, hot=not cold, seed=seed,
                          zenoh_connect=endpoints, zenoh_credentials=zenoh_certs, target_epoch=target_epoch,
-                         detector=detector)
+                         detector=detector, clock_offset_s=clock_offset)
     except ValueError as exc:
         raise _fail("options", str(exc)) from None
 

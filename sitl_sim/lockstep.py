@@ -17,6 +17,11 @@ only where a count batch closes (the Poisson draws) or a contact is reported.
 ENU world, FLU body, SI throughout. Tests, benchmarks and Monte-Carlo runs use this
 directly; ``sitl_sim.node`` runs it against the wall clock behind MAVLink endpoints.
 
+Clocks: one. A vehicle's time since boot, its Unix clock and the tracker's clock are
+all the simulated time (Unix minus boot is 0), so the count batches' ``t0``/``t1``
+and the target track's ``t`` are simulated seconds and need no mapping to the ground
+station's clock. ``sitl_sim.node`` gives the vehicles a Unix clock of their own.
+
 Setpoint derivatives. The controller feeds forward the reference jerk and snap (for
 the commanded body rate Ω_d and its derivative, eq. 10) and the yaw acceleration.
 ``set_setpoints`` takes jerk and snap explicitly (``jerk_enu``/``snap_enu``, for

@@ -6,7 +6,7 @@ vehicle and two UDP links per vehicle, as PX4 SITL (vehicle *i*, sysid
 its GCS link to ``host:gcs_port``; each link pins the ground station that speaks
 to it and answers no one else, ``sitl_sim.endpoint``).
 Detector counts (``radswarm/<fleet>/vehicle/<sysid>/counts``, 10 Hz, ``t0``/``t1``
-in Unix seconds) and the target track (``radswarm/<fleet>/target/track``,
+in Unix seconds of the vehicle's clock) and the target track (``radswarm/<fleet>/target/track``,
 ``track_hz``) go out on Zenoh through ``protocol.topics``.
 
 Real time: simulated time follows ``time.monotonic()``. The loop steps the
@@ -18,6 +18,14 @@ in Unix time, as a real detector's would. Only a backlog beyond ``max_backlog_s`
 is dropped (the clock jumps; counted in ``NodeStats.overruns`` and
 ``dropped_sim_s`` and logged), so a process that cannot keep up never spirals.
 Vehicle time (``time_boot_ms``, failsafe timers) is simulated time.
+
+Clocks: every vehicle's Unix clock is the simulated time plus one offset, the host's
+Unix time when the loop started plus ``NodeConfig.clock_offset_s`` (a vehicle whose
+clock is off by that much; ``sitl-sim --clock-offset``), moved by any dropped backlog.
+The count batches' ``t0``/``t1`` and SYSTEM_TIME's ``time_unix_usec`` are on it, and
+each ``Autopilot`` is told it (``Autopilot.set_unix_offset``) whenever it changes.
+The target track (``TargetTrack.t``) is the external tracking system's, so it stays on
+the host's clock without ``clock_offset_s``.
 
 Real time comes before the links: each tick the node reads at most
 ``recv_budget`` datagrams in all and ``link_budget`` from any one link (shared
@@ -62,9 +70,12 @@ from sitl_sim.autopilot import Autopilot, AutopilotConfig, VehicleSnapshot
 from sitl_sim.endpoint import PEER_LOSS_S, LinkStats, MavEndpoint
 from sitl_sim.lockstep import Contact, DetectorModel, LockstepSim, SimConfig
 
-__all__ = ["NodeConfig", "NodeStats", "SitlNode"]
+__all__ = ["MAX_CLOCK_OFFSET_S", "NodeConfig", "NodeStats", "SitlNode"]
 
 log = logging.getLogger(__name__)
+
+MAX_CLOCK_OFFSET_S = 1e6
+"""The largest ``NodeConfig.clock_offset_s`` either way, s (11.6 days: any real clock error)."""
 
 _SEVERITY_LOG = {
     mavlink.MAV_SEVERITY_EMERGENCY: logging.CRITICAL, mavlink.MAV_SEVERITY_ALERT: logging.CRITICAL,
@@ -87,7 +98,9 @@ class NodeConfig:
     same epoch simulate the same target. None: when this process starts.
     ``recv_budget``/``link_budget``: datagrams read per tick by the whole node / from one link
     (see the module docstring). ``peer_loss_s``: silence of a link's pinned ground station after
-    which another may pin it (``MavEndpoint``).
+    which another may pin it (``MavEndpoint``). ``clock_offset_s``: how far (s) every vehicle's
+    Unix clock runs ahead of the host's (negative: behind), at most ``MAX_CLOCK_OFFSET_S`` either
+    way; the target track stays on the host's clock (see the module docstring).
     """
 
     n_vehicles: int
@@ -112,6 +125,7 @@ class NodeConfig:
     recv_budget: int = 256
     link_budget: int = 128
     peer_loss_s: float = PEER_LOSS_S
+    clock_offset_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.n_vehicles < 1:
@@ -135,6 +149,9 @@ class NodeConfig:
                              "must be >= 1")
         if not (math.isfinite(self.peer_loss_s) and self.peer_loss_s > 0):
             raise ValueError(f"peer_loss_s = {self.peer_loss_s}: must be finite and > 0")
+        if not (math.isfinite(self.clock_offset_s) and abs(self.clock_offset_s) <= MAX_CLOCK_OFFSET_S):
+            raise ValueError(f"clock_offset_s = {self.clock_offset_s}: must be finite and within "
+                             f"+-{MAX_CLOCK_OFFSET_S:g} s")
         FleetKeys(self.fleet)
 
     def offboard_port(self, k: int) -> int:
@@ -283,6 +300,7 @@ class SitlNode:
         dt = self._dt
         t0 = time.monotonic()
         self._unix_offset = time.time() - self.sim.t
+        self._tell_clocks()
         while not should_stop():
             now = time.monotonic()
             self._receive_ready(0.0)
@@ -293,6 +311,7 @@ class SitlNode:
                 skip = excess * dt
                 t0 += skip
                 self._unix_offset += skip
+                self._tell_clocks()
                 behind -= skip
                 self.stats.overruns += 1
                 self.stats.dropped_sim_s += skip
@@ -308,6 +327,11 @@ class SitlNode:
             wait = t0 + self.sim.t + dt - time.monotonic()
             self._receive_ready(max(0.0, min(wait, dt)))
         return self.stats
+
+    def _tell_clocks(self) -> None:
+        """Give every autopilot its Unix clock's offset from its time since boot (module docstring)."""
+        for ap in self.autopilots:
+            ap.set_unix_offset(self._unix_offset + self.cfg.clock_offset_s)
 
     def _new_tick(self) -> None:
         """Give every link and the node their read budgets again; poll the links parked meanwhile."""
@@ -412,12 +436,14 @@ class SitlNode:
         if self._zenoh is None:
             return
         off = self._unix_offset
+        # The detectors are the vehicles': their clock, which may be off the host's.
+        vehicle_off = off + self.cfg.clock_offset_s
         for b in batches:
             pub = self._pub_counts.get(b.sysid)
             if pub is None:
                 continue
             try:
-                pub.put(encode(msgspec.structs.replace(b, t0=b.t0 + off, t1=b.t1 + off)))
+                pub.put(encode(msgspec.structs.replace(b, t0=b.t0 + vehicle_off, t1=b.t1 + vehicle_off)))
                 self.stats.count_batches += 1
             except Exception as exc:
                 self.stats.publish_errors += 1
@@ -426,6 +452,7 @@ class SitlNode:
             self._next_track = sim.t + 1.0 / self.cfg.track_hz
             tr = sim.target_track()
             try:
+                # The tracker is a system of its own, on the host's clock.
                 self._pub_track.put(encode(msgspec.structs.replace(tr, t=tr.t + off)))
                 self.stats.tracks += 1
             except Exception as exc:

@@ -192,6 +192,10 @@ BAD = [
         edit("rates", "loop_realtime_priority = 10.0")),
     Bad("rt-priority-bool", "rates.loop_realtime_priority", "int",
         edit("rates", "loop_realtime_priority = true")),
+    Bad("clock-sync-choice", "links.clock_sync", "'mavlink', 'none'", edit("links", 'clock_sync = "gps"')),
+    Bad("clock-sync-case", "links.clock_sync", "'mavlink', 'none'", edit("links", 'clock_sync = "MAVLINK"')),
+    Bad("clock-sync-bool", "links.clock_sync", "str", edit("links", "clock_sync = false")),
+    Bad("links-unknown-key", "links.clock_offset_s", "unknown key", edit("links", "clock_offset_s = 5.0")),
 ]
 
 

@@ -240,7 +240,7 @@ def test_a_snapshot_carries_every_field() -> None:
                   "mode": "OFFBOARD", "armed": True, "landed_state": "in_air", "pos_enu": (1.0, 2.0, 3.0),
                   "vel_enu": (0.1, 0.2, 0.3), "pos_time_s": 12.0, "q_enu_flu": (1.0, 0.0, 0.0, 0.0),
                   "yaw_enu": 0.5, "statustext": ("hello",), "rejected_packets": 0, "bad_packets": 2,
-                  "link_losses": 1}
+                  "link_losses": 1, "clock_offset_s": 5.0}
         defaults = VehicleSnapshot(sysid=4)
         assert set(VehicleSnapshot.__struct_fields__) == set(values)
         assert all(getattr(defaults, k) != v for k, v in values.items()

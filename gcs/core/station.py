@@ -116,8 +116,9 @@ _FOLDS_PER_TICK = 10
 _BOUND_PERIOD_S = 0.5
 
 CLOCK_TOLERANCE_S = 0.5
-"""How far (s) a count batch may end beyond the station's time: hosts' clocks (which must agree,
-docs/architecture.md, "Frames and units") and the batch's hop."""
+"""How far (s) a count batch may end beyond the station's time: what is left of the vehicle's
+clock offset after the service maps its stamps (docs/architecture.md, "Frames and units") and
+the batch's hop."""
 BATCH_HZ = 10.0
 """The detectors' nominal batch rate (Hz; docs/architecture.md, "Zenoh key space")."""
 RATE_HEADROOM = 2.0

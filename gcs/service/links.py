@@ -35,6 +35,17 @@ Commands (arm, take-off, offboard, land) block the calling thread for the
 exchange (ACK with retries), so the 100 Hz loop never calls them directly; it
 only sends set-points (``send_setpoints`` for the fleet, ``VehicleLink.send_setpoint``
 for one), which never blocks.
+
+The vehicle's clock: with ``LinkConfig.clock_sync`` on, once the vehicle is heard (link up)
+and has told its Unix time (a SYSTEM_TIME; without one no round trip could give an offset),
+the link sends a TIMESYNC request every second (``tc1 = 0``, ``ts1`` = its monotonic clock in
+ns) and feeds each answer and each SYSTEM_TIME to a ``gcs.core.timesync.ClockEstimator``;
+``VehicleSnapshot.clock_offset_s`` is the vehicle's Unix clock minus the station's. Only an
+answer whose ``ts1`` is that of a request this link sent within the last
+``_TIMESYNC_MATCH_S`` s, and not answered yet, counts (the others are counted as
+``stale_timesync``), so neither a stranger (not answered: pinning) nor a replay moves the
+estimate; a forger on the vehicle's own address who sees the requests is stopped only by
+signing.
 """
 
 from __future__ import annotations
@@ -54,9 +65,11 @@ from typing import Any
 import msgspec
 from msgspec.structs import replace
 
+from gcs.core.timesync import ClockEstimator
 from gcs.service.recorder import TlogWriter
 from protocol.frames import attitude_ned_frd_to_enu_flu, ned_to_enu_xyz, yaw_ned_to_enu
 from protocol.mavlink import (
+    TIMESYNC_HAS_TARGET,
     CommandOutcome,
     FrameStats,
     Px4AutoSubMode,
@@ -70,11 +83,13 @@ from protocol.mavlink import (
     connect,
     could_hold_heartbeat,
     decode_heartbeat,
+    is_timesync_request,
     mavlink,
     parse_datagram,
     parse_endpoint,
     setpoint_to_msg,
     setup_signing,
+    timesync_request,
 )
 
 __all__ = [
@@ -108,6 +123,11 @@ _CHECK_S = 0.1
 _UDP_MAX = 65535
 """Largest UDP datagram read (bytes)."""
 _AUTOPILOT = mavlink.MAV_COMP_ID_AUTOPILOT1
+_TIMESYNC_PERIOD_S = 1.0
+"""A link asks its vehicle's clock this often (s), as PX4's own TIMESYNC does."""
+_TIMESYNC_MATCH_S = 3.0
+"""An answer counts only for a request sent at most this long ago (s); round trips over 1 s are
+rejected by the estimator anyway."""
 
 
 @dataclass(frozen=True)
@@ -125,6 +145,8 @@ class LinkConfig:
     """Rate asked for LOCAL_POSITION_NED when the link comes up: the planners' feedback."""
     attitude_hz: float = 10.0
     """Rate asked for ATTITUDE_QUATERNION and ATTITUDE: only the published state (10 Hz) uses them."""
+    clock_sync: bool = True
+    """Estimate the vehicle's clock offset (TIMESYNC at 1 Hz, SYSTEM_TIME); False sends no TIMESYNC."""
 
 
 @dataclass
@@ -152,6 +174,9 @@ class LinkStats(FrameStats):
         Valid messages whose content cannot be used (a zero attitude quaternion), ignored.
     pins : int
         Times the link chose the address it answers: its first heartbeat and each move.
+    stale_timesync : int
+        TIMESYNC answers whose ``ts1`` is that of no request this link sent in the last few
+        seconds, or of one already answered: ignored.
     """
 
     datagrams: int = 0
@@ -160,6 +185,7 @@ class LinkStats(FrameStats):
     unsigned: int = 0
     bad_value: int = 0
     pins: int = 0
+    stale_timesync: int = 0
 
     def add_frames(self, other: LinkStats) -> None:
         """Add ``other``'s framer counters and ``unsigned`` to this one's."""
@@ -169,7 +195,7 @@ class LinkStats(FrameStats):
 
 
 _REPORTED = ("garbage", "truncated", "bad_crc", "unknown_id", "malformed", "rejected_signature", "unsigned",
-             "stranger", "wrong_sysid", "bad_value")
+             "stranger", "wrong_sysid", "bad_value", "stale_timesync")
 """The ``LinkStats`` counters a link reports in its log when they grow."""
 
 
@@ -200,6 +226,8 @@ class VehicleSnapshot(msgspec.Struct, frozen=True):
     """Frames from the vehicle's address dropped as broken or unusable (``LinkStats``: garbage, truncated,
     bad_crc, unknown_id, malformed and bad_value)."""
     link_losses: int = 0
+    clock_offset_s: float | None = None
+    """The vehicle's Unix clock minus the station's, s (positive: ahead); None until estimated."""
 
 
 class _PinnedPeer:
@@ -231,13 +259,16 @@ class VehicleLink:
 
     ``start`` begins reading it (a ``LinkReader`` of its own, or its own thread for
     a stream link); ``start_links`` reads many UDP links on one thread. ``clock`` is
-    the monotonic time source (injectable so tests and lockstep runs can drive it).
+    the monotonic time source (injectable so tests and lockstep runs can drive it),
+    ``wall`` the Unix one the clock offset is given against (the loop's ``Clock.wall``).
     A ``udpin`` link answers only the address it pinned (see the module docstring).
     """
 
-    def __init__(self, cfg: LinkConfig, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, cfg: LinkConfig, clock: Callable[[], float] = time.monotonic,
+                 wall: Callable[[], float] = time.time) -> None:
         self.cfg = cfg
         self._clock = clock
+        self._wall = wall
         endpoint = parse_endpoint(cfg.endpoint)
         self._conn = connect(endpoint)
         self._pinned = _PinnedPeer(self._conn.port) if endpoint.kind == "udpin" else None
@@ -273,6 +304,11 @@ class VehicleLink:
         self._reader: LinkReader | None = None
         self._t0 = clock()
         self._reported_at = self._t0
+        self._vehicle_clock = ClockEstimator()
+        self._clock_jumps = 0
+        self._timesync_sent: dict[int, float] = {}   # ts1 (ns) -> when sent (s, ``clock``)
+        self._next_timesync = -float("inf")
+        self._tells_time = False   # a SYSTEM_TIME with a Unix time came
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -373,6 +409,28 @@ class VehicleLink:
         with self._lock:
             self._check_loss_locked()
         self._report_drops()
+        self._ask_time()
+
+    def _ask_time(self) -> None:
+        """Send a TIMESYNC request if one is due: every ``_TIMESYNC_PERIOD_S`` while the link is up.
+
+        Only to a vehicle that has sent its Unix time (module docstring).
+        """
+        if not self.cfg.clock_sync or not self._tells_time:
+            return
+        now = self._clock()
+        with self._lock:
+            if not self._base.link_up or now < self._next_timesync:
+                return
+            self._next_timesync = now + _TIMESYNC_PERIOD_S
+            for ts1, sent in list(self._timesync_sent.items()):
+                if now - sent > _TIMESYNC_MATCH_S:
+                    del self._timesync_sent[ts1]
+            ts1 = round(now * 1e9)
+            self._timesync_sent[ts1] = now
+        msg = timesync_request(ts1, self.cfg.sysid, _AUTOPILOT)
+        with self._send_lock:
+            self._conn.mav.send(msg)
 
     def _report_drops(self) -> None:
         now = self._clock()
@@ -559,10 +617,47 @@ class VehicleLink:
                 self._statustext.append(text)
                 del self._statustext[:-20]
                 log.info("vehicle %d says: %s", self.cfg.sysid, text)
+            elif kind == "TIMESYNC":
+                if not self._timesync_answer_locked(msg, now):
+                    return
+            elif kind == "SYSTEM_TIME":
+                if not self.cfg.clock_sync or not self._vehicle_clock.add_system_time(
+                        msg.time_unix_usec / 1e6, msg.time_boot_ms / 1e3):
+                    return
+                self._tells_time = True
+                if not self._new_offset_locked():
+                    return
             else:
                 return
             self._version += 1
             self._changed.notify_all()
+
+    def _timesync_answer_locked(self, msg: Any, now: float) -> bool:
+        """Take a TIMESYNC answer to one of this link's requests; True if the offset changed."""
+        if not self.cfg.clock_sync or is_timesync_request(msg):
+            # The vehicle's own requests are for its companion computer; this link answers none.
+            return False
+        if TIMESYNC_HAS_TARGET and msg.target_system not in (0, self._conn.mav.srcSystem):
+            return False
+        sent = self._timesync_sent.pop(int(msg.ts1), None)
+        if sent is None or now - sent > _TIMESYNC_MATCH_S:
+            self._stats.stale_timesync += 1
+            return False
+        return self._vehicle_clock.add_round_trip(sent, msg.tc1 / 1e9, now) and self._new_offset_locked()
+
+    def _new_offset_locked(self) -> bool:
+        """Put the estimator's offset into the snapshot; True if it changed."""
+        est = self._vehicle_clock
+        jumps = est.jumps
+        offset = est.offset_s(self._wall() - self._clock())
+        if jumps != self._clock_jumps:
+            self._clock_jumps = jumps
+            log.info("vehicle %d: its clocks jumped (a reboot, a clock set, time dropped): its offset is "
+                     "estimated again", self.cfg.sysid)
+        if offset == self._base.clock_offset_s:
+            return False
+        self._base = replace(self._base, clock_offset_s=offset)
+        return True
 
     def _request_telemetry(self) -> None:
         """Ask for position at ``telemetry_hz``, attitude at ``attitude_hz``, no GLOBAL_POSITION_INT.

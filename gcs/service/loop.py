@@ -18,7 +18,8 @@ order, each a method:
     GIL; a snapshot of each vehicle.
 ``_observe``
     the data link's state when it changed (router lost or back), the new
-    positions, the track and the batches into the station; which
+    positions, the track and the batches into the station, each batch of a known
+    vehicle first mapped from that vehicle's clock to the station's (below); which
     vehicles stream and which fly in the team (``Fleet``), and team members seen
     out of offboard to their bring-up sequencers.
 ``_step``
@@ -31,6 +32,15 @@ order, each a method:
     planners fly the team back to where each vehicle hovered after take-off (keeping
     d1, clear of obstacles and of the target's path) and each lands there
     (``Fleet.land``); ``"hold"`` keeps the formation until the loop is stopped.
+
+Vehicle clocks: with ``clock_sync = "mavlink"`` (``[links]``) a count batch of vehicle K is
+stamped on K's clock, so ``_observe`` maps it by the offset K's link estimates
+(``VehicleSnapshot.clock_offset_s``) through a ``gcs.core.timesync.BatchMapper``: ``t -
+offset``, adjacent batches kept exactly adjacent, and batches held in order while K has no
+estimate yet (at start, after a take-over, after K's clocks jumped), released once it has one.
+Batches of sysids the fleet does not know go to the station unchanged, which refuses them. The
+first estimate of each vehicle is logged; a vehicle heard for ``_CLOCK_WAIT_S`` without one is
+warned of once (its batches are being held). With ``"none"`` the stamps are taken as they are.
 
 After the six phases, with a ``StateFile`` (``gcs serve --out``), the open detection
 window's state goes to the run directory about once a second and at once at the decision,
@@ -62,6 +72,7 @@ import zenoh
 from gcs.config import RatesConfig
 from gcs.core.planner import PlannerOutput
 from gcs.core.station import BATCH_HZ, RATE_BURST, RATE_HEADROOM, GroundStation, StationState, StationStep
+from gcs.core.timesync import BatchMapper
 from gcs.service.bringup import Fleet
 from gcs.service.links import LinkReader, VehicleSnapshot, send_setpoints
 from protocol.mavlink import SetpointBatch, mavlink
@@ -79,6 +90,7 @@ _PUBLISH_HZ = 10.0
 _REPORT_PERIOD_S = 5.0
 _DROP_LOG_PERIOD_S = 5.0
 _SAVE_PERIOD_S = 1.0  # the detection window's state: what a kill -9 may lose of it
+_CLOCK_WAIT_S = 5.0  # a vehicle heard this long (s) without a clock offset is warned of
 
 COUNTS_QUEUE_PER_KEY = 64
 """The most count batches the ``Inbox`` holds for one key (one vehicle) until the ticks take them.
@@ -554,14 +566,19 @@ class ServeLoop:
         The reader of the fleet's UDP links, polled every tick (None when no link is UDP: each
         reads on a thread of its own).
     clock : Clock
-        Time sources; the links must stamp their telemetry on ``clock.monotonic``.
+        Time sources; the links must stamp their telemetry on ``clock.monotonic`` and give their
+        clock offsets against ``clock.wall``.
     state_file : StateFile or None
         Where the detection window's state is persisted; None: nowhere.
+    clock_sync : {"mavlink", "none"}
+        ``"mavlink"``: count batches are mapped from their vehicle's clock by its link's offset
+        estimate, and held until there is one; ``"none"``: taken as stamped (``[links]``).
     """
 
     def __init__(self, fleet: Fleet, station: GroundStation, publisher: ZenohPublisher, inbox: Inbox, *,
                  rates: RatesConfig, on_decision: Literal["hold", "land"], reader: LinkReader | None = None,
-                 clock: Clock = SYSTEM_CLOCK, state_file: StateFile | None = None) -> None:
+                 clock: Clock = SYSTEM_CLOCK, state_file: StateFile | None = None,
+                 clock_sync: Literal["mavlink", "none"] = "mavlink") -> None:
         self._fleet = fleet
         self._station = station
         self._publisher = publisher
@@ -586,6 +603,11 @@ class ServeLoop:
         self._state_file = state_file
         self._next_save = -math.inf
         self._saved_decision = False
+        self._mapper = BatchMapper() if clock_sync == "mavlink" else None
+        # Vehicles whose clock offset was never known, and since when each was heard.
+        self._clock_unknown = set(fleet.links)
+        self._heard_at: dict[int, float] = {}
+        self._clock_warned: set[int] = set()
 
     def run(self, stop: threading.Event) -> ServeResult:
         """Bring the fleet up and tick at ``loop_hz`` until the decision's sequence ends or ``stop``.
@@ -683,11 +705,44 @@ class ServeLoop:
                 self._observed[sysid] = s.pos_time_s
                 # On the station's (wall) clock: as old as it is on the links' clock.
                 self._station.observe_vehicle(sysid, wall_s - (now_s - s.pos_time_s), s.pos_enu, s.vel_enu)
-        for b in reading.batches:
-            # Every batch goes in: the station refuses and counts those of strangers.
-            self._station.add_counts(b)
+        self._add_counts(now_s, snaps, reading.batches)
         self._fleet.notice(snaps)
         return self._fleet.streaming(snaps), self._fleet.active(snaps)
+
+    def _add_counts(self, now_s: float, snaps: Mapping[int, VehicleSnapshot],
+                    batches: list[CountBatch]) -> None:
+        """Every batch into the station, on its clock: mapped, or held until its vehicle's offset is known."""
+        if self._mapper is None:
+            for b in batches:
+                self._station.add_counts(b)
+            return
+        if self._clock_unknown:
+            self._watch_clocks(now_s, snaps)
+        # Strangers' batches pass the mapper unchanged: the station refuses and counts them.
+        offsets = {sysid: s.clock_offset_s for sysid, s in snaps.items()}
+        for b in self._mapper.map(batches, offsets):
+            self._station.add_counts(b)
+
+    def _watch_clocks(self, now_s: float, snaps: Mapping[int, VehicleSnapshot]) -> None:
+        """Log each vehicle's first clock offset; warn once of one heard for long without any."""
+        for sysid in list(self._clock_unknown):
+            s = snaps.get(sysid)
+            if s is None or not s.discovered:
+                continue
+            off = s.clock_offset_s
+            if off is not None:
+                self._clock_unknown.discard(sysid)
+                log.info("sysid %d: clock offset %+.3f s (vehicle %s the station)", sysid, off,
+                         "ahead of" if off >= 0 else "behind")
+                continue
+            heard = self._heard_at.setdefault(sysid, now_s)
+            if now_s - heard >= _CLOCK_WAIT_S and sysid not in self._clock_warned:
+                self._clock_warned.add(sysid)
+                held = self._mapper.held(sysid) if self._mapper is not None else 0
+                log.warning("sysid %d: heard for %.0f s and no clock offset yet (no TIMESYNC answer or no "
+                            "SYSTEM_TIME): its count batches are held (%d now) until there is one; if its "
+                            "clock is the station's already, set links.clock_sync = \"none\"", sysid,
+                            _CLOCK_WAIT_S, held)
 
     def _step(self, now_s: float, wall_s: float, streaming: list[int], active: list[int]) -> StationStep:
         """The station's tick for the next tick's instant; its setpoints wait for the next ``_send``."""

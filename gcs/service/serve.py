@@ -14,6 +14,10 @@ Zenoh's transport events go to the ``Inbox`` too: losing the router is
 logged as a WARNING at once and told to the station by the next tick, as is its
 return; no router within ``_ROUTER_GRACE_S`` of the start is warned of as well.
 
+On exit, before the links close, every link's counters are logged as one ``link-stats {json}``
+line (``link_report``): what it received, by reason (``gcs.service.links.LinkStats``), the
+frames it sent and the datagrams the kernel dropped on its socket, as ``sitl-sim`` logs its own.
+
 With a run directory the detection window's state is kept in it
 (``gcs.rundir.LRT_STATE``, ``gcs.service.loop.StateFile``): a ``gcs serve`` started
 again on the same directory resumes the window it finds there, if it is for the
@@ -23,13 +27,18 @@ from zero, saying why. The bring-up sequencers take over the vehicles still flyi
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
+import socket
+import struct
 import sys
 import threading
 from collections.abc import Callable
+from dataclasses import asdict
 from pathlib import Path
+from typing import Any
 
 from gcs.config import DeploymentConfig, VehicleConfig
 from gcs.core.station import GroundStation
@@ -41,7 +50,7 @@ from gcs.service.loop import SYSTEM_CLOCK, Clock, Inbox, ServeLoop, ServeResult,
 from protocol.session import open_session, safe_handler
 from protocol.topics import CountBatch, TargetTrack
 
-__all__ = ["install_signal_handlers", "serve"]
+__all__ = ["install_signal_handlers", "link_report", "serve"]
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +62,48 @@ _SWITCH_INTERVAL_S = 0.0005
 # How long gcs serve waits for a router before warning that it has none: longer than a router
 # on loopback or a LAN takes to answer, short against the minutes of a mission.
 _ROUTER_GRACE_S = 2.0
+# getsockopt(SOL_SOCKET, SO_MEMINFO) (Linux) gives a socket's memory counters, the datagrams dropped
+# for a full receive buffer at index SK_MEMINFO_DROPS (as sitl_sim.endpoint reads them).
+_SO_MEMINFO = 55
+_SK_MEMINFO_DROPS = 8
+
+
+def _kernel_drops(sock: object) -> int | None:
+    """Datagrams the kernel dropped on ``sock`` for a full receive buffer; None where it cannot tell."""
+    if not sys.platform.startswith("linux") or not isinstance(sock, socket.socket) or sock.fileno() < 0:
+        return None
+    size = 4 * (_SK_MEMINFO_DROPS + 1)
+    try:
+        raw = sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, size)
+    except OSError:
+        return None
+    return struct.unpack_from("I", raw, 4 * _SK_MEMINFO_DROPS)[0] if len(raw) >= size else None
+
+
+def link_report(link: VehicleLink) -> dict[str, Any]:
+    """One flat dict of a link's counters: what ``gcs serve`` logs as ``link-stats`` at exit.
+
+    ``sysid``, ``endpoint``, ``peer`` (``host:port`` a ``udpin`` link answers, or None), every
+    ``LinkStats`` counter (received, by reason), ``dropped`` (their sum of drops by the framer),
+    ``link_losses``, ``setpoints_sent``, ``sent`` (frames handed to the socket, set-points and
+    commands: pymavlink's ``total_packets_sent``) and ``kernel_drops`` (datagrams the kernel
+    dropped unread on the link's socket, Linux ``SO_MEMINFO``; None elsewhere or on a stream
+    link). Read it before the link closes: its socket's counters go with it.
+    """
+    st = link.stats()
+    peer = link.peer
+    out: dict[str, Any] = {"sysid": link.cfg.sysid, "endpoint": link.cfg.endpoint,
+                           "peer": None if peer is None else f"{peer[0]}:{peer[1]}"}
+    out.update(asdict(st))
+    out["dropped"] = st.dropped
+    out["link_losses"] = link.snapshot().link_losses
+    out["setpoints_sent"] = link.setpoints_sent
+    # VehicleLink has no public accessor for its connection's send count and socket yet.
+    conn = getattr(link, "_conn", None)
+    mav = getattr(conn, "mav", None)
+    out["sent"] = getattr(mav, "total_packets_sent", None)
+    out["kernel_drops"] = _kernel_drops(getattr(conn, "port", None))
+    return out
 
 
 def _realtime_loop(priority: int) -> Callable[[], None]:
@@ -102,7 +153,8 @@ def _link_config(cfg: DeploymentConfig, vehicle: VehicleConfig, out_dir: Path | 
     """The link to one of ``cfg``'s vehicles; its tlog goes to ``out_dir`` (None: no tlog)."""
     return LinkConfig(sysid=vehicle.sysid, endpoint=vehicle.endpoint, link_loss_s=cfg.safety.link_loss_s,
                       signing_key=cfg.signing_key, telemetry_hz=cfg.rates.telemetry_hz,
-                      tlog_path=out_dir / tlog_name(vehicle.sysid) if out_dir is not None else None)
+                      tlog_path=out_dir / tlog_name(vehicle.sysid) if out_dir is not None else None,
+                      clock_sync=cfg.links.clock_sync == "mavlink")
 
 
 def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None, stop: threading.Event | None = None,
@@ -121,7 +173,7 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None, stop: threading
         Set to end the loop (the vehicles then land); set when ``serve`` returns.
     link_factory : callable
         Opens a vehicle's link from its configuration; its telemetry must be stamped on
-        ``clock.monotonic``.
+        ``clock.monotonic`` and its clock offset given against ``clock.wall``.
     clock : Clock
         The loop's time sources.
     """
@@ -159,7 +211,7 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None, stop: threading
                 publisher = ZenohPublisher(session, keys, cfg.sysids)
                 loop = ServeLoop(fleet, station, publisher, inbox, rates=cfg.rates,
                                  on_decision=cfg.on_decision, reader=start_links(links), clock=clock,
-                                 state_file=state_file)
+                                 state_file=state_file, clock_sync=cfg.links.clock_sync)
                 result = loop.run(stop)
                 token.undeclare()
             finally:
@@ -175,6 +227,10 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None, stop: threading
             state_file.close()
         fleet.join(2.0)
         for link in links:
+            try:
+                log.info("link-stats %s", json.dumps(link_report(link)))
+            except Exception:  # a report must not keep the other links open
+                log.exception("vehicle %d: no link-stats", link.cfg.sysid)
             link.close()
     log.info("loop ended: %d ticks, %d overruns", result.ticks, result.overruns)
     return result

@@ -12,7 +12,9 @@ What lives here and nowhere else, one module per part of the contract:
 - ``commands``: the command protocol with retries (``command_long``);
 - ``signing``: MAVLink 2 signing: key files (``load_signing_key``), a receive check
   that is not fooled by forged future timestamps, the PX4 unsigned policy and
-  rejection counters (``setup_signing``).
+  rejection counters (``setup_signing``);
+- ``timesync``: TIMESYNC requests and PX4's answers (``timesync_request``,
+  ``timesync_reply``) and SYSTEM_TIME (``system_time_msg``).
 
 Every public name is importable from here (``from protocol.mavlink import X``).
 
@@ -69,12 +71,20 @@ from protocol.mavlink.signing import (
     setup_signing,
     signing_timestamp_now,
 )
+from protocol.mavlink.timesync import (
+    TIMESYNC_HAS_TARGET,
+    is_timesync_request,
+    system_time_msg,
+    timesync_reply,
+    timesync_request,
+)
 
 __all__ = [
     "ALLOWED_UNSIGNED_IDS",
     "GCS_COMPONENT_ID",
     "GCS_SYSTEM_ID",
     "MAV_RESULT_NAMES",
+    "TIMESYNC_HAS_TARGET",
     "TYPEMASK_ACCELERATION",
     "TYPEMASK_POSITION",
     "TYPEMASK_POS_VEL_ACC",
@@ -96,6 +106,7 @@ __all__ = [
     "connect",
     "could_hold_heartbeat",
     "decode_heartbeat",
+    "is_timesync_request",
     "load_signing_key",
     "mavlink",
     "parse_datagram",
@@ -108,5 +119,8 @@ __all__ = [
     "setpoint_to_msg",
     "setup_signing",
     "signing_timestamp_now",
+    "system_time_msg",
+    "timesync_reply",
+    "timesync_request",
     "type_mask",
 ]

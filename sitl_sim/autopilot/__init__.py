@@ -5,7 +5,8 @@ the replies for the link it came on; ``Autopilot.tick(now_s, state)`` advances
 the state machine and returns the telemetry due for every link, the commanded
 arm state and the setpoint for ``LockstepSim``. No sockets, no clocks: ``now_s``
 is the vehicle's time since boot (s), which is also what ``time_boot_ms`` on the
-wire reports.
+wire reports, and the vehicle's Unix clock is that plus the offset its owner sets
+(``set_unix_offset``; SYSTEM_TIME reports both, TIMESYNC answers with the first).
 
 ``Autopilot`` is the composition of three parts, one module each, over the
 state they share (``base``):
@@ -15,10 +16,10 @@ state they share (``base``):
   mode flies;
 - ``commands``: the inbound side (COMMAND_LONG / COMMAND_INT dispatch and each
   command, offboard setpoints, the parameter protocol, message-interval
-  requests);
+  requests, TIMESYNC);
 - ``telemetry``: which messages are streamed at which rates (HEARTBEAT,
-  SYS_STATUS, EXTENDED_SYS_STATE, LOCAL_POSITION_NED, ATTITUDE_QUATERNION, ...)
-  and the messages sent on request.
+  SYS_STATUS, EXTENDED_SYS_STATE, LOCAL_POSITION_NED, ATTITUDE_QUATERNION,
+  SYSTEM_TIME, ...) and the messages sent on request.
 
 Every public name is importable from here (``from sitl_sim.autopilot import X``).
 

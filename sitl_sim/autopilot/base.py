@@ -7,7 +7,13 @@
 - ``Counters``: what the autopilot received, refused and clamped;
 - ``AutopilotBase``: the state the mode machine, the command handlers and the
   telemetry builder all read (configuration, parameters, home, geofence, the
-  vehicle's clock and last snapshot) and the STATUSTEXT notices they all send.
+  vehicle's clocks and last snapshot) and the STATUSTEXT notices they all send.
+
+Clocks: the vehicle's time since boot is the ``now_s`` every call is given (the
+simulated time). Its Unix clock is that plus ``unix_offset_s``, which the node sets
+(``set_unix_offset``: the host's Unix time at boot, plus ``NodeConfig.clock_offset_s``,
+moved by any simulated time the node drops); until then it is 0, the Unix clock being
+the simulated time as in lockstep. SYSTEM_TIME reports both.
 
 Notes
 -----
@@ -149,8 +155,9 @@ class AutopilotBase:
     """The state and helpers shared by the parts of ``sitl_sim.autopilot.Autopilot``.
 
     Holds the configuration, the parameter set, the counters, home (ENU and
-    geodetic), the geofence, the vehicle's clock (``_now``, the time since boot
-    in s) with its last snapshot (``_state``) and the STATUSTEXT outbox.
+    geodetic), the geofence, the vehicle's clocks (``_now``, the time since boot
+    in s, and ``unix_offset_s``) with its last snapshot (``_state``) and the
+    STATUSTEXT outbox.
     """
 
     def __init__(self, config: AutopilotConfig, params: ParamSet | None = None) -> None:
@@ -172,6 +179,21 @@ class AutopilotBase:
         self._log: list[LogLine] = []
         self._last_notice: dict[str, float] = {}
         self._text_id = 0
+        self._unix_offset_us = 0
+
+    @property
+    def unix_offset_s(self) -> float:
+        """The vehicle's Unix clock minus its time since boot, s (``set_unix_offset``; 0 until set)."""
+        return self._unix_offset_us / 1e6
+
+    def set_unix_offset(self, unix_minus_boot_s: float) -> None:
+        """From now on the vehicle's Unix clock is its time since boot plus ``unix_minus_boot_s`` (s).
+
+        Kept to the microsecond, SYSTEM_TIME's resolution. Raises ValueError if it is not finite.
+        """
+        if not math.isfinite(unix_minus_boot_s):
+            raise ValueError(f"unix_minus_boot_s = {unix_minus_boot_s}: must be finite")
+        self._unix_offset_us = round(unix_minus_boot_s * 1e6)
 
     @property
     def sysid(self) -> int:

@@ -35,6 +35,9 @@ PX4 behaviour implemented here:
 - SET_MESSAGE_INTERVAL changes a stream's rate; REQUEST_MESSAGE,
   GET_HOME_POSITION, REQUEST_AUTOPILOT_CAPABILITIES and GET_MESSAGE_INTERVAL
   are answered after their ACK.
+- TIMESYNC: a request (``tc1 = 0``) is answered with ``tc1`` = the time since
+  boot in ns and the request's ``ts1`` (``protocol.mavlink.timesync_reply``);
+  answers (``tc1 != 0``) are ignored.
 """
 
 from __future__ import annotations
@@ -46,7 +49,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from protocol.frames import geodetic_to_ned, ned_to_enu, wrap_pi, yaw_ned_to_enu
-from protocol.mavlink import Px4MainMode, Setpoint, mavlink, px4_mode_name, setpoint_from_msg
+from protocol.mavlink import (
+    Px4MainMode,
+    Setpoint,
+    is_timesync_request,
+    mavlink,
+    px4_mode_name,
+    setpoint_from_msg,
+    timesync_reply,
+)
 from sitl_sim.autopilot.base import AutopilotBase, tuple3
 from sitl_sim.autopilot.modes import HOLD, LAND, OFFBOARD, RC_MODES, RTL, TAKEOFF, Goal, Offboard
 from sitl_sim.autopilot.telemetry import ON_REQUEST_ONLY, STREAM_DEFAULT_HZ
@@ -329,6 +340,15 @@ class CommandHandlers(AutopilotBase):
         self._offboard = Offboard(sp, now)
         return []
 
+    # ------------------------------------------------------------------ clock synchronisation
+
+    def _on_timesync(self, msg: Any, now: float) -> list[Any]:
+        if not is_timesync_request(msg):
+            self.counters.ignored += 1
+            return []
+        # At least 1 ns: tc1 = 0 would turn the answer into a request (at boot, now is 0).
+        return [timesync_reply(msg, max(1, round(now * 1e9)))]
+
     # ------------------------------------------------------------------ the parameter protocol
 
     def _param_value(self, name_or_index: str | int) -> Any:
@@ -375,6 +395,7 @@ _HANDLERS = {
     "PARAM_REQUEST_LIST": CommandHandlers._on_param_list,
     "PARAM_REQUEST_READ": CommandHandlers._on_param_read,
     "PARAM_SET": CommandHandlers._on_param_set,
+    "TIMESYNC": CommandHandlers._on_timesync,
 }
 
 _COMMANDS = {

@@ -16,7 +16,9 @@ PX4 behaviour implemented here:
 - Streams at PX4-like rates (``STREAM_DEFAULT_HZ``): HEARTBEAT, SYS_STATUS
   (the pre-arm check bit is honest), EXTENDED_SYS_STATE (landed state),
   LOCAL_POSITION_NED (zero at the fleet origin), ATTITUDE_QUATERNION, ATTITUDE,
-  GLOBAL_POSITION_INT and HOME_POSITION; SET_MESSAGE_INTERVAL changes a rate
+  GLOBAL_POSITION_INT, HOME_POSITION and SYSTEM_TIME (1 Hz: the Unix clock and
+  the time since boot of one instant, ``time_unix_usec`` computed from the very
+  milliseconds of ``time_boot_ms``); SET_MESSAGE_INTERVAL changes a rate
   (``-1`` stops a stream, ``0`` restores its default). AUTOPILOT_VERSION (as
   PX4 v1.14.0) is sent on request only.
 - Each vehicle's streams run at a phase of its own, as vehicles booted at
@@ -40,7 +42,7 @@ from protocol.frames import (
     rotmat_to_quat,
     yaw_enu_to_ned,
 )
-from protocol.mavlink import Px4MainMode, mavlink
+from protocol.mavlink import Px4MainMode, mavlink, system_time_msg
 from sitl_sim.autopilot.base import AutopilotBase, AutopilotConfig, FloatArray, VehicleSnapshot
 from sitl_sim.autopilot.modes import LAND, TAKEOFF, Failsafe
 from sitl_sim.params import ParamSet
@@ -58,6 +60,7 @@ STREAM_DEFAULT_HZ: dict[int, float] = {
     M.MAVLINK_MSG_ID_ATTITUDE: 20.0,
     M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
     M.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+    M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
 }
 """Default telemetry rates (Hz) per message id, close to PX4's onboard/normal link profiles."""
 
@@ -141,6 +144,8 @@ class TelemetryBuilder(AutopilotBase):
             health = _SENSORS if self._prearm_ok() else _SENSORS & ~M.MAV_SYS_STATUS_PREARM_CHECK
             return M.MAVLink_sys_status_message(_SENSORS, _SENSORS, health, 100, 16200, -1, 100,
                                                 0, 0, 0, 0, 0, 0, 0, 0, 0)
+        if mid == M.MAVLINK_MSG_ID_SYSTEM_TIME:
+            return system_time_msg(int(now * 1000), self._unix_offset_us)
         if mid == M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             return M.MAVLink_extended_sys_state_message(M.MAV_VTOL_STATE_UNDEFINED, self._landed_state())
         if s is None:
