@@ -9,6 +9,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -265,6 +266,7 @@ class RawVehicle(NamedTuple):
     reader: LinkReader
     mav: Any  # packs the vehicle's frames
     send: Callable[[bytes], object]
+    sock: socket.socket  # the vehicle's socket: what the link sends it arrives here
 
 
 @pytest.fixture
@@ -278,17 +280,43 @@ def raw_vehicle() -> Iterator[RawVehicle]:
         reader = LinkReader([link])
         tx.sendto(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3).pack(mav), ("127.0.0.1", port))
         assert wait_for(lambda: (reader.poll(), link.snapshot().link_up)[1], 5)
-        yield RawVehicle(link, reader, mav, lambda data: tx.sendto(data, ("127.0.0.1", port)))
+        yield RawVehicle(link, reader, mav, lambda data: tx.sendto(data, ("127.0.0.1", port)), tx)
     finally:
         tx.close()
         link.close()
+
+
+def test_the_station_says_it_is_there_once_a_second(raw_vehicle: RawVehicle) -> None:
+    """While the link is up the station sends its own HEARTBEAT (a ground station's, from sysid
+    255) at 1 Hz, as QGroundControl and MAVSDK do: PX4 tells from it that its GCS is there."""
+    _, reader, _, _, sock = raw_vehicle
+    sock.setblocking(False)
+    parser = mavlink.MAVLink(None)
+    beats: list[float] = []
+
+    def three_beats() -> bool:
+        reader.poll()
+        while True:
+            try:
+                data = sock.recv(512)
+            except BlockingIOError:
+                break
+            msg = parser.parse_char(bytearray(data))
+            if msg is not None and msg.get_type() == "HEARTBEAT":
+                assert msg.type == mavlink.MAV_TYPE_GCS and msg.get_srcSystem() == 255
+                beats.append(time.monotonic())
+        return len(beats) >= 3
+
+    wait_for(three_beats, 6.0, what="three heartbeats of the station")
+    gaps = np.diff(beats)
+    assert np.all(gaps > 0.8) and np.all(gaps < 1.6), gaps
 
 
 def test_several_frames_and_broken_frames_in_datagrams(raw_vehicle: RawVehicle) -> None:
     """A datagram that is one whole frame takes the short way to pymavlink's decode; several frames
     in one datagram read as the stream parser reads them; a frame whose CRC is wrong is counted,
     and so are the halves of a frame cut in two, which no longer join across datagrams."""
-    link, reader, mav, send = raw_vehicle
+    link, reader, mav, send, _ = raw_vehicle
 
     def lpn(north: float) -> bytes:
         return bytes(mavlink.MAVLink_local_position_ned_message(10, north, 0, -1.0, 0, 0, 0).pack(mav))
@@ -323,7 +351,7 @@ def test_several_frames_and_broken_frames_in_datagrams(raw_vehicle: RawVehicle) 
 
 def test_a_zero_attitude_quaternion_is_counted_not_raised(raw_vehicle: RawVehicle) -> None:
     """A vehicle (or a corrupted frame with a valid CRC) that sends q = 0 must not stop the reader."""
-    link, reader, mav, send = raw_vehicle
+    link, reader, mav, send, _ = raw_vehicle
     for msg in (mavlink.MAVLink_attitude_quaternion_message(10, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
                 mavlink.MAVLink_attitude_quaternion_message(20, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)):
         send(msg.pack(mav))
@@ -365,10 +393,11 @@ def test_a_fleets_setpoints_go_to_each_vehicle_and_a_non_finite_one_to_none() ->
         assert send_setpoints(batch, {link.cfg.sysid: link for link in links}) == [2]
 
         def setpoint_at(rx: socket.socket) -> Any:
-            # What the link asked for at link-up (message intervals) comes first.
+            # What the link asked for at link-up (message intervals) comes first, and the
+            # ground station's heartbeat comes every second.
             while True:
                 msg = mavlink.MAVLink(None).parse_char(bytearray(rx.recv(512)))
-                if msg.get_type() != "COMMAND_LONG":
+                if msg.get_type() not in ("COMMAND_LONG", "HEARTBEAT"):
                     return msg
 
         for k in (0, 2):

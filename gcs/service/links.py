@@ -34,7 +34,8 @@ these links read with ``recvfrom`` and write with ``sendto`` themselves.
 Commands (arm, take-off, offboard, land) block the calling thread for the
 exchange (ACK with retries), so the 100 Hz loop never calls them directly; it
 only sends set-points (``send_setpoints`` for the fleet, ``VehicleLink.send_setpoint``
-for one), which never blocks.
+for one), which never blocks. While the link is up it sends the ground station's own
+HEARTBEAT (``MAV_TYPE_GCS``) once a second, as QGroundControl and MAVSDK do.
 
 The vehicle's clock: with ``LinkConfig.clock_sync`` on, once the vehicle is heard (link up)
 and has told its Unix time (a SYSTEM_TIME; without one no round trip could give an offset),
@@ -124,6 +125,8 @@ _UDP_MAX = 65535
 """Largest UDP datagram read (bytes)."""
 _AUTOPILOT = mavlink.MAV_COMP_ID_AUTOPILOT1
 _TIMESYNC_PERIOD_S = 1.0
+_HEARTBEAT_PERIOD_S = 1.0
+"""The ground station's own HEARTBEAT to each vehicle, 1 Hz as MAVLink's heartbeat protocol asks."""
 """A link asks its vehicle's clock this often (s), as PX4's own TIMESYNC does."""
 _TIMESYNC_MATCH_S = 3.0
 """An answer counts only for a request sent at most this long ago (s); round trips over 1 s are
@@ -308,6 +311,7 @@ class VehicleLink:
         self._clock_jumps = 0
         self._timesync_sent: dict[int, float] = {}   # ts1 (ns) -> when sent (s, ``clock``)
         self._next_timesync = -float("inf")
+        self._next_heartbeat = -float("inf")
         self._tells_time = False   # a SYSTEM_TIME with a Unix time came
 
     # ------------------------------------------------------------------ lifecycle
@@ -410,6 +414,7 @@ class VehicleLink:
             self._check_loss_locked()
         self._report_drops()
         self._ask_time()
+        self._say_alive()
 
     def _ask_time(self) -> None:
         """Send a TIMESYNC request if one is due: every ``_TIMESYNC_PERIOD_S`` while the link is up.
@@ -429,6 +434,23 @@ class VehicleLink:
             ts1 = round(now * 1e9)
             self._timesync_sent[ts1] = now
         msg = timesync_request(ts1, self.cfg.sysid, _AUTOPILOT)
+        with self._send_lock:
+            self._conn.mav.send(msg)
+
+    def _say_alive(self) -> None:
+        """Send the station's HEARTBEAT if one is due: every ``_HEARTBEAT_PERIOD_S`` while the link is up.
+
+        As QGroundControl and MAVSDK do: an autopilot tells from it that its ground station is
+        there (PX4's GCS-loss failsafe) and keeps its link to this address, also in the quiet
+        seconds between a command's answer and the set-point stream.
+        """
+        now = self._clock()
+        with self._lock:
+            if not self._base.link_up or now < self._next_heartbeat:
+                return
+            self._next_heartbeat = now + _HEARTBEAT_PERIOD_S
+        msg = self._conn.mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                              mavlink.MAV_STATE_ACTIVE)
         with self._send_lock:
             self._conn.mav.send(msg)
 
