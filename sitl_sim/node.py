@@ -261,9 +261,11 @@ class SitlNode:
                 for sid in self.sim.sysids:
                     node = f"vehicle-{int(sid)}"
                     session = self._zenoh if cfg.zenoh_credentials is None else self._session(node)
-                    self._pub_counts[int(sid)] = session.declare_publisher(self._keys.counts(int(sid)))
+                    self._pub_counts[int(sid)] = session.declare_publisher(
+                        self._keys.counts(int(sid)), encoding="application/json")
                     self._tokens.append(session.liveliness().declare_token(self._keys.alive(node)))
-                self._pub_track = self._zenoh.declare_publisher(self._keys.target_track)
+                self._pub_track = self._zenoh.declare_publisher(
+                    self._keys.target_track, encoding="application/json")
                 self._tokens.append(self._zenoh.liveliness().declare_token(self._keys.alive("tracker")))
         except BaseException:
             self._stack.close()

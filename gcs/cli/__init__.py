@@ -10,6 +10,7 @@ import typer
 from gcs.cli.campaign_cmd import register as register_campaign
 from gcs.cli.certs_cmd import certs_app
 from gcs.cli.config_cmd import config_app
+from gcs.cli.dashboard_cmd import register as register_dashboard
 from gcs.cli.router_cmd import register as register_router
 from gcs.cli.run_cmd import register
 
@@ -27,6 +28,7 @@ app.add_typer(certs_app, name="certs")
 register(app)
 register_router(app)
 register_campaign(app)
+register_dashboard(app)
 
 
 @app.callback()

@@ -395,10 +395,12 @@ class ZenohPublisher:
     """
 
     def __init__(self, session: zenoh.Session, keys: FleetKeys, sysids: Iterable[int]) -> None:
-        self._state = {s: session.declare_publisher(keys.state(s)) for s in sysids}
-        self._formation = session.declare_publisher(keys.formation)
+        # application/json: a REST-plugin client (gcs dashboard, zenohd) gets the payload decoded.
+        json_enc = zenoh.Encoding.APPLICATION_JSON
+        self._state = {s: session.declare_publisher(keys.state(s), encoding=json_enc) for s in sysids}
+        self._formation = session.declare_publisher(keys.formation, encoding=json_enc)
         # The decision is in a detection: it waits out congestion instead of being dropped.
-        self._detection = session.declare_publisher(keys.detection,
+        self._detection = session.declare_publisher(keys.detection, encoding=json_enc,
                                                     congestion_control=zenoh.CongestionControl.BLOCK)
 
     def state(self, state: VehicleState) -> None:
