@@ -66,8 +66,8 @@ class LockstepResult:
     """Simulated time the detection window opened (the team's first tick), s; None if it never did."""
     statistic: float = 0.0
     """The LRT statistic at the end (frozen at the decision)."""
-    threshold: float = 0.0
-    """Its threshold J(p) at the end (frozen at the decision)."""
+    threshold: float | None = None
+    """Its threshold J(p) at the end (frozen at the decision); None while the data gives none."""
     spawns_enu: NDArray[np.float64] | None = None
     """(N, 3) where the vehicles stood at the start, m ENU."""
 

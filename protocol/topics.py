@@ -231,14 +231,26 @@ class Detection(_Base, frozen=True):
         Time of the sample (s, the ground station's clock).
     elapsed_s, deadline_s : float
         Seconds since the detection window opened; the window's length T (s).
-    statistic, threshold : float
-        The log-likelihood ratio of the counts so far and the threshold J(p) (eq. 2a).
+    statistic : float
+        The log-likelihood ratio of the counts so far (eq. 2a).
+    threshold : float or None
+        The threshold J(p) the statistic is compared with (eq. 2a); null while (3b) has no root
+        (``feasible`` false: the data so far cannot reach the PFA bound at any threshold).
+    feasible : bool
+        Whether the data so far gives the test a finite threshold.
     pfa_bound, pmd_bound : float
-        Bounds on the probabilities of false alarm and missed detection (eq. 3).
+        Bounds on the probabilities of false alarm and missed detection (eq. 3) of the data so
+        far (frozen at the decision).
+    pmd_bound_projected : float or None
+        The PMD bound the test will have at the deadline if the team holds its current
+        formation for the rest of the window; null without a formation. Equal to
+        ``pmd_bound`` once decided.
     decision : str
-        ``"pending"``, ``"radioactive"``, ``"not_radioactive"``, or ``"inconclusive"``: at the
-        deadline, count data of a team member was missing for longer than the station's
-        ``max_data_gap_s`` (``reason`` says whose and how long).
+        ``"pending"``, ``"radioactive"``, ``"not_radioactive"`` or ``"inconclusive"``.
+        *Not radioactive* is given only with a PMD bound at most the station's
+        ``detection.max_pmd``; *inconclusive* when the bound is above it, when the test had
+        no finite threshold, or when count data of a team member was missing for longer than
+        ``detection.max_data_gap_s``. ``reason`` says which.
     decided_at_s : float or None
         Seconds since the window opened at which the decision was taken.
     gaps : int
@@ -257,9 +269,11 @@ class Detection(_Base, frozen=True):
     elapsed_s: float = 0.0
     deadline_s: float = 0.0
     statistic: float = 0.0
-    threshold: float = 0.0
+    threshold: float | None = None
+    feasible: bool = False
     pfa_bound: float = 1.0
     pmd_bound: float = 1.0
+    pmd_bound_projected: float | None = None
     decision: Literal["pending", "radioactive", "not_radioactive", "inconclusive"] = "pending"
     decided_at_s: float | None = None
     gaps: NonNeg = 0

@@ -91,7 +91,7 @@ def test_a_campaign_of_four_seeds_on_local_processes(local: Local,
     on_disk = sorted(read_rows(out / "runs.jsonl"), key=lambda r: r["seed"])
     assert on_disk == rows
     for r in rows:
-        assert r["decision"] in ("radioactive", "not_radioactive")
+        assert r["decision"] in ("radioactive", "not_radioactive", "inconclusive")
         assert r["draw"]["seed"] == r["seed"] and r["draw"]["hot"] == r["hot"]
         assert r["flown_window_s"] == pytest.approx(cfg.detection.deadline_s)
         assert 0.0 < r["flown_pmd_bound"] <= 1.0 and 0.0 < r["formation_pmd_bound"] <= 1.0

@@ -326,7 +326,9 @@ def test_a_vehicle_out_of_the_team_owes_no_data() -> None:
     _fed(left, [1], 3.0, 7.0)
     left.expect([1, 2], 7.0)  # ... and is back
     _fed(left, [1, 2], 7.0, 10.0)
-    assert left.report(10.0).decision == "not_radioactive" and left.missing(10.0) == []
+    r = left.report(10.0)
+    # Decided on what the data says (too little at these SNRs), not on missing data.
+    assert left.missing(10.0) == [] and r.reason.startswith("infeasible: not enough information")
     # The same silence while still in the team is missing data.
     stayed = LrtFusion(model, 10.0, start_s=0.0, max_gap_s=2.0)
     stayed.expect([1, 2], 0.0)

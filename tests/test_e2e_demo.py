@@ -385,7 +385,7 @@ def _tlog_frames(path: Path) -> list[tuple[int, int]]:
 
 
 @pytest.mark.timeout(300)
-def test_cold_demo_through_garbage_and_a_stranger_loses_no_frame_answers_nothing_and_decides_not_radioactive(
+def test_cold_demo_through_garbage_and_a_stranger_loses_no_frame_answers_nothing_and_says_what_it_knows(
         tmp_path: Path) -> None:
     """The cold mission, a real ``gcs serve`` against a real ``sitl-sim``, under hostile traffic.
 
@@ -397,6 +397,12 @@ def test_cold_demo_through_garbage_and_a_stranger_loses_no_frame_answers_nothing
     (``sitl-sim``'s ``messages``, less the valid frames of ours). Every bad datagram is counted by its
     reason, up to what the kernel dropped; no link is lost, no traceback is written, the stranger
     gets not one byte back, and the mission decides as it does without any of it.
+
+    What it decides is honest: a 20 s window at the paper's source strength holds too little
+    information to clear the target (the static plan needs about 24 s to have any finite
+    threshold), so the deadline decision is "inconclusive", never "not radioactive" with a PMD
+    bound of 1; the payload's threshold is null while the test has none, never 1e300, and no
+    number in the log is printed to 300 digits.
     """
     config, _ = _config_on_free_ports(tmp_path)
     # A cold run decides at the deadline: a shorter window keeps the suite short, and the
@@ -474,9 +480,18 @@ def test_cold_demo_through_garbage_and_a_stranger_loses_no_frame_answers_nothing
 
     # The mission decides as it does without any of it.
     assert demo.returncode == 0, demo_out + demo_err
-    assert "decided: target is NOT radioactive" in demo_out, demo_out
+    assert re.search(r"inconclusive at t = [\d.]+ s: ", demo_out), demo_out
     summary = json.loads((out_dir / "summary.json").read_text())
-    assert summary["radioactive"] is False
+    assert summary["radioactive"] is False and summary["decision"] == "inconclusive", summary
+    assert summary["pmd_bound"] > cfg.detection.max_pmd, summary
+    assert "not enough information" in summary["decision_reason"] or \
+        "above max_pmd" in summary["decision_reason"], summary["decision_reason"]
+    decision_line = next(ln for ln in _text(out_dir / "gcs-serve.log").splitlines() if "DECISION:" in ln)
+    assert "inconclusive" in decision_line and not re.search(r"\d{13}", decision_line), decision_line
+    detections = [json.loads(ln)["payload"] for ln in (out_dir / "zenoh.jsonl").read_text().splitlines()
+                  if '"radswarm/default/detection"' in ln and '"payload"' in ln]
+    assert detections and all(d["threshold"] is None or abs(d["threshold"]) < 1e300 for d in detections)
+    assert any(d["threshold"] is None and d["feasible"] is False for d in detections)
     _check_safety(summary, cfg.safety.d1_m, cfg.safety.d2_m)
     assert spread_s >= GARBAGE_SPREAD_S * 0.99
 

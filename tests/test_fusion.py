@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from gcs.core.detection import DetectionModel, chernoff_bound, static_bound
-from gcs.core.fusion import LrtFusion, mean_mu_over_interval
-from protocol.topics import CountBatch, Detection, decode, encode
+from gcs.core.fusion import FusionStatus, LrtFusion, mean_mu_over_interval
+from protocol.topics import CountBatch, DecodeError, Detection, decode, encode
 
 DIST = np.array([0.5, 1.5, 1.5])
 BATCH_S = 1.0
@@ -157,17 +157,77 @@ def test_refusals_are_reasoned_and_counted() -> None:
     assert fusion.report(7.0).refused == 6
 
 
-def test_infeasible_deadline_decides_not_radioactive_with_reason() -> None:
+def test_infeasible_deadline_is_inconclusive_with_a_null_threshold() -> None:
     model = DetectionModel()
     fusion = LrtFusion(model, 10.0, start_s=0.0, grace_s=0.5)
     fusion.add_batch(CountBatch(seq=0, t0=0.0, t1=10.0, counts=3), float(model.mu(1.5)))
     assert fusion.report(10.2).decision == "pending"  # still within the grace period
     s = fusion.report(10.5)
-    assert s.decision == "not_radioactive" and not s.feasible and s.pmd_bound == 1.0
+    assert s.decision == "inconclusive" and not s.feasible and s.pmd_bound == 1.0
     assert "not enough information before the deadline" in s.reason
     assert s.decided_at_s == 10.0
     assert fusion.add_batch(CountBatch(seq=1, t0=9.0, t1=10.0), 2.0) == "after_decision"
-    assert math.isinf(s.threshold) and decode(encode(s.to_detection()), Detection).threshold == 1e300
+    assert math.isinf(s.threshold)
+    wire = decode(encode(s.to_detection()), Detection)
+    assert not isinstance(wire, DecodeError)
+    assert wire.threshold is None and wire.feasible is False and wire.decision == "inconclusive"
+    assert b"1e+300" not in encode(s.to_detection()) and b'"threshold":null' in encode(s.to_detection())
+
+
+def _cold_window(max_pmd: float, mu: float, deadline_s: float = 50.0) -> FusionStatus:
+    """A deadline decision on zero counts from three detectors at SNR ``mu`` (10 batches/s each)."""
+    model = DetectionModel()
+    fusion = LrtFusion(model, deadline_s, start_s=0.0, max_pmd=max_pmd)
+    n = int(deadline_s * 10)
+    for k in range(n):
+        for sysid in (1, 2, 3):
+            fusion.add_batch(CountBatch(sysid=sysid, seq=k, t0=k / 10, t1=(k + 1) / 10), mu)
+    return fusion.report(deadline_s)
+
+
+def test_not_radioactive_only_with_a_pmd_bound_at_most_max_pmd() -> None:
+    strong = _cold_window(0.05, 20.0)
+    assert strong.feasible and strong.pmd_bound <= 0.05
+    assert strong.decision == "not_radioactive" and "<= max_pmd 0.05" in strong.reason
+    assert strong.elapsed_s == 50.0
+    weak = _cold_window(0.05, 12.0)
+    assert weak.feasible and 0.05 < weak.pmd_bound < 1.0, weak.pmd_bound
+    assert weak.decision == "inconclusive"
+    assert "above max_pmd 0.05" in weak.reason and "too little information" in weak.reason
+    # The paper's rule (any feasible bound clears the target) is max_pmd = 1.
+    assert _cold_window(1.0, 12.0).decision == "not_radioactive"
+
+
+def test_the_projected_bound_is_the_deadline_bound_of_the_formation_held() -> None:
+    model = DetectionModel()
+    mu = 200.0
+    fusion = LrtFusion(model, 20.0, start_s=0.0)
+    assert fusion.report(0.0).pmd_bound_projected is None  # no formation yet
+    fusion.plan([mu, mu, mu])
+    for k in range(50):  # the first 5 s
+        for sysid in (1, 2, 3):
+            fusion.add_batch(CountBatch(sysid=sysid, seq=k, t0=k / 10, t1=(k + 1) / 10), mu)
+    early = fusion.report(5.0)
+    # 5 s of data plus 15 s more at the same SNR: the bound of 20 s at that SNR.
+    full = chernoff_bound(np.full(3, mu), np.full(3, model.beta_cps * 20.0), model.alpha)
+    assert early.pmd_bound_projected == pytest.approx(full.pmd_bound, rel=1e-6)
+    assert early.pmd_bound_projected < early.pmd_bound
+    # A worse formation projects a worse bound; no formation projects nothing.
+    fusion.plan([mu / 4] * 3)
+    assert fusion.report(5.0).pmd_bound_projected > early.pmd_bound_projected
+    fusion.plan(None)
+    assert fusion.report(5.0).pmd_bound_projected is None
+    with pytest.raises(ValueError, match=">= 1"):
+        fusion.plan([0.5])
+
+
+def test_max_pmd_and_the_early_budget_are_checked() -> None:
+    model = DetectionModel()
+    for bad in (0.0, -0.1, 1.5, math.nan):
+        with pytest.raises(ValueError, match="max_pmd"):
+            LrtFusion(model, 10.0, max_pmd=bad)
+    with pytest.raises(ValueError, match="must not exceed max_pmd"):
+        LrtFusion(model, 10.0, sequential=True, early_pmd=0.02, max_pmd=0.01)
 
 
 def test_mean_mu_along_trajectories() -> None:

@@ -68,7 +68,7 @@ def test_a_crowd_of_30_converging_keeps_d1_d2_and_the_altitude_floor() -> None:
 def test_the_paper_scenario_decides_in_lockstep_and_is_repeatable() -> None:
     cfg = load_config(ROOT / "configs" / "sim.toml")
     res = run_lockstep(cfg, hot=True, seed=3, max_time_s=120.0)
-    assert res.decision in ("radioactive", "not_radioactive")
+    assert res.decision in ("radioactive", "not_radioactive", "inconclusive")
     assert res.decided_at_s is not None and res.decided_at_s <= cfg.detection.deadline_s
     assert res.contacts == 0
     assert res.min_inter_vehicle_m >= cfg.safety.d1_m and res.min_vehicle_target_m >= cfg.safety.d2_m

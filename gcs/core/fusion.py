@@ -15,12 +15,25 @@ a few hundred counts; this stays finite for any count). The Chernoff machinery o
 Deadline rule (Neyman-Pearson, the paper's test)
     At the deadline T: decide *radioactive* iff :math:`\Lambda \ge \gamma = J(p)`, p from (3b)
     over the exposure actually collected. Then :math:`P_{FA} \le \alpha` and
-    :math:`P_{MD} \le \alpha e^{\gamma}`. If (3b) has no root the window held too little
-    information: decide *not radioactive* (PFA 0, PMD bound 1) and say so in ``reason``.
+    :math:`P_{MD} \le \alpha e^{\gamma}`.
+
+    A verdict of *not radioactive* is only as good as that PMD bound, so it is given only when
+    the bound is at most ``max_pmd``; otherwise the decision is *inconclusive* (the counts are
+    below the threshold, but the window held too little information to clear the target). If
+    (3b) has no root at all (PMD bound 1, no finite threshold) the decision is *inconclusive*
+    too. ``reason`` says which.
     ``status(t)`` reports the same threshold and bounds for the data so far at any time
     (solving (3b) again at most every ``bound_period_s``: with 50 detectors the window
     holds ~25000 batches and one solve takes milliseconds; the decision itself always
     uses the bound of all the data).
+
+Projected bound (beyond the paper)
+    With ``plan(mu)`` the station tells the fusion the SNR (eq. 2c) each member sees at its
+    place in the current formation. ``pmd_bound_projected`` is then the PMD bound the test will
+    have at the deadline if the team holds that formation for the rest of the window: the data
+    so far plus ``beta * (remaining time)`` of exposure per member at those SNRs. It is what the
+    operator needs while the decision is pending: whether this window can still end in a
+    verdict.
 
 Sequential mode (beyond the paper)
     Split the false-alarm budget, :math:`\alpha = \alpha_e + \alpha_T`, and pick an early
@@ -36,7 +49,9 @@ Sequential mode (beyond the paper)
     :math:`P_1(\inf\Lambda \le \log\beta_e) \le \beta_e`, for any arrival order and any
     stopping. Hence overall :math:`P_{FA} \le \alpha_e + \alpha_T = \alpha` and
     :math:`P_{MD} \le \beta_e + \alpha_T e^{\gamma_T}` -- the bounds ``status`` reports in
-    this mode. Defaults: :math:`\alpha_e = \alpha/2`, :math:`\beta_e = 0.01`.
+    this mode. Defaults: :math:`\alpha_e = \alpha/2`, :math:`\beta_e = 0.01`; :math:`\beta_e`
+    may not exceed ``max_pmd``, so an early *not radioactive* is always one the deadline rule
+    would also accept.
 
 Sequence gaps
     Each detector's ``seq`` increases by one per batch. A missing batch is left out of both
@@ -375,17 +390,20 @@ class FusionStatus:
     batches: int
     refused: int
     refused_by: dict[str, int]
+    pmd_bound_projected: float | None = None
 
     def to_detection(self) -> Detection:
-        """The ``radswarm/<fleet>/detection`` payload (non-finite threshold sent as 1e300).
+        """The ``radswarm/<fleet>/detection`` payload.
 
-        ``reason`` is sent once decided; ``refused`` holds the refusals by reason.
+        An infinite threshold (no root of (3b): not enough information yet) is sent as null,
+        with ``feasible`` false. ``reason`` is sent once decided; ``refused`` holds the
+        refusals by reason.
         """
-        threshold = self.threshold if math.isfinite(self.threshold) else math.copysign(1e300, self.threshold)
         return Detection(
             t=self.t, elapsed_s=self.elapsed_s, deadline_s=self.deadline_s,
-            statistic=self.statistic, threshold=threshold,
-            pfa_bound=self.pfa_bound, pmd_bound=self.pmd_bound, decision=self.decision,
+            statistic=self.statistic, threshold=self.threshold if math.isfinite(self.threshold) else None,
+            feasible=self.feasible, pfa_bound=self.pfa_bound, pmd_bound=self.pmd_bound,
+            pmd_bound_projected=self.pmd_bound_projected, decision=self.decision,
             decided_at_s=self.decided_at_s, gaps=self.gaps,
             reason=None if self.decision == "pending" else self.reason, refused=dict(self.refused_by),
         )
@@ -462,11 +480,15 @@ class LrtFusion:
     max_gap_s : float
         Longest stretch (s) a member of the team (``expect``) may go without data before the
         decision is inconclusive (module docstring, "Missing data"); infinite: never.
+    max_pmd : float
+        Largest PMD bound, in (0, 1], with which the deadline rule decides *not radioactive*;
+        above it the decision is *inconclusive* (module docstring). 1: any feasible bound.
     """
 
     def __init__(self, model: DetectionModel, deadline_s: float, *, start_s: float | None = None,
                  sequential: bool = False, early_pfa: float | None = None, early_pmd: float = 0.01,
-                 grace_s: float = 0.0, bound_period_s: float = 0.0, max_gap_s: float = math.inf) -> None:
+                 grace_s: float = 0.0, bound_period_s: float = 0.0, max_gap_s: float = math.inf,
+                 max_pmd: float = 1.0) -> None:
         if not isinstance(model, DetectionModel):
             raise ValueError(f"model must be a DetectionModel, got {type(model).__name__}")
         if not (math.isfinite(deadline_s) and deadline_s > 0):
@@ -479,12 +501,17 @@ class LrtFusion:
             raise ValueError(f"bound_period_s must be >= 0, got {bound_period_s!r}")
         if not max_gap_s > 0:
             raise ValueError(f"max_gap_s must be > 0, got {max_gap_s!r}")
+        if not 0 < max_pmd <= 1:
+            raise ValueError(f"max_pmd must be in (0, 1], got {max_pmd!r}")
         alpha_e = model.alpha / 2 if early_pfa is None else early_pfa
         if sequential:
             if not 0 < alpha_e < model.alpha:
                 raise ValueError(f"early_pfa must be in (0, alpha={model.alpha}), got {alpha_e!r}")
             if not 0 < early_pmd < 1:
                 raise ValueError(f"early_pmd must be in (0, 1), got {early_pmd!r}")
+            if early_pmd > max_pmd:
+                raise ValueError(f"early_pmd ({early_pmd!r}) must not exceed max_pmd ({max_pmd!r}): an early "
+                                 "'not radioactive' would be one the deadline rule refuses")
         self.model, self.deadline_s, self.grace_s = model, float(deadline_s), float(grace_s)
         self.sequential = sequential
         self.start_s = start_s
@@ -516,6 +543,10 @@ class LrtFusion:
         self._down: tuple[float, float] | None = None  # the newest outage (from, to); to = inf while down
         self._link_worst = 0.0
         self._gap_over = False  # a closed stretch beyond max_gap_s was seen (it stays seen)
+        self._max_pmd = float(max_pmd)
+        self._plan_mu: np.ndarray | None = None  # per member, at its place in the current formation
+        self._projected: float | None = None
+        self._projected_t = -math.inf
 
     # ------------------------------------------------------------------ input
 
@@ -697,6 +728,26 @@ class LrtFusion:
             return self._refuse("bad_history")
         return self.add_batch(batch, mu)
 
+    def plan(self, mu: ArrayLike | None) -> None:
+        """The SNR (eq. 2c) each member sees at its place in the formation flown from now on.
+
+        Parameters
+        ----------
+        mu : array_like, shape (N,), or None
+            One SNR >= 1 per team member (the detector's rate over the background at its
+            formation goal); None or empty: no formation, no projection.
+        """
+        arr = None if mu is None else np.asarray(mu, dtype=float).ravel()
+        if arr is not None and arr.size and not (np.all(np.isfinite(arr)) and np.all(arr >= 1.0)):
+            raise ValueError("plan: every SNR must be finite and >= 1")
+        arr = arr if arr is not None and arr.size else None
+        old = self._plan_mu
+        same = arr is None if old is None else arr is not None and np.array_equal(arr, old)
+        if not same:
+            # The station passes its formation every tick; only a new one costs a solve.
+            self._plan_mu = arr
+            self._projected_t = -math.inf
+
     # ------------------------------------------------------------------ output
 
     def _current_bound(self, t: float | None = None) -> ChernoffBound:
@@ -728,13 +779,37 @@ class LrtFusion:
         b = self._current_bound(None if exact else t)
         elapsed = 0.0 if self.start_s is None else max(0.0, t - self.start_s)
         pmd = min(1.0, self._beta_e + b.pmd_bound)
+        # Once decided, the bound is final: nothing is projected any more.
+        projected = pmd if exact else self._projection(t, b, pmd)
         return FusionStatus(
             t=t, elapsed_s=elapsed, deadline_s=self.deadline_s, statistic=self._stat,
             threshold=b.threshold, pfa_bound=self._alpha_e + b.pfa_bound, pmd_bound=pmd,
             decision=self._decision, decided_at_s=self._decided_at, gaps=self.gaps,
             p=b.p, feasible=b.feasible, reason=self._reason or b.reason,
             batches=self._data.n, refused=sum(self._refused.values()), refused_by=dict(self._refused),
+            pmd_bound_projected=projected,
         )
+
+    def _projection(self, t: float, bound: ChernoffBound, pmd: float) -> float | None:
+        """The PMD bound at the deadline if the team holds ``plan``'s formation (module docstring).
+
+        Solved again at most every ``bound_period_s`` (like the bound of the data), and at once
+        after a new ``plan``.
+        """
+        if self._plan_mu is None or self.start_s is None:
+            return None
+        remaining = self.start_s + self.deadline_s - t
+        if remaining <= 0:
+            return pmd
+        if self._projected is None or t - self._projected_t >= self._bound_period_s or t < self._projected_t:
+            d = self._data
+            n = d.n
+            mu = np.concatenate([d.mu[:n], self._plan_mu])
+            w = np.concatenate([d.w[:n], np.full(self._plan_mu.size, self.model.beta_cps * remaining)])
+            p0 = bound.p if bound.feasible else 1.0
+            self._projected = min(1.0, self._beta_e + chernoff_bound(mu, w, self._alpha_t, p0).pmd_bound)
+            self._projected_t = t
+        return self._projected
 
     @property
     def gaps(self) -> int:
@@ -754,17 +829,24 @@ class LrtFusion:
         if self._final is None and self.start_s is not None and \
                 t >= self.start_s + self.deadline_s + self.grace_s:
             b = self._current_bound()
+            pmd = min(1.0, self._beta_e + b.pmd_bound)
             if self._data_missing(t):
                 self._decide("inconclusive", t, self._missing_reason(t))
             elif not b.feasible:
-                self._decide("not_radioactive", t, b.reason)
+                self._decide("inconclusive", t, b.reason)
             elif self._stat >= b.threshold:
                 self._decide("radioactive", t, "deadline: statistic >= threshold")
+            elif pmd <= self._max_pmd:
+                self._decide("not_radioactive", t, f"deadline: statistic < threshold, PMD bound {pmd:.2g} "
+                             f"<= max_pmd {self._max_pmd:g}")
             else:
-                self._decide("not_radioactive", t, "deadline: statistic < threshold")
+                self._decide("inconclusive", t,
+                             f"deadline: statistic < threshold, but the PMD bound {pmd:.2g} is above max_pmd "
+                             f"{self._max_pmd:g}: too little information to clear the target")
         if self._final is not None:
             f = self._final
-            return FusionStatus(**{**f.__dict__, "t": t, "elapsed_s": max(0.0, t - (self.start_s or t)),
+            elapsed = 0.0 if self.start_s is None else max(0.0, t - self.start_s)
+            return FusionStatus(**{**f.__dict__, "t": t, "elapsed_s": elapsed,
                                    "gaps": self.gaps, "refused": sum(self._refused.values()),
                                    "refused_by": dict(self._refused)})
         return self._snapshot(t)

@@ -63,6 +63,10 @@ class DetectionConfig(Section, frozen=True):
         Longest stretch (s) of the detection window a team member's count batches may be missing
         for, in (0, 3600]; beyond it the deadline decision is "inconclusive", never a verdict
         (the bounds of eq. 3 hold for the data the LRT got, not for the formation's full exposure).
+    max_pmd : float
+        Largest PMD bound, in (0, 1], with which the deadline decision may be "not radioactive";
+        above it the decision is "inconclusive" (the window held too little information to clear
+        the target).
     """
 
     beta_cps: finite(0.0, 1e6) = 0.00583
@@ -71,6 +75,7 @@ class DetectionConfig(Section, frozen=True):
     deadline_s: finite(0.0, 3600.0) = 50.0
     sequential: bool = True
     max_data_gap_s: finite(0.0, 3600.0) = 2.0
+    max_pmd: finite(0.0, 1.0) = 0.05
 
 
 

@@ -114,6 +114,7 @@ _FOLDS_PER_TICK = 10
 # share of a tick late in a 50-vehicle window, so at most twice a second (the statistic is live;
 # the decision itself always takes the bound of all the data).
 _BOUND_PERIOD_S = 0.5
+_EARLY_PMD = 0.01  # beta_e of the sequential rule (gcs.core.fusion), at most detection.max_pmd
 
 CLOCK_TOLERANCE_S = 0.5
 """How far (s) a count batch may end beyond the station's time: what is left of the vehicle's
@@ -439,7 +440,8 @@ class GroundStation:
     def _new_fusion(self, start_s: float) -> LrtFusion:
         det = self.cfg.detection
         return LrtFusion(self.model, det.deadline_s, start_s=start_s, sequential=det.sequential,
-                         grace_s=_GRACE_S, bound_period_s=_BOUND_PERIOD_S, max_gap_s=det.max_data_gap_s)
+                         grace_s=_GRACE_S, bound_period_s=_BOUND_PERIOD_S, max_gap_s=det.max_data_gap_s,
+                         max_pmd=det.max_pmd, early_pmd=min(_EARLY_PMD, det.max_pmd))
 
     # ------------------------------------------------------------------ the tick
 
@@ -467,6 +469,7 @@ class GroundStation:
         if self._returning:
             team = tuple(s for s in team if s in self._home)
         planned: tuple[int, ...] = ()
+        placed: tuple[int, ...] = ()  # members at a place in a solved formation: the projection's
         # Without data the formation is as stale as the track: "continue" keeps the last one,
         # "hold" makes each member's goal the point where it was when the link went, so the
         # planners and their safety filter bring the team to a stop keeping d1 and d2.
@@ -502,6 +505,7 @@ class GroundStation:
                         self._assigned = result
                         self._offsets = {s: result.offsets[perm[k]] for k, s in enumerate(team)}
                         self._weights = result.weights[perm].tolist()
+                    placed = team
                     goals_enu = tgt_pos + np.array([self._offsets[s] for s in team])
                     formation_payload = Formation(
                         t=t, sysids=list(team), goals_enu=[tuple(g) for g in goals_enu.tolist()],
@@ -510,12 +514,15 @@ class GroundStation:
                 else:
                     # The new team's formation is still being solved: the members that had a
                     # place keep it (a subset of a feasible formation is feasible), the rest hold.
-                    planned = tuple(s for s in team if s in self._offsets)
+                    planned = placed = tuple(s for s in team if s in self._offsets)
                     formation_payload = Formation(
                         t=t, sysids=list(planned), status="re-planning",
                         goals_enu=[_v3(tgt_pos + self._offsets[s]) for s in planned])
                 for s in planned:
                     self._goals[s] = tgt_pos + self._offsets[s]
+        if self._fusion is not None:
+            self._fusion.plan([float(self.model.mu(np.linalg.norm(self._offsets[s]), self._chi[s]))
+                               for s in placed])
         if planned:
             t_meas, pos, vel = self._latest(planned)
             # Telemetry is a few ms to a frame old: carry it to now.

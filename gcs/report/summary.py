@@ -269,6 +269,8 @@ def summarize(run: RunData, d1_m: float, d2_m: float, *, scenario: str | None = 
         "pfa_bound": _num(last.pfa_bound) if last is not None else None,
         "statistic": _num(last.statistic) if last is not None else None,
         "threshold": _num(last.threshold) if last is not None else None,
+        "feasible": last.feasible if last is not None else None,
+        "pmd_bound_projected": _num(last.pmd_bound_projected) if last is not None else None,
         "deadline_s": _num(last.deadline_s) if last is not None else None,
         "elapsed_s": _num(last.elapsed_s) if last is not None else None,
         "gaps": last.gaps if last is not None else None,

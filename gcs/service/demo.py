@@ -115,7 +115,7 @@ class _Progress:
         t.add_column("phase")
         t.add_column("distance to formation")
         t.add_column("LRT statistic / threshold")
-        t.add_column("bounds PFA / PMD")
+        t.add_column("bounds PFA / PMD (at deadline)")
         t.add_column("time to deadline")
         with self.lock:
             states = list(self.states.values())
@@ -126,8 +126,10 @@ class _Progress:
         if det is None:
             lrt = bounds = left = "-"
         else:
-            lrt = f"{det.statistic:8.3f} / {det.threshold:.3f}"
-            bounds = f"{det.pfa_bound:.1e} / {det.pmd_bound:.1e}"
+            threshold = "-" if det.threshold is None else f"{det.threshold:.4g}"
+            lrt = f"{det.statistic:8.3f} / {threshold}"
+            at_t = "" if det.pmd_bound_projected is None else f" ({det.pmd_bound_projected:.1e})"
+            bounds = f"{det.pfa_bound:.1e} / {det.pmd_bound:.1e}{at_t}"
             left = f"{max(det.deadline_s - det.elapsed_s, 0.0):5.1f} s"
         t.add_row(self.phase(), dist, lrt, bounds, left)
         return t

@@ -774,9 +774,10 @@ class ServeLoop:
         if step.detection.decision != "pending" and self._decided is None:
             self._decided = step
             d = step.detection
-            log.warning("DECISION: %s at %.1f s (statistic %.3f vs threshold %.3f; "
-                        "PFA <= %.2e, PMD <= %.2e)", d.decision, d.decided_at_s or d.elapsed_s,
-                        d.statistic, d.threshold, d.pfa_bound, d.pmd_bound)
+            threshold = "none (not enough information)" if d.threshold is None else f"{d.threshold:.4g}"
+            log.warning("DECISION: %s at %.1f s (statistic %.3f vs threshold %s; PFA <= %.2g, PMD <= %.2g)%s",
+                        d.decision, d.decided_at_s or d.elapsed_s, d.statistic, threshold, d.pfa_bound,
+                        d.pmd_bound, f": {d.reason}" if d.decision == "inconclusive" and d.reason else "")
             self._publisher.detection(d)
             if self._on_decision == "land":
                 log.info("returning home to land")
