@@ -379,6 +379,28 @@ def test_the_link_moves_to_a_new_address_only_after_it_was_lost(tmp_path: Path,
         assert rig.read(sent + 3).stranger == 2
 
 
+def test_any_frame_of_the_autopilot_keeps_the_link_and_silence_loses_it(tmp_path: Path) -> None:
+    """On a lossy radio a few 1 Hz heartbeats in a row go missing while the telemetry flows: the
+    link stays up as long as anything comes from the autopilot, and is lost once nothing does."""
+    with make_rig(tmp_path, link_loss_s=1.0) as rig:
+        sent = bring_up(rig)
+        for k in range(3):   # 3 s with no heartbeat, a position frame every 0.8 s
+            rig.clock.t += 0.8
+            rig.vehicle.mav.send(lpn(k))
+            sent += 1
+            rig.read(sent)
+            rig.link.check_loss()
+            assert rig.link.snapshot().link_up, k
+        rig.clock.t += 0.6
+        other = packer(1, 191)   # another component of the vehicle (a companion computer) does not count
+        rig.vehicle.write(bytes(lpn(9).pack(other)))
+        rig.read(sent + 1)
+        rig.clock.t += 0.6
+        rig.link.check_loss()
+        snap = rig.link.snapshot()
+        assert not snap.link_up and snap.link_losses == 1
+
+
 @pytest.mark.timeout(60)
 def test_with_signing_a_signed_heartbeat_moves_the_link_at_any_time(tmp_path: Path,
                                                                     stranger: socket.socket) -> None:

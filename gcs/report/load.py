@@ -8,11 +8,25 @@ warning in ``RunData.warnings``.
 
 Time and frames
 ---------------
-Every series is timed by its *receive* time on the recording machine (the
-tlog prefix and the recorder's ``t``, both Unix seconds), so MAVLink and Zenoh
-data share one clock. Plots show seconds since the earliest recorded sample.
+Every series is on the *receive* clock of the recording machine (the tlog
+prefix and the recorder's ``t``, both Unix seconds), so MAVLink and Zenoh data
+share one clock. Plots show seconds since the earliest recorded sample.
 Positions are ENU metres in the fleet frame: LOCAL_POSITION_NED is converted
 with ``protocol.frames.ned_to_enu``; the target track is ENU already.
+
+The positions that the distances are made of (LOCAL_POSITION_NED, the target
+track) are placed on that clock by the time their sender stamped them
+(``time_boot_ms``; the track's ``t``) plus the sender's typical delay: the
+median of receive time minus sender time over ``OFFSET_WINDOW_S`` around each
+sample (``on_sender_clock``). Receive times alone put each sample where the
+network's jitter and the receiver's stalls left it: two vehicles' positions a
+stall delivered in one burst, or samples that jitter swapped, would be paired
+with the wrong instants, and their distances with them (samples 20 ms apart
+at 50 +- 20 ms of jitter; a stalled host delivering 0.5 s at once). A sender
+clock that starts again (a reboot) or jumps by more than ``CLOCK_JUMP_S``
+starts a new stretch with its own delay (a stall of the receiver, or samples
+the network reordered, do not); a stretch whose sender clock does not keep pace
+with the receive clock (within 10 % and 1 s) keeps its receive times.
 """
 
 from __future__ import annotations
@@ -45,6 +59,8 @@ from protocol.topics import (
 )
 
 __all__ = [
+    "CLOCK_JUMP_S",
+    "OFFSET_WINDOW_S",
     "BoolArray",
     "CountStats",
     "DetectionSeries",
@@ -55,10 +71,17 @@ __all__ = [
     "TargetSeries",
     "VehicleSeries",
     "load_run",
+    "on_sender_clock",
 ]
 
 _TLOG_RE = re.compile(r"^vehicle-(\d+)\.tlog$")
 _MAX_WARNINGS = 50
+
+OFFSET_WINDOW_S = 5.0
+"""Span of sender time (s) over which a sender's delay is taken (the median), centred on each sample."""
+CLOCK_JUMP_S = 1.0
+"""A sender clock that goes back, or runs ahead of the receive clock, by more than this (s) jumped."""
+_OFFSET_STEP_S = 0.5  # the delay is taken every this many seconds of sender time, interpolated between
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -73,9 +96,10 @@ class RunDataError(ValueError):
 
 @dataclass(frozen=True, eq=False)
 class VehicleSeries:
-    """What one vehicle's tlog says, timed by receive time (Unix s).
+    """What one vehicle's tlog says, on the receive clock (Unix s).
 
-    ``pos_enu_m`` (n, 3) at ``t_s`` (n,) from LOCAL_POSITION_NED; ``armed`` at
+    ``pos_enu_m`` (n, 3) at ``t_s`` (n,) from LOCAL_POSITION_NED (placed by ``time_boot_ms``,
+    ``on_sender_clock``); ``armed`` at
     ``heartbeat_t_s`` from HEARTBEAT; ``landed_state`` (MAV_LANDED_STATE) at
     ``landed_t_s`` from EXTENDED_SYS_STATE.
     """
@@ -105,7 +129,7 @@ class StateSeries:
 
 @dataclass(frozen=True, eq=False)
 class TargetSeries:
-    """Target track: ENU position (m) at receive time ``t_s`` (Unix s)."""
+    """Target track: ENU position (m) at ``t_s`` (Unix s, the track's ``t`` on the receive clock)."""
 
     t_s: FloatArray
     pos_enu_m: FloatArray
@@ -210,6 +234,7 @@ def _read_tlog(path: Path, sysid: int, warnings: list[str]) -> VehicleSeries:
 
     size = path.stat().st_size
     pos_t: list[float] = []
+    pos_sent: list[float] = []
     pos: list[tuple[float, float, float]] = []
     hb_t: list[float] = []
     armed: list[bool] = []
@@ -233,6 +258,7 @@ def _read_tlog(path: Path, sysid: int, warnings: list[str]) -> VehicleSeries:
                 t = float(msg._timestamp)
                 if kind == "LOCAL_POSITION_NED":
                     pos_t.append(t)
+                    pos_sent.append(msg.time_boot_ms / 1e3)
                     pos.append((msg.x, msg.y, msg.z))
                 elif kind == "HEARTBEAT":
                     if msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
@@ -256,7 +282,8 @@ def _read_tlog(path: Path, sysid: int, warnings: list[str]) -> VehicleSeries:
         _warn(warnings, f"{path.name} has no LOCAL_POSITION_NED: no positions for vehicle {sysid}")
     if foreign:
         _warn(warnings, f"{path.name}: {foreign} messages from other systems ignored")
-    t_s, pos_ned = _sorted_unique(pos_t, np.asarray(pos, dtype=float).reshape(-1, 3))
+    t_s, pos_ned = _sorted_unique(on_sender_clock(pos_t, pos_sent),
+                                  np.asarray(pos, dtype=float).reshape(-1, 3))
     hb_ts, armed_a = _sorted_unique(hb_t, np.asarray(armed, dtype=bool))
     land_ts, landed_a = _sorted_unique(land_t, np.asarray(landed, dtype=np.int64))
     return VehicleSeries(sysid=sysid, t_s=t_s, pos_enu_m=ned_to_enu(pos_ned), heartbeat_t_s=hb_ts,
@@ -358,7 +385,7 @@ def _read_zenoh(path: Path, directory: Path, fleet: str | None, vehicles: dict[i
     tracks.sort(key=lambda x: x[0])
     dets.sort(key=lambda x: x[0])
     forms.sort(key=lambda x: x[0])
-    tt, tpos = _sorted_unique([t for t, _ in tracks],
+    tt, tpos = _sorted_unique(on_sender_clock([t for t, _ in tracks], [p.t for _, p in tracks]),
                               np.array([p.pos_enu for _, p in tracks], float).reshape(-1, 3))
     det = DetectionSeries(
         t_s=np.array([t for t, _ in dets], float),
@@ -394,6 +421,51 @@ def _count_stats(batches: list[CountBatch]) -> CountStats:
     seqs = sorted({b.seq for b in batches})
     missing = sum(b - a - 1 for a, b in itertools.pairwise(seqs))
     return CountStats(batches=len(batches), counts=sum(b.counts for b in batches), missing_batches=missing)
+
+
+def on_sender_clock(receive_s: Sequence[float], sent_s: Sequence[float]) -> FloatArray:
+    """Receive times (s) of samples, replaced by their sender times plus the sender's typical delay.
+
+    Parameters
+    ----------
+    receive_s : sequence of float
+        When each sample arrived, receive clock (Unix s), in the order received.
+    sent_s : sequence of float
+        When its sender stamped it, sender clock (s, any origin), same order.
+
+    Returns
+    -------
+    FloatArray
+        One time per sample on the receive clock (Unix s): ``sent + delay``, the delay the
+        median of ``receive - sent`` over ``OFFSET_WINDOW_S`` of sender time around it, per
+        stretch of the sender's clock (module docstring); a stretch whose sender clock does not
+        keep pace with the receive clock keeps its receive times.
+    """
+    recv = np.asarray(receive_s, dtype=float)
+    sent = np.asarray(sent_s, dtype=float)
+    out = recv.copy()
+    if recv.size < 2 or sent.shape != recv.shape or not np.all(np.isfinite(sent)):
+        return out
+    # The sender's clock went back (a reboot) or ran ahead of ours by more than CLOCK_JUMP_S. A
+    # receiver's stall (receive time runs ahead) and reordered samples (jitter) are not breaks.
+    step_sent, step_recv = np.diff(sent), np.diff(recv)
+    breaks = np.flatnonzero((step_sent < -CLOCK_JUMP_S) | (step_sent - step_recv > CLOCK_JUMP_S)) + 1
+    for seg in np.split(np.arange(recv.size), breaks):
+        if seg.size < 2:
+            continue
+        seg = seg[np.argsort(sent[seg], kind="stable")]
+        s, r = sent[seg], recv[seg]
+        span_s, span_r = s[-1] - s[0], r.max() - r.min()
+        if abs(span_s - span_r) > 0.1 * span_r + CLOCK_JUMP_S:
+            continue  # not a clock that runs with ours: keep the receive times
+        d = r - s
+        grid = np.arange(s[0], s[-1] + _OFFSET_STEP_S, _OFFSET_STEP_S)
+        lo = np.searchsorted(s, grid - OFFSET_WINDOW_S / 2, side="left")
+        hi = np.searchsorted(s, grid + OFFSET_WINDOW_S / 2, side="right")
+        delay = np.array([np.median(d[a:b]) if b > a else np.nan for a, b in zip(lo, hi, strict=True)])
+        ok = np.isfinite(delay)
+        out[seg] = s + np.interp(s, grid[ok], delay[ok])
+    return out
 
 
 def _sorted_unique(t: Sequence[float], values: NDArray[Any]) -> tuple[FloatArray, NDArray[Any]]:

@@ -3,7 +3,7 @@
 Each ``VehicleLink`` owns a pymavlink connection and keeps a snapshot of what the
 vehicle says (HEARTBEAT, LOCAL_POSITION_NED, ATTITUDE_QUATERNION,
 EXTENDED_SYS_STATE), queues COMMAND_ACKs for the command protocol and notices
-link loss after ``link_loss_s`` of heartbeat silence. Telemetry is converted to
+link loss after ``link_loss_s`` with no frame from its autopilot. Telemetry is converted to
 ENU at this edge through ``protocol.frames``.
 
 Reading: the UDP links of a fleet are read by one ``LinkReader``. While a loop
@@ -312,6 +312,7 @@ class VehicleLink:
         self._timesync_sent: dict[int, float] = {}   # ts1 (ns) -> when sent (s, ``clock``)
         self._next_timesync = -float("inf")
         self._next_heartbeat = -float("inf")
+        self._heard_s = -float("inf")  # the last frame of the vehicle's autopilot (``clock``)
         self._tells_time = False   # a SYSTEM_TIME with a Unix time came
 
     # ------------------------------------------------------------------ lifecycle
@@ -404,7 +405,7 @@ class VehicleLink:
                 self._changed.wait(min(remaining, 0.1))
 
     def check_loss(self) -> None:
-        """Declare the link lost if the heartbeat has been silent for ``link_loss_s``; log new drops.
+        """Declare the link lost if its autopilot has been silent for ``link_loss_s``; log new drops.
 
         Called by the link's reader every 0.1 s. What the link dropped since its last report
         (``LinkStats``, by reason) is logged at most every 10 s, the first time 10 s after the
@@ -471,8 +472,8 @@ class VehicleLink:
     def _check_loss_locked(self) -> None:
         s = self._base
         if s.link_up and s.last_heartbeat_s is not None and \
-                self._clock() - s.last_heartbeat_s > self.cfg.link_loss_s:
-            log.warning("vehicle %d: link lost (no heartbeat for %.1f s)", self.cfg.sysid,
+                self._clock() - max(s.last_heartbeat_s, self._heard_s) > self.cfg.link_loss_s:
+            log.warning("vehicle %d: link lost (nothing heard from its autopilot for %.1f s)", self.cfg.sysid,
                         self.cfg.link_loss_s)
             self._base = replace(s, link_up=False, link_losses=s.link_losses + 1)
             self._version += 1
@@ -600,10 +601,15 @@ class VehicleLink:
         if msg.get_srcSystem() != self.cfg.sysid:
             self._stats.wrong_sysid += 1
             return
+        now = self._clock()
+        if msg.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1:
+            # Any frame of the autopilot says the link lives: at 20 % loss three 1 Hz heartbeats
+            # in a row go missing about once in two minutes, while 30 position frames a second
+            # still arrive.
+            self._heard_s = now
         if kind == "COMMAND_ACK":
             self._acks.put(msg)
             return
-        now = self._clock()
         with self._changed:
             if kind == "LOCAL_POSITION_NED":
                 self._pos_enu = ned_to_enu_xyz(msg.x, msg.y, msg.z)
