@@ -98,7 +98,10 @@ def zenoh_lines() -> list[dict]:
         if k % 10 == 0:
             s = k // 10
             decided = s >= 8
-            det = Detection(t=T0 + t, elapsed_s=t, deadline_s=10.0, statistic=0.5 * s, threshold=4.0,
+            # The first 3 s have too little information for a finite threshold.
+            det = Detection(t=T0 + t, elapsed_s=t, deadline_s=10.0, statistic=0.5 * s,
+                            threshold=4.0 if s >= 3 else None, feasible=s >= 3,
+                            pmd_bound_projected=0.01 if s >= 1 else None,
                             pfa_bound=1e-3, pmd_bound=0.5 * math.exp(-0.3 * s),
                             decision="radioactive" if decided else "pending",
                             decided_at_s=8.0 if decided else None, gaps=1)
@@ -144,6 +147,10 @@ def test_load_run_reads_positions_in_enu_and_every_series(run_dir: Path) -> None
     assert set(run.vehicles[3].landed_state) == {mavlink.MAV_LANDED_STATE_ON_GROUND}
     assert run.target.t_s.size == 101
     assert run.detection.decision[-1] == "radioactive"
+    det = run.detection
+    assert np.isnan(det.threshold[:3]).all() and (det.threshold[3:] == 4.0).all()
+    assert not det.feasible[:3].any() and det.feasible[3:].all()
+    assert np.isnan(det.pmd_bound_projected[0]) and (det.pmd_bound_projected[1:] == 0.01).all()
     assert run.states[2].phi[-1] == pytest.approx(0.2)
     assert run.counts[1].batches == 10 and run.counts[1].missing_batches == 1 and run.counts[1].counts == 20
     assert run.zenoh_malformed == 1

@@ -21,7 +21,8 @@ _CAPTIONS = {
     "inter_vehicle.png": "Fig. 6a: inter-vehicle distances against d1",
     "vehicle_target.png": "Fig. 6b: vehicle-target distances against d2",
     "navigation.png": "Fig. 6c: navigation-function values",
-    "detection.png": "LRT statistic against threshold; PFA and PMD bounds; decision time",
+    "detection.png": "LRT statistic against threshold (shaded: no finite threshold yet); PFA and PMD bounds, "
+                     "and the PMD bound projected for the deadline; decision time",
 }
 
 

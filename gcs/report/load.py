@@ -139,14 +139,18 @@ class TargetSeries:
 class DetectionSeries:
     """LRT statistic, threshold and Chernoff bounds over receive time, and the last sample.
 
-    ``data_link_up`` is whether each sample said the ground station had its data link.
+    ``threshold`` is NaN where the test had none (``feasible`` false); ``pmd_bound_projected``
+    is NaN where the station projected none. ``data_link_up`` is whether each sample said the
+    ground station had its data link.
     """
 
     t_s: FloatArray
     statistic: FloatArray
     threshold: FloatArray
+    feasible: BoolArray
     pfa_bound: FloatArray
     pmd_bound: FloatArray
+    pmd_bound_projected: FloatArray
     decision: tuple[str, ...]
     last: Detection | None
     data_link_up: BoolArray
@@ -390,9 +394,12 @@ def _read_zenoh(path: Path, directory: Path, fleet: str | None, vehicles: dict[i
     det = DetectionSeries(
         t_s=np.array([t for t, _ in dets], float),
         statistic=np.array([p.statistic for _, p in dets], float),
-        threshold=np.array([p.threshold for _, p in dets], float),
+        threshold=np.array([math.nan if p.threshold is None else p.threshold for _, p in dets], float),
+        feasible=np.array([p.feasible for _, p in dets], bool),
         pfa_bound=np.array([p.pfa_bound for _, p in dets], float),
         pmd_bound=np.array([p.pmd_bound for _, p in dets], float),
+        pmd_bound_projected=np.array([math.nan if p.pmd_bound_projected is None else p.pmd_bound_projected
+                                      for _, p in dets], float),
         decision=tuple(p.decision for _, p in dets),
         last=dets[-1][1] if dets else None,
         data_link_up=np.array([p.data_link_up for _, p in dets], bool),

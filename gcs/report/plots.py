@@ -144,8 +144,36 @@ def _decided_at(run: RunData) -> tuple[float, str] | None:
     return None
 
 
+def _shade_runs(ax: Any, t: FloatArray, mask: BoolArray, label: str) -> None:
+    """Shade each stretch of ``t`` where ``mask`` holds (one legend entry for all)."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
+    for k, (i, j) in enumerate(zip(edges[::2], edges[1::2], strict=True)):
+        ax.axvspan(t[i], t[min(j, t.size - 1)], color="0.85", zorder=0, label=label if k == 0 else None)
+
+
+def _scale_statistic(ax: Any, stat: FloatArray, threshold: FloatArray) -> None:
+    """Y limits over the statistic and the thresholds within a few times its range."""
+    s = stat[np.isfinite(stat)]
+    if not s.size:
+        return
+    lo, hi = float(min(s.min(), 0.0)), float(max(s.max(), 0.0))
+    reach = 3.0 * max(hi - lo, 10.0)
+    thr = threshold[np.isfinite(threshold)]
+    near = thr[(thr > lo - reach) & (thr < hi + reach)]
+    if near.size:
+        lo, hi = min(lo, float(near.min())), max(hi, float(near.max()))
+    pad = 0.08 * max(hi - lo, 1.0)
+    ax.set_ylim(lo - pad, hi + pad)
+
+
 def _plot_detection(run: RunData, path: Path) -> Path:
-    """LRT statistic against its threshold (eqs. 2-3), PFA and PMD bounds on a log axis, decision time."""
+    """LRT statistic against its threshold (eqs. 2-3), PFA and PMD bounds on a log axis, decision time.
+
+    Where the test had no finite threshold (too little information yet) the stretch is shaded and
+    no threshold is drawn; the PMD bound projected for the deadline is drawn beside the bound of
+    the data so far. The statistic's axis is scaled to the statistic and to thresholds within
+    reach of it, so that a threshold far out of reach does not flatten the statistic to a line.
+    """
     det = run.detection
     fig = Figure(figsize=(7.0, 5.6))
     ax1, ax2 = fig.subplots(2, 1, sharex=True)
@@ -153,8 +181,14 @@ def _plot_detection(run: RunData, path: Path) -> Path:
     if det.t_s.size:
         ax1.plot(t, det.statistic, color="C0", lw=1.5, label="LRT statistic")
         ax1.plot(t, det.threshold, color="C1", ls="--", lw=1.2, label="threshold")
+        _shade_runs(ax1, t, ~det.feasible, "no finite threshold (too little information)")
+        _scale_statistic(ax1, det.statistic, det.threshold)
         ax2.semilogy(t, np.where(det.pfa_bound > 0, det.pfa_bound, np.nan), color="C2", label="PFA bound")
         ax2.semilogy(t, np.where(det.pmd_bound > 0, det.pmd_bound, np.nan), color="C3", label="PMD bound")
+        if np.isfinite(det.pmd_bound_projected).any():
+            projected = np.where(det.pmd_bound_projected > 0, det.pmd_bound_projected, np.nan)
+            ax2.semilogy(t, projected, color="C4", ls=":", lw=1.6,
+                         label="PMD bound at the deadline (projected)")
         decided = _decided_at(run)
         if decided is not None:
             td, what = decided
@@ -162,11 +196,11 @@ def _plot_detection(run: RunData, path: Path) -> Path:
                 ax.axvline(td - run.t0_s, color="k", ls=":", lw=1.2,
                            label=f"decided {what.replace('_', ' ')} at {td - run.t0_s:.1f} s")
         ax1.legend(loc="upper left", fontsize=8)
-        ax2.legend(loc="upper right", fontsize=8)
+        ax2.legend(loc="center right", fontsize=8)
     else:
         _no_data(ax1, "no detection samples recorded")
-    ax1.set_ylabel("statistic")
+    ax1.set_ylabel("log-likelihood ratio")
     ax1.set_title("Detection: likelihood-ratio test and Chernoff bounds")
-    ax2.set_ylabel("bound")
+    ax2.set_ylabel("probability bound")
     ax2.set_xlabel("time (s)")
     return _save(fig, path)
