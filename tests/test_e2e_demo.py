@@ -482,7 +482,7 @@ def test_cold_demo_through_garbage_and_a_stranger_loses_no_frame_answers_nothing
     assert demo.returncode == 0, demo_out + demo_err
     assert re.search(r"inconclusive at t = [\d.]+ s: ", demo_out), demo_out
     summary = json.loads((out_dir / "summary.json").read_text())
-    assert summary["radioactive"] is False and summary["decision"] == "inconclusive", summary
+    assert summary["radioactive"] is None and summary["decision"] == "inconclusive", summary
     assert summary["pmd_bound"] > cfg.detection.max_pmd, summary
     assert "not enough information" in summary["decision_reason"] or \
         "above max_pmd" in summary["decision_reason"], summary["decision_reason"]

@@ -116,20 +116,22 @@ def test_a_solver_used_here_is_refused_and_a_dead_process_is_replaced() -> None:
 def test_a_solver_built_in_the_worker_solves_as_one_built_here_and_a_failing_build_is_dropped(
         caplog: pytest.LogCaptureFixture) -> None:
     here = _solver().solve(np.array([1.0, 2.0, 0.0]))
+    # The worker rests a multiple of each solve's time before the next (it shares the CPU with the
+    # loop), so on a loaded machine a request can wait tens of seconds: the waits are generous.
     with FormationWorker() as worker:
         worker.submit("built there", functools.partial(_solver, 3), np.array([1.0, 2.0, 0.0]))
-        there = wait_for(lambda: worker.latest("built there"), 20.0)
+        there = wait_for(lambda: worker.latest("built there"), 60.0)
         np.testing.assert_allclose(there.result.offsets, here.offsets, atol=1e-9)
         assert there.result.pmd_bound == pytest.approx(here.pmd_bound, rel=1e-9)
         # No vehicles is refused by FormationSolver: the worker says so and drops the requests.
         bad = functools.partial(FormationSolver, 0, 1.5, 0.5, 0.5, DetectionModel(), 50.0)
         with caplog.at_level(logging.ERROR, logger="gcs.service.formation_worker"):
             worker.submit("bad", bad, np.zeros(3))
-            assert wait_for(lambda: "could not build the formation solver" in caplog.text, 20.0)
+            assert wait_for(lambda: "could not build the formation solver" in caplog.text, 60.0)
         worker.submit("bad", bad, np.zeros(3))
         worker.submit("built there", functools.partial(_solver, 3), np.array([1.5, 2.0, 0.0]))
         assert wait_for(lambda: (d := worker.latest("built there")) is not None
-                        and d.target_pos_enu[0] == 1.5, 20.0)
+                        and d.target_pos_enu[0] == 1.5, 60.0)
         assert worker.latest("bad") is None
         assert caplog.text.count("could not build") == 1
 
