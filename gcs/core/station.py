@@ -115,6 +115,11 @@ _FOLDS_PER_TICK = 10
 # the decision itself always takes the bound of all the data).
 _BOUND_PERIOD_S = 0.5
 _EARLY_PMD = 0.01  # beta_e of the sequential rule (gcs.core.fusion), at most detection.max_pmd
+_EARLY_PFA_SHARE = 0.9
+"""alpha_e / alpha of the sequential rule: the deadline test adds a detection only when the statistic
+ends in the narrow band between its threshold and the early one, so most of alpha is worth more to
+the early rule (P_D 0.73 against 0.69 with alpha/2 on flown windows; docs/benchmarks.md, "Decision
+rules on flown windows")."""
 
 CLOCK_TOLERANCE_S = 0.5
 """How far (s) a count batch may end beyond the station's time: what is left of the vehicle's
@@ -441,7 +446,8 @@ class GroundStation:
         det = self.cfg.detection
         return LrtFusion(self.model, det.deadline_s, start_s=start_s, sequential=det.sequential,
                          grace_s=_GRACE_S, bound_period_s=_BOUND_PERIOD_S, max_gap_s=det.max_data_gap_s,
-                         max_pmd=det.max_pmd, early_pmd=min(_EARLY_PMD, det.max_pmd))
+                         max_pmd=det.max_pmd, early_pmd=min(_EARLY_PMD, det.max_pmd),
+                         early_pfa=_EARLY_PFA_SHARE * det.alpha)
 
     # ------------------------------------------------------------------ the tick
 
