@@ -2,13 +2,13 @@
 
 Tests never hard-code ports: they ask the OS for free ones.
 
-``make test`` runs the suite on two pytest-xdist workers (``-n 2 --dist loadgroup``), one per
-core, split in two groups. ``realtime``: every test that runs processes, sockets or anything
-paced by the wall clock; they run one after another on one worker, as they would alone.
-``offline``: the modules in ``OFFLINE_MODULES``, pure computation, on the other worker, which
-lowers its own priority (``OFFLINE_NICE``) so that the realtime tests' simulators and
-ground stations get the CPU whenever they want it. A new module is realtime until it is
-listed, so a mistake costs time, never a flaky timing test.
+``make test`` runs the suite on three pytest-xdist workers (``-n 3 --dist loadgroup``) in
+three groups, each on a worker of its own. ``mission``: the whole missions (``MISSION_MODULES``:
+a real ``gcs serve`` flying real ``sitl-sim`` vehicles to a decision), one after another.
+``realtime``: every other test that runs processes, sockets or anything paced by the wall clock.
+``offline``: the modules in ``OFFLINE_MODULES``, pure computation; its worker lowers its own
+priority (``OFFLINE_NICE``) so that the simulators and ground stations of the other two get the
+CPU whenever they want it. A new module is realtime until it is listed.
 """
 
 from __future__ import annotations
@@ -37,6 +37,9 @@ OFFLINE_MODULES = frozenset({
     "test_serve", "test_sitl_controller", "test_sitl_detectors", "test_sitl_dynamics", "test_sitl_lockstep",
     "test_sitl_target", "test_station",
 })
+MISSION_MODULES = frozenset({
+    "test_e2e_demo", "test_e2e_impaired", "test_e2e_netns", "test_e2e_vehicle_loss", "test_router_loss",
+})
 OFFLINE_NICE = 10
 
 # The offline worker runs at lower priority: a per-example deadline would measure the scheduler.
@@ -45,7 +48,10 @@ settings.load_profile("suite")
 
 
 def _group(item: pytest.Item) -> str:
-    return "offline" if Path(str(item.fspath)).stem in OFFLINE_MODULES else "realtime"
+    module = Path(str(item.fspath)).stem
+    if module in OFFLINE_MODULES:
+        return "offline"
+    return "mission" if module in MISSION_MODULES else "realtime"
 
 
 def pytest_configure(config: pytest.Config) -> None:

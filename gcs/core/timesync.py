@@ -84,9 +84,14 @@ WINDOW = 8
 """Round trips an estimator keeps (at 1 Hz, the last 8 s): the smallest of them is used."""
 MAX_RTT_S = 1.0
 """A TIMESYNC round trip longer than this (s) is rejected: its midpoint could be 0.5 s off."""
-STEP_TOLERANCE_S = 0.01
-"""Clock drift and rounding (s) a sample may show before it counts as a jump of the vehicle's
-clocks (100 ppm over a window of round trips is 0.8 ms; SYSTEM_TIME rounds to 1 ms)."""
+STEP_TOLERANCE_S = 0.25
+"""How far (s) a sample may stray from the one in use before it counts as a jump of the vehicle's
+clocks. A crystal drifts 0.8 ms over a window of round trips (100 ppm) and SYSTEM_TIME rounds to
+1 ms, but a vehicle's clock can also stall for a moment against the station's: a busy autopilot
+answers late, and a simulator that falls behind real time runs its clock behind until it catches
+up. A reboot or a clock being set moves it by seconds. Within this the estimate follows the
+round trip of smallest delay, and a batch mapped by it is at most this far off (the station's
+``CLOCK_TOLERANCE_S`` is 0.5 s)."""
 ADJACENT_S = 1e-6
 """Batches closer than this (s) on the vehicle's clock are adjacent (the station's own tolerance)."""
 SLEW = 0.1
