@@ -90,12 +90,13 @@ RELAY_DELAY_S = 0.005
 RELAY_JITTER_S = 0.002
 CLOCK_OFFSETS_S = (0.0, 5.0)
 DEADLINE_S = 8.0
-SOURCE_A = 2e5
+SOURCE_A = 5e5
 """The source the LRT tests for (``detection.a``; configs/sim.toml: 1.7e4, ~5 uCi). A cold window
 ends "not_radioactive" only with a PMD bound within ``detection.max_pmd`` (0.05), else
 "inconclusive"; for configs/sim.toml's source ``gcs plan`` gives 64 s for that bound, for this
-one (~60 uCi) 4.6 s of the formation held (1e-4 after 8 s), so a short window reaches it and the
-test stays short. The simulator is cold: this changes the hypothesis, not the counts."""
+one (~150 uCi) 1.6 s of the formation held, so a short window reaches it even when the team
+spends most of it on the approach (the window opens at take-off), and the test stays short.
+The simulator is cold: this changes the hypothesis, not the counts."""
 STATIC_TARGET = """
 [target]
 start = [0.0, 0.0]
