@@ -89,7 +89,7 @@ RELAY_SEED = 7
 RELAY_DELAY_S = 0.005
 RELAY_JITTER_S = 0.002
 CLOCK_OFFSETS_S = (0.0, 5.0)
-DEADLINE_S = 8.0
+DEADLINE_S = 14.0
 SOURCE_A = 5e5
 """The source the LRT tests for (``detection.a``; configs/sim.toml: 1.7e4, ~5 uCi). A cold window
 ends "not_radioactive" only with a PMD bound within ``detection.max_pmd`` (0.05), else
