@@ -29,11 +29,11 @@ Why the comparison can be tight, and how tight. The target is cold (``--cold``) 
 the LRT's drift alone, -beta * sum((mu_bar - 1) * dt) over the window's batches (mu of eq. 2c): a
 function of the distances at which the station places the detectors. The target stands still
 at the origin of the paper's world (``STATIC_TARGET``, 2.5 m from the spawn points) and the
-vehicles come up together (``gcs serve`` starts once every simulator is up) and keep fixed
-tracking margins (``_config``), so every run flies the same formation through the window and
-the statistic is nearly a constant of the configuration: one batch of the ~240 missing moves
-it by ~0.4 %. ``STAT_REL_TOL`` is taken from measured runs (its docstring). The decision is
-"not_radioactive" at the deadline (``SOURCE_A``, ``sequential = false``).
+vehicles come up together (``gcs serve`` starts once every simulator is up), so every run flies
+the same approach and formation through the window and the statistic is nearly a constant of
+the configuration: one batch of the ~420 missing moves it by ~0.3 %. ``STAT_REL_TOL`` is taken
+from measured runs (its docstring). The decision is "not_radioactive" at the deadline
+(``SOURCE_A``, ``sequential = false``).
 
 The test also checks that the namespaces were not bypassed: the relay carried traffic both ways
 on each vehicle's own links, the kernel's counters of each vehicle's veth saw at least what the
@@ -62,7 +62,6 @@ import pytest
 from conftest import wait_for
 from netns import Child, NetnsUnavailableError, Topology
 
-from gcs.core.params import SafetyConfig
 from protocol.topics import DecodeError, Detection, Formation, decode
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -110,18 +109,12 @@ speed_m_s = 0.0
 turn_rate_rad_s = 0.0
 """
 """The target, standing still 2.5 m from the first three spawn points, 3.2 m clear of every box."""
-STAT_REL_TOL = 0.25
+STAT_REL_TOL = 0.15
 """The two runs' final statistics differ by at most this fraction of the larger. Measured on this
-2-core machine under other suites' load (load average 4-13), the station opening the window
-once the team holds its formation. As configured here (fixed tracking margins, 8 s): -14.07 to
--14.65 over 6 runs, the two runs of one test 0.2 %, 0.2 % and 3.7 % apart; with 10 s windows,
-0.3 % and 0.3 %. With margins earned in flight (the station's default) 0.4-20 %, the formation
-tightening by each run's own tracking errors; 3-16 % when the vehicles' lagging simulators made
-the station refuse batches as "future" (which fails the test anyway). When the window opened
-with the first vehicle in the team (the approach inside it), up to 16 %, 35 % at a load average
-of 14; with the paper's moving target up to 66 %. A quarter keeps the test to what the
-formation gathers whichever way the station opens its window, and the refusals and gaps are
-checked batch by batch besides."""
+2-core machine: with the 14 s window (it opens at take-off, so the approach is in it, and the
+vehicles' bring-up a few tenths of a second apart changes how much), the two runs of one test
+came 5.5 % and 2.7 % apart (statistics -48.9 to -52.6); an 8 s window, where the approach is most
+of it, gave 20 %. A lost or refused batch is caught by the gap and refusal checks, not by this."""
 
 
 @pytest.fixture
@@ -182,11 +175,6 @@ def _config(path: Path, topo: Topology, ports: Ports, scenario: Path) -> Path:
     for k in range(1, N + 1):
         edits[f'endpoint = "udpin:127.0.0.1:{14540 + k - 1}"'] = \
             f'endpoint = "udpin:{topo.ground_addr(k)}:{ports.gcs_mav(k)}"'
-    if "earn_margin" in SafetyConfig.__struct_fields__:
-        # Fixed tracking margins: margins earned in flight follow the tracking errors each run
-        # happens to show, and with them the formation's distances and the statistic (up to 20 %
-        # apart between the two runs of one test).
-        edits["[safety]\n"] = "[safety]\nearn_margin = false\n"
     for old, new in edits.items():
         assert text.count(old) == 1, old
         text = text.replace(old, new)
