@@ -21,8 +21,8 @@ The mission is flown twice, vehicle clocks at 0 s, then 5 s ahead of the ground'
 batches on the sender's clock, and the station refuses a batch ending in its future; on a field
 network the hosts' clocks do not agree, so the station maps each vehicle's time to its own
 (MAVLink TIMESYNC and SYSTEM_TIME). The offset run must decide as the 0 s run does: the same
-decision, the same final LRT statistic within ``STAT_REL_TOL``, no batch refused as ``future`` and
-no more gaps.
+decision, the same LRT statistic over the window's end (``FORMATION_S``) within
+``STAT_REL_TOL``, no batch refused as ``future`` and no more gaps.
 
 Why the comparison can be tight, and how tight. The target is cold (``--cold``) and with
 ``SIM_SEED`` no background count falls in the first 90 s of simulated time, so the statistic is
@@ -109,12 +109,17 @@ speed_m_s = 0.0
 turn_rate_rad_s = 0.0
 """
 """The target, standing still 2.5 m from the first three spawn points, 3.2 m clear of every box."""
-STAT_REL_TOL = 0.15
-"""The two runs' final statistics differ by at most this fraction of the larger. Measured on this
-2-core machine: with the 14 s window (it opens at take-off, so the approach is in it, and the
-vehicles' bring-up a few tenths of a second apart changes how much), the two runs of one test
-came 5.5 % and 2.7 % apart (statistics -48.9 to -52.6); an 8 s window, where the approach is most
-of it, gave 20 %. A lost or refused batch is caught by the gap and refusal checks, not by this."""
+FORMATION_S = 6.0
+"""The end of the window the two runs are compared over (s): the team is in formation by then in
+both (it forms 5-7 s into the window, which opens at take-off). Before that it is on its
+approach, and how much of the approach falls in the window moves with the vehicles' bring-up,
+a few tenths of a second apart between runs: the whole window's statistics came 2.7 %, 5.5 % and
+18.8 % apart in measured pairs, for reasons that have nothing to do with the clocks."""
+STAT_REL_TOL = 0.05
+"""The two runs' statistics over the last ``FORMATION_S`` differ by at most this fraction of the
+larger: the same formation around the same standing target gathers the same evidence, and one
+batch of the ~180 in that stretch moves it by ~0.6 %. A lost or refused batch is caught by the
+gap and refusal checks besides."""
 
 
 @pytest.fixture
@@ -202,6 +207,8 @@ class Run:
     ports: Ports
     run_dir: Path
     final: Detection
+    detections: list[Detection]
+    """Every detection sample of the run, in the order published."""
     relay: dict[str, Any]
     """The relay's final counters, by link."""
     veth: dict[int, tuple[int, int]]
@@ -317,7 +324,8 @@ def _fly(topo: Topology, run_dir: Path, scenario: Path, run: int, offset_s: floa
             if not handed_over or name not in ("serve", "router"):
                 c.stop(5)
     assert relay_final.get("event") == "stats" and relay_final.get("final"), relay_final
-    return Run(offset_s=offset_s, ports=ports, run_dir=run_dir, final=final, relay=relay_final["links"],
+    return Run(offset_s=offset_s, ports=ports, run_dir=run_dir, final=final,
+               detections=_payloads(router, Detection), relay=relay_final["links"],
                veth={k: (veth1[k][0] - veth0[k][0], veth1[k][1] - veth0[k][1]) for k in range(1, N + 1)},
                timings=timings, exit_codes=exit_codes,
                lingering={"serve": children["serve"], "router": children["router"]})
@@ -350,6 +358,15 @@ def _check_hosts(r: Run, topo: Topology) -> None:
         assert re.search(rf"pinned to {a}:{r.ports.relay_mav(k)}\b", sitl_log), sitl_log[-3000:]
 
 
+def _formation_statistic(run: Run) -> float:
+    """What the LRT gathered over the window's last ``FORMATION_S``: the final statistic less the
+    statistic at ``deadline - FORMATION_S`` (the last sample before it, elapsed seconds)."""
+    at = DEADLINE_S - FORMATION_S
+    before = [d for d in run.detections if d.elapsed_s <= at and d.decision == "pending"]
+    assert before and before[-1].elapsed_s > at - 0.5, (at, [d.elapsed_s for d in run.detections][:50])
+    return run.final.statistic - before[-1].statistic
+
+
 @pytest.mark.timeout(240)
 def test_three_hosts_decide_alike_with_and_without_a_vehicle_clock_offset(topology: Topology,
                                                                             tmp_path: Path) -> None:
@@ -378,6 +395,6 @@ def test_three_hosts_decide_alike_with_and_without_a_vehicle_clock_offset(topolo
         _check_hosts(r, topology)
     base, shifted = runs
     assert shifted.final.decision == base.final.decision, summary
-    s0, s1 = base.final.statistic, shifted.final.statistic
-    assert abs(s1 - s0) <= STAT_REL_TOL * max(abs(s0), abs(s1)), summary
+    s0, s1 = (_formation_statistic(r) for r in runs)
+    assert abs(s1 - s0) <= STAT_REL_TOL * max(abs(s0), abs(s1)), (s0, s1, summary)
     assert shifted.final.gaps <= base.final.gaps, summary
