@@ -382,7 +382,8 @@ def test_three_hosts_decide_alike_with_and_without_a_vehicle_clock_offset(topolo
         for r in runs:
             r.finish()
     summary = {"wall_s": round(time.monotonic() - t_start, 1), "runs": [
-        {"offset_s": r.offset_s, "statistic": r.final.statistic, "decision": r.final.decision,
+        {"offset_s": r.offset_s, "statistic": r.final.statistic,
+         "formation_statistic": _formation_statistic(r), "decision": r.final.decision,
          "decided_at_s": r.final.decided_at_s, "gaps": r.final.gaps, "refused": r.final.refused,
          "reason": r.final.reason, "exit_codes": r.exit_codes, "veth": r.veth,
          "timings": {k: round(v, 2) for k, v in r.timings.items()}} for r in runs]}
