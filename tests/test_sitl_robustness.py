@@ -125,15 +125,27 @@ def test_peer_follows_the_last_valid_sender_only(endpoint: Pair) -> None:
 
 def kernel_drops(port: int) -> int | None:
     """Datagrams the kernel dropped on the UDP socket bound to ``port`` (None without /proc/net/udp)."""
+    row = _udp_row(port)
+    return None if row is None else row[1]
+
+
+def queued_bytes(port: int) -> int | None:
+    """Bytes waiting in the receive queue of the UDP socket bound to ``port`` (None without /proc/net/udp)."""
+    row = _udp_row(port)
+    return None if row is None else row[0]
+
+
+def _udp_row(port: int) -> tuple[int, int] | None:
     p = Path("/proc/net/udp")
     if not p.exists():
         return None
-    total = 0
+    queued = drops = 0
     for line in p.read_text().splitlines()[1:]:
         cols = line.split()
         if int(cols[1].split(":")[1], 16) == port:
-            total += int(cols[-1])
-    return total
+            queued += int(cols[4].split(":")[1], 16)
+            drops += int(cols[-1])
+    return queued, drops
 
 
 @pytest.mark.timeout(90)
@@ -189,6 +201,10 @@ def test_flood_of_malformed_packets_leaves_the_vehicle_answering() -> None:
         ack = ack_of(c, MAV.MAV_CMD_REQUEST_MESSAGE, timeout=3)
         assert ack is not None and ack.result == MAV.MAV_RESULT_ACCEPTED
         assert heartbeat_of(c, 1, timeout=3) is not None
+        # The vehicle reads a bounded number of datagrams per tick: what is still queued when it
+        # stops would be neither counted nor dropped.
+        if queued_bytes(port) is not None:
+            wait_for(lambda: queued_bytes(port) == 0, 20, what="the vehicle's socket drained")
         drops = kernel_drops(port)
         assert sitl.stop() == 0
         st = sitl.link_stats()["sysid 1 offboard"]
