@@ -6,9 +6,10 @@ Tests never hard-code ports: they ask the OS for free ones.
 three groups, each on a worker of its own. ``mission``: the whole missions (``MISSION_MODULES``:
 a real ``gcs serve`` flying real ``sitl-sim`` vehicles to a decision), one after another.
 ``realtime``: every other test that runs processes, sockets or anything paced by the wall clock.
-``offline``: the modules in ``OFFLINE_MODULES``, pure computation; its worker lowers its own
-priority (``OFFLINE_NICE``) so that the simulators and ground stations of the other two get the
-CPU whenever they want it. A new module is realtime until it is listed.
+``offline``: the modules in ``OFFLINE_MODULES``, pure computation. The workers lower their own
+priority by group (``NICE``): a mission's simulator and ground station get the CPU first, so that
+a flood test or a solver beside them cannot starve its 100 Hz loop; the realtime tests come next,
+the pure ones last. A new module is realtime until it is listed.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ OFFLINE_MODULES = frozenset({
 MISSION_MODULES = frozenset({
     "test_e2e_demo", "test_e2e_impaired", "test_e2e_netns", "test_e2e_vehicle_loss", "test_router_loss",
 })
-OFFLINE_NICE = 10
+NICE = {"mission": 0, "realtime": 5, "offline": 10}
 
 # The offline worker runs at lower priority: a per-example deadline would measure the scheduler.
 settings.register_profile("suite", deadline=None)
@@ -71,8 +72,9 @@ _niced = False
 
 def pytest_runtest_setup(item: pytest.Item) -> None:
     global _niced
-    if not _niced and os.environ.get("PYTEST_XDIST_WORKER") and _group(item) == "offline":
-        os.nice(OFFLINE_NICE)
+    # Each group has a worker of its own, so the first test tells the worker's group.
+    if not _niced and os.environ.get("PYTEST_XDIST_WORKER"):
+        os.nice(NICE[_group(item)])
         _niced = True
 
 
