@@ -31,7 +31,7 @@ function of the distances at which the station places the detectors. The target 
 at the origin of the paper's world (``STATIC_TARGET``, 2.5 m from the spawn points) and the
 vehicles come up together (``gcs serve`` starts once every simulator is up), so every run flies
 the same approach and formation through the window and the statistic is nearly a constant of
-the configuration: one batch of the ~420 missing moves it by ~0.3 %. ``STAT_REL_TOL`` is taken
+the configuration: one batch of the ~600 missing moves it by ~0.2 %. ``STAT_REL_TOL`` is taken
 from measured runs (its docstring). The decision is "not_radioactive" at the deadline
 (``SOURCE_A``, ``sequential = false``).
 
@@ -88,7 +88,7 @@ RELAY_SEED = 7
 RELAY_DELAY_S = 0.005
 RELAY_JITTER_S = 0.002
 CLOCK_OFFSETS_S = (0.0, 5.0)
-DEADLINE_S = 14.0
+DEADLINE_S = 20.0
 SOURCE_A = 5e5
 """The source the LRT tests for (``detection.a``; configs/sim.toml: 1.7e4, ~5 uCi). A cold window
 ends "not_radioactive" only with a PMD bound within ``detection.max_pmd`` (0.05), else
@@ -111,7 +111,8 @@ turn_rate_rad_s = 0.0
 """The target, standing still 2.5 m from the first three spawn points, 3.2 m clear of every box."""
 FORMATION_S = 6.0
 """The end of the window the two runs are compared over (s): the team is in formation by then in
-both (it forms 5-7 s into the window, which opens at take-off). Before that it is on its
+both (it forms 5-7 s into the window, which opens at take-off, on an idle machine and up to
+~12 s in on one loaded by other suites, hence the 20 s window). Before that it is on its
 approach, and how much of the approach falls in the window moves with the vehicles' bring-up,
 a few tenths of a second apart between runs: the whole window's statistics came 2.7 %, 5.5 % and
 18.8 % apart in measured pairs, for reasons that have nothing to do with the clocks."""

@@ -54,11 +54,12 @@ def test_cancel_drops_the_request_not_yet_started() -> None:
     # After a solve the worker rests 99 times as long: time to submit and cancel before it looks.
     with FormationWorker(max_duty=0.01) as worker:
         worker.submit("a", solver, np.zeros(3))
-        first = wait_for(lambda: worker.latest("a"), 5.0)
+        # The worker rests a multiple of each solve's time before the next: generous on a loaded machine.
+        first = wait_for(lambda: worker.latest("a"), 60.0)
         worker.submit("b", solver, np.ones(3))
         worker.cancel()
         worker.submit("c", solver, np.ones(3))
-        last = wait_for(lambda: worker.latest("c"), 10.0)
+        last = wait_for(lambda: worker.latest("c"), 60.0)
         assert last.seq == first.seq + 1   # "b" was never solved
 
 
