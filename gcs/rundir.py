@@ -3,7 +3,8 @@
 A run directory holds ``zenoh.jsonl`` (every Zenoh sample of the fleet, one JSON object a
 line, ``gcs.service.recorder``), one tlog per vehicle (``vehicle-<sysid>.tlog``), the
 detection window's state (``lrt-state.json``, what a restarted ``gcs serve`` resumes), the
-resolved configuration, and what the report adds (``summary.json``, PNGs, ``report.html``).
+resolved configuration, and what the report adds (``summary.json``, PNGs, ``report.html``,
+``telemetry.mcap``).
 """
 
 from __future__ import annotations

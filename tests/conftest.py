@@ -34,9 +34,9 @@ OFFLINE_MODULES = frozenset({
     "test_architecture", "test_assignment", "test_campaign", "test_certs", "test_cli_help", "test_config",
     "test_count_checks", "test_detection", "test_docker_files", "test_formation", "test_fusion",
     "test_lockstep_run", "test_navigation", "test_payload_decode", "test_plan", "test_planner",
-    "test_protocol_frames", "test_protocol_world", "test_reference", "test_report", "test_safety",
-    "test_serve", "test_sitl_controller", "test_sitl_detectors", "test_sitl_dynamics", "test_sitl_lockstep",
-    "test_sitl_target", "test_station",
+    "test_protocol_frames", "test_protocol_world", "test_reference", "test_report", "test_report_mcap",
+    "test_safety", "test_serve", "test_sitl_controller", "test_sitl_detectors", "test_sitl_dynamics",
+    "test_sitl_lockstep", "test_sitl_target", "test_station",
 })
 MISSION_MODULES = frozenset({
     "test_e2e_demo", "test_e2e_impaired", "test_e2e_netns", "test_e2e_vehicle_loss", "test_router_loss",

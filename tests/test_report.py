@@ -124,14 +124,18 @@ def zenoh_lines() -> list[dict]:
     return lines
 
 
-@pytest.fixture
-def run_dir(tmp_path: Path) -> Path:
-    d = tmp_path / "run"
+def make_run_dir(d: Path) -> Path:
+    """The synthetic run (module docstring) in a new directory ``d``; test_report_mcap.py uses it too."""
     d.mkdir()
     for sysid in (1, 2, 3):
         write_tlog(d / f"vehicle-{sysid}.tlog", sysid)
     (d / ZENOH_LOG).write_text("".join(json.dumps(r) + "\n" for r in zenoh_lines()))
     return d
+
+
+@pytest.fixture
+def run_dir(tmp_path: Path) -> Path:
+    return make_run_dir(tmp_path / "run")
 
 
 def test_load_run_reads_positions_in_enu_and_every_series(run_dir: Path) -> None:
@@ -220,7 +224,7 @@ class _Refs(HTMLParser):
 
 def test_render_writes_valid_pngs_a_self_contained_page_and_a_deterministic_summary(run_dir: Path) -> None:
     paths = render(run_dir, "paper", 1.5, 0.5)
-    assert [p.name for p in paths] == [SUMMARY_FILE, *PLOT_FILES, "report.html"]
+    assert [p.name for p in paths] == [SUMMARY_FILE, *PLOT_FILES, "telemetry.mcap", "report.html"]
     for name in PLOT_FILES:
         data = (run_dir / name).read_bytes()
         assert data.startswith(PNG_MAGIC), name

@@ -9,9 +9,10 @@ and the link manager) holds::
 
 and ``render`` adds ``summary.json``, ``top_view.png`` (Fig. 5),
 ``inter_vehicle.png`` (Fig. 6a), ``vehicle_target.png`` (Fig. 6b),
-``navigation.png`` (Fig. 6c), ``detection.png``, one self-contained
-``report.html``, and ``scenario.json`` (the world the run was judged in, so
-the directory re-renders on any machine). ``gcs report DIR`` calls ``render``
+``navigation.png`` (Fig. 6c), ``detection.png``, ``telemetry.mcap`` (the run for
+Foxglove, ``gcs.report.mcap``), one self-contained ``report.html``, and
+``scenario.json`` (the world the run was judged in, so the directory re-renders
+on any machine). ``gcs report DIR`` calls ``render``
 again on a finished run.
 
 Time and frames of the loaded series are described in ``gcs.report.load``, the
@@ -28,6 +29,8 @@ Modules
     The figures (``PLOT_FILES``).
 ``gcs.report.html``
     The self-contained page (``render_html``).
+``gcs.report.mcap``
+    ``telemetry.mcap`` for Foxglove (``write_mcap``, ``MCAP_FILE``).
 ``gcs.report.write``
     ``render``, which writes all of the above into the run directory.
 """

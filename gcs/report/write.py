@@ -1,7 +1,8 @@
-"""Rendering a run report: ``summary.json``, the PNGs, ``report.html`` and ``scenario.json``.
+"""Rendering a run report: ``summary.json``, PNGs, ``telemetry.mcap``, ``report.html``, ``scenario.json``.
 
-``render`` loads a run directory, summarises it, draws the plots and writes the
-page. It keeps what an earlier ``summary.json`` holds and it does not compute,
+``render`` loads a run directory, summarises it, draws the plots, writes the
+MCAP for Foxglove (``gcs.report.mcap``; a failure is a warning of the report)
+and the page. It keeps what an earlier ``summary.json`` holds and it does not compute,
 and saves the world the run was judged in as ``SCENARIO_FILE``, so
 ``gcs report DIR`` can re-render the directory on any machine.
 """
@@ -18,6 +19,7 @@ import msgspec
 
 from gcs.report.html import REPORT_FILE, render_html
 from gcs.report.load import RunDataError, load_run
+from gcs.report.mcap import MCAP_FILE, write_mcap
 from gcs.report.plots import (
     PLOT_FILES,
     _plot_detection,
@@ -78,7 +80,7 @@ def render(directory: str | Path, scenario: Scenario | str | Path | None = None,
            d1_m: float | None = None, d2_m: float | None = None, *,
            extra: Mapping[str, Any] | None = None, fleet: str | None = None,
            dt_s: float = DEFAULT_DT_S, max_gap_s: float = DEFAULT_MAX_GAP_S) -> list[Path]:
-    """Write ``summary.json``, the five PNGs and ``report.html`` of a run directory.
+    """Write ``summary.json``, the five PNGs, ``telemetry.mcap`` and ``report.html`` of a run directory.
 
     Parameters
     ----------
@@ -104,7 +106,9 @@ def render(directory: str | Path, scenario: Scenario | str | Path | None = None,
     -------
     list of Path
         The files written, ``summary.json`` first and ``report.html`` last
-        (``scenario.json`` is written too, and not listed).
+        (``scenario.json`` is written too, and not listed). ``telemetry.mcap``, before
+        ``report.html``, is missing when it could not be written: the summary's
+        ``warnings`` then say why.
 
     Raises
     ------
@@ -132,6 +136,11 @@ def render(directory: str | Path, scenario: Scenario | str | Path | None = None,
     g = run_geometry(run, dt_s, max_gap_s)
     computed = summarize(run, d1, d2, scenario=scn_name, dt_s=dt_s, max_gap_s=max_gap_s, geometry=g)
     summary = {**{k: v for k, v in prev.items() if k not in computed}, **(extra or {}), **computed}
+    try:
+        mcap: list[Path] = [write_mcap(d, scn, run=run)]
+    except Exception as exc:  # the MCAP is a by-product: the report stands without it
+        mcap = []
+        summary["warnings"] = [*summary.get("warnings", []), f"{MCAP_FILE} not written: {exc!r}"]
     summary_path = d / SUMMARY_FILE
     summary_path.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
     saved.write_bytes(msgspec.json.format(msgspec.json.encode(_json_safe(msgspec.to_builtins(scn))),
@@ -145,4 +154,4 @@ def render(directory: str | Path, scenario: Scenario | str | Path | None = None,
     ]
     page = d / REPORT_FILE
     page.write_text(render_html(summary, [(p.name, p.read_bytes()) for p in pngs]), encoding="utf-8")
-    return [summary_path, *pngs, page]
+    return [summary_path, *pngs, *mcap, page]
