@@ -21,7 +21,6 @@
 
 from __future__ import annotations
 
-import base64
 import html
 import json
 import math
@@ -34,6 +33,7 @@ from matplotlib.ticker import MaxNLocator, NullFormatter
 
 from gcs.campaign.stats import clopper_pearson, summarise, values
 from gcs.campaign.store import CAMPAIGN_FILE, RUNS_FILE, CampaignError, read_rows
+from gcs.report.html import figures, page
 
 __all__ = ["PLOT_FILES", "REPORT_FILE", "clopper_pearson", "render_campaign", "summarise"]
 
@@ -261,29 +261,10 @@ def _html(summary: dict[str, Any], meta: dict[str, Any], rows: list[dict[str, An
     head = "".join(f"<th>{html.escape(c)}</th>" for c in _RUN_COLUMNS)
     runs = "\n".join("<tr>" + "".join(f"<td>{_cell(r.get(c))}</td>" for c in _RUN_COLUMNS) + "</tr>"
                      for r in rows)
-    figs = "\n".join(
-        f'<figure><img alt="{html.escape(n)}" '
-        f'src="data:image/png;base64,{base64.b64encode(png).decode("ascii")}">'
-        f"<figcaption>{html.escape(_CAPTIONS.get(n, n))}</figcaption></figure>" for n, png in images)
     pd = summary.get("p_detect")
     headline = (f"{summary['runs']} runs, P_D {pd:.2f}" if pd is not None else f"{summary['runs']} runs") + \
         f", {summary['false_alarms']} false alarm(s) in {summary['cold_runs']} cold runs"
-    return f"""<!DOCTYPE html>
-<html lang="en">
-<head>
-<meta charset="utf-8">
-<title>radswarm campaign: {html.escape(headline)}</title>
-<style>
-body {{ font-family: sans-serif; margin: 1.5em; color: #222; }}
-table {{ border-collapse: collapse; margin-bottom: 1.5em; }}
-th, td {{ border: 1px solid #ccc; padding: 2px 8px; text-align: left; font-size: 90%; }}
-figure {{ display: inline-block; margin: 0.5em; }}
-img {{ max-width: 100%; }}
-</style>
-</head>
-<body>
-<h1>radswarm campaign: {html.escape(headline)}</h1>
-<h2>Summary</h2>
+    body = f"""<h2>Summary</h2>
 <table>
 {srows}
 </table>
@@ -292,15 +273,13 @@ img {{ max-width: 100%; }}
 {crows}
 </table>
 <h2>Plots</h2>
-{figs}
+{figures(images, _CAPTIONS)}
 <h2>Runs</h2>
 <table>
 <tr>{head}</tr>
 {runs}
-</table>
-</body>
-</html>
-"""
+</table>"""
+    return page(f"radswarm campaign: {headline}", body)
 
 
 def render_campaign(directory: str | Path) -> dict[str, Path]:

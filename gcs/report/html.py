@@ -11,7 +11,7 @@ import json
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-__all__ = ["REPORT_FILE", "render_html"]
+__all__ = ["REPORT_FILE", "figures", "page", "render_html"]
 
 REPORT_FILE = "report.html"
 
@@ -34,6 +34,29 @@ def _cell(v: Any) -> str:
     return html.escape("—" if v is None else str(v))
 
 
+_STYLE = """body { font-family: sans-serif; margin: 1.5em; color: #222; }
+table { border-collapse: collapse; margin-bottom: 1.5em; }
+th, td { border: 1px solid #ccc; padding: 2px 8px; text-align: left; font-size: 90%; }
+figure { display: inline-block; margin: 0.5em; }
+img { max-width: 100%; }"""
+
+
+def page(title: str, body: str) -> str:
+    """A self-contained HTML page: ``title`` (plain text, escaped here) as title and heading, ``body``."""
+    t = html.escape(title)
+    return (f'<!DOCTYPE html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n<title>{t}</title>\n'
+            f"<style>\n{_STYLE}\n</style>\n</head>\n<body>\n<h1>{t}</h1>\n{body}\n</body>\n</html>\n")
+
+
+def figures(images: Sequence[tuple[str, bytes]], captions: Mapping[str, str]) -> str:
+    """The PNGs as figures with base64 data URIs (no external assets), captioned by file name."""
+    return "\n".join(
+        f'<figure><img alt="{html.escape(name)}" src="data:image/png;base64,'
+        f'{base64.b64encode(png).decode("ascii")}"><figcaption>{html.escape(captions.get(name, name))}'
+        '</figcaption></figure>'
+        for name, png in images)
+
+
 def render_html(summary: Mapping[str, Any], images: Sequence[tuple[str, bytes]]) -> str:
     """One self-contained page: the summary tables and the PNGs as base64 data URIs (no external assets)."""
     decision = summary.get("decision", "none")
@@ -49,27 +72,7 @@ def render_html(summary: Mapping[str, Any], images: Sequence[tuple[str, bytes]])
         for s, e in veh.items())
     vhead = "".join(f"<th>{html.escape(c)}</th>" for c in cols)
     warns = "".join(f"<li>{html.escape(str(w))}</li>" for w in summary.get("warnings") or [])
-    figs = "\n".join(
-        f'<figure><img alt="{html.escape(name)}" src="data:image/png;base64,'
-        f'{base64.b64encode(png).decode("ascii")}"><figcaption>{html.escape(_CAPTIONS.get(name, name))}'
-        '</figcaption></figure>'
-        for name, png in images)
-    return f"""<!DOCTYPE html>
-<html lang="en">
-<head>
-<meta charset="utf-8">
-<title>radswarm run: {html.escape(headline)}</title>
-<style>
-body {{ font-family: sans-serif; margin: 1.5em; color: #222; }}
-table {{ border-collapse: collapse; margin-bottom: 1.5em; }}
-th, td {{ border: 1px solid #ccc; padding: 2px 8px; text-align: left; font-size: 90%; }}
-figure {{ display: inline-block; margin: 0.5em; }}
-img {{ max-width: 100%; }}
-</style>
-</head>
-<body>
-<h1>radswarm run: {html.escape(headline)}</h1>
-<h2>Summary</h2>
+    body = f"""<h2>Summary</h2>
 <table>
 {rows}
 </table>
@@ -81,7 +84,5 @@ img {{ max-width: 100%; }}
 <h2>Warnings</h2>
 <ul>{warns or "<li>none</li>"}</ul>
 <h2>Plots</h2>
-{figs}
-</body>
-</html>
-"""
+{figures(images, _CAPTIONS)}"""
+    return page(f"radswarm run: {headline}", body)
