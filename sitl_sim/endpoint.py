@@ -45,12 +45,11 @@ import logging
 import selectors
 import socket
 import struct
-import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from protocol.mavlink import SigningKey, SigningStats, mavlink, parse_datagram, setup_signing
+from protocol.mavlink import SigningKey, SigningStats, kernel_drops, mavlink, parse_datagram, setup_signing
 
 __all__ = ["DEFAULT_RCVBUF_BYTES", "PEER_LOSS_S", "LinkStats", "MavEndpoint", "resolve_host"]
 
@@ -68,11 +67,6 @@ by the buffer's depth over that rate, and a deeper buffer would only delay it lo
 PEER_LOSS_S = 3.5
 """A pinned peer silent this long (s) has lost the link and may be replaced (PX4's COM_DL_LOSS_T)."""
 
-# getsockopt(SOL_SOCKET, SO_MEMINFO) gives the socket's memory counters, the drops at index
-# SK_MEMINFO_DROPS: exact at any moment, where SO_RXQ_OVFL's ancillary counter comes with each
-# datagram read (a cost per datagram) and only counts the drops before that datagram was queued.
-_SO_MEMINFO = 55
-_SK_MEMINFO_DROPS = 8
 _PINNING_HEARTBEATS = (mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER)
 _LOGGED_COUNTS = frozenset(10**k for k in range(8))
 
@@ -83,18 +77,6 @@ def resolve_host(host: str) -> str:
         return socket.gethostbyname(host)
     except (OSError, UnicodeError) as exc:
         raise ValueError(f"host {host!r} does not resolve: {exc}") from None
-
-
-def _kernel_drops(sock: socket.socket) -> int | None:
-    """Datagrams the kernel dropped on ``sock`` (SO_MEMINFO), or None where it cannot tell."""
-    if not sys.platform.startswith("linux"):
-        return None
-    size = 4 * (_SK_MEMINFO_DROPS + 1)
-    try:
-        raw = sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, size)
-    except OSError:
-        return None
-    return struct.unpack_from("I", raw, 4 * _SK_MEMINFO_DROPS)[0] if len(raw) >= size else None
 
 
 @dataclass
@@ -281,7 +263,7 @@ class MavEndpoint:
     def close(self) -> None:
         """Read the kernel's drop count into ``stats.kernel_drops``, then close the sockets."""
         self._close_lane()
-        drops = _kernel_drops(self._sock)
+        drops = kernel_drops(self._sock)
         if drops is not None:
             self.stats.kernel_drops = drops + self._lane_drops
         self._poller.close()
@@ -387,7 +369,7 @@ class MavEndpoint:
         lane, self._lane = self._lane, None
         if lane is None:
             return
-        self._lane_drops += _kernel_drops(lane) or 0
+        self._lane_drops += kernel_drops(lane) or 0
         self._poller.unregister(lane)
         lane.close()
 

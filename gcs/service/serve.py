@@ -31,8 +31,6 @@ import json
 import logging
 import os
 import signal
-import socket
-import struct
 import sys
 import threading
 from collections.abc import Callable
@@ -47,6 +45,7 @@ from gcs.service.bringup import Fleet
 from gcs.service.formation_worker import FormationWorker
 from gcs.service.links import LinkConfig, VehicleLink, start_links
 from gcs.service.loop import SYSTEM_CLOCK, Clock, Inbox, ServeLoop, ServeResult, StateFile, ZenohPublisher
+from protocol.mavlink import kernel_drops
 from protocol.session import open_session, safe_handler
 from protocol.topics import CountBatch, TargetTrack
 
@@ -62,24 +61,6 @@ _SWITCH_INTERVAL_S = 0.0005
 # How long gcs serve waits for a router before warning that it has none: longer than a router
 # on loopback or a LAN takes to answer, short against the minutes of a mission.
 _ROUTER_GRACE_S = 2.0
-# getsockopt(SOL_SOCKET, SO_MEMINFO) (Linux) gives a socket's memory counters, the datagrams dropped
-# for a full receive buffer at index SK_MEMINFO_DROPS (as sitl_sim.endpoint reads them).
-_SO_MEMINFO = 55
-_SK_MEMINFO_DROPS = 8
-
-
-def _kernel_drops(sock: object) -> int | None:
-    """Datagrams the kernel dropped on ``sock`` for a full receive buffer; None where it cannot tell."""
-    if not sys.platform.startswith("linux") or not isinstance(sock, socket.socket) or sock.fileno() < 0:
-        return None
-    size = 4 * (_SK_MEMINFO_DROPS + 1)
-    try:
-        raw = sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, size)
-    except OSError:
-        return None
-    return struct.unpack_from("I", raw, 4 * _SK_MEMINFO_DROPS)[0] if len(raw) >= size else None
-
-
 def link_report(link: VehicleLink) -> dict[str, Any]:
     """One flat dict of a link's counters: what ``gcs serve`` logs as ``link-stats`` at exit.
 
@@ -102,7 +83,7 @@ def link_report(link: VehicleLink) -> dict[str, Any]:
     conn = getattr(link, "_conn", None)
     mav = getattr(conn, "mav", None)
     out["sent"] = getattr(mav, "total_packets_sent", None)
-    out["kernel_drops"] = _kernel_drops(getattr(conn, "port", None))
+    out["kernel_drops"] = kernel_drops(getattr(conn, "port", None))
     return out
 
 

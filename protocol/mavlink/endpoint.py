@@ -22,6 +22,8 @@ from __future__ import annotations
 import os
 import re
 import socket
+import struct
+import sys
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -41,6 +43,7 @@ __all__ = [
     "accept_frame",
     "connect",
     "could_hold_heartbeat",
+    "kernel_drops",
     "mavlink",
     "parse_datagram",
     "parse_endpoint",
@@ -377,3 +380,25 @@ def _count_failure(reason: str, counters: FrameCounters) -> None:
         counters.garbage += 1
     else:
         counters.malformed += 1
+
+
+# getsockopt(SOL_SOCKET, SO_MEMINFO) gives the socket's memory counters, the drops at index
+# SK_MEMINFO_DROPS: exact at any moment, where SO_RXQ_OVFL's ancillary counter comes with each
+# datagram read (a cost per datagram) and only counts the drops before that datagram was queued.
+_SO_MEMINFO = 55
+_SK_MEMINFO_DROPS = 8
+
+
+def kernel_drops(sock: object) -> int | None:
+    """Datagrams the kernel dropped on ``sock`` for a full receive buffer (Linux SO_MEMINFO).
+
+    None where it cannot tell: not Linux, not an open socket, or a kernel without the counter.
+    """
+    if not sys.platform.startswith("linux") or not isinstance(sock, socket.socket) or sock.fileno() < 0:
+        return None
+    size = 4 * (_SK_MEMINFO_DROPS + 1)
+    try:
+        raw = sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, size)
+    except OSError:
+        return None
+    return struct.unpack_from("I", raw, 4 * _SK_MEMINFO_DROPS)[0] if len(raw) >= size else None
