@@ -4,8 +4,8 @@ Tests never hard-code ports: they ask the OS for free ones.
 
 ``make test`` runs the suite on three pytest-xdist workers (``-n 3 --dist loadgroup``) in
 three groups, each on a worker of its own. ``mission``: the whole missions (``MISSION_MODULES``:
-a real ``gcs serve`` flying real ``sitl-sim`` vehicles to a decision) and the tests that time a
-process's reaction to the second (``MISSION_TESTS``), one after another.
+a real ``gcs serve`` flying real ``sitl-sim`` vehicles to a decision, and ``sitl-sim``'s command
+line, whose tests time its reaction to a signal), one after another.
 ``realtime``: every other test that runs processes, sockets or anything paced by the wall clock.
 ``offline``: the modules in ``OFFLINE_MODULES``, pure computation. The workers lower their own
 priority by group (``NICE``): a mission's simulator and ground station get the CPU first, so that
@@ -41,8 +41,8 @@ OFFLINE_MODULES = frozenset({
 })
 MISSION_MODULES = frozenset({
     "test_e2e_demo", "test_e2e_impaired", "test_e2e_netns", "test_e2e_vehicle_loss", "test_router_loss",
+    "test_sitl_cli",
 })
-MISSION_TESTS = frozenset({"test_signal_stops_cleanly_within_2_s"})
 NICE = {"mission": 0, "realtime": 5, "offline": 10}
 
 # The offline worker runs at lower priority: a per-example deadline would measure the scheduler.
@@ -54,9 +54,7 @@ def _group(item: pytest.Item) -> str:
     module = Path(str(item.fspath)).stem
     if module in OFFLINE_MODULES:
         return "offline"
-    if module in MISSION_MODULES or getattr(item, "originalname", item.name) in MISSION_TESTS:
-        return "mission"
-    return "realtime"
+    return "mission" if module in MISSION_MODULES else "realtime"
 
 
 def pytest_configure(config: pytest.Config) -> None:
