@@ -549,7 +549,7 @@ def main() -> None:
 
     rules = [
         Rule("np (paper, deadline)", "np"),
-        Rule("seq a_e = alpha/2 (default)", "seq", alpha / 2, ALPHA_E_DEFAULT_PMD),
+        Rule("seq a_e = alpha/2", "seq", alpha / 2, ALPHA_E_DEFAULT_PMD),
         Rule("seq a_e = 0.9 alpha", "seq", 0.9 * alpha, ALPHA_E_DEFAULT_PMD),
         Rule("seq a_e = alpha (truncated SPRT)", "seq", alpha * (1 - 1e-9), ALPHA_E_DEFAULT_PMD),
         Rule("exact T (deadline)", "exact"),
