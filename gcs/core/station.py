@@ -294,6 +294,7 @@ class GroundStation:
         self._team: tuple[int, ...] = ()
         self._last: FormationResult | None = None
         self._assigned: FormationResult | None = None
+        self._projected_for: tuple[object, ...] | None = None  # what the fusion's plan was made for
         self._weights: list[float] = []
         self._goals: dict[int, NDArray[np.float64]] = {}
         self._hold: dict[int, NDArray[np.float64]] = {}
@@ -527,8 +528,7 @@ class GroundStation:
                 for s in planned:
                     self._goals[s] = tgt_pos + self._offsets[s]
         if self._fusion is not None:
-            self._fusion.plan([float(self.model.mu(np.linalg.norm(self._offsets[s]), self._chi[s]))
-                               for s in placed])
+            self._plan_projection(placed)
         if planned:
             t_meas, pos, vel = self._latest(planned)
             # Telemetry is a few ms to a frame old: carry it to now.
@@ -637,6 +637,20 @@ class GroundStation:
             log.warning("formation: %s (holding the last feasible formation)", result.status)
         self._last = result
         return result
+
+    def _plan_projection(self, placed: tuple[int, ...]) -> None:
+        """Tell the fusion each placed member's SNR at its goal, when the placement changed.
+
+        The offsets change only with a new formation or team, so the SNRs are worked out then,
+        not on every tick.
+        """
+        last = self._projected_for
+        if last is not None and last[0] is self._fusion and last[1] == placed and last[2] is self._assigned:
+            return
+        self._projected_for = (self._fusion, placed, self._assigned)
+        assert self._fusion is not None
+        self._fusion.plan([float(self.model.mu(np.linalg.norm(self._offsets[s]), self._chi[s]))
+                           for s in placed])
 
     def _guard(self, out: PlannerOutput) -> PlannerOutput:
         """Never command below ``safety.min_altitude_m``: clamp the height, no further descent."""

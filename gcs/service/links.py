@@ -85,6 +85,7 @@ from protocol.mavlink import (
     could_hold_heartbeat,
     decode_heartbeat,
     is_timesync_request,
+    kernel_drops,
     mavlink,
     parse_datagram,
     parse_endpoint,
@@ -368,6 +369,15 @@ class VehicleLink:
         """
         with self._lock:
             return self._setpoints_sent
+
+    @property
+    def frames_sent(self) -> int:
+        """Frames handed to the socket so far: set-points, commands, heartbeats (pymavlink's count)."""
+        return int(self._conn.mav.total_packets_sent)
+
+    def kernel_drops(self) -> int | None:
+        """Datagrams the kernel dropped unread on this link's socket (Linux); None elsewhere or on streams."""
+        return kernel_drops(getattr(self._conn, "port", None))
 
     def stats(self) -> LinkStats:
         """A copy of this link's receive counters (see ``LinkStats``)."""

@@ -45,7 +45,6 @@ from gcs.service.bringup import Fleet
 from gcs.service.formation_worker import FormationWorker
 from gcs.service.links import LinkConfig, VehicleLink, start_links
 from gcs.service.loop import SYSTEM_CLOCK, Clock, Inbox, ServeLoop, ServeResult, StateFile, ZenohPublisher
-from protocol.mavlink import kernel_drops
 from protocol.session import open_session, safe_handler
 from protocol.topics import CountBatch, TargetTrack
 
@@ -79,11 +78,8 @@ def link_report(link: VehicleLink) -> dict[str, Any]:
     out["dropped"] = st.dropped
     out["link_losses"] = link.snapshot().link_losses
     out["setpoints_sent"] = link.setpoints_sent
-    # VehicleLink has no public accessor for its connection's send count and socket yet.
-    conn = getattr(link, "_conn", None)
-    mav = getattr(conn, "mav", None)
-    out["sent"] = getattr(mav, "total_packets_sent", None)
-    out["kernel_drops"] = kernel_drops(getattr(conn, "port", None))
+    out["sent"] = link.frames_sent
+    out["kernel_drops"] = link.kernel_drops()
     return out
 
 
