@@ -63,7 +63,8 @@ class LockstepResult:
     pos_enu: NDArray[np.float64]
     target_enu: NDArray[np.float64]
     window_start_s: float | None = None
-    """Simulated time the detection window opened (the team's first tick), s; None if it never did."""
+    """Simulated time the detection window opened (the team's first tick, or once the team was in
+    formation: ``planner.window_opens``), s; None if it never did."""
     statistic: float = 0.0
     """The LRT statistic at the end (frozen at the decision)."""
     threshold: float | None = None
@@ -162,10 +163,13 @@ def run_lockstep(cfg: DeploymentConfig, *, hot: bool = True, seed: int = 0, max_
             station.add_counts(b)
         if not active and np.all(np.abs(pos[:, 2] - takeoff_alt_m) < 0.1):
             active = list(sysids)
-            window_start = t  # the station opens its window at the team's first tick
         c0 = time.perf_counter()
         last = station.step(t, dt, active, active)
         cycles.append((time.perf_counter() - c0) * 1e3)
+        if window_start is None:
+            # The station opens its window at the team's first tick or once it is in formation
+            # (planner.window_opens).
+            window_start = station.window_start_s
         if last.setpoints:
             idx = [sysids.index(s) for s in last.setpoints]
             outs = list(last.setpoints.values())

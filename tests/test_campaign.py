@@ -49,7 +49,9 @@ MAX_TIME_S = 8.0
 
 def _tiny_text() -> str:
     text = (ROOT / "configs" / "sim.toml").read_text()
-    for old, new in (("a = 1.7e4 ", "a = 1.7e6 "), ("deadline_s = 50.0", "deadline_s = 1.5")):
+    # The window opens at the team's first tick: 8 s of simulated time hold a 1.5 s window.
+    for old, new in (("a = 1.7e4 ", "a = 1.7e6 "), ("deadline_s = 50.0", "deadline_s = 1.5"),
+                     ('window_opens = "formation"', 'window_opens = "team"')):
         assert old in text
         text = text.replace(old, new)
     return text

@@ -34,10 +34,15 @@ FLOOD = 100_000
 
 @pytest.fixture(scope="module")
 def cfg() -> DeploymentConfig:
-    """configs/sim.toml with a brighter source (a = 5e4) and T = 20 s, so runs decide in seconds."""
+    """configs/sim.toml with a brighter source (a = 5e4) and T = 20 s, so runs decide in seconds.
+
+    The window opens at the team's first tick (``planner.window_opens = "team"``): the gaps below
+    are placed on the clock of a window that opens then.
+    """
     base = load_config(ROOT / "configs" / "sim.toml")
     return msgspec.structs.replace(
-        base, detection=msgspec.structs.replace(base.detection, a=5e4, deadline_s=20.0))
+        base, detection=msgspec.structs.replace(base.detection, a=5e4, deadline_s=20.0),
+        planner=msgspec.structs.replace(base.planner, window_opens="team"))
 
 
 _baselines: dict[tuple[bool, int], LockstepResult] = {}

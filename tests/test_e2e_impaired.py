@@ -126,6 +126,10 @@ def _config(tmp_path: Path, gcs_base: int, zenoh_ep: str) -> Path:
         text = text.replace(old, f"udpin:127.0.0.1:{gcs_base + k}")
     assert "tcp/127.0.0.1:7447" in text and "a = 1.7e4" in text
     text = text.replace("tcp/127.0.0.1:7447", zenoh_ep).replace("a = 1.7e4", f"a = {SOURCE_A:.1e}")
+    # The window opens at the team's first tick, as DECISION_TIMEOUT_S was timed (not once the team
+    # holds the formation it earned, some 10 s later).
+    assert 'window_opens = "formation"' in text
+    text = text.replace('window_opens = "formation"', 'window_opens = "team"')
     path = tmp_path / "impaired.toml"
     path.write_text(text)
     return path

@@ -64,6 +64,52 @@ def test_steady_state_tracks_a_moving_target_with_warm_solves() -> None:
     assert max(pmd) / min(pmd) < 1.0 + 1e-6
 
 
+def test_a_formation_turned_about_the_target_is_a_fixed_point_of_its_turned_qp() -> None:
+    # What the station relies on to hold a formation in the target's frame: (4a) and (4d) do not
+    # change under a turn about the vertical through the target, so the QP linearised about the
+    # turned optimum returns it, step after step, as the target turns.
+    from gcs.core.planner import rotate_z
+
+    solver = FormationSolver(3, D1, D2, 0.5, MODEL, 50.0)
+    first = solver.solve(np.zeros(3))
+    o, target = first.offsets, np.zeros(3)
+    for _ in range(200):
+        target = target + np.array([0.015, 0.0, 0.0])
+        res = solver.solve(target, target + rotate_z(o, 0.005))   # 0.5 rad/s at 100 Hz
+        assert not res.fallback
+        np.testing.assert_allclose(res.offsets, rotate_z(o, 0.005), atol=1e-4)
+        o = res.offsets
+    assert res.pmd_bound == pytest.approx(first.pmd_bound, rel=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(o, axis=1), np.linalg.norm(first.offsets, axis=1), atol=1e-4)
+
+
+@pytest.mark.parametrize("obstacles", [(), "paper"])
+def test_set_distances_moves_the_warm_formation_to_the_one_a_fresh_solver_finds(obstacles: object) -> None:
+    obs = load_scenario("paper").obstacles if obstacles == "paper" else ()
+    target = np.array([-3.6, 0.0, 0.0])    # 1.6 m beside the box at (-6, 0) of the paper's world
+    solver = FormationSolver(3, D1 + 0.15, D2 + 0.15, 0.5, MODEL, 50.0, obstacles=obs,
+                             obstacle_clearance_m=0.65)
+    solver.solve(target)
+    d1, d2 = D1 + 0.05, D2 + 0.01
+    for m1, m2 in zip(np.linspace(0.15, 0.05, 21), np.linspace(0.15, 0.01, 21), strict=True):
+        solver.set_distances(D1 + m1, D2 + m2, 0.5 + max(m1, m2))   # the station's steps of 5 mm
+        res = solver.solve(target)
+        assert not res.fallback
+        assert constraint_violation(res.offsets, D1 + m1, D2 + m2, 0.5) <= 1e-6
+    for _ in range(100):
+        res = solver.solve(target)
+    fresh = FormationSolver(3, d1, d2, 0.5, MODEL, 50.0, obstacles=obs,
+                            obstacle_clearance_m=0.55).solve(target)
+    assert res.pmd_bound == pytest.approx(fresh.pmd_bound, rel=1e-3)
+    assert solver.obstacle_range_m == pytest.approx(0.55 + 2.0)      # the default range follows
+    # Growing again keeps the held (fallback) formation feasible: it is scaled with d1, d2.
+    solver.set_distances(D1 + 0.15, D2 + 0.15)
+    held = solver._last_feasible
+    assert constraint_violation(held, D1 + 0.15, D2 + 0.15, 0.5) <= 1e-9
+    with pytest.raises(ValueError, match="d2_m"):
+        solver.set_distances(D1, 0.0)
+
+
 def test_warm_solve_at_the_fixed_point_does_not_move() -> None:
     solver = FormationSolver(5, D1, D2, None, MODEL, 100.0)
     a = solver.solve(np.zeros(3))

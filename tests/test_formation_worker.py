@@ -153,7 +153,9 @@ def test_station_with_a_worker_keeps_separations_and_converges_to_the_inline_for
         threaded = GroundStation(cfg.station, formation_worker=worker)
         inline = GroundStation(cfg.station)
         t = 0.0
-        target = np.array([-2.0, -3.0, 0.0])
+        # In the open: beside a box the restricted QP has several local optima, and a worker's 10 Hz
+        # path and the inline 100 Hz one may settle in different ones.
+        target = np.array([-2.0, 0.0, 0.0])
         _feed(threaded, t, pos, target, vel)
         step = threaded.step(t, DT, cfg.sysids, cfg.sysids)
         # The team's first formation is solved on the worker; meanwhile everyone holds.
@@ -167,6 +169,10 @@ def test_station_with_a_worker_keeps_separations_and_converges_to_the_inline_for
 
         wait_for(arrived, 10.0)
         for k in range(60):
+            # The track is consistent (its positions advance by its velocity): the station places
+            # the goals on its estimate of the target (planner.target_filter_s), which is then the
+            # target itself.
+            t += DT
             target = target + vel * DT
             for gs in (threaded, inline):
                 _feed(gs, t, pos, target, vel)
@@ -177,7 +183,6 @@ def test_station_with_a_worker_keeps_separations_and_converges_to_the_inline_for
             assert np.linalg.norm(goals - target, axis=1).min() >= d2 - 1e-6
             pair = np.linalg.norm(goals[:, None] - goals[None], axis=-1)[np.triu_indices(3, 1)]
             assert pair.min() >= d1 - 1e-6
-            t += DT
         # Target at rest: the worker's formation catches up with the inline one.
         def goals(step: object) -> list[tuple[float, ...]]:
             return sorted(map(tuple, step.formation.goals_enu))  # type: ignore[attr-defined]

@@ -7,12 +7,14 @@ that a run is a pure function of its seed.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from gcs.config import DeploymentConfig, load_config, parse_config
+from gcs.core.station import GroundStation, StationStep
 from gcs.lockstep import LockstepResult, run_lockstep
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -64,14 +66,42 @@ def test_a_crowd_of_30_converging_keeps_d1_d2_and_the_altitude_floor() -> None:
     assert pos[:, :, 2].min() >= cfg.safety.min_altitude_m
 
 
+class _Recording(GroundStation):
+    """The station, keeping each tick's goals (what it does is unchanged)."""
+
+    def __init__(self, cfg: DeploymentConfig) -> None:
+        super().__init__(cfg.station)
+        self.goals: list[tuple[float, np.ndarray]] = []
+
+    def step(self, t: float, dt: float, streaming: Sequence[int], active: Sequence[int]) -> StationStep:
+        out = super().step(t, dt, streaming, active)
+        if len(out.goals) == len(self.cfg.sysids):
+            self.goals.append((t, np.array([out.goals[s] for s in self.cfg.sysids])))
+        return out
+
+
 @pytest.mark.timeout(240)
 def test_the_paper_scenario_decides_in_lockstep_and_is_repeatable() -> None:
     cfg = load_config(ROOT / "configs" / "sim.toml")
-    res = run_lockstep(cfg, hot=True, seed=3, max_time_s=120.0)
+    station = _Recording(cfg)
+    res = run_lockstep(cfg, hot=True, seed=3, max_time_s=120.0, station=station)
     assert res.decision in ("radioactive", "not_radioactive", "inconclusive")
     assert res.decided_at_s is not None and res.decided_at_s <= cfg.detection.deadline_s
     assert res.contacts == 0
     assert res.min_inter_vehicle_m >= cfg.safety.d1_m and res.min_vehicle_target_m >= cfg.safety.d2_m
+    # The window opened once the team held the formation it earned (10 s of formation flight
+    # after its first tick at the least), at margins far below the 0.15 m cap, with every member
+    # within 0.2 m of its goal for the second before (holding the formation through the window:
+    # bench/bench_formation_quality.py, docs/benchmarks.md "Formation quality").
+    t = np.array([g[0] for g in station.goals])
+    assert res.window_start_s is not None and res.window_start_s > t[0] + 10.0
+    goals = np.array([g[1] for g in station.goals])
+    pos = res.pos_enu[np.searchsorted(res.t, t)]
+    worst = np.linalg.norm(pos - goals, axis=-1).max(axis=1)
+    before = worst[(t >= res.window_start_s - 1.0) & (t < res.window_start_s)]
+    assert before.size >= 99 and before.max() < 0.2
+    m1, m2 = station._design
+    assert m2 <= 0.05 and m1 <= 0.13
     again = run_lockstep(cfg, hot=True, seed=3, max_time_s=120.0, max_ticks=len(res.t))
     np.testing.assert_array_equal(again.pos_enu, res.pos_enu)
     assert (again.decision, again.decided_at_s) == (res.decision, res.decided_at_s)

@@ -14,8 +14,11 @@ from gcs.core.planner import (
     PlannerOutput,
     PlannerParams,
     ReferenceState,
+    TargetEstimate,
     desired_velocity,
+    formation_goals,
     reference_step,
+    rotate_z,
 )
 from protocol.world import Scenario, load_scenario
 
@@ -312,3 +315,96 @@ def test_fleet_planner_keeps_each_members_reference_across_team_changes_and_rese
     fleet.reset()
     fresh = fleet.step(DT, [1, 2, 3], lagging, zero, goals, zero)
     assert all(moved_from(out, lagging[j]) < near for j, out in enumerate(fresh))
+
+
+def test_goal_acceleration_feed_forward_removes_the_lag_behind_a_circling_goal(world: Scenario) -> None:
+    # A goal circling at 1.5 m/s on a 2 m radius (1.1 m/s^2): without its acceleration the velocity
+    # smoothing lags by tau a and the reference settles some tau a / (1.13 k_phi v_max) off the goal.
+    p = PlannerParams()
+    nav = NavigationFunction(world, p.kappa, p.lam, p.lam_sq)
+    radius, speed, centre = 2.0, 1.5, np.array([-3.0, -1.5, 6.0])
+    w = speed / radius
+    off = {}
+    for feed in (False, True):
+        ref = ReferenceState(centre[None] + [[radius, 0.0, 0.0]], np.array([[0.0, speed, 0.0]]))
+        errors = []
+        def goal(t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            c, s_ = math.cos(w * t), math.sin(w * t)
+            return (centre + radius * np.array([c, s_, 0.0]), speed * np.array([-s_, c, 0.0]),
+                    -w * speed * np.array([c, s_, 0.0]))
+        for k in range(900):
+            g, gv, ga = goal((k + 1) * DT)   # the step takes the reference to (k + 1) DT
+            ref, _, _ = reference_step(nav, p, ref, DT, g[None], gv[None],
+                                       goal_acc_enu=ga[None] if feed else None)
+            errors.append(float(np.linalg.norm(ref.pos_enu[0] - g)))
+        off[feed] = max(errors[-300:])
+    assert off[False] > 0.03
+    assert off[True] < 0.005 and off[True] < off[False] / 8
+
+
+def test_target_estimate_smooths_the_track_and_follows_its_course() -> None:
+    rng = np.random.default_rng(3)
+    est = TargetEstimate(0.3)
+    radius, speed = 3.0, 1.5
+    w = speed / radius
+    errs_raw, errs = [], []
+    for k in range(2600):             # 26 s at 100 Hz: more than two laps
+        t = k * DT
+        c, s_ = math.cos(w * t), math.sin(w * t)
+        true = np.array([radius * c, radius * s_, 0.0])
+        vel = speed * np.array([-s_, c, 0.0])
+        noisy = true + np.array([*rng.normal(0.0, 0.05, 2), 0.0])
+        est.update(t, noisy, vel)
+        if k > 200:
+            errs_raw.append(np.linalg.norm(noisy - true))
+            errs.append(np.linalg.norm(est.state(t).pos_enu - true))
+    assert np.sqrt(np.mean(np.square(errs))) < 0.2 * np.sqrt(np.mean(np.square(errs_raw)))
+    st = est.state(t)
+    assert st.heading_rad == pytest.approx(w * t, abs=0.02)          # accumulated, two laps and more
+    assert st.turn_rate_rad_s == pytest.approx(w, abs=1e-3)
+    assert st.frame_turn_rate_rad_s == pytest.approx(w, abs=1e-3)      # the frame turns as fast...
+    assert st.heading_rad - st.frame_heading_rad == pytest.approx(w * est.frame_tau_s, abs=0.01)  # ...lagging
+    np.testing.assert_allclose(st.acc_enu[:2], -w * speed * np.array([c, s_]), atol=2e-3)
+    # Carried forward at most max_extrapolation_s; a jump restarts it; a slow target keeps its course.
+    np.testing.assert_allclose(est.state(t + 10.0).pos_enu, st.pos_enu + st.vel_enu * 0.5)
+    est.update(t + DT, np.array([20.0, 0.0, 0.0]), np.zeros(3))
+    np.testing.assert_allclose(est.state(t + DT).pos_enu, [20.0, 0.0, 0.0])
+    assert est.state(t + DT).heading_rad == pytest.approx(st.heading_rad, abs=0.02)
+    with pytest.raises(ValueError, match="tau_s"):
+        TargetEstimate(-1.0)
+    with pytest.raises(ValueError, match="frame_tau_s"):
+        TargetEstimate(0.3, frame_tau_s=0.0)
+
+
+def test_formation_goals_are_the_motion_of_offsets_turning_about_the_target() -> None:
+    est = TargetEstimate(0.0)
+    est.update(0.0, [1.0, 2.0, 0.0], [1.5, 0.0, 0.0])
+    target = est.state(0.0)
+    offsets = np.array([[0.0, 0.0, 0.5], [1.5, 0.0, 0.5], [-0.75, 1.3, 0.5]])
+    w, h = 0.5, 1e-4
+    pos, vel, acc = formation_goals(target, offsets, w)
+    np.testing.assert_allclose(pos, target.pos_enu + offsets)
+    # Finite differences of g(t) = x_t + v_t t + R(w t) o.
+    def g(t: float) -> np.ndarray:
+        return target.pos_enu + target.vel_enu * t + rotate_z(offsets, w * t)
+    np.testing.assert_allclose(vel, (g(h) - g(-h)) / (2 * h), atol=1e-6)
+    np.testing.assert_allclose(acc, (g(h) - 2 * g(0.0) + g(-h)) / h**2, atol=1e-4)
+    np.testing.assert_allclose(rotate_z(np.array([1.0, 0.0, 0.3]), math.pi / 2), [0.0, 1.0, 0.3], atol=1e-12)
+
+
+def test_fleet_planner_keeps_the_separation_it_is_given_for_the_step(world: Scenario) -> None:
+    # Two vehicles 1.55 m apart told to swap ends: with d1_m = 1.6 for the step the rows push them
+    # apart at once; at the parameters' 1.5 m they may still close.
+    fleet = FleetPlanner(world, PlannerParams(d1_m=1.5))
+    pos = np.array([[-3.0, -1.5, 2.0], [-1.45, -1.5, 2.0]])
+    goals = pos[::-1].copy()
+    zero = np.zeros((2, 3))
+    closing = {}
+    for d1 in (None, 1.6):
+        fleet.reset()
+        outs = fleet.step(DT, [1, 2], pos, zero, goals, zero, d1_m=d1)
+        closing[d1] = float(outs[0].vel_enu[0] - outs[1].vel_enu[0])
+    assert closing[None] > 0.0 > closing[1.6]
+    with pytest.raises(ValueError, match="d1_m"):
+        fleet.step(DT, [1, 2], pos, zero, goals, zero, d1_m=-1.0)
+

@@ -70,6 +70,10 @@ def _config(tmp_path: Path, base: int, zenoh_ep: str) -> Path:
     text = text.replace('on_decision = "land"', 'on_decision = "hold"')
     text = text.replace("deadline_s = 50.0", f"deadline_s = {DEADLINE_S}")
     text = text.replace("sequential = true", "sequential = false")
+    # The window opens at the team's first tick, as the loss is timed against it (not once the team
+    # holds the formation it earned, some 10 s later).
+    assert 'window_opens = "formation"' in text
+    text = text.replace('window_opens = "formation"', 'window_opens = "team"')
     path = tmp_path / "router-loss.toml"
     path.write_text(text)
     return path

@@ -11,7 +11,14 @@ from scipy import sparse
 
 from gcs.core.navigation import NavigationFunction
 from gcs.core.planner import Planner, PlannerParams, ReferenceState, reference_step
-from gcs.core.safety import barrier_rows, fleet_vehicle_rows, project_velocity, vehicle_rows
+from gcs.core.safety import (
+    TrackingBound,
+    barrier_rows,
+    fleet_vehicle_rows,
+    inward_errors,
+    project_velocity,
+    vehicle_rows,
+)
 from protocol.world import Scenario, load_scenario
 
 DT = 0.01
@@ -331,3 +338,93 @@ def test_compiled_projection_equals_the_python_oracle(max_sweeps: int, keep_righ
     np.testing.assert_allclose(res.residual_m_s, resid_ref, rtol=0.0, atol=1e-12)
     assert np.sum(active_ref) > P and np.count_nonzero(resid_ref) > 0   # engaged and conflicting rows
     np.testing.assert_array_equal(res.vel_enu[:8], 0.0)
+
+
+def test_per_member_keep_right_equals_one_call_per_member() -> None:
+    rng = np.random.default_rng(11)
+    v0 = rng.normal(size=(6, 3))
+    A = rng.normal(size=(6, 4, 3))
+    b = rng.normal(size=(6, 4)) - 1.0
+    gains = np.array([0.0, 0.5, 1.0, 0.25, 0.0, 2.0])
+    batch = project_velocity(v0, A, b, 3.0, keep_right=gains, n_reciprocal=2)
+    for i, g in enumerate(gains):
+        one = project_velocity(v0[i], A[i], b[i], 3.0, keep_right=float(g), n_reciprocal=2)
+        np.testing.assert_allclose(batch.vel_enu[i], one.vel_enu, atol=1e-12)
+    with pytest.raises(ValueError, match="keep_right"):
+        project_velocity(v0, A, b, 3.0, keep_right=-gains)
+
+
+def test_inward_errors_are_the_distance_deficits_only_towards_target_or_neighbour() -> None:
+    target = np.zeros(3)
+    goals = np.array([[0.0, 0.0, 0.5], [1.5, 0.0, 0.5]])
+    # Member 0 sinks 2 cm straight above the target; member 1 is 3 cm off across the pair.
+    pos = goals + np.array([[0.0, 0.0, -0.02], [0.0, 0.03, 0.0]])
+    r, r_pair = inward_errors(pos, goals, target)
+    assert r[0] == pytest.approx(0.02)
+    assert r[1] == 0.0                                   # further from the target: nothing
+    assert r_pair[0, 1] == r_pair[1, 0] == 0.0           # the pair is further apart, not closer
+    # Closing on each other by 4 cm counts exactly, and so does the true distance it leaves.
+    pos = goals + np.array([[0.02, 0.0, 0.0], [-0.02, 0.0, 0.0]])
+    _, r_pair = inward_errors(pos, goals, target)
+    assert r_pair[0, 1] == pytest.approx(0.04)
+    flown, designed = np.linalg.norm(pos[0] - pos[1]), np.linalg.norm(goals[0] - goals[1])
+    assert flown == pytest.approx(designed - r_pair[0, 1])
+
+
+def _samples(bound: TrackingBound, seconds: float, sink_m: float, t0: float = 0.0, dt: float = 0.01) -> float:
+    """Feed ``seconds`` of a three-member formation whose top member sinks ``sink_m`` below its setpoint."""
+    target = np.zeros(3)
+    sp = np.array([[0.0, 0.0, 0.51], [1.5, 0.0, 0.5], [-0.75, 1.3, 0.5]])
+    pos = sp + np.array([[0.0, 0.0, -sink_m], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    t = t0
+    for _ in range(round(seconds / dt)):
+        bound.add(t, pos, sp, sp, target, 1.6, 0.51)
+        t += dt
+    return t
+
+
+def test_tracking_bound_earns_margins_from_the_errors_shown_and_keeps_them_without_samples() -> None:
+    bound = TrackingBound(0.15, min_samples_s=2.0)
+    assert bound.margins() == (0.15, 0.15) and not bound.earned
+    assert bound.filter_margins() == pytest.approx((0.10, 0.10))  # what the cap implies
+    t = _samples(bound, 1.0, 0.004)
+    assert bound.margins() == (0.15, 0.15)                      # not enough samples yet
+    t = _samples(bound, 2.0, 0.004, t)
+    assert bound.earned
+    assert bound.bounds() == pytest.approx((0.0, 0.004), abs=1e-4)  # the pairs barely move
+    m_pair, m_target = bound.margins()
+    assert m_target == pytest.approx(0.01)                      # 1.5 x 4 mm, quantised up to 5 mm
+    assert m_pair == pytest.approx(0.10)                        # the filter's 5 cm floor plus 5 cm room
+    assert bound.filter_margins() == pytest.approx((0.05, 0.004), abs=1e-4)
+    # Time without samples does not age the bound; a worse error raises it at once.
+    t = _samples(bound, 0.5, 0.04, t + 100.0)
+    assert bound.bounds()[1] == pytest.approx(0.04) and bound.margins()[1] == pytest.approx(0.06)
+    # Ten seconds of good tracking forget it.
+    _samples(bound, 10.5, 0.004, t)
+    assert bound.margins()[1] == pytest.approx(0.01)
+
+
+def test_tracking_bound_ignores_members_off_their_goals_and_inactive_constraints() -> None:
+    bound = TrackingBound(0.15, min_samples_s=0.0)
+    target = np.zeros(3)
+    sp = np.array([[0.0, 0.0, 0.51], [3.0, 0.0, 0.5]])
+    goals = sp.copy()
+    pos = sp + np.array([[0.0, 0.0, 0.0], [-0.1, 0.0, 0.0]])   # member 1 10 cm towards the target...
+    for k in range(50):
+        bound.add(0.01 * k, pos, sp, goals, target, 1.6, 0.51)
+    assert bound.bounds() == (0.0, 0.0)                         # ...but 3 m away: owes nothing to d2
+    goals[0, 2] += 0.5                                          # member 0 0.5 m off its goal
+    pos[0, 2] -= 0.05
+    for k in range(50, 100):
+        bound.add(0.01 * k, pos, sp, goals, target, 1.6, 0.51)
+    assert bound.bounds() == (0.0, 0.0)
+
+
+@pytest.mark.parametrize("kwargs", [{"cap_m": -0.1}, {"cap_m": 0.1, "floor_m": 0.2},
+                                    {"cap_m": 0.1, "gain": 0.5}, {"cap_m": 0.1, "window_s": 0.0},
+                                    {"cap_m": 0.1, "step_m": 0.0}, {"cap_m": 0.1, "min_samples_s": 20.0},
+                                    {"cap_m": math.nan}])
+def test_tracking_bound_refuses_bad_parameters(kwargs: dict) -> None:
+    with pytest.raises(ValueError, match="TrackingBound"):
+        TrackingBound(**kwargs)
+

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import pytest
 
 from gcs.config import DeploymentConfig, load_config
-from gcs.core.station import GroundStation
+from gcs.core.station import GroundStation, StationStep
 from protocol.topics import CountBatch, TargetTrack
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -18,6 +21,16 @@ DT = 0.01
 @pytest.fixture(scope="module")
 def cfg() -> DeploymentConfig:
     return load_config(ROOT / "configs" / "sim.toml")
+
+
+def _with(cfg: DeploymentConfig, section: str, **values: object) -> DeploymentConfig:
+    return msgspec.structs.replace(cfg, **{section: msgspec.structs.replace(getattr(cfg, section), **values)})
+
+
+@pytest.fixture(scope="module")
+def cfg_team(cfg: DeploymentConfig) -> DeploymentConfig:
+    """The detection window opens at the team's first tick (the count-placement tests count from it)."""
+    return _with(cfg, "planner", window_opens="team")
 
 
 def _feed(gs: GroundStation, t: float, pos: dict[int, np.ndarray], target: np.ndarray) -> None:
@@ -112,7 +125,9 @@ def _flown_for_3_s(cfg: DeploymentConfig, t: float) -> GroundStation:
     return gs
 
 
-def test_counts_are_placed_along_the_trajectory_and_unplaceable_ones_are_gaps(cfg: DeploymentConfig) -> None:
+def test_counts_are_placed_along_the_trajectory_and_unplaceable_ones_are_gaps(
+        cfg_team: DeploymentConfig) -> None:
+    cfg = cfg_team
     t = 100.0
     gs = _flown_for_3_s(cfg, t)
     # Vehicle 2's telemetry stops for 2.5 s; its detector's batches still come.
@@ -149,9 +164,9 @@ def test_a_batch_reads_only_its_window_of_the_history_and_interpolates_the_same(
             np.testing.assert_array_equal(np.interp(ts, wt, wp[:, k]), np.interp(ts, times, pos[:, k]))
 
 
-def test_a_burst_of_batches_is_folded_over_a_few_ticks_and_none_is_lost(cfg: DeploymentConfig) -> None:
+def test_a_burst_of_batches_is_folded_over_a_few_ticks_and_none_is_lost(cfg_team: DeploymentConfig) -> None:
     t = 100.0
-    gs = _flown_for_3_s(cfg, t)
+    gs = _flown_for_3_s(cfg_team, t)
     for s in range(25):   # what 25 detectors closing their batches together would send
         gs.add_counts(CountBatch(sysid=1 + s % 3, seq=s // 3, t0=t + 1.0 + 0.1 * (s // 3),
                                  t1=t + 1.1 + 0.1 * (s // 3), counts=1))
@@ -163,3 +178,97 @@ def test_a_burst_of_batches_is_folded_over_a_few_ticks_and_none_is_lost(cfg: Dep
     assert left == [15, 5, 0, 0]
     assert stats[0] < stats[1] < stats[2] == stats[3]
     assert d.gaps == 0
+
+
+def _fly_ideal(cfg: DeploymentConfig, seconds: float,
+               target_at: Callable[[float], tuple[np.ndarray, np.ndarray]],
+               dt: float = 0.02) -> list[tuple[float, StationStep, GroundStation]]:
+    """A station whose team flies its setpoints exactly (each vehicle where it was told to be).
+
+    ``target_at(t)`` gives the target's (position, velocity); the team starts hovering at its
+    spawn points. Returns every ``StationStep``.
+    """
+    gs = GroundStation(cfg.station)
+    state = {s: (p, np.zeros(3)) for s, p in _hover(cfg).items()}
+    steps = []
+    for k in range(round(seconds / dt)):
+        t = k * dt
+        pos, vel = target_at(t)
+        gs.observe_target(TargetTrack(t=t, pos_enu=tuple(pos), vel_enu=tuple(vel)))
+        for s, (p, v) in state.items():
+            gs.observe_vehicle(s, t, p, v)
+        step = gs.step(t, dt, [1, 2, 3], [1, 2, 3])
+        state = {s: (o.pos_enu, o.vel_enu) for s, o in step.setpoints.items()}
+        steps.append((t, step, gs))
+    return steps
+
+
+def _line(t: float) -> tuple[np.ndarray, np.ndarray]:
+    return np.array([4.0 - 0.5 * t, -3.0, 0.0]), np.array([-0.5, 0.0, 0.0])
+
+
+@pytest.mark.timeout(60)
+def test_the_window_opens_once_the_team_holds_the_formation_it_earned(cfg: DeploymentConfig) -> None:
+    steps = _fly_ideal(cfg, 20.0, _line)
+    opened = [t for t, step, _ in steps if step.detection.elapsed_s > 0.0]
+    gs = steps[-1][2]
+    start = gs.window_start_s
+    assert start is not None and opened
+    # Not at the team's first tick: after ten seconds of samples in formation, with the margins
+    # earned and the goals settled on them.
+    assert 10.0 < start < 18.0
+    assert all(step.detection.decision == "pending" and step.detection.elapsed_s == 0.0
+               for t, step, _ in steps if t < start)
+    # The goals it then holds are the paper's d2 (the top detector) plus the least margin, and d1
+    # plus the filter's floor and room: the few millimetres by which these vehicles, stepped to
+    # their last setpoint, lag the new one are all the error they show.
+    goals = np.asarray(steps[-1][1].formation.goals_enu)
+    target = _line(steps[-1][0])[0]
+    top = np.linalg.norm(goals - target, axis=1).min()
+    assert top == pytest.approx(cfg.safety.d2_m + cfg.safety.min_tracking_margin_m, abs=1e-3)
+    pair = min(np.linalg.norm(goals[i] - goals[j]) for i, j in ((0, 1), (0, 2), (1, 2)))
+    assert pair == pytest.approx(cfg.safety.d1_m + 0.1, abs=2e-3)
+    assert steps[-1][1].formation.pmd_bound < 0.5 * steps[0][1].formation.pmd_bound
+
+
+@pytest.mark.timeout(60)
+def test_the_window_opens_at_the_first_tick_or_after_the_longest_approach(cfg: DeploymentConfig) -> None:
+    at_once = _fly_ideal(_with(cfg, "planner", window_opens="team"), 0.1, _line)
+    assert at_once[-1][2].window_start_s == 0.0
+    # A fixed margin, nothing to earn: open as soon as every member is within the tolerance.
+    fixed = _fly_ideal(_with(cfg, "safety", earn_margin=False), 8.0, _line)
+    start = fixed[-1][2].window_start_s
+    assert start is not None and 1.0 < start < 8.0
+    goals = np.asarray(fixed[-1][1].formation.goals_enu)
+    target = _line(fixed[-1][0])[0]
+    assert np.linalg.norm(goals - target, axis=1).min() >= cfg.safety.formation_d2_m - 1e-6
+    # A team that never gets there: the window opens max_approach_s after its first tick.
+    gs = GroundStation(_with(cfg, "planner", max_approach_s=0.5).station)
+    far = _hover(cfg)
+    for k in range(40):
+        _feed(gs, k * 0.02, far, np.array([5.0, -3.0, 0.0]))
+        gs.step(k * 0.02, 0.02, [1, 2, 3], [1, 2, 3])
+    assert gs.window_start_s == pytest.approx(0.5, abs=0.021)
+
+
+@pytest.mark.timeout(60)
+def test_the_formation_turns_with_the_target_it_circles(cfg: DeploymentConfig) -> None:
+    radius, speed, centre = 2.5, 1.0, np.array([2.0, -3.0, 0.0])
+    w = speed / radius
+
+    def circle(t: float) -> tuple[np.ndarray, np.ndarray]:
+        c, s_ = math.cos(w * t), math.sin(w * t)
+        return centre + radius * np.array([c, s_, 0.0]), speed * np.array([-s_, c, 0.0])
+
+    # In the open (the paper's boxes would reshape the formation as it passes them).
+    free = _with(_with(cfg, "safety", earn_margin=False), "scenario", obstacles=[])
+    steps = _fly_ideal(free, 14.0, circle)
+    angles = []
+    for t, step, _ in steps[-300:]:
+        goals = np.asarray(step.formation.goals_enu)
+        o = goals - circle(t)[0]
+        far = o[np.argmax(np.linalg.norm(o[:, :2], axis=1))]
+        angles.append(math.atan2(far[1], far[0]) - w * t)        # in the target's frame
+    turned = np.unwrap(angles)
+    assert np.ptp(turned) < 0.02          # fixed in the target's frame while it turns 1.2 rad
+

@@ -102,6 +102,14 @@ for large teams (bench/bench_formation.py, second table; figures in docs/benchma
 formation that spans several boxes has a restricted optimum that moves with the target, so
 each cycle is a new QP for OSQP rather than a repeat of the last one.
 
+Margins earned in flight
+------------------------
+A ground station that earns its tracking margins (``gcs.core.safety.TrackingBound``) moves d1,
+d2 and the obstacle clearance a few millimetres at a time: ``set_distances`` changes the lower
+bounds in the warm workspace, and the next warm step starts from the last solution, so the
+goals move on continuously; the greedy packings are built again only when a cold solve needs
+them.
+
 The OSQP workspace is set up once (fixed sparsity) and updated in place each cycle:
 ``Px`` (weights), ``Ax`` (directions) -- only when they moved by more than ``refresh_tol``,
 since any unit directions give a valid restriction and an unchanged matrix needs no
@@ -403,13 +411,77 @@ class FormationSolver:
         self._setup_obstacles(obstacles, obstacle_clearance_m, obstacle_range_m)
         self._ones = np.ones(self.n)
         self._exposure = model.beta_cps * self.deadline_s
-        self._templates = [initial_formation(self.n, self.d1_m, self.d2_m, h_m, compact=c)
-                           for c in (True, False)]
-        self._template = self._templates[0]
+        # The greedy packings (initial_formation): built here, as a solver pickled to a worker
+        # process carries them (its first solve there is not the slower for them), and again
+        # only when needed after ``set_distances``.
+        self._packings: list[NDArray[np.float64]] | None = None
+        self._packings = self._templates
         self._iu, self._ju = np.triu_indices(self.n, 1)
         self._build_structure()
         self._solver: osqp.OSQP | None = None
         self.reset()
+
+    @property
+    def _templates(self) -> list[NDArray[np.float64]]:
+        """The two greedy packings (compact first) for the distances now, built on first use."""
+        if self._packings is None:
+            self._packings = [initial_formation(self.n, self.d1_m, self.d2_m, self.h_m, compact=c)
+                              for c in (True, False)]
+        return self._packings
+
+    @property
+    def _template(self) -> NDArray[np.float64]:
+        return self._templates[0]
+
+    @property
+    def _last_feasible(self) -> NDArray[np.float64]:
+        """The last feasible offsets (N, 3), m; the packing before any solve."""
+        return self._template.copy() if self._last_feasible_offsets is None else self._last_feasible_offsets
+
+    @_last_feasible.setter
+    def _last_feasible(self, value: NDArray[np.float64]) -> None:
+        self._last_feasible_offsets = value
+
+    def set_distances(self, d1_m: float, d2_m: float, obstacle_clearance_m: float | None = None) -> None:
+        """Design for other separations (m) from the next solve on, keeping the warm workspace.
+
+        A ground station whose team earns its tracking margin in flight (``gcs.core.safety``) moves
+        d1 and d2 (4b)(4c) and the obstacle clearance by a few millimetres at a time; each solve
+        after this is one warm step from the last solution, so the goals move on continuously.
+        The last feasible formation (the fallback) is scaled up by the largest growth of d1 and
+        d2, which keeps it feasible for (4b)-(4d) (homogeneous in the offsets); an
+        ``obstacle_range_m`` left at its default follows the clearance.
+
+        Raises
+        ------
+        ValueError
+            For distances the constructor would refuse.
+        """
+        for name, value in (("d1_m", d1_m), ("d2_m", d2_m)):
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        if d2_m <= 0:
+            raise ValueError(f"d2_m must be > 0 (a direction to the target is needed), got {d2_m!r}")
+        clearance = self.obstacle_clearance_m if obstacle_clearance_m is None else obstacle_clearance_m
+        if not (isinstance(clearance, int | float) and math.isfinite(clearance) and clearance >= 0):
+            raise ValueError(f"obstacle_clearance_m must be a finite number >= 0, got {clearance!r}")
+        grow = max(d1_m / self.d1_m if self.d1_m > 0 else 1.0, d2_m / self.d2_m, 1.0)
+        if self._last_feasible_offsets is not None and grow > 1.0:
+            self._last_feasible_offsets = self._last_feasible_offsets * grow
+        if self._range_is_default:
+            self.obstacle_range_m = float(clearance) + _DEFAULT_RANGE_BEYOND_CLEARANCE_M
+        elif self.obstacle_range_m < clearance:
+            raise ValueError(f"obstacle_clearance_m = {clearance!r} is above obstacle_range_m "
+                             f"= {self.obstacle_range_m!r}")
+        self.d1_m, self.d2_m, self.obstacle_clearance_m = float(d1_m), float(d2_m), float(clearance)
+        m, n = self._iu.size, self.n
+        for arr in (self._l, self._l_check):
+            arr[:m] = self.d1_m
+            arr[m:m + n] = self.d2_m
+        base = self._n_base_rows
+        self._l_pos[:base] = self._l[:base] > 0
+        self._l_dirty = True
+        self._packings = None
 
     def _setup_obstacles(self, obstacles: Sequence[Obstacle], clearance_m: float,
                          range_m: float | None) -> None:
@@ -425,6 +497,7 @@ class FormationSolver:
                 raise ValueError(f"obstacles[{i}].center must be finite, got {o.center!r}")
         if not (isinstance(clearance_m, int | float) and math.isfinite(clearance_m) and clearance_m >= 0):
             raise ValueError(f"obstacle_clearance_m must be a finite number >= 0, got {clearance_m!r}")
+        self._range_is_default = range_m is None
         if range_m is None:
             range_m = clearance_m + _DEFAULT_RANGE_BEYOND_CLEARANCE_M
         if not (isinstance(range_m, int | float) and math.isfinite(range_m) and range_m >= clearance_m):
@@ -474,6 +547,7 @@ class FormationSolver:
         self._certificate: tuple[NDArray[np.float64],
                                  tuple[NDArray[np.float64], NDArray[np.float64]]] | None = None
         self._u = np.full(self._n_rows, np.inf)
+        self._l_dirty = False  # lower bounds changed (set_distances) and not yet pushed to OSQP
         # Small problems: a dense copy of A makes the feasibility product cheaper than scipy's.
         self._small = self._n_rows * 3 * n <= 4096
         self._A_dense: NDArray[np.float64] | None = None
@@ -587,7 +661,7 @@ class FormationSolver:
     def reset(self) -> None:
         """Forget the previous solution; the next solve starts from the greedy packing."""
         self._last: NDArray[np.float64] | None = None
-        self._last_feasible = self._template.copy()
+        self._last_feasible_offsets: NDArray[np.float64] | None = None
         self._last_target: NDArray[np.float64] | None = None
         self._p = 1.0
         self._weights_at: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
@@ -633,8 +707,9 @@ class FormationSolver:
             self._Px = Px
             if self._small:
                 self._A_dense = self._A.toarray()
-        if self._geom is not None:
+        if self._geom is not None or self._l_dirty:
             self._solver.update(l=self._l)
+        self._l_dirty = False
         if lin is not self._last_step:
             # OSQP warm-starts from its own last iterate; only a new linearisation point needs
             # an explicit start.

@@ -99,7 +99,19 @@ class SafetyConfig(Section, frozen=True):
     tracking_margin_m : float
         Added to d1 and d2 when the formation is designed (m), in [0, 5]: the formation's goals
         sit this much beyond the safety distances, so a vehicle that tracks its goal to within
-        the margin never breaks them (the QP's own constraints are active at the optimum).
+        the margin never breaks them (the QP's own constraints are active at the optimum). With
+        ``earn_margin`` it is the margin before the team has earned one, and the largest.
+    earn_margin : bool
+        Earn the margins in flight (``gcs.core.safety.TrackingBound``): from how far the members
+        holding their goals fly inside their setpoints' separations over the last 10 s (B1 for
+        pairs, B2 towards the target), the goals keep d2 + 1.5 B2 and d1 + max(B1, 5 cm) + 5 cm,
+        between ``min_tracking_margin_m`` and ``tracking_margin_m``, and the safety filter keeps
+        d1 + max(B1, 5 cm) and d2 + B2. Before 10 s of formation flight: ``tracking_margin_m``.
+        False: the fixed ``tracking_margin_m`` on the goals and in the filter alike.
+    min_tracking_margin_m : float
+        Smallest margin the team can earn (m), in [0, 1], at most ``tracking_margin_m``. 1 cm: the
+        top detector hovers at d2 plus it and dipped 4.6 mm below (lockstep campaign, 80 runs:
+        closest 0.5004 m with 5 mm), so 5 mm left too little of d2.
     on_data_loss : {"continue", "hold"}
         While the Zenoh router is lost (no count batches, no target track): ``"continue"`` keeps
         the last formation around the target's last known position; ``"hold"`` holds every
@@ -113,11 +125,24 @@ class SafetyConfig(Section, frozen=True):
     min_altitude_m: finite(0.0, 100.0, gt=False) = 0.3
     link_loss_s: finite(HEARTBEAT_PERIOD_S, 60.0) = 3.5
     tracking_margin_m: finite(0.0, 5.0, gt=False) = 0.15
+    earn_margin: bool = True
+    min_tracking_margin_m: finite(0.0, 1.0, gt=False) = 0.01
     on_data_loss: Literal["continue", "hold"] = "continue"
+
+    def __post_init__(self) -> None:
+        if self.min_tracking_margin_m > self.tracking_margin_m:
+            # The path in msgspec's own form, so gcs.config names the key (the section is the
+            # deployment file's [safety]; decoded alone the path still says which key).
+            raise msgspec.ValidationError(
+                f"must be at most tracking_margin_m = {self.tracking_margin_m!r} - at "
+                "`$.safety.min_tracking_margin_m`")
 
     @property
     def formation_d1_m(self) -> float:
-        """Inter-vehicle distance the formation is designed for (m): d1 plus the tracking margin."""
+        """Inter-vehicle distance the formation is designed for (m): d1 plus the tracking margin.
+
+        With ``earn_margin`` the distance before a margin is earned, and the largest.
+        """
         return self.d1_m + self.tracking_margin_m
 
     @property
@@ -146,6 +171,25 @@ class PlannerConfig(Section, frozen=True):
         Hysteresis of the assignment (eq. 5), m²: goals are swapped between vehicles only when
         that lowers the summed squared distances by more than this, in [0, 100]. Every swap
         sends vehicles across each other's paths, so small gains are not worth one.
+    formation_frame : {"target", "world"}
+        ``"target"``: the formation's offsets turn with the target's course (the optimum of eq. 4
+        without obstacles is any turn of it about the vertical through the target), so a formation
+        that fits beside an obstacle the target circles keeps fitting; ``"world"``: the offsets
+        stay fixed in ENU between re-solves (eq. 4 as the paper solves it).
+    target_filter_s : float
+        Time constant (s) of the smoothing of the target track's position the goals are placed
+        on, in [0, 10] (``gcs.core.planner.TargetEstimate``); 0: each track sample as it comes.
+    window_opens : {"formation", "team"}
+        When the detection window, and with it the deadline T, starts: ``"formation"`` once every
+        member of the team is within ``formation_tolerance_m`` of its goal (the paper's T, which
+        starts once "the MAV have fallen into formation around their moving target"), or
+        ``max_approach_s`` after the team's first tick, whichever comes first; ``"team"``: at the
+        team's first tick (the approach counts against the deadline).
+    formation_tolerance_m : float
+        Distance (m) from its goal within which a member counts as in formation for the window's
+        opening, in (0, 10].
+    max_approach_s : float
+        The window opens at the latest this long (s) after the team's first tick, in (0, 3600].
     """
 
     kappa: finite(1.0, 1000.0, gt=False) = 50.0
@@ -153,6 +197,11 @@ class PlannerConfig(Section, frozen=True):
     lam_sq: finite(0.0, 1e300) = 4e5
     k_phi: finite(0.0, 100.0) = 1.0
     assignment_margin_m2: finite(0.0, 100.0, gt=False) = 2.0
+    formation_frame: Literal["target", "world"] = "target"
+    target_filter_s: finite(0.0, 10.0, gt=False) = 0.3
+    window_opens: Literal["formation", "team"] = "formation"
+    formation_tolerance_m: finite(0.0, 10.0) = 0.2
+    max_approach_s: finite(0.0, 3600.0) = 30.0
 
 
 class StationConfig(msgspec.Struct, frozen=True, kw_only=True):

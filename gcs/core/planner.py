@@ -12,16 +12,26 @@ Each cycle (100 Hz in ``gcs serve``) the planner of one vehicle
    formation moves with the target instead of lagging behind it (eq. 8 alone
    is zero at the goal and needs a standing error ‖x − g‖ ≈ v_g / (1.13 k_φ v_max)
    to keep up); near it the error decays at a rate of at least
-   ``1.13 k_φ (v_max − ‖v_g‖)``. The speed is bounded by v_max.
+   ``1.13 k_φ (v_max − ‖v_g‖)``. The speed is bounded by v_max. The goal is taken
+   where it is at the start of the step (``g − v_g dt``; the caller gives it for the end).
 3. passes it through the safety filter (``gcs.core.safety``): the other vehicles
    (separation d1, reciprocal barriers), the inflated obstacles and geofence,
    and a floor at ``min_altitude_m`` (beyond the paper, whose navigation
-   function's floor is the geofence's, raised by ``floor_clearance_m``),
+   function's floor is the geofence's, raised by ``floor_clearance_m``); its
+   tie-break (``keep_right``) fades near the goal with eq. (8)'s erf,
 4. smooths it into a velocity reference with a bounded acceleration,
-   ``a = clip((v_safe − v_d)/τ, a_max)``, ``v_d ← v_d + a dt``,
-   ``x_d ← x_d + v_d dt + a dt²/2``. The acceleration set-point is the exact
-   derivative of the velocity reference (no finite differences of measured
-   signals), continuous where ``v_safe`` is, and ‖a‖ ≤ a_max.
+   ``a = clip((v_safe − v_d)/τ + (1 − erf(k_φ ‖x_d − g‖)) a_g, a_max)``, ``v_d ← v_d + a dt``,
+   ``x_d ← x_d + v_d dt + a dt²/2``, with the goal's acceleration ``a_g`` fed forward
+   (beyond the paper: a formation about a turning target has goals that accelerate, and
+   without it the reference trails them by some ``τ ‖a_g‖ / (1.13 k_φ v_max)``). The
+   acceleration set-point is the exact derivative of the velocity reference (no finite
+   differences of measured signals), continuous where ``v_safe`` is, and ‖a‖ ≤ a_max.
+
+``TargetEstimate`` is the target as the formation and the planners take it: its track's
+position smoothed (noise on the track is noise on every goal), its course, turn rate and the
+lagged course a formation held in the target's frame turns with; ``formation_goals`` gives the
+goals of offsets turning about the target, with their velocities and accelerations (the ``v_g``
+and ``a_g`` above).
 
 The reference starts at the vehicle's measured state and is re-anchored there
 if the vehicle falls more than ``reanchor_m`` behind it (a gust, a saturated
@@ -62,8 +72,12 @@ __all__ = [
     "PlannerOutput",
     "PlannerParams",
     "ReferenceState",
+    "TargetEstimate",
+    "TargetState",
     "desired_velocity",
+    "formation_goals",
     "reference_step",
+    "rotate_z",
 ]
 
 
@@ -247,6 +261,7 @@ class ReferenceState:
 def reference_step(nav: NavigationFunction, params: PlannerParams, ref: ReferenceState, dt: float,
                    goal_enu: ArrayLike, goal_vel_enu: ArrayLike,
                    vehicle_A: ArrayLike | None = None, vehicle_b: ArrayLike | None = None,
+                   goal_acc_enu: ArrayLike | None = None, *, _filtered: NDArray[np.float64] | None = None,
                    ) -> tuple[ReferenceState, NDArray[np.float64], NDArray[np.float64]]:
     """One planner cycle for a batch of P independent references (steps 1-4 above).
 
@@ -256,10 +271,16 @@ def reference_step(nav: NavigationFunction, params: PlannerParams, ref: Referenc
     params : gains and bounds.
     ref : references at the start of the step.
     dt : step, s.
-    goal_enu, goal_vel_enu : (P, 3) goals m and their velocities m/s.
+    goal_enu, goal_vel_enu : (P, 3) goals m at the end of the step and their velocities m/s.
     vehicle_A, vehicle_b : (P, K, 3), (P, K) inter-vehicle barrier rows, each in its neighbour's
         frame (``gcs.core.safety.fleet_vehicle_rows`` with where the references are heading), or None when
         no other vehicle is near.
+    goal_acc_enu : (P, 3) the goals' accelerations, m/s², or None (zero). Fed forward into the
+        smoothing with the weight ``1 − erf(k_φ ‖x_d − g‖)`` the goal's velocity has in eq. (8)
+        (step 4: ``a = (v_safe − v_d)/τ + (1 − erf) a_g``): the velocity reference then follows a
+        turning goal velocity without the lag ``τ a_g`` that, at the erf gain ``1.13 k_φ v_max``,
+        left the reference some ``τ ‖a_g‖ / (1.13 k_φ v_max)`` off a circling goal (4 cm behind
+        and outside a goal at 1.1 m/s²; tests/test_planner.py).
 
     Returns
     -------
@@ -270,10 +291,14 @@ def reference_step(nav: NavigationFunction, params: PlannerParams, ref: Referenc
     # A goal inside an obstacle's margin (the formation does not know the obstacles) is
     # replaced by the nearest admissible point, so that φ has its minimum there instead of
     # the vehicle being pressed into the barrier (and slid along it into its neighbours).
-    goal = nav.retract(goal_enu, _GOAL_MARGIN_M)
+    # The goals are for the end of the step and the reference is at its start: the nominal is
+    # formed against where each goal is now (a goal moving at 1.8 m/s was otherwise trailed by
+    # 1.8 cm at 100 Hz).
+    goal_now = np.asarray(goal_enu, float) - np.asarray(goal_vel_enu, float) * dt
+    goal = nav.retract(goal_now, _GOAL_MARGIN_M)
     ev = nav.evaluate(x, goal)
-    v_nom = desired_velocity(ev.descent_enu, np.linalg.norm(x - goal, axis=-1), goal_vel_enu,
-                             p.k_phi, p.v_max)
+    dist = np.linalg.norm(x - goal, axis=-1)
+    v_nom = desired_velocity(ev.descent_enu, dist, goal_vel_enu, p.k_phi, p.v_max)
     # Outside the inflated free space φ has no gradient; the static barriers (negative
     # there) alone push the reference back out.
     v_nom = np.where(ev.free[:, None], v_nom, 0.0)
@@ -291,12 +316,23 @@ def reference_step(nav: NavigationFunction, params: PlannerParams, ref: Referenc
         b_v = np.asarray(vehicle_b, float).reshape(len(x), -1)
         n_veh = b_v.shape[1]
         A_s, b_s = np.concatenate([A_v, A_s], axis=1), np.concatenate([b_v, b_s], axis=1)
-    safe = project_velocity(v_nom, A_s, b_s, p.v_max, keep_right=p.keep_right,
+    # The tie-break is for encounters on the way (head-on pairs); at the goal it only pushed a
+    # member sideways off it, round its neighbours (lockstep: the top detector of a formation
+    # held 0.18 m off its goal). It fades with the same erf as eq. (8)'s navigation term.
+    safe = project_velocity(v_nom, A_s, b_s, p.v_max, keep_right=p.keep_right * erf(p.k_phi * dist),
                             n_reciprocal=n_veh)
     acc = (safe.vel_enu - v) / p.tau_s
+    if goal_acc_enu is not None:
+        acc = acc + (1.0 - erf(p.k_phi * dist))[:, None] * np.where(ev.free[:, None], goal_acc_enu, 0.0)
     amag = np.linalg.norm(acc, axis=-1, keepdims=True)
-    acc = np.where(amag > p.a_max, acc * (p.a_max / np.maximum(amag, 1e-300)), acc)
+    scale = np.where(amag > p.a_max, p.a_max / np.maximum(amag, 1e-300), 1.0)
+    acc = acc * scale
     new = ReferenceState(x + v * dt + 0.5 * acc * dt * dt, v + acc * dt)
+    if _filtered is not None:
+        # Where the new reference is heading by the filter's output alone: its velocity plus tau
+        # times its acceleration, both without the goal's acceleration and clipped as it is (a
+        # clipped reference gets there later).
+        _filtered[...] = v + scale * (safe.vel_enu - v) * (1.0 + dt / p.tau_s)
     return new, acc, ev.phi
 
 
@@ -502,7 +538,8 @@ class FleetPlanner:
     def step(self, dt: float, ids: Sequence[int], pos_enu: ArrayLike, vel_enu: ArrayLike,
              goal_enu: ArrayLike, goal_vel_enu: ArrayLike,
              others_pos_enu: ArrayLike | None = None,
-             target: tuple[ArrayLike, ArrayLike, float] | None = None) -> list[PlannerOutput]:
+             target: tuple[ArrayLike, ArrayLike, float] | None = None, *,
+             goal_acc_enu: ArrayLike | None = None, d1_m: float | None = None) -> list[PlannerOutput]:
         """Advance the references of vehicles ``ids`` by ``dt`` s; one set-point per id, in order.
 
         Parameters
@@ -516,6 +553,10 @@ class FleetPlanner:
             the target (eq. 3e) by one more barrier row, ``u · (v − v_t) ≥ −α_t (‖p − p_t‖ − d2)``,
             taken in full: the target does not give way. Goals (eq. 4c) are at least d2 from it,
             so the row holds at the goal.
+        goal_acc_enu : (P, 3) the goals' accelerations, m/s², or None (zero; ``reference_step``).
+        d1_m : separation (m) the vehicle rows keep this step instead of ``params.d1_m`` (a ground
+            station passes d1 plus the tracking error its team has shown, ``gcs.core.safety``); None:
+            ``params.d1_m``. Its neighbour range stays the one of ``params.d1_m`` or more.
 
         Raises
         ------
@@ -529,8 +570,9 @@ class FleetPlanner:
         if len(set(ids)) != n:
             raise ValueError(f"FleetPlanner.step: ids {list(ids)} repeat")
         arrays = {}
+        extra = () if goal_acc_enu is None else (("goal_acc_enu", goal_acc_enu),)
         for name, value in (("pos_enu", pos_enu), ("vel_enu", vel_enu), ("goal_enu", goal_enu),
-                            ("goal_vel_enu", goal_vel_enu)):
+                            ("goal_vel_enu", goal_vel_enu), *extra):
             a = np.asarray(value, dtype=float)
             if a.shape != (n, 3) or not np.all(np.isfinite(a)):
                 raise ValueError(f"FleetPlanner.step: {name} must be finite with shape ({n}, 3); "
@@ -540,9 +582,12 @@ class FleetPlanner:
         others = others.reshape(-1, 3)
         if not np.all(np.isfinite(others)):
             raise ValueError("FleetPlanner.step: others_pos_enu must be finite")
+        if d1_m is not None and not (isinstance(d1_m, numbers.Real) and math.isfinite(d1_m) and d1_m >= 0.0):
+            raise ValueError(f"FleetPlanner.step: d1_m = {d1_m!r} must be a finite number >= 0")
         if n == 0:
             return []
         p = self.params
+        sep = p.d1_m if d1_m is None else float(d1_m)
         pos, vel = arrays["pos_enu"], arrays["vel_enu"]
         ref = _anchor(None, pos, vel, p)
         # Where each reference is heading, r + tau a (the filter's last output, up to the a_max
@@ -561,17 +606,194 @@ class FleetPlanner:
         # closed on it at (its deceleration) x tau. Vehicles outside the batch are taken as
         # holding still.
         frames = np.concatenate([heading, np.zeros_like(others)])
-        A_v, b_v = fleet_vehicle_rows(everyone, p.d1_m, p.alpha_vehicle, _neighbour_range(p), frames)
+        A_v, b_v = fleet_vehicle_rows(everyone, sep, p.alpha_vehicle,
+                                      _neighbour_range(p) + max(0.0, sep - p.d1_m), frames)
         A_v, b_v = (A_v[:n], b_v[:n]) if len(everyone) > 1 else (None, None)
         if target is not None:
             A_t, b_t = _target_rows(pos, target, p)
             A_v = A_t if A_v is None else np.concatenate([A_v, A_t], axis=1)
             b_v = b_t if b_v is None else np.concatenate([b_v, b_t], axis=1)
+        # Where each reference is heading: ``v + tau a`` by the safety filter's output alone
+        # (``_filtered``; the same when the goals have no acceleration). With the goal's
+        # acceleration fed forward ``v + tau a`` ran ``tau a_g`` ahead of the filter's output, and a
+        # member closing on a turning neighbour was held to that prediction (lockstep: the top
+        # detector of a circling formation 9 cm off its goal).
+        heading_out = np.empty((n, 3))
         ref, acc, phi = reference_step(self.navigation, p, ref, dt, arrays["goal_enu"],
-                                       arrays["goal_vel_enu"], A_v, b_v)
+                                       arrays["goal_vel_enu"], A_v, b_v, arrays.get("goal_acc_enu"),
+                                       _filtered=heading_out)
         # A fresh array: the stored references and the set-points share no memory.
-        self._batch = (tuple(ids), np.stack([ref.pos_enu, ref.vel_enu, ref.vel_enu + p.tau_s * acc], axis=1))
+        self._batch = (tuple(ids), np.stack([ref.pos_enu, ref.vel_enu, heading_out], axis=1))
         yaw = float(p.yaw_enu)
         return [PlannerOutput(x_k, v_k, a_k, yaw, phi_k)
                 for x_k, v_k, a_k, phi_k in zip(ref.pos_enu, ref.vel_enu, acc, phi.tolist(), strict=True)]
+
+
+def rotate_z(vectors: ArrayLike, angle_rad: float) -> NDArray[np.float64]:
+    """``vectors`` (..., 3) turned by ``angle_rad`` (rad, counter-clockwise seen from above) about +z, ENU."""
+    v = np.asarray(vectors, dtype=float)
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    out = v.copy()
+    out[..., 0] = c * v[..., 0] - s * v[..., 1]
+    out[..., 1] = s * v[..., 0] + c * v[..., 1]
+    return out
+
+
+class TargetState(msgspec.Struct, frozen=True):
+    """The target as the formation and the planners take it (``TargetEstimate.state``), ENU.
+
+    Attributes
+    ----------
+    pos_enu : ndarray (3,)
+        Position carried to the instant asked for, m.
+    vel_enu : ndarray (3,)
+        Velocity, m/s.
+    acc_enu : ndarray (3,)
+        Acceleration of a turn at constant speed, ``ω e_z × v``, m/s².
+    heading_rad : float
+        Change of the course over ground since the first sample, rad counter-clockwise,
+        accumulated without wrapping (a circle adds 2π), frozen while the target is slower than
+        the estimate's ``min_speed_m_s``.
+    turn_rate_rad_s : float
+        dψ/dt, rad/s, low-passed.
+    frame_heading_rad : float
+        The heading a formation held in the target's frame turns with: ``heading_rad`` through a
+        first-order lag of ``frame_tau_s``, rad.
+    frame_turn_rate_rad_s : float
+        Its rate (its change over the last sample), rad/s: continuous where the target's turn
+        rate steps.
+    """
+
+    pos_enu: NDArray[np.float64]
+    vel_enu: NDArray[np.float64]
+    acc_enu: NDArray[np.float64]
+    heading_rad: float
+    turn_rate_rad_s: float
+    frame_heading_rad: float = 0.0
+    frame_turn_rate_rad_s: float = 0.0
+
+
+class TargetEstimate:
+    """The target's track smoothed for the goals, with its heading and turn rate (beyond the paper).
+
+    The goals are the target plus the formation's offsets, so noise on the track's position is
+    noise on every goal: at 100 Hz the campaigns' 0.05 m of track noise moved each goal some 7 cm
+    from tick to tick, the erf gain of eq. (8) turned that into velocity steps and the velocity
+    smoothing into acceleration set-points of about 1 m/s² rms, which the vehicles' attitude
+    cannot follow (lockstep: a tracking error of 2.3 cm median against 1.3 cm without the noise;
+    docs/benchmarks.md). Each sample here is predicted with the track's own velocity and then
+    corrected, ``p ← p + v Δt``, ``p ← p + (1 − e^{−Δt/τ}) (z − p)`` (an alpha filter on the
+    position; the velocity is taken as the tracker gives it): without lag for a target whose
+    velocity the tracker knows, and the position noise cut by about ``sqrt(Δt / 2τ)``.
+
+    Parameters
+    ----------
+    tau_s : float
+        Time constant τ of the position correction, s (>= 0; 0 takes each sample as it is).
+    turn_tau_s : float
+        Time constant of the turn rate's low-pass, s (> 0).
+    min_speed_m_s : float
+        Below this speed the heading is frozen and the turn rate decays (the course of a slow
+        target is noise), m/s (> 0).
+    max_extrapolation_s : float
+        The state is carried at most this far past the last sample, s (a stale track).
+    reset_m : float
+        A sample this far (m) from the prediction restarts the estimate there (a new track).
+    frame_tau_s : float
+        Lag (s, > 0) of the formation's frame behind the target's course. A formation turning
+        with the course itself got the target's turn-rate steps as steps of its outer members'
+        goal velocities (ω × o: 1.6 m/s at 1.5 m when the paper's target goes from -0.43 to
+        0.65 rad/s), and its members 0.2-0.3 m off their goals (lockstep).
+    """
+
+    def __init__(self, tau_s: float = 0.3, *, turn_tau_s: float = 0.3, min_speed_m_s: float = 0.3,
+                 max_extrapolation_s: float = 0.5, reset_m: float = 2.0, frame_tau_s: float = 1.0) -> None:
+        for name, value, ok in (("tau_s", tau_s, tau_s >= 0.0), ("turn_tau_s", turn_tau_s, turn_tau_s > 0.0),
+                                ("frame_tau_s", frame_tau_s, frame_tau_s > 0.0),
+                                ("min_speed_m_s", min_speed_m_s, min_speed_m_s > 0.0),
+                                ("max_extrapolation_s", max_extrapolation_s, max_extrapolation_s >= 0.0),
+                                ("reset_m", reset_m, reset_m > 0.0)):
+            if not (isinstance(value, numbers.Real) and math.isfinite(value) and ok):
+                raise ValueError(f"TargetEstimate: {name} = {value!r} is out of range")
+        self.tau_s, self.turn_tau_s = float(tau_s), float(turn_tau_s)
+        self.min_speed_m_s = float(min_speed_m_s)
+        self.max_extrapolation_s, self.reset_m = float(max_extrapolation_s), float(reset_m)
+        self.frame_tau_s = float(frame_tau_s)
+        self._frame = 0.0
+        self._frame_rate = 0.0
+        self._t: float | None = None
+        self._pos = np.zeros(3)
+        self._vel = np.zeros(3)
+        self._course: float | None = None
+        self._heading = 0.0
+        self._turn = 0.0
+
+    @property
+    def ready(self) -> bool:
+        """Whether a sample has come."""
+        return self._t is not None
+
+    def update(self, t: float, pos_enu: ArrayLike, vel_enu: ArrayLike) -> None:
+        """One track sample at ``t`` (s): position m and velocity m/s, ENU.
+
+        Samples older than the last one and non-finite ones are ignored.
+        """
+        z = np.asarray(pos_enu, dtype=float).reshape(3)
+        v = np.asarray(vel_enu, dtype=float).reshape(3)
+        if not (math.isfinite(t) and np.all(np.isfinite(z)) and np.all(np.isfinite(v))):
+            return
+        if self._t is None or t <= self._t:
+            if self._t is None:
+                self._t, self._pos, self._vel = float(t), z.copy(), v.copy()
+                self._course = self._course_of(v)
+            return
+        dt = t - self._t
+        pred = self._pos + self._vel * dt
+        if float(np.linalg.norm(z - pred)) > self.reset_m or self.tau_s == 0.0:
+            self._pos = z.copy()
+        else:
+            self._pos = pred + (1.0 - math.exp(-dt / self.tau_s)) * (z - pred)
+        course = self._course_of(v)
+        rate = 0.0
+        if course is not None and self._course is not None:
+            turn = (course - self._course + math.pi) % (2.0 * math.pi) - math.pi
+            self._heading += turn
+            rate = turn / dt
+        self._turn += (1.0 - math.exp(-dt / self.turn_tau_s)) * (rate - self._turn)
+        step = (1.0 - math.exp(-dt / self.frame_tau_s)) * (self._heading - self._frame)
+        self._frame += step
+        self._frame_rate = step / dt
+        if course is not None:
+            self._course = course
+        self._t, self._vel = float(t), v.copy()
+
+    def _course_of(self, v: NDArray[np.float64]) -> float | None:
+        return math.atan2(v[1], v[0]) if math.hypot(v[0], v[1]) >= self.min_speed_m_s else None
+
+    def state(self, t: float) -> TargetState | None:
+        """The target at ``t`` (s), carried forward from the last sample; None before any."""
+        if self._t is None:
+            return None
+        ahead = min(max(t - self._t, 0.0), self.max_extrapolation_s)
+        w = self._turn
+        acc = np.array([-w * self._vel[1], w * self._vel[0], 0.0])
+        w_frame = self._frame_rate
+        return TargetState(self._pos + self._vel * ahead, self._vel.copy(), acc,
+                           self._heading + w * ahead, w, self._frame + w_frame * ahead, w_frame)
+
+
+def formation_goals(target: TargetState, offsets_enu: ArrayLike, turn_rate_rad_s: float,
+                    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Goals of offsets turning about the target at ``turn_rate_rad_s``: positions, velocities, accelerations.
+
+    ``g_i = x_t + o_i``, ``ġ_i = v_t + ω e_z × o_i``, ``g̈_i = a_t + ω e_z × (ω e_z × o_i)`` (ENU; m,
+    m/s, m/s²; ``offsets_enu`` (N, 3) m as they are now, ω in rad/s: the target's turn rate for a
+    formation held in the target's frame, 0 for one fixed in ENU). The angular acceleration is
+    left out (the turn rate's changes are steps of the target's own).
+    """
+    o = np.asarray(offsets_enu, dtype=float).reshape(-1, 3)
+    w = float(turn_rate_rad_s)
+    spin = np.column_stack([-w * o[:, 1], w * o[:, 0], np.zeros(len(o))])
+    return (target.pos_enu + o, target.vel_enu + spin,
+            target.acc_enu + np.column_stack([-w * spin[:, 1], w * spin[:, 0], np.zeros(len(o))]))
 

@@ -52,6 +52,11 @@ row then has ``b ≤ 0``), so holding still is always a way out.
 A tangential "keep right" term (a turn about +z) breaks the symmetric
 dead-locks of head-on encounters without loosening any constraint.
 
+The separations the filter keeps are d1 and d2 plus the tracking error the team has shown
+(``TrackingBound``, ``inward_errors``): the ground station earns its formation's margins in
+flight instead of adding a fixed one, and the filter holds the measured positions that much
+outside d1 and d2, so that a vehicle that errs by as much as it has shown is stopped before them.
+
 All vectors ENU, metres and m/s; arrays in, arrays out.
 """
 
@@ -66,8 +71,10 @@ from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
     "SafetyResult",
+    "TrackingBound",
     "barrier_rows",
     "fleet_vehicle_rows",
+    "inward_errors",
     "project_velocity",
     "vehicle_rows",
 ]
@@ -192,7 +199,7 @@ def barrier_rows(c: ArrayLike, grad_c: ArrayLike, alpha: float,
 
 
 def project_velocity(vel_nom_enu: ArrayLike, A: ArrayLike, b: ArrayLike, v_max: float, *,
-                     keep_right: float = 0.0, n_reciprocal: int = 0, max_sweeps: int = 100,
+                     keep_right: float | ArrayLike = 0.0, n_reciprocal: int = 0, max_sweeps: int = 100,
                      tol: float = 1e-9) -> SafetyResult:
     """The velocity nearest to ``vel_nom_enu`` with ``A v ≥ b`` and ‖v‖ ≤ v_max; batched.
 
@@ -202,11 +209,11 @@ def project_velocity(vel_nom_enu: ArrayLike, A: ArrayLike, b: ArrayLike, v_max: 
     A, b : (..., K, 3), (..., K) constraint rows; a zero row with ``b = −inf`` is inactive.
         The first ``n_reciprocal`` rows are other vehicles, the rest static barriers.
     v_max : speed bound, m/s. Scaling towards 0 keeps every row with b ≤ 0 satisfied.
-    keep_right : gain of the tangential tie-break. Each active row adds
-        ``keep_right μ_k t_k`` to the nominal, ``t_k = e_z × a_k``: for other vehicles
-        always this way round (both vehicles of a pair then turn the same way about
-        each other), for static barriers signed along the nominal's own tangential
-        component (so it never opposes the way the navigation function slides round
+    keep_right : gain of the tangential tie-break, >= 0: one for the batch or one per member,
+        shape (...). Each active row adds ``keep_right μ_k t_k`` to the nominal,
+        ``t_k = e_z × a_k``: for other vehicles always this way round (both vehicles of a pair
+        then turn the same way about each other), for static barriers signed along the
+        nominal's own tangential component (so it never opposes the way the navigation function slides round
         an obstacle, and only chooses at a saddle). The projection is then solved
         again from the shifted nominal, so no constraint is loosened.
         If the rows conflict (they cannot all hold: a vehicle already inside a barrier,
@@ -242,15 +249,18 @@ def project_velocity(vel_nom_enu: ArrayLike, A: ArrayLike, b: ArrayLike, v_max: 
             and not np.any(b == np.inf)):
         raise ValueError("project_velocity: non-finite input")
     P = len(v0)
+    gains = np.ascontiguousarray(np.broadcast_to(np.asarray(keep_right, float), shape).reshape(P))
+    if not (np.all(np.isfinite(gains)) and np.all(gains >= 0.0)):
+        raise ValueError("project_velocity: keep_right must be finite and >= 0")
     v, active, resid = np.empty((P, 3)), np.empty(P, np.int64), np.empty(P)
     _project_kernel(np.ascontiguousarray(v0), np.ascontiguousarray(A), np.ascontiguousarray(b), float(v_max),
-                    float(keep_right), int(n_reciprocal), int(max_sweeps), float(tol), v, active, resid,
+                    gains, int(n_reciprocal), int(max_sweeps), float(tol), v, active, resid,
                     np.empty(K), np.empty(K, np.int64), np.empty((3, K)))
     return SafetyResult(v.reshape(*shape, 3), active.reshape(shape), resid.reshape(shape))
 
 
 @numba.njit(cache=True, nogil=True)
-def _project_kernel(v0: NDArray, A: NDArray, b: NDArray, v_max: float, keep_right: float,
+def _project_kernel(v0: NDArray, A: NDArray, b: NDArray, v_max: float, keep_right: NDArray,
                     n_reciprocal: int, max_sweeps: int, tol: float, v: NDArray, active: NDArray,
                     resid: NDArray, mu: NDArray, rows: NDArray,
                     scratch: NDArray) -> None:  # pragma: no cover - compiled
@@ -265,7 +275,8 @@ def _project_kernel(v0: NDArray, A: NDArray, b: NDArray, v_max: float, keep_righ
         Ap, bp = A[p], b[p]
         x, y, z, n_active = _hildreth_member(v0[p, 0], v0[p, 1], v0[p, 2], Ap, bp, mu, rows, scratch,
                                              max_sweeps, tol)
-        if keep_right > 0.0 and n_active > 0:
+        gain = keep_right[p]
+        if gain > 0.0 and n_active > 0:
             # Tie-break: shift the nominal along t_k = e_z × a_k of the active rows and solve again.
             sx, sy = 0.0, 0.0
             for k in range(K):
@@ -276,7 +287,7 @@ def _project_kernel(v0: NDArray, A: NDArray, b: NDArray, v_max: float, keep_righ
                         sign = -1.0
                     sx += mu[k] * sign * tx
                     sy += mu[k] * sign * ty
-            x, y, z, n_active = _hildreth_member(v0[p, 0] + keep_right * sx, v0[p, 1] + keep_right * sy,
+            x, y, z, n_active = _hildreth_member(v0[p, 0] + gain * sx, v0[p, 1] + gain * sy,
                                                  v0[p, 2], Ap, bp, mu, rows, scratch, max_sweeps, tol)
         speed = math.sqrt(x * x + y * y + z * z)
         if speed > v_max:
@@ -357,3 +368,192 @@ def _hildreth_member(x: float, y: float, z: float, A: NDArray, b: NDArray, mu: N
     for k in range(K):
         n_active += mu[k] > 0.0
     return x, y, z, n_active
+
+
+def inward_errors(pos_enu: ArrayLike, goals_enu: ArrayLike, target_enu: ArrayLike,
+                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """How far each vehicle, and each pair, flies inside the separations of its goals (m, >= 0).
+
+    ``r_i = max(0, ‖g_i − x_t‖ − ‖x_i − x_t‖)`` and ``r_ij = max(0, ‖g_i − g_j‖ − ‖x_i − x_j‖)``,
+    with x the measured positions, g the goals and x_t the target (ENU m): the distance the
+    formation was designed to keep (3e) (or 3d) less the one flown. Only an error towards the
+    target (or the other vehicle) counts; one across it or away does not (a member straight above
+    the target breaks d2 only by sinking).
+
+    Parameters
+    ----------
+    pos_enu, goals_enu : (N, 3) measured positions and goals, m.
+    target_enu : (3,) target position, m.
+
+    Returns
+    -------
+    r : (N,) towards the target, m; r_pair : (N, N) towards each other (symmetric, zero diagonal), m.
+    """
+    x = np.asarray(pos_enu, float).reshape(-1, 3)
+    g = np.asarray(goals_enu, float).reshape(-1, 3)
+    tgt = np.asarray(target_enu, float).reshape(3)
+    r = np.maximum(0.0, np.linalg.norm(g - tgt, axis=1) - np.linalg.norm(x - tgt, axis=1))
+    r_pair = np.maximum(0.0, np.linalg.norm(g[:, None] - g[None], axis=-1)
+                        - np.linalg.norm(x[:, None] - x[None], axis=-1))
+    return r, r_pair
+
+
+class TrackingBound:
+    """The tracking error a team has shown in formation, and the margins it earns (beyond the paper).
+
+    The formation's constraints (4b)-(4d) are active at its optimum, so goals exactly d1 and d2
+    apart would be broken by any tracking error; the goals are therefore designed at d1 + m1 and
+    d2 + m2. A fixed margin costs dearly: the PMD bound grows about 17 % per centimetre of d2 (the
+    top detector's distance) and 0.7 % per centimetre of d1 (paper's detector, T = 50 s, floor
+    0.5 m; docs/benchmarks.md). Here the margins are the errors measured in flight. Each sample
+    takes, for the members holding their goals (within ``in_formation_m``), how far each flies
+    inside its setpoint's distance from the target and each pair inside its setpoints' distance
+    from each other (``inward_errors``, telemetry against the setpoints commanded for the same
+    instant: the tracking error that can break a separation), and only where that constraint is
+    active (the goal within ``active_m`` of d2 + m2, the pair of d1 + m1): a vehicle flying 1.6 m
+    from the target owes nothing to d2. The bounds ``B1`` (pairs) and ``B2`` (target) are the
+    largest of these over the last ``window_s`` seconds of samples (20 s, more than a lap of the
+    paper's target, kept its first manoeuvres' errors in the margins for most of the detection
+    window and cost 15-30 % of the flown PMD bound; docs/benchmarks.md). Time without samples (no
+    one in formation) does not age them.
+
+    Two margins come from each bound (``filter_margins`` and ``margins``):
+
+    * the safety filter keeps ``f1 = max(B1, pair_floor_m)`` beyond d1 and ``f2 = B2`` beyond d2:
+      a vehicle that errs by as much as it has shown is stopped before d1 or d2. d1's has a floor:
+      near the boxes the static barriers brake one member and release it, and the pair behind
+      closed 3 cm past a barrier 3 cm beyond d1 (lockstep, docs/benchmarks.md); d1's margin is cheap.
+    * the goals keep ``m1 = f1 + pair_room_m`` and ``m2 = gain f2`` (at least ``floor_m``, at most
+      ``cap_m``, quantised up to ``step_m``): room between goal and barrier. A pair ``h`` beyond its
+      barrier may close at only ``α_v h / 2``, so with goals on the barrier every correction a member
+      made towards a neighbour was braked (members 0.1-0.3 m off their goals); d2's room is what
+      its margin costs, so it is a fraction of the bound, not a constant.
+
+    Until ``min_samples_s`` of samples have come (``earned``) the goals keep ``cap_m`` and the
+    filter what the cap's margins imply (``cap_m - pair_room_m``, ``cap_m / gain``). Ten seconds:
+    the errors that matter come with the target's manoeuvres (the paper's target changes its turn
+    three times in its first 15 s, and each change sank the top detector 3-5 cm below its
+    setpoint), and with a margin earned in 2 s of calm flight the first change took the top
+    detector 5 mm through d2 (lockstep, docs/benchmarks.md). What the bound has not seen it
+    cannot cover: a target that manoeuvres harder than it did in the last ``window_s`` is met by
+    the filter alone.
+
+    Parameters
+    ----------
+    cap_m : float
+        Margin on the goals before any is earned, and the largest, m.
+    floor_m : float
+        Smallest margin on the goals, m (the formation QP's tolerance and the filter's rest point
+        need some).
+    gain : float
+        d2's margin per metre of bound (> 1: the next lap may be worse than the last).
+    window_s : float
+        Seconds of samples the bounds are taken over.
+    min_samples_s : float
+        Seconds of samples before a margin is earned.
+    step_m : float
+        Quantum of the goals' margins, m: a formation is re-designed only when one crosses a step.
+    in_formation_m : float
+        A member counts when it is within this of its goal, m.
+    active_m : float
+        A goal's distance counts when within this of its design distance, m.
+    pair_floor_m : float
+        Least margin the filter keeps beyond d1, m.
+    pair_room_m : float
+        Room between d1's barrier and the goals, m.
+    """
+
+    _BUCKET_S = 0.25
+
+    def __init__(self, cap_m: float, floor_m: float = 0.005, *, gain: float = 1.5, window_s: float = 10.0,
+                 min_samples_s: float = 10.0, step_m: float = 0.005, in_formation_m: float = 0.3,
+                 active_m: float = 0.05, pair_floor_m: float = 0.05, pair_room_m: float = 0.05) -> None:
+        checks = (("cap_m", cap_m, cap_m >= 0.0), ("floor_m", floor_m, 0.0 <= floor_m <= cap_m),
+                  ("gain", gain, gain >= 1.0), ("window_s", window_s, window_s > 0.0),
+                  ("min_samples_s", min_samples_s, 0.0 <= min_samples_s <= window_s),
+                  ("step_m", step_m, step_m > 0.0), ("in_formation_m", in_formation_m, in_formation_m > 0.0),
+                  ("active_m", active_m, active_m >= 0.0),
+                  ("pair_floor_m", pair_floor_m, pair_floor_m >= 0.0),
+                  ("pair_room_m", pair_room_m, pair_room_m >= 0.0))
+        for name, value, ok in checks:
+            if not (isinstance(value, int | float) and math.isfinite(value) and ok):
+                raise ValueError(f"TrackingBound: {name} = {value!r} is out of range")
+        self.cap_m, self.floor_m, self.gain = float(cap_m), float(floor_m), float(gain)
+        self.window_s, self.min_samples_s, self.step_m = float(window_s), float(min_samples_s), float(step_m)
+        self.in_formation_m, self.active_m = float(in_formation_m), float(active_m)
+        self.pair_floor_m, self.pair_room_m = float(pair_floor_m), float(pair_room_m)
+        # Closed buckets (seconds of samples, worst pair error, worst target error), oldest first.
+        self._buckets: list[tuple[float, float, float]] = []
+        self._open = [0.0, 0.0, 0.0]
+        self._last_t: float | None = None
+
+    def add(self, t: float, pos_enu: ArrayLike, setpoints_enu: ArrayLike, goals_enu: ArrayLike,
+            target_enu: ArrayLike, d1_m: float, d2_m: float) -> None:
+        """One sample at ``t`` (s): the team's positions, setpoints and goals (N, 3) m, the target (3,) m.
+
+        The setpoints are the ones commanded for ``t`` (the errors are the vehicles' tracking,
+        ``inward_errors`` of the positions about them); the goals say who holds formation and,
+        with ``d1_m`` and ``d2_m`` (the distances the goals were designed for, m, margins included),
+        which constraints are active. Measured against the setpoints, not the goals, so that a
+        re-designed formation (goals that jump when a margin grows) is not taken for an error.
+        """
+        x = np.asarray(pos_enu, float).reshape(-1, 3)
+        sp = np.asarray(setpoints_enu, float).reshape(-1, 3)
+        g = np.asarray(goals_enu, float).reshape(-1, 3)
+        tgt = np.asarray(target_enu, float).reshape(3)
+        dt = 0.0 if self._last_t is None else min(max(t - self._last_t, 0.0), 0.1)
+        self._last_t = t
+        if not all(np.all(np.isfinite(a)) for a in (x, sp, g, tgt)):
+            return
+        holding = np.linalg.norm(x - g, axis=1) <= self.in_formation_m
+        if not holding.any():
+            return
+        r, r_pair = inward_errors(x, sp, tgt)
+        active_t = holding & (np.linalg.norm(g - tgt, axis=1) <= d2_m + self.active_m)
+        pair_dist = np.linalg.norm(g[:, None] - g[None], axis=-1)
+        active_p = holding[:, None] & holding[None, :] & (pair_dist <= d1_m + self.active_m)
+        np.fill_diagonal(active_p, False)
+        o = self._open
+        o[0] += dt
+        o[1] = max(o[1], float(r_pair[active_p].max(initial=0.0)))
+        o[2] = max(o[2], float(r[active_t].max(initial=0.0)))
+        if o[0] >= self._BUCKET_S:
+            self._buckets.append((o[0], o[1], o[2]))
+            self._open = [0.0, 0.0, 0.0]
+            total = sum(b[0] for b in self._buckets)
+            while self._buckets and total - self._buckets[0][0] >= self.window_s:
+                total -= self._buckets.pop(0)[0]
+
+    @property
+    def samples_s(self) -> float:
+        """Seconds of samples the bounds hold (at most about ``window_s``)."""
+        return sum(b[0] for b in self._buckets) + self._open[0]
+
+    @property
+    def earned(self) -> bool:
+        """Whether enough samples came for the margins to be the team's own (``min_samples_s``)."""
+        return self.samples_s >= self.min_samples_s
+
+    def bounds(self) -> tuple[float, float]:
+        """The worst inward errors over the window, m: (pairs, towards the target)."""
+        parts = [*self._buckets, tuple(self._open)]
+        return max(b[1] for b in parts), max(b[2] for b in parts)
+
+    def filter_margins(self) -> tuple[float, float]:
+        """What the safety filter keeps beyond d1 and d2 now, m (class docstring)."""
+        top_pair, top_target = max(self.cap_m - self.pair_room_m, 0.0), self.cap_m / self.gain
+        if not self.earned:
+            return top_pair, top_target
+        b_pair, b_target = self.bounds()
+        return min(max(b_pair, self.pair_floor_m), top_pair), min(b_target, top_target)
+
+    def margins(self) -> tuple[float, float]:
+        """The goals' margins beyond d1 and d2, m: ``cap_m`` for both until ``earned``."""
+        if not self.earned:
+            return self.cap_m, self.cap_m
+        f_pair, f_target = self.filter_margins()
+        return self._quantised(f_pair + self.pair_room_m), self._quantised(self.gain * f_target)
+
+    def _quantised(self, m: float) -> float:
+        m = min(max(m, self.floor_m), self.cap_m)
+        return min(math.ceil(m / self.step_m - 1e-9) * self.step_m, self.cap_m)

@@ -24,8 +24,29 @@ offsets (a ``gcs.core.formation.FormationService``, such as
 first formation of 50 vehicles takes seconds); until its formation arrives the
 members that had a place keep it and the others hold where they are.
 
-Detection window: it opens at the first tick with a non-empty team (the
-interception starts) and the deadline counts from there. A count batch enters
+Formation frame and margins (beyond the paper): the goals are placed on a smoothed estimate
+of the target (``planner.target_filter_s``, ``gcs.core.planner.TargetEstimate``), and with
+``planner.formation_frame = "target"`` the offsets turn with the target's course (lagged by a
+second): the optimum of eq. (4) without obstacles is any turn of it about the vertical through
+the target, so one that fits beside a box the target circles keeps fitting, lap after lap,
+where offsets fixed in ENU were pushed round by the QP's obstacle rows every lap and their
+members queued behind each other. The QP is linearised about the last formation turned by the
+target's turn since, and the goals get the formation's own motion (``formation_goals``) as
+velocity and acceleration feed-forward. With ``safety.earn_margin`` the formation is designed
+at d1 and d2 plus the margins the team has earned (``gcs.core.safety.TrackingBound``: from the
+members' positions against the setpoints commanded for the same instant, while they hold
+their goals), and the safety filter keeps d1 and d2 plus the worst error shown; a margin that
+grows is taken at once, one that shrinks by 5 mm per 0.1 s, and before any is earned the
+goals keep ``safety.tracking_margin_m``.
+
+Detection window: with ``planner.window_opens = "formation"`` it opens once every member of
+the team is within ``planner.formation_tolerance_m`` of its goal in the formation it will hold
+(the margins earned and the goals no longer closing in on them), or ``planner.max_approach_s``
+after the team's first tick, whichever comes first: the paper's T starts once "the MAV have
+fallen into formation around their moving target", and the approach phase "does not
+significantly contribute to the statistic". With ``"team"`` it opens at the first tick with a
+non-empty team. The deadline counts from the opening; count batches from before it are
+refused as ``before_window``. A count batch enters
 the LRT with the mean SNR over its interval, computed from the vehicle's
 recorded trajectory and the target track (for batch counts that is the exact
 likelihood ratio of eq. (2c)'s Poisson rates), and the cross-section χ (eq. 1)
@@ -93,7 +114,16 @@ from gcs.core.detection import DetectionModel
 from gcs.core.formation import FormationResult, FormationService, FormationSolver
 from gcs.core.fusion import FusionState, FusionStatus, LrtFusion, mean_mu_over_interval
 from gcs.core.params import StationConfig
-from gcs.core.planner import FleetPlanner, PlannerOutput, PlannerParams
+from gcs.core.planner import (
+    FleetPlanner,
+    PlannerOutput,
+    PlannerParams,
+    TargetEstimate,
+    TargetState,
+    formation_goals,
+    rotate_z,
+)
+from gcs.core.safety import TrackingBound
 from protocol.topics import CountBatch, Detection, Formation, NonNeg, SysId, TargetTrack
 
 __all__ = ["BATCH_HZ", "CLOCK_TOLERANCE_S", "LOG_PERIOD_S", "RATE_BURST", "RATE_HEADROOM", "GroundStation",
@@ -102,6 +132,14 @@ __all__ = ["BATCH_HZ", "CLOCK_TOLERANCE_S", "LOG_PERIOD_S", "RATE_BURST", "RATE_
 log = logging.getLogger(__name__)
 
 Vec3 = tuple[float, float, float]
+_SolverKey = tuple[int, float, float, float]  # team size, d1, d2, obstacle clearance (m)
+_SHRINK_PERIOD_S = 0.1  # an earned margin shrinks by at most one quantum this often
+# Goals keep this much more than the planner's inflation (plus the margin) from obstacles: within
+# about v / alpha_static of the inflated obstacle the static barriers brake a member flying past
+# it, and a formation circling a box lost its member on the box's side each lap (lockstep: 0.3-0.6 m
+# off its goal; docs/benchmarks.md).
+_GOAL_OBSTACLE_ROOM_M = 0.3
+_MAX_SETPOINT_AGE_S = 0.2  # a member's last setpoint is carried at most this far to compare
 
 _HISTORY_S = 60.0
 _IN_FORMATION_M = 0.3
@@ -289,8 +327,29 @@ class GroundStation:
         # at the first batch inside the loop.
         mean_mu_over_interval(0.0, 1.0, np.zeros(1), np.zeros((1, 3)), np.zeros(1), np.ones((1, 3)),
                               self.model)
-        self._solvers: dict[int, FormationSolver | Callable[[], FormationSolver]] = {}
+        # Inline: one solver per team size, re-designed in place when an earned margin moves
+        # (FormationSolver.set_distances). With a worker: one per (team size, d1, d2, obstacle
+        # clearance), built there and started from the goals flown (the margins are quantised).
+        self._solvers: dict[int, FormationSolver] = {}
+        self._designs: dict[int, _SolverKey] = {}
+        self._builds: dict[_SolverKey, Callable[[], FormationSolver]] = {}
+        self._solver_key: _SolverKey | None = None
         self._assigner = Assigner(margin=p.assignment_margin_m2)
+        self._target_est = TargetEstimate(p.target_filter_s)
+        self._turning = p.formation_frame == "target"
+        # The course (rad) the offsets of self._last, self._offsets and each worker request are
+        # expressed at: offsets turn with the target by its course since (formation_frame).
+        self._last_heading = 0.0
+        self._offsets_heading = 0.0
+        self._submitted: dict[Vec3, float] = {}
+        self._earned = (TrackingBound(safety.tracking_margin_m, safety.min_tracking_margin_m,
+                                      in_formation_m=_IN_FORMATION_M)
+                        if safety.earn_margin else None)
+        self._design = (safety.tracking_margin_m, safety.tracking_margin_m)  # margins on d1, d2 now, m
+        self._sent: dict[int, tuple[float, NDArray[np.float64], NDArray[np.float64]]] = {}
+        self._design_changed_at = -math.inf
+        self._team_since: float | None = None
+        self._formed = False
         self._team: tuple[int, ...] = ()
         self._last: FormationResult | None = None
         self._assigned: FormationResult | None = None
@@ -317,6 +376,7 @@ class GroundStation:
     def observe_target(self, track: TargetTrack) -> None:
         """A target track sample (ENU, sender's clock)."""
         self._target.add(track.t, track.pos_enu, track.vel_enu)
+        self._target_est.update(track.t, track.pos_enu, track.vel_enu)
 
     def observe_vehicle(self, sysid: int, t: float, pos_enu: Sequence[float],
                         vel_enu: Sequence[float]) -> None:
@@ -456,8 +516,13 @@ class GroundStation:
         self._now = max(self._now, t)
         active_set = set(active)
         team = tuple(s for s in self.cfg.sysids if s in active_set and self._tracks[s].t)
-        target = self._target_now(t)
-        if team and self._window_start is None and target is not None:
+        target_state = self._target_est.state(t)
+        target = None if target_state is None else (target_state.pos_enu, target_state.vel_enu)
+        if not team:
+            self._team_since, self._formed = None, False
+        elif self._team_since is None:
+            self._team_since = t
+        if team and self._window_start is None and target is not None and self._window_due(t):
             self._window_start = t
             self._fusion = self._new_fusion(t)
             if not self._link_up:
@@ -482,9 +547,13 @@ class GroundStation:
         holding = not self._link_up and self.cfg.safety.on_data_loss == "hold" and not self._returning
         if not holding:
             self._data_hold.clear()
+        # Each planned member's goal velocity and acceleration (m/s, m/s^2): still for a held or
+        # a home goal, the formation's own motion about the target otherwise.
+        goal_vel: dict[int, NDArray[np.float64]] = {}
+        goal_acc: dict[int, NDArray[np.float64]] = {}
+        in_formation_branch = False
         if team and holding:
             planned = team
-            tgt_vel = np.zeros(3)
             _, here, _ = self._latest(team)
             for k, s in enumerate(team):
                 self._goals[s] = self._data_hold.setdefault(s, here[k].copy())
@@ -493,39 +562,51 @@ class GroundStation:
         elif team and (target is not None or self._returning):
             if self._returning:
                 planned = team
-                tgt_vel = np.zeros(3)
                 for s in team:
                     self._goals[s] = self._home[s]
                 formation_payload = Formation(t=t, sysids=list(team),
                                               goals_enu=[_v3(self._goals[s]) for s in team],
                                               status="returning home")
             else:
-                tgt_pos, tgt_vel = target  # type: ignore[misc]
-                result = self._formation(team, tgt_pos)
+                assert target_state is not None
+                tgt_pos = target_state.pos_enu
+                in_formation_branch = True
+                result = self._formation(team, target_state)
+                heading = self._heading(target_state)
                 if result is not None:
                     planned = team
                     if result is not self._assigned:
                         # Eq. (5) for each new formation (the worker's come at most 10 a second);
-                        # in between, the offsets of the last one move with the target.
-                        perm = self._assigner.assign(self._latest(team)[1], tgt_pos + result.offsets)
+                        # in between, the offsets of the last one move (and turn) with the target.
+                        turned = rotate_z(result.offsets, heading - self._last_heading)
+                        perm = self._assigner.assign(self._latest(team)[1], tgt_pos + turned)
                         self._assigned = result
                         self._offsets = {s: result.offsets[perm[k]] for k, s in enumerate(team)}
+                        self._offsets_heading = self._last_heading
                         self._weights = result.weights[perm].tolist()
                     placed = team
-                    goals_enu = tgt_pos + np.array([self._offsets[s] for s in team])
-                    formation_payload = Formation(
-                        t=t, sysids=list(team), goals_enu=[tuple(g) for g in goals_enu.tolist()],
-                        weights=self._weights, status=result.status, solve_ms=result.solve_ms,
-                        pmd_bound=float(result.pmd_bound))
                 else:
                     # The new team's formation is still being solved: the members that had a
                     # place keep it (a subset of a feasible formation is feasible), the rest hold.
                     planned = placed = tuple(s for s in team if s in self._offsets)
+                if planned:
+                    # Offsets as they are now: those of the formation's course, turned by the
+                    # target's turn since (formation_frame = "target"; none for "world").
+                    now = rotate_z(np.array([self._offsets[s] for s in planned]),
+                                   heading - self._offsets_heading)
+                    g_pos, g_vel, g_acc = formation_goals(
+                        target_state, now, target_state.frame_turn_rate_rad_s if self._turning else 0.0)
+                    for k, s in enumerate(planned):
+                        self._goals[s], goal_vel[s], goal_acc[s] = g_pos[k], g_vel[k], g_acc[k]
+                if result is not None:
+                    formation_payload = Formation(
+                        t=t, sysids=list(team), goals_enu=[_v3(self._goals[s]) for s in team],
+                        weights=self._weights, status=result.status, solve_ms=result.solve_ms,
+                        pmd_bound=float(result.pmd_bound))
+                else:
                     formation_payload = Formation(
                         t=t, sysids=list(planned), status="re-planning",
-                        goals_enu=[_v3(tgt_pos + self._offsets[s]) for s in planned])
-                for s in planned:
-                    self._goals[s] = tgt_pos + self._offsets[s]
+                        goals_enu=[_v3(self._goals[s]) for s in planned])
         if self._fusion is not None:
             self._fusion.plan([float(self.model.mu(np.linalg.norm(self._offsets[s]), self._chi[s]))
                                for s in placed])
@@ -534,14 +615,29 @@ class GroundStation:
             # Telemetry is a few ms to a frame old: carry it to now.
             pos = pos + vel * np.clip(t - t_meas, 0.0, _MAX_EXTRAPOLATION_S)[:, None]
             goal_arr = np.asarray([self._goals[s] for s in planned])
-            # The planners keep the formation's d2 (d2 + tracking margin) from the target, as d1.
-            keep_off = None if target is None else (target[0], target[1], self.cfg.safety.formation_d2_m)
-            outs = self._planner.step(dt, planned, pos, vel, goal_arr, np.tile(tgt_vel, (len(planned), 1)),
-                                      self._others(planned), keep_off)
-            near_goal = (np.linalg.norm(pos - goal_arr, axis=1) < _IN_FORMATION_M).tolist()
+            zero = np.zeros(3)
+            vel_arr = np.asarray([goal_vel.get(s, zero) for s in planned])
+            acc_arr = np.asarray([goal_acc.get(s, zero) for s in planned])
+            sep_d1, sep_d2 = self._filter_distances()
+            if in_formation_branch:
+                self._earn(t, planned, pos, goal_arr, target_state)
+            # The safety filter keeps d1 and d2 plus the tracking error shown (or the fixed margin).
+            keep_off = None if target is None else (target[0], target[1], sep_d2)
+            outs = self._planner.step(dt, planned, pos, vel, goal_arr, vel_arr, self._others(planned),
+                                      keep_off, goal_acc_enu=acc_arr, d1_m=sep_d1)
+            dist_goal = np.linalg.norm(pos - goal_arr, axis=1)
+            near_goal = (dist_goal < _IN_FORMATION_M).tolist()
+            if in_formation_branch:
+                # In formation: every member near its goal, in the formation it will hold (the
+                # margins earned and the goals no longer closing in on them).
+                earned = self._earned
+                settled = earned is None or (earned.earned and self._design == earned.margins())
+                self._formed = (planned == team and settled
+                                and bool(np.all(dist_goal <= self.cfg.planner.formation_tolerance_m)))
             for k, (s, goal) in enumerate(zip(planned, goal_arr.tolist(), strict=True)):
                 out = self._guard(outs[k])
                 setpoints[s] = out
+                self._sent[s] = (t, out.pos_enu, out.vel_enu)
                 goals[s] = tuple(goal)
                 phi[s] = float(out.phi)
                 near = near_goal[k]
@@ -570,33 +666,107 @@ class GroundStation:
 
     # ------------------------------------------------------------------ parts
 
-    def _target_now(self, t: float) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
-        latest = self._target.latest()
-        if latest is None:
-            return None
-        t_track, pos, vel = latest
-        # The track is one Zenoh hop old; carry it forward to now (bounded, for a stale track).
-        return pos + vel * min(max(t - t_track, 0.0), 0.5), vel
+    def _window_due(self, t: float) -> bool:
+        """Whether the detection window opens at ``t`` (``planner.window_opens``, module docstring)."""
+        p = self.cfg.planner
+        if p.window_opens == "team" or self._formed:
+            return True
+        return self._team_since is not None and t - self._team_since >= p.max_approach_s
 
-    def _formation(self, team: tuple[int, ...], target_pos: NDArray[np.float64]) -> FormationResult | None:
+    def _earn(self, t: float, ids: tuple[int, ...], pos: NDArray[np.float64], goals: NDArray[np.float64],
+              target: TargetState | None) -> None:
+        """Feed the tracking bound one sample and re-design the formation when a margin moved.
+
+        A margin that grows is taken at once (the errors shown are larger than the formation
+        allows for); one that shrinks by one quantum (5 mm) per 0.1 s at most.
+        """
+        if self._earned is None or target is None:
+            return
+        # The setpoints commanded last, carried to t along their velocity: where each member
+        # was told to be now (None for a member without one, or one too old).
+        sent = [self._sent.get(s) for s in ids]
+        if any(x is None or not 0.0 <= t - x[0] <= _MAX_SETPOINT_AGE_S for x in sent):
+            return
+        sp = np.array([x[1] + x[2] * (t - x[0]) for x in sent])  # type: ignore[index]
+        m1, m2 = self._design
+        s = self.cfg.safety
+        self._earned.add(t, pos, sp, goals, target.pos_enu, s.d1_m + m1, s.d2_m + m2)
+        earned = self._earned.margins()
+        if earned == self._design:
+            return
+        # Up at once; down by one quantum per _SHRINK_PERIOD_S, so the goals close in at a few
+        # centimetres a second and the move itself shows no tracking error.
+        step = self._earned.step_m
+        shrink = t - self._design_changed_at >= _SHRINK_PERIOD_S
+        new = tuple(e if e >= m else (max(e, m - step) if shrink else m)
+                    for e, m in zip(earned, self._design, strict=True))
+        if new != self._design:
+            if new[0] > m1 or new[1] > m2:
+                log.info("tracking margins up to %.3f m on d1, %.3f m on d2 (worst errors shown "
+                         "%.3f, %.3f m)", new[0], new[1], *self._earned.bounds())
+            self._design, self._design_changed_at = new, t  # type: ignore[assignment]
+
+    def _filter_distances(self) -> tuple[float, float]:
+        """d1 and d2 (m) the safety filter keeps: plus the errors shown, or the fixed margin."""
+        s = self.cfg.safety
+        m1, m2 = self._design
+        if self._earned is not None:
+            # The goals are further than the worst error shown; the filter keeps the worst error
+            # itself, so a vehicle that falls into it is stopped before d1 or d2, while at its
+            # goal the filter's rows have room (they bound all the time in a formation designed
+            # at their own distance: docs/benchmarks.md). Never beyond the goals themselves
+            # (their margins shrink step by step; the filter's follow the errors at once).
+            f1, f2 = self._earned.filter_margins()
+            m1, m2 = min(f1, m1), min(f2, m2)
+        return s.d1_m + m1, s.d2_m + m2
+
+    def _design_key(self, n: int) -> _SolverKey:
+        """The formation solver for ``n`` vehicles at the margins now: (n, d1, d2, obstacle clearance)."""
+        s = self.cfg.safety
+        m1, m2 = self._design
+        # Goals stay outside the planner's inflated obstacles, by the tracking margin: a goal
+        # the planner cannot reach sets its vehicle against its neighbours.
+        return (n, round(s.d1_m + m1, 9), round(s.d2_m + m2, 9),
+                round(self.planner_params.clearance_m + max(m1, m2) + _GOAL_OBSTACLE_ROOM_M, 9))
+
+    @property
+    def window_start_s(self) -> float | None:
+        """When the detection window opened (s, station clock), or None before it did."""
+        return self._window_start
+
+    def _formation(self, team: tuple[int, ...], target: TargetState) -> FormationResult | None:
         """The team's formation (eq. 4), placed with ``target + offsets``.
 
         A new result when one was solved, else the last one again (the same object); None while a
-        new team's first one is solved.
+        new team's first one is solved. ``self._last_heading`` is the target's course the
+        result's offsets are expressed at.
         """
         n = len(team)
-        solver = self._solvers.get(n)
-        if solver is None:
-            # Goals stay outside the planner's inflated obstacles, by the tracking margin: a goal
-            # the planner cannot reach sets its vehicle against its neighbours.
-            build = partial(
-                FormationSolver, n, self.cfg.safety.formation_d1_m, self.cfg.safety.formation_d2_m,
-                self._floor, self.model, self.cfg.detection.deadline_s, obstacles=self.cfg.scenario.obstacles,
-                obstacle_clearance_m=self.planner_params.clearance_m + self.cfg.safety.tracking_margin_m)
-            # With a worker, the solver is built there: building one takes longer than many
-            # ticks for a large team (docs/benchmarks.md), a stall of the loop at every change
-            # of the team.
-            solver = self._solvers[n] = build() if self._worker is None else build
+        target_pos = target.pos_enu
+        heading = self._heading(target)
+        key = self._design_key(n)
+        solver: FormationSolver | Callable[[], FormationSolver]
+        redesigned = False
+        if self._worker is None:
+            known = self._solvers.get(n)
+            if known is None:
+                known = self._solvers[n] = self._build(key)()
+            elif self._designs[n] != key:
+                known.set_distances(key[1], key[2], key[3])  # the next step starts from the last
+            solver = known
+            self._designs[n] = key
+        else:
+            # Built in the worker: building one takes longer than many ticks for a large team
+            # (docs/benchmarks.md), a stall of the loop at every change of the team.
+            solver = self._builds.setdefault(key, self._build(key))
+            redesigned = key != self._solver_key
+        self._solver_key = key
+        # Linearised about the last formation turned by the target's turn since, or solved afresh
+        # from it by a new solver (new margins): the goals move on continuously. Unturned and
+        # unchanged, the solver's own last solution is the same point (and its warm start).
+        prev = None
+        if self._last is not None and (redesigned or heading != self._last_heading):
+            prev = target_pos + rotate_z(self._last.offsets, heading - self._last_heading)
         if team != self._team:
             log.info("team is now %s: re-planning the formation for %d vehicle(s)", list(team), n)
             known = [self._goals[s] for s in team if s in self._goals]
@@ -612,20 +782,20 @@ class GroundStation:
                 # there, step() keeps the members that had a place in it and holds the others.
                 self._worker.cancel()
                 self._awaiting = (self._team_gen, team)
-                self._worker.submit(self._awaiting, solver, target_pos, prev)
+                self._submit(self._awaiting, solver, target_pos, prev, heading)
                 return None
         elif self._worker is None:
-            result = solver.solve(target_pos)
+            result = solver.solve(target_pos, prev)
         else:
-            key = (self._team_gen, team)
-            done = self._worker.latest(key)
-            if self._awaiting == key:
+            wkey = (self._team_gen, team)
+            done = self._worker.latest(wkey)
+            if self._awaiting == wkey:
                 if done is None:
                     return None
                 self._awaiting = None
                 log.info("formation for %d vehicle(s) ready: %s in %.0f ms, PMD bound %.3g", n,
                          done.result.status, done.result.solve_ms, done.result.pmd_bound)
-            self._worker.submit(key, solver, target_pos)
+            self._submit(wkey, solver, target_pos, prev, heading)
             if done is None or done.seq == self._seen_seq:
                 assert self._last is not None  # this team's first result was taken before
                 # Offsets of a feasible formation keep d1 and d2 wherever the target is (the
@@ -633,10 +803,32 @@ class GroundStation:
                 return self._last
             self._seen_seq = done.seq
             result = done.result
+            heading = self._submitted.get(_v3(done.target_pos_enu), heading)
         if result.fallback:
             log.warning("formation: %s (holding the last feasible formation)", result.status)
         self._last = result
+        self._last_heading = heading
         return result
+
+    def _heading(self, target: TargetState) -> float:
+        """The course (rad) the formation's offsets are turned to now (``planner.formation_frame``)."""
+        return target.frame_heading_rad if self._turning else 0.0
+
+    def _build(self, key: _SolverKey) -> Callable[[], FormationSolver]:
+        """A picklable builder of the formation solver for ``key`` (n, d1, d2, obstacle clearance)."""
+        return partial(FormationSolver, key[0], key[1], key[2], self._floor, self.model,
+                       self.cfg.detection.deadline_s, obstacles=self.cfg.scenario.obstacles,
+                       obstacle_clearance_m=key[3])
+
+    def _submit(self, key: tuple[int, tuple[int, ...]],
+                solver: FormationSolver | Callable[[], FormationSolver], target_pos: NDArray[np.float64],
+                prev: NDArray[np.float64] | None, heading: float) -> None:
+        """A request to the worker, remembering the course its offsets will be expressed at."""
+        assert self._worker is not None
+        self._worker.submit(key, solver, target_pos, prev)
+        self._submitted[_v3(target_pos)] = heading
+        while len(self._submitted) > 64:
+            self._submitted.pop(next(iter(self._submitted)))
 
     def _guard(self, out: PlannerOutput) -> PlannerOutput:
         """Never command below ``safety.min_altitude_m``: clamp the height, no further descent."""
