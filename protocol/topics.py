@@ -205,7 +205,12 @@ class VehicleState(_Base, frozen=True):
 
 
 class Formation(_Base, frozen=True):
-    """Formation goals (ENU, m) with the vehicle each is assigned to, and solver status."""
+    """Formation goals (ENU, m) with the vehicle each is assigned to, and solver status.
+
+    ``pmd_bound`` is the formation's PMD bound held static for the deadline (eq. 3); ``d1_m`` and
+    ``d2_m`` are the separations (3d), (3e) it was designed at: d1 and d2 plus the tracking
+    margins of the moment (m). All three are null when no solved formation is flown.
+    """
 
     t: float = 0.0
     sysids: list[SysId] = msgspec.field(default_factory=list)
@@ -214,6 +219,8 @@ class Formation(_Base, frozen=True):
     status: str = "none"
     solve_ms: float = 0.0
     pmd_bound: float | None = None
+    d1_m: float | None = None
+    d2_m: float | None = None
 
     def __post_init__(self) -> None:
         if len(self.goals_enu) != len(self.sysids):

@@ -10,6 +10,7 @@ too (``link-stats`` in the processes' logs) and the vehicles' tlogs.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import re
@@ -34,7 +35,9 @@ from conftest import free_port, wait_for
 from ports import free_base
 from pymavlink import mavutil
 
+from gcs.cli.plan import resolve_inputs
 from gcs.config import load_config
+from gcs.core.plan import make_plan
 from gcs.service.demo import stop_process
 from protocol.mavlink import mavlink, parse_endpoint
 
@@ -114,10 +117,10 @@ def _hot_config(tmp_path: Path) -> Path:
     return path
 
 
-def _plan_pmd(config: Path) -> float:
-    out = subprocess.run([GCS, "plan", "--config", str(config), "--json"], capture_output=True, text=True,
-                         timeout=120, check=True)
-    return float(json.loads(out.stdout)["qp"]["pmd_bound"])
+def _plan_pmd(config: Path, d1_m: float, d2_m: float) -> float:
+    """The QP bound ``gcs plan`` gives for ``config``, at separations ``d1_m`` and ``d2_m``."""
+    inputs = dataclasses.replace(resolve_inputs(config, None, None, None), d1_m=d1_m, d2_m=d2_m)
+    return float(make_plan(inputs, starts=1).qp.pmd_bound)
 
 
 def _check_safety(summary: dict, d1: float, d2: float) -> None:
@@ -150,9 +153,14 @@ def test_hot_demo_decides_radioactive_and_a_plain_client_decodes_every_key(tmp_p
     assert summary["pfa_bound"] <= 1e-3
     cfg = load_config(config)
     _check_safety(summary, cfg.safety.d1_m, cfg.safety.d2_m)
-    # The flown formation is the plan's optimum, up to the obstacle rows active where the
-    # target was at the decision (a networked run decides at a slightly different place each time).
-    ratio = summary["formation_pmd_bound"] / _plan_pmd(config)
+    # The flown formation is the plan's optimum at the separations it was designed at (d1, d2 plus
+    # the margins the team earned: less than gcs plan's fixed margin), up to the obstacle rows
+    # active where the target was at the decision (a networked run decides at a slightly
+    # different place each time).
+    d1_f, d2_f = summary["formation_d1_m"], summary["formation_d2_m"]
+    assert cfg.safety.d1_m < d1_f <= cfg.safety.formation_d1_m, summary
+    assert cfg.safety.d2_m < d2_f <= cfg.safety.formation_d2_m, summary
+    ratio = summary["formation_pmd_bound"] / _plan_pmd(config, d1_f, d2_f)
     assert 0.99 <= ratio <= 1.1, ratio
     for name in ("vehicle-1.tlog", "vehicle-2.tlog", "vehicle-3.tlog", "zenoh.jsonl", "report.html",
                  "top_view.png", "inter_vehicle.png", "vehicle_target.png", "navigation.png",

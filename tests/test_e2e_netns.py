@@ -21,17 +21,18 @@ The mission is flown twice, vehicle clocks at 0 s, then 5 s ahead of the ground'
 batches on the sender's clock, and the station refuses a batch ending in its future; on a field
 network the hosts' clocks do not agree, so the station maps each vehicle's time to its own
 (MAVLink TIMESYNC and SYSTEM_TIME). The offset run must decide as the 0 s run does: the same
-decision, the same LRT statistic over the window's end (``FORMATION_S``) within
-``STAT_REL_TOL``, no batch refused as ``future`` and no more gaps.
+decision, the same LRT statistic within ``STAT_REL_TOL``, no batch refused as ``future`` and no more gaps.
 
 Why the comparison can be tight, and how tight. The target is cold (``--cold``) and with
 ``SIM_SEED`` no background count falls in the first 90 s of simulated time, so the statistic is
 the LRT's drift alone, -beta * sum((mu_bar - 1) * dt) over the window's batches (mu of eq. 2c): a
 function of the distances at which the station places the detectors. The target stands still
 at the origin of the paper's world (``STATIC_TARGET``, 2.5 m from the spawn points) and the
-vehicles come up together (``gcs serve`` starts once every simulator is up), so every run flies
-the same approach and formation through the window and the statistic is nearly a constant of
-the configuration: one batch of the ~600 missing moves it by ~0.2 %. ``STAT_REL_TOL`` is taken
+vehicles come up together (``gcs serve`` starts once every simulator is up). The window opens
+once the team holds its formation (``planner.window_opens = "formation"``), designed at the fixed
+tracking margin (``safety.earn_margin = false``), so every run flies the same formation through
+the window and the statistic is nearly a constant of the configuration: one batch of the ~600
+missing moves it by ~0.2 %. ``STAT_REL_TOL`` is taken
 from measured runs (its docstring). The decision is "not_radioactive" at the deadline
 (``SOURCE_A``, ``sequential = false``).
 
@@ -93,8 +94,8 @@ SOURCE_A = 5e5
 """The source the LRT tests for (``detection.a``; configs/sim.toml: 1.7e4, ~5 uCi). A cold window
 ends "not_radioactive" only with a PMD bound within ``detection.max_pmd`` (0.05), else
 "inconclusive"; for configs/sim.toml's source ``gcs plan`` gives 64 s for that bound, for this
-one (~150 uCi) 1.6 s of the formation held, so a short window reaches it even when the team
-spends most of it on the approach (the window opens at take-off), and the test stays short.
+one (~150 uCi) 1.6 s of the formation held, so a short window reaches it and the test stays
+short.
 The simulator is cold: this changes the hypothesis, not the counts."""
 STATIC_TARGET = """
 [target]
@@ -109,18 +110,10 @@ speed_m_s = 0.0
 turn_rate_rad_s = 0.0
 """
 """The target, standing still 2.5 m from the first three spawn points, 3.2 m clear of every box."""
-FORMATION_S = 6.0
-"""The end of the window the two runs are compared over (s): the team is in formation by then in
-both (it forms 5-7 s into the window, which opens at take-off, on an idle machine and up to
-~12 s in on one loaded by other suites, hence the 20 s window). Before that it is on its
-approach, and how much of the approach falls in the window moves with the vehicles' bring-up,
-a few tenths of a second apart between runs: the whole window's statistics came 2.7 %, 5.5 % and
-18.8 % apart in measured pairs, for reasons that have nothing to do with the clocks."""
 STAT_REL_TOL = 0.05
-"""The two runs' statistics over the last ``FORMATION_S`` differ by at most this fraction of the
-larger: the same formation around the same standing target gathers the same evidence, and one
-batch of the ~180 in that stretch moves it by ~0.6 %. A lost or refused batch is caught by the
-gap and refusal checks besides."""
+"""The two runs' statistics differ by at most this fraction of the larger: the same formation
+around the same standing target gathers the same evidence (measured pairs: 0.7 %). A lost or
+refused batch is caught by the gap and refusal checks besides."""
 
 
 @pytest.fixture
@@ -177,7 +170,11 @@ def _config(path: Path, topo: Topology, ports: Ports, scenario: Path) -> Path:
              "a = 1.7e4 ": f"a = {SOURCE_A:g} ",
              # The deadline rule only: the sequential one would decide "not_radioactive" a few
              # seconds into the formation, where the statistic crosses its bound, whatever the run.
-             "sequential = true": "sequential = false"}
+             "sequential = true": "sequential = false",
+             # Fixed margins: margins earned in real time follow the tracking errors each run
+             # happens to show, and a margin that moves re-shapes the formation inside the window;
+             # the two runs are to differ by their clocks alone.
+             "earn_margin = true ": "earn_margin = false "}
     for k in range(1, N + 1):
         edits[f'endpoint = "udpin:127.0.0.1:{14540 + k - 1}"'] = \
             f'endpoint = "udpin:{topo.ground_addr(k)}:{ports.gcs_mav(k)}"'
@@ -359,15 +356,6 @@ def _check_hosts(r: Run, topo: Topology) -> None:
         assert re.search(rf"pinned to {a}:{r.ports.relay_mav(k)}\b", sitl_log), sitl_log[-3000:]
 
 
-def _formation_statistic(run: Run) -> float:
-    """What the LRT gathered over the window's last ``FORMATION_S``: the final statistic less the
-    statistic at ``deadline - FORMATION_S`` (the last sample before it, elapsed seconds)."""
-    at = DEADLINE_S - FORMATION_S
-    before = [d for d in run.detections if d.elapsed_s <= at and d.decision == "pending"]
-    assert before and before[-1].elapsed_s > at - 0.5, (at, [d.elapsed_s for d in run.detections][:50])
-    return run.final.statistic - before[-1].statistic
-
-
 @pytest.mark.timeout(240)
 def test_three_hosts_decide_alike_with_and_without_a_vehicle_clock_offset(topology: Topology,
                                                                             tmp_path: Path) -> None:
@@ -384,7 +372,7 @@ def test_three_hosts_decide_alike_with_and_without_a_vehicle_clock_offset(topolo
             r.finish()
     summary = {"wall_s": round(time.monotonic() - t_start, 1), "runs": [
         {"offset_s": r.offset_s, "statistic": r.final.statistic,
-         "formation_statistic": _formation_statistic(r), "decision": r.final.decision,
+         "decision": r.final.decision,
          "decided_at_s": r.final.decided_at_s, "gaps": r.final.gaps, "refused": r.final.refused,
          "reason": r.final.reason, "exit_codes": r.exit_codes, "veth": r.veth,
          "timings": {k: round(v, 2) for k, v in r.timings.items()}} for r in runs]}
@@ -397,6 +385,6 @@ def test_three_hosts_decide_alike_with_and_without_a_vehicle_clock_offset(topolo
         _check_hosts(r, topology)
     base, shifted = runs
     assert shifted.final.decision == base.final.decision, summary
-    s0, s1 = (_formation_statistic(r) for r in runs)
+    s0, s1 = (r.final.statistic for r in runs)
     assert abs(s1 - s0) <= STAT_REL_TOL * max(abs(s0), abs(s1)), (s0, s1, summary)
     assert shifted.final.gaps <= base.final.gaps, summary

@@ -383,8 +383,14 @@ def test_a_fusion_refuses_a_state_of_another_test_or_one_that_does_not_hold_toge
 
 
 @pytest.fixture(scope="module")
-def cfg() -> DeploymentConfig:
-    return load_config(ROOT / "configs" / "sim.toml")
+def cfg(tmp_path_factory: pytest.TempPathFactory) -> DeploymentConfig:
+    """configs/sim.toml with the window opening at the team's first tick: ``_flown``'s team hovers
+    where it spawned, never in formation."""
+    text = (ROOT / "configs" / "sim.toml").read_text()
+    assert 'window_opens = "formation"' in text
+    path = tmp_path_factory.mktemp("cfg") / "sim.toml"
+    path.write_text(text.replace('window_opens = "formation"', 'window_opens = "team"'))
+    return load_config(path)
 
 
 def _flown(cfg: DeploymentConfig, t: float, seconds: float) -> tuple[GroundStation, float]:
@@ -549,6 +555,10 @@ def _e2e_config(tmp_path: Path, base: int, zenoh_ep: str) -> Path:
     text = text.replace("a = 1.7e4", f"a = {SOURCE_A:g}")
     text = text.replace("deadline_s = 50.0", f"deadline_s = {DEADLINE_S}")
     text = text.replace("sequential = true", "sequential = false")
+    # The window opens at the team's first tick, as the restart is timed against it (not once the
+    # team holds the formation it earned, some 10 s later).
+    assert 'window_opens = "formation"' in text
+    text = text.replace('window_opens = "formation"', 'window_opens = "team"')
     path = tmp_path / "takeover.toml"
     path.write_text(text)
     return path

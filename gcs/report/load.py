@@ -177,6 +177,7 @@ class RunData:
     detection: DetectionSeries
     formation_t_s: FloatArray
     formation_pmd_bound: FloatArray
+    formation_d_m: FloatArray
     counts: Mapping[int, CountStats]
     liveliness: tuple[tuple[float, str, bool], ...]
     zenoh_samples: Mapping[str, int]
@@ -419,6 +420,8 @@ def _read_zenoh(path: Path, directory: Path, fleet: str | None, vehicles: dict[i
         formation_t_s=np.array([t for t, _ in forms], float),
         formation_pmd_bound=np.array([math.nan if p.pmd_bound is None else p.pmd_bound for _, p in forms],
                                      float),
+        formation_d_m=np.array([[math.nan if d is None else d for d in (p.d1_m, p.d2_m)] for _, p in forms],
+                               float).reshape(-1, 2),
         counts=count_stats, liveliness=tuple(sorted(live)), zenoh_samples=dict(sorted(by_kind.items())),
         zenoh_malformed=malformed, warnings=tuple(warnings),
     )

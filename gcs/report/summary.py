@@ -250,6 +250,7 @@ def summarize(run: RunData, d1_m: float, d2_m: float, *, scenario: str | None = 
     radioactive = {"radioactive": True, "not_radioactive": False}.get(decision)
     link = run.detection.data_link_up
     down_spans = np.diff(run.detection.t_s)[~link[:-1]] if link.size else np.zeros(0)
+    solved = np.flatnonzero(np.isfinite(run.formation_pmd_bound))  # samples of a solved formation
 
     def at(col: int) -> float:
         return round(float(g.grid_s[col] - t0), 6)
@@ -279,8 +280,9 @@ def summarize(run: RunData, d1_m: float, d2_m: float, *, scenario: str | None = 
         "data_link_up": last.data_link_up if last is not None else None,
         "data_link_losses": int(np.sum(link[:-1] & ~link[1:])) + int(link.size > 0 and not link[0]),
         "data_link_down_s": round(float(down_spans.sum()), 6),
-        "formation_pmd_bound": float(fin[-1]) if (fin := run.formation_pmd_bound[
-            np.isfinite(run.formation_pmd_bound)]).size else None,
+        "formation_pmd_bound": float(run.formation_pmd_bound[solved[-1]]) if solved.size else None,
+        "formation_d1_m": _num(run.formation_d_m[solved[-1], 0]) if solved.size else None,
+        "formation_d2_m": _num(run.formation_d_m[solved[-1], 1]) if solved.size else None,
     }
 
     both = _argmin(g.inter_m, g.both_airborne)
