@@ -245,11 +245,37 @@ def test_bad_key_expressions_are_400(fleet: dict[str, Any], path: str, why: str)
     assert fleet["proc"].poll() is None
 
 
-def test_index_page_lists_keys_from_the_stream(fleet: dict[str, Any]) -> None:
+PAGE_FILES = ("main.js", "model.js", "draw.js", "dashboard.css")
+
+
+def test_index_page_and_its_modules(fleet: dict[str, Any]) -> None:
     status, ctype, body = get(fleet["port"], "/")
     assert status == 200 and ctype.startswith("text/html")
-    assert "EventSource" in body and f"{KEYS.prefix}/**" in body and "coming" in body
-    assert "http://" not in body and "https://" not in body  # no external fetches
+    assert f'content="{KEYS.prefix}"' in body and 'type="module" src="/static/main.js"' in body
+    texts = [body]
+    for name in PAGE_FILES:
+        status, ctype, text = get(fleet["port"], f"/static/{name}")
+        assert status == 200, name
+        assert ctype.startswith("text/css" if name.endswith(".css") else "text/javascript"), ctype
+        texts.append(text)
+    assert "new EventSource(" in texts[1]
+    for text in texts:
+        assert "http://" not in text and "https://" not in text  # nothing fetched from elsewhere
+    for bad in ("/static/nope.js", "/static/..%2Fserver.py", "/static/server.py"):
+        status, _, text = get(fleet["port"], bad)
+        assert status == 404 and text.startswith("error: "), bad
+
+
+def test_scenario_and_replay_endpoints_of_a_live_dashboard(fleet: dict[str, Any]) -> None:
+    status, ctype, body = get(fleet["port"], "/scenario.json")
+    assert status == 200 and ctype.startswith("application/json")
+    world = json.loads(body)
+    # No --config: the built-in paper world with the default separations.
+    assert world["name"] == "paper" and (world["d1_m"], world["d2_m"]) == (1.5, 0.5)
+    assert world["workspace"] == {"min": [-15.0, -15.0, 0.0], "max": [15.0, 15.0, 10.0]}
+    assert len(world["obstacles"]) == 8 and world["obstacles"][0]["kind"] == "box"
+    status, _, body = get(fleet["port"], "/replay.json")
+    assert status == 404 and body.startswith("error: ")
 
 
 def test_slow_client_does_not_block_a_fast_one(fleet: dict[str, Any]) -> None:

@@ -12,6 +12,13 @@ and goes to
 A stream writes from its own bounded queue: a client that reads slowly loses its oldest events
 (counted, and told so in an SSE comment line, which ``EventSource`` ignores) and never holds up
 the others or the subscriber. The server never publishes.
+
+Beside the key space it serves the page (``GET /`` and ``GET /static/<file>``, ES modules), the
+world the fleet flies in (``GET /scenario.json``: ``scenario_view``; 404 when not configured,
+and the page fits its view to the data, as it must against a real ``zenohd``), and, when it
+replays a recorded run instead of subscribing (``DashboardSettings.recording``,
+``gcs.dashboard.replay``), the recording's span (``GET /replay.json``, 404 when live). A replay
+opens no Zenoh session; its streams take ``?t=<s>&speed=<x>`` (``gcs.dashboard.replay``).
 """
 
 from __future__ import annotations
@@ -23,16 +30,20 @@ import contextlib
 import importlib.resources
 import json
 import logging
+import math
 import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import msgspec
 import zenoh
 from aiohttp import web
 
+from gcs.dashboard.replay import MAX_SPEED, Recording
 from protocol.session import TlsFiles, open_session, session_config
 from protocol.topics import FleetKeys
+from protocol.world import Scenario
 
 __all__ = [
     "Dashboard",
@@ -41,6 +52,7 @@ __all__ = [
     "KeyExprError",
     "parse_key_expr",
     "rest_sample",
+    "scenario_view",
     "sse_event",
 ]
 
@@ -51,6 +63,9 @@ QUEUE_EVENTS = 512
 KEEPALIVE_S = 15.0
 """Idle time after which a stream writes an SSE comment (finds closed connections, keeps proxies open)."""
 
+_STATIC_RE = re.compile(r"^[a-z0-9_-]+\.(js|css)$")
+_CONTENT_TYPES = {"js": "text/javascript", "css": "text/css"}
+_CATCH_UP_CHUNK = 256  # events a replay's catch-up writes at once
 _JSON_ENCODINGS = ("application/json", "text/json")
 _TEXT_ENCODINGS = ("text/plain", "zenoh/string")
 
@@ -92,6 +107,27 @@ def sse_event(kind: str, obj: dict[str, Any]) -> bytes:
     """One Server-Sent Event: ``event: <kind>`` and one ``data:`` line of compact JSON."""
     data = json.dumps(obj, separators=(",", ":"), ensure_ascii=False)
     return f"event: {kind}\ndata: {data}\n\n".encode()
+
+
+def scenario_view(scenario: Scenario, d1_m: float, d2_m: float) -> dict[str, Any]:
+    """What ``GET /scenario.json`` answers: the world's geometry and the separations the rings show.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The world the fleet flies in (``protocol.world``).
+    d1_m, d2_m : float
+        The inter-vehicle and vehicle-target separations (``safety.d1_m``, ``safety.d2_m``).
+
+    Returns
+    -------
+    dict
+        ``name``, ``workspace`` (``min``, ``max``), ``obstacles`` (each with its ``kind``),
+        ``spawns``, ``d1_m``, ``d2_m``: ENU metres, plain JSON.
+    """
+    return {"name": scenario.name, "workspace": msgspec.to_builtins(scenario.workspace),
+            "obstacles": msgspec.to_builtins(scenario.obstacles),
+            "spawns": msgspec.to_builtins(scenario.spawns), "d1_m": d1_m, "d2_m": d2_m}
 
 
 class KeyExprError(ValueError):
@@ -211,6 +247,12 @@ class DashboardSettings:
         The HTTP address; port 0 picks a free one.
     queue_events : int
         Per-stream queue length.
+    scenario : dict or None
+        What ``GET /scenario.json`` answers (``scenario_view``); None: 404.
+    recording : Recording or None
+        Replay this recording instead of subscribing (no Zenoh session; ``connect`` unused).
+    speed : float
+        A replay stream's pace, times the recorded one, when its URL does not say.
     """
 
     fleet: str
@@ -219,6 +261,9 @@ class DashboardSettings:
     host: str = "127.0.0.1"
     port: int = 7480
     queue_events: int = QUEUE_EVENTS
+    scenario: dict[str, Any] | None = None
+    recording: Recording | None = None
+    speed: float = 1.0
 
 
 class Dashboard:
@@ -233,14 +278,39 @@ class Dashboard:
         self._session: zenoh.Session | None = None
         self._declared: list[Any] = []
         self.address: tuple[str, int] | None = None
+        rec = settings.recording
+        self._encoded = [] if rec is None else [sse_event(ev.kind, ev.obj) for ev in rec.events]
 
     # -- HTTP
     def app(self) -> web.Application:
-        """The aiohttp application: ``/`` (the page) and ``/{keyexpr}`` (snapshot or stream)."""
+        """The aiohttp application: the page, its files, the world, the replay's span, the key space."""
         app = web.Application()
         app.router.add_get("/", self._index)
+        app.router.add_get("/static/{name}", self._static)
+        app.router.add_get("/scenario.json", self._scenario)
+        app.router.add_get("/replay.json", self._replay_info)
         app.router.add_get("/{key_expr:.+}", self._key_expr)
         return app
+
+    async def _static(self, request: web.Request) -> web.Response:
+        name = request.match_info["name"]
+        m = _STATIC_RE.match(name)
+        res = importlib.resources.files("gcs.dashboard").joinpath("static", name)
+        if m is None or not res.is_file():
+            return web.Response(status=404, text=f"error: no page file {name!r}\n")
+        return web.Response(text=res.read_text("utf-8"), content_type=_CONTENT_TYPES[m.group(1)],
+                            headers={"Cache-Control": "no-cache"})
+
+    async def _scenario(self, request: web.Request) -> web.Response:
+        if self.settings.scenario is None:
+            return web.Response(status=404, text="error: this dashboard was started without a world\n")
+        return web.json_response(self.settings.scenario)
+
+    async def _replay_info(self, request: web.Request) -> web.Response:
+        rec = self.settings.recording
+        if rec is None:
+            return web.Response(status=404, text="error: this dashboard is live, not a replay\n")
+        return web.json_response({**rec.summary(), "speed": self.settings.speed})
 
     async def _index(self, request: web.Request) -> web.Response:
         page = importlib.resources.files("gcs.dashboard").joinpath("static/index.html").read_text("utf-8")
@@ -253,10 +323,78 @@ class Dashboard:
             ke = parse_key_expr(request.match_info["key_expr"], self.keys.prefix)
         except KeyExprError as exc:
             return web.Response(status=400, text=f"error: {exc}\n")
-        if "text/event-stream" in request.headers.get("Accept", ""):
+        streaming = "text/event-stream" in request.headers.get("Accept", "")
+        rec = self.settings.recording
+        if rec is not None:
+            try:
+                offset, speed = self._replay_query(request)
+            except ValueError as exc:
+                return web.Response(status=400, text=f"error: {exc}\n")
+            if streaming:
+                return await self._replay_stream(request, ke, offset or 0.0, speed)
+            samples = rec.snapshot(ke, offset)
+        elif streaming:
             return await self._stream(request, ke)
-        return web.json_response(self.hub.snapshot(ke),
+        else:
+            samples = self.hub.snapshot(ke)
+        return web.json_response(samples,
                                  dumps=lambda o: json.dumps(o, separators=(",", ":"), ensure_ascii=False))
+
+    def _replay_query(self, request: web.Request) -> tuple[float | None, float]:
+        """A replay request's ``t`` (s into the run, None if absent) and ``speed``, or ``ValueError``."""
+        q = request.query
+        try:
+            offset = float(q["t"]) if "t" in q else None
+            speed = float(q["speed"]) if "speed" in q else self.settings.speed
+        except ValueError:
+            raise ValueError("t and speed must be numbers (?t=<seconds into the run>&speed=<x>)") from None
+        if offset is not None and not (math.isfinite(offset) and offset >= 0):
+            raise ValueError(f"t = {q['t']}: must be a finite number of seconds >= 0")
+        if not (math.isfinite(speed) and 0 < speed <= MAX_SPEED):
+            raise ValueError(f"speed = {speed}: must be above 0 and at most {MAX_SPEED:g}")
+        return offset, speed
+
+    async def _replay_stream(self, request: web.Request, ke: zenoh.KeyExpr, offset: float,
+                             speed: float) -> web.StreamResponse:
+        """Everything before ``offset`` at once, the rest at ``speed``, then keep-alives until closed."""
+        assert self.hub is not None and self.settings.recording is not None
+        rec = self.settings.recording
+        events, encoded = rec.events, self._encoded
+        resp = web.StreamResponse(headers={"Content-Type": "text/event-stream", "Cache-Control": "no-cache",
+                                           "X-Accel-Buffering": "no"})
+        # Registered as a stream only so that shutdown (close_all) ends it; the hub never fills it.
+        stream = self.hub.open_stream(ke)
+        loop = asyncio.get_running_loop()
+        try:
+            await resp.prepare(request)
+            i, n = 0, rec.index_at(offset)
+            while i < n and not stream.closed:
+                j = min(i + _CATCH_UP_CHUNK, n)
+                chunk = b"".join(encoded[k] for k in range(i, j) if ke.intersects(events[k].key_expr))
+                if chunk:
+                    await resp.write(chunk)
+                i = j
+            wall0, rec0 = loop.time(), rec.start + offset
+            while not stream.closed:
+                due = loop.time()
+                chunk = b""
+                while i < len(events) and wall0 + (events[i].t - rec0) / speed <= due:
+                    if ke.intersects(events[i].key_expr):
+                        chunk += encoded[i]
+                    i += 1
+                wait = KEEPALIVE_S if i >= len(events) else min(
+                    KEEPALIVE_S, wall0 + (events[i].t - rec0) / speed - loop.time())
+                if chunk:
+                    await resp.write(chunk)
+                elif wait >= KEEPALIVE_S:
+                    await resp.write(b": keep-alive\n\n")
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(stream.wake.wait(), max(wait, 0.0))
+        except ConnectionResetError:  # the client went away: a seek, a pause, a closed tab
+            pass
+        finally:
+            self.hub.close_stream(stream)
+        return resp
 
     async def _stream(self, request: web.Request, ke: zenoh.KeyExpr) -> web.StreamResponse:
         assert self.hub is not None
@@ -289,7 +427,10 @@ class Dashboard:
 
     # -- life cycle
     async def start(self) -> tuple[str, int]:
-        """Listen on HTTP, then open the Zenoh session (in a thread) and subscribe; the bound address."""
+        """Listen on HTTP, then open the Zenoh session (in a thread) and subscribe; the bound address.
+
+        A replay (``settings.recording``) opens no session.
+        """
         loop = asyncio.get_running_loop()
         self.hub = Hub(loop, self.settings.queue_events)
         self._runner = web.AppRunner(self.app(), shutdown_timeout=2.0, handle_signals=False)
@@ -298,7 +439,8 @@ class Dashboard:
         await site.start()
         sock = site._server.sockets[0]  # type: ignore[union-attr]
         self.address = sock.getsockname()[:2]
-        await asyncio.to_thread(self._open_zenoh)
+        if self.settings.recording is None:
+            await asyncio.to_thread(self._open_zenoh)
         return self.address
 
     def _open_zenoh(self) -> None:
