@@ -345,3 +345,118 @@ def test_parse_key_expr() -> None:
     for bad in ("radswarm/*/detection", "x" * 2000, "a?b"):
         with pytest.raises(KeyExprError):
             parse_key_expr(bad, KEYS.prefix)
+
+
+# --------------------------------------------------------------------------- replay
+
+
+def _recording(run_dir: Path) -> list[dict[str, Any]]:
+    """A small zenoh.jsonl as the recorder writes it: a token, states, a detection, damage."""
+    t0 = 1765700000.0
+    lines = [
+        {"t": t0, "key": KEYS.alive("gcs"), "alive": True},
+        *({"t": t0 + 0.5 * k, "key": KEYS.state(1),
+           "payload": json.loads(encode(msgspec.structs.replace(STATE, t=float(k))))} for k in range(5)),
+        {"t": t0 + 1.0, "key": KEYS.detection, "raw": "{brok", "error": "not JSON"},
+        {"t": t0 + 2.5, "key": KEYS.alive("gcs"), "alive": False},
+    ]
+    run_dir.mkdir(parents=True, exist_ok=True)
+    text = "\n".join(json.dumps(r) for r in lines)
+    # Damage the replay skips and counts: a cut line, a line of another fleet, a line without t.
+    text += '\n{"t": 1765700003.0, "key": "radswarm/dashte\n'
+    text += json.dumps({"t": t0 + 3.0, "key": "radswarm/other/formation", "payload": {}}) + "\n"
+    text += json.dumps({"key": KEYS.formation, "payload": {}}) + "\n"
+    (run_dir / "zenoh.jsonl").write_text(text)
+    return lines
+
+
+@pytest.fixture(scope="module")
+def replay(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    tmp = tmp_path_factory.mktemp("replay")
+    lines = _recording(tmp / "run")
+    port = free_port(socket.SOCK_STREAM)
+    log = tmp / "replay.log"
+    proc = subprocess.Popen([str(BIN / "gcs"), "dashboard", "--replay", str(tmp / "run"), "--speed", "10",
+                             "--dashboard", f"127.0.0.1:{port}"],
+                            stdout=log.open("wb"), stderr=subprocess.STDOUT)
+
+    def up() -> bool:
+        assert proc.poll() is None, log.read_text()
+        try:
+            return get(port, "/replay.json")[0] == 200
+        except OSError:
+            return False
+
+    try:
+        wait_for(up, 10.0, 0.05, "the replay to answer")
+        yield {"port": port, "proc": proc, "log": log, "lines": lines}
+    finally:
+        stop_process(proc, 10.0)
+
+
+def test_replay_counts_the_lines_it_skips(replay: dict[str, Any]) -> None:
+    out = replay["log"].read_text()
+    assert "warning: " in out and "3 line(s) skipped" in out and "Traceback" not in out
+    assert "replaying" in out and "at 10x" in out
+    info = json.loads(get(replay["port"], "/replay.json")[2])
+    assert info["events"] == len(replay["lines"]) and info["skipped"] == 3
+    assert info["duration"] == 2.5 and info["speed"] == 10.0 and info["fleet"] == FLEET
+
+
+def test_replay_streams_the_rest_plugins_events_at_its_pace(replay: dict[str, Any]) -> None:
+    reader = SseReader(replay["port"], f"/{KEYS.prefix}/**")
+    try:
+        got = [reader.next(5.0) for _ in replay["lines"]]
+        assert [k for k, _ in got] == ["PUT"] * 7 + ["DELETE"]
+        assert all(set(o) == FIELDS for _, o in got)
+        assert got[1][1]["value"] == json.loads(encode(msgspec.structs.replace(STATE, t=0.0)))
+        assert got[1][1]["encoding"] == "application/json"
+        # The recorder's receive time as a Zenoh timestamp: the Unix seconds in the upper 32 bits.
+        stamps = [int(o["timestamp"].split("/")[0]) / 2**32 for _, o in got]
+        assert stamps == sorted(stamps) and abs(stamps[0] - 1765700000.0) < 1e-6
+        broken = next(o for _, o in got if o["key"] == KEYS.detection)
+        assert base64.b64decode(broken["value"]) == b"{brok"
+    finally:
+        reader.close()
+    # A key expression filters; ?t= sends what came before at once, then the rest.
+    reader = SseReader(replay["port"], f"/{KEYS.state(1)}?t=1.2&speed=1000")
+    try:
+        ts = [reader.next(5.0)[1]["value"]["t"] for _ in range(5)]
+        assert ts == [0.0, 1.0, 2.0, 3.0, 4.0]
+    finally:
+        reader.close()
+
+
+def test_replay_snapshot_at_a_time(replay: dict[str, Any]) -> None:
+    samples = json.loads(get(replay["port"], f"/{KEYS.prefix}/**?t=1.2")[2])
+    assert [s["key"] for s in samples] == [KEYS.alive("gcs"), KEYS.detection, KEYS.state(1)]
+    assert samples[-1]["value"]["t"] == 2.0
+    at_end = json.loads(get(replay["port"], f"/{KEYS.prefix}/**")[2])
+    assert KEYS.alive("gcs") not in [s["key"] for s in at_end]  # its DELETE came last
+    for bad in ("?t=-1", "?t=x", "?speed=0", "?speed=1e9", "?t=nan"):
+        status, _, body = get(replay["port"], f"/{KEYS.prefix}/**{bad}")
+        assert status == 400 and body.startswith("error: "), bad
+
+
+@pytest.mark.parametrize(("setup", "args", "why"), [
+    ("none", [], "no such run directory"),
+    ("empty", [], "zenoh.jsonl: missing"),
+    ("garbage", [], "no sample to replay (2 line(s) skipped)"),
+    ("ok", ["--speed", "0"], "--speed 0: must be above 0"),
+    ("ok", ["--connect", "tcp/127.0.0.1:1"], "drop --connect"),
+    ("ok", ["--fleet", "nobody"], "no sample of fleet nobody"),
+])
+def test_bad_replays_are_one_error_line(tmp_path: Path, setup: str, args: list[str], why: str) -> None:
+    run = tmp_path / "run"
+    if setup != "none":
+        run.mkdir()
+    if setup == "garbage":
+        (run / "zenoh.jsonl").write_text('not json\n{"t": 1, "key": "elsewhere"}\n')
+    if setup == "ok":
+        _recording(run)
+    out = subprocess.run([str(BIN / "gcs"), "dashboard", "--replay", str(run), *args,
+                          "--dashboard", f"127.0.0.1:{free_port(socket.SOCK_STREAM)}"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2, out
+    assert out.stderr.startswith("error: ") and why in out.stderr, out.stderr
+    assert "Traceback" not in out.stderr
