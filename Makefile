@@ -6,7 +6,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test install clean
+.PHONY: demo test install browser clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -19,7 +19,18 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/gcs demo
 
-test: $(STAMP)
+# The dashboard's page tests drive Debian's chromium (Playwright's own browser download needs
+# the internet). As root (CI) it is installed when missing; otherwise this says how, and the
+# page tests skip (they fail under CI=true).
+browser:
+	@if command -v chromium >/dev/null 2>&1; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+		apt-get install -y chromium || { apt-get update && apt-get install -y chromium; }; \
+	else \
+		echo "make test: the dashboard page tests need chromium: sudo apt-get install -y chromium"; \
+	fi
+
+test: $(STAMP) browser
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -n 3 --dist loadgroup
 

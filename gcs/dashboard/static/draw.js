@@ -189,7 +189,7 @@ function axes(ctx, box, xmax, ylab) {
   const step = xmax > 120 ? 30 : xmax > 40 ? 10 : 5;
   for (let t = 0; t <= xmax; t += step) {
     const X = box.x + (t / xmax) * box.w;
-    ctx.fillText(String(t), X - 4, box.y + box.h + 12);
+    ctx.fillText(String(t), Math.min(X - 4, box.x + box.w - 14), box.y + box.h + 12);
   }
   ctx.fillText(ylab, box.x + 4, box.y + 12);
 }
