@@ -61,20 +61,20 @@ def publish(session: zenoh.Session, n: int, stop: threading.Event) -> None:
     k = 0
     while not stop.is_set():
         t = time.time() - t0
-        tx, ty = 6.0 * math.cos(0.1 * t), 6.0 * math.sin(0.1 * t)
+        tx, ty = 3.0 * math.cos(0.1 * t), 3.0 * math.sin(0.1 * t)
         goals = []
         for s, pub in pubs.items():
             a = 2 * math.pi * s / n + 0.3 * t
-            r = 1.5 + 0.1 * (s % 7)
+            r = 1.5 + 7.0 * s / n  # rings out to 8.5 m: every marker apart, trails crossing
             x, y = tx + r * math.cos(a), ty + r * math.sin(a)
             goals.append((tx + r * math.cos(a + 0.1), ty + r * math.sin(a + 0.1), 1.0))
             pub.put(encode(VehicleState(
                 t=t, sysid=s, pos_enu=(x, y, 1.0),
-                vel_enu=(-0.45 * r * math.sin(a), 0.45 * r * math.cos(a), 0.0),
+                vel_enu=(-0.3 * r * math.sin(a), 0.3 * r * math.cos(a), 0.0),
                 yaw_enu=a + math.pi / 2, armed=True, mode="OFFBOARD", link_up=True, in_formation=True,
                 goal_enu=goals[-1], phi=0.01)))
-        track.put(encode(TargetTrack(t=t, pos_enu=(tx, ty, 0.0), vel_enu=(-0.6 * math.sin(0.1 * t),
-                                                                         0.6 * math.cos(0.1 * t), 0.0))))
+        track.put(encode(TargetTrack(t=t, pos_enu=(tx, ty, 0.0), vel_enu=(-0.3 * math.sin(0.1 * t),
+                                                                         0.3 * math.cos(0.1 * t), 0.0))))
         formation.put(encode(Formation(t=t, sysids=list(pubs), goals_enu=goals, status="solved",
                                        solve_ms=1.0)))
         elapsed = t % 50.0
