@@ -45,8 +45,9 @@ STATE_EVERY = 10  # ticks of the 100 Hz loop per published state: 10 Hz, as gcs 
 
 
 def chromium_path() -> str | None:
-    """Debian's chromium (``RADSWARM_CHROMIUM`` overrides), or None."""
-    return os.environ.get("RADSWARM_CHROMIUM") or shutil.which("chromium")
+    """Debian's chromium (``RADSWARM_CHROMIUM`` overrides), or None if it is not an executable."""
+    exe = os.environ.get("RADSWARM_CHROMIUM") or shutil.which("chromium")
+    return exe if exe is not None and os.access(exe, os.X_OK) else None
 
 
 def require_browser() -> str:
