@@ -270,6 +270,10 @@ class Detection(_Base, frozen=True):
         own (``before_window``, ``after_deadline``, ``after_decision``, ``duplicate``, ...).
     data_link_up : bool
         Whether the station has its data link (the Zenoh router) at ``t``.
+    early_upper, early_lower : float or None
+        The sequential rule's stops (``detection.sequential``): "radioactive" as soon as the
+        statistic reaches ``early_upper`` = log(1/alpha_e), "not radioactive" as soon as it falls
+        to ``early_lower`` = log(beta_e); null when only the deadline test runs.
     """
 
     t: float = 0.0
@@ -287,6 +291,8 @@ class Detection(_Base, frozen=True):
     reason: str | None = None
     refused: dict[str, NonNeg] = msgspec.field(default_factory=dict)
     data_link_up: bool = True
+    early_upper: float | None = None
+    early_lower: float | None = None
 
 
 Payload = CountBatch | TargetTrack | VehicleState | Formation | Detection

@@ -266,7 +266,9 @@ def test_live_mission_on_the_page(browser: Any, run_dir: Path, tmp_path: Path) -
             assert banner.startswith("RADIOACTIVE — PFA ≤ 1.0e-3"), banner
             hist = page.evaluate(HISTORY)
             stats = [s for _, s, _ in hist]
-            assert len(hist) > 20 and max(stats) > stats[0] + 5.0, stats[:5]
+            # The window opens once the team holds its formation, and this source is decided on
+            # a couple of seconds later: some 10 samples at the payload's 10 Hz.
+            assert len(hist) >= 5 and max(stats) > stats[0] + 5.0, (len(hist), stats[:5])
             # The sequential rule decided while the deadline test had no finite threshold: the page
             # holds null (a shaded stretch), never a number standing in for it.
             assert all(j is None or math.isfinite(j) for _, _, j in hist)

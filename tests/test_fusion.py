@@ -174,6 +174,22 @@ def test_infeasible_deadline_is_inconclusive_with_a_null_threshold() -> None:
     assert b"1e+300" not in encode(s.to_detection()) and b'"threshold":null' in encode(s.to_detection())
 
 
+def test_the_detection_payload_carries_the_sequential_stops_only_when_the_rule_runs() -> None:
+    model = DetectionModel()
+    batch = CountBatch(seq=0, t0=0.0, t1=1.0, counts=0)
+    seq = LrtFusion(model, 10.0, start_s=0.0, sequential=True, early_pfa=0.9 * model.alpha, early_pmd=0.01)
+    seq.add_batch(batch, float(model.mu(1.5)))
+    wire = decode(encode(seq.report(1.0).to_detection()), Detection)
+    assert not isinstance(wire, DecodeError)
+    assert wire.early_upper == pytest.approx(math.log(1 / (0.9 * model.alpha)))
+    assert wire.early_lower == pytest.approx(math.log(0.01))
+    plain = LrtFusion(model, 10.0, start_s=0.0)
+    plain.add_batch(batch, float(model.mu(1.5)))
+    wire = decode(encode(plain.report(1.0).to_detection()), Detection)
+    assert not isinstance(wire, DecodeError)
+    assert wire.early_upper is None and wire.early_lower is None
+
+
 def _cold_window(max_pmd: float, mu: float, deadline_s: float = 50.0) -> FusionStatus:
     """A deadline decision on zero counts from three detectors at SNR ``mu`` (10 batches/s each)."""
     model = DetectionModel()

@@ -391,6 +391,8 @@ class FusionStatus:
     refused: int
     refused_by: dict[str, int]
     pmd_bound_projected: float | None = None
+    early_upper: float | None = None
+    early_lower: float | None = None
 
     def to_detection(self) -> Detection:
         """The ``radswarm/<fleet>/detection`` payload.
@@ -406,6 +408,7 @@ class FusionStatus:
             pmd_bound_projected=self.pmd_bound_projected, decision=self.decision,
             decided_at_s=self.decided_at_s, gaps=self.gaps,
             reason=None if self.decision == "pending" else self.reason, refused=dict(self.refused_by),
+            early_upper=self.early_upper, early_lower=self.early_lower,
         )
 
 
@@ -788,6 +791,8 @@ class LrtFusion:
             p=b.p, feasible=b.feasible, reason=self._reason or b.reason,
             batches=self._data.n, refused=sum(self._refused.values()), refused_by=dict(self._refused),
             pmd_bound_projected=projected,
+            early_upper=self._upper if self.sequential else None,
+            early_lower=self._lower if self.sequential else None,
         )
 
     def _projection(self, t: float, bound: ChernoffBound, pmd: float) -> float | None:

@@ -209,8 +209,9 @@ function deadlineMarks(ctx, box, xmax, det) {
   mark(det.decided_at_s, "#000", "decided");
 }
 
-// The LRT statistic against its threshold over the window's elapsed time; stretches without a
-// finite threshold (infeasible: null in the payload) are shaded and labelled, never plotted.
+// The LRT statistic against its threshold over the window's elapsed time, with the sequential
+// rule's stops (dotted) when it runs; stretches without a finite threshold (infeasible: null in
+// the payload) are shaded and labelled, never plotted.
 export function drawStatistic(canvas, model) {
   const {ctx, w, h} = fitCanvas(canvas);
   ctx.clearRect(0, 0, w, h);
@@ -225,7 +226,9 @@ export function drawStatistic(canvas, model) {
   let lo = Infinity, hi = -Infinity;
   for (const p of hist) {
     if (Number.isFinite(p.s)) { lo = Math.min(lo, p.s); hi = Math.max(hi, p.s); }
-    if (p.j !== null && Number.isFinite(p.j)) { lo = Math.min(lo, p.j); hi = Math.max(hi, p.j); }
+    for (const y of [p.j, p.up, p.low]) {
+      if (y !== null && y !== undefined && Number.isFinite(y)) { lo = Math.min(lo, y); hi = Math.max(hi, y); }
+    }
   }
   if (!(hi > lo)) { lo -= 1; hi += 1; }
   const pad = 0.08 * (hi - lo);
@@ -249,7 +252,7 @@ export function drawStatistic(canvas, model) {
     if (p.j !== null && start !== null) { shade(start, p.e); start = null; }
   }
   if (start !== null) shade(start, hist[hist.length - 1].e);
-  axes(ctx, box, xmax, "LRT statistic (blue) vs threshold J (red) · s since the window opened");
+  axes(ctx, box, xmax, "LRT statistic (blue) vs threshold J (red), sequential stops (dotted) · s since the window opened");
   ctx.save();
   ctx.beginPath(); ctx.rect(box.x, box.y, box.w, box.h); ctx.clip();
   const line = (get, color, dash) => {
@@ -264,6 +267,8 @@ export function drawStatistic(canvas, model) {
     ctx.stroke();
     ctx.setLineDash([]);
   };
+  line((p) => p.up, "#555", [2, 3]);
+  line((p) => p.low, "#555", [2, 3]);
   line((p) => p.j, TARGET, [6, 3]);
   line((p) => p.s, "#1f77b4", []);
   ctx.restore();

@@ -140,6 +140,8 @@ function numbers(det) {
   const items = [
     ["statistic", fmtN(det.statistic, 3)],
     ["threshold J", det.threshold === null ? "none (infeasible)" : fmtN(det.threshold, 3)],
+    ["sequential stops", det.early_upper == null ? "off"
+      : `${fmtN(det.early_lower, 3)} / ${fmtN(det.early_upper, 3)}`],
     ["PFA bound", fmtP(det.pfa_bound)],
     ["PMD bound", fmtP(det.pmd_bound)],
     ["PMD projected", fmtP(det.pmd_bound_projected)],

@@ -149,7 +149,7 @@ export class FleetModel {
     const last = this.history[this.history.length - 1];
     const point = {
       e, s: v.statistic, j: v.threshold ?? null, pfa: v.pfa_bound, pmd: v.pmd_bound,
-      proj: v.pmd_bound_projected ?? null,
+      proj: v.pmd_bound_projected ?? null, up: v.early_upper ?? null, low: v.early_lower ?? null,
     };
     if (last && e < last.e) this.history.length = 0; // a new window (a restarted station)
     if (last && e === last.e) this.history[this.history.length - 1] = point;
