@@ -6,22 +6,35 @@ certificate (``--viewer``, default ``viewer-dashboard``; ``gcs certs issue DIR v
 from ``--credentials DIR`` (default: the directory of the config's ``zenoh.ca``); the router must
 name that viewer (``gcs router FILE --viewer viewer-dashboard``). Errors print one
 ``error: ...`` line and exit with code 2.
+
+``--foxglove PORT`` (or ``HOST:PORT``, on 127.0.0.1 by default) serves the same traffic over the
+Foxglove WebSocket protocol as well (``gcs.dashboard.foxglove_ws``), with the config's scenario
+for the obstacles; ``--dashboard off`` leaves the HTTP server out.
+
+``gcs demo`` and ``gcs serve`` run this command as their child (``gcs.service.dashboard``) with two
+hidden options: ``--exit-with-stdin`` (stop when stdin closes, so the child never outlives its
+parent, even one killed) and ``--nice N`` (lower its priority).
 """
 
 from __future__ import annotations
 
 import logging
+import os
+import threading
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
 from gcs.cli.config_cmd import load_or_exit
 
-__all__ = ["dashboard_cmd", "register"]
+__all__ = ["DEFAULT_ADDRESS", "DEFAULT_VIEWER", "OFF", "dashboard_cmd", "parse_address", "parse_foxglove",
+           "register"]
 
 DEFAULT_ADDRESS = "127.0.0.1:7480"
 DEFAULT_VIEWER = "viewer-dashboard"
+OFF = "off"
+"""The value of ``--dashboard`` and ``--foxglove`` that turns the server off."""
 
 
 def _fail(msg: str) -> typer.Exit:
@@ -34,8 +47,42 @@ def parse_address(text: str) -> tuple[str, int]:
     host, sep, port = text.rpartition(":")
     host = host.strip("[]")
     if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise ValueError(f"--dashboard {text!r}: expected HOST:PORT, e.g. {DEFAULT_ADDRESS}")
+        raise ValueError(f"--dashboard {text!r}: expected HOST:PORT or {OFF}, e.g. {DEFAULT_ADDRESS}")
     return host, int(port)
+
+
+def parse_foxglove(text: str) -> tuple[str, int] | None:
+    """``PORT`` (on 127.0.0.1) or ``HOST:PORT`` as a host and a port in 0..65535, None for ``off``.
+
+    Raises
+    ------
+    ValueError
+        Anything else, saying what is expected.
+    """
+    if text == OFF:
+        return None
+    host, sep, port = text.rpartition(":")
+    host = host.strip("[]") if sep else "127.0.0.1"
+    if not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ValueError(f"--foxglove {text!r}: expected PORT, HOST:PORT or {OFF}, e.g. 8765")
+    return host, int(port)
+
+
+def _url(scheme: str, address: tuple[str, int]) -> str:
+    h = f"[{address[0]}]" if ":" in address[0] else address[0]
+    return f"{scheme}://{h}:{address[1]}/"
+
+
+def _watch_stdin(loop: Any, stop: Any) -> None:
+    """Set ``stop`` (on ``loop``) once stdin reaches its end: the parent has closed it or died."""
+    import sys
+
+    def run() -> None:
+        while sys.stdin.buffer.read(4096):
+            pass
+        loop.call_soon_threadsafe(stop.set)
+
+    threading.Thread(target=run, name="stdin-watch", daemon=True).start()
 
 
 def dashboard_cmd(
@@ -48,15 +95,23 @@ def dashboard_cmd(
         "--fleet", help="Fleet name: serves radswarm/<fleet>/** (default: the config's, or "
         "default).")] = None,
     dashboard: Annotated[str, typer.Option(
-        "--dashboard", help="HTTP address HOST:PORT to serve on.")] = DEFAULT_ADDRESS,
+        "--dashboard", help=f"HTTP address HOST:PORT to serve on, or {OFF}.")] = DEFAULT_ADDRESS,
+    foxglove: Annotated[str, typer.Option(
+        "--foxglove", help="Serve over the Foxglove WebSocket protocol too, on PORT (127.0.0.1) or "
+        f"HOST:PORT; {OFF}: not.")] = OFF,
     credentials: Annotated[Path | None, typer.Option(
         "--credentials", help="Directory with ca.pem and the viewer's .pem/.key, for tls/ endpoints "
         "(default: beside the config's zenoh.ca).")] = None,
     viewer: Annotated[str, typer.Option(
         "--viewer", help="The viewer-<name> certificate to show on tls/.")] = DEFAULT_VIEWER,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Log debug messages.")] = False,
+    exit_with_stdin: Annotated[bool, typer.Option("--exit-with-stdin", hidden=True)] = False,
+    nice: Annotated[int, typer.Option("--nice", hidden=True, min=0, max=19)] = 0,
 ) -> None:
-    """Serve the fleet's latest samples and live events over HTTP (read-only; the REST plugin's format)."""
+    """Serve the fleet's latest samples and live events over HTTP (read-only; the REST plugin's format).
+
+    With ``--foxglove``, over the Foxglove WebSocket protocol too.
+    """
     import asyncio
     import signal
 
@@ -70,9 +125,12 @@ def dashboard_cmd(
     endpoints = list(connect or (cfg.zenoh.endpoints if cfg is not None else [DEFAULT_ROUTER]))
     try:
         FleetKeys(fleet_name)
-        host, port = parse_address(dashboard)
+        http = None if dashboard == OFF else parse_address(dashboard)
+        fox = parse_foxglove(foxglove)
     except ValueError as exc:
         raise _fail(str(exc)) from None
+    if http is None and fox is None:
+        raise _fail(f"--dashboard {OFF} and --foxglove {OFF}: nothing to serve")
     tls = None
     if any(ep.startswith(("tls/", "quic/")) for ep in endpoints):
         if credentials is None and cfg is not None and cfg.zenoh.ca is not None:
@@ -90,19 +148,42 @@ def dashboard_cmd(
         tls = TlsFiles(ca=str(files.ca), cert=str(files.cert), key=str(files.key))
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    settings = DashboardSettings(fleet=fleet_name, connect=tuple(endpoints), tls=tls, host=host, port=port)
+    if nice and hasattr(os, "nice"):
+        os.nice(nice)
+    source = f"radswarm/{fleet_name}/** from {', '.join(endpoints)}"
 
     def ready(address: tuple[str, int]) -> None:
-        h = f"[{address[0]}]" if ":" in address[0] else address[0]
-        typer.echo(f"dashboard: http://{h}:{address[1]}/ serving radswarm/{fleet_name}/** "
-                   f"from {', '.join(endpoints)} (Ctrl-C stops)")
+        typer.echo(f"dashboard: {_url('http', address)} serving {source} (Ctrl-C stops)")
 
     async def main() -> None:
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-        await run_dashboard(settings, stop, on_ready=ready)
+        if exit_with_stdin:
+            _watch_stdin(loop, stop)
+        bridge = None
+        try:
+            if fox is not None:
+                from gcs.dashboard.foxglove_ws import SUBPROTOCOL, FoxgloveBridge, FoxgloveSettings
+
+                bridge = FoxgloveBridge(FoxgloveSettings(
+                    fleet=fleet_name, connect=tuple(endpoints), tls=tls, host=fox[0], port=fox[1],
+                    scenario=cfg.scenario if cfg is not None else None))
+                try:
+                    address = await asyncio.to_thread(bridge.start)
+                except OSError as exc:
+                    raise _fail(f"cannot serve Foxglove on {foxglove}: {exc}") from None
+                typer.echo(f"foxglove: {_url('ws', address)} ({SUBPROTOCOL}) serving {source}")
+            if http is not None:
+                settings = DashboardSettings(fleet=fleet_name, connect=tuple(endpoints), tls=tls,
+                                             host=http[0], port=http[1])
+                await run_dashboard(settings, stop, on_ready=ready)
+            else:
+                await stop.wait()
+        finally:
+            if bridge is not None:
+                await asyncio.to_thread(bridge.stop)
 
     try:
         asyncio.run(main())
