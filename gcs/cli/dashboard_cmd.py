@@ -11,9 +11,10 @@ name that viewer (``gcs router FILE --viewer viewer-dashboard``). Errors print o
 Foxglove WebSocket protocol as well (``gcs.dashboard.foxglove_ws``), with the config's scenario
 for the obstacles; ``--dashboard off`` leaves the HTTP server out.
 
-``gcs demo`` and ``gcs serve`` run this command as their child (``gcs.service.dashboard``) with two
+``gcs demo`` and ``gcs serve`` run this command as their child (``gcs.service.dashboard_child``) with two
 hidden options: ``--exit-with-stdin`` (stop when stdin closes, so the child never outlives its
-parent, even one killed) and ``--nice N`` (lower its priority).
+parent, even one killed) and ``--nice N`` (lower its priority, and leave a real-time policy
+inherited from the parent).
 """
 
 from __future__ import annotations
@@ -71,6 +72,18 @@ def parse_foxglove(text: str) -> tuple[str, int] | None:
 def _url(scheme: str, address: tuple[str, int]) -> str:
     h = f"[{address[0]}]" if ":" in address[0] else address[0]
     return f"{scheme}://{h}:{address[1]}/"
+
+
+def _lower_priority(nice: int) -> None:
+    """Add ``nice`` to this process's niceness and leave SCHED_FIFO or SCHED_RR for SCHED_OTHER."""
+    if hasattr(os, "nice"):
+        os.nice(nice)
+    if hasattr(os, "sched_getscheduler") and os.sched_getscheduler(0) & ~getattr(
+            os, "SCHED_RESET_ON_FORK", 0) in (os.SCHED_FIFO, os.SCHED_RR):
+        try:  # lowering needs no privilege
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except OSError as exc:
+            logging.getLogger(__name__).warning("dashboard: stays real-time: %s", exc.strerror)
 
 
 def _watch_stdin(loop: Any, stop: Any) -> None:
@@ -148,8 +161,8 @@ def dashboard_cmd(
         tls = TlsFiles(ca=str(files.ca), cert=str(files.cert), key=str(files.key))
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    if nice and hasattr(os, "nice"):
-        os.nice(nice)
+    if nice:
+        _lower_priority(nice)
     source = f"radswarm/{fleet_name}/** from {', '.join(endpoints)}"
 
     def ready(address: tuple[str, int]) -> None:

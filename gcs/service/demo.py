@@ -10,6 +10,12 @@ renders the run report. Everything a run produces lands in one directory (defaul
 The nodes speak mutual TLS on a ``tls/localhost`` port of their own; the config's plain
 endpoint (``tcp/127.0.0.1:7447``) stays open for dashboards without credentials, which read
 everything there and can publish nothing that reaches another node.
+
+The dashboard (``dashboard``, default off here, on at ``127.0.0.1:7480`` from ``gcs demo``) is
+``gcs dashboard`` as a child process (``gcs.service.dashboard_child``) on that plain endpoint.
+It is started before the vehicles and the ground station, so that its start-up does not take
+CPU from them, and the demo prints its URLs; if it cannot serve, the demo prints why and flies
+on. The demo's ``gcs serve`` runs with ``--dashboard off``: one dashboard per demo.
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ from rich.live import Live
 from rich.table import Table
 
 from gcs.config import DeploymentConfig, VehicleConfig, render_toml
+from gcs.service.dashboard_child import DashboardChild, dashboard_args
 from gcs.service.router import open_router
 from protocol.access import router_config
 from protocol.credentials import init_ca, issue, node_files
@@ -47,6 +54,9 @@ DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "sim.toml"
 """``configs/sim.toml`` of the source tree: 3 SITL vehicles, the paper's parameters and world."""
 
 WALL_LIMIT_S = 120.0
+DASHBOARD_START_S = 20.0
+"""How long the demo waits for its dashboard before it flies without having shown the URL."""
+_OFF = "off"
 # The demo's own recorder and progress display read through the router as a viewer like any
 # dashboard: the router's access control denies its own in-process session too.
 _VIEWER = "viewer-demo"
@@ -186,8 +196,13 @@ def stop_process(proc: subprocess.Popen[Any], grace_s: float = 5.0) -> None:
 
 
 def run_demo(cfg: DeploymentConfig, *, out_dir: Path, cold: bool = False, n_vehicles: int | None = None,
-             seed: int = 0, console: Console | None = None, live: bool = True) -> DemoResult:
-    """Fly the scenario end to end; return how it ended. Never leaves a process behind."""
+             seed: int = 0, console: Console | None = None, live: bool = True, dashboard: str = _OFF,
+             foxglove: str = _OFF) -> DemoResult:
+    """Fly the scenario end to end; return how it ended. Never leaves a process behind.
+
+    ``dashboard`` (``HOST:PORT``) and ``foxglove`` (``PORT`` or ``HOST:PORT``) are
+    ``gcs dashboard``'s, already checked; ``off`` leaves that server out.
+    """
     from gcs.report import render
     from gcs.service.recorder import Recorder
 
@@ -214,7 +229,13 @@ def run_demo(cfg: DeploymentConfig, *, out_dir: Path, cold: bool = False, n_vehi
     session = zenoh.open(session_config("client", connect=[tls_ep], tls=TlsFiles(
         ca=str(viewer.ca), cert=str(viewer.cert), key=str(viewer.key))))
     procs: list[subprocess.Popen[bytes]] = []
+    servers = int(dashboard != _OFF) + int(foxglove != _OFF)
+    child = DashboardChild(dashboard_args(dashboard=dashboard, foxglove=foxglove, config=config_path,
+                                          connect=[router_ep]), servers, log_path=out_dir / "dashboard.log",
+                           warn=False)
     try:
+        if servers:
+            child.start()
         with Recorder(session, cfg.fleet, out_dir):
             session.declare_subscriber(cfg.keys.everything, progress.on_sample)
             first = parse_endpoint(cfg.vehicles[0].endpoint).port - (cfg.vehicles[0].sysid - 1)
@@ -227,17 +248,20 @@ def run_demo(cfg: DeploymentConfig, *, out_dir: Path, cold: bool = False, n_vehi
                         "--seed", str(seed)]
             if cold:
                 sitl_cmd.append("--cold")
+            if servers:
+                _show_dashboard(child, console)
             with open(out_dir / "sitl-sim.log", "wb") as sitl_log, \
                     open(out_dir / "gcs-serve.log", "wb") as gcs_log:
                 procs.append(subprocess.Popen(sitl_cmd, stdout=sitl_log, stderr=subprocess.STDOUT, env=env))
                 serve = subprocess.Popen([_script("gcs"), "serve", "--config", str(config_path),
-                                          "--out", str(out_dir)],
+                                          "--out", str(out_dir), "--dashboard", _OFF],
                                          stdout=gcs_log, stderr=subprocess.STDOUT, env=env)
                 procs.append(serve)
                 code = _watch(serve, procs[0], progress, console, t_start, live)
     finally:
         for p in reversed(procs):
             stop_process(p)
+        child.stop()
         session.close()
         router.close()
 
@@ -264,6 +288,21 @@ def run_demo(cfg: DeploymentConfig, *, out_dir: Path, cold: bool = False, n_vehi
         out_dir, decision, det.decided_at_s, 0,
         f"decided: target is {word} at t = {det.decided_at_s:.1f} s ({bound}); run written to {out_dir}",
     )
+
+
+def _show_dashboard(child: DashboardChild, console: Console) -> None:
+    """Print the dashboard's URLs once it serves, or why it does not (the mission flies on either way)."""
+    if child.wait_ready(DASHBOARD_START_S):
+        for name, url in child.urls.items():
+            extra = " (foxglove.sdk.v1)" if name == "foxglove" else ""
+            console.print(f"{name}: {url}{extra}", markup=False, highlight=False, soft_wrap=True)
+    elif child.error is not None:
+        console.print(f"warning: no dashboard: {child.error}; the mission flies on without it",
+                      markup=False, highlight=False, soft_wrap=True)
+    else:
+        console.print(f"warning: the dashboard has not started within {DASHBOARD_START_S:.0f} s; the "
+                      "mission flies on", markup=False, highlight=False, soft_wrap=True)
+    child.warn = True  # from here on, a dashboard that dies is logged
 
 
 def _watch(serve: subprocess.Popen[bytes], sitl: subprocess.Popen[bytes], progress: _Progress,
