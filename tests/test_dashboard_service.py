@@ -2,7 +2,7 @@
 
 A real router, the real ``gcs serve`` (no vehicles answer: its Zenoh side is what is served), a
 plain HTTP client on the event stream. A dashboard that cannot serve must not stop the mission,
-and the child must never outlive its parent (docs/architecture.md, "Processes").
+and the child must never outlive its parent (docs/architecture.md, "Processes and packages").
 """
 
 from __future__ import annotations

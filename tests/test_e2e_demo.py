@@ -135,7 +135,10 @@ def test_hot_demo_decides_radioactive_and_a_plain_client_decodes_every_key(tmp_p
                               stderr=subprocess.PIPE, text=True)
     try:
         assert client.stdout is not None and client.stdout.readline().strip() == "ready"
-        demo = subprocess.run([GCS, "demo", "--config", str(config), "--out", str(out_dir)],
+        # The dashboard on a free port: demos side by side (or a dashboard already open) never share 7480.
+        dash_port = free_port(socket.SOCK_STREAM)
+        demo = subprocess.run([GCS, "demo", "--config", str(config), "--out", str(out_dir),
+                               "--dashboard", f"127.0.0.1:{dash_port}"],
                               capture_output=True, text=True, timeout=240)
         seen_text, client_err = client.communicate(timeout=60)
     finally:
@@ -144,6 +147,7 @@ def test_hot_demo_decides_radioactive_and_a_plain_client_decodes_every_key(tmp_p
             client.wait()
     assert demo.returncode == 0, demo.stdout + demo.stderr
     assert re.search(r"decided: target is RADIOACTIVE at t = [\d.]+ s", demo.stdout), demo.stdout
+    assert f"dashboard: http://127.0.0.1:{dash_port}/\n" in demo.stdout, demo.stdout
 
     summary = json.loads((out_dir / "summary.json").read_text())
     assert summary["v"] == 1 and summary["radioactive"] is True
@@ -428,8 +432,8 @@ def test_cold_demo_through_garbage_and_a_stranger_loses_no_frame_answers_nothing
     demo: subprocess.Popen[bytes] | None = None
     try:
         with open(out_path, "wb") as out, open(err_path, "wb") as err:
-            demo = subprocess.Popen([GCS, "demo", "--cold", "--config", str(config), "--out", str(out_dir)],
-                                    stdout=out, stderr=err)
+            demo = subprocess.Popen([GCS, "demo", "--cold", "--config", str(config), "--out", str(out_dir),
+                                     "--dashboard", "off"], stdout=out, stderr=err)
 
         def pinned() -> dict[int, int] | None:
             """The vehicles' offboard ports once every link is pinned on both sides, else None."""

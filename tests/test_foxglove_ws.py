@@ -3,7 +3,7 @@
 The client is aiohttp's WebSocket client (aiohttp is already a dependency of the dashboard): it
 asks for the subprotocol ``foxglove.sdk.v1`` and speaks the protocol's JSON control messages and
 binary message frames itself, as Foxglove does. Channels and schemas must be those of
-``telemetry.mcap`` (docs/architecture.md, "Processes").
+``telemetry.mcap`` (docs/architecture.md, "Processes and packages").
 """
 
 from __future__ import annotations

@@ -123,7 +123,7 @@ def dashboard_cmd(
 ) -> None:
     """Serve the fleet's latest samples and live events over HTTP (read-only; the REST plugin's format).
 
-    With ``--foxglove``, over the Foxglove WebSocket protocol too.
+    With --foxglove, over the Foxglove WebSocket protocol too.
     """
     import asyncio
     import signal
