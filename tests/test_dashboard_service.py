@@ -7,6 +7,8 @@ and the child must never outlive its parent (docs/architecture.md, "Processes an
 
 from __future__ import annotations
 
+import json
+import queue
 import re
 import signal
 import socket
@@ -14,12 +16,13 @@ import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 import zenoh
 from conftest import free_port, stop_process, wait_for
 from ports import free_base
-from test_dashboard import SseReader
+from test_dashboard import SseReader, get
 
 from protocol.session import open_session, session_config
 from protocol.topics import FleetKeys
@@ -62,7 +65,7 @@ def _logged(proc: subprocess.Popen[bytes], log: Path, pattern: str) -> re.Match[
 
 def test_serve_runs_the_dashboard_and_it_streams_the_fleet(router: tuple[Path, str, zenoh.Session],
                                                           tmp_path: Path) -> None:
-    config, _, _ = router
+    config, _, client = router
     port = free_port(socket.SOCK_STREAM)
     log, run_dir = tmp_path / "serve.log", tmp_path / "run"
     proc = _serve(config, log, "--out", str(run_dir), "--dashboard", f"127.0.0.1:{port}")
@@ -70,11 +73,27 @@ def test_serve_runs_the_dashboard_and_it_streams_the_fleet(router: tuple[Path, s
         wait_for(lambda: _logged(proc, log, rf"INFO gcs\.service\.dashboard_child: dashboard: "
                                             rf"http://127\.0\.0\.1:{port}/ serving radswarm/default/\*\*"),
                  TIMEOUT_S, 0.05, "the dashboard's URL in gcs serve's log")
-        reader = SseReader(port, f"/{KEYS.prefix}/**")
+        # The ground station's token reached the dashboard: the snapshot holds it.
+        def token() -> bool:
+            return any(s["key"] == KEYS.alive("gcs") for s in json.loads(get(port, f"/{KEYS.alive()}")[2]))
+
+        wait_for(token, TIMEOUT_S, 0.05, "gcs serve's token in the dashboard's snapshot")
+        # And the stream is live: what is published now arrives as an event.
+        reader = SseReader(port, f"/{KEYS.prefix}/probe")
         try:
             assert reader.status.startswith("HTTP/1.1 200"), reader.status
-            kind, obj = reader.until(lambda ev: ev[1]["key"] == KEYS.alive("gcs"), timeout=TIMEOUT_S)
-            assert kind == "PUT" and set(obj) == {"key", "value", "encoding", "timestamp"}
+            probe = client.declare_publisher(f"{KEYS.prefix}/probe", encoding=zenoh.Encoding.APPLICATION_JSON)
+
+            def streamed() -> tuple[str, dict[str, Any]] | None:
+                probe.put(b'{"probe": true}')
+                try:
+                    return reader.events.get(timeout=0.1)
+                except queue.Empty:
+                    return None
+
+            kind, obj = wait_for(streamed, TIMEOUT_S, 0.0, "a live event")  # type: ignore[misc]
+            assert kind == "PUT" and obj == {"key": f"{KEYS.prefix}/probe", "value": {"probe": True},
+                                             "encoding": "application/json", "timestamp": obj["timestamp"]}
         finally:
             reader.close()
         assert "dashboard: http://" in (run_dir / "dashboard.log").read_text()
@@ -132,6 +151,26 @@ def test_the_dashboard_does_not_outlive_a_killed_serve(router: tuple[Path, str, 
         proc.wait()
         wait_for(lambda: not _serving(port) and not _serving(fox_port), TIMEOUT_S, 0.05,
                  "the dashboard to exit after its parent was killed")
+    finally:
+        stop_process(proc, 5.0)
+
+
+def test_a_dashboard_waiting_for_its_router_goes_with_a_killed_serve(tmp_path: Path) -> None:
+    # No router: the child's Zenoh session waits for one for ever, after its HTTP port is bound.
+    text = (ROOT / "configs" / "sim.toml").read_text()
+    base = free_base(3)
+    for k in range(3):
+        text = text.replace(f"udpin:127.0.0.1:{14540 + k}", f"udpin:127.0.0.1:{base + k}")
+    config = tmp_path / "sim.toml"
+    config.write_text(text.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"))
+    port = free_port(socket.SOCK_STREAM)
+    log = tmp_path / "serve.log"
+    proc = _serve(config, log, "--dashboard", f"127.0.0.1:{port}")
+    try:
+        wait_for(lambda: proc.poll() is None and _serving(port), TIMEOUT_S, 0.05, "the dashboard's port")
+        proc.kill()
+        proc.wait()
+        wait_for(lambda: not _serving(port), TIMEOUT_S, 0.05, "the dashboard to exit without its router")
     finally:
         stop_process(proc, 5.0)
 

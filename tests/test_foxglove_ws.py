@@ -191,10 +191,10 @@ def test_malformed_payloads_are_left_out(fleet: dict[str, Any]) -> None:
                 pub.put(key, b"\xff not json", encoding=JSON)
                 pub.put(key, good, encoding=JSON)
 
-            await client.pump(lambda: client.payloads(sub), poke=bad_then_good)
-            # One publisher, one key: the samples arrive in order, so the first one through is a good one.
+            await client.pump(lambda: client.payloads(sub) and bridge.skipped >= skipped + 2,
+                              poke=bad_then_good)
+            # The bad samples were refused and none of them reached the channel.
             assert set(client.payloads(sub)) == {good}
-            assert bridge.skipped >= skipped + 2
             await client.ws.close()
 
     run(main())
@@ -236,11 +236,12 @@ def test_a_late_client_gets_the_whole_scene(fleet: dict[str, Any]) -> None:
                                            pub.put(KEYS.state(2), encode(msgspec.structs.replace(
                                                STATE, sysid=2)), encoding=JSON)))
             await first.ws.close()
-            # Nothing is published from here on: the scene comes from the subscription alone.
+            # Nothing more is published: the scene comes from the subscription alone.
             late = await connect(bridge.address[1], http)
             sub = await late.subscribe(SCENE_TOPIC)
-            await late.pump(lambda: late.payloads(sub))
-            scene = late.payloads(sub)[0]  # protobuf: the entity ids are there as bytes
+            # Samples still in flight may add partial updates; the whole scene is the one with the obstacles.
+            scene = await late.pump(lambda: next((p for p in late.payloads(sub) if b"obstacle/0" in p), None))
+            # protobuf: the entity ids are there as bytes
             for entity in (b"obstacle/0", b"vehicle/2", b"formation", b"goal 2"):
                 assert entity in scene, entity
             await late.ws.close()
@@ -302,8 +303,8 @@ def test_gcs_dashboard_foxglove_serves_live(fleet: dict[str, Any], tmp_path: Pat
             async with aiohttp.ClientSession() as http:
                 client = await connect(port, http)
                 sub = await client.subscribe(SCENE_TOPIC)
-                await client.pump(lambda: client.payloads(sub))
-                assert b"obstacle/0" in client.payloads(sub)[0]  # the config's scenario
+                # The config's scenario: its obstacles are in the scene.
+                await client.pump(lambda: any(b"obstacle/0" in p for p in client.payloads(sub)))
                 payload = b'{"v":1,"t":1.0,"elapsed_s":0.5,"deadline_s":50.0,"statistic":0.0,' \
                           b'"pfa_bound":1.0,"pmd_bound":1.0}'
                 await client.pump(lambda: key in client.channels, poke=lambda: pub.put(key, payload,

@@ -19,6 +19,7 @@ inherited from the parent).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import threading
@@ -86,14 +87,26 @@ def _lower_priority(nice: int) -> None:
             logging.getLogger(__name__).warning("dashboard: stays real-time: %s", exc.strerror)
 
 
+_STDIN_GRACE_S = 10.0
+"""How long a child whose stdin has closed may take to stop cleanly before it exits at once."""
+
+
 def _watch_stdin(loop: Any, stop: Any) -> None:
-    """Set ``stop`` (on ``loop``) once stdin reaches its end: the parent has closed it or died."""
+    """Set ``stop`` (on ``loop``) once stdin reaches its end: the parent has closed it or died.
+
+    If the process has not ended ``_STDIN_GRACE_S`` later (a Zenoh session still opening, which
+    waits for its router for ever), it exits at once: a child never outlives its parent.
+    """
     import sys
+    import time
 
     def run() -> None:
         while sys.stdin.buffer.read(4096):
             pass
-        loop.call_soon_threadsafe(stop.set)
+        with contextlib.suppress(RuntimeError):  # the loop has closed: the process is ending anyway
+            loop.call_soon_threadsafe(stop.set)
+        time.sleep(_STDIN_GRACE_S)
+        os._exit(0)
 
     threading.Thread(target=run, name="stdin-watch", daemon=True).start()
 
