@@ -199,6 +199,8 @@ class VehicleState(_Base, frozen=True):
     goal_enu: Vec3 | None = None
     phi: float | None = None
     """Navigation-function value (eq. 7) of the vehicle's planner, in [0, 1]."""
+    setpoint_age_s: float | None = None
+    """Seconds since the station last sent this vehicle a set-point; null if it has sent none."""
 
     def __post_init__(self) -> None:
         _finite("t, pos_enu, vel_enu, yaw_enu", self.t, *self.pos_enu, *self.vel_enu, self.yaw_enu)

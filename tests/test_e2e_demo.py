@@ -79,7 +79,8 @@ PLAIN_CLIENT = textwrap.dedent(
                 break
             time.sleep(0.2)
     print(json.dumps({"keys": sorted(seen), "bad": bad,
-                      "detection": seen.get("radswarm/default/detection")}), flush=True)
+                      "detection": seen.get("radswarm/default/detection"),
+                      "states": {k: v for k, v in seen.items() if k.endswith("/state")}}), flush=True)
     """
 )
 
@@ -191,6 +192,10 @@ def test_hot_demo_decides_radioactive_and_a_plain_client_decodes_every_key(tmp_p
         expected |= {f"radswarm/default/vehicle/{sysid}/counts", f"radswarm/default/vehicle/{sysid}/state"}
     assert expected <= set(seen["keys"]), (expected - set(seen["keys"]), client_err)
     assert seen["detection"]["decision"] == "radioactive"
+    # Each vehicle flew under the station's set-points, and its state says how fresh they are.
+    for sysid in (1, 2, 3):
+        age = seen["states"][f"radswarm/default/vehicle/{sysid}/state"]["setpoint_age_s"]
+        assert isinstance(age, float) and age >= 0.0, (sysid, age)
 
 
 # ------------------------------------------------------------ the cold mission, under garbage

@@ -595,6 +595,7 @@ class ServeLoop:
         # What the station was last told of its data link; it starts up.
         self._data_link_up = True
         self._pending: SetpointBatch | None = None
+        self._sent_at: dict[int, float] = {}  # when each vehicle last got a set-point, monotonic s
         self._unsendable: set[int] = set()
         self._observed: dict[int, float] = {}
         self._last_tick = clock.monotonic()
@@ -664,7 +665,7 @@ class ServeLoop:
         reading = self._read()
         streaming, active = self._observe(now, wall, reading)
         step = self._step(now, wall, streaming, active)
-        self._publish(wall, reading.snaps, step, active)
+        self._publish(now, wall, reading.snaps, step, active)
         ended = self._decide(now, step)
         self._persist(now)
         self._ticks += 1
@@ -677,7 +678,11 @@ class ServeLoop:
         pending, self._pending = self._pending, None
         if pending is None or not self._cadence.due(now_s):
             return
-        refused = send_setpoints(pending, self._fleet.in_mission())
+        links = self._fleet.in_mission()
+        refused = send_setpoints(pending, links)
+        for sysid in pending.target_systems:
+            if sysid in links and sysid not in refused:
+                self._sent_at[sysid] = now_s
         for sysid in set(refused) - self._unsendable:
             log.error("vehicle %d: the station's set-point is not finite; sending it none "
                       "(its offboard failsafe acts if this lasts)", sysid)
@@ -756,14 +761,16 @@ class ServeLoop:
             self._pending = _setpoint_batch(step.setpoints)
         return step
 
-    def _publish(self, wall_s: float, snaps: Mapping[int, VehicleSnapshot], step: StationStep,
+    def _publish(self, now_s: float, wall_s: float, snaps: Mapping[int, VehicleSnapshot], step: StationStep,
                  active: Collection[int]) -> None:
         """Each vehicle's state, the formation and the detection, each at ``_PUBLISH_HZ``."""
         # The states go a share of the fleet per tick, so that no tick carries them all.
         phase = self._ticks % self._publish_every
         for k, (sysid, s) in enumerate(snaps.items()):
             if k % self._publish_every == phase:
-                self._publisher.state(_state_payload(wall_s, s, step, sysid in active))
+                sent = self._sent_at.get(sysid)
+                self._publisher.state(_state_payload(wall_s, s, step, sysid in active,
+                                                     None if sent is None else now_s - sent))
         if phase == 0:
             if step.formation is not None:
                 self._publisher.formation(step.formation)
@@ -818,7 +825,8 @@ def _setpoint_batch(setpoints: dict[int, PlannerOutput]) -> SetpointBatch:
                          np.array([o.yaw_enu for o in outs]), mavlink.MAV_COMP_ID_AUTOPILOT1)
 
 
-def _state_payload(t: float, snap: VehicleSnapshot, step: StationStep | None, active: bool) -> VehicleState:
+def _state_payload(t: float, snap: VehicleSnapshot, step: StationStep | None, active: bool,
+                   setpoint_age_s: float | None = None) -> VehicleState:
     goal = step.goals.get(snap.sysid) if step else None
     return VehicleState(
         t=t, sysid=snap.sysid,
@@ -826,4 +834,5 @@ def _state_payload(t: float, snap: VehicleSnapshot, step: StationStep | None, ac
         yaw_enu=snap.yaw_enu or 0.0, armed=snap.armed, mode=snap.mode, link_up=snap.link_up,
         in_formation=bool(step and step.in_formation.get(snap.sysid, False)) and active,
         goal_enu=goal, phi=step.phi.get(snap.sysid) if step else None,
+        setpoint_age_s=None if setpoint_age_s is None else round(setpoint_age_s, 3),
     )

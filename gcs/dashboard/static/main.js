@@ -185,7 +185,7 @@ function table(now) {
     if (!row) {
       row = document.createElement("tr");
       row.dataset.sysid = String(veh.sysid);
-      for (let i = 0; i < 10; i++) row.insertCell();
+      for (let i = 0; i < 11; i++) row.insertCell();
       row.cells[0].className = "swatch";
       row.cells[0].style.color = colorOf(veh.sysid);
       row.cells[0].textContent = `■ ${veh.sysid}`;
@@ -206,7 +206,11 @@ function table(now) {
     cell(row, 6, fmtN(s.phi, 3));
     cell(row, 7, fmtN(Math.hypot(vel[0], vel[1], vel[2]), 2));
     cell(row, 8, goal ? fmtN(Math.hypot(goal[0] - x, goal[1] - y, goal[2] - z), 2) : "—");
-    cell(row, 9, age === null ? "—" : age.toFixed(1), age !== null && age > 2);
+    const sp = s.setpoint_age_s;
+    // Set-points stream at tens of hertz while the station flies the vehicle: half a second
+    // without one is the station or the link failing (the vehicle's failsafe acts soon after).
+    cell(row, 9, sp == null ? "—" : Number(sp).toFixed(2), sp != null && sp > 0.5);
+    cell(row, 10, age === null ? "—" : age.toFixed(1), age !== null && age > 2);
   }
   for (const [sysid, row] of rows) {
     if (!model.vehicles.has(sysid)) { row.remove(); rows.delete(sysid); }
