@@ -376,7 +376,7 @@ class SitlNode:
         now = self.sim.t
         for m in msgs:
             try:
-                replies = ap.handle(m, now)
+                replies = ap.handle(m, now, link=ep)
             except Exception:
                 # One bad message must not stop the fleet; it is logged with its content.
                 log.exception("%s: handling %s failed", ep.name, m)
@@ -400,6 +400,10 @@ class SitlNode:
             off, gcs = self._links[k]
             off.send_all(out.messages)
             gcs.send_all(out.messages)
+            for link, m in ap.pop_directed():
+                # A mission transfer's retries go to the link of its partner only.
+                for ep in (off, gcs) if link is None else (link,):
+                    ep.send(m)
             if out.armed != self._armed[k]:
                 sim.set_armed(k, out.armed)
                 self._armed[k] = out.armed

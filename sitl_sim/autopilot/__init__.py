@@ -8,7 +8,7 @@ is the vehicle's time since boot (s), which is also what ``time_boot_ms`` on the
 wire reports, and the vehicle's Unix clock is that plus the offset its owner sets
 (``set_unix_offset``; SYSTEM_TIME reports both, TIMESYNC answers with the first).
 
-``Autopilot`` is the composition of three parts, one module each, over the
+``Autopilot`` is the composition of four parts, one module each, over the
 state they share (``base``):
 
 - ``modes``: the mode state machine (PX4 modes, arming, takeoff / land / hold /
@@ -19,7 +19,12 @@ state they share (``base``):
   requests, TIMESYNC);
 - ``telemetry``: which messages are streamed at which rates (HEARTBEAT,
   SYS_STATUS, EXTENDED_SYS_STATE, LOCAL_POSITION_NED, ATTITUDE_QUATERNION,
-  SYSTEM_TIME, ...) and the messages sent on request.
+  SYSTEM_TIME, ...) and the messages sent on request;
+- ``auto_mission``: AUTO.MISSION, the mission commands, MISSION_CURRENT and
+  MISSION_ITEM_REACHED, and the uploaded geofence, over the mission protocol's
+  state machine (``mission``). ``handle`` takes the link a message came on
+  (any token); ``pop_directed`` gives the messages meant for one link only
+  (a transfer's retries), with that token.
 
 Every public name is importable from here (``from sitl_sim.autopilot import X``).
 
@@ -33,33 +38,42 @@ wire goes through ``protocol.frames`` / ``protocol.mavlink``.
 
 from __future__ import annotations
 
+from sitl_sim.autopilot.auto_mission import MISSION, MISSION_PARAM_SPECS, MissionFlight, UploadedFence
 from sitl_sim.autopilot.base import AutopilotConfig, LogLine, SimSetpoint, TickOutput, VehicleSnapshot
 from sitl_sim.autopilot.commands import FORCE_MAGIC, CommandHandlers
+from sitl_sim.autopilot.mission import MissionProtocol
 from sitl_sim.autopilot.modes import ModeMachine
 from sitl_sim.autopilot.telemetry import STREAM_DEFAULT_HZ, TelemetryBuilder
-from sitl_sim.params import ParamSet
+from sitl_sim.params import ParamSet, default_specs
 
 __all__ = [
     "FORCE_MAGIC",
+    "MISSION",
+    "MISSION_PARAM_SPECS",
     "STREAM_DEFAULT_HZ",
     "Autopilot",
     "AutopilotConfig",
     "LogLine",
+    "MissionProtocol",
     "SimSetpoint",
     "TickOutput",
+    "UploadedFence",
     "VehicleSnapshot",
 ]
 
 
-class Autopilot(ModeMachine, CommandHandlers, TelemetryBuilder):
+class Autopilot(MissionFlight, ModeMachine, CommandHandlers, TelemetryBuilder):
     """PX4-like autopilot of one vehicle (see the module docstring).
 
-    One object: the mode machine, the command handlers and the telemetry
-    builder are mixins over one shared state, so the per-tick path calls each
-    part's methods directly.
+    One object: the mission flight, the mode machine, the command handlers and
+    the telemetry builder are mixins over one shared state, so the per-tick path
+    calls each part's methods directly. Without ``params`` the vehicle has the
+    default parameters and those of missions (``MISSION_PARAM_SPECS``).
     """
 
     def __init__(self, config: AutopilotConfig, params: ParamSet | None = None) -> None:
+        if params is None:
+            params = ParamSet(default_specs(config.sysid, config.takeoff_alt_m) + MISSION_PARAM_SPECS)
         super().__init__(config, params)
         self._last_tick: float | None = None
 
@@ -72,6 +86,7 @@ class Autopilot(ModeMachine, CommandHandlers, TelemetryBuilder):
         self._update_ground(state, now_s)
         self._check_failsafe(now_s, state)
         self._auto_disarm(now_s)
+        self._mission_tick(now_s, state)
         sp = self._guidance(state, dt)
         msgs, self._outbox = self._outbox, []
         msgs.extend(self._telemetry(now_s, state))

@@ -20,7 +20,8 @@ PX4 behaviour implemented here:
   the time since boot of one instant, ``time_unix_usec`` computed from the very
   milliseconds of ``time_boot_ms``); SET_MESSAGE_INTERVAL changes a rate
   (``-1`` stops a stream, ``0`` restores its default). AUTOPILOT_VERSION (as
-  PX4 v1.14.0) is sent on request only.
+  PX4 v1.14.0; its capabilities include MISSION_INT, MISSION_FENCE and
+  MISSION_RALLY) is sent on request only.
 - Each vehicle's streams run at a phase of its own, as vehicles booted at
   different times do.
 - Frames: every NED/FRD quantity goes through ``protocol.frames``.
@@ -82,6 +83,8 @@ _SENSORS = (
 _CAPABILITIES = (
     M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
     | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+    | M.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
 )
 _FLIGHT_SW_VERSION = (1 << 24) | (14 << 16) | (0 << 8) | 255  # reported as PX4 v1.14.0 release
 
