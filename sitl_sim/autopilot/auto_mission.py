@@ -164,7 +164,7 @@ class MissionFlight(AutopilotBase):
         self._invalid: str | None = None
         self._jumps: dict[int, int] = {}
         self._speed: float | None = None
-        self._phase = ""
+        self._mis_phase = ""
         self._hold_until: float | None = None
         self._climb_then: tuple[FloatArray, float] = (self._home.copy(), math.nan)
         self._land_point: FloatArray = self._home[:2].copy()
@@ -221,7 +221,7 @@ class MissionFlight(AutopilotBase):
         return super()._guidance(s, dt)  # type: ignore[misc]
 
     def _landed_state(self) -> int:
-        if self.mode == MISSION and self._phase == "descend" and not self._on_ground:
+        if self.mode == MISSION and self._mis_phase == "descend" and not self._on_ground:
             return int(M.MAV_LANDED_STATE_LANDING)
         return int(super()._landed_state())  # type: ignore[misc]
 
@@ -248,7 +248,7 @@ class MissionFlight(AutopilotBase):
         self._seq = seq
         self.missions.current_seq = seq
         self._active = None
-        self._phase = ""
+        self._mis_phase = ""
         self._reached = -1
         self._reached_left = 0
         self._finished = False
@@ -346,7 +346,7 @@ class MissionFlight(AutopilotBase):
         if self.mode != MISSION:
             self._set_mode(MISSION, reason)  # type: ignore[attr-defined]
         self._active = None
-        self._phase = ""
+        self._mis_phase = ""
         return M.MAV_RESULT_ACCEPTED, None
 
     def _set_current_cmd(self, p: list[float]) -> tuple[int, str | None]:
@@ -367,7 +367,7 @@ class MissionFlight(AutopilotBase):
 
     def _mission_guidance(self, s: VehicleSnapshot, dt: float) -> SimSetpoint:
         self._started = True
-        if self._phase == "descend":
+        if self._mis_phase == "descend":
             return self._descend(self._items[self._seq], s)
         if self._finished or self._seq >= len(self._items):
             self._finished = True
@@ -399,7 +399,7 @@ class MissionFlight(AutopilotBase):
         """Set up the current item; False when it was done at once (the next is current now)."""
         self._active = self._seq
         self._hold_until = None
-        self._phase = "fly"
+        self._mis_phase = "fly"
         cmd = item.command
         if cmd == M.MAV_CMD_DO_CHANGE_SPEED:
             if math.isfinite(item.param2) and item.param2 > 0:
@@ -422,7 +422,7 @@ class MissionFlight(AutopilotBase):
             self._enter_rtl("mission RTL")  # type: ignore[attr-defined]
             return True
         if cmd == M.MAV_CMD_NAV_DELAY:
-            self._phase = "wait"
+            self._mis_phase = "wait"
             delay = item.param1 if math.isfinite(item.param1) and item.param1 > 0 else 0.0
             self._hold_until = self._now + delay
             self._goal = Goal(np.array(s.pos_enu, dtype=float), self._cruise(), self._p("MPC_Z_VEL_MAX_UP"),
@@ -441,7 +441,7 @@ class MissionFlight(AutopilotBase):
             yaw = float(yaw_ned_to_enu(math.radians(item.param4)))
         if self._on_ground and cmd != M.MAV_CMD_NAV_TAKEOFF:
             # Started on the ground: climb first, as PX4 inserts a takeoff.
-            self._phase = "climb"
+            self._mis_phase = "climb"
             z = max(float(target[2]), float(self._home[2]) + self._p("MIS_TAKEOFF_ALT"))
             self._goal = Goal(np.array([pos[0], pos[1], z]), self._cruise(), self._p("MPC_TKO_SPEED"), yaw)
             self._climb_then = (target, yaw)
@@ -455,7 +455,7 @@ class MissionFlight(AutopilotBase):
         if goal is None:
             return
         pos = np.asarray(s.pos_enu, dtype=float)
-        if self._phase == "wait":
+        if self._mis_phase == "wait":
             if self._hold_until is not None and self._now >= self._hold_until:
                 self._advance(s, reached=False)
             return
@@ -463,16 +463,16 @@ class MissionFlight(AutopilotBase):
         acc_rad = self._p("NAV_ACC_RAD")
         if item.command == M.MAV_CMD_NAV_WAYPOINT and math.isfinite(item.param2) and item.param2 > 0:
             acc_rad = item.param2
-        if self._phase in ("climb",) or item.command in (M.MAV_CMD_NAV_TAKEOFF, M.MAV_CMD_NAV_LAND):
+        if self._mis_phase in ("climb",) or item.command in (M.MAV_CMD_NAV_TAKEOFF, M.MAV_CMD_NAV_LAND):
             acc_rad = min(acc_rad, self._p("NAV_ACC_RAD"))
         there = math.hypot(d[0], d[1]) <= acc_rad and abs(d[2]) <= self._p("NAV_MC_ALT_RAD")
-        if self._phase == "climb":
+        if self._mis_phase == "climb":
             if abs(d[2]) <= self._p("NAV_MC_ALT_RAD"):
                 target, yaw = self._climb_then
-                self._phase = "fly"
+                self._mis_phase = "fly"
                 self._goal = Goal(target, self._cruise(), self._p("MPC_Z_VEL_MAX_UP"), yaw)
             return
-        if self._phase == "hold":
+        if self._mis_phase == "hold":
             if self._hold_until is not None and self._now >= self._hold_until:
                 self._advance(s, reached=False)
             return
@@ -480,16 +480,16 @@ class MissionFlight(AutopilotBase):
             return
         cmd = item.command
         if cmd == M.MAV_CMD_NAV_LAND:
-            self._phase = "descend"
+            self._mis_phase = "descend"
             self._land_point = goal.pos_enu[:2].copy()
             return
         self._report_reached(self._seq)
         if cmd == M.MAV_CMD_NAV_LOITER_UNLIM:
-            self._phase = "loiter"
+            self._mis_phase = "loiter"
             return
         wait = item.param1 if cmd in (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LOITER_TIME) else 0.0
         if math.isfinite(wait) and wait > 0:
-            self._phase = "hold"
+            self._mis_phase = "hold"
             self._hold_until = self._now + wait
             return
         self._advance(s, reached=False)
@@ -509,8 +509,8 @@ class MissionFlight(AutopilotBase):
             self._report_reached(self._seq)
         if self._seq + 1 >= len(self._items):
             self._finished = True
-            if self._phase != "descend":
-                self._phase = "done"
+            if self._mis_phase != "descend":
+                self._mis_phase = "done"
             return False
         self._seq += 1
         self.missions.current_seq = self._seq
