@@ -387,11 +387,10 @@ def test_mavsdk_flies_a_five_item_mission_with_pause_and_resume() -> None:
             await act.arm()
             await mis.start_mission()
             await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.MISSION, 5, "MISSION mode")
-            await first(mis.subscribe_mission_progress(), lambda p: p.current >= 2, 40, "item 2 current")
+            at = await first(mis.subscribe_mission_progress(), lambda p: p.current >= 2, 40, "item 2 current")
             await mis.pause_mission()
             await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD, 5, "Hold (paused)")
-            paused_at = await first(mis.subscribe_mission_progress(), lambda p: True, 5, "progress")
-            out["paused_at"] = paused_at.current
+            out["paused_at"] = at.current
             await mis.start_mission()
             await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.MISSION, 5, "resumed")
             last = await first(mis.subscribe_mission_progress(), lambda p: p.current == p.total, 90,
