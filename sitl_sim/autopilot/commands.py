@@ -20,7 +20,7 @@ PX4 behaviour implemented here:
   component are ignored without an answer.
 - Arming is refused in flight, in Land, outside the geofence and in OFFBOARD
   without a setpoint stream, unless forced (``FORCE_MAGIC``).
-- DO_SET_MODE: modes that need RC or a mission are refused; OFFBOARD is entered
+- DO_SET_MODE: modes that need RC are refused (AUTO.MISSION is ``auto_mission``'s); OFFBOARD is entered
   only while SET_POSITION_TARGET_LOCAL_NED setpoints stream (the last valid one
   at most ``COM_OF_LOSS_T`` s old).
 - Discrete goals (takeoff altitude, land point, DO_REPOSITION) outside the
