@@ -5,7 +5,7 @@ A deployment file (SI units; ENU where a frame applies)::
     fleet = "default"             # Zenoh key chunk: radswarm/<fleet>/...
     on_decision = "land"          # after deciding: "hold" the formation or "land"
 
-    [[vehicles]]                  # at least one; sysids and endpoints unique
+    [[vehicles]]                  # at least one; sysids unique, an endpoint shared by its text
     sysid = 1
     endpoint = "udpin:127.0.0.1:14540"
     cross_section_m2 = 2.77e-6
@@ -179,7 +179,9 @@ class VehicleConfig(Section, frozen=True):
         MAVLink system id, 1..255, unique in the team.
     endpoint : str
         The vehicle's MAVLink link in pymavlink form (``udpin:HOST:PORT``,
-        ``udpout:HOST:PORT``, ``tcp:HOST:PORT``, ``tcpin:HOST:PORT``), unique.
+        ``udpout:HOST:PORT``, ``tcp:HOST:PORT``, ``tcpin:HOST:PORT``). Vehicles behind one
+        router or radio share a ``udpin`` or ``udpout`` endpoint by giving the same text; any
+        other repeated link is an error.
     cross_section_m2 : float
         Detector cross-section χ (m², eq. 1), in (0, 0.01].
     """
@@ -191,6 +193,11 @@ class VehicleConfig(Section, frozen=True):
     def parsed_endpoint(self) -> Endpoint:
         """The endpoint parsed by ``protocol.mavlink.parse_endpoint`` (validated on load)."""
         return parse_endpoint(self.endpoint)
+
+    @property
+    def endpoint_key(self) -> tuple[str, ...]:
+        """What identifies the link: two vehicles with the same key share an endpoint."""
+        return _endpoint_key(self.parsed_endpoint())
 
 
 class WorldConfig(Section, frozen=True):
@@ -360,6 +367,14 @@ class DeploymentConfig(_FileSchema, frozen=True, kw_only=True):
     def sysids(self) -> list[int]:
         """The vehicles' MAVLink system ids, in file order."""
         return [v.sysid for v in self.vehicles]
+
+    @property
+    def shared_endpoints(self) -> dict[str, tuple[int, ...]]:
+        """Endpoints several vehicles share, each with their sysids in file order (empty: none shared)."""
+        groups: dict[tuple[str, ...], list[VehicleConfig]] = {}
+        for v in self.vehicles:
+            groups.setdefault(v.endpoint_key, []).append(v)
+        return {g[0].endpoint: tuple(v.sysid for v in g) for g in groups.values() if len(g) > 1}
 
     @property
     def station(self) -> StationConfig:
@@ -583,6 +598,16 @@ def _is_loopback(host: str) -> bool:
         return False
 
 
+def _is_local(host: str) -> bool:
+    """Loopback, or the unspecified address a listener binds to take every local one."""
+    if _is_loopback(host):
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_unspecified
+    except ValueError:
+        return False
+
+
 def _check_zenoh_endpoint(where: str, key: str, ep: str, mode: str) -> None:
     try:
         session_config(mode, connect=[ep])  # type: ignore[arg-type]
@@ -657,6 +682,46 @@ def _target_top_speed(scenario: Scenario) -> float:
     return max(speeds, default=0.0)
 
 
+def _endpoint_key(ep: Endpoint) -> tuple[str, ...]:
+    """What makes two endpoints one link: a listener's kind and port, or where a link sends.
+
+    Two listeners on one port collide whatever their bind address.
+    """
+    return (ep.kind, str(ep.port)) if ep.kind in ("udpin", "tcpin") else (ep.kind, ep.host, str(ep.port))
+
+
+def _check_shared_endpoint(vehicles: list[VehicleConfig], i: int, ep: Endpoint,
+                           seen: dict[tuple[str, ...], int], fail: Any) -> None:
+    """Refuse ``vehicles[i]``'s endpoint if it conflicts with an earlier one; record it in ``seen``.
+
+    Vehicles may share a ``udpin`` or ``udpout`` endpoint given as the same text (a router or a
+    radio carries their sysids over it); the same link in other forms, a shared stream endpoint,
+    or a ``udpout`` to a loopback port this station listens on are errors.
+    """
+    key, text = f"vehicles[{i}].endpoint", vehicles[i].endpoint
+    ident = _endpoint_key(ep)
+    j = seen.get(ident)
+    if j is not None:
+        if vehicles[j].endpoint.strip() != text.strip():
+            fail(key, text, f"is the link of vehicles[{j}].endpoint = {vehicles[j].endpoint!r} in another "
+                 "form; vehicles sharing an endpoint must give it as the same text")
+        if ep.kind not in ("udpin", "udpout"):
+            fail(key, text, f"is shared with vehicles[{j}].endpoint; only udpin and udpout endpoints can be "
+                 "shared (one stream per vehicle)")
+        return
+    for j in seen.values():
+        other = vehicles[j].parsed_endpoint()
+        if other.port != ep.port or not (_is_local(ep.host) and _is_local(other.host)):
+            continue
+        if ep.kind == other.kind == "udpout":
+            fail(key, text, f"sends to the address of vehicles[{j}].endpoint = {vehicles[j].endpoint!r} in "
+                 "another form; vehicles sharing an endpoint must give it as the same text")
+        if {ep.kind, other.kind} == {"udpin", "udpout"}:
+            fail(key, text, f"and vehicles[{j}].endpoint = {vehicles[j].endpoint!r} are one loopback port "
+                 "that the station would both listen on and send to")
+    seen[ident] = i
+
+
 def _validate(cfg: _FileSchema, raw: Any, where: str, base_dir: Path) -> DeploymentConfig:
     def fail(key: str, value: object, rule: str) -> NoReturn:
         raise ConfigError(where, key, value, rule)
@@ -671,7 +736,7 @@ def _validate(cfg: _FileSchema, raw: Any, where: str, base_dir: Path) -> Deploym
     if not cfg.vehicles:
         fail("vehicles", [], "at least one vehicle is required")
     seen_sysid: dict[int, int] = {}
-    seen_ep: dict[tuple[str, str, int] | tuple[str, int], int] = {}
+    seen_ep: dict[tuple[str, ...], int] = {}
     for i, v in enumerate(cfg.vehicles):
         if v.sysid in seen_sysid:
             fail(f"vehicles[{i}].sysid", v.sysid,
@@ -686,13 +751,7 @@ def _validate(cfg: _FileSchema, raw: Any, where: str, base_dir: Path) -> Deploym
             fail(f"vehicles[{i}].endpoint", v.endpoint,
                  f"host {ep.host!r} is not an IP address or host name (pymavlink form is KIND:HOST:PORT, "
                  "without '//')")
-        # Two listeners on one port collide whatever their bind address.
-        ident = (ep.kind, ep.port) if ep.kind in ("udpin", "tcpin") else (ep.kind, ep.host, ep.port)
-        if ident in seen_ep:
-            fail(f"vehicles[{i}].endpoint", v.endpoint,
-                 f"uses the same link as vehicles[{seen_ep[ident]}].endpoint; endpoints must be unique "
-                 "(one link per vehicle)")
-        seen_ep[ident] = i
+        _check_shared_endpoint(cfg.vehicles, i, ep, seen_ep, fail)
 
     s = cfg.safety
     if not s.d2_m < s.d1_m:
@@ -816,6 +875,9 @@ def render_toml(cfg: DeploymentConfig) -> str:
     lines = [f"# resolved configuration of {cfg.source}"]
     lines.append(f"# earliest feasible deadline (optimistic estimate): {cfg.earliest_deadline_s:.4g} s")
     lines += [f"# warning: {w}" for w in cfg.warnings]
+    shared = cfg.shared_endpoints
+    lines += [f"# endpoint {ep} shared by sysids {', '.join(map(str, sysids))} (one socket, frames by sysid)"
+              for ep, sysids in shared.items()]
 
     def entry(dotted: str, key: str, value: Any) -> str:
         line = f"{key} = {_toml_value(value)}"
@@ -829,7 +891,13 @@ def render_toml(cfg: DeploymentConfig) -> str:
             lines.append(entry(key, key, value))
     for i, vehicle in enumerate(data["vehicles"]):
         lines += ["", "[[vehicles]]"]
-        lines += [entry(f"vehicles[{i}].{k}", k, v) for k, v in vehicle.items()]
+        others = [v.sysid for v in cfg.vehicles
+                  if v.endpoint_key == cfg.vehicles[i].endpoint_key and v is not cfg.vehicles[i]]
+        for k, v in vehicle.items():
+            line = entry(f"vehicles[{i}].{k}", k, v)
+            if k == "endpoint" and others:
+                line += f"  # shared with sysid(s) {', '.join(map(str, others))}"
+            lines.append(line)
     for name, section in sections:
         lines += ["", f"[{name}]"]
         if name == "zenoh":

@@ -120,10 +120,17 @@ BAD = [
         config_text(vehicles=vehicles((1, '"udpin:0.0.0.0:70000"')))),
     Bad("endpoint-type", "vehicles[0].endpoint", "str",
         config_text(vehicles=vehicles((1, 14541)))),
-    Bad("endpoint-duplicate", "vehicles[1].endpoint", "unique",
-        config_text(vehicles=vehicles((1, '"udpout:10.0.0.5:14540"'), (2, '"udpout:10.0.0.5:14540"')))),
-    Bad("endpoint-same-listen-port", "vehicles[1].endpoint", "unique",
+    Bad("endpoint-shared-stream", "vehicles[1].endpoint", "only udpin and udpout endpoints can be shared",
+        config_text(vehicles=vehicles((1, '"tcp:10.0.0.5:5760"'), (2, '"tcp:10.0.0.5:5760"')))),
+    Bad("endpoint-same-listen-port", "vehicles[1].endpoint", "in another form",
         config_text(vehicles=vehicles((1, '"udpin:0.0.0.0:14550"'), (2, '"udp:127.0.0.1:14550"')))),
+    Bad("endpoint-shared-alias", "vehicles[2].endpoint", "must give it as the same text",
+        config_text(vehicles=vehicles((1, '"udpin:127.0.0.1:14550"'), (2, '"udpin:127.0.0.1:14550"'),
+                                      (3, '"udp:127.0.0.1:14550"')))),
+    Bad("endpoint-loopback-forms", "vehicles[1].endpoint", "in another form",
+        config_text(vehicles=vehicles((1, '"udpout:localhost:14550"'), (2, '"udpout:127.0.0.1:14550"')))),
+    Bad("endpoint-listen-and-send-one-port", "vehicles[1].endpoint", "both listen on and send to",
+        config_text(vehicles=vehicles((1, '"udpin:0.0.0.0:14550"'), (2, '"udpout:127.0.0.1:14550"')))),
     Bad("cross-section-negative", "vehicles[0].cross_section_m2", "> 0",
         config_text(vehicles=vehicles((1, '"udpin:127.0.0.1:14541"')) + "cross_section_m2 = -1e-6\n")),
     Bad("fleet-not-key-chunk", "fleet", "key chunk", config_text(top='fleet = "team/a"\n')),
@@ -560,3 +567,22 @@ def test_show_names_the_certificate_its_ca_and_expiry_and_loads_back(tmp_path: P
     assert load_config(again).zenoh == load_config(path).zenoh
     checked = runner.invoke(app, ["config", "check", str(path)])
     assert "zenoh mutual TLS (certificate 'gcs' of 'alpha fleet CA', expires" in checked.output
+
+
+@pytest.mark.parametrize("endpoint", ["udpin:127.0.0.1:14550", "udpout:10.0.0.5:14550"])
+def test_vehicles_behind_one_router_share_an_endpoint_and_check_and_show_say_so(tmp_path: Path,
+                                                                               endpoint: str) -> None:
+    path = tmp_path / "shared.toml"
+    path.write_text(config_text(vehicles=vehicles((1, f'"{endpoint}"'), (2, '"udpin:127.0.0.1:14541"'),
+                                                  (3, f'"{endpoint}"'), (4, f'"{endpoint}"'))))
+    cfg = load_config(path)
+    assert cfg.shared_endpoints == {endpoint: (1, 3, 4)}
+    check = runner.invoke(app, ["config", "check", str(path)])
+    assert check.exit_code == 0, check.output
+    assert f"endpoint {endpoint} shared by sysids 1, 3, 4" in check.stdout
+    show = runner.invoke(app, ["config", "show", str(path)])
+    assert show.exit_code == 0, show.output
+    assert f"# endpoint {endpoint} shared by sysids 1, 3, 4" in show.stdout
+    assert f'endpoint = "{endpoint}"  # shared with sysid(s) 3, 4\n' in show.stdout
+    assert 'endpoint = "udpin:127.0.0.1:14541"\n' in show.stdout
+    assert parse_config(show.stdout, base_dir=tmp_path).file_sections() == cfg.file_sections()

@@ -35,7 +35,10 @@ def load_or_exit(path: str | Path) -> DeploymentConfig:
 
 @config_app.command("check")
 def check(file: _FileArg) -> None:
-    """Validate FILE: one OK line with a summary (exit 0), or the first broken rule (exit 2)."""
+    """Validate FILE: one OK line with a summary (exit 0), or the first broken rule (exit 2).
+
+    The summary names every endpoint several vehicles share, with their sysids.
+    """
     cfg = load_or_exit(file)
     for w in cfg.warnings:
         typer.echo(f"warning: {w}", err=True)
@@ -43,9 +46,11 @@ def check(file: _FileArg) -> None:
     c = cfg.zenoh_certificate
     zenoh = ("zenoh plain" if c is None else f"zenoh mutual TLS (certificate {c.common_name!r} "
              f"of {c.issuer!r}, expires {c.not_after:%Y-%m-%d})")
+    shared = "".join(f", endpoint {ep} shared by sysids {', '.join(map(str, sysids))}"
+                     for ep, sysids in cfg.shared_endpoints.items())
     typer.echo(
         f"OK {file}: fleet {cfg.fleet!r}, {len(cfg.vehicles)} vehicle(s) (sysids "
-        f"{', '.join(map(str, cfg.sysids))}), world {cfg.scenario.name!r}, deadline "
+        f"{', '.join(map(str, cfg.sysids))}{shared}), world {cfg.scenario.name!r}, deadline "
         f"{cfg.detection.deadline_s:g} s (earliest feasible >= {cfg.earliest_deadline_s:.3g} s), "
         f"links {signing}, {zenoh}, {len(cfg.warnings)} warning(s)"
     )
@@ -53,5 +58,8 @@ def check(file: _FileArg) -> None:
 
 @config_app.command("show")
 def show(file: _FileArg) -> None:
-    """Print FILE's resolved values, defaults included, as TOML; the signing key is redacted."""
+    """Print FILE's resolved values, defaults included, as TOML; the signing key is redacted.
+
+    Shared endpoints are named in the header and beside each vehicle's endpoint, as comments.
+    """
     typer.echo(render_toml(load_or_exit(file)), nl=False)

@@ -10,7 +10,9 @@ Reading: the UDP links of a fleet are read by one ``LinkReader``. While a loop
 calls ``LinkReader.poll`` every tick, that call drains every link on the loop's
 own thread; when the loop stops polling (before it starts, after it ends, or if
 it stalls) the reader's thread takes over, waiting on all the sockets at once.
-A UDP read never blocks, so no link can hold up another. Reading on the loop's
+A UDP read never blocks, so no link can hold up another. Vehicles behind one router
+share one endpoint (``SharedEndpoint``, ``open_links``): one socket, read once for all of
+them, each datagram's frames handed to the link of their sysid. Reading on the loop's
 thread is what lets 50 vehicles (~4500 messages a second) keep their heartbeats:
 a reader thread needs the GIL for every datagram, and while the loop computes
 it gets it only once per switch interval, so it falls behind, messages queue
@@ -29,7 +31,8 @@ HEARTBEAT of its vehicle's autopilot (signed, with a signing key); datagrams fro
 address are counted (``stranger``) and dropped unanswered. It moves to another address on
 such a heartbeat from there once the link is lost, or, with a signing key, on a signed one
 at any time. pymavlink's own udpin would add every sender to the addresses it sends to, so
-these links read with ``recvfrom`` and write with ``sendto`` themselves.
+these links read with ``recvfrom`` and write with ``sendto`` themselves. A shared endpoint
+pins once for all its vehicles, the router's address (``SharedEndpoint``).
 
 Commands (arm, take-off, offboard, land) block the calling thread for the
 exchange (ACK with retries), so the 100 Hz loop never calls them directly; it
@@ -58,7 +61,7 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from dataclasses import replace as replace_dataclass
 from pathlib import Path
 from typing import Any
@@ -91,15 +94,21 @@ from protocol.mavlink import (
     parse_endpoint,
     setpoint_to_msg,
     setup_signing,
+    shared_connection,
+    system_segments,
     timesync_request,
 )
 
 __all__ = [
+    "EndpointStats",
     "LinkConfig",
     "LinkReader",
     "LinkStats",
+    "SharedEndpoint",
     "VehicleLink",
     "VehicleSnapshot",
+    "endpoint_report",
+    "open_links",
     "send_setpoints",
     "start_links",
 ]
@@ -165,11 +174,13 @@ class LinkStats(FrameStats):
     Attributes
     ----------
     datagrams : int
-        UDP datagrams read, strangers' included (0 on a stream link).
+        UDP datagrams read, strangers' included (0 on a stream link); on a shared endpoint, the
+        runs of this vehicle's frames it was handed (``SharedEndpoint``).
     stranger : int
         Datagrams from an address a ``udpin`` link does not answer, dropped; until the first
         heartbeat pins the link, every datagram is a stranger's (those are not reported in
-        the log once it pins: the vehicle's telemetry before its heartbeat is among them).
+        the log once it pins: the vehicle's telemetry before its heartbeat is among them). On a
+        shared endpoint the endpoint counts them (``EndpointStats``), and this stays 0.
     wrong_sysid : int
         Valid messages from another system than the link's sysid, ignored.
     unsigned : int
@@ -177,7 +188,8 @@ class LinkStats(FrameStats):
     bad_value : int
         Valid messages whose content cannot be used (a zero attitude quaternion), ignored.
     pins : int
-        Times the link chose the address it answers: its first heartbeat and each move.
+        Times the link chose the address it answers: its first heartbeat and each move (on a
+        shared endpoint, the endpoint's ``pins``, and this stays 0).
     stale_timesync : int
         TIMESYNC answers whose ``ts1`` is that of no request this link sent in the last few
         seconds, or of one already answered: ignored.
@@ -269,13 +281,18 @@ class VehicleLink:
     """
 
     def __init__(self, cfg: LinkConfig, clock: Callable[[], float] = time.monotonic,
-                 wall: Callable[[], float] = time.time) -> None:
+                 wall: Callable[[], float] = time.time, *, shared: SharedEndpoint | None = None) -> None:
         self.cfg = cfg
         self._clock = clock
         self._wall = wall
         endpoint = parse_endpoint(cfg.endpoint)
-        self._conn = connect(endpoint)
-        self._pinned = _PinnedPeer(self._conn.port) if endpoint.kind == "udpin" else None
+        self._shared = shared
+        if shared is None:
+            self._conn = connect(endpoint)
+            self._pinned = _PinnedPeer(self._conn.port) if endpoint.kind == "udpin" else None
+        else:
+            self._conn = shared._connection(cfg)
+            self._pinned = shared._pinned
         if self._pinned is not None:
             self._conn.mav.file = self._pinned
         self._out: Any = self._pinned or self._conn
@@ -315,6 +332,8 @@ class VehicleLink:
         self._next_heartbeat = -float("inf")
         self._heard_s = -float("inf")  # the last frame of the vehicle's autopilot (``clock``)
         self._tells_time = False   # a SYSTEM_TIME with a Unix time came
+        if shared is not None:
+            shared._add(self)
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -324,10 +343,20 @@ class VehicleLink:
         sock = getattr(self._conn, "port", None)
         return isinstance(sock, socket.socket) and sock.type == socket.SOCK_DGRAM
 
+    @property
+    def shared(self) -> SharedEndpoint | None:
+        """The endpoint this link shares with other vehicles' links; None when it has a socket of its own."""
+        return self._shared
+
     def start(self) -> VehicleLink:
-        """Begin reading this link (for a fleet, ``start_links`` reads all UDP links on one thread)."""
+        """Begin reading this link (for a fleet, ``start_links`` reads all UDP links on one thread).
+
+        A link on a shared endpoint joins the reader of the endpoint's other links if one reads them.
+        """
         if self._reader is None and self._thread is None:
-            if self.datagram:
+            if self._shared is not None and self._shared._reader is not None:
+                self._shared._reader.add(self)
+            elif self.datagram:
                 LinkReader([self]).start()
             else:
                 self._thread = threading.Thread(target=self._read_loop, name=f"link-{self.cfg.sysid}",
@@ -532,6 +561,18 @@ class VehicleLink:
         for msg in msgs:
             self._receive(msg)
         return True
+
+    def _take(self, data: bytes) -> None:
+        """Parse and handle the frames of this vehicle a shared endpoint read (``SharedEndpoint``)."""
+        self._stats.datagrams += 1
+        for msg in self._parse(data, self._stats):
+            self._receive(msg)
+
+    def _up_now(self) -> bool:
+        """Whether the link is up, with link loss evaluated now."""
+        with self._lock:
+            self._check_loss_locked()
+            return self._base.link_up
 
     def _parse(self, data: bytes, stats: LinkStats) -> list[Any]:
         """``parse_datagram`` into ``stats``, with the unsigned frames signing refused counted too."""
@@ -841,6 +882,9 @@ class _LockedSender:
 class LinkReader:
     """Reads many UDP links: by ``poll`` from a loop, else on a thread of its own.
 
+    The links of a ``SharedEndpoint`` are read through it (one socket for all of them), and
+    all by the same reader.
+
     The thread waits on all the links' sockets and drains the ready ones, unless
     ``poll`` ran within the last 50 ms (see the module docstring). Either way each
     link is checked for heartbeat loss every 0.1 s. The thread ends when the last
@@ -860,9 +904,34 @@ class LinkReader:
         self._polled_at = -float("inf")
         self._checked_at = -float("inf")
         self._thread = threading.Thread(target=self._run, name="links", daemon=True)
+        self._endpoints: dict[SharedEndpoint, int] = {}   # -> links of it this reader reads
+        for link in links:
+            if link._shared is not None and link._shared._reader not in (None, self):
+                raise ValueError(f"vehicle {link.cfg.sysid}: its shared endpoint {link._shared.endpoint} is "
+                                 "read by another LinkReader")
         for link in self._links:
-            link._reader = self
+            self._register(link)
+
+    def _register(self, link: VehicleLink) -> None:
+        """Read ``link``: its socket, or its shared endpoint's once for all of the endpoint's links."""
+        link._reader = self
+        shared = link._shared
+        if shared is None:
             self._selector.register(link._selectable(), selectors.EVENT_READ, link)
+            return
+        if shared not in self._endpoints:
+            shared._reader = self
+            self._selector.register(shared.socket, selectors.EVENT_READ, shared)
+        self._endpoints[shared] = self._endpoints.get(shared, 0) + 1
+
+    def add(self, link: VehicleLink) -> None:
+        """Read ``link`` too (a UDP link not read by any other reader)."""
+        if not link.datagram:
+            raise ValueError(f"LinkReader reads UDP links only; vehicle {link.cfg.sysid} is not")
+        with self._busy:
+            if link not in self._links:
+                self._links.append(link)
+                self._register(link)
 
     def start(self) -> LinkReader:
         """Start the reading thread; returns this reader."""
@@ -874,8 +943,16 @@ class LinkReader:
         with self._busy:
             if link in self._links:
                 self._links.remove(link)
-                self._selector.unregister(link._selectable())
                 link._reader = None
+                shared = link._shared
+                if shared is None:
+                    self._selector.unregister(link._selectable())
+                else:
+                    self._endpoints[shared] -= 1
+                    if not self._endpoints[shared]:
+                        del self._endpoints[shared]
+                        self._selector.unregister(shared.socket)
+                        shared._reader = None
             if not self._links:
                 self._closed = True
                 self._wake.set()
@@ -907,9 +984,9 @@ class LinkReader:
             if not ready:
                 return
             for key, _ in ready:
-                link = key.data
-                if link._reader is self:
-                    link.read_one()
+                source = key.data   # a VehicleLink, or a SharedEndpoint for all of its links
+                if source._reader is self:
+                    source.read_one()
             ready = self._selector.select(0)
 
     def _check_locked(self, now: float) -> None:
@@ -917,6 +994,8 @@ class LinkReader:
             self._checked_at = now
             for link in self._links:
                 link.check_loss()
+            for shared in self._endpoints:
+                shared.check()
 
     def _run(self) -> None:
         while not self._closed:
@@ -928,6 +1007,280 @@ class LinkReader:
                 self._read_locked(events)
                 self._check_locked(time.monotonic())
         self._selector.close()
+
+
+@dataclass
+class EndpointStats(FrameStats):
+    """Receive counters of a ``SharedEndpoint``: what reached none of its vehicles' links.
+
+    The framer's counters (``protocol.mavlink.FrameStats``) count only datagrams from the
+    router that hold no whole frame; frames of a known sysid are counted by its link
+    (``LinkStats``).
+
+    Attributes
+    ----------
+    datagrams : int
+        UDP datagrams read, strangers' included.
+    stranger : int
+        Datagrams from an address the endpoint does not answer, dropped; before the first
+        heartbeat pins it every datagram is one (those are not reported in the log).
+    stranger_sysids : dict of int to int
+        Frames from the answered address of systems that are none of the endpoint's
+        vehicles, by sysid; dropped unparsed and never answered.
+    pins : int
+        Times the endpoint chose the address it answers.
+    """
+
+    datagrams: int = 0
+    stranger: int = 0
+    stranger_sysids: dict[int, int] = field(default_factory=dict)
+    pins: int = 0
+
+
+_ENDPOINT_REPORTED = ("garbage", "truncated", "stranger")
+"""The ``EndpointStats`` counters an endpoint reports in its log when they grow (and ``stranger_sysids``)."""
+
+
+class SharedEndpoint:
+    """One UDP endpoint that several vehicles' links share: a router or a mesh radio before them.
+
+    MAVProxy, mavlink-router or a radio carry several sysids over one address. The endpoint owns
+    the socket; each ``VehicleLink`` on it (``VehicleLink(cfg, shared=endpoint)``, or
+    ``open_links``) keeps its own pymavlink connection over that socket: its parser, its signing
+    state (key, link id, timestamps) and its sequence numbers, so every vehicle is verified with
+    its own key and signs its own stream. Each datagram is cut by its frames' source systems
+    (``protocol.mavlink.system_segments``) and each run handed to the link of that sysid, which
+    parses it as its own datagram; runs of other sysids are counted by sysid
+    (``EndpointStats.stranger_sysids``) and dropped unparsed. Link loss, clock estimation,
+    tlogs and ``LinkStats`` stay per vehicle.
+
+    Pinning (``udpin``): the endpoint answers one address for all its vehicles, the source of
+    the first valid HEARTBEAT of any of its vehicles' autopilots (signed, for a vehicle with a
+    signing key). It moves on such a heartbeat from another address once every one of its
+    vehicles' links is down, or at any time on a heartbeat signed with that vehicle's key;
+    everything else from another address is a stranger's, counted and dropped unanswered. A
+    ``udpout`` endpoint sends to its address and reads every datagram, as a ``udpout`` link.
+
+    Parameters
+    ----------
+    endpoint : str
+        The endpoint every one of its links has in its ``LinkConfig`` (``udpin:`` or ``udpout:``).
+    """
+
+    def __init__(self, endpoint: str) -> None:
+        ep = parse_endpoint(endpoint)
+        if ep.kind not in ("udpin", "udpout"):
+            raise ValueError(f"endpoint {endpoint!r}: only udpin and udpout endpoints can be shared")
+        self.endpoint = endpoint
+        self._parsed = ep
+        self._conn = connect(ep)
+        self.socket: socket.socket = self._conn.port
+        self._pinned = _PinnedPeer(self.socket) if ep.kind == "udpin" else None
+        self._write: Callable[[bytes], None] = (self._pinned.write if self._pinned is not None
+                                                 else self._conn.write)
+        self._links: dict[int, VehicleLink] = {}
+        self._opened = 0   # connections handed out and not released yet
+        self._stats = EndpointStats()
+        self._reported = EndpointStats()
+        self._reported_at = time.monotonic()
+        self._reader: LinkReader | None = None
+
+    def __repr__(self) -> str:
+        return f"SharedEndpoint({self.endpoint!r}, sysids={self.sysids})"
+
+    @property
+    def sysids(self) -> list[int]:
+        """The sysids of the links on this endpoint, in the order they joined."""
+        return list(self._links)
+
+    @property
+    def peer(self) -> tuple[str, int] | None:
+        """The (host, port) a ``udpin`` endpoint answers; None before its first heartbeat, or ``udpout``."""
+        return self._pinned.addr if self._pinned is not None else None
+
+    def stats(self) -> EndpointStats:
+        """A copy of this endpoint's own receive counters (see ``EndpointStats``)."""
+        out = replace_dataclass(self._stats)
+        out.stranger_sysids = dict(self._stats.stranger_sysids)
+        return out
+
+    def kernel_drops(self) -> int | None:
+        """Datagrams the kernel dropped unread on the shared socket (Linux); None elsewhere."""
+        return kernel_drops(self.socket)
+
+    def _connection(self, cfg: LinkConfig) -> Any:
+        """A pymavlink connection of its own on the shared socket, for the link of ``cfg``."""
+        if parse_endpoint(cfg.endpoint) != self._parsed:
+            raise ValueError(f"vehicle {cfg.sysid}: endpoint {cfg.endpoint!r} is not {self.endpoint!r}")
+        if cfg.sysid in self._links:
+            raise ValueError(f"vehicle {cfg.sysid} already has a link on {self.endpoint}")
+        for other in self._links.values():
+            if (cfg.signing_key is not None and other.cfg.signing_key == cfg.signing_key
+                    and other.cfg.link_id == cfg.link_id):
+                # A router may hand a vehicle another's frames (MAVProxy sends a frame without a
+                # target, as a HEARTBEAT, to its first vehicle): with one key and one link id the
+                # two timestamp counters would make one stream, and the vehicle would refuse its
+                # own frames as replays.
+                raise ValueError(f"vehicles {other.cfg.sysid} and {cfg.sysid} on {self.endpoint} sign with "
+                                 f"one key and one link id ({cfg.link_id}); give each its own link_id")
+        self._opened += 1
+        return shared_connection(self.socket, self._write, address=self.endpoint, release=self._release)
+
+    def _add(self, link: VehicleLink) -> None:
+        self._links[link.cfg.sysid] = link
+
+    def _release(self) -> None:
+        """One link's connection closed: drop closed links; the last one closes the socket."""
+        self._links = {k: v for k, v in self._links.items() if not v._stop.is_set()}
+        self._opened -= 1
+        if self._opened <= 0:
+            self._conn.close()
+
+    def read_one(self) -> bool:
+        """Take one datagram from the shared socket, if there is one, and hand its frames out by sysid.
+
+        Never blocks, never raises; False when there was nothing to read.
+        """
+        try:
+            data, addr = self.socket.recvfrom(_UDP_MAX)
+        except (BlockingIOError, InterruptedError):
+            return False
+        except OSError as exc:
+            log.debug("endpoint %s: recv: %s", self.endpoint, exc)
+            return True
+        self._stats.datagrams += 1
+        segments = system_segments(data)
+        done = -1
+        pinned = self._pinned
+        if pinned is not None and addr != pinned.addr:
+            done = self._try_pin(pinned, segments, addr)
+            if done < 0:
+                self._stats.stranger += 1
+                return True
+        for i, seg in enumerate(segments):
+            if i == done:
+                continue
+            link = self._links.get(seg.sysid) if seg.sysid is not None else None
+            if link is not None:
+                link._take(seg.data)
+            elif seg.sysid is None:
+                # No whole frame: counted by the framer as garbage or truncated, no link's parser touched.
+                parse_datagram(self._conn.mav, seg.data, self._stats)
+            else:
+                known = self._stats.stranger_sysids
+                known[seg.sysid] = known.get(seg.sysid, 0) + seg.frames
+        return True
+
+    def _try_pin(self, pinned: _PinnedPeer, segments: list[Any], addr: tuple[str, int]) -> int:
+        """Pin to ``addr`` if a segment holds a heartbeat that may move the endpoint; its index, else -1.
+
+        That segment's messages are handled here (its frames moved its link's signing state).
+        """
+        links = list(self._links.values())
+        any_up = any(link._up_now() for link in links)
+        for i, seg in enumerate(segments):
+            link = self._links.get(seg.sysid) if seg.sysid is not None else None
+            if link is None:
+                continue
+            signed = link._signing is not None
+            if (any_up and not signed) or not could_hold_heartbeat(seg.data, link.cfg.sysid, _AUTOPILOT,
+                                                                   signed=signed):
+                continue
+            scratch = LinkStats()
+            msgs = link._parse(seg.data, scratch)
+            if not any(link._pins(m) for m in msgs):
+                continue
+            link._stats.datagrams += 1
+            link._stats.add_frames(scratch)
+            self._pin(pinned, addr, link)
+            for msg in msgs:
+                link._receive(msg)
+            return i
+        return -1
+
+    def _pin(self, pinned: _PinnedPeer, addr: tuple[str, int], by: VehicleLink) -> None:
+        before, pinned.addr = pinned.addr, (addr[0], addr[1])
+        self._stats.pins += 1
+        where = _address(addr)
+        if before is None:
+            # Its vehicles' telemetry before this heartbeat was a stranger's too: counted, not reported.
+            self._reported.stranger = self._stats.stranger
+            log.info("endpoint %s (vehicles %s): answering %s, where vehicle %d's heartbeat comes from",
+                     self.endpoint, ", ".join(map(str, self.sysids)), where, by.cfg.sysid)
+        else:
+            why = "signed heartbeat" if by._signing else "heartbeat after every link was lost"
+            log.warning("endpoint %s: answering %s instead of %s (vehicle %d's %s)", self.endpoint, where,
+                        _address(before), by.cfg.sysid, why)
+
+    def check(self) -> None:
+        """Log what the endpoint dropped since its last report, at most every 10 s and only if anything."""
+        now = time.monotonic()
+        if now - self._reported_at < _REPORT_S:
+            return
+        st, last = self._stats, self._reported
+        grown = [f"{name} {getattr(st, name) - getattr(last, name)}" for name in _ENDPOINT_REPORTED
+                 if getattr(st, name) != getattr(last, name)]
+        grown += [f"sysid {k} {n - last.stranger_sysids.get(k, 0)} frames"
+                  for k, n in sorted(st.stranger_sysids.items()) if n != last.stranger_sysids.get(k, 0)]
+        if not grown:
+            return
+        log.warning("endpoint %s: dropped in the last %.0f s: %s (answering %s)", self.endpoint,
+                    now - self._reported_at, ", ".join(grown),
+                    _address(self.peer) if self._pinned is not None else self.endpoint)
+        self._reported, self._reported_at = self.stats(), now
+
+
+def endpoint_report(shared: SharedEndpoint) -> dict[str, Any]:
+    """One flat dict of a shared endpoint's counters: what ``gcs serve`` logs as ``endpoint-stats`` at exit.
+
+    ``endpoint``, ``sysids`` (its vehicles), ``peer`` (``host:port`` it answers, or None), every
+    ``EndpointStats`` counter (``stranger_sysids`` keyed by sysid as text) and ``kernel_drops``
+    (of the shared socket). Read it before the last of its links closes.
+    """
+    st = shared.stats()
+    peer = shared.peer
+    out: dict[str, Any] = {"endpoint": shared.endpoint, "sysids": shared.sysids,
+                           "peer": None if peer is None else f"{peer[0]}:{peer[1]}"}
+    out.update(asdict(st))
+    out["stranger_sysids"] = {str(k): n for k, n in sorted(st.stranger_sysids.items())}
+    out["kernel_drops"] = shared.kernel_drops()
+    return out
+
+
+def open_links(cfgs: Sequence[LinkConfig], factory: Callable[..., VehicleLink] = VehicleLink
+               ) -> list[VehicleLink]:
+    """Open the links of a fleet: vehicles whose endpoints are the same share one ``SharedEndpoint``.
+
+    Parameters
+    ----------
+    cfgs : sequence of LinkConfig
+        One per vehicle. Endpoints are the same when they parse the same (``udp:`` is ``udpin:``).
+    factory : callable
+        Opens one link: ``factory(cfg)``, and ``factory(cfg, shared=endpoint)`` on a shared one
+        (``VehicleLink`` or a subclass).
+
+    Returns
+    -------
+    list of VehicleLink
+        In the order of ``cfgs``; closing every one of a shared endpoint's links closes its socket.
+    """
+    groups: dict[Any, list[LinkConfig]] = {}
+    for cfg in cfgs:
+        groups.setdefault(parse_endpoint(cfg.endpoint), []).append(cfg)
+    shared = {ep: SharedEndpoint(members[0].endpoint) for ep, members in groups.items() if len(members) > 1}
+    links: list[VehicleLink] = []
+    try:
+        for cfg in cfgs:
+            ep = shared.get(parse_endpoint(cfg.endpoint))
+            links.append(factory(cfg) if ep is None else factory(cfg, shared=ep))
+    except BaseException:
+        for link in links:
+            link.close()
+        for ep in shared.values():
+            if ep._opened == 0:
+                ep._conn.close()
+        raise
+    return links
 
 
 def start_links(links: Sequence[VehicleLink]) -> LinkReader | None:

@@ -16,7 +16,9 @@ return; no router within ``_ROUTER_GRACE_S`` of the start is warned of as well.
 
 On exit, before the links close, every link's counters are logged as one ``link-stats {json}``
 line (``link_report``): what it received, by reason (``gcs.service.links.LinkStats``), the
-frames it sent and the datagrams the kernel dropped on its socket, as ``sitl-sim`` logs its own.
+frames it sent and the datagrams the kernel dropped on its socket, as ``sitl-sim`` logs its own;
+and every shared endpoint's as one ``endpoint-stats {json}`` line (``endpoint_report``: strangers
+by address and by sysid, its pins, the shared socket's kernel drops).
 
 With a run directory the detection window's state is kept in it
 (``gcs.rundir.LRT_STATE``, ``gcs.service.loop.StateFile``): a ``gcs serve`` started
@@ -43,7 +45,7 @@ from gcs.core.station import GroundStation
 from gcs.rundir import LRT_STATE, tlog_name
 from gcs.service.bringup import Fleet
 from gcs.service.formation_worker import FormationWorker
-from gcs.service.links import LinkConfig, VehicleLink, start_links
+from gcs.service.links import LinkConfig, VehicleLink, endpoint_report, open_links, start_links
 from gcs.service.loop import SYSTEM_CLOCK, Clock, Inbox, ServeLoop, ServeResult, StateFile, ZenohPublisher
 from protocol.session import open_session, safe_handler
 from protocol.topics import CountBatch, TargetTrack
@@ -68,7 +70,9 @@ def link_report(link: VehicleLink) -> dict[str, Any]:
     ``link_losses``, ``setpoints_sent``, ``sent`` (frames handed to the socket, set-points and
     commands: pymavlink's ``total_packets_sent``) and ``kernel_drops`` (datagrams the kernel
     dropped unread on the link's socket, Linux ``SO_MEMINFO``; None elsewhere or on a stream
-    link). Read it before the link closes: its socket's counters go with it.
+    link; on a shared endpoint, the shared socket's) and ``shared`` (whether the link is on a
+    shared endpoint, whose own counters are in ``endpoint-stats``). Read it before the link
+    closes: its socket's counters go with it.
     """
     st = link.stats()
     peer = link.peer
@@ -80,6 +84,7 @@ def link_report(link: VehicleLink) -> dict[str, Any]:
     out["setpoints_sent"] = link.setpoints_sent
     out["sent"] = link.frames_sent
     out["kernel_drops"] = link.kernel_drops()
+    out["shared"] = link.shared is not None
     return out
 
 
@@ -127,15 +132,21 @@ def _realtime_loop(priority: int) -> Callable[[], None]:
 
 
 def _link_config(cfg: DeploymentConfig, vehicle: VehicleConfig, out_dir: Path | None) -> LinkConfig:
-    """The link to one of ``cfg``'s vehicles; its tlog goes to ``out_dir`` (None: no tlog)."""
+    """The link to one of ``cfg``'s vehicles; its tlog goes to ``out_dir`` (None: no tlog).
+
+    A vehicle on a shared endpoint signs on the link id of its sysid: one stream per vehicle,
+    whichever vehicle the router hands a frame to (``gcs.service.links.SharedEndpoint``).
+    """
+    shared = vehicle.endpoint_key in {v.endpoint_key for v in cfg.vehicles if v is not vehicle}
     return LinkConfig(sysid=vehicle.sysid, endpoint=vehicle.endpoint, link_loss_s=cfg.safety.link_loss_s,
-                      signing_key=cfg.signing_key, telemetry_hz=cfg.rates.telemetry_hz,
+                      signing_key=cfg.signing_key, link_id=vehicle.sysid if shared else 0,
+                      telemetry_hz=cfg.rates.telemetry_hz,
                       tlog_path=out_dir / tlog_name(vehicle.sysid) if out_dir is not None else None,
                       clock_sync=cfg.links.clock_sync == "mavlink")
 
 
 def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None, stop: threading.Event | None = None,
-          link_factory: Callable[[LinkConfig], VehicleLink] = VehicleLink,
+          link_factory: Callable[..., VehicleLink] = VehicleLink,
           clock: Clock = SYSTEM_CLOCK) -> ServeResult:
     """Run the ground station until it has decided (and landed, if so configured) or is stopped.
 
@@ -149,7 +160,9 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None, stop: threading
     stop : threading.Event or None
         Set to end the loop (the vehicles then land); set when ``serve`` returns.
     link_factory : callable
-        Opens a vehicle's link from its configuration; its telemetry must be stamped on
+        Opens a vehicle's link from its configuration, ``link_factory(link_config)``, or
+        ``link_factory(link_config, shared=endpoint)`` for a vehicle on a shared endpoint
+        (``gcs.service.links.open_links``); its telemetry must be stamped on
         ``clock.monotonic`` and its clock offset given against ``clock.wall``.
     clock : Clock
         The loop's time sources.
@@ -166,7 +179,7 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None, stop: threading
     else:
         log.info("no run directory (--out): the detection window is not persisted, and a restarted gcs "
                  "serve would start the LRT from zero")
-    links = [link_factory(_link_config(cfg, v, out_dir)) for v in cfg.vehicles]
+    links = open_links([_link_config(cfg, v, out_dir) for v in cfg.vehicles], link_factory)
     fleet = Fleet(links, cfg.rates.setpoint_hz)
     switch_interval = sys.getswitchinterval()
     sys.setswitchinterval(_SWITCH_INTERVAL_S)
@@ -203,6 +216,8 @@ def serve(cfg: DeploymentConfig, *, out_dir: Path | None = None, stop: threading
         if state_file is not None:
             state_file.close()
         fleet.join(2.0)
+        for shared in {id(link.shared): link.shared for link in links if link.shared is not None}.values():
+            log.info("endpoint-stats %s", json.dumps(endpoint_report(shared)))
         for link in links:
             try:
                 log.info("link-stats %s", json.dumps(link_report(link)))

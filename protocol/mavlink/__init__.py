@@ -4,8 +4,9 @@ What lives here and nowhere else, one module per part of the contract:
 
 - ``endpoint``: connection helpers and endpoint parsing (``connect``,
   ``parse_endpoint``), the one datagram framer of every UDP link (``parse_datagram``,
-  ``accept_frame``, ``could_hold_heartbeat``, counters by reason in ``FrameStats``)
-  and the ground station's ids;
+  ``accept_frame``, ``could_hold_heartbeat``, counters by reason in ``FrameStats``),
+  a socket several vehicles share (``system_segments``, ``shared_connection``) and the
+  ground station's ids;
 - ``modes``: PX4 custom-mode encoding (``px4_custom_mode``, ``decode_heartbeat``);
 - ``setpoints``: SET_POSITION_TARGET_LOCAL_NED type masks and the ENU <-> NED
   packing of setpoints (``setpoint_to_msg``, ``SetpointBatch``, ``setpoint_from_msg``);
@@ -34,6 +35,7 @@ from protocol.mavlink.endpoint import (
     Endpoint,
     FrameCounters,
     FrameStats,
+    Segment,
     accept_frame,
     connect,
     could_hold_heartbeat,
@@ -41,6 +43,8 @@ from protocol.mavlink.endpoint import (
     mavlink,
     parse_datagram,
     parse_endpoint,
+    shared_connection,
+    system_segments,
 )
 from protocol.mavlink.modes import (
     HeartbeatInfo,
@@ -97,6 +101,7 @@ __all__ = [
     "HeartbeatInfo",
     "Px4AutoSubMode",
     "Px4MainMode",
+    "Segment",
     "Setpoint",
     "SetpointBatch",
     "SigningKey",
@@ -120,7 +125,9 @@ __all__ = [
     "setpoint_from_msg",
     "setpoint_to_msg",
     "setup_signing",
+    "shared_connection",
     "signing_timestamp_now",
+    "system_segments",
     "system_time_msg",
     "timesync_reply",
     "timesync_request",

@@ -5,8 +5,9 @@ The transport end of the wire contract: which MAVLink version and dialect
 (``connect``), the framer every UDP link reads with (``parse_datagram``: each datagram
 parsed on its own, what is dropped counted by reason in ``FrameStats``; ``accept_frame``
 counts what a stream parser gives; ``could_hold_heartbeat`` screens a datagram by its
-headers) and the ids the ground station sends from (``GCS_SYSTEM_ID``,
-``GCS_COMPONENT_ID``).
+headers; ``system_segments`` cuts one by its frames' source systems, for a socket that
+several vehicles share, each read by a connection of its own, ``shared_connection``) and
+the ids the ground station sends from (``GCS_SYSTEM_ID``, ``GCS_COMPONENT_ID``).
 
 Notes
 -----
@@ -24,8 +25,9 @@ import re
 import socket
 import struct
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil
@@ -40,6 +42,7 @@ __all__ = [
     "Endpoint",
     "FrameCounters",
     "FrameStats",
+    "Segment",
     "accept_frame",
     "connect",
     "could_hold_heartbeat",
@@ -47,6 +50,8 @@ __all__ = [
     "mavlink",
     "parse_datagram",
     "parse_endpoint",
+    "shared_connection",
+    "system_segments",
 ]
 
 GCS_SYSTEM_ID = 255
@@ -109,6 +114,61 @@ def connect(
     sock = getattr(conn, "port", None)
     if isinstance(sock, socket.socket) and sock.type == socket.SOCK_DGRAM:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf_bytes)
+    return conn
+
+
+class _SharedSocketFile(mavutil.mavfile):  # type: ignore[misc]
+    """A pymavlink connection over a UDP socket that another object owns and reads."""
+
+    def __init__(self, sock: socket.socket, write: Callable[[bytes], None], address: str,
+                 source_system: int, source_component: int) -> None:
+        super().__init__(sock.fileno(), address, source_system=source_system,
+                         source_component=source_component)
+        self.port = sock
+        self._write = write
+        self._release: Callable[[], None] | None = None
+
+    def write(self, buf: bytes) -> None:
+        self._write(bytes(buf))
+
+    def close(self) -> None:
+        release, self._release = self._release, None
+        if release is not None:
+            release()
+
+
+def shared_connection(
+    sock: socket.socket,
+    write: Callable[[bytes], None],
+    *,
+    address: str = "shared",
+    release: Callable[[], None] | None = None,
+    source_system: int = GCS_SYSTEM_ID,
+    source_component: int = GCS_COMPONENT_ID,
+) -> Any:
+    """A pymavlink connection of its own over a UDP socket that several connections share.
+
+    Parameters
+    ----------
+    sock : socket.socket
+        The shared socket; its owner reads it and hands each connection its datagrams.
+    write : callable
+        Sends one packed frame (where the owner decides: a pinned peer, a destination).
+    address : str
+        What the connection calls its address (pymavlink's ``address``, for logs).
+    release : callable or None
+        Called once by ``close`` instead of closing the socket, which the owner closes.
+    source_system, source_component : int
+        The ids its frames are sent from.
+
+    Returns
+    -------
+    pymavlink ``mavfile``
+        With a parser and an encoder of its own (``mav``: sequence numbers, signing state,
+        ``setup_signing``) and ``port`` the shared socket, as ``connect`` gives for UDP.
+    """
+    conn = _SharedSocketFile(sock, write, address, source_system, source_component)
+    conn._release = release
     return conn
 
 
@@ -302,6 +362,64 @@ def could_hold_heartbeat(data: bytes, sysid: int, compid: int, *, signed: bool) 
             return True
         i = _next_marker(data, i + length)
     return False
+
+
+class Segment(NamedTuple):
+    """A run of a datagram's bytes whose whole frames come from one source system (``system_segments``)."""
+
+    sysid: int | None
+    """The frames' source system; None for a datagram that holds no whole frame."""
+    data: bytes
+    frames: int
+    """Whole frames in ``data``, by their headers."""
+
+
+def system_segments(data: bytes) -> list[Segment]:
+    """Cut a datagram into runs of consecutive frames of one source system, by frame headers only.
+
+    Parameters
+    ----------
+    data : bytes
+        One datagram, as ``recvfrom`` gave it.
+
+    Returns
+    -------
+    list of Segment
+        In the datagram's order; each one's bytes end where the next one's first frame starts.
+        Bytes before the first whole frame go with the first run and a cut-off frame at the
+        end with the last, so ``parse_datagram`` counts them where they land. A datagram with
+        no whole frame is one segment of sysid None.
+
+    Notes
+    -----
+    Walks the frames as ``could_hold_heartbeat`` does (the length each header announces,
+    bytes that start no frame skipped to the next marker), without checksums or HMACs: the
+    frames of a run are then parsed, and verified, by the connection of that sysid. A forged
+    header can only move bytes into another run, where they fail its checks or are counted
+    as another system's.
+    """
+    n = len(data)
+    starts: list[tuple[int, int]] = []
+    i = _next_marker(data, 0)
+    while i >= 0:
+        length = _frame_length(data, i)
+        if length is None or i + length > n:
+            break
+        starts.append((i, data[i + 5] if data[i] == _V2 else data[i + 3]))
+        i = _next_marker(data, i + length)
+    if not starts:
+        return [Segment(None, data, 0)]
+    if len(starts) == 1:
+        return [Segment(starts[0][1], data, 1)]
+    out: list[Segment] = []
+    begin, sysid, frames = 0, starts[0][1], 0
+    for at, src in starts:
+        if src != sysid:
+            out.append(Segment(sysid, data[begin:at], frames))
+            begin, sysid, frames = at, src, 0
+        frames += 1
+    out.append(Segment(sysid, data[begin:], frames))
+    return out
 
 
 def _next_marker(data: bytes, start: int) -> int:
