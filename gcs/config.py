@@ -112,7 +112,14 @@ from gcs.core.params import (
     finite,
 )
 from protocol.credentials import CertError, CertInfo, Credentials, check_node_credentials
-from protocol.mavlink import Endpoint, SigningKey, SigningKeyError, load_signing_key, parse_endpoint
+from protocol.mavlink import (
+    TIMESYNC_HAS_TARGET,
+    Endpoint,
+    SigningKey,
+    SigningKeyError,
+    load_signing_key,
+    parse_endpoint,
+)
 from protocol.session import TlsFiles, session_config
 from protocol.topics import DEFAULT_ROUTER, FleetKeys
 from protocol.world import Scenario, ScenarioError, load_scenario
@@ -806,6 +813,16 @@ def _validate(cfg: _FileSchema, raw: Any, where: str, base_dir: Path) -> Deploym
                 f"signing.key_file: not set while vehicles[{exposed[0]}].endpoint = "
                 f"{cfg.vehicles[exposed[0]].endpoint!r} is not on loopback; the links are unauthenticated"
             )
+
+    shared = [i for i, v in enumerate(cfg.vehicles)
+              if any(w.endpoint_key == v.endpoint_key for w in cfg.vehicles if w is not v)]
+    if shared and cfg.links.clock_sync == "mavlink" and not TIMESYNC_HAS_TARGET:
+        warnings.append(
+            f"links.clock_sync: \"mavlink\" while vehicles[{shared[0]}].endpoint = "
+            f"{cfg.vehicles[shared[0]].endpoint!r} is shared; this dialect's TIMESYNC has no target, and a "
+            "router that routes by target (MAVProxy) gives the requests to one of its vehicles only: the "
+            "others get no clock offset and their counts are held. Vehicles on GPS or NTP time: \"none\""
+        )
 
     d = cfg.detection
     t_min = estimate_earliest_deadline(
