@@ -9,7 +9,7 @@ up to snap and a heading ψ_d(t):
     f   = F · R e3                                                          (10a)
     b3d = F/‖F‖, b1d = (cos ψ_d, sin ψ_d, 0), b2d = b3d × b1d/‖·‖, R_d = [b2d × b3d, b2d, b3d]
     Ω_d = (R_dᵀ Ṙ_d)∨,  Ω̇_d = (R_dᵀ R̈_d − Ω̂_d²)∨   (closed form below)
-    e_R = ½ (R_dᵀ R − Rᵀ R_d)∨,  e_Ω = Ω − Rᵀ R_d Ω_d
+    e_R = (e_tilt, e_ψ) (below),  e_Ω = Ω − Rᵀ R_d Ω_d
     M   = −k_R e_R − k_Ω e_Ω + Ω × JΩ − J (Ω̂ Rᵀ R_d Ω_d − Rᵀ R_d Ω̇_d)        (10b, in full)
 
 The paper's (10b) and its code drop the last term and set Ω_d = 0; here Ṙ_d and R̈_d
@@ -34,6 +34,23 @@ terms of F̈ are dropped because they need the vehicle's own jerk, which no sens
 gives: −k_v ė_a and D ȧ; both are small next to m s_d on smooth references.
 ``D v`` feeds the airframe's modelled linear drag forward (it cancels the drag of
 eq. 9), so the position loop does not need an integrator to track at speed.
+
+The attitude error is tilt-prioritised (after Brescianini and D'Andrea, "Tilt-prioritized
+quadrocopter attitude control", IEEE TCST 2020), not the paper's ½ (R_dᵀ R − Rᵀ R_d)∨:
+that one is sin θ times the axis of the rotation θ from R_d to R, so it vanishes at every
+half turn (a 180° heading step asks for no moment at all) and, near one, the roll and
+pitch it asks for point the wrong way. With d = Rᵀ b3d = (d_x, d_y, d_z) the desired thrust
+axis in the body frame, α its angle from e3 and ψ ∈ (−π, π] the heading error that is left
+once the body is tilted onto b3d by the shortest rotation Q (ψ = atan2 of the (1,0), (0,0)
+entries of Qᵀ Rᵀ R_d):
+
+    e_tilt = (d_y, −d_x) / cos(α/2)    (= 2 sin(α/2) times the tilt axis, body x and y)
+    e_ψ    = −2 sin(ψ/2)               (body z)
+
+Both agree with the paper's e_R to first order, neither vanishes short of a zero error,
+and the tilt part does not depend on the heading error: a body turning about its own z
+keeps its thrust axis, so a heading change of any size does not cost thrust direction or
+altitude. With the thrust axis exactly reversed (d_z = −1) the tilt is a roll of π.
 
 Axes whose position setpoint is NaN are velocity-controlled: their position error
 is zero (PX4's behaviour with a velocity setpoint). The commanded force is limited

@@ -279,6 +279,38 @@ def mix_rows(wrench: FloatArray, p: FloatArray, cmd: FloatArray) -> None:
 
 
 @_inner
+def _attitude_error(E, out):
+    """e_R of ``GeometricController`` (tilt in body x, y; heading in body z) into out[22:25].
+
+    ``E`` is RᵀR_d row-major: d = E e3 is the desired thrust axis and u = E e1 the desired
+    forward axis, both in the current body frame. The tilt part is the shortest rotation Q
+    taking e3 to d (angle α), the heading part the rotation ψ about d left after it
+    (Qᵀ E = Rz(ψ)); each enters as 2 sin(angle/2), so neither vanishes at a half turn.
+    """
+    dx, dy, dz = E[2], E[5], E[8]
+    ux, uy, uz = E[0], E[3], E[6]
+    c2sq = 0.5 * (1.0 + dz)
+    if c2sq > 1e-12:
+        c2 = math.sqrt(c2sq)
+        etx = dy / c2
+        ety = -dx / c2
+        # Qᵀ u with Qᵀ the rotation about w = d × e3 taking d to e3: c u + w × u + w (w·u)/(1 + c)
+        wx, wy = dy, -dx
+        wu = (wx * ux + wy * uy) / (1.0 + dz)
+        z00 = ux * dz + wy * uz + wx * wu
+        z10 = uy * dz - wx * uz + wy * wu
+    else:
+        # Thrust axis exactly reversed: every horizontal axis is a shortest tilt; roll about body x.
+        etx = -2.0
+        ety = 0.0
+        z00 = ux
+        z10 = -uy
+    out[22] = etx
+    out[23] = ety
+    out[24] = -2.0 * math.sin(0.5 * math.atan2(z10, z00))
+
+
+@_inner
 def _control_row(pos, vel, acc, x, ref, p, out, sc):
     """Eq. (10) for one vehicle: state row ``x`` (R at 6:15, Ω at 15:18), reference row ``ref``.
 
@@ -362,14 +394,12 @@ def _control_row(pos, vel, acc, x, ref, p, out, sc):
     dWz = (Wx * Wy * be1 + (Wz * Wy + dWx) * be3 + 2.0 * db2_db1d + ay_ * b2h) / be1
     out[13], out[14], out[15] = Wx, Wy, Wz
     out[16], out[17], out[18] = dWx, dWy, dWz
-    # RᵀR_d, e_R = ½ (R_dᵀR − RᵀR_d)∨, Ω_d and Ω̇_d in the body frame
+    # RᵀR_d, e_R (``_attitude_error``), Ω_d and Ω̇_d in the body frame
     RtRd = sc[18:27]
     for i in range(3):
         for j in range(3):
             RtRd[3 * i + j] = (x[6 + i] * Rd[j] + x[9 + i] * Rd[3 + j] + x[12 + i] * Rd[6 + j])
-    out[22] = 0.5 * (RtRd[5] - RtRd[7])
-    out[23] = 0.5 * (RtRd[6] - RtRd[2])
-    out[24] = 0.5 * (RtRd[1] - RtRd[3])
+    _attitude_error(RtRd, out)
     Wb = sc[27:30]
     dWb = sc[30:33]
     for i in range(3):

@@ -183,32 +183,59 @@ def resolve_spawns(scenario: Scenario, n: int, spawns_enu: ArrayLike | None = No
             raise ValueError(f"spawns_enu[{i}] and [{j}] are {d[i, j]:.2f} m apart; need at least "
                              f"{MIN_SPAWN_SEPARATION_M} m")
         return pts
-    chosen = [np.asarray(s, dtype=float) for s in scenario.spawns[:n]]
-    if len(chosen) == n:
-        return np.array(chosen).reshape(n, 3)
+    given = [np.asarray(s, dtype=float) for s in scenario.spawns[:n]]
+    if len(given) == n:
+        return np.array(given).reshape(n, 3)
     lo = np.asarray(ws.min[:2]) + _GRID_MARGIN_M
     hi = np.asarray(ws.max[:2]) - _GRID_MARGIN_M
     xs = np.arange(lo[0], hi[0] + 1e-9, _GRID_SPACING_M)
     ys = np.arange(lo[1], hi[1] + 1e-9, _GRID_SPACING_M)
+    centre = (np.mean(given, axis=0) if given else
+              np.array([(ws.min[0] + ws.max[0]) / 2, (ws.min[1] + ws.max[1]) / 2, 0.0]))
+    # A window of the grid about the centre, doubled until the nearest-first choice ends
+    # inside the disc it surely holds: the same points as from the whole grid, without
+    # building the whole grid of a kilometre-sized world.
+    half = _GRID_SPACING_M * (math.isqrt(n) + 3)
+    while True:
+        wx = xs[np.abs(xs - centre[0]) <= half]
+        wy = ys[np.abs(ys - centre[1]) <= half]
+        whole = len(wx) == len(xs) and len(wy) == len(ys)
+        chosen, reach = _grid_choice(scenario, given, n, wx, wy, centre, clearance_m)
+        if whole or (len(chosen) == n and reach <= half):
+            break
+        half *= 2.0
+    if len(chosen) < n:
+        raise ValueError(f"scenario {scenario.name!r} has room for only {len(chosen)} vehicles "
+                         f"{MIN_SPAWN_SEPARATION_M} m apart, not {n}")
+    return np.array(chosen)
+
+
+def _grid_choice(scenario: Scenario, given: list[FloatArray], n: int, xs: FloatArray, ys: FloatArray,
+                 centre: FloatArray, clearance_m: float) -> tuple[list[FloatArray], float]:
+    """``given`` extended nearest-first to ``centre`` from the grid ``xs`` x ``ys`` (ENU m).
+
+    Returns the points (at most n) and the largest centre distance of a grid point taken
+    (0 when none was).
+    """
+    ws = scenario.workspace
+    chosen = list(given)
     gx, gy = np.meshgrid(xs, ys, indexing="ij")
     cand = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, max(ws.min[2], 0.0))], axis=1)
     clear = np.full(len(cand), np.inf)
     for z in (0.1, 0.5, 1.5):
         clear = np.minimum(clear, scenario.obstacle_distance(cand + np.array([0.0, 0.0, z])))
     cand = cand[clear > clearance_m + 0.3]
-    centre = (np.mean(chosen, axis=0) if chosen else
-              np.array([(ws.min[0] + ws.max[0]) / 2, (ws.min[1] + ws.max[1]) / 2, 0.0]))
     dist = np.round(np.linalg.norm(cand[:, :2] - centre[:2], axis=1), 9)
     order = np.lexsort((cand[:, 1], cand[:, 0], dist))
-    for c in cand[order]:
+    reach = 0.0
+    for j in order:
         if len(chosen) == n:
             break
+        c = cand[j]
         if all(np.linalg.norm(c - p) >= MIN_SPAWN_SEPARATION_M for p in chosen):
             chosen.append(c)
-    if len(chosen) < n:
-        raise ValueError(f"scenario {scenario.name!r} has room for only {len(chosen)} vehicles "
-                         f"{MIN_SPAWN_SEPARATION_M} m apart, not {n}")
-    return np.array(chosen)
+            reach = float(dist[j])
+    return chosen, reach
 
 
 class ObstacleField:

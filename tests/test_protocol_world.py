@@ -45,6 +45,16 @@ def test_builtin_paper_world_matches_the_paper() -> None:
     assert len(load_scenario("paper-light").obstacles) == 4
 
 
+def test_builtin_big_world_is_the_paper_world_open_and_fenced_at_3_km() -> None:
+    # PX4-style examples fly tens to hundreds of metres from PX4's default home, which is
+    # the paper world's origin: the same origin, spawns and target, no obstacles.
+    big, paper = load_scenario("big"), load_scenario("paper")
+    assert "big" in builtin_scenarios()
+    assert big.workspace.min == (-3000.0, -3000.0, 0.0) and big.workspace.max == (3000.0, 3000.0, 200.0)
+    assert big.obstacles == []
+    assert (big.origin, big.spawns, big.target) == (paper.origin, paper.spawns, paper.target)
+
+
 def test_load_from_path(tmp_path: Path) -> None:
     p = tmp_path / "mine.toml"
     p.write_text(MINIMAL)

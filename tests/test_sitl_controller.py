@@ -167,8 +167,8 @@ def test_output_is_finite_and_r_d_a_rotation_for_any_finite_state(seed: int, sca
 
 
 # ----------------------------------------------------------------------------- the numpy oracle
-# Eq. (10) as whole-array numpy, the controller's former implementation: a second, independent
-# transcription of the module docstring that the compiled per-vehicle code must reproduce.
+# Eq. (10) as whole-array numpy: a second, independent transcription of the module docstring
+# (the attitude error by axis and angle) that the compiled per-vehicle code must reproduce.
 
 _EPS = np.zeros((3, 3, 3))
 _EPS[0, 1, 2] = _EPS[1, 2, 0] = _EPS[2, 0, 1] = 1.0
@@ -192,6 +192,28 @@ def _unit_derivs(U: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     de = (du - e * ndot[:, None]) / n[:, None]
     dde = (ddu - 2.0 * de * ndot[:, None] - e * nddot[:, None]) / n[:, None]
     return e, de, dde
+
+
+def _axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Rotation matrices exp(angle axis^) for unit axes (n, 3), by Rodrigues' formula."""
+    K = np.einsum("ijk,nj->nik", _EPS, axis)   # K v = axis × v
+    s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
+    return np.eye(3) + s * K + (1 - c) * (K @ K)
+
+
+def _tilt_heading_error(E: np.ndarray) -> np.ndarray:
+    """The controller's e_R from E = RᵀR_d (n, 3, 3), by axis and angle: tilt first, then heading."""
+    d = E[:, :, 2]
+    e3 = np.broadcast_to([0.0, 0.0, 1.0], d.shape)
+    k = _cross(e3, d)
+    k /= np.linalg.norm(k, axis=1)[:, None]
+    alpha = np.arccos(np.clip(d[:, 2], -1.0, 1.0))
+    Z = np.swapaxes(_axis_angle(k, alpha), 1, 2) @ E   # what is left: a rotation about e3
+    np.testing.assert_allclose(Z[:, :, 2], e3, atol=1e-9)
+    psi = np.arctan2(Z[:, 1, 0], Z[:, 0, 0])
+    e = -2.0 * np.sin(alpha / 2)[:, None] * k
+    e[:, 2] = -2.0 * np.sin(psi / 2)
+    return e
 
 
 def _eq10_numpy(af, pos, vel, acc, R, W, ref: Reference) -> dict[str, np.ndarray]:
@@ -232,7 +254,7 @@ def _eq10_numpy(af, pos, vel, acc, R, W, ref: Reference) -> dict[str, np.ndarray
            + ay * b2h) / be1
     Wd, dWd = np.stack([Wx, Wy, Wz], axis=1), np.stack([dWx, dWy, dWz], axis=1)
     RtRd = np.swapaxes(R, 1, 2) @ Rd
-    e_R = 0.5 * vee(np.swapaxes(RtRd, 1, 2) - RtRd)   # vee takes the skew part: E∨ for a skew E
+    e_R = _tilt_heading_error(RtRd)
     Wd_b = (RtRd @ Wd[:, :, None])[:, :, 0]
     dWd_b = (RtRd @ dWd[:, :, None])[:, :, 0]
     M = -kR * e_R - kW * (W - Wd_b) + _cross(W, J * W) - J * (_cross(W, Wd_b) - dWd_b)
@@ -264,3 +286,91 @@ def test_compiled_controller_equals_the_numpy_transcription() -> None:
     np.testing.assert_array_equal(out.limited, expect["limited"])
     for key in ("thrust_n", "moment_flu", "R_d", "omega_d", "omega_dot_d", "e_x", "e_R"):
         np.testing.assert_allclose(getattr(out, key), expect[key], rtol=1e-9, atol=1e-9, err_msg=key)
+
+
+# ----------------------------------------------------------------------------- heading steps
+
+BIG = load_scenario("big")
+_YAW_STEPS_DEG = sorted({*range(-180, 181, 20), -179, -90, -1, 1, 90, 179, 180})
+
+
+def test_attitude_error_is_2_sin_half_angle_of_a_heading_error_up_to_a_half_turn() -> None:
+    # At hover R_d is a pure heading; the error of a body turned by θ from it must be
+    # 2 sin(θ/2) about body z for every θ, nonzero at ±π where sin θ is not.
+    theta = np.radians(np.array([-180.0, -179.0, -120.0, -1.0, 0.0, 1.0, 90.0, 179.0, 180.0]))
+    n = len(theta)
+    psi_d = np.full(n, 0.7)
+    c, s = np.cos(psi_d - theta), np.sin(psi_d - theta)
+    R = np.zeros((n, 3, 3))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+    pos = np.tile([0.0, 0.0, 3.0], (n, 1))
+    zero = np.zeros((n, 3))
+    ref = Reference(pos_enu=pos, vel_enu=zero, acc_enu=zero, jerk_enu=zero, snap_enu=zero, yaw_enu=psi_d,
+                    yaw_rate=np.zeros(n), yaw_acc=np.zeros(n))
+    out = GeometricController(FIREFLY)(pos, zero, zero, R, zero, ref)
+    np.testing.assert_allclose(out.e_R[:, :2], 0.0, atol=1e-12)
+    np.testing.assert_allclose(np.abs(out.e_R[:, 2]), 2.0 * np.abs(np.sin(theta / 2)), atol=1e-9)
+    turning = (np.abs(theta) < math.pi) & (theta != 0)
+    # the turn asked for is the short way: towards the setpoint
+    assert np.all(np.sign(out.moment_flu[turning, 2]) == np.sign(theta[turning]))
+    assert np.all(np.abs(out.moment_flu[np.abs(theta) == math.pi, 2]) > 0.2)
+
+
+def _heading(R: np.ndarray) -> np.ndarray:
+    """The heading eq. (10) holds, rad ENU: level and normal to the body's y axis (yaw when level)."""
+    return np.arctan2(-R[:, 0, 1], R[:, 1, 1])
+
+
+@pytest.mark.parametrize("speed", [0.0, 5.0], ids=["heading-alone", "with-5-m-s-velocity-step"])
+def test_heading_steps_of_every_size_and_sign_are_tracked_without_losing_altitude(speed: float) -> None:
+    # One vehicle per step, all in one lockstep (rows are independent), hovering at 5 m with
+    # headings drawn at random; then each is told its heading plus the step, and with a speed
+    # a velocity in a random direction too (the altitude held by position). The heading must
+    # converge whatever the step, ±180° included, and the vehicle must neither sink nor fly
+    # against the commanded velocity on the way.
+    rng = np.random.default_rng(20)
+    steps = np.radians(np.array(_YAW_STEPS_DEG, dtype=float))
+    n = len(steps)
+    spawns = np.array([[3.0 * (k % 6) - 7.5, 3.0 * (k // 6) - 7.5, 0.0] for k in range(n)])
+    sim = LockstepSim(SimConfig(n_vehicles=n, scenario=BIG, spawns_enu=spawns))
+    sim.set_armed(None, True)
+    hover = spawns + np.array([0.0, 0.0, 5.0])
+    yaw0 = rng.uniform(-math.pi, math.pi, n)
+    c, s = np.cos(yaw0), np.sin(yaw0)
+    R0 = np.zeros((n, 3, 3))
+    R0[:, 0, 0], R0[:, 0, 1], R0[:, 1, 0], R0[:, 1, 1], R0[:, 2, 2] = c, -s, s, c, 1.0
+    sim.reset_state(None, hover, R_enu_flu=R0)
+    sim.set_setpoints(hover, 0.0, 0.0, yaw0)
+    sim.step(1.0)
+    np.testing.assert_allclose(np.angle(np.exp(1j * (sim.yaw_enu - yaw0))), 0.0, atol=1e-6)
+    course = rng.uniform(-math.pi, math.pi, n)
+    v_cmd = speed * np.stack([np.cos(course), np.sin(course), np.zeros(n)], axis=1)
+    pos_cmd = hover.copy()
+    if speed:
+        pos_cmd[:, :2] = np.nan
+    yaw_cmd = yaw0 + steps
+    sim.set_setpoints(pos_cmd, v_cmd, 0.0, yaw_cmd)
+    z_err = 0.0
+    against = math.inf
+    err_t = []
+    for _ in range(400):
+        sim.step(0.02)
+        z_err = max(z_err, float(np.abs(sim.pos_enu[:, 2] - 5.0).max()))
+        if speed:
+            against = min(against, float(np.min(np.einsum("ij,ij->i", sim.vel_enu, v_cmd)) / speed))
+        err_t.append(np.abs(np.angle(np.exp(1j * (_heading(sim.R_enu_flu) - yaw_cmd)))))
+    err = np.degrees(np.array(err_t))
+    assert not sim.pop_contacts()
+    assert err[-1].max() <= 0.5, dict(zip(_YAW_STEPS_DEG, err[-1].round(2), strict=True))
+    # the airframe's yaw gains (k_R,z / J_z) settle in about 5 s: at 4 s within 5 % of any step
+    assert np.all(err[int(4.0 / 0.02)] <= 0.05 * np.abs(np.array(_YAW_STEPS_DEG)) + 0.05), err[200].round(2)
+    # the short way round: the error never grows past the step (a half turn may go either way)
+    # by more than the heading a 45° tilt onto a diagonal course sweeps through on the way
+    # (up to 8°, with a zero step too)
+    slack = 10.0 if speed else 0.5
+    assert np.all(err.max(axis=0) <= np.abs(np.array(_YAW_STEPS_DEG)) + slack), err.max(axis=0).round(2)
+    assert z_err <= 0.15, z_err
+    np.testing.assert_allclose(np.angle(np.exp(1j * (sim.yaw_enu - yaw_cmd))), 0.0, atol=math.radians(0.5))
+    if speed:
+        assert against >= -0.05, against
+        np.testing.assert_allclose(sim.vel_enu, v_cmd, atol=0.05)

@@ -151,6 +151,19 @@ def test_spawn_grid_for_many_vehicles() -> None:
         resolve_spawns(PAPER, 400)
 
 
+def test_spawn_grid_in_a_kilometre_world_is_found_near_the_spawns() -> None:
+    # The big world's fence is 6 km wide: the grid is searched outward from the spawns,
+    # nearest first as in the paper world, not laid over the whole field.
+    big = load_scenario("big")
+    pts = resolve_spawns(big, 60)
+    np.testing.assert_allclose(pts[:6], np.array(big.spawns))
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=-1) + np.eye(60) * 99
+    assert d.min() >= MIN_SPAWN_SEPARATION_M
+    centre = np.mean(big.spawns, axis=0)
+    assert np.linalg.norm(pts[:, :2] - centre[:2], axis=1).max() < 12.0
+    np.testing.assert_array_equal(pts, resolve_spawns(big, 60))
+
+
 def test_nan_yaw_stream_holds_one_heading() -> None:
     sim = _sim(1)
     sim.set_armed(0, True)
@@ -363,26 +376,31 @@ def test_one_seed_gives_bit_identical_runs() -> None:
 
 def test_full_thrust_climb_with_a_side_step_and_a_yaw_step_keeps_its_attitude() -> None:
     # Climbing with 13 m/s² of upward acceleration asked (the rotors near their top), a 2 m/s²
-    # step sideways and a 90° heading step at once: the yaw demand saturates the rotors. With
-    # each rotor clipped on its own, roll/pitch moment was lost to it: the vehicle tipped to
-    # 30°, stayed above 10° for 1.1 s and drifted 0.64 m off its velocity-controlled track in y;
-    # yaw giving way first (and the collective lowered) keeps the tilt it asked for.
-    sim = _sim(1, spawns_enu=((0.0, -2.0, 0.0),))
-    sim.set_armed(0, True)
-    sim.reset_state(0, [0.0, -2.0, 3.0])
-    free = [[np.nan, np.nan, np.nan]]
-    tilt, drift = [], []
-    for k in range(200):
-        acc = [[2.0, 0.0, 13.0]] if k < 60 else [[0.0, 0.0, 0.0]]
-        sim.set_setpoints(free, [[0.0, 0.0, 1.0]], acc, [math.pi / 2])
-        sim.step(0.01)
-        tilt.append(math.degrees(math.acos(float(sim.R_enu_flu[0, 2, 2]))))
-        drift.append(abs(float(sim.pos_enu[0, 1]) + 2.0))
-    assert max(tilt) < 27.0, max(tilt)
+    # step sideways and a 90° heading step at once: the yaw demand saturates the rotors. Yaw
+    # must give way first (and the collective be lowered), so the tilt is the one the same
+    # flight has without the heading step: a rotor clipped on its own would lose roll/pitch
+    # moment to yaw (30° of tilt, above 10° for 1.1 s, 0.64 m of drift off the track in y).
+    def fly(yaw: float) -> tuple[list[float], list[float], float]:
+        sim = _sim(1, spawns_enu=((0.0, -2.0, 0.0),))
+        sim.set_armed(0, True)
+        sim.reset_state(0, [0.0, -2.0, 3.0])
+        free = [[np.nan, np.nan, np.nan]]
+        tilt, drift = [], []
+        for k in range(200):
+            acc = [[2.0, 0.0, 13.0]] if k < 60 else [[0.0, 0.0, 0.0]]
+            sim.set_setpoints(free, [[0.0, 0.0, 1.0]], acc, [yaw])
+            sim.step(0.01)
+            tilt.append(math.degrees(math.acos(float(sim.R_enu_flu[0, 2, 2]))))
+            drift.append(abs(float(sim.pos_enu[0, 1]) + 2.0))
+        assert not sim.pop_contacts()
+        return tilt, drift, float(sim.yaw_enu[0])
+
+    tilt, drift, yaw = fly(math.pi / 2)
+    tilt0, _, _ = fly(0.0)
+    assert max(tilt) < max(tilt0) + 2.0, (max(tilt), max(tilt0))
     assert 0.01 * sum(t > 10.0 for t in tilt) < 0.8
     assert max(drift) < 0.1, max(drift)
-    assert float(sim.yaw_enu[0]) > 0.6            # the turn goes on, with what yaw is left
-    assert not sim.pop_contacts()
+    assert yaw > 0.6            # the turn goes on, with what yaw is left
 
 
 def test_jerk_and_snap_not_given_are_zero_not_estimated() -> None:
