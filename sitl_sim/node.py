@@ -394,9 +394,10 @@ class SitlNode:
         rate = np.empty(n)
         # One read of the state per step: each LockstepSim property builds a fresh view.
         p_all, v_all, r_all, w_all = sim.pos_enu, sim.vel_enu, sim.R_enu_flu, sim.omega_flu
+        a_all = sim.acc_enu
         landed = sim.landed.tolist()
         for k, ap in enumerate(self.autopilots):
-            out = ap.tick(t, VehicleSnapshot(p_all[k], v_all[k], r_all[k], w_all[k], landed[k]))
+            out = ap.tick(t, VehicleSnapshot(p_all[k], v_all[k], r_all[k], w_all[k], landed[k], a_all[k]))
             off, gcs = self._links[k]
             off.send_all(out.messages)
             gcs.send_all(out.messages)

@@ -8,7 +8,7 @@ is the vehicle's time since boot (s), which is also what ``time_boot_ms`` on the
 wire reports, and the vehicle's Unix clock is that plus the offset its owner sets
 (``set_unix_offset``; SYSTEM_TIME reports both, TIMESYNC answers with the first).
 
-``Autopilot`` is the composition of three parts, one module each, over the
+``Autopilot`` is the composition of four parts, one module each, over the
 state they share (``base``):
 
 - ``modes``: the mode state machine (PX4 modes, arming, takeoff / land / hold /
@@ -17,6 +17,8 @@ state they share (``base``):
 - ``commands``: the inbound side (COMMAND_LONG / COMMAND_INT dispatch and each
   command, offboard setpoints, the parameter protocol, message-interval
   requests, TIMESYNC);
+- ``services``: MAVFTP and the log protocol of a vehicle with no files and no
+  logs (NAKs, an empty log list), answered at once as PX4 answers them;
 - ``telemetry``: which messages are streamed at which rates (HEARTBEAT,
   SYS_STATUS, EXTENDED_SYS_STATE, LOCAL_POSITION_NED, ATTITUDE_QUATERNION,
   SYSTEM_TIME, ...) and the messages sent on request.
@@ -36,6 +38,7 @@ from __future__ import annotations
 from sitl_sim.autopilot.base import AutopilotConfig, LogLine, SimSetpoint, TickOutput, VehicleSnapshot
 from sitl_sim.autopilot.commands import FORCE_MAGIC, CommandHandlers
 from sitl_sim.autopilot.modes import ModeMachine
+from sitl_sim.autopilot.services import ServiceHandlers
 from sitl_sim.autopilot.telemetry import STREAM_DEFAULT_HZ, TelemetryBuilder
 from sitl_sim.params import ParamSet
 
@@ -51,7 +54,7 @@ __all__ = [
 ]
 
 
-class Autopilot(ModeMachine, CommandHandlers, TelemetryBuilder):
+class Autopilot(ModeMachine, CommandHandlers, ServiceHandlers, TelemetryBuilder):
     """PX4-like autopilot of one vehicle (see the module docstring).
 
     One object: the mode machine, the command handlers and the telemetry

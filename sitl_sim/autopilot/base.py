@@ -61,13 +61,18 @@ _STATUSTEXT_CHUNK = 50
 
 @dataclass(frozen=True)
 class VehicleSnapshot:
-    """The true state of one vehicle as the autopilot's estimator would see it (ENU/FLU, SI)."""
+    """The true state of one vehicle as the autopilot's estimator would see it (ENU/FLU, SI).
+
+    ``acc_enu`` is the acceleration (m/s², ENU, gravity not included; None: unknown,
+    taken as 0), from which the simulated IMU's specific force follows.
+    """
 
     pos_enu: NDArray[np.float64]
     vel_enu: NDArray[np.float64]
     R_enu_flu: NDArray[np.float64]
     omega_flu: NDArray[np.float64]
     landed: bool
+    acc_enu: NDArray[np.float64] | None = None
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,11 @@ PX4 behaviour implemented here:
   and yaw rate are clamped to limits.
 - Parameters: the fixed typed set of ``sitl_sim.params`` (PARAM_REQUEST_LIST,
   PARAM_REQUEST_READ by name or index, PARAM_SET echoed by PARAM_VALUE; a
-  refused set echoes the unchanged value and explains in STATUSTEXT).
+  refused set echoes the unchanged value and explains in STATUSTEXT). A name or
+  index it does not have is answered by PARAM_ERROR ``MAV_PARAM_ERROR_DOES_NOT_EXIST``
+  addressed to the sender, as PX4 (MAVSDK fails the request at once with
+  DoesNotExist instead of timing out).
+- MAVFTP and the log protocol: ``sitl_sim.autopilot.services`` (NAKs, an empty log list).
 - SET_MESSAGE_INTERVAL changes a stream's rate; REQUEST_MESSAGE,
   GET_HOME_POSITION, REQUEST_AUTOPILOT_CAPABILITIES and GET_MESSAGE_INTERVAL
   are answered after their ACK.
@@ -60,7 +64,8 @@ from protocol.mavlink import (
 )
 from sitl_sim.autopilot.base import AutopilotBase, tuple3
 from sitl_sim.autopilot.modes import HOLD, LAND, OFFBOARD, RC_MODES, RTL, TAKEOFF, Goal, Offboard
-from sitl_sim.autopilot.telemetry import ON_REQUEST_ONLY, STREAM_DEFAULT_HZ
+from sitl_sim.autopilot.services import ServiceHandlers
+from sitl_sim.autopilot.telemetry import ON_REQUEST_ONLY, default_interval_s
 from sitl_sim.params import ParamSetError
 
 __all__ = ["FORCE_MAGIC", "CommandHandlers"]
@@ -274,7 +279,7 @@ class CommandHandlers(AutopilotBase):
         if us == -1:
             self._set_interval(mid, math.inf)
         elif us == 0:
-            self._set_interval(mid, 1.0 / STREAM_DEFAULT_HZ[mid])
+            self._set_interval(mid, default_interval_s(mid))
         else:
             self._set_interval(mid, us / 1e6)
         return M.MAV_RESULT_ACCEPTED, None, []
@@ -358,22 +363,28 @@ class CommandHandlers(AutopilotBase):
     def _on_param_list(self, msg: Any, now: float) -> list[Any]:
         return [self._param_value(k) for k in range(len(self.params))]
 
+    def _param_error(self, msg: Any, name: str, index: int) -> Any:
+        """PARAM_ERROR DOES_NOT_EXIST to the sender, by name (``index`` -1) or by index, as PX4."""
+        self.counters.params_unknown += 1
+        pid = name.encode("ascii", "replace")[:16] if index < 0 else b""
+        return M.MAVLink_param_error_message(msg.get_srcSystem(), msg.get_srcComponent(), pid, index,
+                                             M.MAV_PARAM_ERROR_DOES_NOT_EXIST)
+
     def _on_param_read(self, msg: Any, now: float) -> list[Any]:
         name = _param_name(msg.param_id)
+        index = int(msg.param_index)
         try:
-            if msg.param_index >= 0:
-                return [self._param_value(int(msg.param_index))]
+            if index >= 0:
+                return [self._param_value(index)]
             return [self._param_value(name)]
         except (KeyError, IndexError):
-            self.counters.params_unknown += 1
-            return []
+            return [self._param_error(msg, name, max(index, -1))]
 
     def _on_param_set(self, msg: Any, now: float) -> list[Any]:
         name = _param_name(msg.param_id)
         if name not in self.params:
-            self.counters.params_unknown += 1
             self._notice("param-unknown", f"Param set refused: unknown parameter {name}")
-            return []
+            return [self._param_error(msg, name, -1)]
         try:
             self.params.set_from_wire(name, float(msg.param_value), int(msg.param_type))
         except ParamSetError as exc:
@@ -396,6 +407,11 @@ _HANDLERS = {
     "PARAM_REQUEST_READ": CommandHandlers._on_param_read,
     "PARAM_SET": CommandHandlers._on_param_set,
     "TIMESYNC": CommandHandlers._on_timesync,
+    "FILE_TRANSFER_PROTOCOL": ServiceHandlers._on_ftp,
+    "LOG_REQUEST_LIST": ServiceHandlers._on_log_request_list,
+    "LOG_REQUEST_DATA": ServiceHandlers._on_log_quiet,
+    "LOG_REQUEST_END": ServiceHandlers._on_log_quiet,
+    "LOG_ERASE": ServiceHandlers._on_log_quiet,
 }
 
 _COMMANDS = {

@@ -21,6 +21,12 @@ PX4 behaviour implemented here:
   milliseconds of ``time_boot_ms``); SET_MESSAGE_INTERVAL changes a rate
   (``-1`` stops a stream, ``0`` restores its default). AUTOPILOT_VERSION (as
   PX4 v1.14.0) is sent on request only.
+- GPS_RAW_INT at 1 Hz (PX4's default): a 3-D fix at the true position (10
+  satellites, HDOP 0.8), no fix if the position is not finite. HIGHRES_IMU off
+  until SET_MESSAGE_INTERVAL asks for it: the specific force (accelerometer,
+  m/s², FRD, from the simulated acceleration), the body rates (rad/s, FRD), the
+  Earth's field (``MAG_FIELD_NED_GAUSS`` turned into the body, gauss) and ISA
+  pressure, pressure altitude and temperature at the true altitude.
 - Each vehicle's streams run at a phase of its own, as vehicles booted at
   different times do.
 - Frames: every NED/FRD quantity goes through ``protocol.frames``.
@@ -36,6 +42,7 @@ import numpy as np
 from protocol.frames import (
     enu_to_ned,
     flu_to_frd,
+    ned_to_enu,
     ned_to_geodetic,
     quat_enu_flu_to_ned_frd,
     quat_to_euler,
@@ -47,7 +54,13 @@ from sitl_sim.autopilot.base import AutopilotBase, AutopilotConfig, FloatArray, 
 from sitl_sim.autopilot.modes import LAND, TAKEOFF, Failsafe
 from sitl_sim.params import ParamSet
 
-__all__ = ["ON_REQUEST_ONLY", "STREAM_DEFAULT_HZ", "TelemetryBuilder"]
+__all__ = [
+    "MAG_FIELD_NED_GAUSS",
+    "ON_REQUEST_ONLY",
+    "STREAM_DEFAULT_HZ",
+    "TelemetryBuilder",
+    "default_interval_s",
+]
 
 M = mavlink
 
@@ -61,13 +74,34 @@ STREAM_DEFAULT_HZ: dict[int, float] = {
     M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
     M.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
     M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
+    M.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,
+    M.MAVLINK_MSG_ID_HIGHRES_IMU: 0.0,
 }
-"""Default telemetry rates (Hz) per message id, close to PX4's onboard/normal link profiles."""
+"""Default telemetry rates (Hz) per message id, close to PX4's onboard/normal link profiles.
+
+0 Hz: a stream that is off until SET_MESSAGE_INTERVAL asks for it (HIGHRES_IMU, as on
+PX4's normal link).
+"""
+
+
+def default_interval_s(mid: int) -> float:
+    """The default interval (s) of stream ``mid``: ``inf`` for a stream off by default."""
+    hz = STREAM_DEFAULT_HZ[mid]
+    return 1.0 / hz if hz > 0.0 else math.inf
 
 ON_REQUEST_ONLY = {M.MAVLINK_MSG_ID_AUTOPILOT_VERSION}
 """Message ids that are built on request (REQUEST_MESSAGE) but never streamed."""
 
+MAG_FIELD_NED_GAUSS = (0.216, 0.011, 0.427)
+"""The Earth's field the simulated magnetometer measures (NED, gauss): about that of the
+default origin (Zurich, 47.4° N 8.5° E; 63° inclination), one field for the whole world."""
+
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
+_GRAVITY_M_S2 = 9.81
+_IMU_FIELDS = 0x1FFF  # acc, gyro, mag, absolute and differential pressure, pressure altitude, temperature
+_GPS_SATELLITES = 10
+_GPS_HDOP, _GPS_VDOP = 0.8, 1.2
+_GPS_H_ACC_M, _GPS_V_ACC_M, _GPS_VEL_ACC_M_S = 0.3, 0.5, 0.2
 
 _SENSORS = (
     M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL | M.MAV_SYS_STATUS_SENSOR_3D_MAG
@@ -100,12 +134,12 @@ class TelemetryBuilder(AutopilotBase):
 
     def __init__(self, config: AutopilotConfig, params: ParamSet | None = None) -> None:
         super().__init__(config, params)
-        self._interval: dict[int, float] = {k: 1.0 / hz for k, hz in STREAM_DEFAULT_HZ.items()}
+        self._interval: dict[int, float] = {k: default_interval_s(k) for k in STREAM_DEFAULT_HZ}
         # Each vehicle's streams start at a phase of their own (golden-ratio spread by sysid), as
         # vehicles booted at different times do: in step, a fleet's telemetry arrives in bursts of
         # every vehicle at once in one tick and none in the next.
         self._phase = (config.sysid * _GOLDEN) % 1.0
-        self._due: dict[int, float] = {k: self._phase * iv for k, iv in self._interval.items()}
+        self._due: dict[int, float] = {k: self._phase * min(iv, 1.0) for k, iv in self._interval.items()}
         self._att_cache: tuple[float, FloatArray, FloatArray] | None = None
 
     def _set_interval(self, mid: int, interval_s: float) -> None:
@@ -171,7 +205,45 @@ class TelemetryBuilder(AutopilotBase):
                 tb, round(float(lat) * 1e7), round(float(lon) * 1e7), round(float(alt) * 1000),
                 round((float(alt) - self._home_lla[2]) * 1000),
                 *(int(np.clip(round(c * 100), -32768, 32767)) for c in v_ned), int(hdg * 100) % 36000)
+        if mid == M.MAVLINK_MSG_ID_GPS_RAW_INT:
+            return self._gps_raw_int(now, s)
+        if mid == M.MAVLINK_MSG_ID_HIGHRES_IMU:
+            return self._highres_imu(now, s, w_frd)
         raise KeyError(mid)
+
+    def _gps_raw_int(self, now: float, s: VehicleSnapshot) -> Any:
+        """GPS_RAW_INT of a receiver at the true position: a 3-D fix while the position is finite."""
+        p_ned, v_ned = enu_to_ned(s.pos_enu), enu_to_ned(s.vel_enu)
+        us = int(now * 1e6)
+        if not (np.all(np.isfinite(p_ned)) and np.all(np.isfinite(v_ned))):
+            return M.MAVLink_gps_raw_int_message(us, M.GPS_FIX_TYPE_NO_FIX, 0, 0, 0, 0xFFFF, 0xFFFF, 0xFFFF,
+                                                 0xFFFF, 0, 0, 0, 0, 0, 0, 0)
+        o = self.cfg.origin
+        lat, lon, alt = ned_to_geodetic(p_ned, o.lat_deg, o.lon_deg, o.alt_m)
+        ground = math.hypot(float(v_ned[0]), float(v_ned[1]))
+        cog = round(math.degrees(math.atan2(float(v_ned[1]), float(v_ned[0]))) % 360.0 * 100) % 36000
+        alt_mm = round(float(alt) * 1000)
+        # The world has no geoid: the ellipsoid height is the MSL altitude.
+        return M.MAVLink_gps_raw_int_message(
+            us, M.GPS_FIX_TYPE_3D_FIX, round(float(lat) * 1e7), round(float(lon) * 1e7), alt_mm,
+            round(_GPS_HDOP * 100), round(_GPS_VDOP * 100), min(round(ground * 100), 0xFFFE), cog,
+            _GPS_SATELLITES, alt_mm, round(_GPS_H_ACC_M * 1000), round(_GPS_V_ACC_M * 1000),
+            round(_GPS_VEL_ACC_M_S * 1000), 0, 0)
+
+    def _highres_imu(self, now: float, s: VehicleSnapshot, w_frd: FloatArray) -> Any:
+        """HIGHRES_IMU of ideal sensors: specific force and rates in FRD, the field, ISA pressure."""
+        R = np.asarray(s.R_enu_flu, dtype=float)
+        acc = np.zeros(3) if s.acc_enu is None else np.asarray(s.acc_enu, dtype=float)
+        # An accelerometer measures the specific force a − g: +g up at rest.
+        f_frd = flu_to_frd(R.T @ (acc + np.array([0.0, 0.0, _GRAVITY_M_S2])))
+        mag_frd = flu_to_frd(R.T @ ned_to_enu(MAG_FIELD_NED_GAUSS))
+        alt_amsl = float(s.pos_enu[2]) + self.cfg.origin.alt_m
+        # ISA troposphere: pressure (hPa) and temperature (°C) at the altitude above mean sea level.
+        p_hpa = 1013.25 * (1.0 - 2.25577e-5 * alt_amsl) ** 5.25588
+        temp_c = 15.0 - 0.0065 * alt_amsl
+        return M.MAVLink_highres_imu_message(int(now * 1e6), *map(float, f_frd), *map(float, w_frd),
+                                             *map(float, mag_frd), p_hpa, 0.0, alt_amsl, temp_c,
+                                             _IMU_FIELDS, 0)
 
     def _attitude_ned(self, now: float, s: VehicleSnapshot) -> tuple[FloatArray, FloatArray]:
         """Attitude quaternion (FRD -> NED) and body rates (FRD), computed once per tick."""
