@@ -199,7 +199,7 @@ class WorldConfig(Section, frozen=True):
     Attributes
     ----------
     scenario : str
-        A built-in scenario name (``paper``, ``paper-light``) or a scenario TOML
+        A built-in scenario name (``paper``, ``paper-light``, ``big``) or a scenario TOML
         path (``protocol/world.py``); a relative path is taken from the config
         file's directory, and ``load_config`` returns it absolute.
     """
