@@ -408,3 +408,44 @@ def test_fleet_planner_keeps_the_separation_it_is_given_for_the_step(world: Scen
     with pytest.raises(ValueError, match="d1_m"):
         fleet.step(DT, [1, 2], pos, zero, goals, zero, d1_m=-1.0)
 
+
+
+def test_fleet_planner_widens_the_rows_by_the_members_tracking_lag(world: Scenario) -> None:
+    # Two vehicles 2.2 m apart told to swap ends (no tie-break: they stop head-on), vehicle 1 on
+    # its reference, vehicle 2 measured
+    # 0.4 m below its own (thrown off it) every cycle: with lag_floor_m the measured pair keeps
+    # d1 + 0.4 m, so that the pair is d1 apart once vehicle 2 is back on its reference; without,
+    # the measured pair closes further.
+    zero = np.zeros((2, 3))
+    below = np.array([0.0, 0.0, 0.4])
+    closest = {}
+    for floor in (None, (1.5, 0.5)):
+        fleet = FleetPlanner(world, PlannerParams(d1_m=1.5, keep_right=0.0))
+        pos = np.array([[-3.0, -1.5, 2.0], [-0.8, -1.5, 2.4]])
+        goals = np.array([[-0.8, -1.5, 2.0], [-3.0, -1.5, 2.0]])
+        closest[floor] = np.inf
+        for _ in range(300):
+            outs = fleet.step(DT, [1, 2], pos, zero, goals, zero, lag_floor_m=floor)
+            pos = np.array([outs[0].pos_enu, outs[1].pos_enu - below])
+            closest[floor] = min(closest[floor], float(np.linalg.norm(pos[0] - pos[1])))
+    assert closest[(1.5, 0.5)] >= 1.5 + 0.4 - 0.03 and closest[None] < closest[(1.5, 0.5)] - 0.2
+    with pytest.raises(ValueError, match="lag_floor_m"):
+        fleet.step(DT, [1, 2], pos, zero, goals, zero, lag_floor_m=(1.5, -0.5))
+
+
+def test_fleet_planner_keeps_d2_plus_the_lag_from_the_target(world: Scenario) -> None:
+    # A vehicle sent onto a standing target, 0.3 m farther from it than its reference every cycle:
+    # with lag_floor_m the vehicle stays d2 + 0.3 m from the target, so that its reference (0.3 m
+    # nearer) stays d2 from it.
+    d2, lag = 0.5, 0.3
+    tgt, zero = np.array([-3.0, 6.0, 1.0]), np.zeros(3)
+    fleet = FleetPlanner(world, PlannerParams())
+    x = np.array([[1.0, 6.0, 1.0]])
+    closest = np.inf
+    for _ in range(400):
+        out = fleet.step(DT, [1], x, np.zeros((1, 3)), tgt[None], zero[None], None, (tgt, zero, d2),
+                         lag_floor_m=(1.5, d2))[0]
+        away = out.pos_enu - tgt
+        x = (out.pos_enu + lag * away / np.linalg.norm(away))[None]
+        closest = min(closest, float(np.linalg.norm(x[0] - tgt)))
+    assert d2 + 0.3 - 0.03 <= closest < d2 + 0.3 + 0.1

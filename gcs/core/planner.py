@@ -445,8 +445,14 @@ class Planner:
 
 
 def _target_rows(pos: NDArray[np.float64], target: tuple[ArrayLike, ArrayLike, float],
-                 p: PlannerParams) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """One barrier row per vehicle keeping ``d2`` from the moving target (see ``FleetPlanner.step``)."""
+                 p: PlannerParams, lag: tuple[NDArray[np.float64], float] | None = None,
+                 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """One barrier row per vehicle keeping ``d2`` from the moving target (see ``FleetPlanner.step``).
+
+    ``lag``: each vehicle's reference less its position (P, 3) m and the floor d2 (m) its inward
+    part is added to; the row of vehicle i keeps ``max(d2, floor + max(0, −u_i · e_i))``, ``u_i``
+    the unit vector from the target to the vehicle. None: ``d2`` for all.
+    """
     tp, tv, d2 = np.asarray(target[0], float), np.asarray(target[1], float), float(target[2])
     if tp.shape != (3,) or tv.shape != (3,) or not (np.all(np.isfinite(tp)) and np.all(np.isfinite(tv))
                                                     and math.isfinite(d2) and d2 >= 0.0):
@@ -454,9 +460,13 @@ def _target_rows(pos: NDArray[np.float64], target: tuple[ArrayLike, ArrayLike, f
                          f"got {target!r}")
     d = pos - tp
     dist = np.linalg.norm(d, axis=1)
-    near = (dist > 0.0) & (dist < d2 + 5.0 * p.v_max / p.alpha_target)
+    keep = np.full(len(pos), d2)
+    if lag is not None:
+        inward = -np.einsum("kj,kj->k", d, lag[0]) / np.maximum(dist, 1e-300)
+        keep = np.maximum(d2, lag[1] + np.maximum(inward, 0.0))
+    near = (dist > 0.0) & (dist < keep + 5.0 * p.v_max / p.alpha_target)
     u = np.where(near[:, None], d / np.where(near, dist, 1.0)[:, None], 0.0)
-    b = np.where(near, -p.alpha_target * (dist - d2) + u @ tv, -np.inf)
+    b = np.where(near, -p.alpha_target * (dist - keep) + u @ tv, -np.inf)
     return u[:, None, :], b[:, None]
 
 
@@ -539,7 +549,8 @@ class FleetPlanner:
              goal_enu: ArrayLike, goal_vel_enu: ArrayLike,
              others_pos_enu: ArrayLike | None = None,
              target: tuple[ArrayLike, ArrayLike, float] | None = None, *,
-             goal_acc_enu: ArrayLike | None = None, d1_m: float | None = None) -> list[PlannerOutput]:
+             goal_acc_enu: ArrayLike | None = None, d1_m: float | None = None,
+             lag_floor_m: tuple[float, float] | None = None) -> list[PlannerOutput]:
         """Advance the references of vehicles ``ids`` by ``dt`` s; one set-point per id, in order.
 
         Parameters
@@ -557,6 +568,15 @@ class FleetPlanner:
         d1_m : separation (m) the vehicle rows keep this step instead of ``params.d1_m`` (a ground
             station passes d1 plus the tracking error its team has shown, ``gcs.core.safety``); None:
             ``params.d1_m``. Its neighbour range stays the one of ``params.d1_m`` or more.
+        lag_floor_m : (d1, d2) in m, the separations the vehicles themselves must keep (eq. 3d,
+            3e, without margins), or None. Each member's tracking lag ``ℓ_i`` (the distance from
+            its measured position to its reference carried to the instant, at most ``reanchor_m``;
+            0 for a member (re-)anchored at its vehicle) then widens the rows: the pair (i, j)
+            keeps ``max(d1_m, d1 + ℓ_i + ℓ_j)`` and vehicle i keeps ``max(d2_target, d2 + ℓ_i)``
+            from the target. A vehicle closes its lag whatever its reference does, so measured
+            positions that far apart still leave d1 (d2) once the lags are closed; the margins
+            ``d1_m − d1`` cover the errors a team has shown, the lags the one it has now.
+            Vehicles outside the batch have none. None: ``d1_m`` and the target's d2 alone.
 
         Raises
         ------
@@ -584,6 +604,11 @@ class FleetPlanner:
             raise ValueError("FleetPlanner.step: others_pos_enu must be finite")
         if d1_m is not None and not (isinstance(d1_m, numbers.Real) and math.isfinite(d1_m) and d1_m >= 0.0):
             raise ValueError(f"FleetPlanner.step: d1_m = {d1_m!r} must be a finite number >= 0")
+        if lag_floor_m is not None and not (
+                len(lag_floor_m) == 2 and all(isinstance(d, numbers.Real) and not isinstance(d, bool)
+                                              and math.isfinite(d) and d >= 0.0 for d in lag_floor_m)):
+            raise ValueError(f"FleetPlanner.step: lag_floor_m = {lag_floor_m!r} must be two finite "
+                             "numbers >= 0")
         if n == 0:
             return []
         p = self.params
@@ -594,23 +619,35 @@ class FleetPlanner:
         # clip); a reference (re-)anchored at its vehicle heads for the vehicle's velocity.
         heading = ref.vel_enu.copy()
         known, stored = self._stored(tuple(ids))
+        lag_vec = np.zeros((n, 3))
         if known.size:
             # Members that have a reference within reanchor_m of their vehicle keep it; the
             # others (new, or left behind) start from their measured state.
             keep = np.linalg.norm(stored[:, 0] - pos[known], axis=1) <= p.reanchor_m
             known, stored = known[keep], stored[keep]
             ref.pos_enu[known], ref.vel_enu[known], heading[known] = stored[:, 0], stored[:, 1], stored[:, 2]
+            if lag_floor_m is not None:
+                # Each vehicle's lag: its reference (the last one carried to now along its velocity,
+                # the instant ``pos`` is for) less its position, at most reanchor_m long. The
+                # vehicle closes it whatever the filter asks of the reference.
+                lag_vec[known] = stored[:, 0] + stored[:, 1] * dt - pos[known]
+        lag = np.linalg.norm(lag_vec, axis=1)
+        lag_vec *= (np.minimum(lag, p.reanchor_m) / np.maximum(lag, 1e-300))[:, None]
+        lag = np.minimum(lag, p.reanchor_m)
         everyone = np.concatenate([pos, others])
         # Each neighbour's row in the frame of where its reference is heading: the frame of its
         # reference velocity itself lags its filter by tau, so a vehicle following a braking one
         # closed on it at (its deceleration) x tau. Vehicles outside the batch are taken as
-        # holding still.
+        # holding still (and tracking them: no lag).
         frames = np.concatenate([heading, np.zeros_like(others)])
-        A_v, b_v = fleet_vehicle_rows(everyone, sep, p.alpha_vehicle,
-                                      _neighbour_range(p) + max(0.0, sep - p.d1_m), frames)
+        floor_d1 = sep if lag_floor_m is None else float(lag_floor_m[0])
+        reach = max(0.0, sep - p.d1_m, floor_d1 + 2.0 * float(lag.max(initial=0.0)) - p.d1_m)
+        A_v, b_v = fleet_vehicle_rows(everyone, sep, p.alpha_vehicle, _neighbour_range(p) + reach, frames,
+                                      lag_m=np.concatenate([lag, np.zeros(len(others))]), lag_base_m=floor_d1)
         A_v, b_v = (A_v[:n], b_v[:n]) if len(everyone) > 1 else (None, None)
         if target is not None:
-            A_t, b_t = _target_rows(pos, target, p)
+            A_t, b_t = _target_rows(pos, target, p,
+                                    None if lag_floor_m is None else (lag_vec, float(lag_floor_m[1])))
             A_v = A_t if A_v is None else np.concatenate([A_v, A_t], axis=1)
             b_v = b_t if b_v is None else np.concatenate([b_v, b_t], axis=1)
         # Where each reference is heading: ``v + tau a`` by the safety filter's output alone

@@ -57,6 +57,20 @@ The separations the filter keeps are d1 and d2 plus the tracking error the team 
 flight instead of adding a fixed one, and the filter holds the measured positions that much
 outside d1 and d2, so that a vehicle that errs by as much as it has shown is stopped before them.
 
+The rows constrain the references' velocities, but a vehicle also closes the distance between
+itself and its reference (its tracking lag ``ℓ_i``) whatever its reference does: a vehicle whose
+attitude an acceleration step has thrown off falls ``ℓ`` behind and then flies that distance
+on its own. A margin earned from members holding their goals does not cover that (lockstep: 30
+vehicles converging, one thrown to 65° of tilt lagged its reference by 0.8 m for 0.7 s, less
+than ``reanchor_m``, and flew to 1.29 m from a neighbour whose rows kept d1 plus 0.1 m).
+So each pair also keeps ``d1 + ℓ_i + ℓ_j`` and each vehicle ``d2 + ℓ_i`` from the target
+(``fleet_vehicle_rows``' ``lag_m``, ``gcs.core.planner.FleetPlanner.step``'s ``lag_floor_m``):
+measured positions that far apart are still d1 (d2) apart once both lags are closed, and
+while a lag grows the neighbour is moved off (its row's ``h`` goes below zero). The larger of the
+two is kept, not their sum: in formation the lags are centimetres and within the earned margin,
+so the formation is held as before; the sum pressed the lower members of the crowd below the
+altitude floor (0.25 m against 0.3 m).
+
 All vectors ENU, metres and m/s; arrays in, arrays out.
 """
 
@@ -138,7 +152,8 @@ def vehicle_rows(pos_enu: ArrayLike, others_pos_enu: ArrayLike, d_min_m: float, 
 
 
 def fleet_vehicle_rows(pos_enu: ArrayLike, d_min_m: float, alpha: float, range_m: float,
-                       frame_vel_enu: ArrayLike | None = None,
+                       frame_vel_enu: ArrayLike | None = None, *, lag_m: ArrayLike | None = None,
+                       lag_base_m: float | None = None,
                        ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """``vehicle_rows`` for a whole fleet at once, for a batched planner cycle.
 
@@ -148,6 +163,9 @@ def fleet_vehicle_rows(pos_enu: ArrayLike, d_min_m: float, alpha: float, range_m
     frame_vel_enu : (N, 3) velocity of each vehicle's frame, m/s, or None (the ground frame):
         the row of vehicle i about vehicle j is taken in *j's* frame (where its reference is
         heading), where j moves away from i (``vehicle_rows``).
+    lag_m : (N,) each vehicle's tracking lag ``ℓ_i``, m (>= 0), or None (none): the pair (i, j)
+        keeps ``max(d_min_m, lag_base_m + ℓ_i + ℓ_j)`` instead of ``d_min_m`` (module docstring).
+    lag_base_m : separation the lags are added to, m; None: ``d_min_m``.
 
     Returns
     -------
@@ -158,14 +176,17 @@ def fleet_vehicle_rows(pos_enu: ArrayLike, d_min_m: float, alpha: float, range_m
     frames = (np.zeros((0, 3)) if frame_vel_enu is None
               else np.ascontiguousarray(np.asarray(frame_vel_enu, float).reshape(len(p), 3)))
     n = len(p)
+    lag = np.zeros(n) if lag_m is None else np.ascontiguousarray(np.asarray(lag_m, float).reshape(n))
+    base = float(d_min_m) if lag_base_m is None else float(lag_base_m)
     A, b = np.zeros((n, max(n - 1, 0), 3)), np.full((n, max(n - 1, 0)), -np.inf)
-    _fleet_rows_kernel(p, float(d_min_m), float(alpha), float(range_m), frames, A, b)
+    _fleet_rows_kernel(p, float(d_min_m), float(alpha), float(range_m), frames, lag, base, A, b)
     return A, b
 
 
 @numba.njit(cache=True, nogil=True)
 def _fleet_rows_kernel(p: NDArray, d_min_m: float, alpha: float, range_m: float, frames: NDArray,
-                       A: NDArray, b: NDArray) -> None:  # pragma: no cover - compiled
+                       lag: NDArray, base: float, A: NDArray,
+                       b: NDArray) -> None:  # pragma: no cover - compiled
     """``fleet_vehicle_rows`` written into ``A`` (zeros) and ``b`` (−inf).
 
     No frame velocities are used when ``frames`` has no rows.
@@ -179,7 +200,7 @@ def _fleet_rows_kernel(p: NDArray, d_min_m: float, alpha: float, range_m: float,
             if dist < range_m and dist > 0.0:
                 u0, u1, u2 = d0 / dist, d1 / dist, d2 / dist
                 A[i, k, 0], A[i, k, 1], A[i, k, 2] = u0, u1, u2
-                bk = -0.5 * alpha * (dist - d_min_m)
+                bk = -0.5 * alpha * (dist - max(d_min_m, base + lag[i] + lag[j]))
                 if frames.shape[0] > 0:
                     bk = bk + min(u0 * frames[j, 0] + u1 * frames[j, 1] + u2 * frames[j, 2], 0.0)
                 b[i, k] = bk

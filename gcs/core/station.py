@@ -621,10 +621,12 @@ class GroundStation:
             sep_d1, sep_d2 = self._filter_distances()
             if in_formation_branch:
                 self._earn(t, planned, pos, goal_arr, target_state)
-            # The safety filter keeps d1 and d2 plus the tracking error shown (or the fixed margin).
+            # The safety filter keeps d1 and d2 plus the tracking error shown (or the fixed margin),
+            # and at least d1 and d2 plus the members' tracking lags now.
             keep_off = None if target is None else (target[0], target[1], sep_d2)
             outs = self._planner.step(dt, planned, pos, vel, goal_arr, vel_arr, self._others(planned),
-                                      keep_off, goal_acc_enu=acc_arr, d1_m=sep_d1)
+                                      keep_off, goal_acc_enu=acc_arr, d1_m=sep_d1,
+                                      lag_floor_m=(self.cfg.safety.d1_m, self.cfg.safety.d2_m))
             dist_goal = np.linalg.norm(pos - goal_arr, axis=1)
             near_goal = (dist_goal < _IN_FORMATION_M).tolist()
             if in_formation_branch:
