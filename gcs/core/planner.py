@@ -572,8 +572,9 @@ class FleetPlanner:
             3e, without margins), or None. Each member's tracking lag ``ℓ_i`` (the distance from
             its measured position to its reference carried to the instant, at most ``reanchor_m``;
             0 for a member (re-)anchored at its vehicle) then widens the rows: the pair (i, j)
-            keeps ``max(d1_m, d1 + ℓ_i + ℓ_j)`` and vehicle i keeps ``max(d2_target, d2 + ℓ_i)``
-            from the target. A vehicle closes its lag whatever its reference does, so measured
+            keeps ``max(d1_m, d1 + ℓ_i + ℓ_j)`` and vehicle i keeps ``max(d2_target, d2 + ℓ_i^t)``
+            from the target, ``ℓ_i^t`` the part of the lag towards the target (``gcs.core.safety``
+            says why). A vehicle closes its lag whatever its reference does, so measured
             positions that far apart still leave d1 (d2) once the lags are closed; the margins
             ``d1_m − d1`` cover the errors a team has shown, the lags the one it has now.
             Vehicles outside the batch have none. None: ``d1_m`` and the target's d2 alone.

@@ -63,13 +63,21 @@ attitude an acceleration step has thrown off falls ``ℓ`` behind and then flies
 on its own. A margin earned from members holding their goals does not cover that (lockstep: 30
 vehicles converging, one thrown to 65° of tilt lagged its reference by 0.8 m for 0.7 s, less
 than ``reanchor_m``, and flew to 1.29 m from a neighbour whose rows kept d1 plus 0.1 m).
-So each pair also keeps ``d1 + ℓ_i + ℓ_j`` and each vehicle ``d2 + ℓ_i`` from the target
-(``fleet_vehicle_rows``' ``lag_m``, ``gcs.core.planner.FleetPlanner.step``'s ``lag_floor_m``):
-measured positions that far apart are still d1 (d2) apart once both lags are closed, and
-while a lag grows the neighbour is moved off (its row's ``h`` goes below zero). The larger of the
-two is kept, not their sum: in formation the lags are centimetres and within the earned margin,
-so the formation is held as before; the sum pressed the lower members of the crowd below the
-altitude floor (0.25 m against 0.3 m).
+So each pair also keeps ``d1 + ℓ_i + ℓ_j`` (``fleet_vehicle_rows``' ``lag_m``,
+``gcs.core.planner.FleetPlanner.step``'s ``lag_floor_m``): measured positions that far apart are
+still d1 apart once both lags are closed, and while a lag grows the neighbour is moved off (its
+row's ``h`` goes below zero; rows that then conflict end in ``project_velocity``'s compromise).
+The whole length of the lag counts, not its part towards the neighbour: a vehicle thrown off its
+reference does not close its lag along it (the one above flew 0.4 m towards a neighbour its
+reference kept 1.66 m from). Towards the target each vehicle keeps ``d2`` plus the part of its
+lag towards the target, the quantity ``TrackingBound`` measures for d2's margin (``inward_errors``):
+d2's margin costs about 17 % of the PMD bound per centimetre, and the whole length of the
+centimetre-sized lags of a turning formation raised the flown bound 4 % (lockstep, two seeds;
+with the part towards the target the paper mission's formation quality is unchanged,
+``bench/bench_formation_quality.py``).
+The larger of each of these and the earned separation is kept, not their sum: in formation the
+lags are within the earned margins, so the formation is held as before; the sum pressed the
+lower members of the crowd below the altitude floor (0.25 m against 0.3 m).
 
 All vectors ENU, metres and m/s; arrays in, arrays out.
 """
