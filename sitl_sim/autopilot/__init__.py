@@ -17,6 +17,8 @@ state they share (``base``):
 - ``commands``: the inbound side (COMMAND_LONG / COMMAND_INT dispatch and each
   command, offboard setpoints, the parameter protocol, message-interval
   requests, TIMESYNC);
+- ``services``: MAVFTP and the log protocol of a vehicle with no files and no
+  logs (NAKs, an empty log list), answered at once as PX4 answers them;
 - ``telemetry``: which messages are streamed at which rates (HEARTBEAT,
   SYS_STATUS, EXTENDED_SYS_STATE, LOCAL_POSITION_NED, ATTITUDE_QUATERNION,
   SYSTEM_TIME, ...) and the messages sent on request;
@@ -43,6 +45,7 @@ from sitl_sim.autopilot.base import AutopilotConfig, LogLine, SimSetpoint, TickO
 from sitl_sim.autopilot.commands import FORCE_MAGIC, CommandHandlers
 from sitl_sim.autopilot.mission import MissionProtocol
 from sitl_sim.autopilot.modes import ModeMachine
+from sitl_sim.autopilot.services import ServiceHandlers
 from sitl_sim.autopilot.telemetry import STREAM_DEFAULT_HZ, TelemetryBuilder
 from sitl_sim.params import ParamSet, default_specs
 
@@ -62,7 +65,7 @@ __all__ = [
 ]
 
 
-class Autopilot(MissionFlight, ModeMachine, CommandHandlers, TelemetryBuilder):
+class Autopilot(MissionFlight, ModeMachine, CommandHandlers, ServiceHandlers, TelemetryBuilder):
     """PX4-like autopilot of one vehicle (see the module docstring).
 
     One object: the mission flight, the mode machine, the command handlers and
