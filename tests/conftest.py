@@ -33,8 +33,8 @@ __all__ = ["free_port", "stop_process", "wait_for"]
 
 OFFLINE_MODULES = frozenset({
     "test_architecture", "test_assignment", "test_campaign", "test_certs", "test_cli_help", "test_config",
-    "test_count_checks", "test_detection", "test_docker_files", "test_formation", "test_fusion",
-    "test_lockstep_run", "test_navigation", "test_payload_decode", "test_plan", "test_planner",
+    "test_count_checks", "test_detection", "test_docker_files", "test_exact_rule", "test_formation",
+    "test_fusion", "test_lockstep_run", "test_navigation", "test_payload_decode", "test_plan", "test_planner",
     "test_protocol_frames", "test_protocol_world", "test_reference", "test_report", "test_report_mcap",
     "test_safety", "test_serve", "test_sitl_controller", "test_sitl_detectors", "test_sitl_dynamics",
     "test_sitl_lockstep", "test_sitl_target", "test_station",

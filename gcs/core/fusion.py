@@ -53,6 +53,22 @@ Sequential mode (beyond the paper)
     may not exceed ``max_pmd``, so an early *not radioactive* is always one the deadline rule
     would also accept.
 
+Exact rule (beyond the paper)
+    ``rule="exact"``: the statistic on a lattice, :math:`S = \sum_k n_k
+    \operatorname{round}(\log\bar\mu_k/\delta)`, against boundaries from its exact law under H0
+    given the trajectory (:class:`gcs.core.exact.ExactRule`, a recursion in the order the batches
+    are folded), spending :math:`\alpha (t/T)^\rho` by the end t of each batch (``exact_rho``)
+    and what is left at the deadline. *Radioactive* as soon as S reaches its boundary; *not
+    radioactive* as soon as :math:`\Lambda \le \log\beta_e` (Ville, as in sequential mode);
+    at the deadline *not radioactive* only when the exact guarantee, :math:`\beta_e` plus the
+    H1 probability that S crosses no boundary, is at most ``max_pmd``. :math:`P_{FA} \le \alpha`
+    exactly, under the same condition as the sequential rule (SNRs fixed by the trajectories,
+    not by the counts). ``status`` reports the boundary of the last look on the LR scale
+    (:math:`\delta c - \sum_k w_k(\bar\mu_k - 1)`, within :math:`\delta/2` per count of
+    :math:`\Lambda`) as ``threshold`` and ``early_upper``, the alpha spent so far as
+    ``pfa_bound``, and as ``pmd_bound`` the guarantee the rule would have if the window ended
+    now; it projects no bound (the Chernoff projection is not this rule's).
+
 Sequence gaps
     Each detector's ``seq`` increases by one per batch. A missing batch is left out of both
     sums (its exposure is not counted, so it is not read as zero counts) and counted in
@@ -105,17 +121,21 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from gcs.core.detection import ChernoffBound, DetectionModel, chernoff_bound
+from gcs.core.exact import ExactRule
 from protocol.topics import Count, CountBatch, Detection, NonNeg, SysId
 
-__all__ = ["CoverageState", "FusionBatches", "FusionState", "FusionStatus", "LrtFusion",
+__all__ = ["CoverageState", "FusionBatches", "FusionState", "FusionStatus", "LrtFusion", "Rule",
            "mean_mu_over_interval"]
 
+Rule = Literal["sequential", "deadline", "exact"]
+"""The decision rules (module docstring): ``"deadline"`` is the paper's test alone."""
 Decision = Literal["pending", "radioactive", "not_radioactive", "inconclusive"]
 Refusal = Literal["duplicate", "before_window", "after_deadline", "after_decision", "bad_mu",
                   "empty_interval", "bad_history"]
 """The reasons ``LrtFusion`` refuses a batch for."""
 
 _EDGE_TOL_S = 1e-9
+_EXACT_EARLY = "exact:"  # the reasons of the exact rule's decisions before the deadline start so
 _MISSING_LISTED = 5  # members named in an inconclusive decision's reason (a large team's would be long)
 
 
@@ -304,8 +324,8 @@ class FusionState(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     beta_cps, a, alpha : float
         The detection model it was run with (counts/s, source intensity, PFA bound).
     sequential : bool
-        Whether the early rule is on; ``early_pfa`` and ``early_pmd`` are its alpha_e and
-        beta_e (both 0 without it).
+        Whether the sequential rule is on; ``early_pfa`` and ``early_pmd`` are its alpha_e and
+        beta_e (both 0 without it; the exact rule has alpha_e 0 and its beta_e).
     early_pfa, early_pmd : float
         See ``sequential``.
     max_gap_s : float or None
@@ -336,6 +356,11 @@ class FusionState(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
         The warm start p of that solve, in (0, 1].
     bound_t : float or None
         The report time of that solve, s; None: solved for a decision (not by time).
+    rule : str or None
+        ``"sequential"``, ``"deadline"`` or ``"exact"``; None (a state without it): the one
+        ``sequential`` says.
+    exact_rho : float
+        The exact rule's spending exponent (1 for the other rules).
     """
 
     start_s: _Time
@@ -360,6 +385,8 @@ class FusionState(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     bound_n: Annotated[int, msgspec.Meta(ge=-1, le=2**40)]
     bound_p0: Annotated[float, msgspec.Meta(gt=0.0, le=1.0)]
     bound_t: _Time | None
+    rule: Rule | None = None
+    exact_rho: Annotated[float, msgspec.Meta(gt=0.0, le=1e3)] = 1.0
 
 
 @dataclass(frozen=True)
@@ -371,7 +398,8 @@ class FusionStatus:
     collected so far; they freeze with the decision. After an early (sequential) decision
     ``pmd_bound`` is therefore ``beta_e`` plus the deadline test's bound on the data up to then,
     often 1 -- the guarantee of the early decision itself is ``alpha_e`` (radioactive) or
-    ``beta_e`` (not radioactive).
+    ``beta_e`` (not radioactive). The exact rule's are in the module docstring ("Exact rule");
+    it has no Chernoff ``p`` (NaN).
     """
 
     t: float
@@ -459,7 +487,7 @@ class _Coverage:
 
 
 class LrtFusion:
-    """Fuses count batches into the LRT; decides at the deadline, or earlier in sequential mode.
+    """Fuses count batches into the LRT; decides at the deadline, or earlier by the rule in force.
 
     Parameters
     ----------
@@ -470,11 +498,18 @@ class LrtFusion:
     start_s : float, optional
         Window start (sender clock, s); default: ``t0`` of the first accepted batch.
     sequential : bool
-        Enable the early decision rule (module docstring).
+        Enable the sequential rule (module docstring); without ``rule``, False is ``"deadline"``.
+    rule : {"sequential", "deadline", "exact"}, optional
+        The decision rule (module docstring); default the one ``sequential`` says. Given, it
+        must agree with a ``sequential`` that is True.
+    exact_rho : float
+        The exact rule's spending exponent rho, in (0, 1000]: alpha (t/T)^rho spent by time t.
     early_pfa : float, optional
-        alpha_e, the share of alpha spent on early "radioactive" decisions; default alpha/2.
+        alpha_e, the share of alpha spent on early "radioactive" decisions; default alpha/2
+        (sequential rule only).
     early_pmd : float
-        beta_e, the missed-detection budget of early "not radioactive" decisions.
+        beta_e, the missed-detection budget of early "not radioactive" decisions (sequential and
+        exact rules).
     grace_s : float
         Wait this long after the deadline for batches still in flight before deciding.
     bound_period_s : float
@@ -489,9 +524,9 @@ class LrtFusion:
     """
 
     def __init__(self, model: DetectionModel, deadline_s: float, *, start_s: float | None = None,
-                 sequential: bool = False, early_pfa: float | None = None, early_pmd: float = 0.01,
-                 grace_s: float = 0.0, bound_period_s: float = 0.0, max_gap_s: float = math.inf,
-                 max_pmd: float = 1.0) -> None:
+                 sequential: bool = False, rule: Rule | None = None, exact_rho: float = 1.0,
+                 early_pfa: float | None = None, early_pmd: float = 0.01, grace_s: float = 0.0,
+                 bound_period_s: float = 0.0, max_gap_s: float = math.inf, max_pmd: float = 1.0) -> None:
         if not isinstance(model, DetectionModel):
             raise ValueError(f"model must be a DetectionModel, got {type(model).__name__}")
         if not (math.isfinite(deadline_s) and deadline_s > 0):
@@ -506,10 +541,19 @@ class LrtFusion:
             raise ValueError(f"max_gap_s must be > 0, got {max_gap_s!r}")
         if not 0 < max_pmd <= 1:
             raise ValueError(f"max_pmd must be in (0, 1], got {max_pmd!r}")
+        if rule is None:
+            rule = "sequential" if sequential else "deadline"
+        elif rule not in ("sequential", "deadline", "exact"):
+            raise ValueError(f"rule must be 'sequential', 'deadline' or 'exact', got {rule!r}")
+        elif sequential and rule != "sequential":
+            raise ValueError(f"sequential=True contradicts rule={rule!r}")
+        sequential = rule == "sequential"
+        if rule == "exact" and not (isinstance(exact_rho, int | float) and 0 < exact_rho <= 1e3):
+            raise ValueError(f"exact_rho must be in (0, 1000], got {exact_rho!r}")
         alpha_e = model.alpha / 2 if early_pfa is None else early_pfa
-        if sequential:
-            if not 0 < alpha_e < model.alpha:
-                raise ValueError(f"early_pfa must be in (0, alpha={model.alpha}), got {alpha_e!r}")
+        if sequential and not 0 < alpha_e < model.alpha:
+            raise ValueError(f"early_pfa must be in (0, alpha={model.alpha}), got {alpha_e!r}")
+        if rule != "deadline":
             if not 0 < early_pmd < 1:
                 raise ValueError(f"early_pmd must be in (0, 1), got {early_pmd!r}")
             if early_pmd > max_pmd:
@@ -517,12 +561,15 @@ class LrtFusion:
                                  "'not radioactive' would be one the deadline rule refuses")
         self.model, self.deadline_s, self.grace_s = model, float(deadline_s), float(grace_s)
         self.sequential = sequential
+        self.rule: Rule = rule
+        self.exact_rho = float(exact_rho) if rule == "exact" else 1.0
         self.start_s = start_s
         self._alpha_e = alpha_e if sequential else 0.0
-        self._beta_e = early_pmd if sequential else 0.0
+        self._beta_e = early_pmd if rule != "deadline" else 0.0
         self._alpha_t = model.alpha - self._alpha_e
         self._upper = -math.log(alpha_e) if sequential else math.inf
-        self._lower = math.log(early_pmd) if sequential else -math.inf
+        self._lower = math.log(early_pmd) if rule != "deadline" else -math.inf
+        self._exact = ExactRule(model.alpha, self.deadline_s, self.exact_rho) if rule == "exact" else None
         self._data = _Samples()
         # What export_state needs of each folded batch: sysid, seq, t0, t1, counts, mu. Python
         # lists, so that exporting copies them instead of converting an array's every element.
@@ -595,12 +642,23 @@ class LrtFusion:
         self._stat += batch.counts * log_mu - w * (mean_mu - 1.0)
         self._bound_stale = True
         self._covered(batch.sysid, batch.t0, batch.t1)
-        if self.sequential and self._decision == "pending":
+        if self._exact is not None:
+            self._exact_fold(batch, float(mean_mu), w)
+        elif self.sequential and self._decision == "pending":
             if self._stat >= self._upper:
                 self._decide("radioactive", batch.t1, "sequential: statistic above log(1/alpha_e)")
             elif self._stat <= self._lower and not self._data_missing(batch.t1):
                 self._decide("not_radioactive", batch.t1, "sequential: statistic below log(beta_e)")
         return "accepted"
+
+    def _exact_fold(self, batch: CountBatch, mu: float, w: float) -> None:
+        """The exact rule's look after an accepted batch (module docstring, "Exact rule")."""
+        assert self._exact is not None and self.start_s is not None
+        if self._exact.fold(batch.counts, mu, w, batch.t1 - self.start_s):
+            self._decide("radioactive", batch.t1, f"{_EXACT_EARLY} statistic reached the exact boundary "
+                         f"(alpha spent {self._exact.spent:.3g})")
+        elif self._stat <= self._lower and not self._data_missing(batch.t1):
+            self._decide("not_radioactive", batch.t1, f"{_EXACT_EARLY} statistic below log(beta_e)")
 
     def _fold(self, batch: CountBatch, mu: float, w: float) -> None:
         """Keep an accepted batch with its SNR ``mu`` and exposure ``w``: for the bound and the export."""
@@ -779,6 +837,8 @@ class LrtFusion:
         self._final = self._snapshot(t, exact=True)
 
     def _snapshot(self, t: float, exact: bool = False) -> FusionStatus:
+        if self._exact is not None:
+            return self._exact_snapshot(t)
         b = self._current_bound(None if exact else t)
         elapsed = 0.0 if self.start_s is None else max(0.0, t - self.start_s)
         pmd = min(1.0, self._beta_e + b.pmd_bound)
@@ -794,6 +854,44 @@ class LrtFusion:
             early_upper=self._upper if self.sequential else None,
             early_lower=self._lower if self.sequential else None,
         )
+
+    def _exact_snapshot(self, t: float) -> FusionStatus:
+        """The exact rule's state (module docstring, "Exact rule"): the boundary of the last look."""
+        ex = self._exact
+        assert ex is not None
+        look = ex.final() if ex.closed else ex.preview()
+        early = ex.lr_threshold(ex.boundary)
+        threshold = ex.lr_threshold(look.boundary) if ex.closed else early
+        assert look.p_no_crossing is not None
+        elapsed = 0.0 if self.start_s is None else max(0.0, t - self.start_s)
+        return FusionStatus(
+            t=t, elapsed_s=elapsed, deadline_s=self.deadline_s, statistic=self._stat, threshold=threshold,
+            pfa_bound=look.spent if ex.closed else ex.spent,
+            pmd_bound=min(1.0, self._beta_e + look.p_no_crossing), decision=self._decision,
+            decided_at_s=self._decided_at, gaps=self.gaps, p=math.nan, feasible=math.isfinite(threshold),
+            reason=self._reason, batches=self._data.n, refused=sum(self._refused.values()),
+            refused_by=dict(self._refused), pmd_bound_projected=None,
+            early_upper=early if math.isfinite(early) else None,
+            early_lower=self._lower,
+        )
+
+    def _exact_deadline(self, t: float) -> None:
+        """The exact rule's deadline decision: its last look, then the verdict ``max_pmd`` allows."""
+        assert self._exact is not None
+        look = self._exact.final()
+        assert look.p_no_crossing is not None
+        pmd = min(1.0, self._beta_e + look.p_no_crossing)
+        if self._data_missing(t):
+            self._decide("inconclusive", t, self._missing_reason(t))
+        elif self._exact.s >= look.boundary:
+            self._decide("radioactive", t, "deadline: statistic reached the exact rule's last boundary")
+        elif pmd <= self._max_pmd:
+            self._decide("not_radioactive", t, f"deadline: statistic below the exact boundary, PMD guarantee "
+                         f"{pmd:.2g} <= max_pmd {self._max_pmd:g}")
+        else:
+            self._decide("inconclusive", t,
+                         f"deadline: statistic below the exact boundary, but the PMD guarantee {pmd:.2g} is "
+                         f"above max_pmd {self._max_pmd:g}: too little information to clear the target")
 
     def _projection(self, t: float, bound: ChernoffBound, pmd: float) -> float | None:
         """The PMD bound at the deadline if the team holds ``plan``'s formation (module docstring).
@@ -831,6 +929,9 @@ class LrtFusion:
         The deadline rule decides once ``t >= start + deadline + grace`` (inconclusive if data was
         missing too long). After a decision the result is frozen (gaps and refusals keep counting).
         """
+        if self._final is None and self.start_s is not None and \
+                t >= self.start_s + self.deadline_s + self.grace_s and self._exact is not None:
+            self._exact_deadline(t)
         if self._final is None and self.start_s is not None and \
                 t >= self.start_s + self.deadline_s + self.grace_s:
             b = self._current_bound()
@@ -879,7 +980,8 @@ class LrtFusion:
             (self._down[0], None if self._down[1] == math.inf else self._down[1])
         return FusionState(
             start_s=self.start_s, deadline_s=self.deadline_s, beta_cps=self.model.beta_cps, a=self.model.a,
-            alpha=self.model.alpha, sequential=self.sequential, early_pfa=self._alpha_e,
+            alpha=self.model.alpha, sequential=self.sequential, rule=self.rule, exact_rho=self.exact_rho,
+            early_pfa=self._alpha_e,
             early_pmd=self._beta_e, max_gap_s=None if self._max_gap_s == math.inf else self._max_gap_s,
             batches=FusionBatches(sysid=sysid, seq=seq, t0=t0, t1=t1, counts=counts, mean_mu=mu),
             gap_batches=gap_batches,
@@ -922,6 +1024,9 @@ class LrtFusion:
             # The same sum in the same order as add_batch: the same float, bit for bit.
             self._stat += batch.counts * math.log(mu) - w * (mu - 1.0)
             self._take_seq(batch)
+            if self._exact is not None:
+                # The recursion again in the folding order: the same boundaries, the same spending.
+                self._exact.fold(batch.counts, mu, w, batch.t1 - state.start_s)
         for sysid, seq in state.gap_batches:
             track = self._take_seq(CountBatch(sysid=sysid, seq=seq))
             assert track is not None  # _check refused repeated sequence numbers
@@ -944,16 +1049,19 @@ class LrtFusion:
         if state.decision != "pending":
             assert state.decided_at_s is not None  # _check
             self._decision, self._decided_at, self._reason = state.decision, state.decided_at_s, state.reason
+            if self._exact is not None and not state.reason.startswith(_EXACT_EARLY):
+                self._exact.final()  # decided at the deadline: by its last look
             # Its elapsed time and counts are those of each report; the rest is the data's, unchanged.
             self._final = self._snapshot(self.start_s + state.decided_at_s, exact=True)
 
     def _check(self, state: FusionState) -> None:
         """Raise ``ValueError`` if ``state`` is not for this test or does not hold together."""
         m = self.model
-        mine = (m.beta_cps, m.a, m.alpha, self.deadline_s, self.sequential, self._alpha_e, self._beta_e,
-                None if self._max_gap_s == math.inf else self._max_gap_s)
-        theirs = (state.beta_cps, state.a, state.alpha, state.deadline_s, state.sequential, state.early_pfa,
-                  state.early_pmd, state.max_gap_s)
+        rule = state.rule or ("sequential" if state.sequential else "deadline")
+        mine = (m.beta_cps, m.a, m.alpha, self.deadline_s, self.sequential, self.rule, self.exact_rho,
+                self._alpha_e, self._beta_e, None if self._max_gap_s == math.inf else self._max_gap_s)
+        theirs = (state.beta_cps, state.a, state.alpha, state.deadline_s, state.sequential, rule,
+                  state.exact_rho, state.early_pfa, state.early_pmd, state.max_gap_s)
         if mine != theirs:
             raise ValueError("the state is for another test (model, deadline, rule or data-gap tolerance): "
                              f"{theirs} is not {mine}")

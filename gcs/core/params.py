@@ -58,7 +58,18 @@ class DetectionConfig(Section, frozen=True):
     deadline_s : float
         Decision deadline T (s) after the team reaches formation, in (0, 3600].
     sequential : bool
-        Also decide before the deadline once the evidence guarantees the bounds.
+        Also decide before the deadline once the evidence guarantees the bounds (Ville's
+        stops on the LR, ``gcs.core.fusion``). Read only without ``rule``: then true is
+        ``rule = "sequential"`` and false ``rule = "deadline"``.
+    rule : {"sequential", "deadline", "exact"} or None
+        The decision rule (``gcs.core.fusion``): ``"deadline"`` the paper's test at T alone,
+        ``"sequential"`` Ville's stops and the deadline test at the rest of alpha,
+        ``"exact"`` the LR on a lattice against boundaries from its exact null law, spending
+        alpha (t/T)^exact_rho (``gcs.core.exact``; beyond the paper). None (the default): the
+        one ``sequential`` says. ``rule = "sequential"`` with ``sequential = false`` is an error.
+    exact_rho : float
+        Spending exponent of the exact rule, in (0, 100]: 1 spends alpha evenly over the
+        window, larger keeps more of it for the deadline.
     max_data_gap_s : float
         Longest stretch (s) of the detection window a team member's count batches may be missing
         for, in (0, 3600]; beyond it the deadline decision is "inconclusive", never a verdict
@@ -76,7 +87,20 @@ class DetectionConfig(Section, frozen=True):
     sequential: bool = True
     max_data_gap_s: finite(0.0, 3600.0) = 2.0
     max_pmd: finite(0.0, 1.0) = 0.05
+    rule: Literal["sequential", "deadline", "exact"] | None = None
+    exact_rho: finite(0.0, 100.0) = 1.0
 
+    def __post_init__(self) -> None:
+        if self.rule == "sequential" and not self.sequential:
+            raise msgspec.ValidationError(
+                "rule = 'sequential' contradicts sequential = false - at `$.detection.rule`")
+
+    @property
+    def decision_rule(self) -> Literal["sequential", "deadline", "exact"]:
+        """The rule in force: ``rule``, or without it the one ``sequential`` says."""
+        if self.rule is not None:
+            return self.rule
+        return "sequential" if self.sequential else "deadline"
 
 
 class SafetyConfig(Section, frozen=True):

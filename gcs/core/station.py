@@ -505,10 +505,10 @@ class GroundStation:
 
     def _new_fusion(self, start_s: float) -> LrtFusion:
         det = self.cfg.detection
-        return LrtFusion(self.model, det.deadline_s, start_s=start_s, sequential=det.sequential,
-                         grace_s=_GRACE_S, bound_period_s=_BOUND_PERIOD_S, max_gap_s=det.max_data_gap_s,
-                         max_pmd=det.max_pmd, early_pmd=min(_EARLY_PMD, det.max_pmd),
-                         early_pfa=_EARLY_PFA_SHARE * det.alpha)
+        return LrtFusion(self.model, det.deadline_s, start_s=start_s, rule=det.decision_rule,
+                         exact_rho=det.exact_rho, grace_s=_GRACE_S, bound_period_s=_BOUND_PERIOD_S,
+                         max_gap_s=det.max_data_gap_s, max_pmd=det.max_pmd,
+                         early_pmd=min(_EARLY_PMD, det.max_pmd), early_pfa=_EARLY_PFA_SHARE * det.alpha)
 
     # ------------------------------------------------------------------ the tick
 
