@@ -21,7 +21,8 @@ w = beta (t1 - t0); drawn as a Poisson total placed on the batches in proportion
 (the same law as independent Poisson counts per batch). Each set goes through the rules below,
 evaluated vectorised; ``check_against_fusion`` feeds a few hundred of them to the product's
 ``LrtFusion`` (``add_batch`` in the recorded order, ``report`` at the deadline) and asserts the same
-decision and decision time for every rule the fusion can run.
+decision and decision time for every rule the fusion can run: ``np``, ``seq`` and the ``exact rho``
+rules at level alpha (``LrtFusion(rule="exact")``, ``gcs.core.exact``).
 
 Rules. ``np``: the paper's Neyman-Pearson test at the deadline, threshold J(p) of (3b).
 ``seq a_e``: the sequential rule, radioactive once Lambda >= log(1/a_e), not radioactive once
@@ -453,6 +454,9 @@ def fusion_for(rule: Rule, model: Any, deadline_s: float, start_s: float, max_pm
 
     if rule.kind == "np":
         return LrtFusion(model, deadline_s, start_s=start_s, sequential=False, max_pmd=max_pmd)
+    if rule.kind == "exact":
+        return LrtFusion(model, deadline_s, start_s=start_s, rule="exact", exact_rho=rule.rho,
+                         early_pmd=rule.beta_e, max_pmd=max_pmd)
     return LrtFusion(model, deadline_s, start_s=start_s, sequential=True, early_pfa=rule.alpha_e,
                      early_pmd=rule.beta_e, max_pmd=max_pmd)
 
@@ -472,7 +476,13 @@ def fusion_decide(win: Window, rule: Rule, counts: np.ndarray, model: Any, deadl
                                 t1=float(f["t1"][j]), counts=int(counts[j])), float(f["mu"][j]))
     rep = fu.report(f["start_s"] + deadline_s)
     assert rep.decision != "pending"
-    return rep.decision, float(rep.decided_at_s), not rep.reason.startswith("sequential"), rep.pmd_bound
+    early = rep.reason.startswith(("sequential", "exact:"))
+    return rep.decision, float(rep.decided_at_s), not early, rep.pmd_bound
+
+
+def fusion_runs(rule: Rule) -> bool:
+    """Whether ``LrtFusion`` runs ``rule``: np, seq, and the exact rules at alpha with a Ville stop."""
+    return rule.kind != "exact" or (rule.level == 1.0 and rule.beta_e > 0 and math.isfinite(rule.rho))
 
 
 def check_against_fusion(wins: list[Window], rules: list[Rule], model: Any, deadline_s: float, n: int,
@@ -484,7 +494,7 @@ def check_against_fusion(wins: list[Window], rules: list[Rule], model: Any, dead
     checked = 0
     codes = {"radioactive": RAD, "not_radioactive": NOT, "inconclusive": INC}
     for rule in rules:
-        if rule.kind == "exact":
+        if rule.kind == "exact" and not fusion_runs(rule):
             continue
         for i in range(n):
             win = wins[i % len(wins)]

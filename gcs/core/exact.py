@@ -44,8 +44,9 @@ Missed detection
     deadline's look is placed (``final``).
 
 Everything is given, nothing is read: arrays and numbers in, arrays and numbers out. A batch
-costs a few convolutions over the support of S below its boundary (thousands of lattice
-cells on the paper's windows), so tens of microseconds to a millisecond.
+costs a few shifted additions over the support of S below its boundary, for both laws: about
+0.1 ms on the paper's window (3 detectors, a law of ~2500 cells), 0.45 ms for 50 detectors
+with 0.1 s batches (25000 batches, ~70000 cells: 11 s of CPU over a 50 s window).
 """
 
 from __future__ import annotations
