@@ -273,9 +273,11 @@ class Detection(_Base, frozen=True):
     data_link_up : bool
         Whether the station has its data link (the Zenoh router) at ``t``.
     early_upper, early_lower : float or None
-        The sequential rule's stops (``detection.sequential``): "radioactive" as soon as the
+        The sequential rule's stops (``detection.rule``): "radioactive" as soon as the
         statistic reaches ``early_upper`` = log(1/alpha_e), "not radioactive" as soon as it falls
-        to ``early_lower`` = log(beta_e); null when only the deadline test runs.
+        to ``early_lower`` = log(beta_e); null when only the deadline test runs. For the exact
+        rule ``early_upper`` (and ``threshold``) is the boundary of its last look on the LR scale
+        and ``pfa_bound`` the alpha it has spent (``gcs.core.fusion``, "Exact rule").
     """
 
     t: float = 0.0
