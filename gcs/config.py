@@ -933,5 +933,12 @@ def render_toml(cfg: DeploymentConfig) -> str:
             lines.append(f"{entry('signing.key_file', 'key_file', section['key_file'])}"
                          f"  # fingerprint {cfg.signing_key.fingerprint}")
             continue
-        lines += [entry(f"{name}.{k}", k, v) for k, v in section.items()]
+        for k, v in section.items():
+            if v is not None:
+                lines.append(entry(f"{name}.{k}", k, v))
+            elif (name, k) == ("detection", "rule"):
+                lines.append(f"# rule not set: {_toml_value(cfg.detection.decision_rule)}, as sequential = "
+                             f"{_toml_value(cfg.detection.sequential)} says")
+            else:
+                lines.append(f"# {k} not set")
     return "\n".join(lines) + "\n"
