@@ -3,25 +3,46 @@
 # Build from the repository root (the context is the source tree):
 #   docker build -f docker/radswarm/Dockerfile -t radswarm .
 #
+# BASE is any Debian-family image with python3 >= 3.11 and its venv module: the official
+# python:3.11-slim in the field; where no registry is reachable, the bookworm base
+# docker/rehearse.sh makes from Debian's packages (--build-arg BASE=localhost/bookworm-py:local).
+# The project lives in a virtualenv, so both bases install it the same way (Debian's own
+# python3 refuses a system-wide pip install, PEP 668).
+#
 # No key or site config is baked in: mount the deployment TOML, the MAVLink
 # signing key and the Zenoh credentials at run time (see docker/README.md).
 
-FROM python:3.11-slim AS build
+ARG BASE=python:3.11-slim
+
+FROM ${BASE} AS build
 # A compiler for any dependency without a wheel for this platform (e.g. arm64 boards).
-RUN apt-get update \
-    && apt-get install -y --no-install-recommends build-essential \
-    && rm -rf /var/lib/apt/lists/*
+# Empty (--build-arg BUILD_PACKAGES=) where every dependency has a wheel, as on amd64: the
+# compilers are the slowest step of a build from a clean store.
+ARG BUILD_PACKAGES=build-essential
+RUN if [ -n "$BUILD_PACKAGES" ]; then \
+        apt-get update \
+        && apt-get install -y --no-install-recommends $BUILD_PACKAGES \
+        && rm -rf /var/lib/apt/lists/*; \
+    fi
+RUN python3 -m venv /opt/radswarm
 WORKDIR /src
+# The dependencies first, from pyproject.toml alone: a change of the sources rebuilds only
+# the project's own wheel, not the layer of every dependency.
 COPY pyproject.toml README.md ./
+RUN /opt/radswarm/bin/python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" > requirements.txt \
+    && /opt/radswarm/bin/pip wheel --no-cache-dir --wheel-dir /wheels -r requirements.txt
 COPY protocol protocol
 COPY gcs gcs
 COPY sitl_sim sitl_sim
-RUN pip wheel --no-cache-dir --wheel-dir /wheels .
+COPY radswarm_tools radswarm_tools
+RUN /opt/radswarm/bin/pip wheel --no-cache-dir --no-deps --wheel-dir /wheels .
 
-FROM python:3.11-slim
+FROM ${BASE}
 COPY --from=build /wheels /wheels
-RUN pip install --no-cache-dir --no-index --find-links /wheels radswarm \
+RUN python3 -m venv /opt/radswarm \
+    && /opt/radswarm/bin/pip install --no-cache-dir --no-index --find-links /wheels radswarm \
     && rm -rf /wheels
+ENV PATH=/opt/radswarm/bin:$PATH
 
 # The mount points of the data volume and of the Zenoh credentials volumes of
 # docker/compose.yaml, owned by the user: an empty named volume takes this owner and mode
