@@ -156,8 +156,20 @@ else
     # The package cache is no part of the image; the package lists stay out too (apt-get update
     # fetches them where a build step installs anything).
     rm -rf "$rootfs"/var/cache/apt/archives/*.deb "$rootfs"/var/lib/apt/lists/*
-    tar -C "$rootfs" -c . | "${ENGINE[@]}" import \
+    # The base trusts what this host trusts: a host that reaches PyPI through a TLS-inspecting
+    # proxy has the proxy's CA among its local certificates, and the build's pip must too. pip
+    # carries its own CA list, hence PIP_CERT (the system bundle, the local CAs included).
+    if compgen -G "/usr/local/share/ca-certificates/*.crt" >/dev/null; then
+        cp /usr/local/share/ca-certificates/*.crt "$rootfs/usr/local/share/ca-certificates/"
+        chroot "$rootfs" update-ca-certificates >/dev/null 2>&1 \
+            || die 4 "update-ca-certificates in the base failed"
+        cas=(/usr/local/share/ca-certificates/*.crt)
+        say "base: trusts this host's local CAs (${#cas[@]})"
+    fi
+    quiet=(); [ "$engine" != podman ] || quiet=(--quiet)
+    tar -C "$rootfs" -c . | "${ENGINE[@]}" import "${quiet[@]}" \
         --change 'ENV PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin' \
+        --change 'ENV PIP_CERT=/etc/ssl/certs/ca-certificates.crt' \
         --change 'CMD ["python3"]' - "$LOCAL_BASE" >/dev/null || die 4 "importing the base failed"
     rm -rf "$rootfs"
     trap - EXIT
@@ -212,7 +224,7 @@ logs_of_all() {
 
 declare -A run_s decision
 fly() {
-    local variant="$1" t0=$SECONDS compose=("/compose/compose.yaml") name kind args argv=()
+    local variant="$1" t0=$SECONDS compose=("/compose/compose.yaml") name kind args argv=() out
     prefix="radswarm-rehearse-$variant"
     # Leftovers of an interrupted run of the same variant.
     for c in "$prefix"-{credentials,zenohd,gcs,sitl1,sitl2,sitl3}; do
@@ -254,7 +266,10 @@ fly() {
             "${ENGINE[@]}" run "${argv[@]}" >/dev/null 2>&1 || { logs_of_all; die 1 "$variant: $name failed"; }
         else
             say "$variant: $name"
-            "${ENGINE[@]}" run -d "${argv[@]}" >/dev/null || { logs_of_all; die 1 "$variant: $name did not start"; }
+            # Its output is the container id, and on the network's first container a note of
+            # aardvark-dns (no syslog in a container host like CI's): shown only if it fails.
+            out="$("${ENGINE[@]}" run -d "${argv[@]}" 2>&1)" \
+                || { printf '%s\n' "$out" >&2; logs_of_all; die 1 "$variant: $name did not start"; }
         fi
     done <<< "$plan"
 

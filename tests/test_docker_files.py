@@ -1,15 +1,18 @@
 """The shipped docker/ files agree with the project they deploy.
 
-No Docker engine runs here, so the images are not built; what can be checked
-without one is: every command in the compose files (and in the credentials
-script) names an installed console script and only flags its ``--help`` lists;
+The images are built and flown by ``docker/rehearse.sh``, minutes of work outside this suite
+(docker/README.md); what is checked here, without an engine, is: every command in the compose
+files (and in the credentials script) names an installed console script and only flags its
+``--help`` lists;
 the ports, hosts, endpoints and credentials of the compose services match the
 ground-station config they mount; that config passes ``gcs config check`` with
 the fleet's certificates beside it; the credentials script issues exactly the
 deployment's nodes, once (run here against temporary directories); and the
 router configuration ``gcs router-config`` makes from the deployment is a
 mutual-TLS router with the fleet's access control that really routes a
-vehicle's sample to the ground station and drops another vehicle's forgery.
+vehicle's sample to the ground station and drops another vehicle's forgery; the rehearsal
+script passes ``bash -n`` (and shellcheck, where installed), and its compose reader turns the
+compose files into the commands, mounts and start order they say.
 """
 
 from __future__ import annotations
@@ -461,7 +464,10 @@ def test_images_pin_the_zenoh_release_line_the_project_uses() -> None:
     assert not re.search(r"^(COPY|ADD) ", dockerfile, re.M)
     assert not (DOCKER / "zenohd" / "router.json5").exists(), "a hand-written router config has no ACL"
     project = (DOCKER / "radswarm" / "Dockerfile").read_text()
-    assert re.search(r"^FROM python:3\.11-slim\b", project, re.M)
+    # The base is a build argument (docker/rehearse.sh passes a local one); the field's is the default.
+    assert re.findall(r"^ARG BASE=(\S+)$", project, re.M) == ["python:3.11-slim"]
+    assert re.findall(r"^FROM (\S+)", project, re.M) == ["${BASE}", "${BASE}"]
+    assert project.index("ARG BASE=") < project.index("FROM ")
     assert re.search(r"^USER radswarm$", project, re.M), "the project image must not run as root"
     assert not re.search(r"\.key\b|secret|token", project.replace("no key", ""), re.I), \
         "no key material may be copied into the image"
@@ -492,3 +498,125 @@ def test_image_cache_warm_up_step_compiles_the_sitl_and_the_planner(tmp_path: Pa
     assert out.returncode == 0, out.stderr[-3000:]
     cached = {p.name.split(".")[0] for p in cache.rglob("*.nbi")}
     assert {"kernels", "navigation", "safety"} <= cached, sorted(cached)
+
+
+REHEARSE = DOCKER / "rehearse.sh"
+REHEARSE_PLAN = DOCKER / "rehearse_plan.py"
+
+
+def _rehearse_constant(name: str) -> str:
+    (value,) = re.findall(rf'^{name}="([^"$]*)"$', REHEARSE.read_text(), re.M)
+    return value
+
+
+def test_rehearse_script_is_strict_bash_and_passes_its_checkers() -> None:
+    text = REHEARSE.read_text()
+    assert text.startswith("#!/usr/bin/env bash\n")
+    assert re.search(r"^set -euo pipefail$", text, re.M)
+    assert os.access(REHEARSE, os.X_OK), "docker/rehearse.sh must be executable"
+    out = subprocess.run(["bash", "-n", str(REHEARSE)], capture_output=True, text=True, timeout=30)
+    assert out.returncode == 0, out.stderr
+    # Every exit code the header documents is one the script uses, and the other way round.
+    documented = {int(c) for c in re.findall(r"(\d) [a-z]", text.split("set -euo")[0].split("Exit codes:")[1])}
+    used = {int(c) for c in re.findall(r"\bdie (\d)\b", text)} | {0}
+    assert documented == used, (documented, used)
+    if shutil.which("shellcheck") is None:
+        pytest.skip("shellcheck is not installed (Debian: apt-get install shellcheck)")
+    out = subprocess.run(["shellcheck", "--severity=info", str(REHEARSE)], capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_rehearsal_strengthens_the_source_of_both_configs_and_every_vehicle_alike() -> None:
+    paper, hot = _rehearse_constant("PAPER_A"), _rehearse_constant("HOT_A")
+    assert float(_rehearse_constant("HOT_INTENSITY")) == float(hot) > float(paper)
+    for name in SIM_CONFIGS:
+        text = (DOCKER / name).read_text()
+        assert re.findall(r"^a = (\S+)$", text, re.M) == [paper], f"{name}: rehearse.sh edits this line"
+    for argv in _service_commands((DOCKER / "compose.yaml").read_text()).values():
+        if argv[0] == "sitl-sim":
+            assert float(argv[argv.index("--source-intensity") + 1]) == float(paper)
+
+
+def _plan(files: tuple[str, ...], local: tuple[str, ...]) -> list[tuple[str, str, list[str]]]:
+    argv = [sys.executable, str(REHEARSE_PLAN), *(str(DOCKER / f) for f in files), "--prefix", "p",
+            "--bind-dir", "/host/docker", "--files-dir", "/run-files", "--env", "TARGET_EPOCH=1700000000",
+            "--source-intensity", "68000.0", "--image", "localhost/radswarm:latest"]
+    for f in local:
+        argv += ["--local-file", f]
+    out = subprocess.run(argv, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    rows = []
+    for line in out.stdout.splitlines():
+        name, kind, args = line.split("\t")
+        rows.append((name, kind, shlex.split(args)))
+    return rows
+
+
+def _run_parts(args: list[str]) -> tuple[dict[str, list[str]], list[str]]:
+    """``podman run`` options (flag -> values) and the command after the image."""
+    image = args.index("localhost/radswarm:latest")
+    opts: dict[str, list[str]] = {}
+    k = 0
+    while k < image:
+        if args[k] == "--init":
+            opts.setdefault("--init", [])
+            k += 1
+        else:
+            opts.setdefault(args[k], []).append(args[k + 1])
+            k += 2
+    return opts, args[image + 1:]
+
+
+@pytest.mark.parametrize("signed", [False, True], ids=["plain", "signed"])
+def test_rehearse_plan_runs_the_compose_services_in_their_start_order(signed: bool) -> None:
+    files = ("compose.yaml", "compose.signed.yaml") if signed else ("compose.yaml",)
+    local = ("compose-sim.toml", "compose-sim-signed.toml", *(("keys/fleet.key",) if signed else ()))
+    rows = _plan(files, local)
+    services = {**_compose("compose.yaml")["services"]}
+    commands = _service_commands((DOCKER / "compose.yaml").read_text())
+    if signed:
+        commands |= _service_commands((DOCKER / "compose.signed.yaml").read_text())
+    names = [r[0] for r in rows]
+    assert sorted(names) == sorted(services)
+    for name, svc in services.items():   # every service after what it depends on
+        assert all(names.index(dep) < names.index(name) for dep in svc.get("depends_on", {})), names
+    assert {n: k for n, k, _ in rows} == {n: "once" if n == "credentials" else "service" for n in names}
+    config = "/run-files/compose-sim-signed.toml" if signed else "/run-files/compose-sim.toml"
+    for name, _, args in rows:
+        opts, command = _run_parts(args)
+        assert opts["--name"] == [f"p-{name}"] and opts["--network"] == ["p"]
+        assert opts["--network-alias"] == [name], "the compose host names (gcs, zenohd) resolve"
+        assert "--init" in opts and opts["--stop-signal"] == ["SIGINT"], name
+        assert not {"-p", "--publish"} & set(opts), "the rehearsal publishes nothing on the host"
+        mounts = {v.split(":")[1]: v for v in opts["--volume"]}
+        if name == "zenohd":
+            # The official image is not pullable here: gcs router, on credentials.sh's ports and interface.
+            (script_argv,) = [c for c in _script_gcs_commands() if c[1] == "router-config"]
+            listen = script_argv[3:script_argv.index(">")]
+            assert command == ["gcs", "router", str(GCS_TOML), *listen]
+            assert mounts[str(GCS_TOML)] == f"{config}:{GCS_TOML}:ro"
+            assert mounts[str(CERTS)] == f"p-fleet-certs:{CERTS}:ro"
+            continue
+        expected = [a.replace("${TARGET_EPOCH:?export TARGET_EPOCH (Unix seconds) for every vehicle}",
+                              "1700000000") for a in commands[name]]
+        if "--source-intensity" in expected:
+            expected[expected.index("--source-intensity") + 1] = "68000.0"
+        assert command == expected, name
+        # Compose's merge: an overlay's volume replaces the one at the same target.
+        compose_sources = {v.split(":")[1]: v.split(":")[0] for v in (
+            *services[name].get("volumes", []),
+            *(_compose("compose.signed.yaml")["services"].get(name, {}).get("volumes", []) if signed else []))}
+        assert set(mounts) == set(compose_sources), name
+        for target, volume in mounts.items():
+            source = volume.split(":")[0]
+            compose_source = compose_sources[target]
+            if compose_source.startswith("./"):
+                rel = compose_source[2:]
+                assert source == (f"/run-files/{rel}" if rel in local else f"/host/docker/{rel}"), (name, volume)
+            else:
+                assert source == f"p-{compose_source}", (name, volume)
+        if name == "gcs":
+            assert mounts[str(GCS_TOML)] == f"{config}:{GCS_TOML}:ro"
+            if signed:
+                assert mounts["/etc/radswarm/keys/fleet.key"].startswith("/run-files/keys/fleet.key:")

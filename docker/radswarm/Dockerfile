@@ -29,18 +29,23 @@ WORKDIR /src
 # The dependencies first, from pyproject.toml alone: a change of the sources rebuilds only
 # the project's own wheel, not the layer of every dependency.
 COPY pyproject.toml README.md ./
-RUN /opt/radswarm/bin/python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" > requirements.txt \
-    && /opt/radswarm/bin/pip wheel --no-cache-dir --wheel-dir /wheels -r requirements.txt
+RUN /opt/radswarm/bin/python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" > /requirements.txt \
+    && /opt/radswarm/bin/pip wheel --no-cache-dir --wheel-dir /wheels/deps -r /requirements.txt
 COPY protocol protocol
 COPY gcs gcs
 COPY sitl_sim sitl_sim
 COPY radswarm_tools radswarm_tools
-RUN /opt/radswarm/bin/pip wheel --no-cache-dir --no-deps --wheel-dir /wheels .
+RUN /opt/radswarm/bin/pip wheel --no-cache-dir --no-deps --wheel-dir /wheels/project .
 
 FROM ${BASE}
-COPY --from=build /wheels /wheels
+# Dependencies and project in two layers, for the same reason as above.
+COPY --from=build /requirements.txt /wheels/deps /wheels/deps/
 RUN python3 -m venv /opt/radswarm \
-    && /opt/radswarm/bin/pip install --no-cache-dir --no-index --find-links /wheels radswarm \
+    && /opt/radswarm/bin/pip install --no-cache-dir --no-index --find-links /wheels/deps \
+        -r /wheels/deps/requirements.txt \
+    && rm -rf /wheels
+COPY --from=build /wheels/project /wheels/project
+RUN /opt/radswarm/bin/pip install --no-cache-dir --no-index --no-deps /wheels/project/*.whl \
     && rm -rf /wheels
 ENV PATH=/opt/radswarm/bin:$PATH
 
