@@ -222,6 +222,8 @@ logs_of_all() {
     done
 }
 
+state() { "${ENGINE[@]}" inspect --format '{{.State.Status}}' "$1" 2>/dev/null || echo gone; }
+
 declare -A run_s decision
 fly() {
     local variant="$1" t0=$SECONDS compose=("/compose/compose.yaml") name kind args argv=() out
@@ -275,11 +277,17 @@ fly() {
 
     # With on_decision = "land", gcs serve lands the team and exits once decided.
     say "$variant: flying (gcs serve exits once decided and landed; at most $MISSION_TIMEOUT_S s)"
-    local rc
-    if ! rc="$(timeout "$MISSION_TIMEOUT_S" "${ENGINE[@]}" wait "$prefix-gcs")"; then
-        logs_of_all
-        die 1 "$variant: no decision within $MISSION_TIMEOUT_S s"
-    fi
+    # Polled rather than waited on: a service that dies before the decision (a router that
+    # refuses its configuration, say) is a failure now, not at the time limit.
+    local rc deadline=$((SECONDS + MISSION_TIMEOUT_S)) c
+    while [ "$(state "$prefix-gcs")" = running ]; do
+        for c in "$prefix-zenohd" "$prefix"-sitl1 "$prefix"-sitl2 "$prefix"-sitl3; do
+            [ "$(state "$c")" = running ] || { logs_of_all; die 1 "$variant: $c exited before the decision"; }
+        done
+        [ "$SECONDS" -lt "$deadline" ] || { logs_of_all; die 1 "$variant: no decision within $MISSION_TIMEOUT_S s"; }
+        sleep 2
+    done
+    rc="$("${ENGINE[@]}" inspect --format '{{.State.ExitCode}}' "$prefix-gcs")"
     local said
     said="$("${ENGINE[@]}" logs "$prefix-gcs" 2>&1 | grep -o 'DECISION: .*' | tail -1 || true)"
     if [ "$rc" != 0 ] || [ -z "$said" ]; then
@@ -288,7 +296,7 @@ fly() {
     fi
     say "$variant: $said"
     # Vehicles first, then the router: SIGINT, the clean stop of both console scripts.
-    local c bad=()
+    local bad=()
     for c in "$prefix"-sitl1 "$prefix"-sitl2 "$prefix"-sitl3 "$prefix-zenohd"; do
         "${ENGINE[@]}" stop "$c" >/dev/null
         rc="$("${ENGINE[@]}" inspect --format '{{.State.ExitCode}}' "$c")"

@@ -10,8 +10,9 @@ complete (the credentials), else ``service``.
 What the rehearsal changes, and why:
 
 - the ``zenohd`` service runs ``gcs router`` in the radswarm image: the official
-  ``eclipse/zenoh`` image cannot be pulled here. It is the same router (the access control of
-  the same deployment file, on the same ports; credentials.sh's ``router-config`` line);
+  ``eclipse/zenoh`` image cannot be pulled here. It is the same router: the access control of
+  the deployment file the ``credentials`` service mounts, on the ports and plain interface of
+  credentials.sh's ``router-config`` line;
 - ``--source-intensity`` of every vehicle is ``--source-intensity`` given here, so that the
   simulated source is the config's (rehearse.sh strengthens both, to decide within seconds);
 - ``./FILE`` binds come from ``--files`` where a file of that name is there (the strengthened
@@ -94,7 +95,10 @@ def plan(files: list[Path], *, prefix: str, bind_dir: PurePosixPath, files_dir: 
         command = [_interpolate(a, env) for a in svc["command"]]
         volumes = list(svc.get("volumes", []))
         if name == ROUTER_IMAGE_SERVICE:
-            config = next(v for v in services["gcs"]["volumes"] if v.split(":")[1] == CONFIG_IN_CONTAINER)
+            # The deployment file credentials.sh made the router's configuration from (the overlay
+            # leaves it alone: the signed team is the same, and its key is no router's business).
+            config = next(v for v in services["credentials"]["volumes"]
+                          if v.split(":")[1] == CONFIG_IN_CONTAINER)
             volumes.append(config)
             command = ["gcs", "router", CONFIG_IN_CONTAINER, *ROUTER_LISTEN]
             svc = {**services["gcs"], **{k: v for k, v in svc.items() if k in ("init",)}}

@@ -595,7 +595,8 @@ def test_rehearse_plan_runs_the_compose_services_in_their_start_order(signed: bo
             (script_argv,) = [c for c in _script_gcs_commands() if c[1] == "router-config"]
             listen = script_argv[3:script_argv.index(">")]
             assert command == ["gcs", "router", str(GCS_TOML), *listen]
-            assert mounts[str(GCS_TOML)] == f"{config}:{GCS_TOML}:ro"
+            # The file credentials.sh makes the router's configuration from, in both variants.
+            assert mounts[str(GCS_TOML)] == f"/run-files/compose-sim.toml:{GCS_TOML}:ro"
             assert mounts[str(CERTS)] == f"p-fleet-certs:{CERTS}:ro"
             continue
         expected = [a.replace("${TARGET_EPOCH:?export TARGET_EPOCH (Unix seconds) for every vehicle}",

@@ -26,11 +26,13 @@ RUN if [ -n "$BUILD_PACKAGES" ]; then \
     fi
 RUN python3 -m venv /opt/radswarm
 WORKDIR /src
-# The dependencies first, from pyproject.toml alone: a change of the sources rebuilds only
-# the project's own wheel, not the layer of every dependency.
-COPY pyproject.toml README.md ./
+# The dependencies first, from pyproject.toml alone: a change of the sources (or of the
+# README, the package's description) rebuilds only the project's own wheel, not the layer of
+# every dependency.
+COPY pyproject.toml ./
 RUN /opt/radswarm/bin/python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" > /requirements.txt \
     && /opt/radswarm/bin/pip wheel --no-cache-dir --wheel-dir /wheels/deps -r /requirements.txt
+COPY README.md ./
 COPY protocol protocol
 COPY gcs gcs
 COPY sitl_sim sitl_sim
