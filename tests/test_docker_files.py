@@ -517,7 +517,8 @@ def test_rehearse_script_is_strict_bash_and_passes_its_checkers() -> None:
     out = subprocess.run(["bash", "-n", str(REHEARSE)], capture_output=True, text=True, timeout=30)
     assert out.returncode == 0, out.stderr
     # Every exit code the header documents is one the script uses, and the other way round.
-    documented = {int(c) for c in re.findall(r"(\d) [a-z]", text.split("set -euo")[0].split("Exit codes:")[1])}
+    header = text.split("set -euo")[0].split("Exit codes:")[1]
+    documented = {int(c) for c in re.findall(r"(\d) [a-z]", header)}
     used = {int(c) for c in re.findall(r"\bdie (\d)\b", text)} | {0}
     assert documented == used, (documented, used)
     if shutil.which("shellcheck") is None:
@@ -605,16 +606,17 @@ def test_rehearse_plan_runs_the_compose_services_in_their_start_order(signed: bo
             expected[expected.index("--source-intensity") + 1] = "68000.0"
         assert command == expected, name
         # Compose's merge: an overlay's volume replaces the one at the same target.
-        compose_sources = {v.split(":")[1]: v.split(":")[0] for v in (
-            *services[name].get("volumes", []),
-            *(_compose("compose.signed.yaml")["services"].get(name, {}).get("volumes", []) if signed else []))}
+        overlay = _compose("compose.signed.yaml")["services"].get(name, {}) if signed else {}
+        compose_sources = {v.split(":")[1]: v.split(":")[0]
+                           for v in (*services[name].get("volumes", []), *overlay.get("volumes", []))}
         assert set(mounts) == set(compose_sources), name
         for target, volume in mounts.items():
             source = volume.split(":")[0]
             compose_source = compose_sources[target]
             if compose_source.startswith("./"):
                 rel = compose_source[2:]
-                assert source == (f"/run-files/{rel}" if rel in local else f"/host/docker/{rel}"), (name, volume)
+                expected_source = f"/run-files/{rel}" if rel in local else f"/host/docker/{rel}"
+                assert source == expected_source, (name, volume)
             else:
                 assert source == f"p-{compose_source}", (name, volume)
         if name == "gcs":
