@@ -295,6 +295,14 @@ fly() {
         die 1 "$variant: gcs serve exited with $rc${said:+ ($said)}${said:- and no DECISION line}"
     fi
     say "$variant: $said"
+    # The rehearsal's source is hot: anything else is a missed detection, which a starved host
+    # can cause (count batches refused as from the future when the vehicles' clocks jump).
+    # Reported, not failed: the run is a rehearsal of the stack, not of the detector.
+    case "$said" in
+        "DECISION: radioactive "*) ;;
+        *) say "$variant: note: the simulated source is hot; the ground station's last words on refused count batches:"
+           "${ENGINE[@]}" logs "$prefix-gcs" 2>&1 | grep 'refused' | tail -3 | sed 's/^/    /' || true ;;
+    esac
     # Vehicles first, then the router: SIGINT, the clean stop of both console scripts.
     local bad=()
     for c in "$prefix"-sitl1 "$prefix"-sitl2 "$prefix"-sitl3 "$prefix-zenohd"; do
