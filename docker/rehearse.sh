@@ -226,10 +226,11 @@ state() { "${ENGINE[@]}" inspect --format '{{.State.Status}}' "$1" 2>/dev/null |
 
 declare -A run_s decision
 fly() {
-    local variant="$1" t0=$SECONDS compose=("/compose/compose.yaml") name kind args argv=() out
+    local variant="$1" t0=$SECONDS compose=("/compose/compose.yaml") name kind args argv=() out c
+    local services=()    # the long-running services but gcs, in start order
     prefix="radswarm-rehearse-$variant"
     # Leftovers of an interrupted run of the same variant.
-    for c in "$prefix"-{credentials,zenohd,gcs,sitl1,sitl2,sitl3}; do
+    for c in $("${ENGINE[@]}" ps -aq --filter "name=^$prefix-"); do
         "${ENGINE[@]}" rm -f "$c" >/dev/null 2>&1 || true
     done
     "${ENGINE[@]}" network rm "$prefix" >/dev/null 2>&1 || true
@@ -272,6 +273,7 @@ fly() {
             # aardvark-dns (no syslog in a container host like CI's): shown only if it fails.
             out="$("${ENGINE[@]}" run -d "${argv[@]}" 2>&1)" \
                 || { printf '%s\n' "$out" >&2; logs_of_all; die 1 "$variant: $name did not start"; }
+            [ "$name" = gcs ] || services+=("$prefix-$name")
         fi
     done <<< "$plan"
 
@@ -279,9 +281,9 @@ fly() {
     say "$variant: flying (gcs serve exits once decided and landed; at most $MISSION_TIMEOUT_S s)"
     # Polled rather than waited on: a service that dies before the decision (a router that
     # refuses its configuration, say) is a failure now, not at the time limit.
-    local rc deadline=$((SECONDS + MISSION_TIMEOUT_S)) c
+    local rc deadline=$((SECONDS + MISSION_TIMEOUT_S))
     while [ "$(state "$prefix-gcs")" = running ]; do
-        for c in "$prefix-zenohd" "$prefix"-sitl1 "$prefix"-sitl2 "$prefix"-sitl3; do
+        for c in "${services[@]}"; do
             [ "$(state "$c")" = running ] || { logs_of_all; die 1 "$variant: $c exited before the decision"; }
         done
         [ "$SECONDS" -lt "$deadline" ] || { logs_of_all; die 1 "$variant: no decision within $MISSION_TIMEOUT_S s"; }
@@ -303,9 +305,11 @@ fly() {
         *) say "$variant: note: the simulated source is hot; the ground station's last words on refused count batches:"
            "${ENGINE[@]}" logs "$prefix-gcs" 2>&1 | grep 'refused' | tail -3 | sed 's/^/    /' || true ;;
     esac
-    # Vehicles first, then the router: SIGINT, the clean stop of both console scripts.
-    local bad=()
-    for c in "$prefix"-sitl1 "$prefix"-sitl2 "$prefix"-sitl3 "$prefix-zenohd"; do
+    # In reverse start order, as compose stops a stack: the vehicles, then the router. SIGINT
+    # (the services' stop_signal) is the clean stop of both console scripts.
+    local bad=() k
+    for ((k = ${#services[@]} - 1; k >= 0; k--)); do
+        c="${services[k]}"
         "${ENGINE[@]}" stop "$c" >/dev/null
         rc="$("${ENGINE[@]}" inspect --format '{{.State.ExitCode}}' "$c")"
         [ "$rc" = 0 ] || bad+=("$c=$rc")
