@@ -8,6 +8,7 @@ SIGINT, waits, and kills the process if it has not stopped.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import json
 import math
@@ -16,10 +17,11 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import AsyncIterator, Callable, Iterable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
+import pytest
 from conftest import free_port
 from ports import free_base
 
@@ -203,3 +205,24 @@ def statustexts(conn: Any, pattern: str, timeout: float,
 
 
 MAV = mavlink
+
+
+T = TypeVar("T")
+
+
+async def first(gen: AsyncIterator[T], cond: Callable[[T], bool], timeout: float, what: str) -> T:
+    """First item of an async stream (a MAVSDK subscription) satisfying ``cond``; fails the test
+    after ``timeout`` s, and closes the stream either way."""
+
+    async def scan() -> T:
+        async for item in gen:
+            if cond(item):
+                return item
+        raise AssertionError(f"stream ended before {what}")
+
+    try:
+        return await asyncio.wait_for(scan(), timeout)
+    except TimeoutError:
+        pytest.fail(f"timed out after {timeout} s waiting for {what}")
+    finally:
+        await gen.aclose()

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import asyncio
 import math
-from collections.abc import AsyncIterator, Awaitable, Callable
-from typing import Any, TypeVar
+from collections.abc import Awaitable, Callable
+from typing import Any
 
 import pytest
-from sitl_helpers import SitlProcess
+from sitl_helpers import SitlProcess, first
 
 from protocol.frames import enu_to_ned
 from protocol.world import load_scenario
@@ -25,25 +25,9 @@ from mavsdk.asyncio.plugins.offboard import OffboardAsync, PositionNedYaw, Veloc
 from mavsdk.asyncio.plugins.param import ParamAsync  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync  # noqa: E402
 
-T = TypeVar("T")
 TOL_M = 0.2
 
 
-async def first(gen: AsyncIterator[T], cond: Callable[[T], bool], timeout: float, what: str) -> T:
-    """First item of an async stream satisfying ``cond`` (fails the test after ``timeout`` s)."""
-
-    async def scan() -> T:
-        async for item in gen:
-            if cond(item):
-                return item
-        raise AssertionError(f"stream ended before {what}")
-
-    try:
-        return await asyncio.wait_for(scan(), timeout)
-    except TimeoutError:
-        pytest.fail(f"timed out after {timeout} s waiting for {what}")
-    finally:
-        await gen.aclose()
 
 
 def near(pos: Any, target_ned: tuple[float, float, float]) -> float:

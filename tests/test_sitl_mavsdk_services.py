@@ -9,11 +9,10 @@ from __future__ import annotations
 
 import asyncio
 import math
-from collections.abc import AsyncIterator, Callable
-from typing import Any, TypeVar
+from typing import Any
 
 import pytest
-from sitl_helpers import SitlProcess
+from sitl_helpers import SitlProcess, first
 
 from protocol.frames import ned_to_geodetic
 from protocol.world import load_scenario
@@ -24,25 +23,9 @@ from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
 from mavsdk.asyncio.plugins.param import ParamAsync, ParamError, ParamResult  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import FixType, FlightMode, TelemetryAsync  # noqa: E402
 
-T = TypeVar("T")
 BIG = load_scenario("big")
 
 
-async def first(gen: AsyncIterator[T], cond: Callable[[T], bool], timeout: float, what: str) -> T:
-    """First item of an async stream satisfying ``cond`` (fails the test after ``timeout`` s)."""
-
-    async def scan() -> T:
-        async for item in gen:
-            if cond(item):
-                return item
-        raise AssertionError(f"stream ended before {what}")
-
-    try:
-        return await asyncio.wait_for(scan(), timeout)
-    except TimeoutError:
-        pytest.fail(f"timed out after {timeout} s waiting for {what}")
-    finally:
-        await gen.aclose()
 
 
 async def session(port: int) -> dict[str, Any]:

@@ -18,11 +18,11 @@ import asyncio
 import math
 import random
 import time
-from collections.abc import AsyncIterator, Callable, Iterator, Sequence
-from typing import Any, TypeVar
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any
 
 import pytest
-from sitl_helpers import MAV, SitlProcess, heartbeat_of, recv_until
+from sitl_helpers import MAV, SitlProcess, first, heartbeat_of, recv_until
 
 from protocol.frames import enu_to_ned, ned_to_geodetic
 from protocol.world import load_scenario
@@ -31,7 +31,6 @@ SCN = load_scenario("paper")
 HOME = tuple(SCN.spawns[0])
 MISSION, FENCE, RALLY = MAV.MAV_MISSION_TYPE_MISSION, MAV.MAV_MISSION_TYPE_FENCE, MAV.MAV_MISSION_TYPE_RALLY
 REL_INT = MAV.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
-T = TypeVar("T")
 
 
 def lat_lon_e7(x_enu: float, y_enu: float) -> tuple[int, int]:
@@ -316,23 +315,6 @@ from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
 from mavsdk.asyncio.plugins.geofence import Circle, FenceType, GeofenceAsync, GeofenceData, Point, Polygon  # noqa: E402
 from mavsdk.asyncio.plugins.mission import MissionAsync, MissionItem, MissionPlan  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync  # noqa: E402
-
-
-async def first(gen: AsyncIterator[T], cond: Callable[[T], bool], timeout: float, what: str) -> T:
-    """First item of an async stream satisfying ``cond`` (fails the test after ``timeout`` s)."""
-
-    async def scan() -> T:
-        async for x in gen:
-            if cond(x):
-                return x
-        raise AssertionError(f"stream ended before {what}")
-
-    try:
-        return await asyncio.wait_for(scan(), timeout)
-    except TimeoutError:
-        pytest.fail(f"timed out after {timeout} s waiting for {what}")
-    finally:
-        await gen.aclose()
 
 
 def lat_lon(x_enu: float, y_enu: float) -> tuple[float, float]:
