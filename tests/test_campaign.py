@@ -104,6 +104,8 @@ def test_a_campaign_of_four_seeds_on_local_processes(local: Local,
         assert r["sim_time_s"] >= r["window_start_s"] + cfg.detection.deadline_s
     meta = json.loads((out / "campaign.json").read_text())
     assert meta["identity"]["hot_fraction"] == 0.5 and len(meta["identity"]["config_hash"]) == 64
+    assert meta["config"]["rule"] == cfg.detection.decision_rule == "sequential"
+    assert meta["config"]["exact_rho"] is None
     paths = render_campaign(out)
     for name in (*PLOT_FILES, REPORT_FILE):
         assert paths[name].stat().st_size > 1000, name

@@ -173,7 +173,9 @@ def run_campaign(spec: CampaignSpec, out_dir: str | Path, executor: cf.Executor,
     cfg = spec.cfg
     summary = {"vehicles": len(cfg.vehicles), "d1_m": cfg.safety.d1_m, "d2_m": cfg.safety.d2_m,
                "deadline_s": cfg.detection.deadline_s, "alpha": cfg.detection.alpha,
-               "sequential": cfg.detection.sequential, "scenario": cfg.scenario.name}
+               "sequential": cfg.detection.sequential, "rule": cfg.detection.decision_rule,
+               "exact_rho": cfg.detection.exact_rho if cfg.detection.decision_rule == "exact" else None,
+               "scenario": cfg.scenario.name}
     rows_before = open_campaign(out, spec.identity(), source=cfg.source, runs=spec.runs,
                                 first_seed=spec.first_seed, config=summary)
     wanted = set(spec.seeds)
