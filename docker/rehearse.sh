@@ -148,7 +148,7 @@ else
     [ -n "$mirror" ] || die 4 "no Debian mirror answers (tried: ${mirrors[*]}); give --base IMAGE"
     say "base: debootstrap bookworm minbase + python3 + python3-venv from $mirror"
     t0=$SECONDS
-    rootfs="$(mktemp -d /var/tmp/radswarm-base.XXXXXX)"
+    rootfs="$(mktemp -d -t radswarm-base.XXXXXX)"
     trap 'rm -rf "$rootfs"' EXIT
     debootstrap --variant=minbase --include=python3,python3-venv bookworm "$rootfs" "$mirror" \
         > "$rootfs.log" 2>&1 || { tail -20 "$rootfs.log" >&2; die 4 "debootstrap failed (log above)"; }
@@ -185,7 +185,7 @@ build=(build -f "$DOCKER_DIR/radswarm/Dockerfile" -t "$IMAGE" --build-arg "BASE=
 [ "$engine" != podman ] || build+=(--ignorefile "$DOCKER_DIR/radswarm/Dockerfile.dockerignore")
 say "image: building $IMAGE from $base"
 t0=$SECONDS
-build_log="$(mktemp /var/tmp/radswarm-build.XXXXXX)"
+build_log="$(mktemp -t radswarm-build.XXXXXX)"
 if ! nice -n 10 "${ENGINE[@]}" "${build[@]}" "$REPO" > "$build_log" 2>&1; then
     tail -40 "$build_log" >&2
     rm -f "$build_log"
@@ -236,7 +236,7 @@ fly() {
     "${ENGINE[@]}" network rm "$prefix" >/dev/null 2>&1 || true
     for v in fleet-ca fleet-certs gcs-data; do "${ENGINE[@]}" volume rm -f "$prefix-$v" >/dev/null 2>&1 || true; done
 
-    files="$(mktemp -d /var/tmp/radswarm-rehearse.XXXXXX)"
+    files="$(mktemp -d -t radswarm-rehearse.XXXXXX)"
     chmod 755 "$files"
     local toml
     for toml in compose-sim.toml compose-sim-signed.toml; do

@@ -26,8 +26,6 @@ from mavsdk.asyncio.plugins.telemetry import FixType, FlightMode, TelemetryAsync
 BIG = load_scenario("big")
 
 
-
-
 async def session(port: int) -> dict[str, Any]:
     out: dict[str, Any] = {}
     cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
