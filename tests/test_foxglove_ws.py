@@ -212,6 +212,8 @@ def test_liveliness_and_unknown_keys(fleet: dict[str, Any]) -> None:
             await client.pump(lambda: alive in client.channels)
             assert json.loads(client.channels[alive]["schema"]) == LIVELINESS_SCHEMA
             sub = await client.subscribe(alive)
+            # The drop is sent once: only to a subscription the server already holds.
+            await client.pump(lambda: bridge.subscriptions[alive] > 0, poke=lambda: None)
             token.undeclare()
             await client.pump(lambda: client.payloads(sub))
             assert json.loads(client.payloads(sub)[0]) == {"alive": False}
@@ -222,6 +224,7 @@ def test_liveliness_and_unknown_keys(fleet: dict[str, Any]) -> None:
             await client.ws.close()
 
     run(main())
+    wait_for(lambda: bridge.subscriptions[alive] == 0, TIMEOUT_S, what="closed client unsubscribed")
 
 
 def test_a_late_client_gets_the_whole_scene(fleet: dict[str, Any]) -> None:

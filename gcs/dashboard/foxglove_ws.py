@@ -30,6 +30,7 @@ import json
 import logging
 import threading
 import time
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -97,14 +98,23 @@ class FoxgloveSettings:
 
 
 class _Listener(ServerListener):
-    """Sends the whole scene to a client subscribing to ``/scene``; every other request keeps the defaults."""
+    """Counts subscriptions and sends the whole scene to a client subscribing to ``/scene``.
+
+    Every other request keeps the defaults.
+    """
 
     def __init__(self, bridge: FoxgloveBridge) -> None:
         self._bridge = bridge
 
     def on_subscribe(self, client: Client, channel: ChannelView) -> None:
+        with self._bridge._lock:
+            self._bridge.subscriptions[channel.topic] += 1
         if channel.topic == SCENE_TOPIC:
             self._bridge.resend_scene()
+
+    def on_unsubscribe(self, client: Client, channel: ChannelView) -> None:
+        with self._bridge._lock:
+            self._bridge.subscriptions[channel.topic] -= 1
 
 
 class FoxgloveBridge:
@@ -120,6 +130,7 @@ class FoxgloveBridge:
         self.address: tuple[str, int] | None = None
         self.samples = 0
         self.skipped = 0
+        self.subscriptions: Counter[str] = Counter()  # by topic, as the server holds them
         self._ctx = foxglove.Context()
         self._lock = threading.Lock()  # Zenoh calls back from several threads
         self._channels: dict[str, foxglove.Channel] = {}
