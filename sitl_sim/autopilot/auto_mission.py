@@ -41,6 +41,9 @@ PX4 behaviour implemented here (navigator's mission and geofence):
   circle (when there are any) and outside every exclusion one; altitudes of
   fence items are not used. A breach in flight runs ``GF_ACTION`` once per
   breach: 0 none, 1 warning, 2 Hold, 3 Return, 4 (terminate) and 5 Land.
+- Return (AUTO.RTL) flies to the closest safe point, horizontally, of home and the
+  uploaded rally points inside the geofence, as PX4's default ``RTL_TYPE`` 0 does,
+  at the altitude Return climbs to, then lands there.
 
 Frames: item positions come through ``protocol.mavlink.mission.item_position_enu``
 (WGS-84 to the fleet's ENU frame); everything here is ENU, m.
@@ -219,6 +222,21 @@ class MissionFlight(AutopilotBase):
         if self.armed and self.mode == MISSION:
             return self._mission_guidance(s, dt)
         return super()._guidance(s, dt)  # type: ignore[misc]
+
+    def _enter_rtl(self, reason: str) -> None:
+        super()._enter_rtl(reason)  # type: ignore[misc]
+        goal = self._goal
+        if goal is None:
+            return
+        pos = self._pos_now()
+        best = self._home[:2]
+        for it in self.missions.stored[M.MAV_MISSION_TYPE_RALLY]:
+            p = self._enu(it)
+            p[2] = goal.pos_enu[2]
+            if self._inside_fence(p) and np.hypot(*(p[:2] - pos[:2])) < np.hypot(*(best - pos[:2])):
+                best = p[:2]
+        self._goal = Goal(np.array([best[0], best[1], goal.pos_enu[2]]), goal.speed_xy, goal.speed_z,
+                          goal.yaw_enu)
 
     def _landed_state(self) -> int:
         if self.mode == MISSION and self._mis_phase == "descend" and not self._on_ground:

@@ -13,7 +13,8 @@ PX4 behaviour implemented here (what MAVSDK, MAVProxy and pymavlink scripts rely
 - Modes AUTO.LOITER (Hold, the boot mode; entered in flight, the vehicle brakes
   to where it can stop), AUTO.TAKEOFF (climb to ``MIS_TAKEOFF_ALT`` above home
   at ``MPC_TKO_SPEED``, then Hold), AUTO.LAND (descend at ``MPC_LAND_SPEED``),
-  AUTO.RTL (home at the current altitude, then Land), DO_REPOSITION (Hold at a
+  AUTO.RTL (home at the current altitude, then Land; ``auto_mission``
+  picks the closest rally point instead when there is one), DO_REPOSITION (Hold at a
   new point) and OFFBOARD.
 - Auto-disarm ``COM_DISARM_LAND`` s after touchdown, or ``COM_DISARM_PRFLT`` s
   after arming without taking off.
