@@ -9,9 +9,11 @@ speed ratio at equal PMD bound (the QP's bound over nlopt's, which should be <= 
 Parameters: the paper's detector and source, d1 = 1.5 m, d2 = 0.5 m, h = 0.5 m, T = 100 s.
 
 A second table runs the paper's 8-box world (protocol/worlds/paper.toml) with the target circling
-the box at (-6, 0) at radius 3 m, 1.5 m/s, goals kept 0.65 m from every obstacle, and gives the
-warm cycle time against the same solver and path without obstacles (ratio in the same run), the
-fallbacks and the smallest goal-obstacle distance over the run.
+the box at (-6, 0) at radius 3 m, 1.5 m/s, goals kept 0.65 m from every obstacle. It gives the warm
+cycle time of the two QP methods on the same path in the same run (the default among obstacles,
+DAQP started from the last active set, and OSQP's warm workspace), their PMD bounds (the largest
+relative difference over the cycles), the same solver and path without obstacles, the fallbacks
+and the smallest goal-obstacle distance over the run.
 """
 
 from __future__ import annotations
@@ -62,13 +64,14 @@ def _cold_iterations(n: int) -> int:
     return 200 if n <= 12 else 30 if n <= 25 else 10
 
 
-def bench_obstacles(n: int, model: DetectionModel, cycles: int, with_obstacles: bool) -> dict[str, float]:
+def bench_obstacles(n: int, model: DetectionModel, cycles: int, with_obstacles: bool,
+                    active_set: bool | None = None) -> dict[str, object]:
     scenario = load_scenario("paper")
     obstacles = scenario.obstacles if with_obstacles else ()
     solver = FormationSolver(n, D1, D2, H, model, T, cold_iterations=_cold_iterations(n),
-                             obstacles=obstacles, obstacle_clearance_m=CLEARANCE)
+                             obstacles=obstacles, obstacle_clearance_m=CLEARANCE, active_set=active_set)
     solver.solve(np.array([-3.0, 0.0, 0.0]))
-    times, fallbacks, clearance = [], 0, math.inf
+    times, fallbacks, clearance, pmd = [], 0, math.inf, []
     for k in range(1, cycles + 1):
         ang = 0.005 * k  # 1.5 m/s on a circle of radius 3 m around the box at (-6, 0), 100 Hz
         target = np.array([-6.0 + 3.0 * math.cos(ang), 3.0 * math.sin(ang), 0.0])
@@ -76,9 +79,10 @@ def bench_obstacles(n: int, model: DetectionModel, cycles: int, with_obstacles: 
         res = solver.solve(target)
         times.append(1e3 * (time.perf_counter() - t0))
         fallbacks += res.fallback
+        pmd.append(res.pmd_bound)
         clearance = min(clearance, float(scenario.obstacle_distance(res.positions_enu).min()))
     return {"median_ms": float(np.median(times)), "p95_ms": float(np.percentile(times, 95)),
-            "fallbacks": fallbacks, "clearance_m": clearance}
+            "fallbacks": fallbacks, "clearance_m": clearance, "pmd": np.asarray(pmd)}
 
 
 def main() -> None:
@@ -113,16 +117,22 @@ def main() -> None:
         print("| " + " | ".join(cells) + " |")
     print()
     print(f"Paper world (8 boxes), target circling the box at (-6, 0), clearance {CLEARANCE} m")
+    print("active set = DAQP from the last active set (the default among obstacles); OSQP = warm workspace")
     print()
-    cols = ["N", "obstacles median ms", "obstacles p95 ms", "none median ms", "median ratio",
-            "fallbacks", "min goal-obstacle m", "none: min goal-obstacle m"]
+    cols = ["N", "active set median ms", "active set p95 ms", "OSQP median ms", "OSQP p95 ms",
+            "OSQP/active set", "max PMD difference", "none median ms", "fallbacks", "min goal-obstacle m",
+            "none: min goal-obstacle m"]
     print("| " + " | ".join(cols) + " |")
     print("|" + "|".join("-" * (len(c) + 2) for c in cols) + "|")
     for n in OBSTACLE_SIZES:
         cycles = (300 if n <= 12 else 60) if args.quick else (1257 if n <= 12 else 150)  # 1257: one lap
-        obs, none = bench_obstacles(n, model, cycles, True), bench_obstacles(n, model, cycles, False)
-        cells = [f"{n}", f"{obs['median_ms']:.3f}", f"{obs['p95_ms']:.3f}", f"{none['median_ms']:.3f}",
-                 f"{obs['median_ms'] / none['median_ms']:.2f}", f"{obs['fallbacks']}",
+        obs = bench_obstacles(n, model, cycles, True)
+        admm = bench_obstacles(n, model, cycles, True, active_set=False)
+        none = bench_obstacles(n, model, cycles, False)
+        diff = float(np.max(np.abs(obs["pmd"] / admm["pmd"] - 1.0)))  # type: ignore[operator]
+        cells = [f"{n}", f"{obs['median_ms']:.3f}", f"{obs['p95_ms']:.3f}", f"{admm['median_ms']:.3f}",
+                 f"{admm['p95_ms']:.3f}", f"{admm['median_ms'] / obs['median_ms']:.1f}",  # type: ignore[operator]
+                 f"{diff:.2%}", f"{none['median_ms']:.3f}", f"{obs['fallbacks']} / {admm['fallbacks']}",
                  f"{obs['clearance_m']:.3f}", f"{none['clearance_m']:.3f}"]
         print("| " + " | ".join(cells) + " |")
 

@@ -196,6 +196,7 @@ def test_initial_formation_is_deterministic_and_feasible() -> None:
 @pytest.mark.parametrize("kwargs,match", [
     ({"n": 0}, "vehicles"), ({"d1_m": -1.0}, "d1_m"), ({"d2_m": 0.0}, "d2_m"),
     ({"deadline_s": 0.0}, "deadline"), ({"h_m": math.inf}, "h_m"), ({"model": "paper"}, "model"),
+    ({"active_set": "yes"}, "active_set"),
 ])
 def test_bad_configuration_is_rejected(kwargs: dict, match: str) -> None:
     args = {"n": 3, "d1_m": D1, "d2_m": D2, "h_m": None, "model": MODEL, "deadline_s": 100.0} | kwargs
@@ -243,6 +244,25 @@ def test_goals_keep_the_obstacle_clearance_around_a_box(n: int, path: str, secon
     # Without obstacle rows the same path puts goals inside the clearance: the rows are binding.
     assert blind_worst < CLEARANCE - 0.1
     assert worst == pytest.approx(CLEARANCE, abs=5e-3)
+
+
+def test_the_active_set_steps_give_the_formation_of_the_osqp_steps() -> None:
+    # Among obstacles the warm steps are DAQP's from the last active set, the cold solve OSQP's
+    # (gcs.core.formation, "Two QP methods"): on the same path the PMD bounds agree within 1 %.
+    kw = {"obstacles": PAPER.obstacles, "obstacle_clearance_m": CLEARANCE}
+    daqp = FormationSolver(12, FD1, FD2, FH, MODEL, 100.0, **kw)
+    admm = FormationSolver(12, FD1, FD2, FH, MODEL, 100.0, active_set=False, **kw)
+    assert daqp.active_set and not admm.active_set
+    assert not FormationSolver(12, FD1, FD2, FH, MODEL, 100.0).active_set  # no obstacles: OSQP
+    ratios = []
+    for k in range(300):
+        target = _circle(0.01 * k)
+        a, b = daqp.solve(target), admm.solve(target)
+        assert not a.fallback and not b.fallback, (k, a.status, b.status)
+        assert _min_clearance(a.positions_enu) >= CLEARANCE - 1e-6
+        assert constraint_violation(a.offsets, FD1, FD2, FH) <= 1e-6
+        ratios.append(a.pmd_bound / b.pmd_bound)
+    assert max(abs(r - 1.0) for r in ratios) < 0.01, (min(ratios), max(ratios))
 
 
 def test_goal_landing_in_a_clearance_without_a_row_is_relinearised() -> None:

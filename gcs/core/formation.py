@@ -97,10 +97,23 @@ scaling moves them), and the final check is against the untightened bound. When 
 restriction is infeasible (for example a target inside an obstacle's clearance with a vehicle
 linearised between it and the obstacle) the result is the last feasible formation moved with
 the target, ``fallback=True`` and OSQP's status (which also says when that held formation
-reaches into an obstacle's clearance). Obstacle rows make warm cycles dearer, and most so
-for large teams (bench/bench_formation.py, second table; figures in docs/benchmarks.md): a
-formation that spans several boxes has a restricted optimum that moves with the target, so
-each cycle is a new QP for OSQP rather than a repeat of the last one.
+reaches into an obstacle's clearance). A formation that spans several boxes has a restricted
+optimum that moves with the target, so each cycle is a new QP rather than a repeat of the last
+one: the warm cycles among obstacles are solved by an active-set method (next section).
+
+Two QP methods
+--------------
+OSQP (ADMM, a first-order method) repeats a QP that has not changed at almost no cost, which is
+the steady state without obstacles. Among obstacles each cycle's QP is new, and ADMM then takes
+hundreds of iterations where the active set of the last cycle is nearly the one of this cycle:
+DAQP (a dual active-set method, exact to its tolerance) started from that set (``sense`` =
+active at the lower bound for the rows whose multiplier was negative) needs one or two changes
+of it. With ``active_set`` (the default among obstacles) the warm steps are DAQP's, on a dense
+copy of A (the rows' values placed through the CSC order), and the cold solves stay OSQP's: the
+inexact ADMM iterates from the packings end at formations whose PMD bound is as good as or
+better than the exact steps' (bench/bench_formation.py, second table, measures both methods on
+the same path; figures in docs/benchmarks.md). A working set that no longer fits (DAQP's
+cycling or overdetermined exit) is dropped and the step solved from none.
 
 Margins earned in flight
 ------------------------
@@ -128,6 +141,7 @@ from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
+import daqp
 import numpy as np
 import osqp
 import scipy.sparse as sp
@@ -151,7 +165,17 @@ _OBSTACLE_ROWS = 2
 _OBSTACLE_MARGIN_M = 1e-3
 _RELINEARISE = 4
 _DEFAULT_RANGE_BEYOND_CLEARANCE_M = 2.0
+# DAQP's working-set flags (its constants.h): a constraint active at its lower bound.
+_DAQP_ACTIVE_LOWER = 1 | 2
+_DAQP_INF = 1e30
+_ACTIVE_DUAL = 1e-9
+_DAQP_EXIT = {1: "solved", 2: "solved (soft)", -1: "primal infeasible", -2: "cycling", -3: "unbounded",
+              -4: "maximum iterations reached", -5: "nonconvex", -6: "overdetermined working set"}
 _UP = np.array([0.0, 0.0, 1.0])
+
+_Converged = tuple[float, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None,
+                   NDArray[np.float64] | None, float]
+"""A packing iterated to convergence: log PMD bound, offsets, weights, solver primal and dual, p."""
 
 
 @dataclass(frozen=True)
@@ -342,7 +366,7 @@ class _ObstacleGeometry:
 
 
 class FormationSolver:
-    """Eq. (4) solved each cycle with a warm OSQP workspace (see the module docstring).
+    """Eq. (4) solved each cycle with a warm OSQP workspace or, among obstacles, DAQP (module docstring).
 
     Parameters
     ----------
@@ -379,13 +403,18 @@ class FormationSolver:
     obstacle_range_m : float or None
         An obstacle farther than this (m) from a vehicle's linearisation point leaves its row
         inactive; None is ``obstacle_clearance_m + 2`` m. Must be >= ``obstacle_clearance_m``.
+    active_set : bool or None
+        Solve each step with DAQP, a dual active-set method started from the last step's active
+        set, instead of OSQP (see "Two QP methods" in the module docstring). None: with
+        obstacles.
     """
 
     def __init__(self, n: int, d1_m: float, d2_m: float, h_m: float | None,
                  model: DetectionModel, deadline_s: float, *, cold_iterations: int = 200,
                  polish: bool = False, max_iter: int = 20000, eps: float = 1e-5,
                  refresh_tol: float = 1e-6, obstacles: Sequence[Obstacle] = (),
-                 obstacle_clearance_m: float = 0.0, obstacle_range_m: float | None = None) -> None:
+                 obstacle_clearance_m: float = 0.0, obstacle_range_m: float | None = None,
+                 active_set: bool | None = None) -> None:
         if not (isinstance(n, int | np.integer) and n >= 1):
             raise ValueError(f"number of vehicles must be an integer >= 1, got {n!r}")
         for name, value in (("d1_m", d1_m), ("d2_m", d2_m), ("deadline_s", deadline_s)):
@@ -414,6 +443,9 @@ class FormationSolver:
             raise ValueError(f"refresh_tol must be in [0, 1), got {refresh_tol!r}")
         self._refresh_tol = float(refresh_tol)
         self._setup_obstacles(obstacles, obstacle_clearance_m, obstacle_range_m)
+        if active_set is not None and not isinstance(active_set, bool):
+            raise ValueError(f"active_set must be True, False or None, got {active_set!r}")
+        self.active_set = self._geom is not None if active_set is None else active_set
         self._ones = np.ones(self.n)
         self._exposure = model.beta_cps * self.deadline_s
         # The greedy packings (initial_formation): built here, as a solver pickled to a worker
@@ -424,6 +456,7 @@ class FormationSolver:
         self._iu, self._ju = np.triu_indices(self.n, 1)
         self._build_structure()
         self._solver: osqp.OSQP | None = None
+        self._cold = False
         self.reset()
 
     @property
@@ -544,6 +577,9 @@ class FormationSolver:
         marker.sort_indices()
         self._A_indices, self._A_indptr = marker.indices.copy(), marker.indptr.copy()
         self._coo_to_csc = marker.data.astype(np.int64) - 1
+        # Where each CSC entry lies in a dense row-major copy of A (the active-set method's).
+        csc_cols = np.repeat(np.arange(3 * n), np.diff(self._A_indptr))
+        self._csc_flat = self._A_indices.astype(np.int64) * (3 * n) + csc_cols
         self._l = np.concatenate(lower)
         # Only the rows through the origin of offset space may be met by scaling (see _qp_step).
         self._l_pos = self._l > 0
@@ -558,6 +594,7 @@ class FormationSolver:
         # Small problems: a dense copy of A makes the feasibility product cheaper than scipy's.
         self._small = self._n_rows * 3 * n <= 4096
         self._A_dense: NDArray[np.float64] | None = None
+        self._sense = np.zeros(self._n_rows, dtype=np.intc)
         self._last_step: NDArray[np.float64] | None = None
 
     def _directions(self, lin: NDArray[np.float64]) -> NDArray[np.float64] | None:
@@ -696,6 +733,8 @@ class FormationSolver:
             if not math.isnan(p):
                 self._p = p
         Px = 2.0 * np.repeat(weights, 3)
+        if self.active_set and not self._cold:
+            return self._finish_step(self._active_set_step(Px, Ax), weights)
         if self._solver is None:
             self._solver = osqp.OSQP()
             P = sp.diags(Px, format="csc")
@@ -728,13 +767,50 @@ class FormationSolver:
         if res.x is None or res.info.status_val not in (1, 2) or not np.isfinite(res.x).all():
             return None, status, weights
         self._x, self._y = res.x, res.y
-        # OSQP meets the linear constraints only to its tolerance. (4b)-(4d) are homogeneous in o,
-        # so scaling o by max(l / Ax) >= 1 meets every one with l > 0 exactly, and with them the
-        # true separations (a^T v <= |v|); the scale is 1 + O(eps), a negligible change of (4a).
-        # Obstacle rows are not homogeneous: they were tightened by _OBSTACLE_MARGIN_M, which
-        # covers OSQP's residual, what the 1 + O(eps) scaling moves them and a normal not pushed
-        # (moved < refresh_tol), and are checked against their untightened bound below.
-        x = res.x
+        return self._finish_step((res.x, status), weights)
+
+    def _active_set_step(self, Px: NDArray[np.float64], Ax: NDArray[np.float64]
+                         ) -> tuple[NDArray[np.float64] | None, str]:
+        """One QP of the cycle by DAQP, started from the last step's active set; (x or None, status)."""
+        if self._A_dense is None:
+            self._A_dense = np.zeros((self._n_rows, 3 * self.n))
+        self._A_dense.flat[self._csc_flat] = Ax
+        lower = np.maximum(self._l, -_DAQP_INF)
+        upper = np.full(self._n_rows, _DAQP_INF)
+        sense = self._sense
+        sense[:] = 0
+        if self._y is not None:
+            # The rows that held at the last step: negative multipliers (DAQP's sign, and OSQP's
+            # after a cold solve); OSQP's near-zero ones on slack rows are left out.
+            y = self._y
+            held = (y < -_ACTIVE_DUAL * max(1.0, float(-y.min(initial=0.0)))) & np.isfinite(self._l)
+            sense[held] = _DAQP_ACTIVE_LOWER
+        H = np.diag(Px)
+        f = np.zeros(3 * self.n)
+        x, _, flag, info = daqp.solve(H, f, self._A_dense, upper, lower, sense, iter_limit=self._max_iter)
+        if flag in (-2, -6) and self._y is not None:
+            # A working set that no longer fits the rows (they moved): start from none.
+            sense[:] = 0
+            x, _, flag, info = daqp.solve(H, f, self._A_dense, upper, lower, sense,
+                                          iter_limit=self._max_iter)
+        status = _DAQP_EXIT.get(int(flag), f"DAQP exit {flag}")
+        if flag != 1 or not np.isfinite(x).all():
+            return None, status
+        self._x, self._y = x, np.asarray(info["lam"], dtype=float)
+        return x, status
+
+    def _finish_step(self, solved: tuple[NDArray[np.float64] | None, str], weights: NDArray[np.float64]
+                     ) -> tuple[NDArray[np.float64] | None, str, NDArray[np.float64]]:
+        """Scale a step's solution onto its constraints and check it (both QP methods)."""
+        x, status = solved
+        if x is None:
+            return None, status, weights
+        # Both methods meet the linear constraints only to a tolerance. (4b)-(4d) are homogeneous
+        # in o, so scaling o by max(l / Ax) >= 1 meets every one with l > 0 exactly, and with them
+        # the true separations (a^T v <= |v|); the scale is 1 + O(eps), a negligible change of
+        # (4a). Obstacle rows are not homogeneous: they were tightened by _OBSTACLE_MARGIN_M, which
+        # covers the solver's residual, what the 1 + O(eps) scaling moves them and a normal not
+        # pushed to OSQP (moved < refresh_tol), and are checked against their untightened bound.
         lhs = self._A_dense @ x if self._A_dense is not None else self._A @ x
         lhs_pos = lhs[self._l_pos]
         if (lhs_pos > 0).all():
@@ -844,8 +920,19 @@ class FormationSolver:
 
     def _cold_solve(self, target: NDArray[np.float64], t0: float) -> FormationResult:
         """First solve: iterate from each deterministic packing, keep the lowest PMD bound."""
-        best: tuple[float, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None,
-                    NDArray[np.float64] | None, float] | None = None
+        self._cold = True  # iterated by OSQP whatever the warm steps' method ("Two QP methods")
+        try:
+            best, status = self._best_packing(target)
+        finally:
+            self._cold = False
+        if best is None:
+            return self._finish(target, None, status, np.ones(self.n), t0)
+        _, o, weights, self._x, self._y, self._p = best
+        return self._finish(target, o, "solved", weights, t0)
+
+    def _best_packing(self, target: NDArray[np.float64]) -> tuple[_Converged | None, str]:
+        """Each packing iterated to convergence; the one of lowest PMD bound (None: none) and a status."""
+        best: _Converged | None = None
         status = "solved"
         for template in self._templates:
             self._x = self._y = None
@@ -857,10 +944,7 @@ class FormationSolver:
             _, p, log_pmd = self._weights(o)
             if best is None or log_pmd < best[0] - 1e-12:
                 best = (log_pmd, o, weights, self._x, self._y, p)
-        if best is None:
-            return self._finish(target, None, status, np.ones(self.n), t0)
-        _, o, weights, self._x, self._y, self._p = best
-        return self._finish(target, o, "solved", weights, t0)
+        return best, status
 
     def _finish(self, target: NDArray[np.float64], o: NDArray[np.float64] | None, status: str,
                 weights: NDArray[np.float64], t0: float) -> FormationResult:
