@@ -2,6 +2,7 @@
 
     sitl-sim --vehicles 3                    # sysids 1..3, offboard links to 14540..14542, GCS to 14550
     sitl-sim --vehicles 1 --sysid 4          # one vehicle alone (one per host or container)
+    sitl-sim --vehicles 50 --sysid 51        # sysids 51..100: one shard of a fleet spread over processes
     sitl-sim --clock-offset 5                # vehicles whose clocks run 5 s ahead of the host's
 
 Bad arguments print a message naming the option and exit with status 2;
@@ -48,7 +49,9 @@ def run(
     vehicles: Annotated[int, typer.Option("--vehicles", "-n", min=1, max=254,
                                           help="number of vehicles in this process")] = 1,
     sysid: Annotated[int | None, typer.Option(
-        "--sysid", min=1, max=254, help="sysid of the single vehicle (with --vehicles 1); default 1")] = None,
+        "--sysid", min=1, max=254,
+        help="sysid of the first vehicle (the others follow); a fleet's shards each take their range. "
+             "Default 1")] = None,
     base_port: Annotated[int, typer.Option(
         "--base-port", min=1, max=65535, help="sysid K sends its offboard link to this port + K - 1")
     ] = 14540,
@@ -93,9 +96,9 @@ def run(
     from protocol.world import ScenarioError, load_scenario
     from sitl_sim.node import NodeConfig, SitlNode
 
-    if sysid is not None and vehicles != 1:
-        raise _fail("--sysid", f"--sysid runs one vehicle alone; it needs --vehicles 1, not {vehicles}")
     first = 1 if sysid is None else sysid
+    if first + vehicles - 1 > 254:
+        raise _fail("--sysid", f"sysids {first}..{first + vehicles - 1} exceed 254")
     if target_epoch is not None and target_epoch > time.time() + 1.0:
         raise _fail("--target-epoch", f"{target_epoch} is in the future; give the time the target started")
     if base_port + first - 1 + vehicles - 1 > 65535:

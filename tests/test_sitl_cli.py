@@ -11,12 +11,16 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from conftest import free_port, wait_for
 from sitl_helpers import SITL, SitlProcess, heartbeat_of, recv_until
 
+from protocol.frames import ned_to_enu
 from protocol.session import open_session, session_config
 from protocol.topics import CountBatch, FleetKeys, TargetTrack, decode
+from protocol.world import load_scenario
+from sitl_sim.lockstep import resolve_spawns
 from sitl_sim.params import decode_wire
 
 
@@ -46,7 +50,7 @@ def test_bad_arguments_exit_2_naming_the_option(tmp_path: Path) -> None:
     cases = [
         ("--vehicles", ["--vehicles", "0"]),
         ("--vehicles", ["--vehicles", "255"]),
-        ("--sysid", ["--vehicles", "2", "--sysid", "3"]),
+        ("--sysid", ["--vehicles", "3", "--sysid", "253"]),
         ("--scenario", ["--scenario", "no-such-world"]),
         ("workspace.min/max", ["--scenario", str(bad_toml)]),
         ("does not exist", ["--signing-key", str(tmp_path / "missing.key")]),
@@ -89,18 +93,27 @@ def test_signal_stops_cleanly_within_2_s(sig: int) -> None:
 
 
 @pytest.mark.timeout(60)
-def test_one_vehicle_alone_with_its_sysid_and_no_router() -> None:
-    # the Zenoh endpoint has no router behind it: the vehicle flies anyway, and still stops at once
+def test_a_shard_of_the_fleet_with_its_sysids_and_no_router() -> None:
+    # sysids 4 and 5 of a fleet (another process would run 1..3): their ports and spawn points are
+    # those of the fleet's vehicles 4 and 5. The Zenoh endpoint has no router behind it: the
+    # vehicles fly anyway, and still stop at once.
     nobody = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
     args = ["--sysid", "4", "--host", "localhost", "--cold"]
-    with SitlProcess(1, first_sysid=4, args=args, listen_gcs=True, zenoh=[nobody]) as sitl:
+    spawns = resolve_spawns(load_scenario("paper"), 5)
+    with SitlProcess(2, first_sysid=4, args=args, listen_gcs=True, zenoh=[nobody]) as sitl:
+        for k, sysid in enumerate((4, 5)):
+            c = sitl.conns[k]
+            assert sitl.port(k) == sitl.base_port + sysid - 1
+            assert heartbeat_of(c, sysid, timeout=15) is not None
+            assert heartbeat_of(sitl.gcs, sysid, timeout=5) is not None
+            c.mav.param_request_read_send(sysid, 1, b"MAV_SYS_ID", -1)
+            pv = recv_until(c, "PARAM_VALUE", lambda m: m.param_id == "MAV_SYS_ID", timeout=3)
+            assert pv is not None and decode_wire(pv.param_value, pv.param_type) == sysid
+            lpn = recv_until(c, "LOCAL_POSITION_NED", timeout=3)
+            assert lpn is not None
+            at_enu = ned_to_enu((lpn.x, lpn.y, lpn.z))  # the fleet frame, the same for every shard
+            np.testing.assert_allclose(at_enu[:2], spawns[sysid - 1][:2], atol=0.05)
         c = sitl.conns[0]
-        assert sitl.port(0) == sitl.base_port + 3
-        assert heartbeat_of(c, 4, timeout=15) is not None
-        assert heartbeat_of(sitl.gcs, 4, timeout=5) is not None
-        c.mav.param_request_read_send(4, 1, b"MAV_SYS_ID", -1)
-        pv = recv_until(c, "PARAM_VALUE", lambda m: m.param_id == "MAV_SYS_ID", timeout=3)
-        assert pv is not None and decode_wire(pv.param_value, pv.param_type) == 4
         c.mav.param_request_read_send(1, 1, b"MAV_SYS_ID", -1)   # nobody is sysid 1 here
         assert recv_until(c, "PARAM_VALUE", timeout=0.7) is None
         assert sitl.proc is not None
