@@ -11,9 +11,9 @@ Parameters: the paper's detector and source, d1 = 1.5 m, d2 = 0.5 m, h = 0.5 m, 
 A second table runs the paper's 8-box world (protocol/worlds/paper.toml) with the target circling
 the box at (-6, 0) at radius 3 m, 1.5 m/s, goals kept 0.65 m from every obstacle. It gives the warm
 cycle time of the two QP methods on the same path in the same run (the default among obstacles,
-DAQP started from the last active set, and OSQP's warm workspace), their PMD bounds (the largest
-relative difference over the cycles), the same solver and path without obstacles, the fallbacks
-and the smallest goal-obstacle distance over the run.
+DAQP started from the last active set, and OSQP's warm workspace), the ratio of their PMD bounds
+cycle by cycle (median, smallest and largest; below 1: the active set's is lower), the same solver
+and path without obstacles, the fallbacks and the smallest goal-obstacle distance over the run.
 """
 
 from __future__ import annotations
@@ -120,8 +120,8 @@ def main() -> None:
     print("active set = DAQP from the last active set (the default among obstacles); OSQP = warm workspace")
     print()
     cols = ["N", "active set median ms", "active set p95 ms", "OSQP median ms", "OSQP p95 ms",
-            "OSQP/active set", "max PMD difference", "none median ms", "fallbacks", "min goal-obstacle m",
-            "none: min goal-obstacle m"]
+            "OSQP/active set", "PMD active set/OSQP: median (min..max)", "none median ms", "fallbacks",
+            "min goal-obstacle m", "none: min goal-obstacle m"]
     print("| " + " | ".join(cols) + " |")
     print("|" + "|".join("-" * (len(c) + 2) for c in cols) + "|")
     for n in OBSTACLE_SIZES:
@@ -129,10 +129,11 @@ def main() -> None:
         obs = bench_obstacles(n, model, cycles, True)
         admm = bench_obstacles(n, model, cycles, True, active_set=False)
         none = bench_obstacles(n, model, cycles, False)
-        diff = float(np.max(np.abs(obs["pmd"] / admm["pmd"] - 1.0)))  # type: ignore[operator]
+        r = obs["pmd"] / admm["pmd"]  # type: ignore[operator]
         cells = [f"{n}", f"{obs['median_ms']:.3f}", f"{obs['p95_ms']:.3f}", f"{admm['median_ms']:.3f}",
                  f"{admm['p95_ms']:.3f}", f"{admm['median_ms'] / obs['median_ms']:.1f}",  # type: ignore[operator]
-                 f"{diff:.2%}", f"{none['median_ms']:.3f}", f"{obs['fallbacks']} / {admm['fallbacks']}",
+                 f"{np.median(r):.4f} ({r.min():.4f}..{r.max():.4f})", f"{none['median_ms']:.3f}",
+                 f"{obs['fallbacks']} / {admm['fallbacks']}",
                  f"{obs['clearance_m']:.3f}", f"{none['clearance_m']:.3f}"]
         print("| " + " | ".join(cells) + " |")
 
