@@ -10,10 +10,11 @@ Parameters: the paper's detector and source, d1 = 1.5 m, d2 = 0.5 m, h = 0.5 m, 
 
 A second table runs the paper's 8-box world (protocol/worlds/paper.toml) with the target circling
 the box at (-6, 0) at radius 3 m, 1.5 m/s, goals kept 0.65 m from every obstacle. It gives the warm
-cycle time of the two QP methods on the same path in the same run (the default among obstacles,
-DAQP started from the last active set, and OSQP's warm workspace), the ratio of their PMD bounds
-cycle by cycle (median, smallest and largest; below 1: the active set's is lower), the same solver
-and path without obstacles, the fallbacks and the smallest goal-obstacle distance over the run.
+cycle time of the two QP methods on the same path in the same run (DAQP started from the last
+active set, ``planner.formation_qp = "active-set"``, and OSQP's warm workspace, the default), the
+ratio of their PMD bounds cycle by cycle (median, smallest and largest; below 1: the active set's
+is lower), the same solver and path without obstacles, the fallbacks and the smallest
+goal-obstacle distance over the run.
 """
 
 from __future__ import annotations
@@ -65,7 +66,7 @@ def _cold_iterations(n: int) -> int:
 
 
 def bench_obstacles(n: int, model: DetectionModel, cycles: int, with_obstacles: bool,
-                    active_set: bool | None = None) -> dict[str, object]:
+                    active_set: bool = False) -> dict[str, object]:
     scenario = load_scenario("paper")
     obstacles = scenario.obstacles if with_obstacles else ()
     solver = FormationSolver(n, D1, D2, H, model, T, cold_iterations=_cold_iterations(n),
@@ -117,7 +118,8 @@ def main() -> None:
         print("| " + " | ".join(cells) + " |")
     print()
     print(f"Paper world (8 boxes), target circling the box at (-6, 0), clearance {CLEARANCE} m")
-    print("active set = DAQP from the last active set (the default among obstacles); OSQP = warm workspace")
+    print('active set = DAQP from the last active set (planner.formation_qp = "active-set"); '
+          "OSQP = warm workspace, the default")
     print()
     cols = ["N", "active set median ms", "active set p95 ms", "OSQP median ms", "OSQP p95 ms",
             "OSQP/active set", "PMD active set/OSQP: median (min..max)", "none median ms", "fallbacks",
@@ -126,8 +128,8 @@ def main() -> None:
     print("|" + "|".join("-" * (len(c) + 2) for c in cols) + "|")
     for n in OBSTACLE_SIZES:
         cycles = (300 if n <= 12 else 60) if args.quick else (1257 if n <= 12 else 150)  # 1257: one lap
-        obs = bench_obstacles(n, model, cycles, True)
-        admm = bench_obstacles(n, model, cycles, True, active_set=False)
+        obs = bench_obstacles(n, model, cycles, True, active_set=True)
+        admm = bench_obstacles(n, model, cycles, True)
         none = bench_obstacles(n, model, cycles, False)
         r = obs["pmd"] / admm["pmd"]  # type: ignore[operator]
         cells = [f"{n}", f"{obs['median_ms']:.3f}", f"{obs['p95_ms']:.3f}", f"{admm['median_ms']:.3f}",

@@ -179,6 +179,8 @@ BAD = [
         edit("planner", 'formation_frame = "body"')),
     Bad("window-opens-choice", "planner.window_opens", "Invalid enum value",
         edit("planner", 'window_opens = "deadline"')),
+    Bad("formation-qp-choice", "planner.formation_qp", "Invalid enum value",
+        edit("planner", 'formation_qp = "simplex"')),
     Bad("target-filter-negative", "planner.target_filter_s", ">= 0.0",
         edit("planner", "target_filter_s = -0.1")),
     Bad("formation-tolerance-zero", "planner.formation_tolerance_m", "> 0.0",

@@ -247,13 +247,12 @@ def test_goals_keep_the_obstacle_clearance_around_a_box(n: int, path: str, secon
 
 
 def test_the_active_set_steps_give_the_formation_of_the_osqp_steps() -> None:
-    # Among obstacles the warm steps are DAQP's from the last active set, the cold solve OSQP's
+    # With active_set the warm steps are DAQP's from the last active set, the cold solve OSQP's
     # (gcs.core.formation, "Two QP methods"): on the same path the PMD bounds agree within 1 %.
     kw = {"obstacles": PAPER.obstacles, "obstacle_clearance_m": CLEARANCE}
-    daqp = FormationSolver(12, FD1, FD2, FH, MODEL, 100.0, **kw)
-    admm = FormationSolver(12, FD1, FD2, FH, MODEL, 100.0, active_set=False, **kw)
+    daqp = FormationSolver(12, FD1, FD2, FH, MODEL, 100.0, active_set=True, **kw)
+    admm = FormationSolver(12, FD1, FD2, FH, MODEL, 100.0, **kw)
     assert daqp.active_set and not admm.active_set
-    assert not FormationSolver(12, FD1, FD2, FH, MODEL, 100.0).active_set  # no obstacles: OSQP
     ratios = []
     for k in range(300):
         target = _circle(0.01 * k)

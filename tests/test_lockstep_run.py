@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
+import msgspec
 import numpy as np
 import pytest
 
@@ -38,6 +39,21 @@ def test_a_team_in_formation_keeps_d1_d2_and_touches_nothing(n: int) -> None:
     assert res.contacts == 0 and res.deepest_contact_m == 0.0
     assert res.min_inter_vehicle_m >= cfg.safety.d1_m
     assert res.min_vehicle_target_m >= cfg.safety.d2_m
+
+
+@pytest.mark.timeout(120)
+def test_the_active_set_formation_qp_flies_the_paper_mission_the_same() -> None:
+    # planner.formation_qp = "active-set" (gcs.core.formation, "Two QP methods"): the same
+    # separations and decision as OSQP's formation, at the same PMD bound within 1 %.
+    cfg = load_config(ROOT / "configs" / "sim.toml")
+    planner = msgspec.structs.replace(cfg.planner, formation_qp="active-set")
+    fast = msgspec.structs.replace(cfg, planner=planner)
+    a = run_lockstep(fast, hot=True, seed=0, max_time_s=90.0)
+    b = run_lockstep(cfg, hot=True, seed=0, max_time_s=90.0)
+    assert a.decision == b.decision == "radioactive"
+    assert a.contacts == 0 and a.min_inter_vehicle_m >= cfg.safety.d1_m
+    assert a.min_vehicle_target_m >= cfg.safety.d2_m
+    assert a.formation_pmd_bound == pytest.approx(b.formation_pmd_bound, rel=0.01)
 
 
 def _in_team(res: LockstepResult, takeoff_alt_m: float = 2.5) -> slice:

@@ -433,25 +433,6 @@ def test_fleet_planner_widens_the_rows_by_the_members_tracking_lag(world: Scenar
         fleet.step(DT, [1, 2], pos, zero, goals, zero, lag_floor_m=(1.5, -0.5))
 
 
-def test_fleet_planner_keeps_the_floor_plus_the_lag_below_the_reference(world: Scenario) -> None:
-    # A vehicle sent below the altitude floor, measured 0.25 m under its reference every cycle:
-    # with lag_floor_m its reference keeps the floor plus those 0.25 m, so that the vehicle is at
-    # the floor, not 0.25 m under it.
-    floor, lag = 0.45, 0.25
-    zero = np.zeros((1, 3))
-    lowest = {}
-    for lag_floor in (None, (1.5, 0.5)):
-        fleet = FleetPlanner(world, PlannerParams(min_altitude_m=floor))
-        x = np.array([[-3.0, 6.0, 1.5]])
-        lowest[lag_floor] = np.inf
-        for _ in range(500):
-            out = fleet.step(DT, [1], x, zero, np.array([[-3.0, 6.0, 0.0]]), zero, lag_floor_m=lag_floor)[0]
-            x = (out.pos_enu - np.array([0.0, 0.0, lag]))[None]
-            lowest[lag_floor] = min(lowest[lag_floor], float(x[0, 2]))
-    assert floor - 0.03 <= lowest[(1.5, 0.5)] < floor + 0.05
-    assert lowest[None] < floor - lag + 0.05
-
-
 def test_fleet_planner_keeps_d2_plus_the_lag_from_the_target(world: Scenario) -> None:
     # A vehicle sent onto a standing target, 0.3 m farther from it than its reference every cycle:
     # with lag_floor_m the vehicle stays d2 + 0.3 m from the target, so that its reference (0.3 m

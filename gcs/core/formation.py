@@ -108,12 +108,14 @@ the steady state without obstacles. Among obstacles each cycle's QP is new, and 
 hundreds of iterations where the active set of the last cycle is nearly the one of this cycle:
 DAQP (a dual active-set method, exact to its tolerance) started from that set (``sense`` =
 active at the lower bound for the rows whose multiplier was negative) needs one or two changes
-of it. With ``active_set`` (the default among obstacles) the warm steps are DAQP's, on a dense
-copy of A (the rows' values placed through the CSC order), and the cold solves stay OSQP's: the
-inexact ADMM iterates from the packings end at formations whose PMD bound is as good as or
-better than the exact steps' (bench/bench_formation.py, second table, measures both methods on
-the same path; figures in docs/benchmarks.md). A working set that no longer fits (DAQP's
-cycling or overdetermined exit) is dropped and the step solved from none.
+of it. With ``active_set`` (a ground station's ``planner.formation_qp = "active-set"``) the warm
+steps are DAQP's, on a dense copy of A (the rows' values placed through the CSC order), and the
+cold solves stay OSQP's: the inexact ADMM iterates from the packings end at formations whose
+PMD bound is as good as or better than the exact steps' (bench/bench_formation.py, second table,
+measures both methods on the same path; figures in docs/benchmarks.md). A working set that no
+longer fits (DAQP's cycling or overdetermined exit) is dropped and the step solved from none.
+OSQP stays the default: the two methods' formations are equally good but not the same, and a
+converging crowd flies the ones of the active set lower (docs/benchmarks.md, "Formation update").
 
 Margins earned in flight
 ------------------------
@@ -403,10 +405,10 @@ class FormationSolver:
     obstacle_range_m : float or None
         An obstacle farther than this (m) from a vehicle's linearisation point leaves its row
         inactive; None is ``obstacle_clearance_m + 2`` m. Must be >= ``obstacle_clearance_m``.
-    active_set : bool or None
-        Solve each step with DAQP, a dual active-set method started from the last step's active
-        set, instead of OSQP (see "Two QP methods" in the module docstring). None: with
-        obstacles.
+    active_set : bool
+        Solve the warm steps with DAQP, a dual active-set method started from the last step's
+        active set, instead of OSQP (see "Two QP methods" in the module docstring); worth it
+        among obstacles.
     """
 
     def __init__(self, n: int, d1_m: float, d2_m: float, h_m: float | None,
@@ -414,7 +416,7 @@ class FormationSolver:
                  polish: bool = False, max_iter: int = 20000, eps: float = 1e-5,
                  refresh_tol: float = 1e-6, obstacles: Sequence[Obstacle] = (),
                  obstacle_clearance_m: float = 0.0, obstacle_range_m: float | None = None,
-                 active_set: bool | None = None) -> None:
+                 active_set: bool = False) -> None:
         if not (isinstance(n, int | np.integer) and n >= 1):
             raise ValueError(f"number of vehicles must be an integer >= 1, got {n!r}")
         for name, value in (("d1_m", d1_m), ("d2_m", d2_m), ("deadline_s", deadline_s)):
@@ -443,9 +445,9 @@ class FormationSolver:
             raise ValueError(f"refresh_tol must be in [0, 1), got {refresh_tol!r}")
         self._refresh_tol = float(refresh_tol)
         self._setup_obstacles(obstacles, obstacle_clearance_m, obstacle_range_m)
-        if active_set is not None and not isinstance(active_set, bool):
-            raise ValueError(f"active_set must be True, False or None, got {active_set!r}")
-        self.active_set = self._geom is not None if active_set is None else active_set
+        if not isinstance(active_set, bool):
+            raise ValueError(f"active_set must be True or False, got {active_set!r}")
+        self.active_set = active_set
         self._ones = np.ones(self.n)
         self._exposure = model.beta_cps * self.deadline_s
         # The greedy packings (initial_formation): built here, as a solver pickled to a worker

@@ -214,6 +214,11 @@ class PlannerConfig(Section, frozen=True):
         opening, in (0, 10].
     max_approach_s : float
         The window opens at the latest this long (s) after the team's first tick, in (0, 3600].
+    formation_qp : {"osqp", "active-set"}
+        How the formation QP's warm cycles are solved among obstacles (``gcs.core.formation``,
+        "Two QP methods"): ``"osqp"``, a warm OSQP workspace; ``"active-set"``, DAQP from the last
+        cycle's active set, faster for large teams at the same PMD bound (docs/benchmarks.md,
+        "Formation update"). Without obstacles both are as fast.
     """
 
     kappa: finite(1.0, 1000.0, gt=False) = 50.0
@@ -226,6 +231,7 @@ class PlannerConfig(Section, frozen=True):
     window_opens: Literal["formation", "team"] = "formation"
     formation_tolerance_m: finite(0.0, 10.0) = 0.2
     max_approach_s: finite(0.0, 3600.0) = 30.0
+    formation_qp: Literal["osqp", "active-set"] = "osqp"
 
 
 class StationConfig(msgspec.Struct, frozen=True, kw_only=True):

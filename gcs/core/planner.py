@@ -151,10 +151,9 @@ class PlannerParams:
         ``v_z ≥ −alpha_static (z − min_altitude_m − 0.02)``, at the reference like the other
         static rows. 0 (the default): no row, the floor is φ's (``floor_clearance_m``). A ground
         station passes its altitude floor plus the vehicles' tracking margin: in a crowd the
-        inter-vehicle rows press the lower vehicles down onto whatever floor there is, and
-        vehicles busy with their neighbours sink below their references there; with
-        ``FleetPlanner.step``'s ``lag_floor_m`` each reference also keeps its vehicle's lag
-        below it (tests/test_lockstep_run.py: a converging crowd of 30 above 0.3 m). The planners
+        inter-vehicle rows press the lower vehicles down onto whatever floor there is, and the
+        vehicles sink up to ~0.17 m below their references there (lockstep, 20-50 vehicles with
+        the floor at 0.3 + 0.15 m: lowest 0.30-0.35 m; without the row 0.11-0.22 m). The planners
         never land a vehicle (the autopilot's land command does, from where it hovered after
         take-off), so the row never stands in the way of a landing.
     """
@@ -262,8 +261,7 @@ class ReferenceState:
 def reference_step(nav: NavigationFunction, params: PlannerParams, ref: ReferenceState, dt: float,
                    goal_enu: ArrayLike, goal_vel_enu: ArrayLike,
                    vehicle_A: ArrayLike | None = None, vehicle_b: ArrayLike | None = None,
-                   goal_acc_enu: ArrayLike | None = None, *, floor_lift_m: ArrayLike | None = None,
-                   _filtered: NDArray[np.float64] | None = None,
+                   goal_acc_enu: ArrayLike | None = None, *, _filtered: NDArray[np.float64] | None = None,
                    ) -> tuple[ReferenceState, NDArray[np.float64], NDArray[np.float64]]:
     """One planner cycle for a batch of P independent references (steps 1-4 above).
 
@@ -283,9 +281,6 @@ def reference_step(nav: NavigationFunction, params: PlannerParams, ref: Referenc
         turning goal velocity without the lag ``τ a_g`` that, at the erf gain ``1.13 k_φ v_max``,
         left the reference some ``τ ‖a_g‖ / (1.13 k_φ v_max)`` off a circling goal (4 cm behind
         and outside a goal at 1.1 m/s²; tests/test_planner.py).
-    floor_lift_m : (P,) m, >= 0, or None (zero): how far each reference keeps above
-        ``params.min_altitude_m`` beyond it (``FleetPlanner.step``: a vehicle's lag below its
-        reference). Without a floor (``min_altitude_m`` 0) it is not used.
 
     Returns
     -------
@@ -312,8 +307,7 @@ def reference_step(nav: NavigationFunction, params: PlannerParams, ref: Referenc
     A_s, b_s = barrier_rows(ev.clearance_m - _BARRIER_MARGIN_M, ev.clearance_grad, p.alpha_static,
                             _barrier_range(p))
     if p.min_altitude_m > 0.0:
-        lift = 0.0 if floor_lift_m is None else np.asarray(floor_lift_m, float).reshape(len(x), 1)
-        A_f, b_f = barrier_rows(x[:, 2:3] - p.min_altitude_m - lift - _BARRIER_MARGIN_M,
+        A_f, b_f = barrier_rows(x[:, 2:3] - p.min_altitude_m - _BARRIER_MARGIN_M,
                                 np.broadcast_to(_UP, (len(x), 1, 3)), p.alpha_static, _barrier_range(p))
         A_s, b_s = np.concatenate([A_s, A_f], axis=1), np.concatenate([b_s, b_f], axis=1)
     n_veh = 0
@@ -583,9 +577,7 @@ class FleetPlanner:
             says why). A vehicle closes its lag whatever its reference does, so measured
             positions that far apart still leave d1 (d2) once the lags are closed; the margins
             ``d1_m − d1`` cover the errors a team has shown, the lags the one it has now.
-            Likewise each reference keeps the altitude floor (``params.min_altitude_m``) plus
-            its vehicle's lag below it. Vehicles outside the batch have none. None: ``d1_m``,
-            the target's d2 and the floor alone.
+            Vehicles outside the batch have none. None: ``d1_m`` and the target's d2 alone.
 
         Raises
         ------
@@ -665,13 +657,9 @@ class FleetPlanner:
         # member closing on a turning neighbour was held to that prediction (lockstep: the top
         # detector of a circling formation 9 cm off its goal).
         heading_out = np.empty((n, 3))
-        # A vehicle below its reference is kept above the floor once it has closed that lag (a
-        # crowd's lower members, their attitude busy with the neighbours' rows, sank 0.25 m below
-        # references held at the floor).
-        lift = None if lag_floor_m is None else np.maximum(lag_vec[:, 2], 0.0)
         ref, acc, phi = reference_step(self.navigation, p, ref, dt, arrays["goal_enu"],
                                        arrays["goal_vel_enu"], A_v, b_v, arrays.get("goal_acc_enu"),
-                                       floor_lift_m=lift, _filtered=heading_out)
+                                       _filtered=heading_out)
         # A fresh array: the stored references and the set-points share no memory.
         self._batch = (tuple(ids), np.stack([ref.pos_enu, ref.vel_enu, heading_out], axis=1))
         yaw = float(p.yaw_enu)

@@ -834,7 +834,8 @@ class GroundStation:
         """A picklable builder of the formation solver for ``key`` (n, d1, d2, obstacle clearance)."""
         return partial(FormationSolver, key[0], key[1], key[2], self._floor, self.model,
                        self.cfg.detection.deadline_s, obstacles=self.cfg.scenario.obstacles,
-                       obstacle_clearance_m=key[3])
+                       obstacle_clearance_m=key[3],
+                       active_set=self.cfg.planner.formation_qp == "active-set")
 
     def _submit(self, key: tuple[int, tuple[int, ...]],
                 solver: FormationSolver | Callable[[], FormationSolver], target_pos: NDArray[np.float64],
