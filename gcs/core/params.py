@@ -218,7 +218,7 @@ class PlannerConfig(Section, frozen=True):
         How the formation QP's warm cycles are solved among obstacles (``gcs.core.formation``,
         "Two QP methods"): ``"osqp"``, a warm OSQP workspace; ``"active-set"``, DAQP from the last
         cycle's active set, faster for large teams at the same PMD bound (docs/benchmarks.md,
-        "Formation update"). Without obstacles both are as fast.
+        "Formation update"). Without obstacles OSQP is the faster.
     """
 
     kappa: finite(1.0, 1000.0, gt=False) = 50.0
