@@ -53,7 +53,9 @@ keeps its thrust axis, so a heading change of any size does not cost thrust dire
 altitude. With the thrust axis exactly reversed (d_z = −1) the tilt is a roll of π.
 
 Axes whose position setpoint is NaN are velocity-controlled: their position error
-is zero (PX4's behaviour with a velocity setpoint). The commanded force is limited
+is zero (PX4's behaviour with a velocity setpoint); where the velocity setpoint is NaN
+too, the axis is acceleration-controlled: no velocity error either, only m a_d and the
+drag feed-forward (PX4's acceleration setpoint). The commanded force is limited
 to ``max_tilt_rad`` from vertical and to at least 10 % of the weight upward; where a
 limit acts, the Ω_d/Ω̇_d feed-forward is dropped because it no longer describes R_d.
 
@@ -86,7 +88,8 @@ def vee(W: FloatArray) -> FloatArray:
 class Reference:
     """A reference for N vehicles, ENU, SI; arrays (N, 3) or (N,).
 
-    ``pos_enu`` may hold NaN (that axis is velocity-controlled); everything else must be
+    ``pos_enu`` may hold NaN (that axis is velocity-controlled), and ``vel_enu`` where
+    ``pos_enu`` does (acceleration-controlled); everything else must be
     finite. ``jerk_enu``/``snap_enu`` are the derivatives of ``acc_enu``, ``yaw_acc`` of
     ``yaw_rate`` (rad/s²); ``yaw_enu`` is from east, counter-clockwise.
     """

@@ -13,8 +13,13 @@ Layouts (all float64, C order):
 
 - state row (22): pos_enu 0:3, vel_enu 3:6, R_enu_flu row-major 6:15, omega_flu 15:18,
   rotor thrusts 18:22 (``sitl_sim.dynamics``);
-- reference row (18): pos 0:3 (NaN: velocity-controlled axis), vel 3:6, acc 6:9,
-  jerk 9:12, snap 12:15, yaw 15, yaw rate 16, yaw acceleration 17 (``Reference``);
+- reference row (27): pos 0:3 (NaN: velocity-controlled axis), vel 3:6 (NaN, with a NaN
+  position: acceleration-controlled axis), acc 6:9, jerk 9:12, snap 12:15, yaw 15, yaw
+  rate 16, yaw acceleration 17 (``Reference``); then the kind of reference 18 (0 the
+  position path above, 1 attitude, 2 body rates), the desired attitude q (w, x, y, z;
+  FLU body to ENU world) 19:23, the body rates Ω_d 23:26 (rad/s, in the desired body
+  frame: feed-forward with an attitude, the rates flown without) and the collective
+  thrust 26 (N) of the attitude and body-rate paths (``_attitude_row``);
 - airframe parameters (``PARAM_DIM``): see ``airframe_params``;
 - control output row (``CTRL_OUT_DIM``): thrust 0, moment 1:4, R_d row-major 4:13,
   Ω_d 13:16, Ω̇_d 16:19, e_x 19:22, e_R 22:25, limited 25 (0/1);
@@ -56,7 +61,7 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
-REF_DIM = 18
+REF_DIM = 27
 CTRL_OUT_DIM = 26
 OBSTACLE_DIM = 7
 EV_DIM = 6
@@ -67,6 +72,9 @@ _AINV, _A = 11, 27            # 4x4 row-major each
 _KX, _KV, _KR, _KW = 43, 46, 49, 52
 _TAN_TILT, _FZ_MIN = 55, 56
 PARAM_DIM = 57
+# reference row: the attitude and body-rate paths
+_KIND, _QD, _WD, _THRUST = 18, 19, 23, 26
+_KIND_POSITION, _KIND_ATTITUDE = 0.0, 1.0
 _SCRATCH = 33
 
 _jit = numba.njit(cache=True, error_model="numpy")
@@ -324,15 +332,20 @@ def _control_row(pos, vel, acc, x, ref, p, out, sc):
         ex = pos[i] - ref[i]
         ev = vel[i] - ref[3 + i]
         ea = acc[i] - ref[6 + i]
-        evx, eax = ev, ea
+        evx, eax, eav = ev, ea, ea
         if math.isnan(ex):
             ex = 0.0
             evx = 0.0
             eax = 0.0
+        if math.isnan(ev):
+            # an acceleration-controlled axis (no position, no velocity): no velocity loop either
+            ev = 0.0
+            evx = 0.0
+            eav = 0.0
         out[19 + i] = ex
         kx, kv, D = p[_KX + i], p[_KV + i], p[_D + i]
         F[i] = m * ref[6 + i] - kx * ex - kv * ev + D * vel[i]
-        dF[i] = m * ref[9 + i] - kx * evx - kv * ea + D * acc[i]
+        dF[i] = m * ref[9 + i] - kx * evx - kv * eav + D * acc[i]
         ddF[i] = m * ref[12 + i] - kx * eax
     F[2] += m * p[_G]
     fz = max(F[2], p[_FZ_MIN])
@@ -421,6 +434,63 @@ def _control_row(pos, vel, acc, x, ref, p, out, sc):
     out[25] = 1.0 if limited else 0.0
 
 
+@_inner
+def _attitude_row(x, ref, p, out, sc):
+    """The attitude loop of eq. (10) alone, for one vehicle whose reference row is of kind 1 or 2.
+
+    Kind 1 (attitude): R_d is the reference's q, e_R its tilt-first error (``_attitude_error``)
+    and Ω_d (desired body frame) a feed-forward; kind 2 (body rates): R_d = R, so e_R = 0 and
+    the rate loop tracks Ω_d. M = −k_R e_R − k_Ω (Ω − Rᵀ R_d Ω_d) + Ω × JΩ − J (Ω × Rᵀ R_d Ω_d)
+    (Ω̇_d = 0); the thrust is the reference's collective thrust, along body z whatever the tilt,
+    as PX4 flies its attitude setpoints. ``out`` as ``_control_row``'s (e_x 0, limited 0).
+    """
+    Rd = out[4:13]
+    if ref[_KIND] == _KIND_ATTITUDE:
+        w, qx, qy, qz = ref[_QD], ref[_QD + 1], ref[_QD + 2], ref[_QD + 3]
+        n2 = w * w + qx * qx + qy * qy + qz * qz
+        s2 = 2.0 / n2
+        Rd[0] = 1.0 - s2 * (qy * qy + qz * qz)
+        Rd[1] = s2 * (qx * qy - w * qz)
+        Rd[2] = s2 * (qx * qz + w * qy)
+        Rd[3] = s2 * (qx * qy + w * qz)
+        Rd[4] = 1.0 - s2 * (qx * qx + qz * qz)
+        Rd[5] = s2 * (qy * qz - w * qx)
+        Rd[6] = s2 * (qx * qz - w * qy)
+        Rd[7] = s2 * (qy * qz + w * qx)
+        Rd[8] = 1.0 - s2 * (qx * qx + qy * qy)
+    else:
+        for i in range(9):
+            Rd[i] = x[6 + i]
+    RtRd = sc[18:27]
+    for i in range(3):
+        for j in range(3):
+            RtRd[3 * i + j] = (x[6 + i] * Rd[j] + x[9 + i] * Rd[3 + j] + x[12 + i] * Rd[6 + j])
+    if ref[_KIND] == _KIND_ATTITUDE:
+        _attitude_error(RtRd, out)
+    else:
+        for i in range(3):
+            out[22 + i] = 0.0
+    Wb = sc[27:30]
+    for i in range(3):
+        Wb[i] = RtRd[3 * i] * ref[_WD] + RtRd[3 * i + 1] * ref[_WD + 1] + RtRd[3 * i + 2] * ref[_WD + 2]
+        out[13 + i] = ref[_WD + i]
+        out[16 + i] = 0.0
+        out[19 + i] = 0.0
+    w0, w1, w2 = x[15], x[16], x[17]
+    J0, J1, J2 = p[_J], p[_J + 1], p[_J + 2]
+    g0 = w1 * J2 * w2 - w2 * J1 * w1
+    g1 = w2 * J0 * w0 - w0 * J2 * w2
+    g2 = w0 * J1 * w1 - w1 * J0 * w0
+    q0 = w1 * Wb[2] - w2 * Wb[1]
+    q1 = w2 * Wb[0] - w0 * Wb[2]
+    q2 = w0 * Wb[1] - w1 * Wb[0]
+    out[1] = -p[_KR] * out[22] - p[_KW] * (w0 - Wb[0]) + g0 - J0 * q0
+    out[2] = -p[_KR + 1] * out[23] - p[_KW + 1] * (w1 - Wb[1]) + g1 - J1 * q1
+    out[3] = -p[_KR + 2] * out[24] - p[_KW + 2] * (w2 - Wb[2]) + g2 - J2 * q2
+    out[0] = ref[_THRUST]
+    out[25] = 0.0
+
+
 @_jit
 def control_rows(pos: FloatArray, vel: FloatArray, acc: FloatArray, X: FloatArray, ref: FloatArray,
                  p: FloatArray, out: FloatArray) -> None:
@@ -468,8 +538,9 @@ def advance(X: FloatArray, acc: FloatArray, on_ground: BoolArray, cmd: FloatArra
             deepest: FloatArray, outside: BoolArray, ev: FloatArray) -> tuple[int, bool]:
     """Run up to ``n_steps`` lockstep physics steps of N vehicles in place, from step count ``k``.
 
-    Each step: every ``ctrl_every`` steps eq. (10) and the mixer recompute ``cmd`` for armed
-    rows (0 for disarmed); one ``_step_row`` per vehicle; the position at the step end goes
+    Each step: every ``ctrl_every`` steps eq. (10) (or its attitude loop alone, for a
+    reference row of kind 1 or 2) and the mixer recompute ``cmd`` for armed rows (0 for
+    disarmed); one ``_step_row`` per vehicle; the position at the step end goes
     to ``pos_buf[(k - 1) % batch_every]``; every ``contact_every`` steps obstacle (with
     ``hysteresis`` m to leave) and geofence (``ws`` = min 0:3, max 3:6) contacts are checked.
     While a vehicle is in an obstacle contact, ``deepest[n]`` holds (deepest penetration so
@@ -493,7 +564,10 @@ def advance(X: FloatArray, acc: FloatArray, on_ground: BoolArray, cmd: FloatArra
             for i in range(n):
                 if armed[i]:
                     x = X[i]
-                    _control_row(x[0:3], x[3:6], acc[i], x, ref[i], p, co, sc)
+                    if ref[i, _KIND] == _KIND_POSITION:
+                        _control_row(x[0:3], x[3:6], acc[i], x, ref[i], p, co, sc)
+                    else:
+                        _attitude_row(x, ref[i], p, co, sc)
                     _mix_row(co[0], co[1], co[2], co[3], p, cmd[i])
                 else:
                     for j in range(4):
@@ -570,7 +644,7 @@ def _has_inf(a):
 def update_setpoints(ref: FloatArray, yaw_hold: BoolArray, given: BoolArray, rows: NDArray[np.int64],
                      X: FloatArray, pos: FloatArray, vel: FloatArray, acc: FloatArray, yaw: FloatArray,
                      yaw_rate: FloatArray, jerk: FloatArray, snap: FloatArray) -> int:
-    """Write setpoints of vehicles ``rows`` into ``ref`` (N, 18); the yaw acceleration is 0.
+    """Write position-path setpoints of vehicles ``rows`` into ``ref`` (N, 27); the yaw acceleration is 0.
 
     The rules are ``LockstepSim.set_setpoints``'s (sitl_sim/lockstep.py). Inputs are (k, 3)
     / (k,) in row order. Returns -1, or the index (0 pos, 1 vel, 2 acc, 3 yaw, 4 yaw_rate,
@@ -602,9 +676,12 @@ def update_setpoints(ref: FloatArray, yaw_hold: BoolArray, given: BoolArray, row
         yaw_hold[row] = hold
         for i in range(3):
             rf[i] = pos[r, i]
-            # NaN velocity, acceleration, jerk, snap: 0 (no feed-forward)
+            # NaN velocity, acceleration, jerk, snap: 0 (no feed-forward); but NaN position and
+            # velocity with an acceleration: the axis is acceleration-controlled (NaN velocity)
             v, a, je, sn = vel[r, i], acc[r, i], jerk[r, i], snap[r, i]
-            rf[3 + i] = 0.0 if math.isnan(v) else v
+            if math.isnan(v):
+                v = math.nan if math.isnan(pos[r, i]) and not math.isnan(a) else 0.0
+            rf[3 + i] = v
             rf[6 + i] = 0.0 if math.isnan(a) else a
             rf[9 + i] = 0.0 if math.isnan(je) else je
             rf[12 + i] = 0.0 if math.isnan(sn) else sn
@@ -612,5 +689,6 @@ def update_setpoints(ref: FloatArray, yaw_hold: BoolArray, given: BoolArray, row
         rf[15] = y
         rf[16] = 0.0 if math.isnan(yr) else yr
         rf[17] = 0.0
+        rf[_KIND] = _KIND_POSITION
         given[row] = True
     return -1

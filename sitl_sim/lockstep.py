@@ -4,10 +4,12 @@ No sockets and no wall clock: ``LockstepSim.step(dt)`` advances the true state b
 ``dt`` simulated seconds. Each physics step (``physics_hz``, RK4, ``sitl_sim.dynamics``)
 integrates all N vehicles at once; every ``physics_hz / control_hz`` steps the onboard
 geometric controller (eq. 10, ``sitl_sim.controller``) recomputes thrust and moments
-from the held setpoints. Detector counts (eq. 1) are integrated at physics rate and
-closed into batches at ``batch_hz``; vehicle–obstacle and geofence contacts are checked
-at ``contact_hz`` (an obstacle contact is reported when it starts and, with its deepest
-penetration sampled at that rate, when it ends) and hard touch-downs at physics rate.
+from the held setpoints (``set_setpoints``), or its attitude loop alone those of vehicles
+given an attitude or body rates and a collective thrust (``set_attitude_setpoints``).
+Detector counts (eq. 1) are integrated at physics rate and closed into batches at
+``batch_hz``; vehicle–obstacle and geofence contacts are checked at ``contact_hz`` (an
+obstacle contact is reported when it starts and, with its deepest penetration sampled at
+that rate, when it ends) and hard touch-downs at physics rate.
 
 The physics and control steps, the contact checks and the setpoint bookkeeping run in
 compiled loops (``sitl_sim.kernels``, the same code behind ``QuadDynamics`` and
@@ -60,6 +62,9 @@ _GRID_MARGIN_M = 0.7
 _CONTACT_HYSTERESIS_M = 0.05
 _LANDED_SPEED_M_S = 0.1
 _LANDED_THRUST_FRACTION = 0.95
+# the attitude and body-rate part of a reference row (sitl_sim.kernels)
+_REF_KIND, _REF_Q, _REF_W, _REF_THRUST = 18, 19, 23, 26
+_KIND_ATTITUDE, _KIND_RATES = 1.0, 2.0
 
 
 def _setpoint_array(a: ArrayLike | None, name: str, like: FloatArray) -> FloatArray:
@@ -422,15 +427,17 @@ class LockstepSim:
         Parameters
         ----------
         pos_enu, vel_enu, acc_enu : (k, 3) m, m/s, m/s² ENU (or (3,) for all rows). NaN in a
-            position component: that axis is velocity-controlled; NaN velocity: 0; NaN
-            acceleration: no feed-forward. None: all NaN.
+            position component: that axis is velocity-controlled; NaN velocity: 0, except on
+            an axis with a NaN position and an acceleration, which is acceleration-controlled
+            (no velocity loop); NaN acceleration: no feed-forward. None: all NaN.
         yaw_enu : (k,) rad, ENU. NaN or None: hold the heading the vehicle had when the first
             of a run of NaN yaws arrived.
         yaw_rate_enu : (k,) rad/s about ENU up. NaN or None: 0.
         jerk_enu, snap_enu : (k, 3) optional reference derivatives (m/s³, m/s⁴), fed forward;
             None or NaN: 0 (module docstring).
 
-        Raises ``ValueError`` for infinite values or shapes that do not fit.
+        These rows fly the position path (eq. 10 in full), whatever ``set_attitude_setpoints``
+        gave them before. Raises ``ValueError`` for infinite values or shapes that do not fit.
         """
         rows = self._all_rows if idx is None else np.ascontiguousarray(self._rows(idx))
         k = len(rows)
@@ -443,6 +450,45 @@ class LockstepSim:
         if bad >= 0:
             names = ("pos_enu", "vel_enu", "acc_enu", "yaw_enu", "yaw_rate_enu", "jerk_enu", "snap_enu")
             raise ValueError(f"{names[bad]}: infinite values are not a setpoint")
+
+    def set_attitude_setpoints(self, q_enu_flu: ArrayLike, rates_flu: ArrayLike, thrust_n: ArrayLike,
+                               idx: object = None) -> None:
+        """Fly vehicles ``idx`` (all when None) on the attitude loop alone; held until the next call.
+
+        The position loop of eq. (10) is skipped for them (``sitl_sim.kernels._attitude_row``)
+        until ``set_setpoints`` gives them a position-path setpoint again.
+
+        Parameters
+        ----------
+        q_enu_flu : (k, 4) desired attitude (w, x, y, z; FLU body to ENU world), normalised
+            here. A row of NaN: no attitude, the vehicle flies ``rates_flu``.
+        rates_flu : (k, 3) rad/s, in the desired body frame: the feed-forward of an attitude,
+            or the body rates flown without one. NaN: 0.
+        thrust_n : (k,) collective thrust along body z, N (>= 0).
+
+        Raises ``ValueError`` for a quaternion of zero length or with some but not all
+        components NaN, infinite values, a negative or non-finite thrust, or shapes that do
+        not fit.
+        """
+        rows = self._all_rows if idx is None else np.atleast_1d(self._rows(idx))
+        k = len(rows)
+        q = _setpoint_array(q_enu_flu, "q_enu_flu", np.empty((k, 4)))
+        w = _setpoint_array(rates_flu, "rates_flu", np.empty((k, 3)))
+        f = _setpoint_array(thrust_n, "thrust_n", np.empty(k))
+        none = np.isnan(q).all(axis=1)
+        norm = np.linalg.norm(np.where(none[:, None], 1.0, q), axis=1)
+        if not (np.isfinite(norm).all() and (norm > 0.0).all()):
+            raise ValueError("q_enu_flu: each row must be a finite quaternion of non-zero length, or NaN")
+        if np.isinf(w).any():
+            raise ValueError("rates_flu: infinite values are not a setpoint")
+        if not (np.isfinite(f).all() and (f >= 0.0).all()):
+            raise ValueError("thrust_n: must be finite and >= 0")
+        ref = self._ref
+        ref[rows, _REF_KIND] = np.where(none, _KIND_RATES, _KIND_ATTITUDE)
+        ref[rows, _REF_Q:_REF_Q + 4] = np.where(none[:, None], (1.0, 0.0, 0.0, 0.0), q / norm[:, None])
+        ref[rows, _REF_W:_REF_W + 3] = np.nan_to_num(w, nan=0.0)
+        ref[rows, _REF_THRUST] = f
+        self._sp_given[rows] = True
 
     def _fills(self, k: int) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         """(k, 3) NaN, (k, 3) zero, (k,) NaN, (k,) zero arrays standing in for absent setpoints.

@@ -66,11 +66,11 @@ from protocol.mavlink import SigningKey, mavlink
 from protocol.session import TlsFiles, open_session, session_config
 from protocol.topics import FleetKeys, encode
 from protocol.world import Scenario
-from sitl_sim.autopilot import Autopilot, AutopilotConfig, VehicleSnapshot
+from sitl_sim.autopilot import Autopilot, AutopilotConfig, SimAttitude, SimSetpoint, VehicleSnapshot
 from sitl_sim.endpoint import PEER_LOSS_S, LinkStats, MavEndpoint
 from sitl_sim.lockstep import Contact, DetectorModel, LockstepSim, SimConfig
 
-__all__ = ["MAX_CLOCK_OFFSET_S", "NodeConfig", "NodeStats", "SitlNode"]
+__all__ = ["MAX_CLOCK_OFFSET_S", "NodeConfig", "NodeStats", "SitlNode", "apply_setpoints"]
 
 log = logging.getLogger(__name__)
 
@@ -386,12 +386,7 @@ class SitlNode:
     def _step(self, dt: float) -> None:
         sim = self.sim
         t = sim.t
-        n = sim.n
-        pos = np.empty((n, 3))
-        vel = np.empty((n, 3))
-        acc = np.empty((n, 3))
-        yaw = np.empty(n)
-        rate = np.empty(n)
+        setpoints: list[SimSetpoint] = []
         # One read of the state per step: each LockstepSim property builds a fresh view.
         p_all, v_all, r_all, w_all = sim.pos_enu, sim.vel_enu, sim.R_enu_flu, sim.omega_flu
         a_all = sim.acc_enu
@@ -408,15 +403,12 @@ class SitlNode:
             if out.armed != self._armed[k]:
                 sim.set_armed(k, out.armed)
                 self._armed[k] = out.armed
-            sp = out.setpoint
-            pos[k], vel[k], acc[k] = sp.pos_enu, sp.vel_enu, sp.acc_enu
-            yaw[k], rate[k] = sp.yaw_enu, sp.yaw_rate_enu
+            setpoints.append(out.setpoint)
             for line in ap.pop_log():
                 log.log(_SEVERITY_LOG.get(line.severity, logging.INFO), "sysid %d t=%.3f: %s", ap.sysid,
                         line.t, line.text)
         try:
-            # No jerk or snap: MAVLink setpoints carry none and PX4 feeds none forward.
-            sim.set_setpoints(pos, vel, acc, yaw, rate)
+            apply_setpoints(sim, setpoints)
         except ValueError as exc:
             # The autopilots only hand out finite setpoints; should one slip through, the fleet
             # keeps the previous setpoints instead of stopping.
@@ -465,3 +457,32 @@ class SitlNode:
             except Exception as exc:
                 self.stats.publish_errors += 1
                 log.warning("publishing the target track failed: %s", exc)
+
+
+def apply_setpoints(sim: LockstepSim, setpoints: Sequence[SimSetpoint]) -> None:
+    """Hand the autopilots' setpoints of one tick (one per vehicle, in row order) to ``sim``.
+
+    Every row gets its position-path setpoint (``set_setpoints``, without jerk or snap:
+    MAVLink setpoints carry none and PX4 feeds none forward); those with an ``attitude``
+    then fly it on the attitude loop alone (``set_attitude_setpoints``), its thrust in
+    weights turned into newtons by the airframe's weight. Raises ``ValueError`` as those do.
+    """
+    n = len(setpoints)
+    pos = np.empty((n, 3))
+    vel = np.empty((n, 3))
+    acc = np.empty((n, 3))
+    yaw = np.empty(n)
+    rate = np.empty(n)
+    att: list[tuple[int, SimAttitude]] = []
+    for k, sp in enumerate(setpoints):
+        pos[k], vel[k], acc[k] = sp.pos_enu, sp.vel_enu, sp.acc_enu
+        yaw[k], rate[k] = sp.yaw_enu, sp.yaw_rate_enu
+        if sp.attitude is not None:
+            att.append((k, sp.attitude))
+    sim.set_setpoints(pos, vel, acc, yaw, rate)
+    if att:
+        weight = sim.cfg.airframe.weight_n
+        no_q = (math.nan, math.nan, math.nan, math.nan)
+        sim.set_attitude_setpoints([no_q if a.q_enu_flu is None else a.q_enu_flu for _, a in att],
+                                   [a.rates_flu for _, a in att], [a.thrust_weights * weight for _, a in att],
+                                   idx=[k for k, _ in att])

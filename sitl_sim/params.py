@@ -94,6 +94,9 @@ def default_specs(sysid: int = 1, takeoff_alt_m: float = 2.5) -> tuple[ParamSpec
         ParamSpec("MPC_ACC_HOR", f, 3.0, 2.0, 15.0, "m/s^2 horizontal acceleration limit of trajectories"),
         ParamSpec("MPC_ACC_UP_MAX", f, 4.0, 2.0, 15.0, "m/s^2 vertical acceleration limit, upward"),
         ParamSpec("MPC_LAND_SPEED", f, 0.7, 0.2, 3.0, "m/s descent speed in Land"),
+        ParamSpec("MPC_THR_HOVER", f, 0.5, 0.1, 0.8,
+                  "normalised thrust of hover: offboard attitude thrust T is flown as T / MPC_THR_HOVER "
+                  "times the vehicle's weight"),
         ParamSpec("MPC_TKO_SPEED", f, 1.5, 0.5, 5.0, "m/s climb speed in Takeoff"),
         ParamSpec("MPC_XY_CRUISE", f, 5.0, 0.5, 20.0,
                   "m/s speed toward a position goal (offboard position steps, reposition, RTL)"),

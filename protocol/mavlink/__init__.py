@@ -10,6 +10,10 @@ What lives here and nowhere else, one module per part of the contract:
 - ``modes``: PX4 custom-mode encoding (``px4_custom_mode``, ``decode_heartbeat``);
 - ``setpoints``: SET_POSITION_TARGET_LOCAL_NED type masks and the ENU <-> NED
   packing of setpoints (``setpoint_to_msg``, ``SetpointBatch``, ``setpoint_from_msg``);
+- ``offboard``: the vehicle's side of offboard: SET_POSITION_TARGET_LOCAL_NED in every
+  frame, SET_POSITION_TARGET_GLOBAL_INT and SET_ATTITUDE_TARGET as PX4 flies them
+  (``position_target_from_local_ned``, ``position_target_from_global_int``,
+  ``attitude_target_from_msg``, refusals ``SetpointError``);
 - ``commands``: the command protocol with retries (``command_long``);
 - ``signing``: MAVLink 2 signing: key files (``load_signing_key``), a receive check
   that is not fooled by forged future timestamps, the PX4 unsigned policy and
@@ -56,6 +60,15 @@ from protocol.mavlink.modes import (
     px4_mode_from_name,
     px4_mode_name,
 )
+from protocol.mavlink.offboard import (
+    ATTITUDE_TARGET_THRUST_BODY_SET,
+    AttitudeTarget,
+    PositionTarget,
+    SetpointError,
+    attitude_target_from_msg,
+    position_target_from_global_int,
+    position_target_from_local_ned,
+)
 from protocol.mavlink.setpoints import (
     TYPEMASK_ACCELERATION,
     TYPEMASK_POS_VEL_ACC,
@@ -86,6 +99,7 @@ from protocol.mavlink.timesync import (
 
 __all__ = [
     "ALLOWED_UNSIGNED_IDS",
+    "ATTITUDE_TARGET_THRUST_BODY_SET",
     "GCS_COMPONENT_ID",
     "GCS_SYSTEM_ID",
     "MAV_RESULT_NAMES",
@@ -94,20 +108,24 @@ __all__ = [
     "TYPEMASK_POSITION",
     "TYPEMASK_POS_VEL_ACC",
     "TYPEMASK_VELOCITY",
+    "AttitudeTarget",
     "CommandOutcome",
     "Endpoint",
     "FrameCounters",
     "FrameStats",
     "HeartbeatInfo",
+    "PositionTarget",
     "Px4AutoSubMode",
     "Px4MainMode",
     "Segment",
     "Setpoint",
     "SetpointBatch",
+    "SetpointError",
     "SigningKey",
     "SigningKeyError",
     "SigningStats",
     "accept_frame",
+    "attitude_target_from_msg",
     "command_long",
     "connect",
     "could_hold_heartbeat",
@@ -118,6 +136,8 @@ __all__ = [
     "mavlink",
     "parse_datagram",
     "parse_endpoint",
+    "position_target_from_global_int",
+    "position_target_from_local_ned",
     "px4_custom_mode",
     "px4_decode_custom_mode",
     "px4_mode_from_name",

@@ -8,15 +8,17 @@ is the vehicle's time since boot (s), which is also what ``time_boot_ms`` on the
 wire reports, and the vehicle's Unix clock is that plus the offset its owner sets
 (``set_unix_offset``; SYSTEM_TIME reports both, TIMESYNC answers with the first).
 
-``Autopilot`` is the composition of four parts, one module each, over the
+``Autopilot`` is the composition of these parts, one module each, over the
 state they share (``base``):
 
 - ``modes``: the mode state machine (PX4 modes, arming, takeoff / land / hold /
   RTL / offboard transitions, failsafes, auto-disarm) and the setpoint each
   mode flies;
 - ``commands``: the inbound side (COMMAND_LONG / COMMAND_INT dispatch and each
-  command, offboard setpoints, the parameter protocol, message-interval
-  requests, TIMESYNC);
+  command, the parameter protocol, message-interval requests, TIMESYNC);
+- ``offboard``: the offboard setpoints of every form PX4 flies (position,
+  velocity, acceleration in LOCAL_NED, BODY_NED and GLOBAL_INT; attitude or body
+  rates with a thrust), checked, kept and flown in OFFBOARD;
 - ``services``: MAVFTP and the log protocol of a vehicle with no files and no
   logs (NAKs, an empty log list), answered at once as PX4 answers them;
 - ``telemetry``: which messages are streamed at which rates (HEARTBEAT,
@@ -41,10 +43,18 @@ wire goes through ``protocol.frames`` / ``protocol.mavlink``.
 from __future__ import annotations
 
 from sitl_sim.autopilot.auto_mission import MISSION, MISSION_PARAM_SPECS, MissionFlight, UploadedFence
-from sitl_sim.autopilot.base import AutopilotConfig, LogLine, SimSetpoint, TickOutput, VehicleSnapshot
+from sitl_sim.autopilot.base import (
+    AutopilotConfig,
+    LogLine,
+    SimAttitude,
+    SimSetpoint,
+    TickOutput,
+    VehicleSnapshot,
+)
 from sitl_sim.autopilot.commands import FORCE_MAGIC, CommandHandlers
 from sitl_sim.autopilot.mission import MissionProtocol
 from sitl_sim.autopilot.modes import ModeMachine
+from sitl_sim.autopilot.offboard import OffboardControl
 from sitl_sim.autopilot.services import ServiceHandlers
 from sitl_sim.autopilot.telemetry import STREAM_DEFAULT_HZ, TelemetryBuilder
 from sitl_sim.params import ParamSet, default_specs
@@ -58,6 +68,7 @@ __all__ = [
     "AutopilotConfig",
     "LogLine",
     "MissionProtocol",
+    "SimAttitude",
     "SimSetpoint",
     "TickOutput",
     "UploadedFence",
@@ -65,12 +76,13 @@ __all__ = [
 ]
 
 
-class Autopilot(MissionFlight, ModeMachine, CommandHandlers, ServiceHandlers, TelemetryBuilder):
+class Autopilot(MissionFlight, OffboardControl, ModeMachine, CommandHandlers, ServiceHandlers,
+                TelemetryBuilder):
     """PX4-like autopilot of one vehicle (see the module docstring).
 
-    One object: the mission flight, the mode machine, the command handlers and
-    the telemetry builder are mixins over one shared state, so the per-tick path
-    calls each part's methods directly. Without ``params`` the vehicle has the
+    One object: the mission flight, the offboard control, the mode machine, the
+    command handlers and the telemetry builder are mixins over one shared state, so
+    the per-tick path calls each part's methods directly. Without ``params`` the vehicle has the
     default parameters and those of missions (``MISSION_PARAM_SPECS``).
     """
 

@@ -1,7 +1,7 @@
 """What every part of the SITL autopilot shares: the data in and out, the configuration, the base class.
 
 - ``VehicleSnapshot``: the true state of a vehicle, as its estimator would see it (``tick``'s input);
-- ``SimSetpoint``, ``TickOutput``: what ``tick`` hands ``LockstepSim`` and the node;
+- ``SimSetpoint`` (with ``SimAttitude``), ``TickOutput``: what ``tick`` hands ``LockstepSim`` and the node;
 - ``LogLine``: a line for the node's log (everything also sent as STATUSTEXT);
 - ``AutopilotConfig``: the static configuration of one vehicle's autopilot;
 - ``Counters``: what the autopilot received, refused and clamped;
@@ -45,6 +45,7 @@ __all__ = [
     "Counters",
     "FloatArray",
     "LogLine",
+    "SimAttitude",
     "SimSetpoint",
     "TickOutput",
     "VehicleSnapshot",
@@ -76,12 +77,30 @@ class VehicleSnapshot:
 
 
 @dataclass(frozen=True)
+class SimAttitude:
+    """An attitude or body-rate setpoint for ``LockstepSim.set_attitude_setpoints`` (ENU world, FLU body).
+
+    ``q_enu_flu``: the desired attitude (w, x, y, z; FLU body to ENU world, unit), or None
+    for body rates alone. ``rates_flu``: rad/s in the desired body frame, the feed-forward
+    of an attitude or the rates flown without one. ``thrust_weights``: the collective
+    thrust along body z in weights of the vehicle (1: its weight, hover when level).
+    """
+
+    q_enu_flu: tuple[float, float, float, float] | None
+    rates_flu: tuple[float, float, float]
+    thrust_weights: float
+
+
+@dataclass(frozen=True)
 class SimSetpoint:
     """A setpoint for ``LockstepSim.set_setpoints`` (ENU, SI), with its NaN conventions.
 
     NaN in a ``pos_enu`` component: that axis' position error is not used; NaN
-    velocity: zero target velocity; NaN acceleration: no feed-forward; NaN yaw:
-    hold the current yaw.
+    velocity: zero target velocity (but on an axis with a NaN position and an
+    acceleration: no velocity loop, the axis is acceleration-controlled); NaN
+    acceleration: no feed-forward; NaN yaw: hold the current yaw. With ``attitude``
+    the vehicle flies that on its attitude loop alone (``set_attitude_setpoints``) and
+    the other fields are not flown.
     """
 
     pos_enu: tuple[float, float, float]
@@ -89,6 +108,7 @@ class SimSetpoint:
     acc_enu: tuple[float, float, float]
     yaw_enu: float
     yaw_rate_enu: float = 0.0
+    attitude: SimAttitude | None = None
 
 
 class TickOutput(NamedTuple):

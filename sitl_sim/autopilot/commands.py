@@ -3,8 +3,8 @@
 ``CommandHandlers.handle`` dispatches every message the vehicle accepts to its
 handler, which returns the replies for the link the message came on:
 COMMAND_LONG and COMMAND_INT (one handler per command, table ``_COMMANDS``),
-SET_POSITION_TARGET_LOCAL_NED (checked and stored for the mode machine to fly)
-and PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET. The handlers request
+the offboard setpoints (``sitl_sim.autopilot.offboard``'s handlers: checked and kept
+for OFFBOARD) and PARAM_REQUEST_LIST / PARAM_REQUEST_READ / PARAM_SET. The handlers request
 the transitions of the mode machine (``sitl_sim.autopilot.modes``) and build
 replies and stream changes with the telemetry builder
 (``sitl_sim.autopilot.telemetry``), both mixed in beside them in
@@ -21,14 +21,12 @@ PX4 behaviour implemented here:
 - Arming is refused in flight, in Land, outside the geofence and in OFFBOARD
   without a setpoint stream, unless forced (``FORCE_MAGIC``).
 - DO_SET_MODE: modes that need RC are refused (AUTO.MISSION is ``auto_mission``'s); OFFBOARD is entered
-  only while SET_POSITION_TARGET_LOCAL_NED setpoints stream (the last valid one
-  at most ``COM_OF_LOSS_T`` s old).
+  only while offboard setpoints of any kind stream (the last valid one at most
+  ``COM_OF_LOSS_T`` s old), else TEMPORARILY_REJECTED.
 - Discrete goals (takeoff altitude, land point, DO_REPOSITION) outside the
   geofence are refused with DENIED.
-- Setpoints: non-finite values, FORCE and frames other than LOCAL_NED are
-  refused (not flown, and they do not keep the stream alive); positions outside
-  the geofence are clamped into it, a margin inside; acceleration feed-forward
-  and yaw rate are clamped to limits.
+- Offboard setpoints (SET_POSITION_TARGET_LOCAL_NED, SET_POSITION_TARGET_GLOBAL_INT,
+  SET_ATTITUDE_TARGET): ``sitl_sim.autopilot.offboard``.
 - Parameters: the fixed typed set of ``sitl_sim.params`` (PARAM_REQUEST_LIST,
   PARAM_REQUEST_READ by name or index, PARAM_SET echoed by PARAM_VALUE; a
   refused set echoes the unchanged value and explains in STATUSTEXT). A name or
@@ -52,18 +50,17 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.frames import geodetic_to_ned, ned_to_enu, wrap_pi, yaw_ned_to_enu
+from protocol.frames import geodetic_to_ned, ned_to_enu, yaw_ned_to_enu
 from protocol.mavlink import (
     Px4MainMode,
-    Setpoint,
     is_timesync_request,
     mavlink,
     px4_mode_name,
-    setpoint_from_msg,
     timesync_reply,
 )
-from sitl_sim.autopilot.base import AutopilotBase, tuple3
+from sitl_sim.autopilot.base import AutopilotBase
 from sitl_sim.autopilot.modes import HOLD, LAND, OFFBOARD, RC_MODES, RTL, TAKEOFF, Goal, Offboard
+from sitl_sim.autopilot.offboard import OffboardControl
 from sitl_sim.autopilot.services import ServiceHandlers
 from sitl_sim.autopilot.telemetry import ON_REQUEST_ONLY, default_interval_s
 from sitl_sim.params import ParamSetError
@@ -73,9 +70,6 @@ __all__ = ["FORCE_MAGIC", "CommandHandlers"]
 M = mavlink
 FORCE_MAGIC = 21196
 """COMPONENT_ARM_DISARM param2 that forces arming/disarming past the checks (MAVLink spec)."""
-
-_ACC_FF_MAX_M_S2 = 2.0 * 9.81
-_YAW_RATE_MAX_RAD_S = math.radians(200.0)  # PX4's MC_YAWRATE_MAX default
 
 _Result = tuple[int, str | None, list[Any]]
 """What a command handler returns: MAV_RESULT, the reason if refused, messages to send after the ACK."""
@@ -300,51 +294,6 @@ class CommandHandlers(AutopilotBase):
             return M.MAV_RESULT_ACCEPTED, None, []
         return M.MAV_RESULT_ACCEPTED, None, [self._build(M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, self._now, None)]
 
-    # ------------------------------------------------------------------ offboard setpoints
-
-    def _on_setpoint(self, msg: Any, now: float) -> list[Any]:
-        self.counters.setpoints += 1
-        try:
-            sp = setpoint_from_msg(msg)
-        except ValueError as exc:
-            self.counters.setpoints_refused += 1
-            self._notice("sp-frame", f"Setpoint refused: {exc}")
-            return []
-        if not sp.is_finite():
-            self.counters.setpoints_refused += 1
-            self._notice("sp-nonfinite", "Setpoint refused: non-finite value")
-            return []
-        if sp.pos_enu is None and sp.vel_enu is None and sp.acc_enu is None:
-            self.counters.setpoints_refused += 1
-            self._notice("sp-empty", "Setpoint refused: type_mask ignores position, velocity, acceleration")
-            return []
-        if sp.pos_enu is not None:
-            p = np.array(sp.pos_enu)
-            c = self._clamp_fence(p)
-            cut = c != p
-            if cut.any():
-                # Feed-forward along a clamped axis would carry the vehicle past the clamp: drop it.
-                self.counters.setpoints_clamped += 1
-                self._notice("sp-fence", "Geofence: position setpoint clamped into the fence")
-                vel = None if sp.vel_enu is None else tuple3(np.where(cut, 0.0, sp.vel_enu))
-                acc = None if sp.acc_enu is None else tuple3(np.where(cut, 0.0, sp.acc_enu))
-                sp = Setpoint(tuple3(c), vel, acc, sp.yaw_enu, sp.yaw_rate_enu)
-        if sp.acc_enu is not None and math.hypot(*sp.acc_enu) > _ACC_FF_MAX_M_S2:
-            self.counters.setpoints_clamped += 1
-            k = _ACC_FF_MAX_M_S2 / math.hypot(*sp.acc_enu)
-            self._notice("sp-acc", f"Setpoint acceleration clamped to {_ACC_FF_MAX_M_S2:g} m/s^2")
-            acc = tuple3([c * k for c in sp.acc_enu])
-            sp = Setpoint(sp.pos_enu, sp.vel_enu, acc, sp.yaw_enu, sp.yaw_rate_enu)
-        if sp.yaw_rate_enu is not None and abs(sp.yaw_rate_enu) > _YAW_RATE_MAX_RAD_S:
-            self.counters.setpoints_clamped += 1
-            self._notice("sp-yawrate", "Setpoint yaw rate clamped to 200 deg/s")
-            sp = Setpoint(sp.pos_enu, sp.vel_enu, sp.acc_enu, sp.yaw_enu,
-                          math.copysign(_YAW_RATE_MAX_RAD_S, sp.yaw_rate_enu))
-        if sp.yaw_enu is not None:
-            sp = Setpoint(sp.pos_enu, sp.vel_enu, sp.acc_enu, float(wrap_pi(sp.yaw_enu)), sp.yaw_rate_enu)
-        self._offboard = Offboard(sp, now)
-        return []
-
     # ------------------------------------------------------------------ clock synchronisation
 
     def _on_timesync(self, msg: Any, now: float) -> list[Any]:
@@ -402,7 +351,9 @@ def _param_name(raw: Any) -> str:
 _HANDLERS = {
     "COMMAND_LONG": CommandHandlers._on_command_long,
     "COMMAND_INT": CommandHandlers._on_command_int,
-    "SET_POSITION_TARGET_LOCAL_NED": CommandHandlers._on_setpoint,
+    "SET_POSITION_TARGET_LOCAL_NED": OffboardControl._on_position_target_local_ned,
+    "SET_POSITION_TARGET_GLOBAL_INT": OffboardControl._on_position_target_global_int,
+    "SET_ATTITUDE_TARGET": OffboardControl._on_attitude_target,
     "PARAM_REQUEST_LIST": CommandHandlers._on_param_list,
     "PARAM_REQUEST_READ": CommandHandlers._on_param_read,
     "PARAM_SET": CommandHandlers._on_param_set,

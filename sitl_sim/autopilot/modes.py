@@ -19,21 +19,15 @@ PX4 behaviour implemented here (what MAVSDK, MAVProxy and pymavlink scripts rely
 - Auto-disarm ``COM_DISARM_LAND`` s after touchdown, or ``COM_DISARM_PRFLT`` s
   after arming without taking off.
 - Goals (takeoff, Hold, reposition, RTL, a bare offboard position step) are
-  flown as trajectories: the reference is speed- and acceleration-limited
-  (``MPC_XY_CRUISE``, ``MPC_ACC_HOR``, ...) and carries velocity and
-  acceleration feed-forward, so the geometric controller tracks it instead of
-  overshooting a jump. Offboard setpoints that bring their own velocity or
-  acceleration (a planner's trajectory, as ``gcs serve`` streams) pass through
-  unchanged.
-- OFFBOARD is flown only while SET_POSITION_TARGET_LOCAL_NED setpoints stream.
-  When the stream has been silent longer than ``COM_OF_LOSS_T`` the vehicle
-  fails safe to Hold, then after ``COM_FAIL_ACT_T`` s runs ``COM_OBL_ACT``
-  (0 Land, 1 stay in Hold). The STATUSTEXT announcing it carries both times
-  (vehicle clock).
-- Velocity components of an offboard setpoint that would carry the vehicle
-  through the geofence within ``_FENCE_LOOKAHEAD_S`` are replaced by holding at
-  the fence; offboard speeds are clamped to ``MPC_XY_VEL_MAX``,
-  ``MPC_Z_VEL_MAX_UP`` and ``MPC_Z_VEL_MAX_DN``.
+  flown as trajectories (``_follow``): the reference is speed- and
+  acceleration-limited (``MPC_XY_CRUISE``, ``MPC_ACC_HOR``, ...) and carries
+  velocity and acceleration feed-forward, so the geometric controller tracks it
+  instead of overshooting a jump.
+- OFFBOARD is flown only while offboard setpoints stream, of any kind
+  (``sitl_sim.autopilot.offboard`` flies them). When the stream has been silent
+  longer than ``COM_OF_LOSS_T`` the vehicle fails safe to Hold, then after
+  ``COM_FAIL_ACT_T`` s runs ``COM_OBL_ACT`` (0 Land, 1 stay in Hold). The
+  STATUSTEXT announcing it carries both times (vehicle clock).
 """
 
 from __future__ import annotations
@@ -45,7 +39,14 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.mavlink import Px4AutoSubMode, Px4MainMode, Setpoint, mavlink, px4_mode_name
+from protocol.mavlink import (
+    AttitudeTarget,
+    PositionTarget,
+    Px4AutoSubMode,
+    Px4MainMode,
+    mavlink,
+    px4_mode_name,
+)
 from sitl_sim.autopilot.base import (
     AutopilotBase,
     AutopilotConfig,
@@ -83,7 +84,6 @@ RC_MODES = {Px4MainMode.MANUAL, Px4MainMode.ALTCTL, Px4MainMode.POSCTL, Px4MainM
 _LANDED_Z_M = 0.05
 _LANDED_SPEED_M_S = 0.1
 _AIRBORNE_Z_M = 0.3
-_FENCE_LOOKAHEAD_S = 0.5
 _DECEL_SHARE = 0.8
 _SNAP_M = 0.005
 _SNAP_M_S = 0.05
@@ -94,9 +94,9 @@ _MODE_LOG_LEN = 1000
 
 @dataclass
 class Offboard:
-    """The latest valid offboard setpoint and when it arrived (vehicle time, s)."""
+    """The latest valid offboard setpoint, of any kind, and when it arrived (vehicle time, s)."""
 
-    setpoint: Setpoint | None = None
+    setpoint: PositionTarget | AttitudeTarget | None = None
     t: float = -math.inf
 
 
@@ -128,7 +128,6 @@ class ModeMachine(AutopilotBase):
         self.armed = False
         self.mode_log: deque[tuple[float, str, str]] = deque(maxlen=_MODE_LOG_LEN)
         """(vehicle time s, mode name, reason) of every mode change."""
-        self._sp_cache: tuple[Setpoint, float, SimSetpoint] | None = None
         self._offboard = Offboard()
         self._failsafe: Failsafe | None = None
         self._goal: Goal | None = None
@@ -317,8 +316,6 @@ class ModeMachine(AutopilotBase):
         pos_now = np.asarray(s.pos_enu, dtype=float)
         if not self.armed:
             return SimSetpoint(tuple3(pos_now), (0.0, 0.0, 0.0), nan3, math.nan)
-        if self.mode == OFFBOARD and self._offboard.setpoint is not None:
-            return self._offboard_setpoint(self._offboard.setpoint, s, dt)
         if self.mode == LAND:
             xy = self._land_xy if self._land_xy is not None else pos_now[:2]
             return SimSetpoint((float(xy[0]), float(xy[1]), math.nan), (0.0, 0.0, -self._p("MPC_LAND_SPEED")),
@@ -337,51 +334,3 @@ class ModeMachine(AutopilotBase):
                 self._enter_land("RTL at home", xy=goal.pos_enu[:2])
             return SimSetpoint(tuple3(ref), tuple3(vel), tuple3(acc), goal.yaw_enu)
         return SimSetpoint(tuple3(self._hold_pos), (0.0, 0.0, 0.0), nan3, self._hold_yaw)
-
-    def _offboard_setpoint(self, sp: Setpoint, s: VehicleSnapshot, dt: float) -> SimSetpoint:
-        if sp.pos_enu is None or (sp.vel_enu is None and sp.acc_enu is None):
-            return self._offboard_setpoint_now(sp, s, dt)
-        # A position with feed-forward (what the GCS streams) does not depend on the vehicle's
-        # state: worked out once per setpoint, not once per tick.
-        self._ref = self._ref_vel = None
-        cache = self._sp_cache
-        if cache is None or cache[0] is not sp or cache[1] != self._hold_yaw:
-            cache = self._sp_cache = (sp, self._hold_yaw, self._offboard_setpoint_now(sp, s, dt))
-        return cache[2]
-
-    def _offboard_setpoint_now(self, sp: Setpoint, s: VehicleSnapshot, dt: float) -> SimSetpoint:
-        nan = math.nan
-        pos = np.array(sp.pos_enu if sp.pos_enu is not None else (nan, nan, nan), dtype=float)
-        vel = np.array(sp.vel_enu if sp.vel_enu is not None else (nan, nan, nan), dtype=float)
-        acc = np.array(sp.acc_enu if sp.acc_enu is not None else (nan, nan, nan), dtype=float)
-        vxy_max = self._p("MPC_XY_VEL_MAX")
-        if sp.vel_enu is not None:
-            nxy = float(np.hypot(vel[0], vel[1]))
-            if nxy > vxy_max:
-                vel[:2] *= vxy_max / nxy
-            vel[2] = float(np.clip(vel[2], -self._p("MPC_Z_VEL_MAX_DN"), self._p("MPC_Z_VEL_MAX_UP")))
-        if sp.pos_enu is not None and sp.vel_enu is None and sp.acc_enu is None:
-            # A bare position is a step: fly it as a trajectory. Setpoints with feed-forward
-            # already are one (the GCS streams them) and pass through untouched.
-            goal = Goal(pos, self._p("MPC_XY_CRUISE"), self._p("MPC_Z_VEL_MAX_UP"), nan)
-            pos, vel, acc = self._follow(goal, s, dt)
-        else:
-            self._ref = self._ref_vel = None
-        # Keep velocity-driven axes from carrying the vehicle through the fence.
-        p_now = np.asarray(s.pos_enu, dtype=float)
-        for ax in range(3):
-            if not math.isnan(pos[ax]) or math.isnan(vel[ax]):
-                continue
-            ahead = p_now[ax] + vel[ax] * _FENCE_LOOKAHEAD_S
-            lo, hi = self._fence_min[ax], self._fence_max[ax]
-            if (ahead > hi and vel[ax] > 0) or (ahead < lo and vel[ax] < 0 and ax != 2):
-                pos[ax] = self._clamp_fence(np.where(vel > 0, self._fence_max, self._fence_min))[ax]
-                vel[ax] = 0.0
-                acc[ax] = nan
-                self.counters.setpoints_clamped += 1
-                self._notice("fence-vel", f"Geofence: velocity setpoint stopped at the {'xyz'[ax]} fence")
-        yaw = self._hold_yaw if sp.yaw_enu is None else sp.yaw_enu
-        rate = 0.0 if sp.yaw_rate_enu is None else sp.yaw_rate_enu
-        if sp.yaw_rate_enu is not None and sp.yaw_enu is None:
-            yaw = nan
-        return SimSetpoint(tuple3(pos), tuple3(vel), tuple3(acc), float(yaw), float(rate))

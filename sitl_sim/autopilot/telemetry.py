@@ -20,8 +20,9 @@ PX4 behaviour implemented here:
   the time since boot of one instant, ``time_unix_usec`` computed from the very
   milliseconds of ``time_boot_ms``); SET_MESSAGE_INTERVAL changes a rate
   (``-1`` stops a stream, ``0`` restores its default). AUTOPILOT_VERSION (as
-  PX4 v1.14.0; its capabilities include MISSION_INT, MISSION_FENCE and
-  MISSION_RALLY) is sent on request only.
+  PX4 v1.14.0; its capabilities include MISSION_INT, MISSION_FENCE,
+  MISSION_RALLY, SET_ATTITUDE_TARGET and the two SET_POSITION_TARGET messages) is
+  sent on request only.
 - GPS_RAW_INT at 1 Hz (PX4's default): a 3-D fix at the true position (10
   satellites, HDOP 0.8), no fix if the position is not finite. HIGHRES_IMU off
   until SET_MESSAGE_INTERVAL asks for it: the specific force (accelerometer,
@@ -118,7 +119,8 @@ _CAPABILITIES = (
     M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
     | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
     | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
-    | M.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
+    | M.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+    | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
 )
 _FLIGHT_SW_VERSION = (1 << 24) | (14 << 16) | (0 << 8) | 255  # reported as PX4 v1.14.0 release
 
