@@ -28,6 +28,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from sitl_helpers import SitlProcess, first
 
 from protocol.frames import (
@@ -40,11 +42,13 @@ from protocol.frames import (
 )
 from protocol.mavlink import (
     ATTITUDE_TARGET_THRUST_BODY_SET,
+    Setpoint,
     SetpointError,
     attitude_target_from_msg,
     mavlink,
     position_target_from_global_int,
     position_target_from_local_ned,
+    setpoint_to_msg,
 )
 from protocol.world import load_scenario
 from sitl_sim.autopilot import Autopilot, AutopilotConfig, UploadedFence, VehicleSnapshot
@@ -115,6 +119,29 @@ def test_local_ned_uses_each_component_the_mask_leaves() -> None:
                                                 yaw=0.0), np.eye(3))
     assert (full.pos_enu, full.vel_enu, full.acc_enu) == ((2, 1, 3), (5, 4, 6), (8, 7, 9))
     assert full.yaw_enu == pytest.approx(math.pi / 2)   # north on the wire
+
+
+coord = st.floats(-1000, 1000, allow_nan=False, width=32)
+triple = st.tuples(coord, coord, coord)
+
+
+angle = st.one_of(st.none(), st.floats(-3.0, 3.0, width=32))
+
+
+@given(st.one_of(st.none(), triple), st.one_of(st.none(), triple), st.one_of(st.none(), triple), angle, angle)
+def test_local_ned_reads_what_the_station_packs(pos: Any, vel: Any, acc: Any, yaw: Any, rate: Any) -> None:
+    """The station's setpoints (whole groups, ``setpoint_to_msg``) decode on the vehicle as it meant them."""
+    sp = Setpoint(pos_enu=pos, vel_enu=vel, acc_enu=acc, yaw_enu=yaw, yaw_rate_enu=rate)
+    msg = setpoint_to_msg(sp, target_system=1)
+    if pos is None and vel is None and acc is None:
+        with pytest.raises(SetpointError, match="invalid"):
+            position_target_from_local_ned(msg, np.eye(3))
+        return
+    t = position_target_from_local_ned(msg, rz(1.0))
+    for want, got in ((pos, t.pos_enu), (vel, t.vel_enu), (acc, t.acc_enu)):
+        np.testing.assert_allclose(got, (NAN, NAN, NAN) if want is None else want, rtol=1e-6, atol=1e-4)
+    assert math.isnan(t.yaw_enu) if yaw is None else abs(math.remainder(t.yaw_enu - yaw, math.tau)) < 1e-5
+    assert math.isnan(t.yaw_rate_enu) if rate is None else t.yaw_rate_enu == pytest.approx(rate)
 
 
 def test_body_ned_velocity_turns_with_the_yaw_only_acceleration_with_the_attitude() -> None:
@@ -271,7 +298,8 @@ class Loop:
     def send(self, msg: Any) -> list[Any]:
         return self.ap.handle(packed(msg), self.sim.t)
 
-    def step(self, dt: float) -> None:
+    def step(self, dt: float) -> Any:
+        """One autopilot tick, its setpoint handed to the simulation, ``dt`` flown; the tick's output."""
         out = self.ap.tick(self.sim.t, self.snapshot())
         for m in out.messages:
             if m.get_type() == "STATUSTEXT":
@@ -280,6 +308,7 @@ class Loop:
             self.sim.set_armed(0, out.armed)
         apply_setpoints(self.sim, [out.setpoint])
         self.sim.step(dt)
+        return out
 
     def _statustext(self, m: Any) -> None:
         """Every STATUSTEXT into ``texts``, its chunks (MAVLink 2 ``id``) joined."""
@@ -313,22 +342,57 @@ class Loop:
         return math.atan2(R[1, 0], R[0, 0])
 
 
-def test_an_attitude_stream_is_a_stream_and_its_loss_fails_safe() -> None:
+def _kinds(loop: Loop) -> dict[str, Any]:
+    """One setpoint of each kind that keeps the vehicle where it is, for ``loop``'s vehicle."""
+    p = loop.sim.pos_enu[0]
+    lat, lon, amsl = ned_to_geodetic(enu_to_ned(p), *ORIGIN)
+    level = q_ned_frd(0.0, 0.0, yaw_enu_to_ned(loop.yaw))
+    return {
+        "LOCAL_NED position": local(M.MAV_FRAME_LOCAL_NED, IGN_VEL | IGN_ACC | IGN_YAW, tuple(enu_to_ned(p))),
+        "BODY_NED velocity": local(M.MAV_FRAME_BODY_NED, IGN_POS | IGN_ACC | IGN_YAW),
+        "GLOBAL_INT position": global_int(M.MAV_FRAME_GLOBAL_INT, IGN_VEL | IGN_ACC | IGN_YAW, lat, lon,
+                                          amsl),
+        "attitude": attitude(ATT_IGN_RATES, level, thrust=0.5),
+        "body rates": attitude(ATT_IGN_ATTITUDE, thrust=0.5),
+    }
+
+
+@pytest.mark.parametrize("kind", ["LOCAL_NED position", "BODY_NED velocity", "GLOBAL_INT position",
+                                  "attitude", "body rates"])
+def test_every_kind_is_a_stream_and_its_loss_fails_safe(kind: str) -> None:
     loop = Loop()
-    hover = attitude(ATT_IGN_RATES, q_ned_frd(0.0, 0.0, yaw_enu_to_ned(loop.yaw)), thrust=0.5)
+    sp = _kinds(loop)[kind]
     assert loop.set_mode_offboard() == M.MAV_RESULT_TEMPORARILY_REJECTED
     loop.run(0.2, stream=lambda: attitude(ATT_IGN_THROTTLE | ATT_IGN_RATES))   # refused ones are no stream
     assert loop.set_mode_offboard() == M.MAV_RESULT_TEMPORARILY_REJECTED
-    loop.run(0.2, stream=lambda: hover)
+    loop.run(0.2, stream=lambda: sp)
     assert loop.set_mode_offboard() == M.MAV_RESULT_ACCEPTED and loop.ap.mode_name == "OFFBOARD"
-    z0 = float(loop.sim.pos_enu[0, 2])
-    loop.run(1.0, stream=lambda: hover)
-    # MPC_THR_HOVER (0.5) is the weight: level at 0.5 the vehicle neither climbs nor sinks much
-    assert abs(float(loop.sim.pos_enu[0, 2]) - z0) < 0.1 and abs(float(loop.sim.vel_enu[0, 2])) < 0.1
+    p0 = loop.sim.pos_enu[0].copy()
+    loop.run(1.0, stream=lambda: sp)
+    # every one of them holds the vehicle: MPC_THR_HOVER (0.5) is the weight, level at 0.5 it hovers
+    assert np.linalg.norm(loop.sim.pos_enu[0] - p0) < 0.1 and np.linalg.norm(loop.sim.vel_enu[0]) < 0.1
     t_last = loop.sim.t
     assert loop.run(2.0, until=lambda: loop.ap.mode_name == "AUTO.LOITER")
     assert loop.ap.failsafe_active and loop.sim.t - t_last == pytest.approx(1.0, abs=0.03)   # COM_OF_LOSS_T
     assert any("offboard lost" in t for t in loop.texts)
+
+
+def test_attitude_thrust_is_flown_in_weights_of_mpc_thr_hover() -> None:
+    loop = Loop()
+    level = q_ned_frd(0.0, 0.0, 0.0)
+    for hover, thrust, weights in ((0.5, 0.5, 1.0), (0.5, 0.25, 0.5), (0.4, 0.6, 1.5), (0.5, 1.7, 2.0),
+                                   (0.5, -0.2, 0.0)):
+        loop.ap.params.set("MPC_THR_HOVER", hover)
+        loop.send(attitude(0b011, level, (0.0, 0.0, 0.5), thrust=thrust))
+        loop.set_mode_offboard()
+        out = loop.step(0.0)
+        att = out.setpoint.attitude
+        assert att is not None and att.thrust_weights == pytest.approx(weights)
+        # the yaw-rate feed-forward (about down on the wire) as the body rates of the level attitude
+        np.testing.assert_allclose(att.rates_flu, (0.0, 0.0, -0.5), atol=1e-12)
+        assert all(map(math.isnan, out.setpoint.pos_enu))
+    assert loop.ap.counters.setpoints_clamped == 2        # 1.7 and -0.2 clamped into 0..1
+    assert any("thrust 1.7 clamped to 0..1" in t for t in loop.texts)
 
 
 def test_refusals_are_counted_each_and_announced_once_a_second() -> None:
@@ -429,6 +493,58 @@ def test_body_rates_are_flown_by_the_rate_loop() -> None:
     np.testing.assert_allclose(np.mean(w, axis=0), (math.radians(20), 0.0, 0.0), atol=math.radians(1.0))
     q = rotmat_to_quat(loop.sim.R_enu_flu[0])
     assert q[1] > 0.1      # rolled right by now (about body x forward), as the rate said
+
+
+_F = st.floats(allow_nan=True, allow_infinity=True, width=32)
+_MASK = st.integers(0, 0xFFFF)
+_FRAME = st.sampled_from([0, 1, 3, 5, 6, 7, 8, 9, 11, 12, 21])
+
+
+def _fuzz_messages() -> st.SearchStrategy[Any]:
+    def loc(frame: int, mask: int, v: list[float]) -> Any:
+        return M.MAVLink_set_position_target_local_ned_message(0, 1, 1, frame, mask, *v)
+
+    def glo(frame: int, mask: int, lat: int, lon: int, v: list[float]) -> Any:
+        return M.MAVLink_set_position_target_global_int_message(0, 1, 1, frame, mask, lat, lon, *v)
+
+    def att(mask: int, q: list[float], v: list[float]) -> Any:
+        return M.MAVLink_set_attitude_target_message(0, 1, 1, mask, q, *v)
+
+    i32 = st.integers(-2**31, 2**31 - 1)
+    return st.one_of(
+        st.builds(loc, _FRAME, _MASK, st.lists(_F, min_size=11, max_size=11)),
+        st.builds(glo, _FRAME, _MASK, i32, i32, st.lists(_F, min_size=9, max_size=9)),
+        st.builds(att, st.integers(0, 255), st.lists(_F, min_size=4, max_size=4),
+                  st.lists(_F, min_size=4, max_size=4)),
+        st.just(M.MAVLink_command_long_message(1, 1, M.MAV_CMD_DO_SET_MODE, 0, 1, 6, 0, 0, 0, 0, 0)),
+    )
+
+
+_FUZZ_LOOP: list[Loop] = []
+
+
+@settings(derandomize=True, max_examples=150, deadline=None)
+@given(st.lists(_fuzz_messages(), min_size=1, max_size=12))
+def test_any_setpoint_message_is_flown_or_refused_never_a_crash(msgs: list[Any]) -> None:
+    """Whatever the frame, mask and values: the handler answers, each setpoint is finite or NaN (its "not
+    used"), an attitude's quaternion is a unit one and its thrust in 0..2 weights, the simulation takes it."""
+    if not _FUZZ_LOOP:
+        _FUZZ_LOOP.append(Loop())
+    loop = _FUZZ_LOOP[0]
+    loop.sim.reset_state(0, [2.5, 2.0, 8.0])
+    # in OFFBOARD, so that what is taken is flown
+    loop.send(attitude(ATT_IGN_RATES))
+    loop.set_mode_offboard()
+    for m in msgs:
+        loop.send(m)
+        out = loop.step(0.01)
+        sp = out.setpoint
+        assert not np.isinf([*sp.pos_enu, *sp.vel_enu, *sp.acc_enu, sp.yaw_enu, sp.yaw_rate_enu]).any()
+        if sp.attitude is not None:
+            assert 0.0 <= sp.attitude.thrust_weights <= 2.0 and np.isfinite(sp.attitude.rates_flu).all()
+            q = sp.attitude.q_enu_flu
+            assert q is None or np.linalg.norm(q) == pytest.approx(1.0)
+    assert np.isfinite(loop.sim.pos_enu[0]).all()
 
 
 # --------------------------------------------------------------------------- MAVSDK against sitl-sim

@@ -104,6 +104,8 @@ class OffboardControl(AutopilotBase):
         self._yaw_ref: float | None = None
         o = config.origin
         self._origin_lla = (o.lat_deg, o.lon_deg, o.alt_m)
+        self._box_lo = tuple(float(c) for c in self._fence_lo)
+        self._box_hi = tuple(float(c) for c in self._fence_hi)
 
     # ------------------------------------------------------------------ the messages
 
@@ -150,23 +152,26 @@ class OffboardControl(AutopilotBase):
 
     def _take_position(self, t: PositionTarget, now: float) -> None:
         """Clamp ``t`` to the geofence and the limits, and keep it as the offboard setpoint."""
-        pos, vel, acc = np.array(t.pos_enu), np.array(t.vel_enu), np.array(t.acc_enu)
-        used = ~np.isnan(pos)
-        if used.any():
-            c = np.where(used, self._clamp_fence(np.where(used, pos, 0.0)), np.nan)
-            cut = used & (c != pos)
-            if cut.any():
+        # Component by component, without arrays: a vehicle takes these at 100 Hz from each stream.
+        pos, vel, acc = list(t.pos_enu), list(t.vel_enu), list(t.acc_enu)
+        cut = False
+        for ax in range(3):
+            p = pos[ax]
+            c = min(max(p, self._box_lo[ax]), self._box_hi[ax])   # NaN stays NaN: not used
+            if c != p and not math.isnan(p):
                 # Feed-forward along a clamped axis would carry the vehicle past the clamp: drop it.
-                self.counters.setpoints_clamped += 1
-                self._notice("sp-fence", "Geofence: position setpoint clamped into the fence")
-                pos = c
-                vel = np.where(cut & ~np.isnan(vel), 0.0, vel)
-                acc = np.where(cut & ~np.isnan(acc), 0.0, acc)
-        a = float(np.linalg.norm(np.nan_to_num(acc)))
+                pos[ax] = c
+                vel[ax] = vel[ax] if math.isnan(vel[ax]) else 0.0
+                acc[ax] = acc[ax] if math.isnan(acc[ax]) else 0.0
+                cut = True
+        if cut:
+            self.counters.setpoints_clamped += 1
+            self._notice("sp-fence", "Geofence: position setpoint clamped into the fence")
+        a = math.hypot(*(0.0 if math.isnan(c) else c for c in acc))
         if a > ACC_FF_MAX_M_S2:
             self.counters.setpoints_clamped += 1
             self._notice("sp-acc", f"Setpoint acceleration clamped to {ACC_FF_MAX_M_S2:g} m/s^2")
-            acc = acc * (ACC_FF_MAX_M_S2 / a)
+            acc = [c * (ACC_FF_MAX_M_S2 / a) for c in acc]
         rate = t.yaw_rate_enu
         if abs(rate) > YAW_RATE_MAX_RAD_S:
             self.counters.setpoints_clamped += 1
@@ -220,10 +225,10 @@ class OffboardControl(AutopilotBase):
         pos, vel, acc = np.array(sp.pos_enu), np.array(sp.vel_enu), np.array(sp.acc_enu)
         if sp.uses_velocity:
             vxy_max = self._p("MPC_XY_VEL_MAX")
-            nxy = float(np.hypot(*np.nan_to_num(vel[:2])))
+            nxy = math.hypot(*(0.0 if math.isnan(c) else float(c) for c in vel[:2]))
             if nxy > vxy_max:
                 vel[:2] *= vxy_max / nxy
-            vel[2] = float(np.clip(vel[2], -self._p("MPC_Z_VEL_MAX_DN"), self._p("MPC_Z_VEL_MAX_UP")))
+            vel[2] = min(max(vel[2], -self._p("MPC_Z_VEL_MAX_DN")), self._p("MPC_Z_VEL_MAX_UP"))
         if not np.isnan(pos).any() and not sp.uses_velocity and not sp.uses_acceleration:
             # A bare position is a step: fly it as a trajectory. Setpoints with feed-forward
             # already are one (the GCS streams them) and pass through untouched.
