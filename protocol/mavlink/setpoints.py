@@ -239,12 +239,12 @@ _MASKS = {(pos, vel, acc, yaw, rate): type_mask(position=pos, velocity=vel, acce
 
 
 def setpoint_from_msg(msg: Any) -> Setpoint:
-    """Unpack SET_POSITION_TARGET_LOCAL_NED into an ENU ``Setpoint``.
+    """Unpack SET_POSITION_TARGET_LOCAL_NED into an ENU ``Setpoint``, the inverse of ``setpoint_to_msg``.
 
-    A field group is used only when none of its ignore bits is set (PX4 treats a
-    partly ignored group the same way for position/velocity/acceleration). The
-    FORCE bit is not supported and raises ``ValueError``, as does a frame other
-    than MAV_FRAME_LOCAL_NED.
+    A ``Setpoint`` holds whole groups: one is used only when none of its ignore bits
+    is set. (A vehicle decodes every component on its own, as PX4 does:
+    ``protocol.mavlink.offboard``.) The FORCE bit is not supported and raises
+    ``ValueError``, as does a frame other than MAV_FRAME_LOCAL_NED.
     """
     if msg.coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED:
         raise ValueError(f"unsupported coordinate_frame {msg.coordinate_frame}; only LOCAL_NED (1)")

@@ -27,9 +27,9 @@ rates with a thrust; the offset frames refused, as PX4 refuses them). Then:
   the fence instead. A bare position step (all three components, no velocity or
   acceleration) is flown as a speed- and acceleration-limited trajectory (the mode
   machine's ``_follow``); everything else passes through. A yaw rate without a yaw
-  turns the heading at that rate: the yaw reference integrates it from the heading the
-  turn began at (PX4 holds the current yaw and feeds the rate forward). An axis with
-  nothing to fly holds zero velocity.
+  turns the heading at that rate, as on PX4: the yaw reference integrates it from the
+  heading the turn began at, and the rate is fed forward. An axis with nothing to fly
+  holds zero velocity.
 - Attitude forms: flown by the onboard controller's attitude loop alone, the position
   loop skipped (``LockstepSim.set_attitude_setpoints``). The thrust, clamped to 0..1,
   is flown as ``thrust / MPC_THR_HOVER`` weights of the vehicle along its body z:
