@@ -561,7 +561,7 @@ from mavsdk.asyncio.plugins.offboard import (  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync  # noqa: E402
 
 ROLL_DEG = 10.0
-SETTLED_M = 0.1
+SETTLED_M = 0.05
 
 
 async def window(gen: AsyncIterator[Any], seconds: float) -> list[tuple[float, Any]]:
@@ -611,14 +611,19 @@ async def flight(port: int) -> dict[str, Any]:
         heading = att.yaw_deg   # the spawn heading: east (NED 90 deg)
         out["heading_deg"] = heading
 
-        # body velocity: 1 m/s forward, then 1 m/s right, each measured after 1.5 s to settle
+        # body velocity: 1 m/s forward, then 1 m/s right, each measured once within 5 cm/s of
+        # where the nose points (east, NED yaw 90 deg: forward is east, right is south)
         await off.set_velocity_body(VelocityBodyYawspeed(0.0, 0.0, 0.0, 0.0))
         await off.start()
         await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.OFFBOARD, 5, "OFFBOARD")
-        for name, cmd in (("forward", VelocityBodyYawspeed(1.0, 0.0, 0.0, 0.0)),
-                          ("right", VelocityBodyYawspeed(0.0, 1.0, 0.0, 0.0))):
+        for name, cmd, want in (("forward", VelocityBodyYawspeed(1.0, 0.0, 0.0, 0.0), (0.0, 1.0, 0.0)),
+                                ("right", VelocityBodyYawspeed(0.0, 1.0, 0.0, 0.0), (-1.0, 0.0, 0.0))):
+            t0 = time.monotonic()
             await off.set_velocity_body(cmd)
-            await window(tel.subscribe_position_velocity_ned(), 1.5)
+            await first(tel.subscribe_position_velocity_ned(),
+                        lambda p, w=want: float(np.linalg.norm(ned_vel(p) - w)) < 0.05, 5,
+                        f"body velocity {name} along the vehicle's axis")
+            out[f"settle_{name}"] = time.monotonic() - t0
             samples = await window(tel.subscribe_position_velocity_ned(), 0.5)
             out[f"vel_{name}"] = [ned_vel(p) for _, p in samples]
         pv = await first(tel.subscribe_position_velocity_ned(), lambda p: True, 5, "position")
@@ -647,8 +652,8 @@ async def flight(port: int) -> dict[str, Any]:
         inside_since: list[float] = []
 
         def settled(p: Any) -> bool:
-            """Within SETTLED_M of the goal for the last second."""
-            if np.linalg.norm(ned_pos(p) - start_ned) >= SETTLED_M:
+            """Within SETTLED_M of the goal, slower than 0.1 m/s, for the last second."""
+            if np.linalg.norm(ned_pos(p) - start_ned) >= SETTLED_M or np.linalg.norm(ned_vel(p)) >= 0.1:
                 inside_since.clear()
                 return False
             inside_since[:1] = inside_since[:1] or [time.monotonic()]
@@ -677,8 +682,8 @@ def test_mavsdk_body_velocity_moves_along_the_vehicles_axes(flown: dict[str, Any
     # nose east: forward is east, right is south (a body frame taken for NED would fly north, east)
     for name, want in (("forward", (0.0, 1.0, 0.0)), ("right", (-1.0, 0.0, 0.0))):
         err = [float(np.linalg.norm(v - want)) for v in flown[f"vel_{name}"]]
-        print(f"body velocity {name} 1 m/s: error mean {np.mean(err):.3f} m/s, max {max(err):.3f} m/s "
-              f"over {len(err)} samples")
+        print(f"body velocity {name} 1 m/s: within 0.05 m/s after {flown[f'settle_{name}']:.2f} s; then "
+              f"error mean {np.mean(err):.3f} m/s, max {max(err):.3f} m/s over {len(err)} samples")
         assert max(err) < 0.1
 
 
