@@ -37,7 +37,7 @@ OFFLINE_MODULES = frozenset({
     "test_fusion", "test_lockstep_run", "test_navigation", "test_payload_decode", "test_plan", "test_planner",
     "test_protocol_frames", "test_protocol_world", "test_reference", "test_report", "test_report_mcap",
     "test_safety", "test_serve", "test_sitl_controller", "test_sitl_detectors", "test_sitl_dynamics",
-    "test_sitl_lockstep", "test_sitl_target", "test_station",
+    "test_sitl_lockstep", "test_sitl_modes_lockstep", "test_sitl_target", "test_station",
 })
 MISSION_MODULES = frozenset({
     "test_e2e_demo", "test_e2e_impaired", "test_e2e_mavproxy", "test_e2e_netns", "test_e2e_vehicle_loss",

@@ -1,7 +1,7 @@
 """PX4 flight modes as HEARTBEAT carries them.
 
 The mode part of the wire contract: PX4's main and AUTO sub modes
-(``Px4MainMode``, ``Px4AutoSubMode``), their packing into HEARTBEAT
+(``Px4MainMode``, ``Px4AutoSubMode``, ``Px4PosctlSubMode``), their packing into HEARTBEAT
 ``custom_mode`` (``px4_custom_mode``, ``px4_decode_custom_mode``), their names
 (``px4_mode_name``, ``px4_mode_from_name``) and what a HEARTBEAT says about a
 vehicle (``decode_heartbeat``, ``HeartbeatInfo``).
@@ -24,6 +24,7 @@ __all__ = [
     "HeartbeatInfo",
     "Px4AutoSubMode",
     "Px4MainMode",
+    "Px4PosctlSubMode",
     "decode_heartbeat",
     "px4_custom_mode",
     "px4_decode_custom_mode",
@@ -59,10 +60,18 @@ class Px4AutoSubMode(IntEnum):
     PRECLAND = 9
 
 
+class Px4PosctlSubMode(IntEnum):
+    """PX4 sub modes of POSCTL (``custom_mode`` bits 24..31)."""
+
+    POSCTL = 0
+    ORBIT = 1
+
+
 _MODE_NAMES: dict[tuple[int, int], str] = {
     (Px4MainMode.MANUAL, 0): "MANUAL",
     (Px4MainMode.ALTCTL, 0): "ALTCTL",
     (Px4MainMode.POSCTL, 0): "POSCTL",
+    (Px4MainMode.POSCTL, Px4PosctlSubMode.ORBIT): "POSCTL.ORBIT",
     (Px4MainMode.ACRO, 0): "ACRO",
     (Px4MainMode.OFFBOARD, 0): "OFFBOARD",
     (Px4MainMode.STABILIZED, 0): "STABILIZED",
@@ -79,6 +88,7 @@ _MODE_NAMES: dict[tuple[int, int], str] = {
 }
 _MODE_BY_NAME = {name: key for key, name in _MODE_NAMES.items()}
 _MODE_BY_NAME["HOLD"] = _MODE_BY_NAME["AUTO.LOITER"]
+_MODE_BY_NAME["ORBIT"] = _MODE_BY_NAME["POSCTL.ORBIT"]
 
 
 def px4_custom_mode(main: int, sub: int = 0) -> int:
@@ -94,7 +104,10 @@ def px4_decode_custom_mode(custom_mode: int) -> tuple[int, int]:
 
 
 def px4_mode_name(main: int, sub: int = 0) -> str:
-    """Name of a PX4 mode (``"OFFBOARD"``, ``"AUTO.LOITER"``...), or ``"UNKNOWN(main,sub)"``."""
+    """Name of a PX4 mode (``"OFFBOARD"``, ``"AUTO.LOITER"``, ``"POSCTL.ORBIT"``...).
+
+    ``"UNKNOWN(main,sub)"`` if it has none; outside AUTO an unknown sub mode names the main mode.
+    """
     name = _MODE_NAMES.get((main, sub))
     if name is None and main != Px4MainMode.AUTO:
         name = _MODE_NAMES.get((main, 0))
@@ -102,7 +115,10 @@ def px4_mode_name(main: int, sub: int = 0) -> str:
 
 
 def px4_mode_from_name(name: str) -> tuple[int, int]:
-    """(main, sub) of a PX4 mode name; ``HOLD`` is ``AUTO.LOITER``. ``ValueError`` if unknown."""
+    """(main, sub) of a PX4 mode name; ``HOLD`` is ``AUTO.LOITER``, ``ORBIT`` ``POSCTL.ORBIT``.
+
+    ``ValueError`` if unknown.
+    """
     try:
         return _MODE_BY_NAME[name.upper()]
     except KeyError:

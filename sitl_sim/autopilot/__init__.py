@@ -28,7 +28,11 @@ state they share (``base``):
   MISSION_ITEM_REACHED, and the uploaded geofence, over the mission protocol's
   state machine (``mission``). ``handle`` takes the link a message came on
   (any token); ``pop_directed`` gives the messages meant for one link only
-  (a transfer's retries), with that token.
+  (a transfer's retries), with that token;
+- ``orbit``: DO_ORBIT and PX4's orbit mode (POSCTL sub mode 1), ORBIT_EXECUTION_STATUS;
+- ``follow_me``: FOLLOW_TARGET and AUTO.FOLLOW_TARGET (MAVSDK's follow_me);
+- ``manual``: MANUAL_CONTROL sticks, POSCTL and ALTCTL, the manual-control-loss failsafe;
+- ``home``: DO_SET_HOME.
 
 Every public name is importable from here (``from sitl_sim.autopilot import X``).
 
@@ -52,17 +56,29 @@ from sitl_sim.autopilot.base import (
     VehicleSnapshot,
 )
 from sitl_sim.autopilot.commands import FORCE_MAGIC, CommandHandlers
+from sitl_sim.autopilot.follow_me import FOLLOW_PARAM_SPECS, FOLLOW_TARGET, FollowTargetFlight
+from sitl_sim.autopilot.home import HomeCommands
+from sitl_sim.autopilot.manual import ALTCTL, MANUAL_PARAM_SPECS, POSCTL, ManualFlight
 from sitl_sim.autopilot.mission import MissionProtocol
 from sitl_sim.autopilot.modes import ModeMachine
 from sitl_sim.autopilot.offboard import OffboardControl
+from sitl_sim.autopilot.orbit import ORBIT, ORBIT_PARAM_SPECS, OrbitFlight
 from sitl_sim.autopilot.services import ServiceHandlers
 from sitl_sim.autopilot.telemetry import STREAM_DEFAULT_HZ, TelemetryBuilder
 from sitl_sim.params import ParamSet, default_specs
 
 __all__ = [
+    "ALTCTL",
+    "FOLLOW_PARAM_SPECS",
+    "FOLLOW_TARGET",
     "FORCE_MAGIC",
+    "MANUAL_PARAM_SPECS",
     "MISSION",
     "MISSION_PARAM_SPECS",
+    "MODE_PARAM_SPECS",
+    "ORBIT",
+    "ORBIT_PARAM_SPECS",
+    "POSCTL",
     "STREAM_DEFAULT_HZ",
     "Autopilot",
     "AutopilotConfig",
@@ -76,19 +92,24 @@ __all__ = [
 ]
 
 
-class Autopilot(MissionFlight, OffboardControl, ModeMachine, CommandHandlers, ServiceHandlers,
-                TelemetryBuilder):
+MODE_PARAM_SPECS = MISSION_PARAM_SPECS + ORBIT_PARAM_SPECS + FOLLOW_PARAM_SPECS + MANUAL_PARAM_SPECS
+"""The parameters of the modes beyond the mode machine's (missions, orbit, Follow-Me, sticks)."""
+
+
+class Autopilot(OrbitFlight, FollowTargetFlight, ManualFlight, HomeCommands, MissionFlight, OffboardControl,
+                ModeMachine, CommandHandlers, ServiceHandlers, TelemetryBuilder):
     """PX4-like autopilot of one vehicle (see the module docstring).
 
-    One object: the mission flight, the offboard control, the mode machine, the
-    command handlers and the telemetry builder are mixins over one shared state, so
-    the per-tick path calls each part's methods directly. Without ``params`` the vehicle has the
-    default parameters and those of missions (``MISSION_PARAM_SPECS``).
+    One object: the modes, the mission flight, the offboard control, the mode
+    machine, the command handlers and the telemetry builder are mixins over one
+    shared state, so the per-tick path calls each part's methods directly. Without
+    ``params`` the vehicle has the default parameters and those of the modes
+    (``MODE_PARAM_SPECS``).
     """
 
     def __init__(self, config: AutopilotConfig, params: ParamSet | None = None) -> None:
         if params is None:
-            params = ParamSet(default_specs(config.sysid, config.takeoff_alt_m) + MISSION_PARAM_SPECS)
+            params = ParamSet(default_specs(config.sysid, config.takeoff_alt_m) + MODE_PARAM_SPECS)
         super().__init__(config, params)
         self._last_tick: float | None = None
 

@@ -20,9 +20,19 @@ PX4 behaviour implemented here:
   component are ignored without an answer.
 - Arming is refused in flight, in Land, outside the geofence and in OFFBOARD
   without a setpoint stream, unless forced (``FORCE_MAGIC``).
-- DO_SET_MODE: modes that need RC are refused (AUTO.MISSION is ``auto_mission``'s); OFFBOARD is entered
-  only while offboard setpoints of any kind stream (the last valid one at most
-  ``COM_OF_LOSS_T`` s old), else TEMPORARILY_REJECTED.
+- DO_SET_MODE: POSCTL and ALTCTL only while MANUAL_CONTROL sticks arrive
+  (``manual``), the other RC modes are refused; the orbit (POSCTL sub mode 1,
+  ``orbit``) and AUTO.FOLLOW_TARGET (``follow_me``) only while flying; AUTO.MISSION
+  is ``auto_mission``'s; OFFBOARD is entered only while offboard setpoints of any
+  kind stream (the last valid one at most ``COM_OF_LOSS_T`` s old), else
+  TEMPORARILY_REJECTED.
+- COMMAND_INT takes every command COMMAND_LONG takes, x/y as degE7 (0 and INT32_MAX:
+  unset); both equal to 0x7FF80000 (a NaN sent as an integer) is DENIED, as PX4. The
+  positional commands (NAV_TAKEOFF, NAV_LAND, DO_REPOSITION, DO_ORBIT, DO_SET_HOME)
+  need a global frame (else DENIED); in GLOBAL_RELATIVE_ALT z is above home, except
+  DO_ORBIT's, AMSL in every frame as PX4 reads it. DO_ORBIT is ``orbit``'s,
+  DO_SET_HOME ``home``'s; MANUAL_CONTROL goes to ``manual``, FOLLOW_TARGET to
+  ``follow_me``.
 - Discrete goals (takeoff altitude, land point, DO_REPOSITION) outside the
   geofence are refused with DENIED.
 - Offboard setpoints (SET_POSITION_TARGET_LOCAL_NED, SET_POSITION_TARGET_GLOBAL_INT,
@@ -45,6 +55,7 @@ PX4 behaviour implemented here:
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -59,8 +70,12 @@ from protocol.mavlink import (
     timesync_reply,
 )
 from sitl_sim.autopilot.base import AutopilotBase
+from sitl_sim.autopilot.follow_me import FOLLOW_TARGET, FollowTargetFlight
+from sitl_sim.autopilot.home import HomeCommands
+from sitl_sim.autopilot.manual import MANUAL_MODES, ManualFlight
 from sitl_sim.autopilot.modes import HOLD, LAND, OFFBOARD, RC_MODES, RTL, TAKEOFF, Goal, Offboard
 from sitl_sim.autopilot.offboard import OffboardControl
+from sitl_sim.autopilot.orbit import ORBIT, OrbitFlight
 from sitl_sim.autopilot.services import ServiceHandlers
 from sitl_sim.autopilot.telemetry import ON_REQUEST_ONLY, default_interval_s
 from sitl_sim.params import ParamSetError
@@ -73,6 +88,13 @@ FORCE_MAGIC = 21196
 
 _Result = tuple[int, str | None, list[Any]]
 """What a command handler returns: MAV_RESULT, the reason if refused, messages to send after the ACK."""
+
+_NAN_AS_INT = 0x7FF80000
+_POSITIONAL_COMMANDS = frozenset({M.MAV_CMD_DO_REPOSITION, M.MAV_CMD_NAV_TAKEOFF, M.MAV_CMD_NAV_LAND,
+                                  M.MAV_CMD_DO_ORBIT, M.MAV_CMD_DO_SET_HOME})
+_Z_AMSL_COMMANDS = frozenset({M.MAV_CMD_DO_ORBIT})
+"""COMMAND_INT z read as AMSL in every global frame, as PX4 reads it (MAVSDK's do_orbit sends AMSL
+in GLOBAL_RELATIVE_ALT)."""
 
 
 class CommandHandlers(AutopilotBase):
@@ -89,6 +111,9 @@ class CommandHandlers(AutopilotBase):
     _on_ground: bool
     _offboard: Offboard
     _interval: dict[int, float]
+    _enter_manual: Callable[[tuple[int, int]], _Result]
+    _enter_orbit_mode: Callable[[], _Result]
+    _enter_follow: Callable[[], _Result]
 
     def handle(self, msg: Any, now_s: float) -> list[Any]:
         """Process one received message; returns the replies for the link it arrived on."""
@@ -120,11 +145,16 @@ class CommandHandlers(AutopilotBase):
         def deg(v: int) -> float:
             return math.nan if v in (0, 0x7FFFFFFF) else v / 1e7
 
+        if msg.x == msg.y == _NAN_AS_INT:
+            # PX4's check: a NaN sent through an integer field by mistake.
+            return [self._ack(msg, msg.command, M.MAV_RESULT_DENIED,
+                              f"COMMAND_INT {msg.command}: x/y invalid")]
         z = float(msg.z)
         if msg.frame in (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
-            z = z + self._home_lla[2]
+            if msg.command not in _Z_AMSL_COMMANDS:
+                z = z + self._home_lla[2]
         elif msg.frame not in (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT, M.MAV_FRAME_MISSION) and (
-                msg.command in (M.MAV_CMD_DO_REPOSITION, M.MAV_CMD_NAV_TAKEOFF, M.MAV_CMD_NAV_LAND)):
+                msg.command in _POSITIONAL_COMMANDS):
             return [self._ack(msg, msg.command, M.MAV_RESULT_DENIED,
                               f"COMMAND_INT {msg.command}: frame {msg.frame} not supported")]
         p = [float(msg.param1), float(msg.param2), float(msg.param3), float(msg.param4),
@@ -230,11 +260,17 @@ class CommandHandlers(AutopilotBase):
         base, main, sub = int(p[0]), int(p[1]), int(p[2])
         if not base & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return M.MAV_RESULT_DENIED, "Set mode: only PX4 custom modes are supported", []
-        mode = (main, sub if main == Px4MainMode.AUTO else 0)
+        mode = (main, sub if main == Px4MainMode.AUTO or (main, sub) == ORBIT else 0)
         if mode == self.mode:
             return M.MAV_RESULT_ACCEPTED, None, []
+        if mode in MANUAL_MODES:
+            return self._enter_manual(mode)
+        if mode == ORBIT:
+            return self._enter_orbit_mode()
         if main in RC_MODES:
             return M.MAV_RESULT_DENIED, f"Mode {px4_mode_name(main, sub)} denied: no RC", []
+        if mode == FOLLOW_TARGET:
+            return self._enter_follow()
         if mode == HOLD:
             self._enter_hold("set mode")
         elif mode == OFFBOARD:
@@ -358,6 +394,8 @@ _HANDLERS = {
     "PARAM_REQUEST_READ": CommandHandlers._on_param_read,
     "PARAM_SET": CommandHandlers._on_param_set,
     "TIMESYNC": CommandHandlers._on_timesync,
+    "MANUAL_CONTROL": ManualFlight._on_manual_control,
+    "FOLLOW_TARGET": FollowTargetFlight._on_follow_target,
     "FILE_TRANSFER_PROTOCOL": ServiceHandlers._on_ftp,
     "LOG_REQUEST_LIST": ServiceHandlers._on_log_request_list,
     "LOG_REQUEST_DATA": ServiceHandlers._on_log_quiet,
@@ -377,4 +415,6 @@ _COMMANDS = {
     M.MAV_CMD_GET_MESSAGE_INTERVAL: CommandHandlers._cmd_get_interval,
     M.MAV_CMD_GET_HOME_POSITION: CommandHandlers._cmd_home,
     M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: CommandHandlers._cmd_capabilities,
+    M.MAV_CMD_DO_ORBIT: OrbitFlight._cmd_orbit,
+    M.MAV_CMD_DO_SET_HOME: HomeCommands._cmd_set_home,
 }

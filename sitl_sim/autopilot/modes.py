@@ -79,7 +79,7 @@ RTL = (Px4MainMode.AUTO, Px4AutoSubMode.RTL)
 OFFBOARD = (Px4MainMode.OFFBOARD, 0)
 RC_MODES = {Px4MainMode.MANUAL, Px4MainMode.ALTCTL, Px4MainMode.POSCTL, Px4MainMode.ACRO,
             Px4MainMode.STABILIZED, Px4MainMode.RATTITUDE}
-"""PX4 main modes flown from RC sticks: the simulated vehicles have no RC, so these are refused."""
+"""PX4 main modes flown from RC sticks: refused, but POSCTL and ALTCTL while MANUAL_CONTROL arrives."""
 
 _LANDED_Z_M = 0.05
 _LANDED_SPEED_M_S = 0.1
