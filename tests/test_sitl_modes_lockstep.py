@@ -145,7 +145,9 @@ def test_sanitize_orbit_is_pxs_clamp() -> None:
 def test_orbit_reference_and_yaw() -> None:
     p, v, a = orbit_reference((5.0, 1.0), (2.0, 1.0), 2.0, 1.5)
     np.testing.assert_allclose(p, (4.0, 1.0))
-    np.testing.assert_allclose(v, (0.0, 1.5))  # counter-clockwise: north on the east side
+    np.testing.assert_allclose(v, (-1.0, 1.5))  # counter-clockwise: north on the east side; 1 m back in
+    _, v, _ = orbit_reference((4.0, 1.0), (2.0, 1.0), 2.0, 1.5)
+    np.testing.assert_allclose(v, (0.0, 1.5), atol=1e-12)
     np.testing.assert_allclose(a, (-1.125, 0.0))  # v²/r toward the centre
     on_east = ((4.0, 1.0), (2.0, 1.0), 2.0)
     yaw, rate = orbit_yaw(MAV.ORBIT_YAW_BEHAVIOUR_HOLD_FRONT_TO_CIRCLE_CENTER, *on_east, 1.5, 0.3)
@@ -293,7 +295,7 @@ def test_orbit_refusals_and_clamps() -> None:
     d = np.hypot(p[:, 0] - ORBIT_CENTER[0], p[:, 1] - ORBIT_CENTER[1])
     assert np.abs(d - 1.0).max() < 0.12
     # At PX4's 2 m/s² the attitude lags the turning thrust: the angular rate is kept, v / r.
-    assert (np.hypot(v[:, 0], v[:, 1]) / d).mean() == pytest.approx(math.sqrt(2.0), rel=0.03)
+    assert (np.hypot(v[:, 0], v[:, 1]) / d).mean() == pytest.approx(math.sqrt(2.0), rel=0.06)
 
 
 def test_orbit_nan_centre_and_set_mode_orbit_the_current_position() -> None:

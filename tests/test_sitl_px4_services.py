@@ -50,8 +50,8 @@ def test_unknown_parameter_is_answered_by_param_error_as_px4(sitl: SitlProcess) 
     c.mav.param_request_read_send(1, 1, b"", 9999)
     e = recv_until(c, "PARAM_ERROR", lambda m: _from(1)(m) and m.param_index == 9999, timeout=2.0)
     assert e is not None and e.param_id == "" and e.error == MAV.MAV_PARAM_ERROR_DOES_NOT_EXIST
-    c.mav.param_set_send(1, 1, b"FLW_TGT_DST", 8.0, MAV.MAV_PARAM_TYPE_REAL32)
-    e = recv_until(c, "PARAM_ERROR", lambda m: _from(1)(m) and m.param_id == "FLW_TGT_DST", timeout=2.0)
+    c.mav.param_set_send(1, 1, b"BAT1_N_CELLS", 4.0, MAV.MAV_PARAM_TYPE_REAL32)
+    e = recv_until(c, "PARAM_ERROR", lambda m: _from(1)(m) and m.param_id == "BAT1_N_CELLS", timeout=2.0)
     assert e is not None and e.error == MAV.MAV_PARAM_ERROR_DOES_NOT_EXIST
     # a known one is still answered by PARAM_VALUE
     c.mav.param_request_read_send(1, 1, b"MIS_TAKEOFF_ALT", -1)

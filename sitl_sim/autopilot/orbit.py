@@ -93,6 +93,7 @@ _ON_CIRCLE_M = 0.3
 _OFF_CIRCLE_M = 2.0
 _CIRCLE_SAMPLES = 72
 _DEFAULT_SPEED_M_S = 1.0
+_RADIAL_GAIN_1_S = 1.0
 
 _Result = tuple[int, str | None, list[Any]]
 
@@ -125,14 +126,19 @@ def orbit_reference(pos_xy: ArrayLike, center_xy: ArrayLike, radius_m: float, sp
     """Point, velocity and acceleration (each (2,), ENU) on the circle, nearest ``pos_xy``.
 
     ``speed_ccw_m_s`` is the tangential speed, positive counter-clockwise seen from
-    above; the acceleration is the centripetal ``-v²/r`` plus ``accel_tangential_m_s2``
-    along the motion. At the centre itself the point lies along ``fallback_rad``.
+    above, plus PX4's radial correction (1/s times the distance off the circle, back
+    toward it); the acceleration is the centripetal ``-v²/r`` plus
+    ``accel_tangential_m_s2`` along the motion. At the centre itself the point lies
+    along ``fallback_rad``.
     """
     c = np.asarray(center_xy, dtype=float)[:2]
     u = _radial_unit(pos_xy, c, fallback_rad)
     t = np.array([-u[1], u[0]])
     v = speed_ccw_m_s
-    return c + radius_m * u, v * t, -(v * v / radius_m) * u + accel_tangential_m_s2 * t
+    off = float(np.hypot(*(np.asarray(pos_xy, dtype=float)[:2] - c))) - radius_m
+    # PX4's radial correction: a velocity back to the circle, 1/s times the distance off it.
+    return (c + radius_m * u, v * t - _RADIAL_GAIN_1_S * off * u,
+            -(v * v / radius_m) * u + accel_tangential_m_s2 * t)
 
 
 def orbit_yaw(behaviour: int, pos_xy: ArrayLike, center_xy: ArrayLike, radius_m: float,
