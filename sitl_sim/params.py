@@ -102,6 +102,7 @@ def default_specs(sysid: int = 1, takeoff_alt_m: float = 2.5) -> tuple[ParamSpec
         ParamSpec("MPC_XY_CRUISE", f, 5.0, 0.5, 20.0,
                   "m/s speed toward a position goal (offboard position steps, reposition, RTL)"),
         ParamSpec("MPC_XY_VEL_MAX", f, 12.0, 0.5, 20.0, "m/s horizontal speed limit of offboard velocity"),
+        ParamSpec("MPC_YAWRAUTO_MAX", f, 45.0, 5.0, 360.0, "deg/s: fastest yaw of the orbit and Follow-Me"),
         ParamSpec("MPC_Z_VEL_MAX_DN", f, 1.5, 0.5, 4.0, "m/s descent speed limit of offboard velocity"),
         ParamSpec("MPC_Z_VEL_MAX_UP", f, 3.0, 0.5, 8.0, "m/s climb speed limit of offboard velocity"),
         ParamSpec("NAV_MC_ALT_RAD", f, 0.1, 0.05, 10.0, "m: Takeoff is done within this of its altitude"),

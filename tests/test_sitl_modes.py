@@ -45,7 +45,7 @@ from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync  # noqa:
 
 SCN = load_scenario("paper")
 ORBIT_CENTER_ENU = (3.2, 2.2, 3.5)
-ORBIT_RADIUS_M, ORBIT_SPEED_M_S = 1.8, 1.5
+ORBIT_RADIUS_M, ORBIT_SPEED_M_S = 1.8, 1.3  # 41 deg/s: the heading keeps up (MPC_YAWRAUTO_MAX 45)
 FOLLOW_DISTANCE_M = 3.0
 FOLLOW_SETTLE_S, FOLLOW_MEASURE_S = 6.0, 8.0
 
@@ -151,8 +151,12 @@ async def manual_and_orbit(port: int) -> dict[str, Any]:
             p = enu(pv)
             return abs(math.dist(p[:2], c[:2]) - ORBIT_RADIUS_M) < 0.1 and abs(p[2] - c[2]) < 0.1
 
-        await first(tel.subscribe_position_velocity_ned(), on_circle, 15, "on the circle")
-        await settle(tel, 2.5)  # up to speed, the ramp's transient gone
+        def circling(pv: Any) -> bool:
+            speed = math.hypot(pv.velocity.north_m_s, pv.velocity.east_m_s)
+            return on_circle(pv) and speed > 0.9 * ORBIT_SPEED_M_S
+
+        await first(tel.subscribe_position_velocity_ned(), circling, 15, "circling at speed")
+        await settle(tel, 2.0)  # the ramp's transient gone
         gen = tel.subscribe_position_velocity_ned()
         radius, speed = [], []
         end = time.monotonic() + 4.5

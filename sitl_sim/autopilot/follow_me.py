@@ -30,7 +30,8 @@ MAVLink contract implemented here (PX4 v1.14, ``FlightTaskAutoFollowTarget``, it
   here), 2 above the target. More than 3 m off that altitude it first climbs or
   descends there, as PX4. The goal is clamped into the geofence; the reference chases
   it with the target's velocity as feed-forward, limited by ``MPC_ACC_HOR``,
-  ``MPC_XY_VEL_MAX`` and the vertical limits. The vehicle faces the target.
+  ``MPC_XY_VEL_MAX`` and the vertical limits. The vehicle faces the target, its yaw
+  slewed at ``MPC_YAWRAUTO_MAX``.
 - MAVSDK's follow_me plugin reads and writes ``FLW_TGT_HT``, ``FLW_TGT_DST``,
   ``FLW_TGT_FA``, ``FLW_TGT_RS``, ``FLW_TGT_ALT_M`` and ``FLW_TGT_MAX_VEL``: all here
   with PX4's defaults and ranges.
@@ -59,6 +60,7 @@ from sitl_sim.autopilot.base import (
     tuple3,
 )
 from sitl_sim.autopilot.modes import Goal
+from sitl_sim.autopilot.orbit import slew_yaw
 from sitl_sim.params import PARAM_TYPE_INT32, PARAM_TYPE_REAL32, ParamSet, ParamSpec
 
 __all__ = [
@@ -223,6 +225,7 @@ class FollowState:
     angle: float | None = None
     course: float | None = None
     yaw: float = math.nan
+    bearing: float = math.nan
     hold: Goal | None = None
 
 
@@ -320,13 +323,14 @@ class FollowTargetFlight(AutopilotBase):
         fs.pos, fs.vel, acc = track_step(fs.pos, fs.vel, clamped, goal_v, goal_a, dt, acc_max, vel_max)
         fs.pos = self._clamp_fence(fs.pos)
         to_t = tp[:2] - pos[:2]
-        yaw_rate = 0.0
+        want, want_rate = fs.yaw, 0.0
         if math.hypot(to_t[0], to_t[1]) > _YAW_MIN_DISTANCE_M:
-            yaw = math.atan2(to_t[1], to_t[0])
-            if math.isfinite(fs.yaw) and dt > 0:
+            bearing = math.atan2(to_t[1], to_t[0])
+            if math.isfinite(fs.bearing) and dt > 0:
                 # The bearing's rate as feed-forward, clamped: a jump (the first look at the target)
                 # is not a fast turn.
-                turn = float(wrap_pi(yaw - fs.yaw)) / dt
-                yaw_rate = min(max(turn, -_YAW_RATE_FF_MAX), _YAW_RATE_FF_MAX)
-            fs.yaw = yaw
-        return SimSetpoint(tuple3(fs.pos), tuple3(fs.vel), tuple3(acc), fs.yaw, yaw_rate)
+                turn = float(wrap_pi(bearing - fs.bearing)) / dt
+                want_rate = min(max(turn, -_YAW_RATE_FF_MAX), _YAW_RATE_FF_MAX)
+            fs.bearing = want = bearing
+        fs.yaw, rate = slew_yaw(fs.yaw, want, want_rate, math.radians(self._p("MPC_YAWRAUTO_MAX")), dt)
+        return SimSetpoint(tuple3(fs.pos), tuple3(fs.vel), tuple3(acc), fs.yaw, rate)

@@ -290,8 +290,13 @@ class ModeMachine(AutopilotBase):
         v_new = v + dv
         ref_new = ref + 0.5 * (v + v_new) * dt
         acc = dv / dt
-        if math.dist(goal.pos_enu, ref_new) < _SNAP_M and math.hypot(*v_new) < _SNAP_M_S:
-            ref_new, v_new, acc = goal.pos_enu.copy(), np.zeros(3), np.zeros(3)
+        # Snap the horizontal and the vertical part each on its own: near the goal the discrete
+        # reference chatters at ±MPC_ACC_HOR, and horizontally that tilts the vehicle to and fro
+        # for as long as a climb to the goal's altitude lasts.
+        for axes in (slice(0, 2), slice(2, 3)):
+            d_ax = goal.pos_enu[axes] - ref_new[axes]
+            if math.hypot(*d_ax) < _SNAP_M and math.hypot(*v_new[axes]) < _SNAP_M_S:
+                ref_new[axes], v_new[axes], acc[axes] = goal.pos_enu[axes], 0.0, 0.0
         self._ref, self._ref_vel = ref_new, v_new
         return ref_new.copy(), v_new.copy(), acc
 

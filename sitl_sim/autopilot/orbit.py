@@ -35,7 +35,9 @@ MAVLink contract implemented here (PX4 v1.14, ``FlightTaskOrbit`` and commander)
   than 2 m off the circle it approaches it again.
 - Yaw: 0 front to the centre, 1 the heading when the command came, 2 uncontrolled
   (held), 3 front along the tangent, 4 from the MANUAL_CONTROL yaw stick (held
-  without one); with the orbit's angular rate as feed-forward where the heading turns.
+  without one); with the orbit's angular rate as feed-forward where the heading turns,
+  and slewed at ``MPC_YAWRAUTO_MAX`` as PX4's (an orbit turning faster leaves the
+  heading behind).
 - ORBIT_EXECUTION_STATUS at 2 Hz while in the mode: the signed radius (positive
   clockwise), MAV_FRAME_GLOBAL, the centre as degE7 and its altitude m AMSL.
 
@@ -73,6 +75,7 @@ __all__ = [
     "orbit_reference",
     "orbit_yaw",
     "sanitize_orbit",
+    "slew_yaw",
 ]
 
 M = mavlink
@@ -160,6 +163,24 @@ def orbit_yaw(behaviour: int, pos_xy: ArrayLike, center_xy: ArrayLike, radius_m:
     return math.atan2(-u[1], -u[0]), rate
 
 
+def slew_yaw(yaw_sp: float, target: float, rate_ff: float, max_rate: float, dt: float) -> tuple[float, float]:
+    """The yaw setpoint moved toward ``target`` at most ``max_rate·dt``: (yaw, rate feed-forward), rad.
+
+    While it keeps up the feed-forward is ``rate_ff`` (the target's own rate), while it
+    slews it is the slew rate. PX4 slews the auto modes' yaw at ``MPC_YAWRAUTO_MAX``: a yaw
+    step the rotors cannot follow would otherwise saturate them (their yaw moment is weak)
+    and cost thrust control. A NaN target (yaw not controlled) passes through.
+    """
+    if math.isnan(target) or math.isnan(yaw_sp):
+        return target, rate_ff
+    d = float(wrap_pi(target - yaw_sp))
+    lim = max_rate * dt
+    if abs(d) <= lim:
+        return target, rate_ff
+    step = math.copysign(lim, d)
+    return float(wrap_pi(yaw_sp + step)), (step / dt if dt > 0 else 0.0)
+
+
 @dataclass
 class OrbitState:
     """The orbit being flown: centre (ENU m), radius m, target and current speed (m/s, ccw +)."""
@@ -172,6 +193,7 @@ class OrbitState:
     circling: bool = False
     speed_now: float = 0.0
     yaw_ref: float = math.nan
+    yaw_sp: float = math.nan
 
 
 class OrbitFlight(AutopilotBase):
@@ -250,7 +272,7 @@ class OrbitFlight(AutopilotBase):
     def _start_orbit(self, st: OrbitState, reason: str) -> None:
         prev = self._orbit if self.mode == ORBIT else None
         self._set_mode(ORBIT, reason)
-        st.yaw_ref = self._yaw_now()
+        st.yaw_ref = st.yaw_sp = self._yaw_now()
         if prev is not None and prev.circling and self._on_circle(st, tolerance=_OFF_CIRCLE_M):
             st.circling, st.speed_now = True, prev.speed_now
         self._orbit = st
@@ -298,6 +320,7 @@ class OrbitFlight(AutopilotBase):
             rate = self._stick_yaw_rate()
             st.yaw_ref = float(wrap_pi(st.yaw_ref + rate * dt))
             yaw = st.yaw_ref
+        yaw, rate = self._orbit_slew(st, yaw, rate, dt)
         return SimSetpoint((float(p_xy[0]), float(p_xy[1]), float(st.center[2])),
                            (float(v_xy[0]), float(v_xy[1]), 0.0), (float(a_xy[0]), float(a_xy[1]), 0.0),
                            yaw, rate)
@@ -311,10 +334,18 @@ class OrbitFlight(AutopilotBase):
                               self._p("MPC_Z_VEL_MAX_UP"), math.atan2(to_c[1], to_c[0]))
         goal = self._goal
         ref, vel, acc = self._follow(goal, s, dt)
+        yaw, rate = self._orbit_slew(st, goal.yaw_enu, 0.0, dt)
         if self._at_goal(goal) and math.dist(s.pos_enu, goal.pos_enu) <= _ON_CIRCLE_M:
             st.circling, st.speed_now = True, 0.0
             self._goal = None
-        return SimSetpoint(tuple3(ref), tuple3(vel), tuple3(acc), goal.yaw_enu)
+        return SimSetpoint(tuple3(ref), tuple3(vel), tuple3(acc), yaw, rate)
+
+    def _orbit_slew(self, st: OrbitState, yaw: float, rate: float, dt: float) -> tuple[float, float]:
+        if math.isnan(st.yaw_sp):
+            st.yaw_sp = self._yaw_now()
+        yaw, rate = slew_yaw(st.yaw_sp, yaw, rate, math.radians(self._p("MPC_YAWRAUTO_MAX")), dt)
+        st.yaw_sp = self._yaw_now() if math.isnan(yaw) else yaw
+        return yaw, rate
 
     def _orbit_status(self, st: OrbitState) -> None:
         if self._now < self._orbit_status_due:
