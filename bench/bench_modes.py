@@ -171,7 +171,7 @@ def main() -> None:
           "angle error mean deg |")
     print("|---|---|---|---|---|---|---|")
     for angle, distance, hz in ((180.0, 3.0, 10.0), (180.0, 3.0, 1.0), (180.0, 5.0, 10.0), (-90.0, 2.0, 10.0),
-                                (0.0, 3.0, 10.0)):
+                                (0.0, 3.0, 10.0), (90.0, 2.0, 10.0), (90.0, 4.0, 10.0)):
         print(follow(angle, distance, hz))
     print("\nPOSCTL, half forward stick (x = 500) for 3 s, then centred\n")
     print("| speed reached m/s | stick shaping asks m/s | stopping distance m | drift in the next 1 s m |")

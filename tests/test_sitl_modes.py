@@ -16,7 +16,9 @@ With pymavlink, vehicle 3 over the GCS link: COMMAND_INT round trips (takeoff, o
 the centre unset and the altitude AMSL, DO_SET_HOME) and the refusals: a positional command
 in a local frame, PX4's NaN-as-integer check, an orbit radius outside the geofence, POSCTL
 without MANUAL_CONTROL and with garbage sticks, a garbage FOLLOW_TARGET.
-The same behaviour in detail, without sockets: tests/test_sitl_modes_lockstep.py.
+The same behaviour in detail, without sockets: tests/test_sitl_modes_lockstep.py. The contract:
+docs/architecture.md, MAVLink contract (orbit, Follow-Me, manual control, commands); the figures
+printed: docs/benchmarks.md, "Orbit, Follow-Me and manual control".
 """
 
 from __future__ import annotations

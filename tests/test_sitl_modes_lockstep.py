@@ -4,7 +4,8 @@ The pure geometry first (``sanitize_orbit``, ``orbit_reference``, ``orbit_yaw``,
 shaping, the target estimate and the follow geometry), then the ``Autopilot`` flying a
 ``LockstepSim`` vehicle at the node's 100 Hz: each mode flown and measured, every refusal
 with its MAV_RESULT and STATUSTEXT, and a fuzz of the new messages. The same flows over
-real MAVLink with MAVSDK are in tests/test_sitl_modes.py.
+real MAVLink with MAVSDK are in tests/test_sitl_modes.py; the contract is docs/architecture.md,
+MAVLink contract (orbit, Follow-Me, manual control, commands).
 """
 
 from __future__ import annotations

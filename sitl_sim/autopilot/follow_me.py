@@ -36,7 +36,8 @@ MAVLink contract implemented here (PX4 v1.14, ``FlightTaskAutoFollowTarget``, it
   ``FLW_TGT_FA``, ``FLW_TGT_RS``, ``FLW_TGT_ALT_M`` and ``FLW_TGT_MAX_VEL``: all here
   with PX4's defaults and ranges.
 
-Units SI; geodetic on the wire, ENU world inside (through ``protocol.frames``).
+Units SI; geodetic on the wire, ENU world inside (through ``protocol.frames``). The
+contract in short: docs/architecture.md, MAVLink contract (Follow-Me).
 """
 
 from __future__ import annotations

@@ -16,7 +16,8 @@ MAVLink contract implemented here (PX4 v1.14 commander):
   to, what HOME_POSITION and GLOBAL_POSITION_INT ``relative_alt`` report and what
   relative mission altitudes are measured from.
 
-Frames: geodetic on the wire (``protocol.frames``), ENU m inside.
+Frames: geodetic on the wire (``protocol.frames``), ENU m inside. See docs/architecture.md,
+MAVLink contract (commands).
 """
 
 from __future__ import annotations

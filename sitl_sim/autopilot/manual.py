@@ -39,7 +39,8 @@ manual flight tasks and the RC-loss failsafe):
   ``MAV_MODE_FLAG_MANUAL_INPUT_ENABLED``, and POSCTL ``GUIDED_ENABLED``, as PX4's.
 
 Units SI (rad, rad/s inside; PX4's degrees in the parameters); ENU world, yaw from east
-counter-clockwise (a clockwise stick is a negative rate).
+counter-clockwise (a clockwise stick is a negative rate). The contract in short:
+docs/architecture.md, MAVLink contract (manual control).
 """
 
 from __future__ import annotations

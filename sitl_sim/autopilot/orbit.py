@@ -41,7 +41,8 @@ MAVLink contract implemented here (PX4 v1.14, ``FlightTaskOrbit`` and commander)
 - ORBIT_EXECUTION_STATUS at 2 Hz while in the mode: the signed radius (positive
   clockwise), MAV_FRAME_GLOBAL, the centre as degE7 and its altitude m AMSL.
 
-Units SI; inside, ENU world (counter-clockwise positive, as seen from above).
+Units SI; inside, ENU world (counter-clockwise positive, as seen from above). The
+contract in short: docs/architecture.md, MAVLink contract (orbit).
 """
 
 from __future__ import annotations
