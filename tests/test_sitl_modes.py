@@ -108,7 +108,7 @@ async def manual_and_orbit(port: int) -> dict[str, Any]:
         await take_off(tel, act)
         # Sticks sent once, then silent: MAVSDK has an input, the vehicle has no RC.
         await man.set_manual_control_input(0.0, 0.0, 0.5, 0.0)
-        await asyncio.sleep(0.7)  # longer than COM_RC_LOSS_T, so that the one input is stale
+        await asyncio.sleep(0.7)  # time passing, not a wait: the one input grows older than COM_RC_LOSS_T
         try:
             await man.start_position_control()
             out["posctl_without_sticks"] = "accepted"
@@ -123,8 +123,8 @@ async def manual_and_orbit(port: int) -> dict[str, Any]:
                 await man.set_manual_control_input(*stick)
                 await asyncio.sleep(0.05)
 
+        await man.set_manual_control_input(*stick)  # sent before the mode change, on the same link
         streamer = asyncio.create_task(stream())
-        await asyncio.sleep(0.2)
         await man.start_position_control()
         await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.POSCTL, 5, "POSCTL")
         heading = await first(tel.subscribe_heading(), lambda h: True, 5, "heading")
