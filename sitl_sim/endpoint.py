@@ -137,6 +137,7 @@ class MavEndpoint:
     vehicle's, stamped on everything sent. ``peer_loss_s``: silence of the pinned
     peer after which another sender may pin the link. ``peer`` is where the link
     sends; ``pinned`` says whether a ground station has been pinned there.
+    ``link_id`` is the vehicle's number of the link (its signing link id too).
     """
 
     def __init__(
@@ -153,6 +154,7 @@ class MavEndpoint:
         peer_loss_s: float = PEER_LOSS_S,
     ) -> None:
         self.name = name
+        self.link_id = link_id
         self.stats = LinkStats()
         self.peer: tuple[str, int] = (resolve_host(remote[0]), int(remote[1]))
         self.pinned = False

@@ -465,11 +465,13 @@ def advance(X: FloatArray, acc: FloatArray, on_ground: BoolArray, cmd: FloatArra
             ref: FloatArray, p: FloatArray, k: int, n_steps: int, ctrl_every: int, batch_every: int,
             contact_every: int, h: float, pos_buf: FloatArray, obstacles: FloatArray, body_radius: float,
             ws: FloatArray, hysteresis: float, hard_landing: float, in_obstacle: BoolArray,
-            deepest: FloatArray, outside: BoolArray, ev: FloatArray) -> tuple[int, bool]:
+            deepest: FloatArray, outside: BoolArray, ev: FloatArray, eff: FloatArray) -> tuple[int, bool]:
     """Run up to ``n_steps`` lockstep physics steps of N vehicles in place, from step count ``k``.
 
     Each step: every ``ctrl_every`` steps eq. (10) and the mixer recompute ``cmd`` for armed
-    rows (0 for disarmed); one ``_step_row`` per vehicle; the position at the step end goes
+    rows (0 for disarmed), each rotor's command times its effectiveness ``eff`` (N, 4): 1 a
+    healthy rotor, 0 a stopped one, in between one that makes only that share of the thrust it
+    is commanded (the mixer does not know); one ``_step_row`` per vehicle; the position at the step end goes
     to ``pos_buf[(k - 1) % batch_every]``; every ``contact_every`` steps obstacle (with
     ``hysteresis`` m to leave) and geofence (``ws`` = min 0:3, max 3:6) contacts are checked.
     While a vehicle is in an obstacle contact, ``deepest[n]`` holds (deepest penetration so
@@ -495,6 +497,8 @@ def advance(X: FloatArray, acc: FloatArray, on_ground: BoolArray, cmd: FloatArra
                     x = X[i]
                     _control_row(x[0:3], x[3:6], acc[i], x, ref[i], p, co, sc)
                     _mix_row(co[0], co[1], co[2], co[3], p, cmd[i])
+                    for j in range(4):
+                        cmd[i, j] *= eff[i, j]
                 else:
                     for j in range(4):
                         cmd[i, j] = 0.0

@@ -292,6 +292,7 @@ class LockstepSim:
                                          cfg.airframe.body_radius_m)[skip:]
         self._X = make_state(self.spawns_enu)
         self._rotor_cmd = np.zeros((n, 4))
+        self._rotor_eff = np.ones((n, 4))
         self._armed = np.zeros(n, dtype=bool)
         self._acc = np.zeros((n, 3))
         self._on_ground = self.spawns_enu[:, 2] <= 0.0
@@ -413,6 +414,30 @@ class LockstepSim:
             self._X[np.ix_(rows, range(18, 22))] = 0.0
         self._armed[rows] = bool(armed)
 
+    def set_rotor_effectiveness(self, idx: object, effectiveness: ArrayLike) -> None:
+        """Set the share of its commanded thrust each rotor of vehicles ``idx`` makes (1 healthy, 0 stopped).
+
+        ``effectiveness`` is (k, 4) or (4,) for all rows, in the airframe's rotor order
+        (``sitl_sim.airframe``), each in [0, 1]. The controller and mixer are not told: a
+        vehicle with a weak or stopped rotor flies on commands meant for a healthy one, as a
+        real one does until its autopilot reacts. Raises ``ValueError`` for values outside
+        [0, 1] (NaN included) or shapes that do not fit.
+        """
+        rows = self._rows(idx)
+        try:
+            eff = np.broadcast_to(np.asarray(effectiveness, dtype=float), (len(rows), 4))
+        except (ValueError, TypeError):
+            raise ValueError(f"effectiveness: shape {np.shape(effectiveness)} does not fit "
+                             f"({len(rows)}, 4)") from None
+        if not np.all((eff >= 0.0) & (eff <= 1.0)):
+            raise ValueError(f"effectiveness {eff.tolist()}: each rotor's must lie in [0, 1]")
+        self._rotor_eff[rows] = eff
+
+    @property
+    def rotor_effectiveness(self) -> FloatArray:
+        """(N, 4) the share of its commanded thrust each rotor makes (``set_rotor_effectiveness``)."""
+        return self._view(self._rotor_eff)
+
     def set_setpoints(self, pos_enu: ArrayLike | None, vel_enu: ArrayLike | None = None,
                       acc_enu: ArrayLike | None = None, yaw_enu: ArrayLike | None = None,
                       yaw_rate_enu: ArrayLike | None = None, idx: object = None,
@@ -499,7 +524,7 @@ class LockstepSim:
                 self._dyn.params, self._k, left, self._ctrl_every, self._batch_every, self._contact_every,
                 self._h, self._pos_buf, self._obstacles.rows, af.body_radius_m, self._ws,
                 _CONTACT_HYSTERESIS_M, self.cfg.hard_landing_m_s, self._in_obstacle, self._deepest,
-                self._outside, self._events)
+                self._outside, self._events, self._rotor_eff)
             self._k += done
             left -= done
             if done and self._k % self._batch_every == 0:

@@ -66,7 +66,7 @@ from protocol.mavlink import SigningKey, mavlink
 from protocol.session import TlsFiles, open_session, session_config
 from protocol.topics import FleetKeys, encode
 from protocol.world import Scenario
-from sitl_sim.autopilot import Autopilot, AutopilotConfig, VehicleSnapshot
+from sitl_sim.autopilot import Autopilot, AutopilotConfig, VehicleSnapshot, passes_link_failure
 from sitl_sim.endpoint import PEER_LOSS_S, LinkStats, MavEndpoint
 from sitl_sim.lockstep import Contact, DetectorModel, LockstepSim, SimConfig
 
@@ -224,6 +224,9 @@ class SitlNode:
         self._pub_track: Any = None
         self._tokens: list[Any] = []
         self._armed = np.zeros(cfg.n_vehicles, dtype=bool)
+        self._rotor_eff = [(1.0, 1.0, 1.0, 1.0)] * cfg.n_vehicles
+        # One seeded stream per vehicle decides which datagrams an intermittent link loses.
+        self._link_rng = [np.random.default_rng([cfg.seed, int(sid)]) for sid in self.sim.sysids]
         self._unix_offset = 0.0
         self._next_track = 0.0
         self._opened = False
@@ -369,19 +372,32 @@ class SitlNode:
                 self._sel.unregister(ep)
                 self._parked.append(key)
                 self.stats.throttled += 1
-            self._handle(ep, self.autopilots[k], msgs)
+            self._handle(ep, k, msgs)
 
-    def _handle(self, ep: MavEndpoint, ap: Autopilot, msgs: list[Any]) -> None:
+    def _lost(self, k: int, ep: MavEndpoint) -> bool:
+        """Whether a datagram on vehicle ``k``'s link ``ep`` is lost to an injected link failure."""
+        p = self.autopilots[k].link_loss[ep.link_id]
+        return p > 0.0 and (p >= 1.0 or self._link_rng[k].random() < p)
+
+    def _send(self, k: int, ep: MavEndpoint, msgs: list[Any]) -> None:
+        for m in msgs:
+            if not self._lost(k, ep):
+                ep.send(m)
+
+    def _handle(self, ep: MavEndpoint, k: int, msgs: list[Any]) -> None:
+        ap = self.autopilots[k]
         self.stats.received += len(msgs)
         now = self.sim.t
         for m in msgs:
+            if self._lost(k, ep) and not passes_link_failure(m):
+                continue
             try:
                 replies = ap.handle(m, now, link=ep)
             except Exception:
                 # One bad message must not stop the fleet; it is logged with its content.
                 log.exception("%s: handling %s failed", ep.name, m)
                 continue
-            ep.send_all(replies)
+            self._send(k, ep, replies)
 
     def _step(self, dt: float) -> None:
         sim = self.sim
@@ -399,15 +415,18 @@ class SitlNode:
         for k, ap in enumerate(self.autopilots):
             out = ap.tick(t, VehicleSnapshot(p_all[k], v_all[k], r_all[k], w_all[k], landed[k], a_all[k]))
             off, gcs = self._links[k]
-            off.send_all(out.messages)
-            gcs.send_all(out.messages)
+            self._send(k, off, out.messages)
+            self._send(k, gcs, out.messages)
             for link, m in ap.pop_directed():
                 # A mission transfer's retries go to the link of its partner only.
                 for ep in (off, gcs) if link is None else (link,):
-                    ep.send(m)
+                    self._send(k, ep, [m])
             if out.armed != self._armed[k]:
                 sim.set_armed(k, out.armed)
                 self._armed[k] = out.armed
+            if out.rotor_effectiveness != self._rotor_eff[k]:
+                sim.set_rotor_effectiveness(k, out.rotor_effectiveness)
+                self._rotor_eff[k] = out.rotor_effectiveness
             sp = out.setpoint
             pos[k], vel[k], acc[k] = sp.pos_enu, sp.vel_enu, sp.acc_enu
             yaw[k], rate[k] = sp.yaw_enu, sp.yaw_rate_enu

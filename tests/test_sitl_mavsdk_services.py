@@ -37,7 +37,7 @@ async def session(port: int) -> dict[str, Any]:
         gps = await first(tel.subscribe_gps_info(), lambda g: True, 5, "gps_info")
         out["gps"] = (gps.num_satellites, gps.fix_type)
         try:
-            await par.get_param_int("SYS_FAILURE_EN")
+            await par.get_param_int("SENS_BOARD_ROT")
         except ParamError as exc:
             out["unknown"] = exc.result
 

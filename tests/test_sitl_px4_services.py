@@ -42,10 +42,10 @@ def _from(sysid: int) -> Any:
 @pytest.mark.timeout(30)
 def test_unknown_parameter_is_answered_by_param_error_as_px4(sitl: SitlProcess) -> None:
     c = sitl.conns[0]
-    c.mav.param_request_read_send(1, 1, b"SYS_FAILURE_EN", -1)
+    c.mav.param_request_read_send(1, 1, b"SENS_BOARD_ROT", -1)
     e = recv_until(c, "PARAM_ERROR", _from(1), timeout=2.0)
     assert e is not None, "no PARAM_ERROR for an unknown name"
-    assert (e.param_id, e.param_index, e.error) == ("SYS_FAILURE_EN", -1, MAV.MAV_PARAM_ERROR_DOES_NOT_EXIST)
+    assert (e.param_id, e.param_index, e.error) == ("SENS_BOARD_ROT", -1, MAV.MAV_PARAM_ERROR_DOES_NOT_EXIST)
     assert (e.target_system, e.target_component) == (c.mav.srcSystem, c.mav.srcComponent)
     c.mav.param_request_read_send(1, 1, b"", 9999)
     e = recv_until(c, "PARAM_ERROR", lambda m: _from(1)(m) and m.param_index == 9999, timeout=2.0)

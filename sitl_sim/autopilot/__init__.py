@@ -26,7 +26,11 @@ state they share (``base``):
   MISSION_ITEM_REACHED, and the uploaded geofence, over the mission protocol's
   state machine (``mission``). ``handle`` takes the link a message came on
   (any token); ``pop_directed`` gives the messages meant for one link only
-  (a transfer's retries), with that token.
+  (a transfer's retries), with that token;
+- ``failures``: MAV_CMD_INJECT_FAILURE (motors, GPS, battery, MAVLink links) and
+  PX4's reactions (failure detector, flight termination, battery, position-loss and
+  ground-station-loss failsafes); the broken rotors reach ``LockstepSim`` through
+  ``TickOutput.rotor_effectiveness``, the broken links the node through ``link_loss``.
 
 Every public name is importable from here (``from sitl_sim.autopilot import X``).
 
@@ -43,6 +47,7 @@ from __future__ import annotations
 from sitl_sim.autopilot.auto_mission import MISSION, MISSION_PARAM_SPECS, MissionFlight, UploadedFence
 from sitl_sim.autopilot.base import AutopilotConfig, LogLine, SimSetpoint, TickOutput, VehicleSnapshot
 from sitl_sim.autopilot.commands import FORCE_MAGIC, CommandHandlers
+from sitl_sim.autopilot.failures import FAILURE_PARAM_SPECS, LINK_COUNT, FailureInjection, passes_link_failure
 from sitl_sim.autopilot.mission import MissionProtocol
 from sitl_sim.autopilot.modes import ModeMachine
 from sitl_sim.autopilot.services import ServiceHandlers
@@ -50,7 +55,9 @@ from sitl_sim.autopilot.telemetry import STREAM_DEFAULT_HZ, TelemetryBuilder
 from sitl_sim.params import ParamSet, default_specs
 
 __all__ = [
+    "FAILURE_PARAM_SPECS",
     "FORCE_MAGIC",
+    "LINK_COUNT",
     "MISSION",
     "MISSION_PARAM_SPECS",
     "STREAM_DEFAULT_HZ",
@@ -62,21 +69,25 @@ __all__ = [
     "TickOutput",
     "UploadedFence",
     "VehicleSnapshot",
+    "passes_link_failure",
 ]
 
 
-class Autopilot(MissionFlight, ModeMachine, CommandHandlers, ServiceHandlers, TelemetryBuilder):
+class Autopilot(FailureInjection, MissionFlight, ModeMachine, CommandHandlers, ServiceHandlers,
+                TelemetryBuilder):
     """PX4-like autopilot of one vehicle (see the module docstring).
 
-    One object: the mission flight, the mode machine, the command handlers and
-    the telemetry builder are mixins over one shared state, so the per-tick path
-    calls each part's methods directly. Without ``params`` the vehicle has the
-    default parameters and those of missions (``MISSION_PARAM_SPECS``).
+    One object: the failures, the mission flight, the mode machine, the command
+    handlers and the telemetry builder are mixins over one shared state, so the
+    per-tick path calls each part's methods directly. Without ``params`` the vehicle
+    has the default parameters and those of missions and failures
+    (``MISSION_PARAM_SPECS``, ``FAILURE_PARAM_SPECS``).
     """
 
     def __init__(self, config: AutopilotConfig, params: ParamSet | None = None) -> None:
         if params is None:
-            params = ParamSet(default_specs(config.sysid, config.takeoff_alt_m) + MISSION_PARAM_SPECS)
+            params = ParamSet(default_specs(config.sysid, config.takeoff_alt_m) + MISSION_PARAM_SPECS
+                              + FAILURE_PARAM_SPECS)
         super().__init__(config, params)
         self._last_tick: float | None = None
 
@@ -88,9 +99,10 @@ class Autopilot(MissionFlight, ModeMachine, CommandHandlers, ServiceHandlers, Te
         self._state = state
         self._update_ground(state, now_s)
         self._check_failsafe(now_s, state)
+        self._failure_tick(now_s, state)
         self._auto_disarm(now_s)
         self._mission_tick(now_s, state)
         sp = self._guidance(state, dt)
         msgs, self._outbox = self._outbox, []
         msgs.extend(self._telemetry(now_s, state))
-        return TickOutput(msgs, self.armed, sp)
+        return TickOutput(msgs, self.motors_on, sp, self.rotor_effectiveness)

@@ -1,7 +1,8 @@
 """What every part of the SITL autopilot shares: the data in and out, the configuration, the base class.
 
 - ``VehicleSnapshot``: the true state of a vehicle, as its estimator would see it (``tick``'s input);
-- ``SimSetpoint``, ``TickOutput``: what ``tick`` hands ``LockstepSim`` and the node;
+- ``SimSetpoint``, ``TickOutput``: what ``tick`` hands ``LockstepSim`` and the node (setpoint,
+  arm state, rotor effectiveness);
 - ``LogLine``: a line for the node's log (everything also sent as STATUSTEXT);
 - ``AutopilotConfig``: the static configuration of one vehicle's autopilot;
 - ``Counters``: what the autopilot received, refused and clamped;
@@ -92,11 +93,17 @@ class SimSetpoint:
 
 
 class TickOutput(NamedTuple):
-    """What ``Autopilot.tick`` returns: messages for every link, arm state, setpoint."""
+    """What ``Autopilot.tick`` returns: messages for every link, arm state, setpoint, rotor effectiveness.
+
+    ``armed`` is whether the motors run (False also while a flight termination holds them
+    off); ``rotor_effectiveness`` the share of its commanded thrust each rotor makes, in the
+    airframe's rotor order (``LockstepSim.set_rotor_effectiveness``; injected motor failures).
+    """
 
     messages: list[Any]
     armed: bool
     setpoint: SimSetpoint
+    rotor_effectiveness: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
 
 
 @dataclass(frozen=True)

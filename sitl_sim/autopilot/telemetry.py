@@ -28,6 +28,8 @@ PX4 behaviour implemented here:
   m/s², FRD, from the simulated acceleration), the body rates (rad/s, FRD), the
   Earth's field (``MAG_FIELD_NED_GAUSS`` turned into the body, gauss) and ISA
   pressure, pressure altitude and temperature at the true altitude.
+- BATTERY_STATUS at 0.5 Hz, and the battery fields of SYS_STATUS, come from the simulated
+  battery of ``sitl_sim.autopilot.failures``, which builds them.
 - Each vehicle's streams run at a phase of its own, as vehicles booted at
   different times do.
 - Frames: every NED/FRD quantity goes through ``protocol.frames``.
@@ -77,6 +79,7 @@ STREAM_DEFAULT_HZ: dict[int, float] = {
     M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
     M.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,
     M.MAVLINK_MSG_ID_HIGHRES_IMU: 0.0,
+    M.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5,
 }
 """Default telemetry rates (Hz) per message id, close to PX4's onboard/normal link profiles.
 
