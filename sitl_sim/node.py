@@ -27,6 +27,12 @@ each ``Autopilot`` is told it (``Autopilot.set_unix_offset``) whenever it change
 The target track (``TargetTrack.t``) is the external tracking system's, so it stays on
 the host's clock without ``clock_offset_s``.
 
+Injected failures (``sitl_sim.autopilot.failures``): a vehicle's ``TickOutput.rotor_effectiveness``
+goes to ``LockstepSim.set_rotor_effectiveness`` whenever it changes, and its ``link_loss``
+decides, datagram by datagram and each way, what a failed link loses (a seeded stream per
+vehicle, from ``seed`` and the sysid). An INJECT_FAILURE of the MAVLink signal and its answer
+always get through (``passes_link_failure``): they stand for PX4's console.
+
 Real time comes before the links: each tick the node reads at most
 ``recv_budget`` datagrams in all and ``link_budget`` from any one link (shared
 fairly among the links that have data), so a flood costs a bounded share of the
@@ -389,7 +395,8 @@ class SitlNode:
         self.stats.received += len(msgs)
         now = self.sim.t
         for m in msgs:
-            if self._lost(k, ep) and not passes_link_failure(m):
+            console = passes_link_failure(m)
+            if not console and self._lost(k, ep):
                 continue
             try:
                 replies = ap.handle(m, now, link=ep)
@@ -397,7 +404,10 @@ class SitlNode:
                 # One bad message must not stop the fleet; it is logged with its content.
                 log.exception("%s: handling %s failed", ep.name, m)
                 continue
-            self._send(k, ep, replies)
+            if console:
+                ep.send_all(replies)
+            else:
+                self._send(k, ep, replies)
 
     def _step(self, dt: float) -> None:
         sim = self.sim

@@ -13,17 +13,33 @@ failures through MAVSDK's failure plugin (native 4.x binding) and pymavlink on i
 
 from __future__ import annotations
 
+import asyncio
 import math
+import time
 from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
 import pytest
+from sitl_helpers import SitlProcess, first, heartbeat_of, recv_until, send_command
 
 from protocol.mavlink import decode_heartbeat, mavlink
 from protocol.world import load_scenario
 from sitl_sim.autopilot import Autopilot, AutopilotConfig, VehicleSnapshot, passes_link_failure
 from sitl_sim.lockstep import LockstepSim, SimConfig
+
+mavsdk_asyncio = pytest.importorskip("mavsdk.asyncio")
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
+from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
+from mavsdk.asyncio.plugins.failure import (  # noqa: E402
+    FailureAsync,
+    FailureError,
+    FailureResult,
+    FailureType,
+    FailureUnit,
+)
+from mavsdk.asyncio.plugins.param import ParamAsync  # noqa: E402
+from mavsdk.asyncio.plugins.telemetry import FixType, FlightMode, TelemetryAsync  # noqa: E402
 
 M = mavlink
 PAPER = load_scenario("paper")
@@ -483,3 +499,205 @@ def test_without_nav_dll_act_the_link_loss_is_only_reported() -> None:
     f.send(_gcs_heartbeat())
     f.step(10.5)
     assert "Connection to ground station lost" in f.texts() and f.ap.mode_name == "AUTO.LOITER"
+
+
+
+# --------------------------------------------------------------------------- a real sitl-sim
+
+
+class Texts:
+    """Every STATUSTEXT a MAVSDK system receives, gathered in the background."""
+
+    def __init__(self, tel: TelemetryAsync) -> None:
+        self.seen: list[str] = []
+        self._task = asyncio.ensure_future(self._gather(tel))
+
+    async def _gather(self, tel: TelemetryAsync) -> None:
+        async for st in tel.subscribe_status_text():
+            self.seen.append(st.text)
+
+    async def wait(self, part: str, timeout: float) -> None:
+        async def scan() -> None:
+            while not any(part in t for t in self.seen):
+                await asyncio.sleep(0.05)
+
+        try:
+            await asyncio.wait_for(scan(), timeout)
+        except TimeoutError:
+            pytest.fail(f"no STATUSTEXT with {part!r} within {timeout} s; saw {self.seen}")
+
+    def close(self) -> None:
+        self._task.cancel()
+
+
+async def _connect(sdk: Mavsdk, port: int, **params: float) -> tuple[Any, TelemetryAsync, Texts]:
+    await sdk.add_any_connection(f"udpin://127.0.0.1:{port}")
+    system = await sdk.first_autopilot(timeout_s=15.0)
+    assert system is not None, "MAVSDK found no autopilot"
+    tel = TelemetryAsync(system)
+    texts = Texts(tel)
+    par = ParamAsync(system)
+    for name, value in params.items():
+        if isinstance(value, int):
+            await par.set_param_int(name, value)
+        else:
+            await par.set_param_float(name, value)
+    await first(tel.subscribe_health(), lambda h: bool(h.is_armable and h.is_local_position_ok), 15, "health")
+    return system, tel, texts
+
+
+async def _take_off(system: Any, tel: TelemetryAsync, alt_m: float) -> None:
+    act = ActionAsync(system)
+    await act.set_takeoff_altitude(alt_m)
+    await act.arm()
+    await act.takeoff()
+    await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD, 20, "Hold after take-off")
+
+
+async def _motor(port: int) -> dict[str, Any]:
+    """MAVSDK's failure plugin stops motor 1 at 5 m: the fall, the tumble and the termination."""
+    out: dict[str, Any] = {}
+    async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as sdk:
+        system, tel, texts = await _connect(sdk, port)
+        fail = FailureAsync(system)
+        try:
+            await fail.inject(FailureUnit.SYSTEM_MOTOR, FailureType.OFF, 1)
+        except FailureError as exc:
+            out["disabled"] = exc.result
+        par = ParamAsync(system)
+        await par.set_param_int("SYS_FAILURE_EN", 1)
+        await par.set_param_int("CBRK_FLIGHTTERM", 0)
+        fail.destroy()
+        fail = FailureAsync(system)  # the plugin keeps what it read of SYS_FAILURE_EN: made anew
+        for unit, ftype in ((FailureUnit.SENSOR_GYRO, FailureType.OFF), (FailureUnit.SYSTEM_MOTOR,
+                                                                          FailureType.GARBAGE)):
+            try:
+                await fail.inject(unit, ftype, 1)
+            except FailureError as exc:
+                out.setdefault("unsupported", []).append(exc.result)
+        await _take_off(system, tel, 5.0)
+        high = await first(tel.subscribe_position(), lambda p: True, 5, "position")
+        tilt = asyncio.ensure_future(first(tel.subscribe_attitude_euler(),
+                                           lambda e: max(abs(e.roll_deg), abs(e.pitch_deg)) > 60.0, 5,
+                                           "a tumble beyond 60 deg"))
+        await fail.inject(FailureUnit.SYSTEM_MOTOR, FailureType.OFF, 1)
+        await texts.wait("Motor failure detected", 3)
+        await texts.wait("Critical failure detected: terminate flight", 5)
+        await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.MANUAL, 5, "terminated (MANUAL)")
+        e = await tilt
+        out["tilt_deg"] = max(abs(e.roll_deg), abs(e.pitch_deg))
+        low = await first(tel.subscribe_position(), lambda p: p.relative_altitude_m < 0.2, 10, "the ground")
+        out["fell_m"] = high.relative_altitude_m - low.relative_altitude_m
+        await fail.inject(FailureUnit.SYSTEM_MOTOR, FailureType.OK, 1)
+        out["ok"] = True
+        texts.close()
+    return out
+
+
+async def _gps(port: int) -> dict[str, Any]:
+    """GPS off at 1.5 m: no fix, then no position and Descend to the ground; GPS OK brings the fix back."""
+    out: dict[str, Any] = {}
+    async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as sdk:
+        system, tel, texts = await _connect(sdk, port, SYS_FAILURE_EN=1, EKF2_NOAID_TOUT=500_000)
+        fail = FailureAsync(system)
+        await _take_off(system, tel, 1.5)
+        await fail.inject(FailureUnit.SENSOR_GPS, FailureType.OFF, 0)
+        gps = await first(tel.subscribe_gps_info(), lambda g: g.fix_type == FixType.NO_FIX, 5, "no fix")
+        out["satellites"] = gps.num_satellites
+        await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.LAND, 5, "Descend (AUTO.LAND)")
+        await texts.wait("no local position", 3)
+        await first(tel.subscribe_armed(), lambda a: not a, 15, "touch-down and disarm")
+        await fail.inject(FailureUnit.SENSOR_GPS, FailureType.OK, 0)
+        await first(tel.subscribe_gps_info(), lambda g: g.fix_type == FixType.FIX_3D, 5, "the fix back")
+        texts.close()
+    return out
+
+
+async def _battery(port: int) -> dict[str, Any]:
+    """A short simulated pack: low in flight; emptied, Land by COM_LOW_BAT_ACT; full once disarmed."""
+    out: dict[str, Any] = {}
+    async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as sdk:
+        system, tel, texts = await _connect(sdk, port, SYS_FAILURE_EN=1, SIM_BAT_DRAIN=2.0,
+                                            SIM_BAT_MIN_PCT=10.0, COM_LOW_BAT_ACT=2, COM_FAIL_ACT_T=0.0)
+        fail = FailureAsync(system)
+        await _take_off(system, tel, 1.5)
+        await texts.wait("Low battery level, return advised", 5)
+        low = await first(tel.subscribe_battery(), lambda b: b.remaining_percent < 11, 5, "battery at 10 %")
+        out["low_pct"] = low.remaining_percent
+        await fail.inject(FailureUnit.SYSTEM_BATTERY, FailureType.OFF, 0)
+        await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.LAND, 5, "Land")
+        await texts.wait("emergency battery level", 3)
+        await first(tel.subscribe_armed(), lambda a: not a, 15, "landed and disarmed")
+        await fail.inject(FailureUnit.SYSTEM_BATTERY, FailureType.OK, 0)
+        full = await first(tel.subscribe_battery(), lambda b: b.remaining_percent > 99, 5, "a full pack")
+        out["full_v"] = full.voltage_v
+        texts.close()
+    return out
+
+
+def _link(sitl: SitlProcess, sysid: int) -> dict[str, Any]:
+    """pymavlink on the GCS link of vehicle ``sysid``: denied, then off, mended, intermittent."""
+    out: dict[str, Any] = {}
+    c = sitl.gcs
+
+    def inject(*p: float) -> int | None:
+        send_command(c, sysid, INJECT, p)
+        ack = recv_until(c, "COMMAND_ACK", lambda m: m.get_srcSystem() == sysid and m.command == INJECT, 2.0)
+        return None if ack is None else int(ack.result)
+
+    def count(seconds: float) -> int:
+        n, end = 0, time.monotonic() + seconds
+        while time.monotonic() < end:
+            m = c.recv_match(blocking=True, timeout=0.05)
+            n += m is not None and m.get_srcSystem() == sysid
+        return n
+
+    assert heartbeat_of(c, sysid, timeout=15) is not None, f"no heartbeat from sysid {sysid}"
+    out["disabled"] = inject(LINK, OFF, 2)
+    c.mav.param_set_send(sysid, 1, b"SYS_FAILURE_EN", 1.0, M.MAV_PARAM_TYPE_REAL32)
+    echo = recv_until(c, "PARAM_VALUE", lambda m: m.get_srcSystem() == sysid, 2.0)
+    assert echo is not None and echo.param_id == "SYS_FAILURE_EN" and echo.param_value != 0
+    out["healthy"] = count(2.0)
+    out["off_ack"] = inject(LINK, OFF, 2)
+    out["off"] = count(2.0)
+    out["mended_ack"] = inject(LINK, OK, 2)  # through the failed link: the console's way in
+    out["mended"] = count(2.0)
+    out["intermittent_ack"] = inject(LINK, INTERMITTENT, 2)
+    out["intermittent"] = count(2.0)
+    # Each way loses half: a request is answered one time in four.
+    answers, end = 0, time.monotonic() + 2.0
+    for _ in range(40):
+        c.mav.param_request_read_send(sysid, 1, b"SYS_FAILURE_EN", -1)
+        answers += recv_until(c, "PARAM_VALUE", lambda m: m.get_srcSystem() == sysid, 0.02) is not None
+    while time.monotonic() < end:
+        answers += recv_until(c, "PARAM_VALUE", lambda m: m.get_srcSystem() == sysid, 0.05) is not None
+    out["answered"] = answers
+    out["last_ack"] = inject(LINK, OK, 2)
+    return out
+
+
+@pytest.mark.timeout(90)
+def test_failures_through_mavsdk_and_pymavlink_on_a_real_sitl_sim() -> None:
+    """Four vehicles of one sitl-sim at once: motor, GPS and battery by MAVSDK, the link by pymavlink."""
+    with SitlProcess(4, listen_offboard=False) as sitl:
+        async def main() -> list[Any]:
+            link = asyncio.get_running_loop().run_in_executor(None, _link, sitl, 4)
+            return list(await asyncio.gather(_motor(sitl.port(0)), _gps(sitl.port(1)), _battery(sitl.port(2)),
+                                             link))
+
+        motor, gps, battery, link = asyncio.run(main())
+
+    # MAVSDK reads SYS_FAILURE_EN itself: DISABLED once it has, the vehicle's DENIED before (pymavlink
+    # below sees the vehicle's answer alone).
+    assert motor["disabled"] in (FailureResult.DISABLED, FailureResult.DENIED)
+    assert motor["unsupported"] == [FailureResult.UNSUPPORTED, FailureResult.UNSUPPORTED]
+    assert motor["fell_m"] > 4.0 and motor["tilt_deg"] > 60.0 and motor["ok"]
+    assert gps["satellites"] == 0
+    assert battery["low_pct"] == pytest.approx(10.0, abs=0.6) and battery["full_v"] == pytest.approx(16.2)
+    assert link["disabled"] == M.MAV_RESULT_DENIED  # SYS_FAILURE_EN 0: the vehicle's own answer
+    assert link["off_ack"] == link["mended_ack"] == link["intermittent_ack"] == M.MAV_RESULT_ACCEPTED
+    assert link["off"] == 0 < link["healthy"]
+    assert link["mended"] > 0.9 * link["healthy"]
+    assert 0.35 < link["intermittent"] / link["healthy"] < 0.65, link
+    assert 2 <= link["answered"] <= 20, link
+    assert link["last_ack"] == M.MAV_RESULT_ACCEPTED

@@ -58,8 +58,9 @@ reactions):
   charge state.
 - MAVLink signal OFF: the link neither sends nor receives; INTERMITTENT: each datagram
   is lost, each way, with probability ``SIM_FAIL_LNK_PCT`` % (a seeded draw of the
-  node's). An INJECT_FAILURE of this unit always gets through, as PX4's console would
-  (the ``failure`` shell command), so a vehicle cut off on every link can be mended.
+  node's). An INJECT_FAILURE of this unit, and its answer, always get through, as PX4's
+  console would (the ``failure`` shell command), so a vehicle cut off on every link can
+  be mended.
   With its ground station silent for ``COM_DL_LOSS_T`` s (no MAV_TYPE_GCS HEARTBEAT)
   the vehicle says "Connection to ground station lost" and runs ``NAV_DLL_ACT`` (0
   none, PX4's default; 1 Hold, 2 Return, 3 Land, 5 terminate, 6 lockdown), never in
