@@ -201,6 +201,9 @@ class VehicleState(_Base, frozen=True):
     """Navigation-function value (eq. 7) of the vehicle's planner, in [0, 1]."""
     setpoint_age_s: float | None = None
     """Seconds since the station last sent this vehicle a set-point; null if it has sent none."""
+    failure: str | None = None
+    """The failure the vehicle reports, which keeps it out of the team: ``"critical"``, ``"emergency"``,
+    ``"flight_termination"`` (its HEARTBEAT's MAV_STATE) or ``"position_lost"``; null if none."""
 
     def __post_init__(self) -> None:
         _finite("t, pos_enu, vel_enu, yaw_enu", self.t, *self.pos_enu, *self.vel_enu, self.yaw_enu)

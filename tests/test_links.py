@@ -24,6 +24,7 @@ from gcs.service.links import (
     LinkReader,
     VehicleLink,
     VehicleSnapshot,
+    reported_failure,
     send_setpoints,
     start_links,
 )
@@ -238,7 +239,9 @@ def test_a_snapshot_carries_every_field() -> None:
     link = VehicleLink(LinkConfig(sysid=4, endpoint=f"udpin:127.0.0.1:{free_port()}"))
     try:
         values = {"sysid": 4, "link_up": True, "discovered": True, "last_heartbeat_s": 12.5,
-                  "mode": "OFFBOARD", "armed": True, "landed_state": "in_air", "pos_enu": (1.0, 2.0, 3.0),
+                  "mode": "OFFBOARD", "armed": True, "landed_state": "in_air",
+                  "system_status": mavlink.MAV_STATE_ACTIVE, "position_lost": True,
+                  "pos_enu": (1.0, 2.0, 3.0),
                   "vel_enu": (0.1, 0.2, 0.3), "pos_time_s": 12.0, "q_enu_flu": (1.0, 0.0, 0.0, 0.0),
                   "yaw_enu": 0.5, "statustext": ("hello",), "rejected_packets": 0, "bad_packets": 2,
                   "link_losses": 1, "clock_offset_s": 5.0}
@@ -348,6 +351,43 @@ def test_several_frames_and_broken_frames_in_datagrams(raw_vehicle: RawVehicle) 
     stats = link.stats()
     assert stats.bad_crc == 1 and stats.truncated >= 1 and stats.dropped >= 3   # the CRC, then both halves
     assert snap.bad_packets == stats.dropped and stats.messages == 5
+
+
+def test_the_failures_a_vehicle_reports_reach_the_snapshot(raw_vehicle: RawVehicle) -> None:
+    """PX4's MAV_STATE in the HEARTBEAT (CRITICAL in a failsafe, FLIGHT_TERMINATION) and a position
+    that stops while the autopilot still speaks (PX4 sends none while its estimate is invalid) are
+    failures; a stall of everything is no position loss, and a position back ends it."""
+    link, reader, mav, send, _ = raw_vehicle
+
+    def heartbeat(state: int) -> bytes:
+        return bytes(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, state, 3).pack(mav))
+
+    def attitude() -> bytes:
+        return bytes(mavlink.MAVLink_attitude_quaternion_message(10, 1.0, 0.0, 0.0, 0.0, 0, 0, 0).pack(mav))
+
+    def position() -> bytes:
+        return bytes(mavlink.MAVLink_local_position_ned_message(10, 1, 2, -1, 0, 0, 0).pack(mav))
+
+    camera = mavlink.MAVLink(None, srcSystem=1, srcComponent=100)  # its frames are not the autopilot's
+
+    def failure_after(data: bytes) -> str | None:
+        send(data)
+        seen = link.snapshot().statustext
+        send(bytes(mavlink.MAVLink_statustext_message(6, b"mark", 0, 0).pack(camera)))
+        wait_for(lambda: (reader.poll(), link.snapshot().statustext != seen)[1], 5, what="the frames read")
+        return reported_failure(link.snapshot())
+
+    assert failure_after(heartbeat(mavlink.MAV_STATE_CRITICAL)) == "critical"
+    assert failure_after(heartbeat(mavlink.MAV_STATE_FLIGHT_TERMINATION)) == "flight_termination"
+    assert failure_after(heartbeat(mavlink.MAV_STATE_ACTIVE)) is None
+    assert failure_after(position()) is None
+    t0 = time.monotonic()
+    wait_for(lambda: time.monotonic() - t0 > 1.2, 5, what="a stall longer than position_loss_s")
+    assert failure_after(attitude()) is None, "the first frames after a stall are no position loss"
+    for _ in range(8):
+        assert failure_after(attitude()) is None  # ten frames of the autopilot, none a position
+    assert failure_after(attitude()) == "position_lost" and link.snapshot().position_lost
+    assert failure_after(position()) is None and not link.snapshot().position_lost
 
 
 def test_a_zero_attitude_quaternion_is_counted_not_raised(raw_vehicle: RawVehicle) -> None:

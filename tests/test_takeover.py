@@ -85,6 +85,8 @@ class ScriptedVehicle:
         self.conn = connect(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1)
         self.starts = dict(starts)
         self.armed, self.mode, self.landed, self.alt_m = armed, mode, landed, alt_m
+        self.state = M.MAV_STATE_ACTIVE
+        """The MAV_STATE its heartbeats say (PX4: CRITICAL while a failsafe acts)."""
         self.commands: list[tuple[float, int, tuple[float, ...]]] = []
         """Each COMMAND_LONG received but SET_MESSAGE_INTERVAL: (time since start, command, params)."""
         self.sent: list[tuple[float, str]] = []
@@ -128,7 +130,7 @@ class ScriptedVehicle:
         if kind == "HEARTBEAT":
             base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (M.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
             mav.heartbeat_send(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, base, px4_custom_mode(*self.mode),
-                               M.MAV_STATE_ACTIVE)
+                               self.state)
         elif kind == "LOCAL_POSITION_NED":
             mav.local_position_ned_send(int(1e3 * now), 1.0, 2.0, -self.alt_m, 0.0, 0.0, 0.0)
         else:
@@ -288,6 +290,31 @@ def test_a_vehicle_on_the_ground_is_armed_and_taken_off(take_over: Any, armed: b
     else:
         assert [p[0] for _, p in arms] == [1.0] and arms[0][0] < takeoffs[0][0]
     assert {(int(p[1]), int(p[2])) for _, p in v.got(M.MAV_CMD_DO_SET_MODE)} == {OFFBOARD}
+
+
+@pytest.mark.timeout(30)
+def test_a_vehicle_reporting_a_failure_leaves_the_team_and_is_left_alone_until_it_clears(
+        take_over: Any, caplog: pytest.LogCaptureFixture) -> None:
+    """PX4's HEARTBEAT says MAV_STATE_CRITICAL while a failsafe acts, FLIGHT_TERMINATION once it
+    terminated: the station drops such a vehicle in the tick it hears it, whatever its mode, and
+    neither streams to it nor brings it up until it reports no failure."""
+    with caplog.at_level(logging.INFO, logger="gcs.service.bringup"):
+        fleet, link, v = take_over(ORDERS["heartbeat first, landed state 1 s late"], armed=True,
+                                   mode=OFFBOARD, landed=M.MAV_LANDED_STATE_IN_AIR, alt_m=2.5)
+        wait_for(lambda: _active(fleet, link), 15, interval=0.02, what="the vehicle in the team")
+        for state, name in ((M.MAV_STATE_CRITICAL, "critical"), (M.MAV_STATE_FLIGHT_TERMINATION,
+                                                                  "flight termination")):
+            v.state = state
+            wait_for(lambda: not _active(fleet, link), 3, interval=0.02, what=f"{name}: out of the team")
+            assert fleet.streaming({1: link.snapshot()}) == []
+            modes = len(v.got(M.MAV_CMD_DO_SET_MODE))
+            t0 = time.monotonic()
+            wait_for(lambda t0=t0: time.monotonic() - t0 > 2.0, 3, what="two heartbeats")
+            assert not _active(fleet, link) and len(v.got(M.MAV_CMD_DO_SET_MODE)) == modes
+            assert f"vehicle 1: reports {name} (MAV_STATE_" in caplog.text
+            v.state = M.MAV_STATE_ACTIVE
+            wait_for(lambda: _active(fleet, link), 10, interval=0.02, what="back in the team")
+        assert "vehicle 1: reports no failure any more" in caplog.text
 
 
 # --------------------------------------------------------------------------- persistence: the fusion

@@ -2,10 +2,16 @@
 
 Each vehicle has a bring-up sequencer on a thread of its own: arm, take off, let
 the loop stream setpoints, then ask for OFFBOARD through the command protocol
-(ACK with retries), and start over whenever the vehicle drops out of offboard
-or loses its link. Commands block for their exchange, so they never run on the
-loop's thread; the loop learns what a sequencer reached from ``Fleet``
+(ACK with retries), and start over whenever the vehicle drops out of offboard,
+loses its link or reports a failure. Commands block for their exchange, so they never
+run on the loop's thread; the loop learns what a sequencer reached from ``Fleet``
 (``streaming``, ``active``) and tells it what the tick saw (``notice``).
+
+Reported failures (``gcs.service.links.reported_failure``): a vehicle whose HEARTBEAT says
+MAV_STATE_CRITICAL, EMERGENCY or FLIGHT_TERMINATION (PX4: a failsafe acting, a flight
+terminated) or whose position stopped while its autopilot speaks leaves the team in the tick
+that sees it, whatever its mode, and is neither streamed to nor brought up again until it
+reports none: a vehicle PX4 is saving is not taken back from its failsafe.
 
 Take-over: a ground station may start against a team already flying (a restarted
 ``gcs serve``), and a vehicle's first message may be any of its streams. So before
@@ -32,7 +38,8 @@ import threading
 import time
 from collections.abc import Callable, Collection, Mapping, Sequence
 
-from gcs.service.links import VehicleLink, VehicleSnapshot
+from gcs.service.links import VehicleLink, VehicleSnapshot, reported_failure
+from protocol.mavlink import mavlink
 
 __all__ = ["Fleet"]
 
@@ -66,6 +73,7 @@ class _Vehicle:
         self.active = threading.Event()   # in OFFBOARD under our setpoints: part of the team
         self.done = threading.Event()     # mission over for this vehicle: landing, never brought up again
         self.dropped = threading.Event()  # the loop saw it leave OFFBOARD or lose its link (or it is done)
+        self.failure: str | None = None   # the failure it reports, as the loop last saw it
         self.thread: threading.Thread | None = None
 
 
@@ -108,20 +116,32 @@ class Fleet:
         return {v.sysid: v.link for v in self._vehicles if not v.done.is_set()}
 
     def streaming(self, snaps: Mapping[int, VehicleSnapshot]) -> list[int]:
-        """Vehicles hovering for the loop's setpoints (``snaps``: this tick's, by sysid), link up."""
+        """Vehicles hovering for the loop's setpoints (``snaps``: this tick's, by sysid), fit to fly."""
         return [v.sysid for v in self._vehicles
-                if v.ready.is_set() and not v.done.is_set() and snaps[v.sysid].link_up]
+                if v.ready.is_set() and not v.done.is_set() and _fit(snaps[v.sysid])]
 
     def active(self, snaps: Mapping[int, VehicleSnapshot]) -> list[int]:
-        """Vehicles in OFFBOARD under the loop's setpoints, link up: the team."""
+        """Vehicles in OFFBOARD under the loop's setpoints, link up, no failure reported: the team."""
         return [v.sysid for v in self._vehicles
-                if v.active.is_set() and not v.done.is_set() and snaps[v.sysid].link_up]
+                if v.active.is_set() and not v.done.is_set() and _fit(snaps[v.sysid])]
 
     def notice(self, snaps: Mapping[int, VehicleSnapshot]) -> None:
-        """Wake the sequencer of each team member that this tick saw out of OFFBOARD or off its link."""
+        """Wake the sequencer of each team member this tick saw out of OFFBOARD, off its link or failed.
+
+        A failure a vehicle starts or stops reporting is logged here, once.
+        """
         for v in self._vehicles:
             s = snaps[v.sysid]
-            if v.active.is_set() and (s.mode != "OFFBOARD" or not s.link_up):
+            failure = reported_failure(s)
+            if failure != v.failure:
+                if failure is not None:
+                    log.warning("vehicle %d: reports %s (%s, mode %s, %s): out of the team while it does",
+                                v.sysid, failure.replace("_", " "), _state_name(s.system_status), s.mode,
+                                "armed" if s.armed else "disarmed")
+                else:
+                    log.info("vehicle %d: reports no failure any more", v.sysid)
+                v.failure = failure
+            if v.active.is_set() and (s.mode != "OFFBOARD" or not s.link_up or failure is not None):
                 v.dropped.set()
 
     # ------------------------------------------------------------------ landing
@@ -155,6 +175,16 @@ def _wait(cond: Callable[[], bool], timeout_s: float, stop: threading.Event) -> 
             return False
         stop.wait(0.05)
     return False
+
+
+def _fit(s: VehicleSnapshot) -> bool:
+    """Link up and no failure reported: a vehicle the station may fly."""
+    return s.link_up and reported_failure(s) is None
+
+
+def _state_name(system_status: int) -> str:
+    entry = mavlink.enums["MAV_STATE"].get(system_status)
+    return entry.name if entry is not None else f"MAV_STATE {system_status}"
 
 
 def _known(s: VehicleSnapshot) -> bool:
@@ -270,7 +300,7 @@ def _bring_up(v: _Vehicle, stop: threading.Event) -> None:
     """Take over or take off, then hand over to offboard; again whenever the vehicle drops out."""
     link = v.link
     while not stop.is_set() and not v.done.is_set():
-        if not link.wait_until(lambda s: s.link_up, 0.5):
+        if not link.wait_until(_fit, 0.5):
             continue
         snap = link.snapshot()
         if snap.mode == "OFFBOARD" and snap.armed:
@@ -304,15 +334,20 @@ def _bring_up(v: _Vehicle, stop: threading.Event) -> None:
         # loop. The check once a second covers a loop that is not running.
         while not stop.is_set() and not v.done.is_set():
             s = link.snapshot()
-            if s.mode != "OFFBOARD" or not s.link_up:
+            if s.mode != "OFFBOARD" or not _fit(s):
                 break
             if v.dropped.wait(1.0):
                 v.dropped.clear()
         if v.done.is_set():
             break
         if not stop.is_set():
-            log.warning("vehicle %d: left offboard (%s); leaving the formation", v.sysid,
-                        link.snapshot().mode)
+            s = link.snapshot()
+            failure = reported_failure(s)
+            if failure is not None:
+                log.warning("vehicle %d: %s (mode %s); leaving the formation", v.sysid,
+                            failure.replace("_", " "), s.mode)
+            else:
+                log.warning("vehicle %d: left offboard (%s); leaving the formation", v.sysid, s.mode)
         v.active.clear()
         v.ready.clear()
 
@@ -325,6 +360,13 @@ def _land(v: _Vehicle) -> None:
     v.ready.clear()
     snap = v.link.snapshot()
     if not snap.link_up or not snap.armed:
+        return
+    failure = reported_failure(snap)
+    if failure is not None:
+        # Its autopilot is saving it (a failsafe, a termination): a LAND would override that.
+        log.info("vehicle %d: reports %s: left to its autopilot, not commanded to land", v.sysid,
+                 failure.replace("_", " "))
+        v.link.wait_until(lambda s: not s.armed or not s.link_up, _LAND_TIMEOUT_S)
         return
     out = v.link.land()
     log.info("vehicle %d: land %s", v.sysid, out.name)

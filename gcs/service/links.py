@@ -3,8 +3,10 @@
 Each ``VehicleLink`` owns a pymavlink connection and keeps a snapshot of what the
 vehicle says (HEARTBEAT, LOCAL_POSITION_NED, ATTITUDE_QUATERNION,
 EXTENDED_SYS_STATE), queues COMMAND_ACKs for the command protocol and notices
-link loss after ``link_loss_s`` with no frame from its autopilot. Telemetry is converted to
-ENU at this edge through ``protocol.frames``.
+link loss after ``link_loss_s`` with no frame from its autopilot, and position loss after
+``position_loss_s`` of other frames with no LOCAL_POSITION_NED (PX4 sends none while its
+estimate is invalid). ``reported_failure`` reads from a snapshot the failure a vehicle
+reports. Telemetry is converted to ENU at this edge through ``protocol.frames``.
 
 Reading: the UDP links of a fleet are read by one ``LinkReader``. While a loop
 calls ``LinkReader.poll`` every tick, that call drains every link on the loop's
@@ -109,6 +111,7 @@ __all__ = [
     "VehicleSnapshot",
     "endpoint_report",
     "open_links",
+    "reported_failure",
     "send_setpoints",
     "start_links",
 ]
@@ -139,6 +142,9 @@ _HEARTBEAT_PERIOD_S = 1.0
 """The ground station's own HEARTBEAT to each vehicle, 1 Hz as MAVLink's heartbeat protocol asks."""
 """A link asks its vehicle's clock this often (s), as PX4's own TIMESYNC does."""
 _TIMESYNC_MATCH_S = 3.0
+_POSITION_LOSS_FRAMES = 10
+"""Frames of the autopilot, none a position, that make a silence of positions a position loss: after a
+stall, the burst of what was delayed holds a position (the densest stream) among its first few frames."""
 """An answer counts only for a request sent at most this long ago (s); round trips over 1 s are
 rejected by the estimator anyway."""
 
@@ -160,6 +166,9 @@ class LinkConfig:
     """Rate asked for ATTITUDE_QUATERNION and ATTITUDE: only the published state (10 Hz) uses them."""
     clock_sync: bool = True
     """Estimate the vehicle's clock offset (TIMESYNC at 1 Hz, SYSTEM_TIME); False sends no TIMESYNC."""
+    position_loss_s: float = 1.0
+    """No LOCAL_POSITION_NED for this long while other frames of the autopilot arrive (at least
+    ``_POSITION_LOSS_FRAMES``): position lost."""
 
 
 @dataclass
@@ -230,6 +239,10 @@ class VehicleSnapshot(msgspec.Struct, frozen=True):
     mode: str = "UNKNOWN"
     armed: bool = False
     landed_state: str = "undefined"
+    system_status: int = mavlink.MAV_STATE_UNINIT
+    """The HEARTBEAT's MAV_STATE (PX4: CRITICAL in a failsafe, FLIGHT_TERMINATION once terminated)."""
+    position_lost: bool = False
+    """No LOCAL_POSITION_NED for ``LinkConfig.position_loss_s`` while the autopilot kept speaking."""
     pos_enu: tuple[float, float, float] | None = None
     vel_enu: tuple[float, float, float] | None = None
     pos_time_s: float | None = None
@@ -244,6 +257,28 @@ class VehicleSnapshot(msgspec.Struct, frozen=True):
     link_losses: int = 0
     clock_offset_s: float | None = None
     """The vehicle's Unix clock minus the station's, s (positive: ahead); None until estimated."""
+
+
+_FAILED_STATES = {
+    mavlink.MAV_STATE_CRITICAL: "critical",
+    mavlink.MAV_STATE_EMERGENCY: "emergency",
+    mavlink.MAV_STATE_FLIGHT_TERMINATION: "flight_termination",
+}
+
+
+def reported_failure(s: VehicleSnapshot) -> str | None:
+    """The failure a vehicle reports, or None.
+
+    ``"flight_termination"``, ``"emergency"``, ``"critical"`` (its HEARTBEAT's MAV_STATE: PX4
+    says CRITICAL while a failsafe acts) or ``"position_lost"``; only while its link is up (a
+    lost link is a failure of its own, ``link_up``).
+    """
+    if not s.link_up:
+        return None
+    state = _FAILED_STATES.get(s.system_status)
+    if state is not None:
+        return state
+    return "position_lost" if s.position_lost else None
 
 
 class _PinnedPeer:
@@ -331,6 +366,7 @@ class VehicleLink:
         self._next_timesync = -float("inf")
         self._next_heartbeat = -float("inf")
         self._heard_s = -float("inf")  # the last frame of the vehicle's autopilot (``clock``)
+        self._frames_since_pos = 0   # frames of the autopilot since its last LOCAL_POSITION_NED
         self._tells_time = False   # a SYSTEM_TIME with a Unix time came
         if shared is not None:
             shared._add(self)
@@ -517,6 +553,16 @@ class VehicleLink:
             self._base = replace(s, link_up=False, link_losses=s.link_losses + 1)
             self._version += 1
             self._changed.notify_all()
+        elif s.link_up and not s.position_lost and self._pos_time_s is not None and \
+                self._frames_since_pos >= _POSITION_LOSS_FRAMES and \
+                self._heard_s - self._pos_time_s > self.cfg.position_loss_s:
+            # Measured by the autopilot's other frames, not the clock: a stalled link (or station)
+            # delays positions and everything else alike, and is no position loss.
+            log.warning("vehicle %d: position lost (no LOCAL_POSITION_NED for %.1f s while its autopilot "
+                        "speaks)", self.cfg.sysid, self.cfg.position_loss_s)
+            self._base = replace(s, position_lost=True)
+            self._version += 1
+            self._changed.notify_all()
 
     # ------------------------------------------------------------------ reading
 
@@ -658,6 +704,7 @@ class VehicleLink:
             # in a row go missing about once in two minutes, while 30 position frames a second
             # still arrive.
             self._heard_s = now
+            self._frames_since_pos += 1
         if kind == "COMMAND_ACK":
             self._acks.put(msg)
             return
@@ -666,6 +713,10 @@ class VehicleLink:
                 self._pos_enu = ned_to_enu_xyz(msg.x, msg.y, msg.z)
                 self._vel_enu = ned_to_enu_xyz(msg.vx, msg.vy, msg.vz)
                 self._pos_time_s = now
+                self._frames_since_pos = 0
+                if self._base.position_lost:
+                    log.info("vehicle %d: position back", self.cfg.sysid)
+                    self._base = replace(self._base, position_lost=False)
             elif kind == "ATTITUDE_QUATERNION":
                 if self._euler_wanted:
                     # The quaternion flows: ATTITUDE (the fallback for yaw) is not needed any more.
@@ -687,7 +738,7 @@ class VehicleLink:
                     log.info("vehicle %d: link up (%s)", self.cfg.sysid, hb.mode)
                     self._request_telemetry()
                 self._base = replace(s, link_up=True, discovered=True, last_heartbeat_s=now, mode=hb.mode,
-                                     armed=hb.armed)
+                                     armed=hb.armed, system_status=hb.system_status)
             elif kind == "EXTENDED_SYS_STATE":
                 self._base = replace(self._base,
                                      landed_state=_LANDED_STATES.get(msg.landed_state, "undefined"))

@@ -74,7 +74,7 @@ from gcs.core.planner import PlannerOutput
 from gcs.core.station import BATCH_HZ, RATE_BURST, RATE_HEADROOM, GroundStation, StationState, StationStep
 from gcs.core.timesync import BatchMapper
 from gcs.service.bringup import Fleet
-from gcs.service.links import LinkReader, VehicleSnapshot, send_setpoints
+from gcs.service.links import LinkReader, VehicleSnapshot, reported_failure, send_setpoints
 from protocol.mavlink import SetpointBatch, mavlink
 from protocol.topics import CountBatch, Detection, FleetKeys, Formation, TargetTrack, VehicleState, encode
 
@@ -835,4 +835,5 @@ def _state_payload(t: float, snap: VehicleSnapshot, step: StationStep | None, ac
         in_formation=bool(step and step.in_formation.get(snap.sysid, False)) and active,
         goal_enu=goal, phi=step.phi.get(snap.sysid) if step else None,
         setpoint_age_s=None if setpoint_age_s is None else round(setpoint_age_s, 3),
+        failure=reported_failure(snap),
     )
