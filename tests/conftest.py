@@ -40,7 +40,8 @@ OFFLINE_MODULES = frozenset({
     "test_sitl_lockstep", "test_sitl_target", "test_station",
 })
 MISSION_MODULES = frozenset({
-    "test_e2e_demo", "test_e2e_impaired", "test_e2e_mavproxy", "test_e2e_netns", "test_e2e_vehicle_loss",
+    "test_e2e_demo", "test_e2e_failure", "test_e2e_impaired", "test_e2e_mavproxy", "test_e2e_netns",
+    "test_e2e_vehicle_loss",
     "test_router_loss", "test_sitl_cli",
 })
 NICE = {"mission": 0, "realtime": 5, "offline": 10}

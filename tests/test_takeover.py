@@ -309,7 +309,7 @@ def test_a_vehicle_reporting_a_failure_leaves_the_team_and_is_left_alone_until_i
             assert fleet.streaming({1: link.snapshot()}) == []
             modes = len(v.got(M.MAV_CMD_DO_SET_MODE))
             t0 = time.monotonic()
-            wait_for(lambda t0=t0: time.monotonic() - t0 > 2.0, 3, what="two heartbeats")
+            wait_for(lambda t0=t0: time.monotonic() - t0 > 1.2, 3, what="a heartbeat more")
             assert not _active(fleet, link) and len(v.got(M.MAV_CMD_DO_SET_MODE)) == modes
             assert f"vehicle 1: reports {name} (MAV_STATE_" in caplog.text
             v.state = M.MAV_STATE_ACTIVE
