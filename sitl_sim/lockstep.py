@@ -5,7 +5,9 @@ No sockets and no wall clock: ``LockstepSim.step(dt)`` advances the true state b
 integrates all N vehicles at once; every ``physics_hz / control_hz`` steps the onboard
 geometric controller (eq. 10, ``sitl_sim.controller``) recomputes thrust and moments
 from the held setpoints. Detector counts (eq. 1) are integrated at physics rate and
-closed into batches at ``batch_hz``; vehicle–obstacle and geofence contacts are checked
+closed into batches at ``batch_hz``; each rotor makes the share ``set_rotor_effectiveness``
+gives it of the thrust the mixer commands (1 healthy: injected motor failures, which the
+controller is not told of); vehicle–obstacle and geofence contacts are checked
 at ``contact_hz`` (an obstacle contact is reported when it starts and, with its deepest
 penetration sampled at that rate, when it ends) and hard touch-downs at physics rate.
 
