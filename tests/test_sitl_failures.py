@@ -686,6 +686,11 @@ def test_failures_through_mavsdk_and_pymavlink_on_a_real_sitl_sim() -> None:
                                              link))
 
         motor, gps, battery, link = asyncio.run(main())
+    share = link["intermittent"] / link["healthy"]
+    print(f"FAILURES motor: fell {motor['fell_m']:.2f} m, tumbled to {motor['tilt_deg']:.0f} deg; battery "
+          f"low at {battery['low_pct']:.0f} %; link: {link['healthy']} messages in 2 s healthy, "
+          f"{link['off']} off, {link['mended']} mended, {link['intermittent']} intermittent ({share:.0%}), "
+          f"{link['answered']} of 40 requests answered")
 
     # MAVSDK reads SYS_FAILURE_EN itself: DISABLED once it has, the vehicle's DENIED before (pymavlink
     # below sees the vehicle's answer alone).
