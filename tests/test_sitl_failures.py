@@ -554,7 +554,7 @@ async def _take_off(system: Any, tel: TelemetryAsync, alt_m: float) -> None:
     await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD, 20, "Hold after take-off")
 
 
-async def _motor(port: int) -> dict[str, Any]:
+async def _mavsdk_motor(port: int) -> dict[str, Any]:
     """MAVSDK's failure plugin stops motor 1 at 5 m: the fall, the tumble and the termination."""
     out: dict[str, Any] = {}
     async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as sdk:
@@ -594,7 +594,7 @@ async def _motor(port: int) -> dict[str, Any]:
     return out
 
 
-async def _gps(port: int) -> dict[str, Any]:
+async def _mavsdk_gps(port: int) -> dict[str, Any]:
     """GPS off at 1.5 m: no fix, then no position and Descend to the ground; GPS OK brings the fix back."""
     out: dict[str, Any] = {}
     async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as sdk:
@@ -613,7 +613,7 @@ async def _gps(port: int) -> dict[str, Any]:
     return out
 
 
-async def _battery(port: int) -> dict[str, Any]:
+async def _mavsdk_battery(port: int) -> dict[str, Any]:
     """A short simulated pack: low in flight; emptied, Land by COM_LOW_BAT_ACT; full once disarmed."""
     out: dict[str, Any] = {}
     async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as sdk:
@@ -635,7 +635,7 @@ async def _battery(port: int) -> dict[str, Any]:
     return out
 
 
-def _link(sitl: SitlProcess, sysid: int) -> dict[str, Any]:
+def _pymavlink_link(sitl: SitlProcess, sysid: int) -> dict[str, Any]:
     """pymavlink on the GCS link of vehicle ``sysid``: denied, then off, mended, intermittent."""
     out: dict[str, Any] = {}
     c = sitl.gcs
@@ -681,9 +681,9 @@ def test_failures_through_mavsdk_and_pymavlink_on_a_real_sitl_sim() -> None:
     """Four vehicles of one sitl-sim at once: motor, GPS and battery by MAVSDK, the link by pymavlink."""
     with SitlProcess(4, listen_offboard=False) as sitl:
         async def main() -> list[Any]:
-            link = asyncio.get_running_loop().run_in_executor(None, _link, sitl, 4)
-            return list(await asyncio.gather(_motor(sitl.port(0)), _gps(sitl.port(1)), _battery(sitl.port(2)),
-                                             link))
+            link = asyncio.get_running_loop().run_in_executor(None, _pymavlink_link, sitl, 4)
+            return list(await asyncio.gather(_mavsdk_motor(sitl.port(0)), _mavsdk_gps(sitl.port(1)),
+                                             _mavsdk_battery(sitl.port(2)), link))
 
         motor, gps, battery, link = asyncio.run(main())
     share = link["intermittent"] / link["healthy"]
