@@ -75,6 +75,14 @@ reactions):
   failure is detected or the flight terminated, battery at critical and below; the
   pre-arm bit with any of them.
 
+Beyond PX4 v1.14's SITL, which answers them UNSUPPORTED or lets them do nothing: a SLOW
+motor (a degraded rotor, through the rotor effectiveness) and the MAVLink signal (the
+links themselves), so that what a ground station does about a weak vehicle or a lost link
+can be flown; and the motor OFF stops the rotor in the physics, as Gazebo's motor-failure
+plugin does, where PX4's own injector only silences the ESC report (PX4's removal of a
+failed motor from the allocation, ``CA_FAILURE_MODE`` 1, is not modelled). A simulated
+receiver has no STUCK or WRONG fix, nor a battery that reads disconnected (PX4 main's OFF).
+
 Units: SI inside, PX4's units in parameters (degrees, µs, shares). Frames: roll and
 pitch for the failure detector are PX4's (FRD body in NED), from ``protocol.frames``.
 """
