@@ -80,8 +80,9 @@ motor (a degraded rotor, through the rotor effectiveness) and the MAVLink signal
 links themselves), so that what a ground station does about a weak vehicle or a lost link
 can be flown; and the motor OFF stops the rotor in the physics, as Gazebo's motor-failure
 plugin does, where PX4's own injector only silences the ESC report (PX4's removal of a
-failed motor from the allocation, ``CA_FAILURE_MODE`` 1, is not modelled). A simulated
-receiver has no STUCK or WRONG fix, nor a battery that reads disconnected (PX4 main's OFF).
+failed motor from the allocation, ``CA_FAILURE_MODE`` 1, is not modelled). Not modelled
+either, so UNSUPPORTED: GPS STUCK and WRONG, and the other sensors (PX4 v1.14's SITL breaks
+the IMU, magnetometer and barometer too; nothing here reads them).
 
 Units: SI inside, PX4's units in parameters (degrees, µs, shares). Frames: roll and
 pitch for the failure detector are PX4's (FRD body in NED), from ``protocol.frames``.
