@@ -67,10 +67,11 @@ reactions):
   Land; "Data link regained" when it hears one again. In OFFBOARD the setpoints stop
   with the link, so the offboard-loss failsafe (``COM_OF_LOSS_T``, ``COM_OBL_ACT``)
   acts first.
-- Failsafe actions other than warnings, lockdown and termination enter Hold for
-  ``COM_FAIL_ACT_T`` s first ("Failsafe activated: entering Hold for N seconds"), as
-  PX4's; while one holds, HEARTBEAT says ``MAV_STATE_CRITICAL``. Without a position,
-  Hold, Return and Land become Descend. A mode the operator commands ends it.
+- A Return or Land failsafe enters Hold for ``COM_FAIL_ACT_T`` s first ("Failsafe
+  activated: entering Hold for N seconds"), as PX4's, unless one beyond Hold is under way
+  already; while a failsafe acts (its hold included) HEARTBEAT says ``MAV_STATE_CRITICAL``.
+  Without a position, Hold, Return and Land become Descend. A mode the operator commands,
+  or the disarm, ends it.
 - SYS_STATUS health: GPS unhealthy while the GPS is off, motor outputs while a motor
   failure is detected or the flight terminated, battery at critical and below; the
   pre-arm bit with any of them.
