@@ -27,6 +27,7 @@ from protocol.mavlink import decode_heartbeat, mavlink
 from protocol.world import load_scenario
 from sitl_sim.autopilot import Autopilot, AutopilotConfig, VehicleSnapshot, passes_link_failure
 from sitl_sim.lockstep import LockstepSim, SimConfig
+from sitl_sim.node import apply_setpoints
 
 mavsdk_asyncio = pytest.importorskip("mavsdk.asyncio")
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
@@ -106,9 +107,7 @@ class Flight:
             if out.rotor_effectiveness != self.eff:
                 s.set_rotor_effectiveness(0, out.rotor_effectiveness)
                 self.eff = out.rotor_effectiveness
-            sp = out.setpoint
-            s.set_setpoints(np.array([sp.pos_enu]), np.array([sp.vel_enu]), np.array([sp.acc_enu]),
-                            np.array([sp.yaw_enu]), np.array([sp.yaw_rate_enu]))
+            apply_setpoints(s, [out.setpoint])
             s.step(DT)
 
     def until(self, cond: Any, limit_s: float, what: str) -> float:
