@@ -32,7 +32,11 @@ state they share (``base``):
 - ``orbit``: DO_ORBIT and PX4's orbit mode (POSCTL sub mode 1), ORBIT_EXECUTION_STATUS;
 - ``follow_me``: FOLLOW_TARGET and AUTO.FOLLOW_TARGET (MAVSDK's follow_me);
 - ``manual``: MANUAL_CONTROL sticks, POSCTL and ALTCTL, the manual-control-loss failsafe;
-- ``home``: DO_SET_HOME.
+- ``home``: DO_SET_HOME;
+- ``failures``: MAV_CMD_INJECT_FAILURE (motors, GPS, battery, MAVLink links) and
+  PX4's reactions (failure detector, flight termination, battery, position-loss and
+  ground-station-loss failsafes); the broken rotors reach ``LockstepSim`` through
+  ``TickOutput.rotor_effectiveness``, the broken links the node through ``link_loss``.
 
 Every public name is importable from here (``from sitl_sim.autopilot import X``).
 
@@ -56,6 +60,7 @@ from sitl_sim.autopilot.base import (
     VehicleSnapshot,
 )
 from sitl_sim.autopilot.commands import FORCE_MAGIC, CommandHandlers
+from sitl_sim.autopilot.failures import FAILURE_PARAM_SPECS, LINK_COUNT, FailureInjection, passes_link_failure
 from sitl_sim.autopilot.follow_me import FOLLOW_PARAM_SPECS, FOLLOW_TARGET, FollowTargetFlight
 from sitl_sim.autopilot.home import HomeCommands
 from sitl_sim.autopilot.manual import ALTCTL, MANUAL_PARAM_SPECS, POSCTL, ManualFlight
@@ -69,9 +74,11 @@ from sitl_sim.params import ParamSet, default_specs
 
 __all__ = [
     "ALTCTL",
+    "FAILURE_PARAM_SPECS",
     "FOLLOW_PARAM_SPECS",
     "FOLLOW_TARGET",
     "FORCE_MAGIC",
+    "LINK_COUNT",
     "MANUAL_PARAM_SPECS",
     "MISSION",
     "MISSION_PARAM_SPECS",
@@ -89,6 +96,7 @@ __all__ = [
     "TickOutput",
     "UploadedFence",
     "VehicleSnapshot",
+    "passes_link_failure",
 ]
 
 
@@ -96,20 +104,21 @@ MODE_PARAM_SPECS = MISSION_PARAM_SPECS + ORBIT_PARAM_SPECS + FOLLOW_PARAM_SPECS 
 """The parameters of the modes beyond the mode machine's (missions, orbit, Follow-Me, sticks)."""
 
 
-class Autopilot(OrbitFlight, FollowTargetFlight, ManualFlight, HomeCommands, MissionFlight, OffboardControl,
-                ModeMachine, CommandHandlers, ServiceHandlers, TelemetryBuilder):
+class Autopilot(FailureInjection, OrbitFlight, FollowTargetFlight, ManualFlight, HomeCommands, MissionFlight,
+                OffboardControl, ModeMachine, CommandHandlers, ServiceHandlers, TelemetryBuilder):
     """PX4-like autopilot of one vehicle (see the module docstring).
 
-    One object: the modes, the mission flight, the offboard control, the mode
-    machine, the command handlers and the telemetry builder are mixins over one
-    shared state, so the per-tick path calls each part's methods directly. Without
-    ``params`` the vehicle has the default parameters and those of the modes
-    (``MODE_PARAM_SPECS``).
+    One object: the failures, the modes, the mission flight, the offboard control,
+    the mode machine, the command handlers and the telemetry builder are mixins over
+    one shared state, so the per-tick path calls each part's methods directly.
+    Without ``params`` the vehicle has the default parameters and those of the modes
+    and failures (``MODE_PARAM_SPECS``, ``FAILURE_PARAM_SPECS``).
     """
 
     def __init__(self, config: AutopilotConfig, params: ParamSet | None = None) -> None:
         if params is None:
-            params = ParamSet(default_specs(config.sysid, config.takeoff_alt_m) + MODE_PARAM_SPECS)
+            params = ParamSet(default_specs(config.sysid, config.takeoff_alt_m) + MODE_PARAM_SPECS
+                              + FAILURE_PARAM_SPECS)
         super().__init__(config, params)
         self._last_tick: float | None = None
 
@@ -121,9 +130,10 @@ class Autopilot(OrbitFlight, FollowTargetFlight, ManualFlight, HomeCommands, Mis
         self._state = state
         self._update_ground(state, now_s)
         self._check_failsafe(now_s, state)
+        self._failure_tick(now_s, state)
         self._auto_disarm(now_s)
         self._mission_tick(now_s, state)
         sp = self._guidance(state, dt)
         msgs, self._outbox = self._outbox, []
         msgs.extend(self._telemetry(now_s, state))
-        return TickOutput(msgs, self.armed, sp)
+        return TickOutput(msgs, self.motors_on, sp, self.rotor_effectiveness)
