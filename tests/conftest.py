@@ -7,7 +7,9 @@ three groups, each on a worker of its own. ``mission``: the whole missions (``MI
 a real ``gcs serve`` flying real ``sitl-sim`` vehicles to a decision, and ``sitl-sim``'s command
 line, whose tests time its reaction to a signal), one after another.
 ``realtime``: every other test that runs processes, sockets or anything paced by the wall clock.
-``offline``: the modules in ``OFFLINE_MODULES``, pure computation. The workers lower their own
+``offline``: the modules in ``OFFLINE_MODULES``, pure computation, and the few that run processes
+or threads whose waits are long next to what they wait for (the dashboard page in a browser, the
+formation worker's thread), which balance the groups' times. The workers lower their own
 priority by group (``NICE``): a mission's simulator and ground station get the CPU first, so that
 a flood test or a solver beside them cannot starve its 100 Hz loop; the realtime tests come next,
 the pure ones last. A new module is realtime until it is listed.
@@ -33,7 +35,8 @@ __all__ = ["free_port", "stop_process", "wait_for"]
 
 OFFLINE_MODULES = frozenset({
     "test_architecture", "test_assignment", "test_campaign", "test_certs", "test_cli_help", "test_config",
-    "test_count_checks", "test_detection", "test_docker_files", "test_exact_rule", "test_formation",
+    "test_count_checks", "test_dashboard_page", "test_detection", "test_docker_files", "test_exact_rule",
+    "test_formation", "test_formation_worker",
     "test_fusion", "test_lockstep_run", "test_navigation", "test_payload_decode", "test_plan", "test_planner",
     "test_protocol_frames", "test_protocol_world", "test_reference", "test_report", "test_report_mcap",
     "test_safety", "test_serve", "test_sitl_controller", "test_sitl_detectors", "test_sitl_dynamics",
