@@ -64,6 +64,23 @@ from protocol.frames import (
     yawrate_ned_to_enu,
 )
 from protocol.mavlink.endpoint import mavlink
+from protocol.mavlink.setpoints import (  # the type_mask bits of SET_POSITION_TARGET_*, defined once
+    _FORCE,
+    _IGN_ACC,
+    _IGN_AX,
+    _IGN_AY,
+    _IGN_AZ,
+    _IGN_POS,
+    _IGN_VEL,
+    _IGN_VX,
+    _IGN_VY,
+    _IGN_VZ,
+    _IGN_X,
+    _IGN_Y,
+    _IGN_YAW,
+    _IGN_YAW_RATE,
+    _IGN_Z,
+)
 
 __all__ = [
     "ATTITUDE_TARGET_THRUST_BODY_SET",
@@ -77,14 +94,6 @@ __all__ = [
 
 M = mavlink
 _NAN3 = (math.nan, math.nan, math.nan)
-_IGN_X, _IGN_Y, _IGN_Z = 1, 2, 4
-_IGN_VX, _IGN_VY, _IGN_VZ = 8, 16, 32
-_IGN_AX, _IGN_AY, _IGN_AZ = 64, 128, 256
-_FORCE = 512
-_IGN_YAW, _IGN_YAW_RATE = 1024, 2048
-_IGN_POS = _IGN_X | _IGN_Y | _IGN_Z
-_IGN_VEL = _IGN_VX | _IGN_VY | _IGN_VZ
-_IGN_ACC = _IGN_AX | _IGN_AY | _IGN_AZ
 
 _ATT_IGN_ROLL_RATE = M.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
 _ATT_IGN_PITCH_RATE = M.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
