@@ -31,8 +31,9 @@ import numpy as np
 from protocol.frames import enu_to_ned, ned_to_geodetic
 from protocol.mavlink import mavlink
 from protocol.world import load_scenario
-from sitl_sim.autopilot import Autopilot, AutopilotConfig, VehicleSnapshot
+from sitl_sim.autopilot import Autopilot, AutopilotConfig
 from sitl_sim.autopilot.manual import stick_velocity_xy
+from sitl_sim.fleet import AutopilotFleet
 from sitl_sim.lockstep import LockstepSim, SimConfig
 from sitl_sim.target import TargetPath
 
@@ -53,6 +54,7 @@ class Flight:
         home = SCN.spawns[spawn]
         self.sim = LockstepSim(SimConfig(n_vehicles=1, scenario=SCN, spawns_enu=[home]))
         self.ap = Autopilot(AutopilotConfig.from_scenario(SCN, 1, home))
+        self.fleet = AutopilotFleet(self.sim, [self.ap])
         self.track: list[tuple[float, np.ndarray, np.ndarray, float]] = []
 
     def send(self, msg: Any) -> list[Any]:
@@ -68,13 +70,7 @@ class Flight:
         for _ in range(round(seconds / DT)):
             if each is not None:
                 each(self)
-            snap = VehicleSnapshot(s.pos_enu[0], s.vel_enu[0], s.R_enu_flu[0], s.omega_flu[0],
-                                   bool(s.landed[0]), s.acc_enu[0])
-            out = self.ap.tick(s.t, snap)
-            s.set_armed(0, out.armed)
-            sp = out.setpoint
-            s.set_setpoints([sp.pos_enu], [sp.vel_enu], [sp.acc_enu], [sp.yaw_enu], [sp.yaw_rate_enu])
-            s.step(DT)
+            self.fleet.step(DT)
             self.track.append((s.t, s.pos_enu[0].copy(), s.vel_enu[0].copy(), float(s.yaw_enu[0])))
 
     def take_off(self) -> None:

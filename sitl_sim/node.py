@@ -75,15 +75,13 @@ from protocol.world import Scenario
 from sitl_sim.autopilot import (
     Autopilot,
     AutopilotConfig,
-    SimAttitude,
-    SimSetpoint,
-    VehicleSnapshot,
     passes_link_failure,
 )
 from sitl_sim.endpoint import PEER_LOSS_S, LinkStats, MavEndpoint
+from sitl_sim.fleet import AutopilotFleet, apply_setpoints
 from sitl_sim.lockstep import Contact, DetectorModel, LockstepSim, SimConfig
 
-__all__ = ["MAX_CLOCK_OFFSET_S", "NodeConfig", "NodeStats", "SitlNode", "apply_setpoints"]
+__all__ = ["MAX_CLOCK_OFFSET_S", "NodeConfig", "NodeStats", "SitlNode"]
 
 log = logging.getLogger(__name__)
 
@@ -236,8 +234,7 @@ class SitlNode:
         self._pub_counts: dict[int, Any] = {}
         self._pub_track: Any = None
         self._tokens: list[Any] = []
-        self._armed = np.zeros(cfg.n_vehicles, dtype=bool)
-        self._rotor_eff = [(1.0, 1.0, 1.0, 1.0)] * cfg.n_vehicles
+        self.fleet = AutopilotFleet(self.sim, self.autopilots)
         # One seeded stream per vehicle decides which datagrams an intermittent link loses.
         self._link_rng = [np.random.default_rng([cfg.seed, int(sid)]) for sid in self.sim.sysids]
         self._unix_offset = 0.0
@@ -418,14 +415,8 @@ class SitlNode:
 
     def _step(self, dt: float) -> None:
         sim = self.sim
-        t = sim.t
-        setpoints: list[SimSetpoint] = []
-        # One read of the state per step: each LockstepSim property builds a fresh view.
-        p_all, v_all, r_all, w_all = sim.pos_enu, sim.vel_enu, sim.R_enu_flu, sim.omega_flu
-        a_all = sim.acc_enu
-        landed = sim.landed.tolist()
-        for k, ap in enumerate(self.autopilots):
-            out = ap.tick(t, VehicleSnapshot(p_all[k], v_all[k], r_all[k], w_all[k], landed[k], a_all[k]))
+        outs = self.fleet.tick()
+        for k, (ap, out) in enumerate(zip(self.autopilots, outs, strict=True)):
             off, gcs = self._links[k]
             self._send(k, off, out.messages)
             self._send(k, gcs, out.messages)
@@ -433,18 +424,11 @@ class SitlNode:
                 # A mission transfer's retries go to the link of its partner only.
                 for ep in (off, gcs) if link is None else (link,):
                     self._send(k, ep, [m])
-            if out.armed != self._armed[k]:
-                sim.set_armed(k, out.armed)
-                self._armed[k] = out.armed
-            if out.rotor_effectiveness != self._rotor_eff[k]:
-                sim.set_rotor_effectiveness(k, out.rotor_effectiveness)
-                self._rotor_eff[k] = out.rotor_effectiveness
-            setpoints.append(out.setpoint)
             for line in ap.pop_log():
                 log.log(_SEVERITY_LOG.get(line.severity, logging.INFO), "sysid %d t=%.3f: %s", ap.sysid,
                         line.t, line.text)
         try:
-            apply_setpoints(sim, setpoints)
+            apply_setpoints(sim, [o.setpoint for o in outs])
         except ValueError as exc:
             # The autopilots only hand out finite setpoints; should one slip through, the fleet
             # keeps the previous setpoints instead of stopping.
@@ -494,31 +478,3 @@ class SitlNode:
                 self.stats.publish_errors += 1
                 log.warning("publishing the target track failed: %s", exc)
 
-
-def apply_setpoints(sim: LockstepSim, setpoints: Sequence[SimSetpoint]) -> None:
-    """Hand the autopilots' setpoints of one tick (one per vehicle, in row order) to ``sim``.
-
-    Every row gets its position-path setpoint (``set_setpoints``, without jerk or snap:
-    MAVLink setpoints carry none and PX4 feeds none forward); those with an ``attitude``
-    then fly it on the attitude loop alone (``set_attitude_setpoints``), its thrust in
-    weights turned into newtons by the airframe's weight. Raises ``ValueError`` as those do.
-    """
-    n = len(setpoints)
-    pos = np.empty((n, 3))
-    vel = np.empty((n, 3))
-    acc = np.empty((n, 3))
-    yaw = np.empty(n)
-    rate = np.empty(n)
-    att: list[tuple[int, SimAttitude]] = []
-    for k, sp in enumerate(setpoints):
-        pos[k], vel[k], acc[k] = sp.pos_enu, sp.vel_enu, sp.acc_enu
-        yaw[k], rate[k] = sp.yaw_enu, sp.yaw_rate_enu
-        if sp.attitude is not None:
-            att.append((k, sp.attitude))
-    sim.set_setpoints(pos, vel, acc, yaw, rate)
-    if att:
-        weight = sim.cfg.airframe.weight_n
-        no_q = (math.nan, math.nan, math.nan, math.nan)
-        sim.set_attitude_setpoints([no_q if a.q_enu_flu is None else a.q_enu_flu for _, a in att],
-                                   [a.rates_flu for _, a in att], [a.thrust_weights * weight for _, a in att],
-                                   idx=[k for k, _ in att])

@@ -25,9 +25,9 @@ from sitl_helpers import SitlProcess, first, heartbeat_of, recv_until, send_comm
 
 from protocol.mavlink import decode_heartbeat, mavlink
 from protocol.world import load_scenario
-from sitl_sim.autopilot import Autopilot, AutopilotConfig, VehicleSnapshot, passes_link_failure
+from sitl_sim.autopilot import Autopilot, AutopilotConfig, passes_link_failure
+from sitl_sim.fleet import AutopilotFleet
 from sitl_sim.lockstep import LockstepSim, SimConfig
-from sitl_sim.node import apply_setpoints
 
 mavsdk_asyncio = pytest.importorskip("mavsdk.asyncio")
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
@@ -73,8 +73,7 @@ class Flight:
     def __init__(self, **params: float) -> None:
         self.sim = LockstepSim(SimConfig(n_vehicles=1, scenario=PAPER))
         self.ap = Autopilot(AutopilotConfig.from_scenario(PAPER, 1, self.sim.spawns_enu[0]))
-        self.armed = False
-        self.eff = (1.0, 1.0, 1.0, 1.0)
+        self.fleet = AutopilotFleet(self.sim, [self.ap])
         self.msgs: list[tuple[float, Any]] = []
         for name, value in {"SYS_FAILURE_EN": 1, **params}.items():
             self.send(param_set(name, value))
@@ -96,19 +95,9 @@ class Flight:
 
     def step(self, seconds: float) -> None:
         for _ in range(round(seconds / DT)):
-            s = self.sim
-            snap = VehicleSnapshot(s.pos_enu[0], s.vel_enu[0], s.R_enu_flu[0], s.omega_flu[0],
-                                   bool(s.landed[0]), s.acc_enu[0])
-            out = self.ap.tick(s.t, snap)
-            self.msgs.extend((s.t, m) for m in out.messages)
-            if out.armed != self.armed:
-                s.set_armed(0, out.armed)
-                self.armed = out.armed
-            if out.rotor_effectiveness != self.eff:
-                s.set_rotor_effectiveness(0, out.rotor_effectiveness)
-                self.eff = out.rotor_effectiveness
-            apply_setpoints(s, [out.setpoint])
-            s.step(DT)
+            t = self.sim.t
+            (out,) = self.fleet.step(DT)
+            self.msgs.extend((t, m) for m in out.messages)
 
     def until(self, cond: Any, limit_s: float, what: str) -> float:
         """Fly until ``cond()`` holds (within ``limit_s`` simulated s); the time it took."""
@@ -254,7 +243,7 @@ def test_a_stopped_motor_drops_the_vehicle_and_the_failure_detector_terminates_t
     assert "Critical failure detected: terminate flight" in f.texts(t0)
     f.step(0.1)
     assert f.status() == M.MAV_STATE_FLIGHT_TERMINATION and f.ap.mode_name == "MANUAL"
-    assert not f.armed, "the motors still run"
+    assert not f.sim.armed[0], "the motors still run"
     health = f.request(M.MAVLINK_MSG_ID_SYS_STATUS).onboard_control_sensors_health
     assert not health & M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
     f.until(lambda: f.z() == 0.0, 3.0, "the ground")

@@ -34,6 +34,7 @@ from sitl_sim.autopilot.follow_me import (
 )
 from sitl_sim.autopilot.manual import stick_climb_rate, stick_shape, stick_velocity_xy, stick_yaw_rate
 from sitl_sim.autopilot.orbit import orbit_reference, orbit_yaw, sanitize_orbit
+from sitl_sim.fleet import AutopilotFleet
 from sitl_sim.lockstep import LockstepSim, SimConfig
 from sitl_sim.target import TargetPath
 
@@ -58,6 +59,7 @@ class Flight:
         home = SCN.spawns[spawn]
         self.sim = LockstepSim(SimConfig(n_vehicles=1, scenario=SCN, spawns_enu=[home]))
         self.ap = Autopilot(AutopilotConfig.from_scenario(SCN, 1, home))
+        self.fleet = AutopilotFleet(self.sim, [self.ap])
         self.out: list[Any] = []
         self.texts: list[str] = []
         self.track: list[tuple[float, np.ndarray, np.ndarray, float]] = []
@@ -92,12 +94,8 @@ class Flight:
         for _ in range(round(seconds / 0.01)):
             if each is not None:
                 each(self)
-            out = self.ap.tick(self.sim.t, self.snapshot())
+            (out,) = self.fleet.step(0.01)
             self.out.extend(out.messages)
-            self.sim.set_armed(0, out.armed)
-            sp = out.setpoint
-            self.sim.set_setpoints([sp.pos_enu], [sp.vel_enu], [sp.acc_enu], [sp.yaw_enu], [sp.yaw_rate_enu])
-            self.sim.step(0.01)
             self.track.append((self.sim.t, self.pos, self.vel, float(self.sim.yaw_enu[0])))
         self.texts.extend(line.text for line in self.ap.pop_log())
 

@@ -7,7 +7,7 @@ Three layers, fastest first:
   attitude), the offset frames refused as PX4 refuses them, SET_POSITION_TARGET_GLOBAL_INT in
   its altitude frames, SET_ATTITUDE_TARGET's masks, and every refusal;
 - the ``Autopilot`` object, fed pymavlink messages, with a ``LockstepSim`` in the loop
-  (``sitl_sim.node.apply_setpoints``, what the node runs): offboard entry and loss for every
+  (``sitl_sim.fleet.AutopilotFleet``, what the node runs): offboard entry and loss for every
   kind, refusals counted and announced once, the geofence on every position form but not on
   an attitude (the uploaded fence's breach failsafe takes over), yaw rate, acceleration-only
   axes, body rates;
@@ -52,8 +52,8 @@ from protocol.mavlink import (
 )
 from protocol.world import load_scenario
 from sitl_sim.autopilot import Autopilot, AutopilotConfig, UploadedFence, VehicleSnapshot
+from sitl_sim.fleet import AutopilotFleet
 from sitl_sim.lockstep import LockstepSim, SimConfig
-from sitl_sim.node import apply_setpoints
 
 M = mavlink
 NAN = math.nan
@@ -281,6 +281,7 @@ class Loop:
         self.sim = LockstepSim(SimConfig(n_vehicles=1, scenario=scenario))
         home = tuple(float(c) for c in self.sim.spawns_enu[0])
         self.ap = Autopilot(AutopilotConfig.from_scenario(scenario, 1, home))
+        self.fleet = AutopilotFleet(self.sim, [self.ap])
         self.sim.reset_state(0, [home[0], home[1], alt])
         self.texts: list[str] = []
         self._chunks: dict[int, str] = {}
@@ -300,14 +301,10 @@ class Loop:
 
     def step(self, dt: float) -> Any:
         """One autopilot tick, its setpoint handed to the simulation, ``dt`` flown; the tick's output."""
-        out = self.ap.tick(self.sim.t, self.snapshot())
+        (out,) = self.fleet.step(dt)
         for m in out.messages:
             if m.get_type() == "STATUSTEXT":
                 self._statustext(m)
-        if out.armed != bool(self.sim.armed[0]):
-            self.sim.set_armed(0, out.armed)
-        apply_setpoints(self.sim, [out.setpoint])
-        self.sim.step(dt)
         return out
 
     def _statustext(self, m: Any) -> None:

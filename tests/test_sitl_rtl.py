@@ -1,8 +1,9 @@
 """Return (AUTO.RTL) to the closest safe point: home or an uploaded rally point, as PX4's RTL_TYPE 0.
 
 In process: the autopilot of one vehicle (``sitl_sim.autopilot.Autopilot``) flies the simulated
-quadrotor of ``sitl_sim.lockstep.LockstepSim`` as ``sitl-sim``'s node wires them, the rally points
-uploaded through the mission protocol's own messages (docs/architecture.md, "sitl-sim").
+quadrotor of ``sitl_sim.lockstep.LockstepSim`` through ``sitl_sim.fleet.AutopilotFleet``, as
+``sitl-sim``'s node does; the rally points uploaded through the mission protocol's own messages
+(docs/architecture.md, "sitl-sim").
 """
 
 from __future__ import annotations
@@ -16,7 +17,8 @@ from sitl_helpers import MAV
 
 from protocol.frames import enu_to_ned, ned_to_geodetic
 from protocol.world import load_scenario
-from sitl_sim.autopilot import Autopilot, AutopilotConfig, VehicleSnapshot
+from sitl_sim.autopilot import Autopilot, AutopilotConfig
+from sitl_sim.fleet import AutopilotFleet
 from sitl_sim.lockstep import LockstepSim, SimConfig
 
 SCN = load_scenario("paper")
@@ -34,8 +36,8 @@ class Flight:
         # Above the paper world's boxes but the 8 m one: a straight path over them.
         cfg = dataclasses.replace(AutopilotConfig.from_scenario(SCN, 1, home), takeoff_alt_m=6.0)
         self.ap = Autopilot(cfg)
+        self.fleet = AutopilotFleet(self.sim, [self.ap])
         self.replies: list[Any] = []
-        self.armed = False
 
     def send(self, msg: Any) -> list[Any]:
         msg.pack(GCS)  # as if received: the header's source fields set
@@ -50,15 +52,7 @@ class Flight:
         return int(acks[0].result)
 
     def step(self) -> None:
-        s = self.sim
-        out = self.ap.tick(s.t, VehicleSnapshot(s.pos_enu[0], s.vel_enu[0], s.R_enu_flu[0], s.omega_flu[0],
-                                                bool(s.landed[0]), s.acc_enu[0]))
-        if out.armed != self.armed:
-            s.set_armed(0, out.armed)
-            self.armed = out.armed
-        sp = out.setpoint
-        s.set_setpoints([sp.pos_enu], [sp.vel_enu], [sp.acc_enu], [sp.yaw_enu], [sp.yaw_rate_enu])
-        s.step(DT)
+        self.fleet.step(DT)
 
     def until(self, cond: Any, max_s: float, what: str) -> None:
         t_end = self.sim.t + max_s
