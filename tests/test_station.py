@@ -9,6 +9,8 @@ from pathlib import Path
 import msgspec
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from gcs.config import DeploymentConfig, load_config
 from gcs.core.station import GroundStation, StationStep
@@ -272,3 +274,37 @@ def test_the_formation_turns_with_the_target_it_circles(cfg: DeploymentConfig) -
     turned = np.unwrap(angles)
     assert np.ptp(turned) < 0.02          # fixed in the target's frame while it turns 1.2 rad
 
+
+
+@settings(max_examples=300)
+@given(st.lists(st.floats(0.0, 100.0, allow_nan=False), min_size=1, max_size=60, unique=True),
+       st.floats(-5.0, 105.0, allow_nan=False), st.floats(0.0, 20.0, allow_nan=False))
+def test_a_tracks_window_is_its_samples_over_the_interval_and_one_beyond_each_end(
+        times: list[float], t0: float, length: float) -> None:
+    # What the count batches are folded along (gcs.core.station._Track.window, found by bisection):
+    # every sample in [t0, t1], the last one before t0 and the first one after t1 where they exist.
+    from gcs.core.station import _Track
+
+    track = _Track()
+    for t in sorted(times):
+        track.add(t, (t, 2.0 * t, 0.0), (0.0, 0.0, 0.0))
+    t1 = t0 + length
+    kept = [t for t in track.t[track.first:]]
+    before = [t for t in kept if t < t0][-1:]
+    after = [t for t in kept if t > t1][:1]
+    want = before + [t for t in kept if t0 <= t <= t1] + after
+    ts, ps = track.window(t0, t1)
+    assert ts.tolist() == want
+    assert ps.shape == (len(want), 3) and ps[:, 1].tolist() == [2.0 * t for t in want]
+
+
+def test_a_track_keeps_the_last_minute_and_trims_in_bulk() -> None:
+    from gcs.core.station import _HISTORY_S, _Track
+
+    track = _Track()
+    for k in range(20000):  # 400 s at 50 Hz
+        track.add(0.02 * k, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    newest = track.t[-1]
+    assert track.t[track.first] >= newest - _HISTORY_S > track.t[track.first] - 0.021
+    assert len(track.t) < 3000 + 4097  # the minute, and at most one bulk trim's worth more
+    assert track.covers(newest - 10.0, newest, 0.0) and not track.covers(newest - 70.0, newest, 0.0)

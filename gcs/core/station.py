@@ -97,9 +97,9 @@ are gaps.
 
 from __future__ import annotations
 
+import bisect
 import logging
 import math
-from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import partial
@@ -142,6 +142,7 @@ _GOAL_OBSTACLE_ROOM_M = 0.3
 _MAX_SETPOINT_AGE_S = 0.2  # a member's last setpoint is carried at most this far to compare
 
 _HISTORY_S = 60.0
+_TRIM_SAMPLES = 4096  # samples past the history dropped at once (one list copy per this many)
 _IN_FORMATION_M = 0.3
 _MAX_EXTRAPOLATION_S = 0.1
 _GRACE_S = 0.5  # batches still in flight at the deadline (10 Hz batches, one Zenoh hop)
@@ -196,11 +197,18 @@ class StationStep:
 
 @dataclass
 class _Track:
-    """Time-stamped ENU positions (a bounded history), for interpolation."""
+    """Time-stamped ENU positions (a bounded history), for interpolation.
 
-    t: deque[float] = field(default_factory=deque)
-    pos: deque[Vec3] = field(default_factory=deque)
-    vel: deque[Vec3] = field(default_factory=deque)
+    Kept in lists with the index of the oldest sample still in the history (``first``), the
+    lists trimmed in bulk: ``window`` finds its ends by bisection, so its cost does not grow
+    with how far behind the newest sample a count batch is (a loop behind its batches would
+    otherwise walk ever more samples per batch, and fall further behind).
+    """
+
+    t: list[float] = field(default_factory=list)
+    pos: list[Vec3] = field(default_factory=list)
+    vel: list[Vec3] = field(default_factory=list)
+    first: int = 0
 
     def add(self, t: float, pos: Sequence[float], vel: Sequence[float]) -> None:
         if self.t and t <= self.t[-1]:
@@ -208,31 +216,19 @@ class _Track:
         self.t.append(t)
         self.pos.append((float(pos[0]), float(pos[1]), float(pos[2])))
         self.vel.append((float(vel[0]), float(vel[1]), float(vel[2])))
-        while self.t and self.t[0] < t - _HISTORY_S:
-            self.t.popleft()
-            self.pos.popleft()
-            self.vel.popleft()
+        self.first = bisect.bisect_left(self.t, t - _HISTORY_S, lo=self.first)
+        if self.first > _TRIM_SAMPLES:
+            del self.t[:self.first], self.pos[:self.first], self.vel[:self.first]
+            self.first = 0
 
     def covers(self, t0: float, t1: float, slack: float) -> bool:
-        return bool(self.t) and self.t[0] <= t0 + slack and self.t[-1] >= t1 - slack
+        return bool(self.t) and self.t[self.first] <= t0 + slack and self.t[-1] >= t1 - slack
 
     def window(self, t0: float, t1: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Times and positions over ``[t0, t1]`` plus one sample beyond each end where there is one.
-
-        Walks back from the newest sample: a count batch is recent, so this reads the tens of
-        samples it needs, not the whole history.
-        """
-        ts: list[float] = []
-        ps: list[Vec3] = []
-        for t, p in zip(reversed(self.t), reversed(self.pos), strict=True):
-            if t > t1 and ts and ts[-1] > t1:
-                ts[-1], ps[-1] = t, p   # keep only the first sample after t1
-                continue
-            ts.append(t)
-            ps.append(p)
-            if t < t0:
-                break
-        return np.asarray(ts[::-1]), np.asarray(ps[::-1]).reshape(-1, 3)
+        """Times and positions over ``[t0, t1]`` plus one sample beyond each end where there is one."""
+        lo = max(bisect.bisect_left(self.t, t0, lo=self.first) - 1, self.first)
+        hi = min(bisect.bisect_right(self.t, t1, lo=lo) + 1, len(self.t))
+        return np.asarray(self.t[lo:hi]), np.asarray(self.pos[lo:hi]).reshape(-1, 3)
 
     def latest(self) -> tuple[float, NDArray[np.float64], NDArray[np.float64]] | None:
         if not self.t:
