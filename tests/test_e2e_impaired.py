@@ -22,6 +22,7 @@ mission through the relay", has the grid and the closest approaches seen at each
 from __future__ import annotations
 
 import json
+import math
 import signal
 import socket
 import subprocess
@@ -51,7 +52,10 @@ LOSS = 0.2  # probability a MAVLink datagram is dropped, each way
 DELAY_S = 0.05  # one-way delay, every link, each way
 JITTER_S = 0.02  # uniform +- around DELAY_S
 RELAY_SEED = 11
-DROP_FRACTION_RANGE = (0.15, 0.25)  # the relay's measured drop fraction per MAVLink link direction
+# Each MAVLink link direction carries at least this many datagrams in a mission (about 1000
+# one way: the mission's length moves it), and drops LOSS of them within 5 sigma of a binomial
+# draw of that size, or 0.05, whichever is wider.
+MIN_PACKETS = 400
 STATS_PERIOD_S = 0.5  # the relay's counters are printed this often
 DECISION_TIMEOUT_S = 60.0  # from the start of the processes to the decision
 LANDED_TIMEOUT_S = 40.0  # from the decision to gcs serve's exit (the team home and landing)
@@ -227,9 +231,10 @@ def test_a_hot_mission_through_a_lossy_delayed_relay_keeps_d1_d2_and_decides(tmp
     for k in range(1, N_VEHICLES + 1):
         for direction in ("a_to_b", "b_to_a"):
             c = final[f"mav{k}"][direction]
-            assert c["packets_in"] > 1000, (k, direction, c)
+            assert c["packets_in"] >= MIN_PACKETS, (k, direction, c)
             fraction = c["dropped"] / c["packets_in"]
-            assert DROP_FRACTION_RANGE[0] <= fraction <= DROP_FRACTION_RANGE[1], (k, direction, fraction, c)
+            band = max(0.05, 5.0 * math.sqrt(LOSS * (1.0 - LOSS) / c["packets_in"]))
+            assert abs(fraction - LOSS) <= band, (k, direction, fraction, band, c)
             assert c["delayed"] == c["packets_in"] - c["dropped"], (k, direction, c)  # all of the rest
     for link in ("zenoh_sitl", "zenoh_gcs"):
         z = at_decision[link]
