@@ -319,6 +319,26 @@ def _attitude_error(E, out):
 
 
 @_inner
+def _moments(x, Wb, dWb, p, out):
+    """Eq. (10)'s moment, into ``out[1:4]``: −k_R e_R − k_Ω (Ω − Ω_d) + Ω × JΩ − J (Ω × Ω_d − Ω̇_d).
+
+    ``Wb``, ``dWb``: Ω_d and Ω̇_d in the body frame (RᵀR_d Ω_d, RᵀR_d Ω̇_d); e_R is ``out[22:25]``.
+    """
+    w0, w1, w2 = x[15], x[16], x[17]
+    J0, J1, J2 = p[_J], p[_J + 1], p[_J + 2]
+    # Ω × JΩ and Ω × (RᵀR_d Ω_d)
+    g0 = w1 * J2 * w2 - w2 * J1 * w1
+    g1 = w2 * J0 * w0 - w0 * J2 * w2
+    g2 = w0 * J1 * w1 - w1 * J0 * w0
+    q0 = w1 * Wb[2] - w2 * Wb[1]
+    q1 = w2 * Wb[0] - w0 * Wb[2]
+    q2 = w0 * Wb[1] - w1 * Wb[0]
+    out[1] = -p[_KR] * out[22] - p[_KW] * (w0 - Wb[0]) + g0 - J0 * (q0 - dWb[0])
+    out[2] = -p[_KR + 1] * out[23] - p[_KW + 1] * (w1 - Wb[1]) + g1 - J1 * (q1 - dWb[1])
+    out[3] = -p[_KR + 2] * out[24] - p[_KW + 2] * (w2 - Wb[2]) + g2 - J2 * (q2 - dWb[2])
+
+
+@_inner
 def _control_row(pos, vel, acc, x, ref, p, out, sc):
     """Eq. (10) for one vehicle: state row ``x`` (R at 6:15, Ω at 15:18), reference row ``ref``.
 
@@ -418,18 +438,7 @@ def _control_row(pos, vel, acc, x, ref, p, out, sc):
     for i in range(3):
         Wb[i] = RtRd[3 * i] * Wx + RtRd[3 * i + 1] * Wy + RtRd[3 * i + 2] * Wz
         dWb[i] = RtRd[3 * i] * dWx + RtRd[3 * i + 1] * dWy + RtRd[3 * i + 2] * dWz
-    w0, w1, w2 = x[15], x[16], x[17]
-    J0, J1, J2 = p[_J], p[_J + 1], p[_J + 2]
-    # Ω × JΩ and Ω × (RᵀR_d Ω_d)
-    g0 = w1 * J2 * w2 - w2 * J1 * w1
-    g1 = w2 * J0 * w0 - w0 * J2 * w2
-    g2 = w0 * J1 * w1 - w1 * J0 * w0
-    q0 = w1 * Wb[2] - w2 * Wb[1]
-    q1 = w2 * Wb[0] - w0 * Wb[2]
-    q2 = w0 * Wb[1] - w1 * Wb[0]
-    out[1] = -p[_KR] * out[22] - p[_KW] * (w0 - Wb[0]) + g0 - J0 * (q0 - dWb[0])
-    out[2] = -p[_KR + 1] * out[23] - p[_KW + 1] * (w1 - Wb[1]) + g1 - J1 * (q1 - dWb[1])
-    out[3] = -p[_KR + 2] * out[24] - p[_KW + 2] * (w2 - Wb[2]) + g2 - J2 * (q2 - dWb[2])
+    _moments(x, Wb, dWb, p, out)
     out[0] = F[0] * x[8] + F[1] * x[11] + F[2] * x[14]
     out[25] = 1.0 if limited else 0.0
 
@@ -471,22 +480,14 @@ def _attitude_row(x, ref, p, out, sc):
         for i in range(3):
             out[22 + i] = 0.0
     Wb = sc[27:30]
+    dWb = sc[30:33]
     for i in range(3):
         Wb[i] = RtRd[3 * i] * ref[_WD] + RtRd[3 * i + 1] * ref[_WD + 1] + RtRd[3 * i + 2] * ref[_WD + 2]
+        dWb[i] = 0.0
         out[13 + i] = ref[_WD + i]
         out[16 + i] = 0.0
         out[19 + i] = 0.0
-    w0, w1, w2 = x[15], x[16], x[17]
-    J0, J1, J2 = p[_J], p[_J + 1], p[_J + 2]
-    g0 = w1 * J2 * w2 - w2 * J1 * w1
-    g1 = w2 * J0 * w0 - w0 * J2 * w2
-    g2 = w0 * J1 * w1 - w1 * J0 * w0
-    q0 = w1 * Wb[2] - w2 * Wb[1]
-    q1 = w2 * Wb[0] - w0 * Wb[2]
-    q2 = w0 * Wb[1] - w1 * Wb[0]
-    out[1] = -p[_KR] * out[22] - p[_KW] * (w0 - Wb[0]) + g0 - J0 * q0
-    out[2] = -p[_KR + 1] * out[23] - p[_KW + 1] * (w1 - Wb[1]) + g1 - J1 * q1
-    out[3] = -p[_KR + 2] * out[24] - p[_KW + 2] * (w2 - Wb[2]) + g2 - J2 * q2
+    _moments(x, Wb, dWb, p, out)
     out[0] = ref[_THRUST]
     out[25] = 0.0
 
@@ -494,7 +495,7 @@ def _attitude_row(x, ref, p, out, sc):
 @_jit
 def control_rows(pos: FloatArray, vel: FloatArray, acc: FloatArray, X: FloatArray, ref: FloatArray,
                  p: FloatArray, out: FloatArray) -> None:
-    """Eq. (10) for N vehicles: pos/vel/acc (N, 3), state rows X (N, 22), ref (N, 18) → out (N, 26)."""
+    """Eq. (10) for N vehicles: pos/vel/acc (N, 3), state rows X (N, 22), ref (N, 27) → out (N, 26)."""
     sc = np.empty(_SCRATCH)
     for n in range(X.shape[0]):
         _control_row(pos[n], vel[n], acc[n], X[n], ref[n], p, out[n], sc)
