@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from protocol.frames import enu_to_ned, ned_to_geodetic
+from protocol.frames import enu_to_ned
 from protocol.mavlink import mavlink
 from protocol.world import load_scenario
 from sitl_sim.autopilot import Autopilot, AutopilotConfig
@@ -44,9 +44,7 @@ DT = 0.01
 
 
 def lla(x: float, y: float, z: float) -> tuple[float, float, float]:
-    o = SCN.origin
-    lat, lon, alt = ned_to_geodetic(enu_to_ned((x, y, z)), o.lat_deg, o.lon_deg, o.alt_m)
-    return float(lat), float(lon), float(alt)
+    return SCN.origin.geodetic((x, y, z))
 
 
 class Flight:

@@ -45,6 +45,8 @@ import msgspec
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from protocol.frames import enu_to_ned, ned_to_geodetic
+
 __all__ = [
     "MIN_SPAWN_SEPARATION_M",
     "Box",
@@ -123,6 +125,14 @@ class Origin(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     lat_deg: Annotated[float, msgspec.Meta(ge=-90, le=90)] = 47.397742
     lon_deg: Annotated[float, msgspec.Meta(ge=-180, le=180)] = 8.545594
     alt_m: float = 488.0
+
+    def geodetic(self, pos_enu: ArrayLike) -> tuple[float, float, float]:
+        """Latitude, longitude (deg) and altitude AMSL (m) of a fleet-frame point (ENU, m).
+
+        PX4's projection about this origin (``protocol.frames.ned_to_geodetic``).
+        """
+        lla = ned_to_geodetic(enu_to_ned(pos_enu), self.lat_deg, self.lon_deg, self.alt_m)
+        return float(lla[0]), float(lla[1]), float(lla[2])
 
 
 class TargetPhase(msgspec.Struct, frozen=True, forbid_unknown_fields=True):

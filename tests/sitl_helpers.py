@@ -226,3 +226,11 @@ async def first(gen: AsyncIterator[T], cond: Callable[[T], bool], timeout: float
         pytest.fail(f"timed out after {timeout} s waiting for {what}")
     finally:
         await gen.aclose()
+
+
+async def connect_autopilot(sdk: Any, port: int, what: str = "MAVSDK found no autopilot") -> Any:
+    """MAVSDK ``sdk`` listening on UDP ``port``: the first autopilot it finds (the test fails after 15 s)."""
+    await sdk.add_any_connection(f"udpin://127.0.0.1:{port}")
+    system = await sdk.first_autopilot(timeout_s=15.0)
+    assert system is not None, what
+    return system

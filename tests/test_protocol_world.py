@@ -121,3 +121,15 @@ def test_signed_distances() -> None:
     assert scn.obstacle_distance([6.0, 0.0, 1.0]) < 0
     assert scn.workspace.contains([0.0, 0.0, 1.0]) and not scn.workspace.contains([0.0, 0.0, 11.0])
     np.testing.assert_allclose(scn.workspace.clamp([20.0, -20.0, -1.0]), [15.0, -15.0, 0.0])
+
+
+def test_origin_geodetic_is_pxs_projection_about_it() -> None:
+    from protocol.frames import geodetic_to_ned, ned_to_enu
+    from protocol.world import Origin
+
+    o = Origin(lat_deg=47.4, lon_deg=8.5, alt_m=488.0)
+    assert o.geodetic((0.0, 0.0, 0.0)) == pytest.approx((47.4, 8.5, 488.0))
+    lat, lon, alt = o.geodetic((120.0, -35.0, 7.5))
+    assert lat < 47.4 and lon > 8.5 and alt == pytest.approx(495.5)
+    back = ned_to_enu(geodetic_to_ned((lat, lon, alt), o.lat_deg, o.lon_deg, o.alt_m))
+    assert back == pytest.approx([120.0, -35.0, 7.5], abs=1e-6)

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from sitl_helpers import SitlProcess, first, heartbeat_of, recv_until, send_command
+from sitl_helpers import SitlProcess, connect_autopilot, first, heartbeat_of, recv_until, send_command
 
 from protocol.mavlink import decode_heartbeat, mavlink
 from protocol.world import load_scenario
@@ -519,9 +519,7 @@ class Texts:
 
 
 async def _connect(sdk: Mavsdk, port: int, **params: float) -> tuple[Any, TelemetryAsync, Texts]:
-    await sdk.add_any_connection(f"udpin://127.0.0.1:{port}")
-    system = await sdk.first_autopilot(timeout_s=15.0)
-    assert system is not None, "MAVSDK found no autopilot"
+    system = await connect_autopilot(sdk, port)
     tel = TelemetryAsync(system)
     texts = Texts(tel)
     par = ParamAsync(system)

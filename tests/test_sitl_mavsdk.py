@@ -13,7 +13,7 @@ from collections.abc import Awaitable, Callable
 from typing import Any
 
 import pytest
-from sitl_helpers import SitlProcess, first
+from sitl_helpers import SitlProcess, connect_autopilot, first
 
 from protocol.frames import enu_to_ned
 from protocol.world import load_scenario
@@ -42,9 +42,7 @@ async def fly(port: int, sysid: int, home_enu: Vec3, takeoff_alt: float) -> dict
     out: dict[str, Any] = {}
     cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
     async with Mavsdk(cfg) as sdk:
-        await sdk.add_any_connection(f"udpin://127.0.0.1:{port}")
-        system = await sdk.first_autopilot(timeout_s=15.0)
-        assert system is not None, f"sysid {sysid}: MAVSDK found no autopilot"
+        system = await connect_autopilot(sdk, port, f"sysid {sysid}: MAVSDK found no autopilot")
         out["sysid"] = await system.get_system_id()
         tel, act = TelemetryAsync(system), ActionAsync(system)
         off, par = OffboardAsync(system), ParamAsync(system)

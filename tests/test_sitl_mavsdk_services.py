@@ -12,7 +12,7 @@ import math
 from typing import Any
 
 import pytest
-from sitl_helpers import SitlProcess, first
+from sitl_helpers import SitlProcess, connect_autopilot, first
 
 from protocol.frames import ned_to_geodetic
 from protocol.world import load_scenario
@@ -30,9 +30,7 @@ async def session(port: int) -> dict[str, Any]:
     out: dict[str, Any] = {}
     cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
     async with Mavsdk(cfg) as sdk:
-        await sdk.add_any_connection(f"udpin://127.0.0.1:{port}")
-        system = await sdk.first_autopilot(timeout_s=15.0)
-        assert system is not None, "MAVSDK found no autopilot"
+        system = await connect_autopilot(sdk, port)
         tel, act, par = TelemetryAsync(system), ActionAsync(system), ParamAsync(system)
         gps = await first(tel.subscribe_gps_info(), lambda g: True, 5, "gps_info")
         out["gps"] = (gps.num_satellites, gps.fix_type)

@@ -22,7 +22,7 @@ from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import pytest
-from sitl_helpers import MAV, SitlProcess, first, heartbeat_of, recv_until
+from sitl_helpers import MAV, SitlProcess, connect_autopilot, first, heartbeat_of, recv_until
 
 from protocol.frames import enu_to_ned, ned_to_geodetic
 from protocol.world import load_scenario
@@ -345,9 +345,7 @@ def test_mavsdk_flies_a_five_item_mission_with_pause_and_resume() -> None:
         out: dict[str, Any] = {}
         cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
         async with Mavsdk(cfg) as sdk:
-            await sdk.add_any_connection(f"udpin://127.0.0.1:{port}")
-            system = await sdk.first_autopilot(timeout_s=15.0)
-            assert system is not None, "MAVSDK found no autopilot"
+            system = await connect_autopilot(sdk, port)
             tel, act, mis, geo = TelemetryAsync(system), ActionAsync(system), MissionAsync(system), \
                 GeofenceAsync(system)
             await first(tel.subscribe_health(), lambda h: bool(h.is_armable and h.is_home_position_ok), 15,

@@ -31,9 +31,9 @@ from typing import Any
 
 import numpy as np
 import pytest
-from sitl_helpers import MAV, SitlProcess, first, heartbeat_of, recv_until, statustexts
+from sitl_helpers import MAV, SitlProcess, connect_autopilot, first, heartbeat_of, recv_until, statustexts
 
-from protocol.frames import enu_to_ned, ned_to_enu, ned_to_geodetic
+from protocol.frames import enu_to_ned, ned_to_enu
 from protocol.mavlink import connect
 from protocol.world import load_scenario
 from sitl_sim.target import TargetPath
@@ -54,9 +54,7 @@ FOLLOW_SETTLE_S, FOLLOW_MEASURE_S = 6.0, 8.0
 
 def lla(p_enu: tuple[float, float, float]) -> tuple[float, float, float]:
     """Latitude, longitude deg and altitude m AMSL of a fleet-frame point (ENU, m)."""
-    o = SCN.origin
-    lat, lon, alt = ned_to_geodetic(enu_to_ned(p_enu), o.lat_deg, o.lon_deg, o.alt_m)
-    return float(lat), float(lon), float(alt)
+    return SCN.origin.geodetic(p_enu)
 
 
 def enu(pv: Any) -> np.ndarray:
@@ -71,9 +69,7 @@ def sitl() -> Iterator[SitlProcess]:
 
 
 async def mavsdk_system(sdk: Mavsdk, port: int) -> tuple[Any, TelemetryAsync, ActionAsync]:
-    await sdk.add_any_connection(f"udpin://127.0.0.1:{port}")
-    system = await sdk.first_autopilot(timeout_s=15.0)
-    assert system is not None, "MAVSDK found no autopilot"
+    system = await connect_autopilot(sdk, port)
     tel, act = TelemetryAsync(system), ActionAsync(system)
     await first(tel.subscribe_health(), lambda h: bool(h.is_armable and h.is_global_position_ok), 15,
                 "health ok")

@@ -19,7 +19,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from protocol.frames import enu_to_ned, ned_to_geodetic
+from protocol.frames import enu_to_ned
 from protocol.mavlink import decode_heartbeat, mavlink, px4_custom_mode, px4_mode_from_name, px4_mode_name
 from protocol.world import load_scenario
 from sitl_sim.autopilot import Autopilot, AutopilotConfig, VehicleSnapshot
@@ -47,9 +47,7 @@ ORBIT_CENTER = (2.0, 0.0, 3.0)
 
 def lla(x: float, y: float, z: float = 0.0) -> tuple[float, float, float]:
     """Latitude, longitude deg and altitude m AMSL of a fleet-frame point (ENU, m)."""
-    o = SCN.origin
-    lat, lon, alt = ned_to_geodetic(enu_to_ned((x, y, z)), o.lat_deg, o.lon_deg, o.alt_m)
-    return float(lat), float(lon), float(alt)
+    return SCN.origin.geodetic((x, y, z))
 
 
 class Flight:

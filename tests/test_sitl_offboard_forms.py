@@ -30,7 +30,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from sitl_helpers import SitlProcess, first
+from sitl_helpers import SitlProcess, connect_autopilot, first
 
 from protocol.frames import (
     enu_to_ned,
@@ -595,9 +595,7 @@ async def flight(port: int) -> dict[str, Any]:
     out: dict[str, Any] = {}
     cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
     async with Mavsdk(cfg) as sdk:
-        await sdk.add_any_connection(f"udpin://127.0.0.1:{port}")
-        system = await sdk.first_autopilot(timeout_s=15.0)
-        assert system is not None, "MAVSDK found no autopilot"
+        system = await connect_autopilot(sdk, port)
         tel, act, off = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
         await first(tel.subscribe_health(), lambda h: bool(h.is_armable and h.is_global_position_ok), 15,
                     "health ok")

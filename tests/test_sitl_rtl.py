@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 from sitl_helpers import MAV
 
-from protocol.frames import enu_to_ned, ned_to_geodetic
 from protocol.world import load_scenario
 from sitl_sim.autopilot import Autopilot, AutopilotConfig
 from sitl_sim.fleet import AutopilotFleet
@@ -61,10 +60,9 @@ class Flight:
             self.step()
 
     def upload_rally(self, points_enu: list[tuple[float, float]]) -> None:
-        o = SCN.origin
         items = []
         for k, (x, y) in enumerate(points_enu):
-            lat, lon, _ = ned_to_geodetic(enu_to_ned((x, y, 0.0)), o.lat_deg, o.lon_deg, o.alt_m)
+            lat, lon, _ = SCN.origin.geodetic((x, y, 0.0))
             items.append(MAV.MAVLink_mission_item_int_message(
                 1, 1, k, MAV.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MAV.MAV_CMD_NAV_RALLY_POINT, 0, 1,
                 0, 0, 0, 0, round(float(lat) * 1e7), round(float(lon) * 1e7), 4.0, RALLY))
@@ -80,8 +78,7 @@ class Flight:
         nan = float("nan")  # NaN: PX4's "where the vehicle is", as MAVSDK sends it
         assert self.command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, nan) == MAV.MAV_RESULT_ACCEPTED
         self.until(lambda: self.ap.mode_name == "AUTO.LOITER", 20.0, "takeoff")
-        o = SCN.origin
-        lat, lon, _ = ned_to_geodetic(enu_to_ned((x, y, 0.0)), o.lat_deg, o.lon_deg, o.alt_m)
+        lat, lon, _ = SCN.origin.geodetic((x, y, 0.0))
         assert self.command(MAV.MAV_CMD_DO_REPOSITION, -1, 0, 0, nan, float(lat), float(lon),
                             nan) == MAV.MAV_RESULT_ACCEPTED
         self.until(lambda: np.hypot(*(self.sim.pos_enu[0, :2] - (x, y))) < 0.2

@@ -35,7 +35,6 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from protocol.frames import enu_to_ned, ned_to_geodetic
 from protocol.mavlink import mavlink
 from protocol.world import Origin, Scenario, Workspace
 from sitl_sim.params import ParamSet, default_specs
@@ -200,9 +199,7 @@ class AutopilotBase:
         self._now = 0.0
         self._state: VehicleSnapshot | None = None
         self._home = np.array(config.home_enu, dtype=float)
-        lla = ned_to_geodetic(enu_to_ned(self._home), config.origin.lat_deg, config.origin.lon_deg,
-                              config.origin.alt_m)
-        self._home_lla = (float(lla[0]), float(lla[1]), float(lla[2]))
+        self._home_lla = config.origin.geodetic(self._home)
         self._fence_min = np.array(config.workspace.min, dtype=float)
         self._fence_max = np.array(config.workspace.max, dtype=float)
         self._fence_lo = self._fence_min + np.array([_FENCE_MARGIN_M, _FENCE_MARGIN_M, 0.0])

@@ -28,7 +28,6 @@ from typing import Any
 
 import numpy as np
 
-from protocol.frames import enu_to_ned, ned_to_geodetic
 from protocol.mavlink import mavlink
 from sitl_sim.autopilot.base import AutopilotBase, FloatArray
 
@@ -55,9 +54,7 @@ class HomeCommands(AutopilotBase):
         if not (np.all(np.isfinite(home)) and self._inside_fence(home)):
             return M.MAV_RESULT_DENIED, "Set home denied: outside geofence", []
         self._home = np.array(home, dtype=float)
-        o = self.cfg.origin
-        lla = ned_to_geodetic(enu_to_ned(self._home), o.lat_deg, o.lon_deg, o.alt_m)
-        self._home_lla = (float(lla[0]), float(lla[1]), float(lla[2]))
+        self._home_lla = self.cfg.origin.geodetic(self._home)
         lat, lon, alt = self._home_lla
         self.notify(f"Home set to {lat:.7f}, {lon:.7f}, {alt:.2f} m")
         return M.MAV_RESULT_ACCEPTED, None, [self._build(M.MAVLINK_MSG_ID_HOME_POSITION, self._now, None)]

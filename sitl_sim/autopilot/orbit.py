@@ -55,7 +55,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from protocol.frames import enu_to_ned, ned_to_geodetic, wrap_pi
+from protocol.frames import wrap_pi
 from protocol.mavlink import Px4MainMode, mavlink
 from sitl_sim.autopilot.base import (
     AutopilotBase,
@@ -352,8 +352,7 @@ class OrbitFlight(AutopilotBase):
         if self._now < self._orbit_status_due:
             return
         self._orbit_status_due = max(self._orbit_status_due + _STATUS_PERIOD_S, self._now)
-        o = self.cfg.origin
-        lat, lon, alt = ned_to_geodetic(enu_to_ned(st.center), o.lat_deg, o.lon_deg, o.alt_m)
+        lat, lon, alt = self.cfg.origin.geodetic(st.center)
         # PX4 reports the radius signed by the direction: positive clockwise.
         radius = st.radius if st.speed_ccw <= 0 else -st.radius
         self._outbox.append(M.MAVLink_orbit_execution_status_message(
